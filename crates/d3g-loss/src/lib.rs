@@ -1,0 +1,1 @@
+//! Hungarian matching and the D3G losses (filled by the loss work).

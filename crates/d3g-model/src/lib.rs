@@ -1,0 +1,27 @@
+//! The D3G network in candle.
+//!
+//! Module map (mirrors facebookresearch/detr, one concept per file):
+//! - [`ops`]: differentiable softmax / layer norm (candle 0.11's fused kernels drop gradients).
+//! - [`error`]: the crate's error type.
+//! - [`conv`], [`batch_norm`], [`backbone`]: the convolutional backbone (fast CPU conv).
+//! - [`position_encoding`], [`attention`], [`transformer`], [`mlp`], [`detr`]: the detector.
+//! - [`graph_head`]: the dense graph transformer of D3G.
+//! - [`config`], [`d3g`]: the whole model and its presets.
+//! - [`weights`]: all safetensors I/O and state-dict key checks.
+
+pub mod attention;
+pub mod backbone;
+pub mod batch_norm;
+pub mod config;
+pub mod conv;
+pub mod d3g;
+pub mod detr;
+pub mod error;
+pub mod graph_head;
+pub mod mlp;
+pub mod ops;
+pub mod position_encoding;
+pub mod transformer;
+pub mod weights;
+
+pub use error::{ModelError, Result};
