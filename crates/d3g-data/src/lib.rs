@@ -1,1 +1,48 @@
-//! MetaGraspNetV2 / D3GD data (filled by the data work; see docs/dataset.md).
+//! MetaGraspNetV2 / D3GD data for D3G (Rabino & Tommasi 2024).
+//!
+//! * reading MGN-Sim and MGN-Real views ([`order`], [`npz`], [`sample`]);
+//! * dependency-graph statistics, Table I levels and the scene split ([`graph`], [`level`],
+//!   [`split`]);
+//! * the testbed builder and its manifest ([`build`], [`manifest`], [`summary`]);
+//! * a synthetic bin-scene generator in the same layout ([`synth`]);
+//! * the training loader and shared preprocessing ([`dataset`], [`preprocess`]).
+//!
+//! Graph convention everywhere: `graph[i][j] = 1` means object i is blocked by object j
+//! (j lies on i, pick j first), which is MetaGraspNetV2's `order == -1` with no transpose.
+//!
+//! # Example
+//!
+//! ```
+//! use d3g_data::{GraphStats, Level};
+//! // Object 2 lies on object 1, object 3 lies on object 2.
+//! let graph = vec![vec![0, 1, 0], vec![0, 0, 1], vec![0, 0, 0]];
+//! let stats = GraphStats::compute(&graph);
+//! assert_eq!((stats.depth, stats.width, stats.edges), (3, 3, 2));
+//! assert_eq!(Level::classify(&stats), Level::Easy);
+//! ```
+
+pub mod build;
+pub mod categories;
+pub mod dataset;
+pub mod error;
+mod fsio;
+pub mod graph;
+pub mod level;
+pub mod manifest;
+pub mod npz;
+pub mod order;
+pub mod preprocess;
+pub mod sample;
+pub mod split;
+pub mod summary;
+pub mod synth;
+
+pub use build::{build_manifest, BuildConfig, BuildOutput, Skipped};
+pub use dataset::{Dataset, LoaderConfig, Sample};
+pub use error::{DataError, Result};
+pub use graph::{Graph, GraphStats};
+pub use level::Level;
+pub use manifest::{Domain, Manifest, ManifestRecord};
+pub use split::Split;
+pub use summary::Summary;
+pub use synth::{SynthConfig, SynthSummary};

@@ -1,1 +1,461 @@
-//! (under construction)
+//! Batch normalisation for the backbones: DETR's frozen variant and a trainable one.
+//!
+//! - [`FrozenBatchNorm2d`] (DETR `backbone.py`): `weight`, `bias`, `running_mean`,
+//!   `running_var` are fixed buffers (eps 1e-5); `y = x·scale + shift` with
+//!   `scale = weight / √(running_var + eps)`, `shift = bias − running_mean·scale`. Gradients
+//!   flow to the input only. DETR drops `num_batches_tracked`, and so do we.
+//! - [`BatchNorm2d`] (`torch.nn.BatchNorm2d`, momentum 0.1, eps 1e-5): in train mode it
+//!   normalises with the batch statistics (biased variance) and moves the running statistics
+//!   towards them (unbiased variance, as PyTorch) through `Var::set`; in eval mode it uses
+//!   the running statistics. Running statistics never receive gradients.
+//!
+//! On the CPU both are fused custom ops with an analytic backward (written as plain tensor
+//! ops, batch norm took half of the backbone's time); the ReLU that follows most batch norms
+//! in a ResNet is fused in as well ([`Norm2d::forward`]'s `relu`). Elsewhere they fall back
+//! to plain (differentiable) tensor ops.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var, WithDType};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+
+use crate::conv::{by_dtype, cpu_slice, cpu_vec};
+
+/// PyTorch's default epsilon.
+pub const EPS: f64 = 1e-5;
+/// PyTorch's default momentum for the running statistics.
+pub const MOMENTUM: f64 = 0.1;
+
+/// DETR's `FrozenBatchNorm2d`: fixed statistics and affine parameters.
+#[derive(Clone, Debug)]
+pub struct FrozenBatchNorm2d {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Tensor,
+    running_var: Tensor,
+}
+
+impl FrozenBatchNorm2d {
+    /// Loads `weight`, `bias`, `running_mean`, `running_var` (each `channels` long) under `vb`.
+    pub fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(channels, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(channels, "bias", Init::Const(0.0))?,
+            running_mean: vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?,
+            running_var: vb.get_with_hints(channels, "running_var", Init::Const(1.0))?,
+        })
+    }
+
+    /// `x·scale + shift` (then ReLU when `relu`), per channel of `x` (B, C, H, W).
+    ///
+    /// The buffers are read at every call (a checkpoint may be loaded into the `VarMap` after
+    /// construction) and detached: they get no gradient.
+    pub fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let scale = (self.weight.detach() / (self.running_var.detach() + EPS)?.sqrt()?)?;
+        let shift = (self.bias.detach() - (self.running_mean.detach() * &scale)?)?;
+        channel_affine(x, &scale, &shift, relu)
+    }
+}
+
+/// `torch.nn.BatchNorm2d` with affine parameters and running statistics.
+#[derive(Clone, Debug)]
+pub struct BatchNorm2d {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+}
+
+impl BatchNorm2d {
+    /// Loads `weight` (init 1), `bias` (0), `running_mean` (0), `running_var` (1) under `vb`.
+    ///
+    /// With a `VarMap`-backed builder the running statistics are the map's own variables, so
+    /// their updates are saved with the checkpoint.
+    pub fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
+        let mean = vb.get_with_hints(channels, "running_mean", Init::Const(0.0))?;
+        let var = vb.get_with_hints(channels, "running_var", Init::Const(1.0))?;
+        Ok(Self {
+            weight,
+            bias,
+            running_mean: Var::from_tensor(&mean)?,
+            running_var: Var::from_tensor(&var)?,
+        })
+    }
+
+    /// The running mean (C).
+    pub fn running_mean(&self) -> &Tensor {
+        self.running_mean.as_tensor()
+    }
+
+    /// The running variance (C).
+    pub fn running_var(&self) -> &Tensor {
+        self.running_var.as_tensor()
+    }
+
+    /// Normalises `x` (B, C, H, W): batch statistics and a running-stat update when `train`,
+    /// running statistics otherwise; then ReLU when `relu`.
+    pub fn forward(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
+        if !train {
+            let scale = (&self.weight / (self.running_var.as_tensor().detach() + EPS)?.sqrt()?)?;
+            let shift = (&self.bias - (self.running_mean.as_tensor().detach() * &scale)?)?;
+            return channel_affine(x, &scale, &shift, relu);
+        }
+        let (b, c, h, w) = x.dims4()?;
+        let count = b * h * w;
+        if count < 2 {
+            bail!("batch norm in train mode needs more than one value per channel, got input {:?}", x.dims());
+        }
+        let (y, mean, var) = if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+            let stats = Arc::new(Mutex::new(None));
+            let op = BatchNormTrainOp { relu, stats: stats.clone() };
+            let y = x.contiguous()?.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, op)?;
+            let guard = stats.lock().map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
+            let Some(s) = guard.as_ref() else { bail!("batch norm forward did not record statistics") };
+            let dev = x.device();
+            let mean = Tensor::from_vec(s.mean.clone(), c, dev)?;
+            let var = Tensor::from_vec(s.var.clone(), c, dev)?;
+            (y, mean, var)
+        } else {
+            let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+            let centered = x.broadcast_sub(&mean)?;
+            let var = centered.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+            let normed = centered.broadcast_div(&(&var + EPS)?.sqrt()?)?;
+            let shape = (1, c, 1, 1);
+            let y = normed
+                .broadcast_mul(&self.weight.reshape(shape)?)?
+                .broadcast_add(&self.bias.reshape(shape)?)?;
+            let y = if relu { y.relu()? } else { y };
+            let mean = mean.flatten_all()?.detach().to_dtype(DType::F64)?;
+            let var = var.flatten_all()?.detach().to_dtype(DType::F64)?;
+            (y, mean, var)
+        };
+        let dtype = self.running_mean.dtype();
+        let unbiased = (var * (count as f64 / (count - 1) as f64))?;
+        let rm = self.running_mean.as_tensor().to_dtype(DType::F64)?;
+        let rv = self.running_var.as_tensor().to_dtype(DType::F64)?;
+        let new_mean = ((rm * (1.0 - MOMENTUM))? + (mean * MOMENTUM)?)?;
+        let new_var = ((rv * (1.0 - MOMENTUM))? + (unbiased * MOMENTUM)?)?;
+        self.running_mean.set(&new_mean.to_dtype(dtype)?)?;
+        self.running_var.set(&new_var.to_dtype(dtype)?)?;
+        Ok(y)
+    }
+}
+
+/// Either batch norm, chosen by `frozen` at construction.
+#[derive(Clone, Debug)]
+pub enum Norm2d {
+    /// Fixed statistics (pretrained ResNets).
+    Frozen(FrozenBatchNorm2d),
+    /// Trainable, with running statistics (training from scratch).
+    Train(BatchNorm2d),
+}
+
+impl Norm2d {
+    /// A [`FrozenBatchNorm2d`] when `frozen`, else a [`BatchNorm2d`], under `vb`.
+    pub fn new(channels: usize, frozen: bool, vb: VarBuilder) -> Result<Self> {
+        Ok(if frozen {
+            Self::Frozen(FrozenBatchNorm2d::new(channels, vb)?)
+        } else {
+            Self::Train(BatchNorm2d::new(channels, vb)?)
+        })
+    }
+
+    /// Normalises `x` (B, C, H, W), then ReLU when `relu`.
+    pub fn forward(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
+        match self {
+            Self::Frozen(bn) => bn.forward(x, relu),
+            Self::Train(bn) => bn.forward(x, train, relu),
+        }
+    }
+}
+
+/// `y = x·scale[c] + shift[c]` (then ReLU) for `x` (B, C, H, W); differentiable in all three.
+pub fn channel_affine(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) -> Result<Tensor> {
+    let c = x.dim(1)?;
+    if scale.dims() != [c] || shift.dims() != [c] {
+        bail!("channel affine: scale {:?} / shift {:?} must have {c} entries", scale.dims(), shift.dims());
+    }
+    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) && x.rank() == 4 {
+        let op = ChannelAffineOp { relu };
+        return x.contiguous()?.apply_op3(&scale.contiguous()?, &shift.contiguous()?, op);
+    }
+    let shape = (1, c, 1, 1);
+    let y = x.broadcast_mul(&scale.reshape(shape)?)?.broadcast_add(&shift.reshape(shape)?)?;
+    if relu {
+        y.relu()
+    } else {
+        Ok(y)
+    }
+}
+
+/// Batch statistics of one forward pass (f64, per channel, biased variance).
+struct Stats {
+    mean: Vec<f64>,
+    var: Vec<f64>,
+}
+
+/// (x, weight, bias) → normalised with batch statistics; stores them for `bwd` and the
+/// running-stat update.
+struct BatchNormTrainOp {
+    relu: bool,
+    stats: Arc<Mutex<Option<Stats>>>,
+}
+
+/// `(B, C, H·W)` of a 4-d layout.
+fn bchw(l: &Layout, op: &str) -> Result<(usize, usize, usize)> {
+    match l.dims() {
+        &[b, c, h, w] => Ok((b, c, h * w)),
+        d => bail!("{op}: expected a 4-d (B, C, H, W) tensor, got {d:?}"),
+    }
+}
+
+/// Per-channel mean and biased variance (two passes, f64 accumulators).
+fn channel_stats<T: WithDType>(x: &[T], (b, c, hw): (usize, usize, usize)) -> Stats {
+    let m = (b * hw) as f64;
+    let (mean, var) = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let planes = (0..b).map(|bi| &x[(bi * c + ch) * hw..(bi * c + ch + 1) * hw]);
+            let sum: f64 = planes.clone().map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>()).sum();
+            let mean = sum / m;
+            let ss: f64 = planes.map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>()).sum();
+            (mean, ss / m)
+        })
+        .unzip();
+    Stats { mean, var }
+}
+
+/// Writes `y = x·a[c] + s[c]` (ReLU optional) plane by plane.
+fn affine_planes<T: WithDType>(x: &[T], a: &[T], s: &[T], c: usize, hw: usize, relu: bool) -> Vec<T> {
+    let mut y = vec![T::zero(); x.len()];
+    y.par_chunks_mut(hw.max(1)).zip(x.par_chunks(hw.max(1))).enumerate().for_each(|(p, (yo, xi))| {
+        let (a, s) = (a[p % c], s[p % c]);
+        for (o, &v) in yo.iter_mut().zip(xi) {
+            let r = v * a + s;
+            *o = if relu && r < T::zero() { T::zero() } else { r };
+        }
+    });
+    y
+}
+
+impl CustomOp3 for BatchNormTrainOp {
+    fn name(&self) -> &'static str {
+        "d3g-batch-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = bchw(l1, self.name())?;
+        let (_, c, hw) = dims;
+        by_dtype!(s1, self.name(), |T| {
+            let x = cpu_slice::<T>(s1, l1, "batch norm input")?;
+            let w = cpu_slice::<T>(s2, l2, "batch norm weight")?;
+            let b = cpu_slice::<T>(s3, l3, "batch norm bias")?;
+            if w.len() != c || b.len() != c {
+                bail!("batch norm: weight/bias have {}/{} entries for {c} channels", w.len(), b.len());
+            }
+            let st = channel_stats(x, dims);
+            let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + EPS).sqrt()).collect();
+            let a: Vec<T> = (0..c).map(|i| T::from_f64(w[i].to_f64() * inv[i])).collect();
+            let s: Vec<T> =
+                (0..c).map(|i| T::from_f64(b[i].to_f64() - st.mean[i] * w[i].to_f64() * inv[i])).collect();
+            let y = affine_planes(x, &a, &s, c, hw, self.relu);
+            *self.stats.lock().map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))? =
+                Some(st);
+            Ok((T::to_cpu_storage_owned(y), l1.shape().clone()))
+        })
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let guard = self.stats.lock().map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
+        let Some(st) = guard.as_ref() else { bail!("batch norm backward before forward") };
+        match x.dtype() {
+            DType::F32 => bn_backward::<f32>(x, w, res, grad, st, self.relu),
+            DType::F64 => bn_backward::<f64>(x, w, res, grad, st, self.relu),
+            d => bail!("batch norm backward: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+/// Masks the gradient by `res > 0` when the op ended in a ReLU.
+fn relu_masked<T: WithDType>(grad: &Tensor, res: &Tensor, relu: bool) -> Result<Vec<T>> {
+    let mut g = cpu_vec::<T>(grad, "gradient")?;
+    if relu {
+        let y = cpu_vec::<T>(res, "forward result")?;
+        g.par_iter_mut().zip(y.par_iter()).for_each(|(g, &y)| {
+            if y <= T::zero() {
+                *g = T::zero();
+            }
+        });
+    }
+    Ok(g)
+}
+
+fn bn_backward<T: WithDType>(
+    x: &Tensor,
+    w: &Tensor,
+    res: &Tensor,
+    grad: &Tensor,
+    st: &Stats,
+    relu: bool,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let (b, c, h, wd) = x.dims4()?;
+    let hw = h * wd;
+    let m = (b * hw) as f64;
+    let xs = cpu_vec::<T>(x, "batch norm input")?;
+    let ws = cpu_vec::<T>(w, "batch norm weight")?;
+    let g = relu_masked::<T>(grad, res, relu)?;
+    let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + EPS).sqrt()).collect();
+    // Per channel: Σ g (= dβ) and Σ g·x̂ (= dγ).
+    let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let (mut sg, mut sgx) = (0.0, 0.0);
+            for bi in 0..b {
+                let r = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
+                for (&gv, &xv) in g[r.clone()].iter().zip(&xs[r]) {
+                    let gv = gv.to_f64();
+                    sg += gv;
+                    sgx += gv * (xv.to_f64() - st.mean[ch]) * inv[ch];
+                }
+            }
+            (sg, sgx)
+        })
+        .unzip();
+    let dev = x.device();
+    // dx = γ·inv/M · (M·g − dβ − x̂·dγ) = k1·g + k2·x + k3 per channel.
+    let dx = if x.track_op() {
+        let coef: Vec<(T, T, T)> = (0..c)
+            .map(|ch| {
+                let k1 = ws[ch].to_f64() * inv[ch];
+                let k2 = -k1 * inv[ch] * dgamma[ch] / m;
+                let k3 = -k1 * dbeta[ch] / m - k2 * st.mean[ch];
+                (T::from_f64(k1), T::from_f64(k2), T::from_f64(k3))
+            })
+            .collect();
+        let mut dx = vec![T::zero(); xs.len()];
+        dx.par_chunks_mut(hw.max(1)).enumerate().for_each(|(p, o)| {
+            let (k1, k2, k3) = coef[p % c];
+            let r = p * hw..(p + 1) * hw;
+            for ((o, &gv), &xv) in o.iter_mut().zip(&g[r.clone()]).zip(&xs[r]) {
+                *o = k1 * gv + k2 * xv + k3;
+            }
+        });
+        Some(Tensor::from_vec(dx, x.shape(), dev)?)
+    } else {
+        None
+    };
+    let to_t = |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
+    Ok((dx, Some(to_t(dgamma)?), Some(to_t(dbeta)?)))
+}
+
+/// (x, scale, shift) → `x·scale[c] + shift[c]`, ReLU optional.
+struct ChannelAffineOp {
+    relu: bool,
+}
+
+impl CustomOp3 for ChannelAffineOp {
+    fn name(&self) -> &'static str {
+        "d3g-channel-affine"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, c, hw) = bchw(l1, self.name())?;
+        by_dtype!(s1, self.name(), |T| {
+            let x = cpu_slice::<T>(s1, l1, "channel affine input")?;
+            let a = cpu_slice::<T>(s2, l2, "channel affine scale")?;
+            let s = cpu_slice::<T>(s3, l3, "channel affine shift")?;
+            if a.len() != c || s.len() != c {
+                bail!("channel affine: scale/shift have {}/{} entries for {c} channels", a.len(), s.len());
+            }
+            Ok((T::to_cpu_storage_owned(affine_planes(x, a, s, c, hw, self.relu)), l1.shape().clone()))
+        })
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        shift: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        match x.dtype() {
+            DType::F32 => affine_backward::<f32>(x, scale, shift, res, grad, self.relu),
+            DType::F64 => affine_backward::<f64>(x, scale, shift, res, grad, self.relu),
+            d => bail!("channel affine backward: unsupported dtype {d:?}"),
+        }
+    }
+}
+
+fn affine_backward<T: WithDType>(
+    x: &Tensor,
+    scale: &Tensor,
+    shift: &Tensor,
+    res: &Tensor,
+    grad: &Tensor,
+    relu: bool,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let (b, c, h, w) = x.dims4()?;
+    let hw = h * w;
+    let g = relu_masked::<T>(grad, res, relu)?;
+    let dev = x.device();
+    let dx = if x.track_op() {
+        let a = cpu_vec::<T>(scale, "channel affine scale")?;
+        let mut dx = vec![T::zero(); g.len()];
+        dx.par_chunks_mut(hw.max(1)).zip(g.par_chunks(hw.max(1))).enumerate().for_each(|(p, (o, gi))| {
+            let a = a[p % c];
+            o.iter_mut().zip(gi).for_each(|(o, &gv)| *o = gv * a);
+        });
+        Some(Tensor::from_vec(dx, x.shape(), dev)?)
+    } else {
+        None
+    };
+    if !scale.track_op() && !shift.track_op() {
+        return Ok((dx, None, None));
+    }
+    let xs = cpu_vec::<T>(x, "channel affine input")?;
+    let (dshift, dscale): (Vec<f64>, Vec<f64>) = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let (mut sg, mut sgx) = (0.0, 0.0);
+            for bi in 0..b {
+                let r = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
+                for (&gv, &xv) in g[r.clone()].iter().zip(&xs[r]) {
+                    sg += gv.to_f64();
+                    sgx += gv.to_f64() * xv.to_f64();
+                }
+            }
+            (sg, sgx)
+        })
+        .unzip();
+    let to_t = |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
+    let dscale = if scale.track_op() { Some(to_t(dscale)?) } else { None };
+    let dshift = if shift.track_op() { Some(to_t(dshift)?) } else { None };
+    Ok((dx, dscale, dshift))
+}

@@ -1,1 +1,242 @@
-//! (under construction)
+//! Model configurations, presets and their validation.
+//!
+//! Field names follow DETR's command-line flags (`hidden_dim`, `nheads`, `enc_layers`,
+//! `dec_layers`, `dim_feedforward`, `num_queries`, `pre_norm`) and D3G's `GRAPH_HEAD` config.
+//! Presets are associated functions; there is deliberately no `Default`. `validate()` checks
+//! every rule before anything is built and names the offending field.
+//!
+//! `num_classes` is DETR's "max id + 1" (98 for MetaGraspNetV2, whose category ids run to 97):
+//! the class head has `num_classes + 1` outputs, the last one being "no object".
+
+use serde::{Deserialize, Serialize};
+
+use crate::backbone::{BackboneConfig, BackboneKind};
+use crate::graph_head::{EdgeInit, GraphHeadConfig};
+use crate::{ModelError, Result};
+
+/// How the decoder's object queries are formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QuerySelection {
+    /// DETR: `query_embed.weight` learned positional queries, zero content, boxes predicted
+    /// from scratch at every layer. The paper's setting.
+    Learned,
+    /// Two-stage query selection (our CPU speed-up, not in the paper): an encoder proposal
+    /// head scores every encoder token, the top `num_queries` give detached reference boxes,
+    /// content queries are learned, the query position is an MLP of the box's sine embedding
+    /// and boxes are refined at every decoder layer. See [`crate::query_selection`].
+    TwoStage,
+}
+
+/// The DETR detector.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DetrConfig {
+    /// Convolutional backbone.
+    pub backbone: BackboneConfig,
+    /// Transformer width `d`.
+    pub hidden_dim: usize,
+    /// Attention heads.
+    pub nheads: usize,
+    /// Encoder layers.
+    pub enc_layers: usize,
+    /// Decoder layers (= supervised layers).
+    pub dec_layers: usize,
+    /// Hidden size of the transformer feed-forward blocks.
+    pub dim_feedforward: usize,
+    /// Dropout in the transformer (training only).
+    pub dropout: f32,
+    /// Object queries per image.
+    pub num_queries: usize,
+    /// Max category id + 1; the class head has `num_classes + 1` outputs.
+    pub num_classes: usize,
+    /// Pre-norm transformer layers instead of DETR's post-norm.
+    pub pre_norm: bool,
+    /// Square input side in pixels.
+    pub image_size: usize,
+    /// How queries are formed.
+    pub query_selection: QuerySelection,
+}
+
+/// The whole D3G model: detector plus graph head.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct D3gConfig {
+    /// The detector.
+    pub detr: DetrConfig,
+    /// The graph head (`graph.in_dim` must equal `detr.hidden_dim`).
+    pub graph: GraphHeadConfig,
+}
+
+fn bad(field: &str, reason: impl Into<String>) -> ModelError {
+    ModelError::Config { field: field.to_string(), reason: reason.into() }
+}
+
+/// Output stride of a backbone configuration, as [`crate::backbone::Backbone::stride`] will
+/// report it once built: ResNets 32 (16 with `stride16`); the small CNN 2 for its stem, then
+/// ×2 per stage until 8 (16 with `stride16`) is reached.
+pub fn backbone_stride(cfg: &BackboneConfig) -> usize {
+    match &cfg.kind {
+        BackboneKind::Small { channels } => {
+            let target = if cfg.stride16 { 16 } else { 8 };
+            channels.iter().fold(2, |s, _| if s < target { s * 2 } else { s })
+        }
+        _ if cfg.stride16 => 16,
+        _ => 32,
+    }
+}
+
+impl DetrConfig {
+    /// The paper's detector: ResNet-50 (frozen BN), d=256, 8 heads, 6+6 layers, FFN 2048,
+    /// 100 learned queries, 98 classes, dropout 0.1, 512² input.
+    pub fn detr_r50() -> Self {
+        Self {
+            backbone: BackboneConfig { kind: BackboneKind::ResNet50, stride16: false, frozen_bn: true },
+            hidden_dim: 256,
+            nheads: 8,
+            enc_layers: 6,
+            dec_layers: 6,
+            dim_feedforward: 2048,
+            dropout: 0.1,
+            num_queries: 100,
+            num_classes: 98,
+            pre_norm: false,
+            image_size: 512,
+            query_selection: QuerySelection::Learned,
+        }
+    }
+
+    /// The default CPU training detector: the small 32/48/96/160 CNN at stride 8, d=128,
+    /// 8 heads, 2+2 layers, FFN 512, 20 two-stage queries, 98 classes, no dropout
+    /// (deterministic training), 128² input.
+    pub fn cpu_small() -> Self {
+        Self {
+            backbone: BackboneConfig {
+                kind: BackboneKind::Small { channels: vec![32, 48, 96, 160] },
+                stride16: false,
+                frozen_bn: false,
+            },
+            hidden_dim: 128,
+            nheads: 8,
+            enc_layers: 2,
+            dec_layers: 2,
+            dim_feedforward: 512,
+            dropout: 0.0,
+            num_queries: 20,
+            num_classes: 98,
+            pre_norm: false,
+            image_size: 128,
+            query_selection: QuerySelection::TwoStage,
+        }
+    }
+
+    /// Test-only: the smallest detector that exercises every code path quickly
+    /// (tiny CNN, d=32, 4 heads, 1+2 layers, FFN 64, 8 two-stage queries, 64² input).
+    /// Not meant to learn anything.
+    pub fn tiny() -> Self {
+        Self {
+            backbone: BackboneConfig {
+                kind: BackboneKind::Small { channels: vec![8, 8, 16, 16] },
+                stride16: false,
+                frozen_bn: false,
+            },
+            hidden_dim: 32,
+            nheads: 4,
+            enc_layers: 1,
+            dec_layers: 2,
+            dim_feedforward: 64,
+            dropout: 0.0,
+            num_queries: 8,
+            num_classes: 98,
+            pre_norm: false,
+            image_size: 64,
+            query_selection: QuerySelection::TwoStage,
+        }
+    }
+
+    /// Feature-map side `image_size / stride`.
+    pub fn feature_size(&self) -> usize {
+        self.image_size / backbone_stride(&self.backbone)
+    }
+
+    /// Checks every rule; the first broken one is returned.
+    pub fn validate(&self) -> Result<()> {
+        self.backbone.validate()?;
+        if self.hidden_dim == 0 || self.hidden_dim % 2 != 0 {
+            return Err(bad("detr.hidden_dim", format!("must be a positive even number (sine encoding uses hidden_dim / 2 per axis), got {}", self.hidden_dim)));
+        }
+        if self.nheads == 0 || self.hidden_dim % self.nheads != 0 {
+            return Err(bad("detr.nheads", format!("must be positive and divide hidden_dim {}, got {}", self.hidden_dim, self.nheads)));
+        }
+        if self.dec_layers == 0 {
+            return Err(bad("detr.dec_layers", "must be at least 1"));
+        }
+        if self.dim_feedforward == 0 {
+            return Err(bad("detr.dim_feedforward", "must be positive"));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(bad("detr.dropout", format!("must be in [0, 1), got {}", self.dropout)));
+        }
+        if self.num_queries == 0 {
+            return Err(bad("detr.num_queries", "must be at least 1"));
+        }
+        if self.num_classes == 0 {
+            return Err(bad("detr.num_classes", "must be at least 1"));
+        }
+        let stride = backbone_stride(&self.backbone);
+        if self.image_size == 0 || self.image_size % stride != 0 {
+            return Err(bad("detr.image_size", format!("must be a positive multiple of the backbone stride {stride}, got {}", self.image_size)));
+        }
+        let tokens = self.feature_size() * self.feature_size();
+        if self.query_selection == QuerySelection::TwoStage && self.num_queries > tokens {
+            return Err(bad("detr.num_queries", format!("two-stage selection picks queries among the {tokens} encoder tokens, got {}", self.num_queries)));
+        }
+        Ok(())
+    }
+}
+
+impl D3gConfig {
+    /// The paper's model: [`DetrConfig::detr_r50`] plus the graph head of D3G's
+    /// `configs/detr_graphdense.yaml` (F=256, S=2 heads, L=2 layers, concat edges, layer norm,
+    /// no dropout).
+    pub fn detr_r50() -> Self {
+        let detr = DetrConfig::detr_r50();
+        let graph = Self::graph_for(&detr, 256, 2, 2);
+        Self { detr, graph }
+    }
+
+    /// The default CPU training model: [`DetrConfig::cpu_small`] plus a graph head with
+    /// F=128, S=2, L=2, concat edges.
+    pub fn cpu_small() -> Self {
+        let detr = DetrConfig::cpu_small();
+        let graph = Self::graph_for(&detr, 128, 2, 2);
+        Self { detr, graph }
+    }
+
+    /// Test-only: [`DetrConfig::tiny`] plus a graph head with F=16, S=2, L=1.
+    pub fn tiny() -> Self {
+        let detr = DetrConfig::tiny();
+        let graph = Self::graph_for(&detr, 16, 2, 1);
+        Self { detr, graph }
+    }
+
+    fn graph_for(detr: &DetrConfig, hidden_dim: usize, num_heads: usize, num_layers: usize) -> GraphHeadConfig {
+        GraphHeadConfig {
+            in_dim: detr.hidden_dim,
+            hidden_dim,
+            num_heads,
+            num_layers,
+            edge_init: EdgeInit::Concat,
+            layer_norm: true,
+            dropout: 0.0,
+        }
+    }
+
+    /// Checks the detector, the graph head and that they fit together.
+    pub fn validate(&self) -> Result<()> {
+        self.detr.validate()?;
+        self.graph.validate()?;
+        if self.graph.in_dim != self.detr.hidden_dim {
+            return Err(bad("graph.in_dim", format!("must equal detr.hidden_dim {} (the head reads decoder outputs), got {}", self.detr.hidden_dim, self.graph.in_dim)));
+        }
+        Ok(())
+    }
+}

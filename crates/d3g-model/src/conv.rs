@@ -1,1 +1,586 @@
-//! (under construction)
+//! 2-D convolution whose CPU forward *and* backward are matrix multiplications.
+//!
+//! candle 0.11's built-in CPU `conv2d` computes its input gradient with `conv_transpose2d`,
+//! a plain loop that made convolution backward ~75% of a training step, and its backward
+//! fails for stride > 1 when height and width have different parity. [`Conv2d`] (the layer,
+//! parameters named as `torch.nn.Conv2d`: `weight` (Cout, Cin, kh, kw), optional `bias`)
+//! and [`conv2d`] (the function) run on the CPU as a `CustomOp2` on (input, kernel):
+//!
+//! - forward: per image, im2col `(Cin·kh·kw, Ho·Wo)` then `out = W · col` (a 1×1 stride-1
+//!   convolution skips im2col: the image already is the column matrix);
+//! - input gradient: `gcol = Wᵀ · g` per image, then col2im (scatter-add) into `dx`;
+//! - kernel gradient: `dW = Σ_b g_b · col_bᵀ` (im2col recomputed, accumulated over the batch).
+//!
+//! Gradients are only computed for the operands that take part in autograd (the image fed to
+//! the stem gets none). Work is spread over rayon either across the images of the batch
+//! ([`ConvParallelism::Batch`], the default: faster on this project's 2-core machine, see
+//! `docs/benchmarks.md`) or inside each gemm ([`ConvParallelism::Gemm`]). On other devices
+//! the layer falls back to candle's built-in `conv2d`. Only `groups = 1` is supported.
+
+use candle_core::{
+    bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType,
+};
+use candle_nn::{Init, VarBuilder};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Stride, padding and dilation of a convolution (the same in both spatial dimensions).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dConfig {
+    /// Step between output positions.
+    pub stride: usize,
+    /// Zero padding added on every side.
+    pub padding: usize,
+    /// Spacing between kernel taps.
+    pub dilation: usize,
+}
+
+impl Default for Conv2dConfig {
+    fn default() -> Self {
+        Self { stride: 1, padding: 0, dilation: 1 }
+    }
+}
+
+/// How the CPU convolution spreads its work over rayon's threads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ConvParallelism {
+    /// One image per task, each gemm single-threaded (the default).
+    #[default]
+    Batch,
+    /// Images one after another, each gemm parallel over `get_num_threads()` threads.
+    Gemm,
+}
+
+/// `torch.nn.Conv2d` with `groups = 1`: `weight` (Cout, Cin, kh, kw) and optional `bias` (Cout).
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    cfg: Conv2dConfig,
+}
+
+impl Conv2d {
+    /// Loads a `kernel × kernel` convolution under `vb`; `init` initialises `weight`, and the
+    /// bias (when `bias` is true) is drawn like PyTorch's, `U(-1/√fan_in, 1/√fan_in)`.
+    pub fn new(
+        in_channels: usize,
+        out_channels: usize,
+        kernel: usize,
+        cfg: Conv2dConfig,
+        bias: bool,
+        init: Init,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight =
+            vb.get_with_hints((out_channels, in_channels, kernel, kernel), "weight", init)?;
+        let bias = if bias {
+            let bound = 1.0 / ((in_channels * kernel * kernel) as f64).sqrt();
+            let init = Init::Uniform { lo: -bound, up: bound };
+            Some(vb.get_with_hints(out_channels, "bias", init)?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias, cfg })
+    }
+
+    /// Wraps existing tensors (`weight` (Cout, Cin, kh, kw), `bias` (Cout)).
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, cfg: Conv2dConfig) -> Result<Self> {
+        let (c_out, _, _, _) = weight.dims4()?;
+        if let Some(b) = &bias {
+            if b.dims() != [c_out] {
+                bail!("conv2d bias has shape {:?}, expected [{c_out}]", b.dims());
+            }
+        }
+        Ok(Self { weight, bias, cfg })
+    }
+
+    /// The kernel, (Cout, Cin, kh, kw).
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias, (Cout), if any.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
+    /// Stride, padding and dilation.
+    pub fn config(&self) -> Conv2dConfig {
+        self.cfg
+    }
+}
+
+impl candle_core::Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = conv2d(x, &self.weight, self.cfg)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}
+
+/// Convolution of `x` (B, Cin, H, W) with `kernel` (Cout, Cin, kh, kw), no bias.
+pub fn conv2d(x: &Tensor, kernel: &Tensor, cfg: Conv2dConfig) -> Result<Tensor> {
+    conv2d_with(x, kernel, cfg, ConvParallelism::default())
+}
+
+/// [`conv2d`] with an explicit work split (benches compare the two).
+pub fn conv2d_with(
+    x: &Tensor,
+    kernel: &Tensor,
+    cfg: Conv2dConfig,
+    par: ConvParallelism,
+) -> Result<Tensor> {
+    Geometry::new(x.dims(), kernel.dims(), cfg)?;
+    if !x.device().is_cpu() {
+        return x.conv2d(kernel, cfg.padding, cfg.stride, cfg.dilation, 1);
+    }
+    if x.dtype() != kernel.dtype() || !matches!(x.dtype(), DType::F32 | DType::F64) {
+        bail!("conv2d: input {:?} and kernel {:?} must both be f32 or f64", x.dtype(), kernel.dtype());
+    }
+    x.contiguous()?.apply_op2(&kernel.contiguous()?, ConvOp { cfg, par })
+}
+
+/// Shapes of one convolution, checked.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Geometry {
+    b: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    kh: usize,
+    kw: usize,
+    cfg: Conv2dConfig,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geometry {
+    fn new(x: &[usize], k: &[usize], cfg: Conv2dConfig) -> Result<Self> {
+        let (&[b, c_in, h, w], &[c_out, k_in, kh, kw]) = (x, k) else {
+            bail!("conv2d expects a 4-d input and kernel, got {x:?} and {k:?}");
+        };
+        if k_in != c_in {
+            bail!("conv2d: input has {c_in} channels but the kernel expects {k_in}");
+        }
+        if cfg.stride == 0 || cfg.dilation == 0 || kh == 0 || kw == 0 {
+            bail!("conv2d: stride, dilation and kernel size must be positive ({cfg:?}, {kh}×{kw})");
+        }
+        let span_h = cfg.dilation * (kh - 1) + 1;
+        let span_w = cfg.dilation * (kw - 1) + 1;
+        if h + 2 * cfg.padding < span_h || w + 2 * cfg.padding < span_w {
+            bail!("conv2d: input {h}×{w} with padding {} is smaller than the kernel span {span_h}×{span_w}", cfg.padding);
+        }
+        let ho = (h + 2 * cfg.padding - span_h) / cfg.stride + 1;
+        let wo = (w + 2 * cfg.padding - span_w) / cfg.stride + 1;
+        Ok(Self { b, c_in, h, w, c_out, kh, kw, cfg, ho, wo })
+    }
+
+    /// Rows of the column matrix.
+    fn k(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+
+    /// Output positions per image.
+    fn n(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.cfg.stride == 1 && self.cfg.padding == 0
+    }
+
+    /// Output columns `ox` whose input column `ox·s + off` lies inside `0..len`.
+    fn valid_range(off: isize, s: usize, len: usize, out: usize) -> (usize, usize) {
+        let s = s as isize;
+        let lo = if off >= 0 { 0 } else { (-off + s - 1) / s };
+        let hi = if off >= len as isize { 0 } else { (len as isize - 1 - off) / s + 1 };
+        let (lo, hi) = (lo.min(out as isize) as usize, hi.clamp(0, out as isize) as usize);
+        (lo, hi.max(lo))
+    }
+
+    /// Every kernel tap as `(row, channel, dy, dx)`: its row of the column matrix, the input
+    /// channel it reads and its dilated offset inside the window.
+    fn taps(&self) -> impl Iterator<Item = (usize, usize, usize, usize)> + '_ {
+        let d = self.cfg.dilation;
+        (0..self.c_in).flat_map(move |c| {
+            (0..self.kh).flat_map(move |ki| {
+                (0..self.kw).map(move |kj| ((c * self.kh + ki) * self.kw + kj, c, ki * d, kj * d))
+            })
+        })
+    }
+
+    /// Fills the column matrix (K, N) of one image `x` (Cin, H, W).
+    fn im2col<T: WithDType>(&self, x: &[T], col: &mut [T]) {
+        let n = self.n();
+        let (s, p) = (self.cfg.stride, self.cfg.padding as isize);
+        for (row, c, oi, oj) in self.taps() {
+            let dst = &mut col[row * n..(row + 1) * n];
+            let plane = &x[c * self.h * self.w..(c + 1) * self.h * self.w];
+            let off_x = oj as isize - p;
+            let (lo, hi) = Self::valid_range(off_x, s, self.w, self.wo);
+            for oy in 0..self.ho {
+                let line = &mut dst[oy * self.wo..(oy + 1) * self.wo];
+                let iy = (oy * s) as isize + oi as isize - p;
+                if iy < 0 || iy >= self.h as isize || lo == hi {
+                    line.fill(T::zero());
+                    continue;
+                }
+                let src = &plane[iy as usize * self.w..(iy as usize + 1) * self.w];
+                line[..lo].fill(T::zero());
+                line[hi..].fill(T::zero());
+                let start = (lo * s) as isize + off_x;
+                if s == 1 {
+                    line[lo..hi].copy_from_slice(&src[start as usize..start as usize + hi - lo]);
+                } else {
+                    for (i, v) in line[lo..hi].iter_mut().enumerate() {
+                        *v = src[start as usize + i * s];
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds the column matrix (K, N) back into one image gradient `dx` (Cin, H, W).
+    fn col2im<T: WithDType>(&self, col: &[T], dx: &mut [T]) {
+        let n = self.n();
+        let (s, p) = (self.cfg.stride, self.cfg.padding as isize);
+        for (row, c, oi, oj) in self.taps() {
+            let src = &col[row * n..(row + 1) * n];
+            let plane = &mut dx[c * self.h * self.w..(c + 1) * self.h * self.w];
+            let off_x = oj as isize - p;
+            let (lo, hi) = Self::valid_range(off_x, s, self.w, self.wo);
+            if lo == hi {
+                continue;
+            }
+            for oy in 0..self.ho {
+                let iy = (oy * s) as isize + oi as isize - p;
+                if iy < 0 || iy >= self.h as isize {
+                    continue;
+                }
+                let line = &src[oy * self.wo..(oy + 1) * self.wo];
+                let dst = &mut plane[iy as usize * self.w..(iy as usize + 1) * self.w];
+                let start = ((lo * s) as isize + off_x) as usize;
+                for (i, &v) in line[lo..hi].iter().enumerate() {
+                    dst[start + i * s] += v;
+                }
+            }
+        }
+    }
+}
+
+/// `dst (m×n) = [dst +] lhs · rhs`, all row-major unless the strides say otherwise.
+///
+/// # Safety-relevant contract
+/// Callers pass slices large enough for the given strides; the function checks the extents.
+#[allow(clippy::too_many_arguments)]
+fn matmul<T: WithDType>(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [T],
+    accumulate: bool,
+    lhs: &[T],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[T],
+    (rhs_rs, rhs_cs): (usize, usize),
+    par: Parallelism,
+) {
+    let last = |rs: usize, cs: usize, r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(dst.len() >= m * n, "gemm destination too small");
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(T::zero());
+        }
+        return;
+    }
+    assert!(lhs.len() > last(lhs_rs, lhs_cs, m, k), "gemm lhs too small");
+    assert!(rhs.len() > last(rhs_rs, rhs_cs, k, n), "gemm rhs too small");
+    // SAFETY: the extents of all three operands were checked above; dst does not alias
+    // lhs or rhs (distinct borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            T::one(),
+            T::one(),
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+fn gemm_par(par: ConvParallelism) -> Parallelism {
+    match par {
+        ConvParallelism::Batch => Parallelism::None,
+        ConvParallelism::Gemm => match candle_core::utils::get_num_threads() {
+            0 | 1 => Parallelism::None,
+            n => Parallelism::Rayon(n),
+        },
+    }
+}
+
+/// Runs `f(image_index, out_chunk)` over the batch, in parallel when `par` is `Batch`.
+fn for_each_image<T: Send>(
+    out: &mut [T],
+    per_image: usize,
+    par: ConvParallelism,
+    f: impl Fn(usize, &mut [T]) + Sync + Send,
+) {
+    match par {
+        ConvParallelism::Batch => out.par_chunks_mut(per_image).enumerate().for_each(|(b, o)| f(b, o)),
+        ConvParallelism::Gemm => out.chunks_mut(per_image).enumerate().for_each(|(b, o)| f(b, o)),
+    }
+}
+
+/// The contiguous slice of a CPU storage described by `l`.
+pub(crate) fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+    let data = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+/// Copies a contiguous CPU tensor out as a vector (used inside `bwd`).
+pub(crate) fn cpu_vec<T: WithDType>(t: &Tensor, what: &str) -> Result<Vec<T>> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(cs) => Ok(cpu_slice::<T>(cs, l, what)?.to_vec()),
+        _ => bail!("{what}: expected a CPU tensor"),
+    }
+}
+
+fn forward<T: WithDType>(g: &Geometry, x: &[T], w: &[T], par: ConvParallelism) -> Vec<T> {
+    let (k, n) = (g.k(), g.n());
+    let img = g.c_in * g.h * g.w;
+    let mut out = vec![T::zero(); g.b * g.c_out * n];
+    let gp = gemm_par(par);
+    for_each_image(&mut out, g.c_out * n, par, |b, o| {
+        let xb = &x[b * img..(b + 1) * img];
+        if g.is_pointwise() {
+            matmul((g.c_out, n, k), o, false, w, (k, 1), xb, (n, 1), gp);
+        } else {
+            let mut col = vec![T::zero(); k * n];
+            g.im2col(xb, &mut col);
+            matmul((g.c_out, n, k), o, false, w, (k, 1), &col, (n, 1), gp);
+        }
+    });
+    out
+}
+
+fn input_grad<T: WithDType>(g: &Geometry, w: &[T], dy: &[T], par: ConvParallelism) -> Vec<T> {
+    let (k, n) = (g.k(), g.n());
+    let img = g.c_in * g.h * g.w;
+    let mut dx = vec![T::zero(); g.b * img];
+    let gp = gemm_par(par);
+    for_each_image(&mut dx, img, par, |b, dxb| {
+        let dyb = &dy[b * g.c_out * n..(b + 1) * g.c_out * n];
+        if g.is_pointwise() {
+            matmul((k, n, g.c_out), dxb, false, w, (1, k), dyb, (n, 1), gp);
+        } else {
+            let mut col = vec![T::zero(); k * n];
+            matmul((k, n, g.c_out), &mut col, false, w, (1, k), dyb, (n, 1), gp);
+            g.col2im(&col, dxb);
+        }
+    });
+    dx
+}
+
+fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParallelism) -> Vec<T> {
+    let (k, n) = (g.k(), g.n());
+    let img = g.c_in * g.h * g.w;
+    let partial = |images: std::ops::Range<usize>, gp: Parallelism| {
+        let mut dw = vec![T::zero(); g.c_out * k];
+        let mut col = if g.is_pointwise() { Vec::new() } else { vec![T::zero(); k * n] };
+        for (i, b) in images.enumerate() {
+            let xb = &x[b * img..(b + 1) * img];
+            let cols: &[T] = if g.is_pointwise() {
+                xb
+            } else {
+                g.im2col(xb, &mut col);
+                &col
+            };
+            let dyb = &dy[b * g.c_out * n..(b + 1) * g.c_out * n];
+            matmul((g.c_out, k, n), &mut dw, i > 0, dyb, (n, 1), cols, (1, n), gp);
+        }
+        dw
+    };
+    match par {
+        ConvParallelism::Gemm => partial(0..g.b, gemm_par(par)),
+        ConvParallelism::Batch => {
+            let tasks = candle_core::utils::get_num_threads().clamp(1, g.b.max(1));
+            let per = g.b.div_ceil(tasks);
+            let parts: Vec<Vec<T>> = (0..tasks)
+                .into_par_iter()
+                .map(|t| partial(t * per..((t + 1) * per).min(g.b), Parallelism::None))
+                .collect();
+            let mut parts = parts.into_iter();
+            let mut dw = parts.next().unwrap_or_else(|| vec![T::zero(); g.c_out * k]);
+            for p in parts {
+                dw.iter_mut().zip(&p).for_each(|(a, &b)| *a += b);
+            }
+            dw
+        }
+    }
+}
+
+/// Dispatches `f` on the dtype of a CPU storage (f32 or f64).
+macro_rules! by_dtype {
+    ($s:expr, $op:expr, |$t:ident| $body:expr) => {
+        match $s {
+            CpuStorage::F32(_) => {
+                type $t = f32;
+                $body
+            }
+            CpuStorage::F64(_) => {
+                type $t = f64;
+                $body
+            }
+            other => bail!("{}: unsupported dtype {:?}", $op, candle_core::backend::BackendStorage::dtype(other)),
+        }
+    };
+}
+pub(crate) use by_dtype;
+
+/// Forward op on (input, kernel).
+struct ConvOp {
+    cfg: Conv2dConfig,
+    par: ConvParallelism,
+}
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        "d3g-conv2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = Geometry::new(l1.dims(), l2.dims(), self.cfg)?;
+        let shape = Shape::from((g.b, g.c_out, g.ho, g.wo));
+        by_dtype!(s1, self.name(), |T| {
+            let x = cpu_slice::<T>(s1, l1, "conv2d input")?;
+            let w = cpu_slice::<T>(s2, l2, "conv2d kernel")?;
+            Ok((T::to_cpu_storage_owned(forward(&g, x, w, self.par)), shape))
+        })
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = if x.track_op() {
+            let op = ConvInputGradOp { cfg: self.cfg, par: self.par, input_hw: (x.dim(2)?, x.dim(3)?) };
+            Some(w.apply_op2_no_bwd(&grad, &op)?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            let op = ConvKernelGradOp { cfg: self.cfg, par: self.par, kernel_hw: (w.dim(2)?, w.dim(3)?) };
+            Some(x.apply_op2_no_bwd(&grad, &op)?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+/// Input gradient op on (kernel, output gradient).
+struct ConvInputGradOp {
+    cfg: Conv2dConfig,
+    par: ConvParallelism,
+    input_hw: (usize, usize),
+}
+
+impl CustomOp2 for ConvInputGradOp {
+    fn name(&self) -> &'static str {
+        "d3g-conv2d-input-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (kd, gd) = (l1.dims(), l2.dims());
+        let (&[_, c_in, _, _], &[b, _, _, _]) = (kd, gd) else {
+            bail!("conv2d input grad: bad shapes {kd:?} {gd:?}");
+        };
+        let (h, w) = self.input_hw;
+        let g = Geometry::new(&[b, c_in, h, w], kd, self.cfg)?;
+        if gd != [g.b, g.c_out, g.ho, g.wo] {
+            bail!("conv2d input grad: gradient shape {gd:?} does not match the output {:?}", [g.b, g.c_out, g.ho, g.wo]);
+        }
+        by_dtype!(s1, self.name(), |T| {
+            let k = cpu_slice::<T>(s1, l1, "conv2d kernel")?;
+            let dy = cpu_slice::<T>(s2, l2, "conv2d output gradient")?;
+            Ok((T::to_cpu_storage_owned(input_grad(&g, k, dy, self.par)), Shape::from((b, c_in, h, w))))
+        })
+    }
+}
+
+/// Kernel gradient op on (input, output gradient).
+struct ConvKernelGradOp {
+    cfg: Conv2dConfig,
+    par: ConvParallelism,
+    kernel_hw: (usize, usize),
+}
+
+impl CustomOp2 for ConvKernelGradOp {
+    fn name(&self) -> &'static str {
+        "d3g-conv2d-kernel-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (xd, gd) = (l1.dims(), l2.dims());
+        let (&[_, c_in, _, _], &[_, c_out, _, _]) = (xd, gd) else {
+            bail!("conv2d kernel grad: bad shapes {xd:?} {gd:?}");
+        };
+        let (kh, kw) = self.kernel_hw;
+        let g = Geometry::new(xd, &[c_out, c_in, kh, kw], self.cfg)?;
+        if gd != [g.b, g.c_out, g.ho, g.wo] {
+            bail!("conv2d kernel grad: gradient shape {gd:?} does not match the output {:?}", [g.b, g.c_out, g.ho, g.wo]);
+        }
+        by_dtype!(s1, self.name(), |T| {
+            let x = cpu_slice::<T>(s1, l1, "conv2d input")?;
+            let dy = cpu_slice::<T>(s2, l2, "conv2d output gradient")?;
+            Ok((T::to_cpu_storage_owned(kernel_grad(&g, x, dy, self.par)), Shape::from((c_out, c_in, kh, kw))))
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn valid_range_matches_brute_force() {
+        for s in 1..4 {
+            for len in 1..9 {
+                for out in 1..9 {
+                    for off in -5isize..9 {
+                        let (lo, hi) = Geometry::valid_range(off, s, len, out);
+                        let ok: Vec<usize> = (0..out)
+                            .filter(|&o| {
+                                let i = (o * s) as isize + off;
+                                i >= 0 && i < len as isize
+                            })
+                            .collect();
+                        let got: Vec<usize> = (lo..hi).collect();
+                        assert_eq!(got, ok, "off {off} s {s} len {len} out {out}");
+                    }
+                }
+            }
+        }
+    }
+}

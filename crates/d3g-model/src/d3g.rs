@@ -1,1 +1,134 @@
-//! (under construction)
+//! The whole D3G model (detector + graph head) and its inference post-processing.
+//!
+//! Upstream: paolotron/D3G `models/detr_graph.py::GRAPHDETR` — the graph head
+//! (`graph_embed.*`) runs on the decoder output of every layer (`hs`, `(L, B, Q, d)`), so
+//! every layer's graph is supervised. `with_graph = false` skips it (phase-1 detector
+//! training); its parameters exist either way so checkpoints keep one layout.
+//!
+//! [`postprocess`] turns one image's outputs into plain Rust data for the CLI and the
+//! evaluator: pixel xyxy boxes, labels = argmax over real classes, score = max softmax
+//! probability over real classes (as D3G's `inference`), and `blocked_by[i][j]` =
+//! sigmoid of [`crate::graph_head::blocked_by_logits`] with the diagonal zeroed.
+
+use candle_core::{DType, Tensor, D};
+use candle_nn::VarBuilder;
+
+use crate::config::D3gConfig;
+use crate::detr::{Detr, DetrOutput};
+use crate::graph_head::{blocked_by_logits, GraphHead};
+use crate::{ops, ModelError, Result};
+
+/// What [`D3g::forward`] returns.
+#[derive(Debug, Clone)]
+pub struct D3gOutput {
+    /// The detector's outputs.
+    pub detr: DetrOutput,
+    /// Raw graph logits of every decoder layer `(L, B, Q, Q)`, reference orientation
+    /// (`[i][j]`: query i lies on query j); `None` when run without the graph head.
+    pub graph_logits: Option<Tensor>,
+}
+
+/// DETR + dense graph transformer.
+#[derive(Debug, Clone)]
+pub struct D3g {
+    detr: Detr,
+    graph_embed: GraphHead,
+    config: D3gConfig,
+}
+
+impl D3g {
+    /// Validates `cfg` and loads the model under `vb` (the root: `backbone.0.body.*`,
+    /// `transformer.*`, …, `graph_embed.*`).
+    pub fn new(cfg: &D3gConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            detr: Detr::new(&cfg.detr, vb.clone())?,
+            graph_embed: GraphHead::new(&cfg.graph, vb.pp("graph_embed"))?,
+            config: cfg.clone(),
+        })
+    }
+
+    /// The configuration the model was built from.
+    pub fn config(&self) -> &D3gConfig {
+        &self.config
+    }
+
+    /// The detector alone.
+    pub fn detr(&self) -> &Detr {
+        &self.detr
+    }
+
+    /// Runs the model on normalized images `(B, 3, S, S)`.
+    pub fn forward(&self, images: &Tensor, with_graph: bool, train: bool) -> Result<D3gOutput> {
+        let detr = self.detr.forward(images, train)?;
+        let graph_logits = if with_graph {
+            Some(self.graph_embed.forward(&detr.hs, train)?)
+        } else {
+            None
+        };
+        Ok(D3gOutput { detr, graph_logits })
+    }
+}
+
+/// One image's predictions as plain data (all `Q` queries, unfiltered).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Detections {
+    /// Pixel `[x1, y1, x2, y2]` in the frame of the given image size.
+    pub boxes: Vec<[f64; 4]>,
+    /// Argmax over the real classes (the "no object" logit excluded).
+    pub labels: Vec<u32>,
+    /// Max softmax probability over the real classes.
+    pub scores: Vec<f64>,
+    /// `blocked_by[i][j]`: probability that query i is blocked by query j (j lies on i);
+    /// diagonal 0. Empty when the model ran without its graph head.
+    pub blocked_by: Vec<Vec<f64>>,
+}
+
+fn rows(t: &Tensor) -> Result<Vec<Vec<f64>>> {
+    Ok(t.to_dtype(DType::F64)?.to_vec2::<f64>()?)
+}
+
+/// Post-processes image `index` of a batch into [`Detections`], boxes scaled to
+/// `width × height` pixels. Uses the final decoder layer.
+pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Result<Detections> {
+    let logits = &out.detr.pred_logits;
+    let (b, _, c1) = logits.dims3()?;
+    if index >= b {
+        return Err(ModelError::Candle(candle_core::Error::Msg(format!(
+            "postprocess: image index {index} out of range for a batch of {b}"
+        ))));
+    }
+    let probs = ops::softmax(&logits.get(index)?, D::Minus1)?.narrow(1, 0, c1 - 1)?;
+    let probs = rows(&probs)?;
+    let mut labels = Vec::with_capacity(probs.len());
+    let mut scores = Vec::with_capacity(probs.len());
+    for p in &probs {
+        let (arg, best) = p
+            .iter()
+            .enumerate()
+            .fold((0usize, f64::NEG_INFINITY), |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc });
+        labels.push(arg as u32);
+        scores.push(best);
+    }
+    let boxes = rows(&out.detr.pred_boxes.get(index)?)?
+        .into_iter()
+        .map(|r| {
+            let (cx, cy, w, h) = (r[0], r[1], r[2], r[3]);
+            [(cx - w / 2.0) * width, (cy - h / 2.0) * height, (cx + w / 2.0) * width, (cy + h / 2.0) * height]
+        })
+        .collect();
+    let blocked_by = match &out.graph_logits {
+        Some(g) => {
+            let layers = g.dim(0)?;
+            let last = g.get(layers - 1)?.narrow(0, index, 1)?;
+            let p = candle_nn::ops::sigmoid(&blocked_by_logits(&last)?)?.squeeze(0)?;
+            let mut m = rows(&p)?;
+            for (i, row) in m.iter_mut().enumerate() {
+                row[i] = 0.0;
+            }
+            m
+        }
+        None => Vec::new(),
+    };
+    Ok(Detections { boxes, labels, scores, blocked_by })
+}

@@ -4,7 +4,8 @@
 //! - [`ops`]: differentiable softmax / layer norm (candle 0.11's fused kernels drop gradients).
 //! - [`error`]: the crate's error type.
 //! - [`conv`], [`batch_norm`], [`backbone`]: the convolutional backbone (fast CPU conv).
-//! - [`position_encoding`], [`attention`], [`transformer`], [`mlp`], [`detr`]: the detector.
+//! - [`position_encoding`], [`attention`], [`transformer`], [`mlp`], [`detr`]: the detector;
+//!   [`query_selection`]: two-stage queries with box refinement (CPU preset only).
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets.
 //! - [`weights`]: all safetensors I/O and state-dict key checks.
@@ -20,7 +21,9 @@ pub mod error;
 pub mod graph_head;
 pub mod mlp;
 pub mod ops;
+pub mod pool;
 pub mod position_encoding;
+pub mod query_selection;
 pub mod transformer;
 pub mod weights;
 

@@ -1,1 +1,195 @@
-//! (under construction)
+//! All safetensors I/O of the model: atomic saving and checked loading into a `VarMap`.
+//!
+//! Parameter names are the PyTorch state-dict keys of facebookresearch/detr and
+//! paolotron/D3G, so a DETR checkpoint converted with `scripts/convert_pth_to_safetensors.py`
+//! loads without a rename table. [`load_into`] compares the file with the model key by key
+//! and reports what is missing, unexpected or of the wrong shape; in strict mode any of these
+//! is an error listing the keys by name. [`LoadOptions::detector_from_coco`] loads only the
+//! detector of a COCO DETR-R50 checkpoint: the graph head stays freshly initialised and
+//! `class_embed` (92 COCO outputs vs our `num_classes + 1`) is re-initialised.
+//! Files are read into memory (no `unsafe` mmap); they are at most a few hundred MB.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use candle_core::Tensor;
+use candle_nn::VarMap;
+
+use crate::{ModelError, Result};
+
+/// How strictly [`load_into`] matches the file against the model.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// Fail when any key is missing, unexpected or mismatched in shape (after
+    /// `reinit_prefixes` are applied).
+    pub strict: bool,
+    /// Keys starting with one of these prefixes that differ in shape keep their fresh
+    /// initialisation and are reported as `reinitialised` instead of `shape_mismatches`.
+    pub reinit_prefixes: Vec<String>,
+    /// Model keys starting with one of these prefixes may be absent from the file even when
+    /// `strict` (e.g. `graph_embed.` when loading a detector checkpoint).
+    pub allow_missing_prefixes: Vec<String>,
+}
+
+impl LoadOptions {
+    /// Every key must match exactly (resuming our own checkpoints).
+    pub fn strict() -> Self {
+        Self { strict: true, reinit_prefixes: Vec::new(), allow_missing_prefixes: Vec::new() }
+    }
+
+    /// Load what matches, report the rest (never fails on key differences).
+    pub fn lenient() -> Self {
+        Self { strict: false, ..Self::strict() }
+    }
+
+    /// Detector weights from a converted COCO DETR checkpoint: strict on the detector,
+    /// `graph_embed.*` may be missing, `class_embed.*` is re-initialised when the class
+    /// count differs.
+    pub fn detector_from_coco() -> Self {
+        Self {
+            strict: true,
+            reinit_prefixes: vec!["class_embed.".to_string()],
+            allow_missing_prefixes: vec!["graph_embed.".to_string()],
+        }
+    }
+}
+
+/// A parameter whose shape in the file differs from the model's.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShapeMismatch {
+    /// The key.
+    pub key: String,
+    /// Shape in the model.
+    pub model: Vec<usize>,
+    /// Shape in the file.
+    pub file: Vec<usize>,
+}
+
+/// What [`load_into`] did, key by key (all lists sorted).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct LoadReport {
+    /// Keys copied from the file.
+    pub loaded: Vec<String>,
+    /// Model keys absent from the file (left as initialised).
+    pub missing: Vec<String>,
+    /// File keys the model does not have (ignored).
+    pub unexpected: Vec<String>,
+    /// Keys of different shapes, not re-initialised on purpose (left as initialised).
+    pub shape_mismatches: Vec<ShapeMismatch>,
+    /// Keys of different shapes kept at their fresh initialisation by `reinit_prefixes`.
+    pub reinitialised: Vec<String>,
+}
+
+fn io_err(path: &Path, source: std::io::Error) -> ModelError {
+    ModelError::Io { path: path.to_path_buf(), source }
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(".tmp");
+    path.with_file_name(name)
+}
+
+/// Writes named tensors as safetensors atomically (`path.tmp`, fsync, rename).
+pub fn save_tensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<()> {
+    let contiguous = tensors
+        .iter()
+        .map(|(k, t)| Ok((k.clone(), t.contiguous()?)))
+        .collect::<Result<HashMap<String, Tensor>>>()?;
+    let tmp = tmp_path(path);
+    candle_core::safetensors::save(&contiguous, &tmp)
+        .map_err(|e| ModelError::Safetensors { path: tmp.clone(), reason: e.to_string() })?;
+    let f = fs::File::open(&tmp).map_err(|e| io_err(&tmp, e))?;
+    f.sync_all().map_err(|e| io_err(&tmp, e))?;
+    drop(f);
+    fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+}
+
+/// Saves every variable of `varmap` under its name, atomically.
+pub fn save(varmap: &VarMap, path: &Path) -> Result<()> {
+    let data = varmap.data().lock().map_err(|_| poisoned())?;
+    let tensors: BTreeMap<String, Tensor> =
+        data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    drop(data);
+    save_tensors(&tensors, path)
+}
+
+fn poisoned() -> ModelError {
+    ModelError::Candle(candle_core::Error::Msg("VarMap lock poisoned".to_string()))
+}
+
+/// Reads every tensor of a safetensors file (on the CPU).
+pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let bytes = fs::read(path).map_err(|e| io_err(path, e))?;
+    candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
+        .map_err(|e| ModelError::Safetensors { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+fn starts_with_any(key: &str, prefixes: &[String]) -> bool {
+    prefixes.iter().any(|p| key.starts_with(p.as_str()))
+}
+
+/// Copies the tensors of `path` into the matching variables of `varmap` and reports the
+/// differences. Values are converted to each variable's dtype and device.
+pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<LoadReport> {
+    let file = read_tensors(path)?;
+    let data = varmap.data().lock().map_err(|_| poisoned())?;
+    let mut report = LoadReport::default();
+    let mut to_set = Vec::new();
+    for (key, var) in data.iter() {
+        match file.get(key) {
+            None => report.missing.push(key.clone()),
+            Some(t) if t.dims() != var.dims() => {
+                if starts_with_any(key, &opts.reinit_prefixes) {
+                    report.reinitialised.push(key.clone());
+                } else {
+                    report.shape_mismatches.push(ShapeMismatch {
+                        key: key.clone(),
+                        model: var.dims().to_vec(),
+                        file: t.dims().to_vec(),
+                    });
+                }
+            }
+            Some(t) => to_set.push((key.clone(), var.clone(), t)),
+        }
+    }
+    report.unexpected = file.keys().filter(|k| !data.contains_key(*k)).cloned().collect();
+    drop(data);
+    report.missing.sort();
+    report.unexpected.sort();
+    report.reinitialised.sort();
+    report.shape_mismatches.sort_by(|a, b| a.key.cmp(&b.key));
+
+    if opts.strict {
+        let missing: Vec<&String> = report
+            .missing
+            .iter()
+            .filter(|k| !starts_with_any(k, &opts.allow_missing_prefixes))
+            .collect();
+        let mut details = String::new();
+        if !missing.is_empty() {
+            details.push_str(&format!("\n  missing keys: {}", join(&missing)));
+        }
+        if !report.unexpected.is_empty() {
+            details.push_str(&format!("\n  unexpected keys: {}", join(&report.unexpected.iter().collect::<Vec<_>>())));
+        }
+        for m in &report.shape_mismatches {
+            details.push_str(&format!("\n  shape mismatch: {} model {:?} file {:?}", m.key, m.model, m.file));
+        }
+        if !details.is_empty() {
+            return Err(ModelError::StateDict { path: path.to_path_buf(), details });
+        }
+    }
+    for (key, var, t) in to_set {
+        let t = t.to_dtype(var.dtype())?.to_device(var.device())?;
+        var.set(&t)?;
+        report.loaded.push(key);
+    }
+    report.loaded.sort();
+    Ok(report)
+}
+
+fn join(keys: &[&String]) -> String {
+    keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(", ")
+}

@@ -1,10 +1,178 @@
-//! `d3g data` (under construction).
+//! `d3g data`: build, inspect and synthesise D3GD / MetaGraspNetV2 data. Parsing and printing
+//! only; the work is in `d3g_data`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use d3g_data::{build, graph, order, synth, GraphStats, Level, Manifest, Summary, SynthConfig};
+use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `d3g data`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Scan a root with dataset_sim/ and dataset_real/ and write the D3GD manifest.
+    Build {
+        /// Dataset root (holds dataset_sim/ and/or dataset_real/).
+        #[arg(long)]
+        root: PathBuf,
+        /// Manifest to write; the skipped-sample report goes to <out>.skipped.json.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the 80:10:10 scene split.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Rebuild every record instead of reusing unchanged ones from an existing <out>.
+        #[arg(long)]
+        fresh: bool,
+        /// Read only PNG headers instead of decoding every image.
+        #[arg(long)]
+        no_verify: bool,
+    },
+    /// Print Table I (samples per level) and Table II columns of a manifest.
+    Stats {
+        /// Manifest written by `d3g data build`.
+        manifest: PathBuf,
+        /// Print JSON instead of tables.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the statistics and level of one order file (`_order.csv` or `_order.json`).
+    Graph {
+        /// Order file.
+        order: PathBuf,
+        /// Print a JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Generate synthetic bin scenes in the MetaGraspNetV2 layout.
+    Synth {
+        /// Output root (dataset_sim/ is created inside).
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of scenes.
+        #[arg(long, default_value_t = 400)]
+        scenes: u32,
+        /// Views per scene.
+        #[arg(long, default_value_t = 10)]
+        views: u32,
+        /// Image side in pixels.
+        #[arg(long, default_value_t = 128)]
+        size: u32,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
 
 /// Runs `d3g data`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`d3g data` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    match args.command {
+        Command::Build { root, out, seed, fresh, no_verify } => run_build(root, out, seed, fresh, no_verify),
+        Command::Stats { manifest, json } => {
+            let manifest = Manifest::load(&manifest)?;
+            let summary = Summary::of(&manifest);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                print!("{}", summary.to_table());
+            }
+            Ok(())
+        }
+        Command::Graph { order: path, json } => run_graph(path, json),
+        Command::Synth { out, scenes, views, size, seed } => {
+            let cfg = SynthConfig { scenes, views, size, seed };
+            let summary = synth::generate(&out, &cfg).with_context(|| format!("generating into {}", out.display()))?;
+            let pct = |k: usize| 100.0 * summary.levels[k] as f64 / summary.views.max(1) as f64;
+            eprintln!(
+                "wrote {} views of {} scenes to {} ({:.1} objects/view; trivial {:.0}%, easy {:.0}%, medium {:.0}%, hard {:.0}%)",
+                summary.views,
+                summary.scenes,
+                out.join("dataset_sim").display(),
+                summary.objects as f64 / summary.views.max(1) as f64,
+                pct(0),
+                pct(1),
+                pct(2),
+                pct(3)
+            );
+            Ok(())
+        }
+    }
+}
+
+fn run_build(root: PathBuf, out: PathBuf, seed: u64, fresh: bool, no_verify: bool) -> anyhow::Result<()> {
+    let previous = if !fresh && out.is_file() {
+        match Manifest::load(&out) {
+            Ok(m) => Some(m),
+            Err(e) => {
+                eprintln!("d3g: not reusing {}: {e}", out.display());
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let bar = ProgressBar::new(0);
+    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} views ({eta})").expect("static template"));
+    let cfg = build::BuildConfig { seed, verify_images: !no_verify, previous };
+    let output = build::build_manifest(&root, &cfg, &|done, total| {
+        bar.set_length(total);
+        bar.set_position(done);
+    })?;
+    bar.finish_and_clear();
+    output.manifest.save(&out)?;
+    let report = build::report_path(&out);
+    build::write_report(&report, &output.skipped)?;
+    eprintln!(
+        "wrote {} records to {} ({} reused, {} trivial left out of test sets)",
+        output.manifest.records.len(),
+        out.display(),
+        output.reused,
+        output.excluded_trivial.len()
+    );
+    if output.skipped.is_empty() {
+        eprintln!("no samples skipped");
+    } else {
+        let kinds: Vec<String> =
+            build::skipped_by_kind(&output.skipped).into_iter().map(|(k, n)| format!("{n} {k}")).collect();
+        eprintln!("skipped {} samples ({}); see {}", output.skipped.len(), kinds.join(", "), report.display());
+        for s in output.skipped.iter().take(5) {
+            eprintln!("  {}: {}", s.id, s.reason);
+        }
+    }
+    Ok(())
+}
+
+fn run_graph(path: PathBuf, json: bool) -> anyhow::Result<()> {
+    let g = order::read(&path)?;
+    let stats = GraphStats::compute(&g);
+    let level = Level::classify(&stats);
+    let cycle = graph::find_cycle(&g);
+    if json {
+        let mut value = serde_json::to_value(&stats)?;
+        value["level"] = serde_json::Value::from(level.as_str());
+        value["leaves"] = serde_json::to_value(graph::leaves(&g))?;
+        value["roots"] = serde_json::to_value(graph::roots(&g))?;
+        value["cycle"] = serde_json::to_value(&cycle)?;
+        println!("{}", serde_json::to_string_pretty(&value)?);
+    } else {
+        println!("{}", path.display());
+        println!("objects        {}", stats.objects);
+        println!("edges          {}", stats.edges);
+        match &cycle {
+            None => println!("is_dag         yes"),
+            Some(c) => println!("is_dag         no (cycle {})", graph::format_cycle(c)),
+        }
+        println!("depth          {} nodes", stats.depth);
+        println!("width          {} ({} components)", stats.width, stats.components);
+        println!("relative width {:.3}", stats.relative_width);
+        println!("longest chain  {} edges", stats.longest_chain);
+        println!("level          {level}");
+    }
+    Ok(())
 }

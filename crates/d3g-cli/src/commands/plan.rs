@@ -1,10 +1,45 @@
-//! `d3g plan` (under construction).
+//! `d3g plan`: grasp decisions from a prediction JSON of `d3g predict`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::plan::{plan_prediction, render_text, PlanConfig};
+use crate::predict::PredictionFile;
 
 /// Arguments of `d3g plan`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// A prediction JSON written by `d3g predict`.
+    #[arg(long)]
+    pub prediction: PathBuf,
+    /// Object id (as numbered in the prediction and overlay) to free.
+    #[arg(long)]
+    pub target: Option<usize>,
+    /// Ignore objects scoring below this (default: the prediction's own threshold).
+    #[arg(long)]
+    pub score_thresh: Option<f64>,
+    /// Ignore edges below this probability (default: the prediction's own threshold).
+    #[arg(long)]
+    pub edge_thresh: Option<f64>,
+    /// Print the plan as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
 
 /// Runs `d3g plan`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`d3g plan` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let pred = PredictionFile::load(&args.prediction)?;
+    let cfg = PlanConfig {
+        score_thresh: args.score_thresh.unwrap_or(pred.score_thresh),
+        edge_thresh: args.edge_thresh.unwrap_or(pred.edge_thresh),
+    };
+    let plan = plan_prediction(&pred, &cfg, args.target).with_context(|| format!("planning on {}", args.prediction.display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&plan)?);
+    } else {
+        let name = |i: usize| format!("#{i} {}", pred.objects[i].category);
+        print!("{}", render_text(&plan, &name));
+    }
+    Ok(())
 }

@@ -1,10 +1,141 @@
-//! `d3g train` (under construction).
+//! `d3g train`: with no arguments, the default CPU run (synthetic data, `cpu_small`);
+//! `--config`, `--preset` and the flags train any preset on any manifest; `--resume`
+//! continues a run bit for bit.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::Context;
+
+use crate::train::{self, TrainConfig, TrainOptions};
 
 /// Arguments of `d3g train`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// TOML file with any subset of the training configuration (see config.json of a run).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Model preset: cpu_small (default), tiny (tests), detr_r50 (the paper's model).
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// Manifest to train on (default: synthetic data generated into $D3G_CACHE).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Run folder (default: runs/<timestamp>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this folder from its latest checkpoint (other flags ignored).
+    #[arg(long, conflicts_with_all = ["config", "preset", "data", "out"])]
+    pub resume: Option<PathBuf>,
+    /// Total optimizer steps (both phases).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Steps of phase 1 (detector alone).
+    #[arg(long)]
+    pub phase1_steps: Option<u64>,
+    /// Images per step.
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Base learning rate.
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Validate every N steps (0: only at phase ends).
+    #[arg(long)]
+    pub eval_every: Option<u64>,
+    /// Checkpoint every N steps.
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Seed of weights, data order and augmentation.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Matrix-kernel threads (sets RAYON_NUM_THREADS; elementwise ops stay at 1).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Stop with a checkpoint after this many steps, as if interrupted (resume later).
+    #[arg(long)]
+    pub stop_after: Option<u64>,
+    /// Print the final summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl Args {
+    fn config(&self) -> anyhow::Result<TrainConfig> {
+        let mut cfg = match &self.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                TrainConfig::from_toml(self.preset.as_deref(), &text, path)?
+            }
+            None => TrainConfig::preset(self.preset.as_deref().unwrap_or("cpu_small"))?,
+        };
+        if let Some(v) = &self.data {
+            cfg.data = Some(v.clone());
+        }
+        if let Some(v) = self.steps {
+            cfg.steps = v;
+            if self.phase1_steps.is_none() && cfg.phase1_steps > v {
+                cfg.phase1_steps = v * 3 / 4;
+            }
+        }
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = self.$field { cfg.$field = v; })* };
+        }
+        set!(phase1_steps, batch_size, lr, eval_every, checkpoint_every, seed);
+        if self.threads.is_some() {
+            cfg.threads = self.threads;
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+/// Sets the thread counts before candle starts its pools (matrix kernels read
+/// RAYON_NUM_THREADS; the elementwise pool spin-waits, so it stays at 1 unless set).
+fn configure_threads(threads: Option<usize>) {
+    // SAFETY (edition 2021: safe API): called before any other thread is started.
+    if let Some(n) = threads {
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
 
 /// Runs `d3g train`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`d3g train` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let cfg = if args.resume.is_some() { None } else { Some(args.config()?) };
+    let threads = match &args.resume {
+        Some(dir) => {
+            let saved: TrainConfig = crate::checkpoint::read_json(&dir.join("config.json"))?;
+            args.threads.or(saved.threads)
+        }
+        None => cfg.as_ref().and_then(|c| c.threads),
+    };
+    configure_threads(threads);
+    let cancel = Arc::new(AtomicBool::new(false));
+    let flag = cancel.clone();
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nd3g: interrupt: saving a checkpoint after this step (Ctrl-C again to quit now)");
+    })
+    .context("installing the Ctrl-C handler")?;
+    let opts = TrainOptions { out: args.out.clone(), resume: args.resume.clone(), stop_after: args.stop_after, progress: true, cancel };
+    let outcome = train::train(cfg, &opts)?;
+    let dir = outcome.run_dir.display();
+    if args.json {
+        let summary = serde_json::json!({
+            "run_dir": outcome.run_dir, "steps": outcome.steps, "interrupted": outcome.interrupted,
+            "report": outcome.report,
+        });
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else if outcome.interrupted {
+        println!("stopped after {} steps; resume with: d3g train --resume {dir}", outcome.steps);
+    } else if let Some(report) = &outcome.report {
+        println!("{}", report.to_table());
+        println!("run folder: {dir}");
+    }
+    Ok(())
 }

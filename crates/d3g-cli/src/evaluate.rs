@@ -1,0 +1,166 @@
+//! Running a model over a manifest split: batched inference, interchange JSONL
+//! (`d3g_metrics::ImageRecord`, `subset` = the sample's level or "real"), the d3g-metrics
+//! report (the paper's Table III layout) and milliseconds per image.
+//!
+//! Boxes are reported in the sample's own pixel frame (the crop the loader applies, or the
+//! full image), both ground truth and prediction, so the JSONL scores with any tool.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
+use d3g_data::manifest::{Manifest, ManifestRecord};
+use d3g_data::split::Split;
+use d3g_metrics::{EvalConfig, Evaluator, GroundTruth, ImageRecord, Prediction, Report};
+use d3g_model::d3g::{postprocess, D3g};
+
+use crate::checkpoint::write_bytes_atomic;
+use crate::train::progress;
+
+/// What [`evaluate_model`] needs besides the model.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Images per forward pass.
+    pub batch_size: usize,
+    /// Evaluate only the first `limit` samples of the split.
+    pub limit: Option<usize>,
+    /// Metric settings.
+    pub metrics: EvalConfig,
+    /// Show a progress bar (only drawn on a terminal).
+    pub progress: bool,
+}
+
+/// The result of an evaluation.
+pub struct Evaluation {
+    /// One interchange record per image.
+    pub records: Vec<ImageRecord>,
+    /// The d3g-metrics report.
+    pub report: Report,
+    /// Wall-clock inference time per image (forward + post-processing), in ms.
+    pub ms_per_image: f64,
+}
+
+/// The `subset` of a record: its level, or "real" for the cross-domain split.
+pub fn subset_of(record: &ManifestRecord, split: Split) -> String {
+    if split == Split::Real {
+        "real".to_string()
+    } else {
+        record.level.as_str().to_string()
+    }
+}
+
+/// Runs `model` (eval mode, with its graph head) over `split` of `manifest`.
+pub fn evaluate_model(model: &D3g, manifest: &Manifest, split: Split, opts: &EvalOptions) -> anyhow::Result<Evaluation> {
+    let size = model.config().detr.image_size;
+    let dataset = Dataset::new(manifest, split, LoaderConfig { image_size: size as u32, augment: false, cache: false })?;
+    let total = opts.limit.map_or(dataset.len(), |l| l.min(dataset.len()));
+    if total == 0 {
+        anyhow::bail!("{}: the {} split is empty", manifest.root.display(), split.as_str());
+    }
+    let bar = progress::bar(total as u64, "eval", opts.progress);
+    let mut evaluator = Evaluator::new(opts.metrics.clone());
+    let mut records = Vec::with_capacity(total);
+    let mut infer_secs = 0.0;
+    for start in (0..total).step_by(opts.batch_size.max(1)) {
+        let end = (start + opts.batch_size.max(1)).min(total);
+        let samples: Vec<Sample> = (start..end).map(|i| dataset.get(i, 0)).collect::<Result<_, _>>()?;
+        let mut pixels = Vec::with_capacity(samples.len() * 3 * size * size);
+        for s in &samples {
+            pixels.extend_from_slice(&s.image);
+        }
+        let t0 = Instant::now();
+        let images = Tensor::from_vec(pixels, (samples.len(), 3, size, size), &Device::Cpu)?;
+        let out = model.forward(&images, true, false)?;
+        let mut batch_records = Vec::with_capacity(samples.len());
+        for (k, sample) in samples.iter().enumerate() {
+            let record = dataset.record(start + k).context("dataset record out of range")?;
+            let [x0, y0, w, h] = record.crop.unwrap_or([0, 0, record.width, record.height]);
+            let det = postprocess(&out, k, w as f64, h as f64)?;
+            let shift = |b: [f64; 4]| [b[0] + x0 as f64, b[1] + y0 as f64, b[2] + x0 as f64, b[3] + y0 as f64];
+            let q = det.scores.len();
+            let graph = if det.blocked_by.is_empty() { vec![vec![0.0; q]; q] } else { det.blocked_by };
+            let (sx, sy) = (w as f64 / size as f64, h as f64 / size as f64);
+            let gt_boxes = sample
+                .boxes
+                .iter()
+                .map(|b| shift([b[0] as f64 * sx, b[1] as f64 * sy, b[2] as f64 * sx, b[3] as f64 * sy]))
+                .collect();
+            batch_records.push(ImageRecord {
+                image_id: sample.id.clone(),
+                subset: Some(subset_of(record, split)),
+                gt: GroundTruth { boxes: gt_boxes, labels: sample.labels.clone(), graph: sample.graph.clone() },
+                pred: Prediction {
+                    boxes: det.boxes.into_iter().map(shift).collect(),
+                    labels: det.labels,
+                    scores: det.scores,
+                    graph,
+                },
+            });
+        }
+        infer_secs += t0.elapsed().as_secs_f64();
+        for r in batch_records {
+            evaluator.add(&r).with_context(|| format!("scoring {}", r.image_id))?;
+            records.push(r);
+        }
+        bar.set_position(end as u64);
+    }
+    bar.finish_and_clear();
+    let report = evaluator.finish()?;
+    Ok(Evaluation { records, report, ms_per_image: infer_secs * 1000.0 / total as f64 })
+}
+
+/// Writes records as interchange JSONL, atomically.
+pub fn write_jsonl(path: &Path, records: &[ImageRecord]) -> anyhow::Result<()> {
+    let mut text = String::new();
+    for r in records {
+        text.push_str(&serde_json::to_string(r)?);
+        text.push('\n');
+    }
+    write_bytes_atomic(path, text.as_bytes())
+}
+
+/// `d3g eval --checkpoint … --data … --split …`.
+#[derive(Debug, Clone)]
+pub struct EvalRunConfig {
+    /// A model file, checkpoint folder or run folder (see [`crate::checkpoint::resolve_model`]).
+    pub checkpoint: PathBuf,
+    /// The manifest.
+    pub data: PathBuf,
+    /// Which split.
+    pub split: Split,
+    /// Where to write the predictions JSONL (`None`: not written).
+    pub predictions: Option<PathBuf>,
+    /// Batch size, sample limit, metric settings, progress bar.
+    pub options: EvalOptions,
+}
+
+/// What [`run`] produced.
+pub struct EvalRunOutput {
+    /// The report (print `report.to_table()`).
+    pub report: Report,
+    /// Number of images evaluated.
+    pub images: usize,
+    /// Inference time per image in ms.
+    pub ms_per_image: f64,
+    /// The JSONL written, if asked.
+    pub predictions: Option<PathBuf>,
+}
+
+/// Loads a checkpoint and a manifest and evaluates the split.
+pub fn run(cfg: &EvalRunConfig) -> anyhow::Result<EvalRunOutput> {
+    let files = crate::checkpoint::resolve_model(&cfg.checkpoint)?;
+    let (model, _) = crate::checkpoint::load_model(&files)?;
+    let manifest = Manifest::load(&cfg.data)?;
+    let eval = evaluate_model(&model, &manifest, cfg.split, &cfg.options)?;
+    if let Some(path) = &cfg.predictions {
+        write_jsonl(path, &eval.records)?;
+    }
+    Ok(EvalRunOutput {
+        images: eval.records.len(),
+        report: eval.report,
+        ms_per_image: eval.ms_per_image,
+        predictions: cfg.predictions.clone(),
+    })
+}

@@ -1,0 +1,320 @@
+//! AdamW over the `Var`s of a `VarMap`, with learning-rate groups by name prefix, gradient
+//! clipping by global norm, and a state that saves to safetensors + JSON.
+//!
+//! Follows `torch.optim.AdamW` (decoupled weight decay, bias-corrected moments, one step
+//! count per parameter so a parameter that starts training late — the graph head in phase
+//! 2 — gets its own bias correction). Buffers that never receive gradients (batch-norm
+//! running statistics) are left alone.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+/// Hyper-parameters of AdamW (PyTorch names and defaults, DETR's weight decay).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AdamWConfig {
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator guard.
+    pub eps: f64,
+    /// Decoupled weight decay (applied as `p *= 1 - lr * wd`).
+    pub weight_decay: f64,
+}
+
+impl AdamWConfig {
+    /// DETR's setting: betas (0.9, 0.999), eps 1e-8, weight decay 1e-4.
+    pub fn detr() -> Self {
+        Self { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 1e-4 }
+    }
+}
+
+/// Learning-rate multipliers by parameter-name prefix: the first matching prefix wins,
+/// names matching none get `default_mult`. A multiplier of 0 freezes the parameter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ParamGroups {
+    /// `(prefix, multiplier)` pairs, tried in order.
+    pub groups: Vec<(String, f64)>,
+    /// Multiplier of the names no prefix matches.
+    pub default_mult: f64,
+}
+
+impl ParamGroups {
+    /// The multiplier of parameter `name`.
+    pub fn mult(&self, name: &str) -> f64 {
+        self.groups
+            .iter()
+            .find(|(prefix, _)| name.starts_with(prefix.as_str()))
+            .map_or(self.default_mult, |(_, mult)| *mult)
+    }
+}
+
+/// Whether a `VarMap` entry is a trainable parameter (not a batch-norm buffer).
+pub fn is_trainable(name: &str) -> bool {
+    !(name.ends_with("running_mean")
+        || name.ends_with("running_var")
+        || name.ends_with("num_batches_tracked"))
+}
+
+struct Moments {
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+    step: u64,
+}
+
+/// What one optimizer step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    /// Global L2 norm of the gradients before clipping.
+    pub grad_norm: f64,
+    /// Number of parameters that were updated.
+    pub updated: usize,
+}
+
+/// AdamW over a fixed, name-sorted list of parameters.
+pub struct AdamW {
+    cfg: AdamWConfig,
+    params: Vec<(String, Var)>,
+    state: BTreeMap<String, Moments>,
+}
+
+impl AdamW {
+    /// Collects the trainable variables of `varmap` (sorted by name, so the order and hence
+    /// every floating-point reduction is reproducible).
+    pub fn new(varmap: &VarMap, cfg: AdamWConfig) -> Self {
+        let data = varmap.data().lock().expect("VarMap lock poisoned");
+        let mut params: Vec<(String, Var)> = data
+            .iter()
+            .filter(|(name, _)| is_trainable(name))
+            .map(|(name, var)| (name.clone(), var.clone()))
+            .collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        Self { cfg, params, state: BTreeMap::new() }
+    }
+
+    /// The parameters this optimizer updates.
+    pub fn params(&self) -> &[(String, Var)] {
+        &self.params
+    }
+
+    /// Global L2 norm of the gradients present in `grads` for our parameters.
+    pub fn grad_norm(&self, grads: &GradStore) -> anyhow::Result<f64> {
+        let mut sum = 0f64;
+        for (_, var) in &self.params {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                let sq = g.to_dtype(DType::F32)?.sqr()?.sum_all()?.to_scalar::<f32>()?;
+                sum += sq as f64;
+            }
+        }
+        Ok(sum.sqrt())
+    }
+
+    /// One AdamW step. `lr_of(name)` gives each parameter's learning rate (0 = frozen);
+    /// with `max_norm`, gradients are scaled so their global norm is at most `max_norm`
+    /// (as `torch.nn.utils.clip_grad_norm_`). A non-finite gradient norm is an error and
+    /// leaves the parameters untouched.
+    pub fn step(
+        &mut self,
+        grads: &GradStore,
+        lr_of: impl Fn(&str) -> f64,
+        max_norm: Option<f64>,
+    ) -> anyhow::Result<StepStats> {
+        let grad_norm = self.grad_norm(grads)?;
+        if !grad_norm.is_finite() {
+            bail!("gradient norm is {grad_norm}: the loss diverged (try a lower --lr)");
+        }
+        let clip = match max_norm {
+            Some(max) if max > 0.0 && grad_norm > max => max / (grad_norm + 1e-6),
+            _ => 1.0,
+        };
+        let AdamWConfig { beta1, beta2, eps, weight_decay } = self.cfg;
+        let mut updated = 0;
+        for (name, var) in &self.params {
+            let lr = lr_of(name);
+            let Some(grad) = grads.get(var.as_tensor()) else { continue };
+            if lr == 0.0 {
+                continue;
+            }
+            let grad = if clip != 1.0 { grad.affine(clip, 0.0)? } else { grad.clone() };
+            let moments = match self.state.remove(name) {
+                Some(m) => m,
+                None => Moments {
+                    exp_avg: var.as_tensor().zeros_like()?,
+                    exp_avg_sq: var.as_tensor().zeros_like()?,
+                    step: 0,
+                },
+            };
+            let step = moments.step + 1;
+            let exp_avg = ((moments.exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?;
+            let exp_avg_sq = ((moments.exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?;
+            let bc1 = 1.0 - beta1.powi(step as i32);
+            let bc2 = 1.0 - beta2.powi(step as i32);
+            let denom = ((&exp_avg_sq * (1.0 / bc2))?.sqrt()? + eps)?;
+            let update = ((&exp_avg / denom)? * (lr / bc1))?;
+            let decayed = (var.as_tensor() * (1.0 - lr * weight_decay))?;
+            var.set(&(decayed - update)?)?;
+            self.state.insert(name.clone(), Moments { exp_avg, exp_avg_sq, step });
+            updated += 1;
+        }
+        Ok(StepStats { grad_norm, updated })
+    }
+
+    /// Per-parameter step counts (for the checkpoint JSON).
+    pub fn step_counts(&self) -> BTreeMap<String, u64> {
+        self.state.iter().map(|(k, m)| (k.clone(), m.step)).collect()
+    }
+
+    /// Writes the moment tensors to `path` (safetensors, atomically): keys
+    /// `<param>.exp_avg` and `<param>.exp_avg_sq`.
+    pub fn save_moments(&self, path: &Path) -> anyhow::Result<()> {
+        let mut tensors: HashMap<String, Tensor> = HashMap::new();
+        for (name, m) in &self.state {
+            tensors.insert(format!("{name}.exp_avg"), m.exp_avg.clone());
+            tensors.insert(format!("{name}.exp_avg_sq"), m.exp_avg_sq.clone());
+        }
+        crate::checkpoint::write_atomic_with(path, |tmp| {
+            candle_core::safetensors::save(&tensors, tmp)?;
+            Ok(())
+        })
+    }
+
+    /// Restores the state written by [`AdamW::save_moments`] and [`AdamW::step_counts`].
+    /// Every parameter with a step count must have both moments with its shape.
+    pub fn load_state(&mut self, path: &Path, steps: &BTreeMap<String, u64>) -> anyhow::Result<()> {
+        let mut tensors = candle_core::safetensors::load(path, &Device::Cpu)
+            .with_context(|| format!("reading optimizer state {}", path.display()))?;
+        let shapes: HashMap<&str, &Var> = self.params.iter().map(|(n, v)| (n.as_str(), v)).collect();
+        let mut state = BTreeMap::new();
+        for (name, &step) in steps {
+            let Some(var) = shapes.get(name.as_str()) else {
+                bail!("{}: optimizer state for unknown parameter {name}", path.display());
+            };
+            let mut take = |suffix: &str| -> anyhow::Result<Tensor> {
+                let key = format!("{name}.{suffix}");
+                let t = tensors
+                    .remove(&key)
+                    .with_context(|| format!("{}: missing tensor {key}", path.display()))?;
+                if t.shape() != var.shape() {
+                    bail!(
+                        "{}: {key} has shape {:?}, parameter has {:?}",
+                        path.display(),
+                        t.dims(),
+                        var.dims()
+                    );
+                }
+                Ok(t.to_device(var.device())?)
+            };
+            let exp_avg = take("exp_avg")?;
+            let exp_avg_sq = take("exp_avg_sq")?;
+            state.insert(name.clone(), Moments { exp_avg, exp_avg_sq, step });
+        }
+        self.state = state;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::Init;
+
+    /// Scalar f64 AdamW, written from the PyTorch documentation's pseudo-code.
+    fn reference(p0: f64, grads: &[f64], lr: f64, cfg: AdamWConfig) -> f64 {
+        let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
+        for (t, &g) in grads.iter().enumerate() {
+            let t = (t + 1) as i32;
+            p *= 1.0 - lr * cfg.weight_decay;
+            m = cfg.beta1 * m + (1.0 - cfg.beta1) * g;
+            v = cfg.beta2 * v + (1.0 - cfg.beta2) * g * g;
+            let mhat = m / (1.0 - cfg.beta1.powi(t));
+            let vhat = v / (1.0 - cfg.beta2.powi(t));
+            p -= lr * mhat / (vhat.sqrt() + cfg.eps);
+        }
+        p
+    }
+
+    fn quadratic_varmap() -> (VarMap, Tensor) {
+        let varmap = VarMap::new();
+        let w = varmap.get((3,), "w", Init::Const(1.0), DType::F32, &Device::Cpu).unwrap();
+        varmap.get((2,), "bn.running_mean", Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
+        (varmap, w)
+    }
+
+    #[test]
+    fn matches_scalar_reference_on_a_quadratic() {
+        let (varmap, w) = quadratic_varmap();
+        let cfg = AdamWConfig { weight_decay: 0.1, ..AdamWConfig::detr() };
+        let mut opt = AdamW::new(&varmap, cfg);
+        assert_eq!(opt.params().len(), 1, "running stats are not parameters");
+        let coef = Tensor::new(&[1f32, -2.0, 3.0], &Device::Cpu).unwrap();
+        let mut seen: Vec<Vec<f64>> = vec![vec![]; 3];
+        for _ in 0..5 {
+            // loss = sum(coef * w^2) => grad = 2 coef w
+            let loss = (w.sqr().unwrap() * &coef).unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            let g = grads.get(&w).unwrap().to_vec1::<f32>().unwrap();
+            for (i, gi) in g.iter().enumerate() {
+                seen[i].push(*gi as f64);
+            }
+            opt.step(&grads, |_| 0.05, None).unwrap();
+        }
+        let got = w.to_vec1::<f32>().unwrap();
+        for i in 0..3 {
+            let want = reference(1.0, &seen[i], 0.05, cfg);
+            assert!((got[i] as f64 - want).abs() < 1e-5, "param {i}: {} vs {want}", got[i]);
+        }
+        assert_eq!(opt.step_counts()["w"], 5);
+    }
+
+    #[test]
+    fn clipping_scales_to_max_norm_and_frozen_groups_stay() {
+        let (varmap, w) = quadratic_varmap();
+        let cfg = AdamWConfig { weight_decay: 0.0, ..AdamWConfig::detr() };
+        let mut opt = AdamW::new(&varmap, cfg);
+        let loss = (w.clone() * 100.0).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let frozen = ParamGroups { groups: vec![("w".into(), 0.0)], default_mult: 1.0 };
+        let stats = opt.step(&grads, |n| 0.1 * frozen.mult(n), Some(0.1)).unwrap();
+        assert!((stats.grad_norm - (3f64 * 100.0 * 100.0).sqrt()).abs() < 1e-3);
+        assert_eq!(stats.updated, 0);
+        assert_eq!(w.to_vec1::<f32>().unwrap(), vec![1.0; 3]);
+        // Adam's first step moves each coordinate by ~lr whatever the clipping scale.
+        opt.step(&grads, |_| 0.1, Some(0.1)).unwrap();
+        for x in w.to_vec1::<f32>().unwrap() {
+            assert!((x - 0.9).abs() < 1e-4, "{x}");
+        }
+    }
+
+    #[test]
+    fn state_round_trips_through_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let (varmap, w) = quadratic_varmap();
+        let mut opt = AdamW::new(&varmap, AdamWConfig::detr());
+        for _ in 0..3 {
+            let grads = w.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            opt.step(&grads, |_| 0.01, None).unwrap();
+        }
+        let path = dir.path().join("optim.safetensors");
+        opt.save_moments(&path).unwrap();
+        let steps = opt.step_counts();
+        let mut other = AdamW::new(&varmap, AdamWConfig::detr());
+        other.load_state(&path, &steps).unwrap();
+        let before = w.to_vec1::<f32>().unwrap();
+        let grads = w.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        opt.step(&grads, |_| 0.01, None).unwrap();
+        let a = w.to_vec1::<f32>().unwrap();
+        w.as_ref();
+        varmap.data().lock().unwrap()["w"].set(&Tensor::new(before.as_slice(), &Device::Cpu).unwrap()).unwrap();
+        let grads = w.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        other.step(&grads, |_| 0.01, None).unwrap();
+        assert_eq!(a, w.to_vec1::<f32>().unwrap(), "restored optimizer steps identically");
+        let bad = BTreeMap::from([("nope".to_string(), 1u64)]);
+        let err = other.load_state(&path, &bad).unwrap_err().to_string();
+        assert!(err.contains("unknown parameter nope"), "{err}");
+    }
+}

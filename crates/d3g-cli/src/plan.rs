@@ -1,0 +1,317 @@
+//! Grasp planning on a predicted dependency graph: which objects are free now, and the
+//! shortest removal sequence that frees a target.
+//!
+//! Convention (DEVELOPERS.md): `prob[i][j]` is the probability that object i is **blocked
+//! by** object j (j lies on i, pick j first). An object is free when no kept edge leaves its
+//! row. To free a target, every object it is transitively blocked by must go first — that
+//! set is the shortest possible sequence — and it is emitted in a topological order (each
+//! blocker before what it blocks). A predicted graph may be cyclic; each cycle is broken by
+//! dropping its least probable edge, and the dropped edges are reported.
+
+use std::collections::BTreeSet;
+
+use pathfinding::prelude::{bfs_loop, bfs_reach, topological_sort};
+use serde::{Deserialize, Serialize};
+
+use crate::predict::PredictionFile;
+
+/// Errors of planning on user-supplied predictions.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    /// `--target` names no kept object.
+    #[error("unknown target id {target}: the kept objects are {kept:?}")]
+    UnknownTarget {
+        /// The requested id.
+        target: usize,
+        /// Ids that pass the score threshold.
+        kept: Vec<usize>,
+    },
+    /// The prediction's edge matrix does not match its object list.
+    #[error("edge_probs is {rows}×{cols:?} but there are {objects} objects")]
+    RaggedGraph {
+        /// Rows present.
+        rows: usize,
+        /// Length of each row.
+        cols: Vec<usize>,
+        /// Number of objects.
+        objects: usize,
+    },
+    /// A probability is NaN or outside [0, 1].
+    #[error("edge_probs[{row}][{col}] = {value} is not a probability")]
+    BadProbability {
+        /// Row (blocked object).
+        row: usize,
+        /// Column (blocker).
+        col: usize,
+        /// The value found.
+        value: f64,
+    },
+}
+
+/// An edge "blocked is blocked by blocker" with its probability.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Edge {
+    /// The object underneath.
+    pub blocked: usize,
+    /// The object lying on it (to pick first).
+    pub blocker: usize,
+    /// Predicted probability.
+    pub prob: f64,
+}
+
+/// The plan for one target.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TargetPlan {
+    /// The target object id.
+    pub target: usize,
+    /// Objects to remove first, in order (every blocker before what it blocks).
+    pub removals: Vec<usize>,
+}
+
+/// Result of `d3g plan`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    /// Objects that pass the score threshold.
+    pub objects: Vec<usize>,
+    /// Kept edges after cycle breaking.
+    pub edges: Vec<Edge>,
+    /// Objects with nothing on them: pick any of these now.
+    pub free_now: Vec<usize>,
+    /// Edges dropped to break cycles, in the order they were dropped.
+    pub dropped_edges: Vec<Edge>,
+    /// The removal sequence for `--target`, when asked.
+    pub target: Option<TargetPlan>,
+}
+
+/// Thresholds of planning.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanConfig {
+    /// Objects below this score are ignored.
+    pub score_thresh: f64,
+    /// Edges below this probability are ignored.
+    pub edge_thresh: f64,
+}
+
+/// Plans on a prediction file (objects indexed as in `pred.objects`).
+pub fn plan_prediction(pred: &PredictionFile, cfg: &PlanConfig, target: Option<usize>) -> Result<Plan, PlanError> {
+    let scores: Vec<f64> = pred.objects.iter().map(|o| o.score).collect();
+    plan(&scores, &pred.edge_probs, cfg, target)
+}
+
+/// Plans on raw scores and an edge-probability matrix (`prob[i][j]`: i blocked by j).
+pub fn plan(scores: &[f64], prob: &[Vec<f64>], cfg: &PlanConfig, target: Option<usize>) -> Result<Plan, PlanError> {
+    let n = scores.len();
+    if prob.len() != n || prob.iter().any(|r| r.len() != n) {
+        return Err(PlanError::RaggedGraph {
+            rows: prob.len(),
+            cols: prob.iter().map(Vec::len).collect(),
+            objects: n,
+        });
+    }
+    for (row, r) in prob.iter().enumerate() {
+        for (col, &value) in r.iter().enumerate() {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(PlanError::BadProbability { row, col, value });
+            }
+        }
+    }
+    let objects: Vec<usize> = (0..n).filter(|&i| scores[i] >= cfg.score_thresh).collect();
+    let kept: BTreeSet<usize> = objects.iter().copied().collect();
+    // blocked_by[i] = set of blockers j of i.
+    let mut blocked_by: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); n];
+    for &i in &objects {
+        for &j in &objects {
+            if i != j && prob[i][j] >= cfg.edge_thresh {
+                blocked_by[i].insert(j);
+            }
+        }
+    }
+    let dropped_edges = break_cycles(&objects, &mut blocked_by, prob);
+    let edges = objects
+        .iter()
+        .flat_map(|&i| blocked_by[i].iter().map(move |&j| (i, j)))
+        .map(|(i, j)| Edge { blocked: i, blocker: j, prob: prob[i][j] })
+        .collect();
+    let free_now = objects.iter().copied().filter(|&i| blocked_by[i].is_empty()).collect();
+    let target = match target {
+        None => None,
+        Some(t) if !kept.contains(&t) => return Err(PlanError::UnknownTarget { target: t, kept: objects }),
+        Some(t) => Some(TargetPlan { target: t, removals: removal_sequence(t, &blocked_by) }),
+    };
+    Ok(Plan { objects, edges, free_now, dropped_edges, target })
+}
+
+/// Drops the least probable edge of a cycle until the graph is acyclic.
+fn break_cycles(objects: &[usize], blocked_by: &mut [BTreeSet<usize>], prob: &[Vec<f64>]) -> Vec<Edge> {
+    let mut dropped = Vec::new();
+    loop {
+        // Successors in "pick before" order: blocker -> blocked. Any orientation finds the
+        // same cycles; we walk blocked -> blocker.
+        let cycle_node = match topological_sort(objects, |&i| blocked_by[i].iter().copied().collect::<Vec<_>>()) {
+            Ok(_) => return dropped,
+            Err(node) => node,
+        };
+        let cycle = bfs_loop(&cycle_node, |&i| blocked_by[i].iter().copied().collect::<Vec<_>>())
+            .expect("topological_sort returns a node on a cycle");
+        let weakest = cycle
+            .windows(2)
+            .map(|w| Edge { blocked: w[0], blocker: w[1], prob: prob[w[0]][w[1]] })
+            .min_by(|a, b| {
+                a.prob.total_cmp(&b.prob).then((a.blocked, a.blocker).cmp(&(b.blocked, b.blocker)))
+            })
+            .expect("a cycle has at least one edge");
+        blocked_by[weakest.blocked].remove(&weakest.blocker);
+        dropped.push(weakest);
+    }
+}
+
+/// Every object `target` is transitively blocked by, blockers first; ties broken by the
+/// smallest id (Kahn's algorithm), so the output is deterministic.
+fn removal_sequence(target: usize, blocked_by: &[BTreeSet<usize>]) -> Vec<usize> {
+    let needed: BTreeSet<usize> = bfs_reach(target, |&i| blocked_by[i].iter().copied().collect::<Vec<_>>())
+        .filter(|&i| i != target)
+        .collect();
+    let mut remaining: BTreeSet<usize> = needed.clone();
+    let mut order = Vec::with_capacity(needed.len());
+    while !remaining.is_empty() {
+        let next = *remaining
+            .iter()
+            .find(|&&i| blocked_by[i].iter().all(|j| !remaining.contains(j)))
+            .expect("the graph is acyclic after break_cycles");
+        remaining.remove(&next);
+        order.push(next);
+    }
+    order
+}
+
+/// Human-readable summary of a plan.
+pub fn render_text(plan: &Plan, names: &dyn Fn(usize) -> String) -> String {
+    let list = |ids: &[usize]| ids.iter().map(|&i| names(i)).collect::<Vec<_>>().join(", ");
+    let mut out = format!("objects: {}\nfree to pick now: {}\n", plan.objects.len(), list(&plan.free_now));
+    for e in &plan.dropped_edges {
+        out.push_str(&format!(
+            "cycle broken: dropped edge {} blocked by {} (p = {:.3})\n",
+            names(e.blocked),
+            names(e.blocker),
+            e.prob
+        ));
+    }
+    if let Some(t) = &plan.target {
+        if t.removals.is_empty() {
+            out.push_str(&format!("target {} is free: pick it now\n", names(t.target)));
+        } else {
+            out.push_str(&format!(
+                "to free target {}: remove {} ({} picks), then pick it\n",
+                names(t.target),
+                list(&t.removals),
+                t.removals.len()
+            ));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CFG: PlanConfig = PlanConfig { score_thresh: 0.5, edge_thresh: 0.5 };
+
+    /// `edges` = (blocked, blocker, prob).
+    fn graph(n: usize, edges: &[(usize, usize, f64)]) -> Vec<Vec<f64>> {
+        let mut g = vec![vec![0.0; n]; n];
+        for &(i, j, p) in edges {
+            g[i][j] = p;
+        }
+        g
+    }
+
+    /// Every blocker of a removed object (within the sequence) comes before it.
+    fn assert_topological(seq: &[usize], g: &[Vec<f64>]) {
+        for (pos, &i) in seq.iter().enumerate() {
+            for (later, &j) in seq.iter().enumerate() {
+                if g[i][j] >= 0.5 {
+                    assert!(later < pos, "{j} blocks {i} but comes after it in {seq:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn chain_removes_everything_above_top_first() {
+        // 0 under 1 under 2 under 3: 0 blocked by 1, 1 by 2, 2 by 3.
+        let g = graph(4, &[(0, 1, 0.9), (1, 2, 0.8), (2, 3, 0.7)]);
+        let p = plan(&[0.9; 4], &g, &CFG, Some(0)).unwrap();
+        assert_eq!(p.free_now, vec![3]);
+        assert_eq!(p.target.as_ref().unwrap().removals, vec![3, 2, 1]);
+        assert!(p.dropped_edges.is_empty());
+        let p = plan(&[0.9; 4], &g, &CFG, Some(3)).unwrap();
+        assert!(p.target.unwrap().removals.is_empty());
+    }
+
+    #[test]
+    fn diamond_needs_both_branches_and_their_common_top() {
+        // 0 blocked by 1 and 2; both blocked by 3; 4 unrelated and free.
+        let g = graph(5, &[(0, 1, 0.9), (0, 2, 0.9), (1, 3, 0.9), (2, 3, 0.9)]);
+        let p = plan(&[0.9; 5], &g, &CFG, Some(0)).unwrap();
+        let seq = p.target.unwrap().removals;
+        assert_eq!(seq, vec![3, 1, 2]);
+        assert_topological(&seq, &g);
+        assert_eq!(p.free_now, vec![3, 4]);
+        // Target 1 only needs 3, not 2.
+        let p = plan(&[0.9; 5], &g, &CFG, Some(1)).unwrap();
+        assert_eq!(p.target.unwrap().removals, vec![3]);
+    }
+
+    #[test]
+    fn cycle_is_broken_at_its_weakest_edge() {
+        // 0 blocked by 1 (0.9), 1 blocked by 2 (0.8), 2 blocked by 0 (0.6): a 3-cycle.
+        let g = graph(3, &[(0, 1, 0.9), (1, 2, 0.8), (2, 0, 0.6)]);
+        let p = plan(&[0.9; 3], &g, &CFG, Some(0)).unwrap();
+        assert_eq!(p.dropped_edges, vec![Edge { blocked: 2, blocker: 0, prob: 0.6 }]);
+        assert_eq!(p.free_now, vec![2]);
+        assert_eq!(p.target.unwrap().removals, vec![2, 1]);
+        assert_eq!(p.edges.len(), 2);
+    }
+
+    #[test]
+    fn two_cycles_sharing_a_node_are_both_broken() {
+        let g = graph(3, &[(0, 1, 0.9), (1, 0, 0.55), (1, 2, 0.9), (2, 1, 0.7)]);
+        let p = plan(&[0.9; 3], &g, &CFG, None).unwrap();
+        let mut dropped: Vec<(usize, usize)> = p.dropped_edges.iter().map(|e| (e.blocked, e.blocker)).collect();
+        dropped.sort();
+        assert_eq!(dropped, vec![(1, 0), (2, 1)]);
+        assert_eq!(p.free_now, vec![2]);
+    }
+
+    #[test]
+    fn thresholds_filter_objects_and_edges() {
+        // Object 1 scores low: its edge disappears with it and 0 becomes free.
+        let g = graph(3, &[(0, 1, 0.9), (2, 0, 0.4)]);
+        let p = plan(&[0.9, 0.3, 0.9], &g, &CFG, None).unwrap();
+        assert_eq!(p.objects, vec![0, 2]);
+        assert_eq!(p.free_now, vec![0, 2]);
+        assert!(p.edges.is_empty());
+    }
+
+    #[test]
+    fn unknown_target_and_bad_graphs_are_errors() {
+        let g = graph(2, &[]);
+        let err = plan(&[0.9, 0.1], &g, &CFG, Some(1)).unwrap_err();
+        assert!(matches!(err, PlanError::UnknownTarget { target: 1, .. }), "{err}");
+        let err = plan(&[0.9, 0.9], &g, &CFG, Some(7)).unwrap_err();
+        assert!(err.to_string().contains("unknown target id 7"));
+        let err = plan(&[0.9, 0.9], &[vec![0.0, 0.0], vec![0.0]], &CFG, None).unwrap_err();
+        assert!(matches!(err, PlanError::RaggedGraph { .. }));
+        let err = plan(&[0.9, 0.9], &[vec![0.0, f64::NAN], vec![0.0, 0.0]], &CFG, None).unwrap_err();
+        assert!(matches!(err, PlanError::BadProbability { row: 0, col: 1, .. }));
+    }
+
+    #[test]
+    fn diagonal_self_edges_are_ignored() {
+        let g = graph(2, &[(0, 0, 0.99), (1, 1, 0.99)]);
+        let p = plan(&[0.9; 2], &g, &CFG, None).unwrap();
+        assert_eq!(p.free_now, vec![0, 1]);
+        assert!(p.dropped_edges.is_empty());
+    }
+}

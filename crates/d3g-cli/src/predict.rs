@@ -1,0 +1,204 @@
+//! `d3g predict`: a checkpoint on arbitrary images → per image a JSON (boxes, labels with
+//! category names, scores, edge probabilities), a PNG overlay and a Graphviz DOT file.
+//!
+//! Images of any size are resized (stretched) to the model input and boxes are mapped back
+//! to the image's pixels. Edge probabilities follow the project convention:
+//! `edge_probs[i][j]` = P(object i is blocked by object j), objects indexed as in `objects`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use d3g_data::preprocess;
+use d3g_model::d3g::{postprocess, D3g};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{self, write_bytes_atomic, write_json_atomic};
+use crate::plan::Edge;
+use crate::render;
+
+/// One detected object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PredictedObject {
+    /// Pixel `[x1, y1, x2, y2]` in the input image.
+    #[serde(rename = "box")]
+    pub bbox: [f64; 4],
+    /// Category id (MetaGraspNetV2 labels.csv).
+    pub label: u32,
+    /// Category name.
+    pub category: String,
+    /// Detection score.
+    pub score: f64,
+}
+
+/// The JSON `d3g predict` writes per image (and `d3g plan` reads).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PredictionFile {
+    /// The input image path.
+    pub image: String,
+    /// Its width in pixels.
+    pub width: u32,
+    /// Its height in pixels.
+    pub height: u32,
+    /// Objects scoring below this were dropped.
+    pub score_thresh: f64,
+    /// Edges below this are not listed in `edges` (they stay in `edge_probs`).
+    pub edge_thresh: f64,
+    /// Kept objects, by decreasing score; an object's id is its index here.
+    pub objects: Vec<PredictedObject>,
+    /// `edge_probs[i][j]`: probability that object i is blocked by object j (diagonal 0).
+    pub edge_probs: Vec<Vec<f64>>,
+    /// Edges with probability ≥ `edge_thresh`.
+    pub edges: Vec<Edge>,
+    /// Objects with no listed edge in their row: free to pick now.
+    pub free: Vec<usize>,
+}
+
+impl PredictionFile {
+    /// Reads and checks a prediction JSON (the error names the file).
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let pred: Self = checkpoint::read_json(path)?;
+        let n = pred.objects.len();
+        if pred.edge_probs.len() != n || pred.edge_probs.iter().any(|r| r.len() != n) {
+            anyhow::bail!("{}: edge_probs must be {n}×{n} for {n} objects", path.display());
+        }
+        if let Some(e) = pred.edges.iter().find(|e| e.blocked >= n || e.blocker >= n) {
+            anyhow::bail!("{}: edge {} → {} names an object that does not exist", path.display(), e.blocker, e.blocked);
+        }
+        Ok(pred)
+    }
+}
+
+/// Runs `model` on one image and keeps objects scoring at least `score_thresh`.
+pub fn predict_image(model: &D3g, img: &RgbImage, image_name: &str, score_thresh: f64, edge_thresh: f64) -> anyhow::Result<PredictionFile> {
+    let size = model.config().detr.image_size;
+    let (pixels, _, _) = preprocess::to_model_input(img, size as u32);
+    let input = Tensor::from_vec(pixels, (1, 3, size, size), &Device::Cpu)?;
+    let out = model.forward(&input, true, false)?;
+    let (w, h) = img.dimensions();
+    let det = postprocess(&out, 0, w as f64, h as f64)?;
+    let mut keep: Vec<usize> = (0..det.scores.len()).filter(|&q| det.scores[q] >= score_thresh).collect();
+    keep.sort_by(|&a, &b| det.scores[b].total_cmp(&det.scores[a]).then(a.cmp(&b)));
+    let clamp = |b: [f64; 4]| [b[0].clamp(0.0, w as f64), b[1].clamp(0.0, h as f64), b[2].clamp(0.0, w as f64), b[3].clamp(0.0, h as f64)];
+    let objects = keep
+        .iter()
+        .map(|&q| PredictedObject {
+            bbox: clamp(det.boxes[q]),
+            label: det.labels[q],
+            category: d3g_data::categories::name(det.labels[q]).unwrap_or("unknown").to_string(),
+            score: det.scores[q],
+        })
+        .collect();
+    let edge_probs: Vec<Vec<f64>> = keep
+        .iter()
+        .map(|&qi| keep.iter().map(|&qj| if qi == qj || det.blocked_by.is_empty() { 0.0 } else { det.blocked_by[qi][qj] }).collect())
+        .collect();
+    Ok(assemble(image_name, (w, h), score_thresh, edge_thresh, objects, edge_probs))
+}
+
+/// Fills `edges` and `free` from the objects and edge probabilities.
+pub fn assemble(
+    image: &str,
+    (width, height): (u32, u32),
+    score_thresh: f64,
+    edge_thresh: f64,
+    objects: Vec<PredictedObject>,
+    edge_probs: Vec<Vec<f64>>,
+) -> PredictionFile {
+    let n = objects.len();
+    let edges: Vec<Edge> = (0..n)
+        .flat_map(|i| (0..n).map(move |j| (i, j)))
+        .filter(|&(i, j)| i != j && edge_probs[i][j] >= edge_thresh)
+        .map(|(i, j)| Edge { blocked: i, blocker: j, prob: edge_probs[i][j] })
+        .collect();
+    let free = (0..n).filter(|&i| !edges.iter().any(|e| e.blocked == i)).collect();
+    PredictionFile { image: image.to_string(), width, height, score_thresh, edge_thresh, objects, edge_probs, edges, free }
+}
+
+/// Settings of `d3g predict`.
+#[derive(Debug, Clone)]
+pub struct PredictConfig {
+    /// Model file, checkpoint folder or run folder.
+    pub checkpoint: PathBuf,
+    /// Input images (PNG / JPEG).
+    pub images: Vec<PathBuf>,
+    /// Where the outputs go.
+    pub out_dir: PathBuf,
+    /// Minimum object score.
+    pub score_thresh: f64,
+    /// Minimum edge probability drawn and listed.
+    pub edge_thresh: f64,
+}
+
+/// The files written for one image.
+#[derive(Debug, Clone, Serialize)]
+pub struct PredictedImage {
+    /// The prediction JSON.
+    pub json: PathBuf,
+    /// The PNG overlay.
+    pub overlay: PathBuf,
+    /// The Graphviz DOT.
+    pub dot: PathBuf,
+    /// The prediction itself.
+    pub prediction: PredictionFile,
+}
+
+/// Loads the checkpoint once and predicts every image.
+pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
+    let files = checkpoint::resolve_model(&cfg.checkpoint)?;
+    let (model, _) = checkpoint::load_model(&files)?;
+    std::fs::create_dir_all(&cfg.out_dir).with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+    let mut out = Vec::with_capacity(cfg.images.len());
+    for path in &cfg.images {
+        let img = preprocess::load_rgb(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let prediction = predict_image(&model, &img, &path.display().to_string(), cfg.score_thresh, cfg.edge_thresh)?;
+        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
+        let json = cfg.out_dir.join(format!("{stem}.json"));
+        let overlay = cfg.out_dir.join(format!("{stem}.overlay.png"));
+        let dot = cfg.out_dir.join(format!("{stem}.dot"));
+        write_json_atomic(&json, &prediction)?;
+        let picture = render::overlay(&img, &prediction);
+        checkpoint::write_atomic_with(&overlay, |tmp| {
+            picture.save_with_format(tmp, image::ImageFormat::Png)?;
+            Ok(())
+        })?;
+        write_bytes_atomic(&dot, render::dot(&prediction).as_bytes())?;
+        out.push(PredictedImage { json, overlay, dot, prediction });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obj(score: f64) -> PredictedObject {
+        PredictedObject { bbox: [0.0, 0.0, 1.0, 1.0], label: 1, category: "x".into(), score }
+    }
+
+    #[test]
+    fn assemble_lists_edges_and_free_objects() {
+        let probs = vec![vec![0.0, 0.8, 0.2], vec![0.1, 0.0, 0.0], vec![0.0, 0.6, 0.0]];
+        let p = assemble("a.png", (4, 4), 0.5, 0.5, vec![obj(0.9), obj(0.8), obj(0.7)], probs);
+        assert_eq!(p.edges, vec![Edge { blocked: 0, blocker: 1, prob: 0.8 }, Edge { blocked: 2, blocker: 1, prob: 0.6 }]);
+        assert_eq!(p.free, vec![1]);
+    }
+
+    #[test]
+    fn load_rejects_ragged_graphs_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = assemble("a.png", (4, 4), 0.5, 0.5, vec![obj(0.9), obj(0.8)], vec![vec![0.0; 2]; 2]);
+        let good = dir.path().join("good.json");
+        write_json_atomic(&good, &p).unwrap();
+        assert_eq!(PredictionFile::load(&good).unwrap(), p);
+        p.edge_probs.pop();
+        let bad = dir.path().join("bad.json");
+        write_json_atomic(&bad, &p).unwrap();
+        let err = PredictionFile::load(&bad).unwrap_err().to_string();
+        assert!(err.contains("bad.json") && err.contains("2×2"), "{err}");
+        std::fs::write(&bad, "{\"image\": 3").unwrap();
+        let err = format!("{:#}", PredictionFile::load(&bad).unwrap_err());
+        assert!(err.contains("bad.json"), "{err}");
+    }
+}

@@ -1,0 +1,196 @@
+//! Pictures of a prediction: a PNG overlay (numbered boxes, arrows blocker → blocked, free
+//! objects marked) and the dependency graph as Graphviz DOT.
+
+use font8x8::UnicodeFonts;
+use image::{Rgb, RgbImage};
+
+use crate::predict::PredictionFile;
+
+const FREE: Rgb<u8> = Rgb([40, 200, 60]);
+const ARROW: Rgb<u8> = Rgb([255, 230, 0]);
+const PALETTE: [Rgb<u8>; 6] = [
+    Rgb([230, 60, 50]),
+    Rgb([60, 120, 240]),
+    Rgb([230, 130, 20]),
+    Rgb([190, 60, 200]),
+    Rgb([20, 190, 200]),
+    Rgb([240, 80, 150]),
+];
+
+/// Draws the prediction onto a copy of `img` (which must be the original image: boxes are in
+/// its pixel frame). Free objects get a green box and a "free" tag.
+pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
+    let mut out = img.clone();
+    let scale = (img.width().min(img.height()) / 256).clamp(1, 4);
+    let thick = scale as i64;
+    let center = |i: usize| {
+        let b = pred.objects[i].bbox;
+        (((b[0] + b[2]) / 2.0) as i64, ((b[1] + b[3]) / 2.0) as i64)
+    };
+    for (i, obj) in pred.objects.iter().enumerate() {
+        let colour = if pred.free.contains(&i) { FREE } else { PALETTE[i % PALETTE.len()] };
+        let [x1, y1, x2, y2] = obj.bbox.map(|v| v.round() as i64);
+        for t in 0..thick {
+            draw_rect(&mut out, x1 + t, y1 + t, x2 - t, y2 - t, colour);
+        }
+    }
+    for e in &pred.edges {
+        let (from, to) = (center(e.blocker), center(e.blocked));
+        draw_arrow(&mut out, from, to, ARROW, thick, 6 * thick);
+    }
+    for (i, obj) in pred.objects.iter().enumerate() {
+        let free = pred.free.contains(&i);
+        let colour = if free { FREE } else { PALETTE[i % PALETTE.len()] };
+        let tag = if free { format!("{i} free") } else { i.to_string() };
+        let x = obj.bbox[0].max(0.0) as i64 + thick;
+        let y = obj.bbox[1].max(0.0) as i64 + thick;
+        draw_text(&mut out, x, y, &tag, scale, Rgb([255, 255, 255]), colour);
+    }
+    out
+}
+
+/// The graph as Graphviz DOT: one node per object (label "id: category score"), one edge
+/// blocker → blocked per kept dependency, labelled with its probability; free nodes green.
+pub fn dot(pred: &PredictionFile) -> String {
+    let mut s = String::from("digraph d3g {\n  rankdir=TB;\n  node [shape=box, style=filled, fillcolor=white];\n");
+    for (i, obj) in pred.objects.iter().enumerate() {
+        let fill = if pred.free.contains(&i) { ", fillcolor=palegreen" } else { "" };
+        s.push_str(&format!(
+            "  n{i} [label=\"{i}: {} ({:.2})\"{fill}];\n",
+            escape(&obj.category),
+            obj.score
+        ));
+    }
+    for e in &pred.edges {
+        s.push_str(&format!("  n{} -> n{} [label=\"{:.2}\"];\n", e.blocker, e.blocked, e.prob));
+    }
+    s.push_str("}\n");
+    s
+}
+
+fn escape(text: &str) -> String {
+    text.replace('\\', "\\\\").replace('"', "\\\"")
+}
+
+fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
+    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
+        img.put_pixel(x as u32, y as u32, c);
+    }
+}
+
+fn draw_rect(img: &mut RgbImage, x1: i64, y1: i64, x2: i64, y2: i64, c: Rgb<u8>) {
+    for x in x1..=x2 {
+        put(img, x, y1, c);
+        put(img, x, y2, c);
+    }
+    for y in y1..=y2 {
+        put(img, x1, y, c);
+        put(img, x2, y, c);
+    }
+}
+
+fn draw_line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>, thick: i64) {
+    let steps = (x1 - x0).abs().max((y1 - y0).abs()).max(1);
+    for s in 0..=steps {
+        let x = x0 + (x1 - x0) * s / steps;
+        let y = y0 + (y1 - y0) * s / steps;
+        for dx in 0..thick {
+            for dy in 0..thick {
+                put(img, x + dx, y + dy, c);
+            }
+        }
+    }
+}
+
+fn draw_arrow(img: &mut RgbImage, from: (i64, i64), to: (i64, i64), c: Rgb<u8>, thick: i64, head: i64) {
+    draw_line(img, from, to, c, thick);
+    let (dx, dy) = ((to.0 - from.0) as f64, (to.1 - from.1) as f64);
+    let len = (dx * dx + dy * dy).sqrt();
+    if len < 1.0 {
+        return;
+    }
+    let (ux, uy) = (dx / len, dy / len);
+    for side in [-1.0, 1.0] {
+        // Two strokes at ±30° from the reversed direction.
+        let (cos, sin) = (0.866, 0.5 * side);
+        let bx = -(ux * cos - uy * sin);
+        let by = -(uy * cos + ux * sin);
+        let tip = (to.0 + (bx * head as f64) as i64, to.1 + (by * head as f64) as i64);
+        draw_line(img, to, tip, c, thick);
+    }
+}
+
+fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, fg: Rgb<u8>, bg: Rgb<u8>) {
+    let s = scale as i64;
+    let width = 8 * s * text.chars().count() as i64;
+    for py in y..y + 8 * s + 2 {
+        for px in x..x + width + 2 {
+            put(img, px, py, bg);
+        }
+    }
+    for (k, ch) in text.chars().enumerate() {
+        let Some(rows) = font8x8::BASIC_FONTS.get(ch) else { continue };
+        for (row, bits) in rows.iter().enumerate() {
+            for col in 0..8 {
+                if bits & (1 << col) != 0 {
+                    for dy in 0..s {
+                        for dx in 0..s {
+                            put(img, x + 1 + (k as i64 * 8 + col) * s + dx, y + 1 + row as i64 * s + dy, fg);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plan::Edge;
+    use crate::predict::PredictedObject;
+
+    fn two_stacked() -> PredictionFile {
+        let obj = |bbox, label: u32| PredictedObject {
+            bbox,
+            label,
+            category: format!("cat\"{label}"),
+            score: 0.9,
+        };
+        PredictionFile {
+            image: "x.png".into(),
+            width: 64,
+            height: 48,
+            score_thresh: 0.5,
+            edge_thresh: 0.5,
+            objects: vec![obj([4.0, 4.0, 40.0, 40.0], 1), obj([20.0, 10.0, 60.0, 30.0], 2)],
+            edge_probs: vec![vec![0.0, 0.9], vec![0.1, 0.0]],
+            edges: vec![Edge { blocked: 0, blocker: 1, prob: 0.9 }],
+            free: vec![1],
+        }
+    }
+
+    #[test]
+    fn overlay_marks_boxes_free_objects_and_arrows() {
+        let img = RgbImage::from_pixel(64, 48, Rgb([0, 0, 0]));
+        let out = overlay(&img, &two_stacked());
+        assert_eq!(out.dimensions(), (64, 48));
+        // Bottom edge of box 0 (not free) is in its palette colour, box 1's is green.
+        assert_eq!(*out.get_pixel(20, 40), PALETTE[0]);
+        assert_eq!(*out.get_pixel(50, 30), FREE);
+        // The arrow runs from centre of 1 (40, 20) to centre of 0 (22, 22).
+        assert_eq!(*out.get_pixel(31, 21), ARROW);
+        let changed = out.pixels().filter(|p| **p != Rgb([0, 0, 0])).count();
+        assert!(changed > 100, "{changed}");
+    }
+
+    #[test]
+    fn dot_has_nodes_and_blocker_to_blocked_edges() {
+        let d = dot(&two_stacked());
+        assert!(d.starts_with("digraph d3g {"));
+        assert!(d.contains("n1 -> n0 [label=\"0.90\"]"), "{d}");
+        assert!(d.contains("n0 [label=\"0: cat\\\"1 (0.90)\"]"), "{d}");
+        assert!(d.contains("n1 [label=\"1: cat\\\"2 (0.90)\", fillcolor=palegreen]"), "{d}");
+        assert_eq!(d.matches("->").count(), 1);
+    }
+}

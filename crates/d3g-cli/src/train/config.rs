@@ -1,0 +1,242 @@
+//! The training configuration: a preset, TOML overrides and command-line flags, merged
+//! into one validated [`TrainConfig`] that is saved as the run's `config.json`.
+//!
+//! Merge order (later wins): the preset's defaults, the `--config` TOML (any subset of the
+//! fields, nested tables included: `[model.detr] num_queries = 30`), the flags.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use d3g_loss::LossConfig;
+use d3g_model::config::D3gConfig;
+use serde::{Deserialize, Serialize};
+
+/// Parameters of the synthetic data generated when no manifest is given.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SynthParams {
+    /// Number of scenes.
+    pub scenes: u32,
+    /// Views per scene.
+    pub views: u32,
+    /// Image side in pixels.
+    pub size: u32,
+    /// Generator seed.
+    pub seed: u64,
+}
+
+/// Everything that defines a training run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Name of the model preset the defaults came from (`cpu_small`, `tiny`, `detr_r50`).
+    pub preset: String,
+    /// The network.
+    pub model: D3gConfig,
+    /// Loss weights and matching costs (phase 2; phase 1 uses the same with relation 0).
+    pub loss: LossConfig,
+    /// Manifest to train on; `None` = the synthetic cache (generated when absent).
+    pub data: Option<PathBuf>,
+    /// Synthetic data parameters (used when `data` is `None`).
+    pub synth: SynthParams,
+    /// Total optimizer steps (both phases).
+    pub steps: u64,
+    /// Steps of phase 1 (detector alone); the rest is phase 2 (graph head + fine-tuning).
+    pub phase1_steps: u64,
+    /// Images per step.
+    pub batch_size: usize,
+    /// Base learning rate.
+    pub lr: f64,
+    /// Backbone LR multiplier in phase 1 (1 for a randomly initialised backbone, 0.1 for a
+    /// pretrained one as in DETR).
+    pub backbone_lr_mult: f64,
+    /// Detector LR multiplier in phase 2 (fine-tuning; the graph head gets the full LR).
+    pub phase2_detector_lr_mult: f64,
+    /// Linear warmup steps at the start of each phase.
+    pub warmup_steps: u64,
+    /// LR multiplier at the end of each phase's cosine.
+    pub final_lr_ratio: f64,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f64,
+    /// Gradient clipping by global norm (0 = off).
+    pub clip_max_norm: f64,
+    /// The d3g-data training augmentations.
+    pub augment: bool,
+    /// Validate every this many steps (0 = only at the end).
+    pub eval_every: u64,
+    /// Images of the validation split used per periodic validation (`None` = all).
+    pub val_limit: Option<usize>,
+    /// Batch size of evaluation.
+    pub eval_batch_size: usize,
+    /// Save a resumable checkpoint every this many steps (and always at the end).
+    pub checkpoint_every: u64,
+    /// Resumable checkpoints kept.
+    pub keep_checkpoints: usize,
+    /// Seed of the weights, the data order and the augmentations.
+    pub seed: u64,
+    /// Worker threads of the matrix kernels (`None` = leave the environment's setting).
+    pub threads: Option<usize>,
+}
+
+impl TrainConfig {
+    /// Defaults for a preset name.
+    pub fn preset(name: &str) -> anyhow::Result<Self> {
+        let base = Self {
+            preset: name.to_string(),
+            model: D3gConfig::cpu_small(),
+            loss: LossConfig::d3g(),
+            data: None,
+            synth: SynthParams { scenes: 800, views: 5, size: 128, seed: 1 },
+            steps: 900,
+            phase1_steps: 650,
+            batch_size: 8,
+            lr: 5e-4,
+            backbone_lr_mult: 1.0,
+            phase2_detector_lr_mult: 0.1,
+            warmup_steps: 50,
+            final_lr_ratio: 0.05,
+            weight_decay: 1e-4,
+            clip_max_norm: 0.1,
+            augment: true,
+            eval_every: 300,
+            val_limit: Some(100),
+            eval_batch_size: 16,
+            checkpoint_every: 100,
+            keep_checkpoints: 2,
+            seed: 42,
+            threads: None,
+        };
+        Ok(match name {
+            "cpu_small" => base,
+            "tiny" => Self {
+                model: D3gConfig::tiny(),
+                synth: SynthParams { scenes: 24, views: 2, size: 64, seed: 1 },
+                steps: 40,
+                phase1_steps: 20,
+                batch_size: 4,
+                warmup_steps: 5,
+                eval_every: 20,
+                val_limit: Some(16),
+                eval_batch_size: 8,
+                checkpoint_every: 20,
+                ..base
+            },
+            "detr_r50" => Self {
+                model: D3gConfig::detr_r50(),
+                steps: 150_000,
+                phase1_steps: 100_000,
+                batch_size: 4,
+                lr: 1e-4,
+                backbone_lr_mult: 0.1,
+                warmup_steps: 0,
+                final_lr_ratio: 0.1,
+                eval_every: 5000,
+                val_limit: None,
+                eval_batch_size: 4,
+                checkpoint_every: 1000,
+                ..base
+            },
+            other => bail!("unknown preset {other:?} (expected cpu_small, tiny or detr_r50)"),
+        })
+    }
+
+    /// The preset's defaults overlaid with a TOML document (any subset of the fields).
+    pub fn from_toml(preset: Option<&str>, toml_text: &str, source: &Path) -> anyhow::Result<Self> {
+        let user: toml::Table =
+            toml::from_str(toml_text).with_context(|| format!("{}: not valid TOML", source.display()))?;
+        let name = match (preset, user.get("preset")) {
+            (Some(p), _) => p.to_string(),
+            (None, Some(toml::Value::String(p))) => p.clone(),
+            (None, Some(other)) => bail!("{}: preset must be a string, got {other}", source.display()),
+            (None, None) => "cpu_small".to_string(),
+        };
+        let defaults = Self::preset(&name).with_context(|| format!("{}: bad preset", source.display()))?;
+        let mut merged = toml::Table::try_from(&defaults)?;
+        merge(&mut merged, user);
+        merged.insert("preset".into(), toml::Value::String(name));
+        let cfg: Self = toml::Value::Table(merged)
+            .try_into()
+            .with_context(|| format!("{}: does not describe a training configuration", source.display()))?;
+        Ok(cfg)
+    }
+
+    /// Checks the combination of settings.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.model.validate().map_err(|e| anyhow::anyhow!("model: {e}"))?;
+        self.loss.validate().map_err(|e| anyhow::anyhow!("loss: {e}"))?;
+        if self.steps == 0 {
+            bail!("steps must be at least 1");
+        }
+        if self.phase1_steps > self.steps {
+            bail!("phase1_steps ({}) exceeds steps ({})", self.phase1_steps, self.steps);
+        }
+        if self.batch_size == 0 || self.eval_batch_size == 0 {
+            bail!("batch_size and eval_batch_size must be at least 1");
+        }
+        for (name, v) in [
+            ("lr", self.lr),
+            ("backbone_lr_mult", self.backbone_lr_mult),
+            ("phase2_detector_lr_mult", self.phase2_detector_lr_mult),
+            ("final_lr_ratio", self.final_lr_ratio),
+            ("weight_decay", self.weight_decay),
+            ("clip_max_norm", self.clip_max_norm),
+        ] {
+            if !v.is_finite() || v < 0.0 {
+                bail!("{name} must be finite and non-negative, got {v}");
+            }
+        }
+        if self.lr == 0.0 {
+            bail!("lr must be positive");
+        }
+        if self.threads == Some(0) {
+            bail!("threads must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// Recursive table merge: `over`'s values replace `base`'s, tables merge key by key.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate() {
+        for name in ["cpu_small", "tiny", "detr_r50"] {
+            TrainConfig::preset(name).unwrap().validate().unwrap();
+        }
+        let err = TrainConfig::preset("huge").unwrap_err().to_string();
+        assert!(err.contains("huge"), "{err}");
+    }
+
+    #[test]
+    fn toml_overrides_nested_fields_only() {
+        let text = "preset = \"tiny\"\nsteps = 7\n[model.detr]\nnum_queries = 6\n[loss]\nweight_relation = 2.5\n";
+        let cfg = TrainConfig::from_toml(None, text, Path::new("t.toml")).unwrap();
+        assert_eq!(cfg.preset, "tiny");
+        assert_eq!(cfg.steps, 7);
+        assert_eq!(cfg.model.detr.num_queries, 6);
+        assert_eq!(cfg.model.detr.hidden_dim, D3gConfig::tiny().detr.hidden_dim);
+        assert_eq!(cfg.loss.weight_relation, 2.5);
+        assert_eq!(cfg.loss.weight_bbox, 5.0);
+    }
+
+    #[test]
+    fn bad_toml_names_the_file_and_field() {
+        let err = TrainConfig::from_toml(None, "steps = \"many\"", Path::new("bad.toml")).unwrap_err();
+        assert!(format!("{err:#}").contains("bad.toml"), "{err:#}");
+        let err = TrainConfig::from_toml(None, "steps = [", Path::new("broken.toml")).unwrap_err();
+        assert!(format!("{err:#}").contains("broken.toml"), "{err:#}");
+        let cfg = TrainConfig::from_toml(None, "phase1_steps = 5000", Path::new("x.toml")).unwrap();
+        assert!(cfg.validate().unwrap_err().to_string().contains("phase1_steps"));
+    }
+}

@@ -1,0 +1,394 @@
+//! The training loop: two phases (detector alone, then graph head + detector fine-tuning at
+//! a lower LR), AdamW with per-phase LR groups, warmup + cosine per phase, gradient
+//! clipping, deep supervision, periodic validation keeping `best.safetensors`, resumable
+//! checkpoints, Ctrl-C handling, and the final test evaluation.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::Device;
+use candle_nn::VarMap;
+use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
+use d3g_data::manifest::Manifest;
+use d3g_data::split::Split;
+use d3g_loss::{LayerPrediction, LossConfig, SetCriterion};
+use d3g_metrics::{EvalConfig, Protocol, Report};
+use d3g_model::d3g::D3g;
+use d3g_model::graph_head::blocked_by_logits;
+use serde::{Deserialize, Serialize};
+
+use super::config::TrainConfig;
+use super::data::{aug_seed, collate, DataOrder};
+use super::run_dir::{headline, MetricsLog, RunDir};
+use super::{init, progress, synth_cache};
+use crate::checkpoint::{self, ModelCard, Precision};
+use crate::evaluate::{evaluate_model, write_jsonl, EvalOptions};
+use crate::optim::{AdamW, AdamWConfig, ParamGroups};
+use crate::schedule::WarmupCosine;
+
+/// How a training run is started.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOptions {
+    /// Run folder for a new run (`None`: `runs/<timestamp>`).
+    pub out: Option<PathBuf>,
+    /// Continue the run in this folder from its latest checkpoint.
+    pub resume: Option<PathBuf>,
+    /// Stop (with a checkpoint) once this many steps are done, as if interrupted.
+    pub stop_after: Option<u64>,
+    /// Draw progress bars (only on a terminal).
+    pub progress: bool,
+    /// Set (e.g. by Ctrl-C) to save a checkpoint and stop after the current step.
+    pub cancel: Arc<AtomicBool>,
+}
+
+/// The best validation result so far.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BestScore {
+    /// Steps done when it was measured.
+    pub step: u64,
+    /// Validation mAP@50.
+    pub map50: f64,
+    /// Validation AP_rel.
+    pub ap_rel: f64,
+}
+
+impl BestScore {
+    /// The ranking score: mAP@50 + AP_rel.
+    pub fn score(&self) -> f64 {
+        self.map50 + self.ap_rel
+    }
+}
+
+/// Everything besides weights and moments that a resumed run needs (`state.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Steps done.
+    pub step: u64,
+    /// Phase of the next step (1 or 2).
+    pub phase: u8,
+    /// The data stream (epoch, position, permutation, shuffling RNG).
+    pub data: DataOrder,
+    /// AdamW per-parameter step counts (moments are in `optim.safetensors`).
+    pub optim_steps: BTreeMap<String, u64>,
+    /// Best validation so far.
+    pub best: Option<BestScore>,
+    /// Training wall time so far, in seconds.
+    pub elapsed_s: f64,
+}
+
+/// What a run produced.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    /// The run folder.
+    pub run_dir: PathBuf,
+    /// Steps done.
+    pub steps: u64,
+    /// Stopped early (Ctrl-C or `stop_after`); resume with `--resume`.
+    pub interrupted: bool,
+    /// The final test report (when training completed).
+    pub report: Option<Report>,
+}
+
+/// Phase of the step with 0-based index `step`.
+pub fn phase_of(cfg: &TrainConfig, step: u64) -> u8 {
+    if step < cfg.phase1_steps {
+        1
+    } else {
+        2
+    }
+}
+
+/// Learning rate of parameter `name` at 0-based step `step`.
+pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
+    let (groups, schedule, local) = if phase_of(cfg, step) == 1 {
+        let groups = ParamGroups {
+            groups: vec![("graph_embed.".into(), 0.0), ("backbone.".into(), cfg.backbone_lr_mult)],
+            default_mult: 1.0,
+        };
+        (groups, WarmupCosine { warmup_steps: cfg.warmup_steps, total_steps: cfg.phase1_steps, final_ratio: cfg.final_lr_ratio }, step)
+    } else {
+        let det = cfg.phase2_detector_lr_mult;
+        let groups = ParamGroups {
+            groups: vec![("graph_embed.".into(), 1.0), ("backbone.".into(), det * cfg.backbone_lr_mult)],
+            default_mult: det,
+        };
+        let len = cfg.steps - cfg.phase1_steps;
+        (groups, WarmupCosine { warmup_steps: cfg.warmup_steps, total_steps: len, final_ratio: cfg.final_lr_ratio }, step - cfg.phase1_steps)
+    };
+    cfg.lr * schedule.factor(local) * groups.mult(name)
+}
+
+fn criterion(cfg: &TrainConfig, phase: u8) -> anyhow::Result<SetCriterion> {
+    let loss = if phase == 1 { LossConfig { weight_relation: 0.0, ..cfg.loss } } else { cfg.loss };
+    Ok(SetCriterion::new(cfg.model.detr.num_classes, loss)?)
+}
+
+struct Session {
+    cfg: TrainConfig,
+    run: RunDir,
+    manifest: Manifest,
+    model: D3g,
+    varmap: VarMap,
+    optim: AdamW,
+    state: TrainState,
+}
+
+/// Trains as configured (new run) or resumes `opts.resume`.
+pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
+    let mut session = match &opts.resume {
+        Some(dir) => Session::resume(dir)?,
+        None => {
+            let cfg = cfg.context("a new run needs a configuration")?;
+            Session::start(cfg, opts.out.clone())?
+        }
+    };
+    session.run_loop(opts)
+}
+
+fn load_manifest(cfg: &TrainConfig) -> anyhow::Result<Manifest> {
+    match &cfg.data {
+        Some(path) => Ok(Manifest::load(path)?),
+        None => Ok(synth_cache::ensure(&synth_cache::cache_root(), &cfg.synth)?.1),
+    }
+}
+
+fn build_model(cfg: &TrainConfig) -> anyhow::Result<(D3g, VarMap)> {
+    let varmap = VarMap::new();
+    let vb = init::seeded_var_builder(&varmap, cfg.seed, &Device::Cpu);
+    let model = D3g::new(&cfg.model, vb).map_err(|e| anyhow::anyhow!("building the model: {e}"))?;
+    Ok((model, varmap))
+}
+
+impl Session {
+    fn start(cfg: TrainConfig, out: Option<PathBuf>) -> anyhow::Result<Self> {
+        cfg.validate()?;
+        let manifest = load_manifest(&cfg)?;
+        let run = RunDir::create(out)?;
+        checkpoint::write_json_atomic(&run.config_path(), &cfg)?;
+        let (model, varmap) = build_model(&cfg)?;
+        let optim = AdamW::new(&varmap, AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::detr() });
+        let train_len = manifest.split(Split::Train).count();
+        if train_len == 0 {
+            bail!("{}: the manifest has no training samples", manifest.root.display());
+        }
+        let state = TrainState {
+            step: 0,
+            phase: phase_of(&cfg, 0),
+            data: DataOrder::new(train_len, cfg.seed),
+            optim_steps: BTreeMap::new(),
+            best: None,
+            elapsed_s: 0.0,
+        };
+        Ok(Self { cfg, run, manifest, model, varmap, optim, state })
+    }
+
+    fn resume(dir: &Path) -> anyhow::Result<Self> {
+        let run = RunDir::open(dir)?;
+        let cfg: TrainConfig = checkpoint::read_json(&run.config_path())?;
+        cfg.validate().with_context(|| format!("{}: invalid configuration", run.config_path().display()))?;
+        let ckpt = checkpoint::latest_checkpoint(&run.checkpoints())?
+            .with_context(|| format!("{}: no checkpoint to resume from", run.checkpoints().display()))?;
+        let state: TrainState = checkpoint::read_json(&ckpt.join("state.json"))?;
+        let manifest = load_manifest(&cfg)?;
+        let (model, varmap) = build_model(&cfg)?;
+        checkpoint::load_model_into(&varmap, &ckpt.join("model.safetensors"))?;
+        let mut optim = AdamW::new(&varmap, AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::detr() });
+        optim.load_state(&ckpt.join("optim.safetensors"), &state.optim_steps)?;
+        if state.data.perm.len() != manifest.split(Split::Train).count() {
+            bail!("{}: the training split changed size since the checkpoint", ckpt.display());
+        }
+        Ok(Self { cfg, run, manifest, model, varmap, optim, state })
+    }
+
+    fn card(&self, note: &str) -> ModelCard {
+        ModelCard { model: self.cfg.model.clone(), step: self.state.step, note: note.to_string() }
+    }
+
+    fn save_checkpoint(&mut self) -> anyhow::Result<PathBuf> {
+        self.state.optim_steps = self.optim.step_counts();
+        let card = self.card("training checkpoint");
+        let (varmap, optim, state) = (&self.varmap, &self.optim, &self.state);
+        checkpoint::commit_checkpoint(&self.run.checkpoints(), state.step, self.cfg.keep_checkpoints, |tmp| {
+            checkpoint::save_model(varmap, &tmp.join("model.safetensors"), &card, Precision::F32)?;
+            optim.save_moments(&tmp.join("optim.safetensors"))?;
+            checkpoint::write_json_atomic(&tmp.join("state.json"), state)
+        })
+    }
+
+    fn validate(&mut self, log: &mut MetricsLog, opts: &TrainOptions) -> anyhow::Result<()> {
+        let split = if self.manifest.split(Split::Val).next().is_some() { Split::Val } else { Split::Test };
+        let eval_opts = EvalOptions {
+            batch_size: self.cfg.eval_batch_size,
+            limit: self.cfg.val_limit,
+            metrics: EvalConfig::new(Protocol::D3g),
+            progress: opts.progress,
+        };
+        let eval = evaluate_model(&self.model, &self.manifest, split, &eval_opts)?;
+        let (map50, ap_rel) = headline(&eval.report)?;
+        log.write(&serde_json::json!({
+            "kind": "eval", "split": split.as_str(), "step": self.state.step, "images": eval.records.len(),
+            "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
+        }))?;
+        let candidate = BestScore { step: self.state.step, map50, ap_rel };
+        if self.state.best.is_none_or(|b| candidate.score() > b.score()) {
+            self.state.best = Some(candidate);
+            let card = self.card(&format!("best validation (mAP@50 {map50:.3}, AP_rel {ap_rel:.3})"));
+            checkpoint::save_model(&self.varmap, &self.run.best_path(), &card, Precision::F32)?;
+        }
+        Ok(())
+    }
+
+    fn load_batch(&mut self, train: &Dataset) -> anyhow::Result<Vec<Sample>> {
+        let indices = self.state.data.next_batch(self.cfg.batch_size);
+        indices
+            .iter()
+            .enumerate()
+            .map(|(slot, &i)| {
+                train.get(i, aug_seed(self.cfg.seed, self.state.step, slot)).map_err(|e| anyhow::anyhow!("{e}"))
+            })
+            .collect()
+    }
+
+    fn run_loop(&mut self, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
+        let size = self.cfg.model.detr.image_size;
+        let train = Dataset::new(
+            &self.manifest,
+            Split::Train,
+            LoaderConfig { image_size: size as u32, augment: self.cfg.augment, cache: true },
+        )?;
+        let mut log = MetricsLog::open(&self.run.metrics_path())?;
+        let bar = progress::bar(self.cfg.steps, "train", opts.progress);
+        bar.set_position(self.state.step);
+        let criteria = [criterion(&self.cfg, 1)?, criterion(&self.cfg, 2)?];
+        let started = Instant::now();
+        let elapsed_before = self.state.elapsed_s;
+        let mut window = (Instant::now(), self.state.step);
+        while self.state.step < self.cfg.steps {
+            let step = self.state.step;
+            let phase = phase_of(&self.cfg, step);
+            self.state.phase = phase;
+            let t0 = Instant::now();
+            let samples = self.load_batch(&train)?;
+            let batch = collate(&samples, size, &Device::Cpu)?;
+            let out = self.model.forward(&batch.images, phase == 2, true)?;
+            let detr = &out.detr;
+            let graphs = match &out.graph_logits {
+                Some(g) => (0..g.dim(0)?).map(|l| blocked_by_logits(&g.get(l)?)).collect::<Result<Vec<_>, _>>()?,
+                None => Vec::new(),
+            };
+            let mut layers: Vec<LayerPrediction> = detr
+                .aux_outputs
+                .iter()
+                .map(|(logits, boxes)| LayerPrediction { logits, boxes, blocked_by_logits: None })
+                .collect();
+            layers.push(LayerPrediction { logits: &detr.pred_logits, boxes: &detr.pred_boxes, blocked_by_logits: None });
+            for (layer, graph) in layers.iter_mut().zip(&graphs) {
+                layer.blocked_by_logits = Some(graph);
+            }
+            let enc = detr.enc_outputs.as_ref().map(|(logits, boxes)| LayerPrediction { logits, boxes, blocked_by_logits: None });
+            let loss = criteria[phase as usize - 1].loss(&layers, enc, &batch.targets)?;
+            let total = loss.total.to_scalar::<f32>()?;
+            if !total.is_finite() {
+                bail!("loss is {total} at step {}: training diverged (try a lower --lr)", step + 1);
+            }
+            let grads = loss.total.backward()?;
+            let cfg = &self.cfg;
+            let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
+            let stats = self.optim.step(&grads, |name| lr_of(cfg, step, name), clip)?;
+            self.state.step += 1;
+            let dt = t0.elapsed().as_secs_f64();
+            let mut terms = serde_json::Map::new();
+            for (name, value) in &loss.terms {
+                terms.insert(name.clone(), serde_json::json!(value));
+            }
+            log.write(&serde_json::json!({
+                "kind": "step", "step": self.state.step, "phase": phase,
+                "lr": lr_of(cfg, step, "transformer."), "lr_graph": lr_of(cfg, step, "graph_embed."),
+                "loss": total, "terms": terms, "grad_norm": stats.grad_norm,
+                "it_per_s": 1.0 / dt.max(1e-9), "elapsed_s": elapsed_before + started.elapsed().as_secs_f64(),
+            }))?;
+            bar.set_position(self.state.step);
+            if window.0.elapsed().as_secs_f64() > 2.0 || self.state.step == self.cfg.steps {
+                let ce = loss.term("loss_ce").unwrap_or(f32::NAN);
+                let l1 = loss.term("loss_bbox").unwrap_or(f32::NAN);
+                let gi = loss.term("loss_giou").unwrap_or(f32::NAN);
+                let gr = loss.term("loss_graph").unwrap_or(0.0);
+                bar.set_message(format!("p{phase} loss {total:.3} ce {ce:.3} l1 {l1:.3} giou {gi:.3} graph {gr:.3}"));
+                window = (Instant::now(), self.state.step);
+            }
+            self.state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
+            let done = self.state.step == self.cfg.steps;
+            let eval_now = done
+                || (self.cfg.eval_every > 0 && self.state.step % self.cfg.eval_every == 0)
+                || self.state.step == self.cfg.phase1_steps;
+            if eval_now {
+                self.validate(&mut log, opts)?;
+            }
+            let stop = opts.cancel.load(Ordering::SeqCst) || opts.stop_after.is_some_and(|s| self.state.step >= s);
+            if done || stop || self.state.step % self.cfg.checkpoint_every.max(1) == 0 {
+                self.state.phase = phase_of(&self.cfg, self.state.step);
+                self.save_checkpoint()?;
+            }
+            if stop && !done {
+                bar.finish_and_clear();
+                return Ok(TrainOutcome { run_dir: self.run.path().to_path_buf(), steps: self.state.step, interrupted: true, report: None });
+            }
+        }
+        bar.finish_and_clear();
+        let report = self.finish(&mut log, opts)?;
+        Ok(TrainOutcome { run_dir: self.run.path().to_path_buf(), steps: self.state.step, interrupted: false, report: Some(report) })
+    }
+
+    /// Final model, test evaluation, `report.json` and `predictions.jsonl`.
+    fn finish(&mut self, log: &mut MetricsLog, opts: &TrainOptions) -> anyhow::Result<Report> {
+        let card = self.card(&format!("final weights after {} steps", self.state.step));
+        checkpoint::save_model(&self.varmap, &self.run.model_path(), &card, Precision::F32)?;
+        let eval_opts = EvalOptions {
+            batch_size: self.cfg.eval_batch_size,
+            limit: None,
+            metrics: EvalConfig::new(Protocol::D3g),
+            progress: opts.progress,
+        };
+        let eval = evaluate_model(&self.model, &self.manifest, Split::Test, &eval_opts)?;
+        write_jsonl(&self.run.predictions_path(), &eval.records)?;
+        checkpoint::write_json_atomic(&self.run.report_path(), &eval.report)?;
+        let (map50, ap_rel) = headline(&eval.report)?;
+        log.write(&serde_json::json!({
+            "kind": "test", "step": self.state.step, "images": eval.records.len(),
+            "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
+            "train_s": self.state.elapsed_s,
+        }))?;
+        Ok(eval.report)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phases_and_learning_rates_follow_the_paper_schedule() {
+        let mut cfg = TrainConfig::preset("tiny").unwrap();
+        cfg.steps = 20;
+        cfg.phase1_steps = 10;
+        cfg.warmup_steps = 0;
+        cfg.lr = 1e-3;
+        cfg.backbone_lr_mult = 0.5;
+        cfg.phase2_detector_lr_mult = 0.1;
+        assert_eq!(phase_of(&cfg, 9), 1);
+        assert_eq!(phase_of(&cfg, 10), 2);
+        // Phase 1: graph head frozen, backbone at its multiplier.
+        assert_eq!(lr_of(&cfg, 0, "graph_embed.proj_e1.weight"), 0.0);
+        assert!((lr_of(&cfg, 0, "transformer.x") - 1e-3).abs() < 1e-12);
+        assert!((lr_of(&cfg, 0, "backbone.0.body.conv1.weight") - 5e-4).abs() < 1e-12);
+        // Phase 2 restarts the cosine: graph head at full LR, detector × 0.1.
+        assert!((lr_of(&cfg, 10, "graph_embed.proj_e1.weight") - 1e-3).abs() < 1e-12);
+        assert!((lr_of(&cfg, 10, "class_embed.weight") - 1e-4).abs() < 1e-12);
+        assert!((lr_of(&cfg, 10, "backbone.0.body.conv1.weight") - 5e-5).abs() < 1e-12);
+        assert!(lr_of(&cfg, 19, "graph_embed.x") < lr_of(&cfg, 15, "graph_embed.x"));
+    }
+}

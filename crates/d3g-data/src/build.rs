@@ -1,0 +1,317 @@
+//! The D3GD builder: scan `dataset_sim/` and `dataset_real/` in parallel, read every labelled
+//! viewpoint, and produce the manifest plus a report of every skipped sample and why.
+//!
+//! Sim views are every viewpoint with any file; real views are those with an order file
+//! (view 3 in MGN-Real). Records of an earlier manifest whose files are unchanged (same sizes
+//! and modification times) are reused, so a re-run is idempotent and cheap.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{DataError, Result};
+use crate::fsio::write_atomic;
+use crate::graph::{self, GraphStats};
+use crate::level::Level;
+use crate::manifest::{Domain, Manifest, ManifestRecord, MANIFEST_VERSION};
+use crate::npz::Npz;
+use crate::sample;
+use crate::split::{self, Split};
+use crate::order;
+
+/// Builder settings.
+#[derive(Clone, Debug)]
+pub struct BuildConfig {
+    /// Seed of the 80:10:10 scene split.
+    pub seed: u64,
+    /// Decode every RGB image fully (catches corrupt PNGs); otherwise read only the header.
+    pub verify_images: bool,
+    /// An earlier manifest of the same root whose unchanged records are reused.
+    pub previous: Option<Manifest>,
+}
+
+/// One sample the builder could not use.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct Skipped {
+    /// Record id (`sim/scene3/0`) or the folder for a scene that could not be listed.
+    pub id: String,
+    /// Short kind: `missing_file`, `cycle`, `size_mismatch`, `unreadable`, `corrupt_image`, ...
+    pub kind: String,
+    /// The full error, naming the file.
+    pub reason: String,
+}
+
+/// What a build produced.
+#[derive(Clone, Debug)]
+pub struct BuildOutput {
+    /// The testbed.
+    pub manifest: Manifest,
+    /// Samples left out because of bad input.
+    pub skipped: Vec<Skipped>,
+    /// Ids of Trivial samples left out of the test sets (not errors).
+    pub excluded_trivial: Vec<String>,
+    /// Records reused from `BuildConfig::previous`.
+    pub reused: usize,
+}
+
+struct ViewTask {
+    domain: Domain,
+    scene: u32,
+    view: u32,
+    dir: PathBuf,
+}
+
+impl ViewTask {
+    fn id(&self) -> String {
+        format!("{}/scene{}/{}", self.domain.as_str(), self.scene, self.view)
+    }
+}
+
+/// Leading decimal number of a file name (`12_rgb.png` → 12, `3.npz` → 3).
+fn view_of(name: &str) -> Option<u32> {
+    let digits: &str = &name[..name.find(|c: char| !c.is_ascii_digit()).unwrap_or(name.len())];
+    let rest = &name[digits.len()..];
+    if digits.is_empty() || !(rest.starts_with('_') || rest.starts_with('.')) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+fn list_dir(dir: &Path) -> Result<Vec<String>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
+    let mut names = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| DataError::io(dir, e))?;
+        names.push(entry.file_name().to_string_lossy().into_owned());
+    }
+    names.sort();
+    Ok(names)
+}
+
+/// Finds all scenes and their labelled views. Scene folders that cannot be listed are reported.
+fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, Vec<u32>)> {
+    let mut tasks = Vec::new();
+    let mut sim_scenes = Vec::new();
+    let mut any_tree = false;
+    for domain in [Domain::Sim, Domain::Real] {
+        let tree = root.join(domain.folder());
+        if !tree.is_dir() {
+            continue;
+        }
+        any_tree = true;
+        for name in list_dir(&tree)? {
+            let Some(scene) = name.strip_prefix("scene").and_then(|n| n.parse::<u32>().ok()) else { continue };
+            let dir = tree.join(&name);
+            if !dir.is_dir() {
+                continue;
+            }
+            if domain == Domain::Sim {
+                sim_scenes.push(scene);
+            }
+            let files = match list_dir(&dir) {
+                Ok(files) => files,
+                Err(e) => {
+                    skipped.push(Skipped { id: format!("{}/scene{scene}", domain.as_str()), kind: e.kind().into(), reason: e.to_string() });
+                    continue;
+                }
+            };
+            let mut views: Vec<u32> = files
+                .iter()
+                .filter(|f| match domain {
+                    Domain::Sim => f.ends_with(".npz") || f.ends_with("_rgb.png") || f.contains("_order."),
+                    Domain::Real => f.ends_with("_order.csv") || f.ends_with("_order.json"),
+                })
+                .filter(|f| !f.ends_with("_amodal.npz") && !f.ends_with("_grasps.npz") && !f.ends_with("_mats.npz"))
+                .filter_map(|f| view_of(f))
+                .collect();
+            views.sort_unstable();
+            views.dedup();
+            tasks.extend(views.into_iter().map(|view| ViewTask { domain, scene, view, dir: dir.clone() }));
+        }
+    }
+    if !any_tree {
+        return Err(DataError::Missing { path: root.join("dataset_sim"), what: "dataset_sim/ or dataset_real/ folder" });
+    }
+    Ok((tasks, sim_scenes))
+}
+
+fn fingerprint(paths: &[&Path]) -> u64 {
+    // FNV-1a over (length, mtime) of each file: stable across runs and Rust versions.
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for path in paths {
+        let (len, mtime) = std::fs::metadata(path)
+            .map(|m| {
+                let t = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+                (m.len(), t.map_or(0, |d| d.as_nanos() as u64))
+            })
+            .unwrap_or((u64::MAX, 0));
+        for byte in len.to_le_bytes().into_iter().chain(mtime.to_le_bytes()) {
+            h = (h ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    h
+}
+
+fn relative(root: &Path, path: &Path) -> PathBuf {
+    path.strip_prefix(root).unwrap_or(path).to_path_buf()
+}
+
+/// Reads one viewpoint into a record (split is filled in later).
+fn read_view(root: &Path, task: &ViewTask, cfg: &BuildConfig, previous: &HashMap<&str, &ManifestRecord>) -> Result<(ManifestRecord, bool)> {
+    let rgb = task.dir.join(format!("{}_rgb.png", task.view));
+    let npz_path = task.dir.join(format!("{}.npz", task.view));
+    for (path, what) in [(&rgb, "RGB image"), (&npz_path, "label arrays (.npz)")] {
+        if !path.exists() {
+            return Err(DataError::Missing { path: path.clone(), what });
+        }
+    }
+    let order_path = order::find(&task.dir, task.view).ok_or_else(|| DataError::Missing {
+        path: task.dir.join(format!("{}_order.csv", task.view)),
+        what: "order matrix (_order.csv or _order.json)",
+    })?;
+    let print = fingerprint(&[&rgb, &npz_path, &order_path]);
+    let id = task.id();
+    if let Some(old) = previous.get(id.as_str()).filter(|old| old.fingerprint == print) {
+        return Ok(((*old).clone(), true));
+    }
+    let (width, height) = if cfg.verify_images {
+        let img = image::open(&rgb).map_err(|source| DataError::Image { path: rgb.clone(), source })?;
+        (img.width(), img.height())
+    } else {
+        image::image_dimensions(&rgb).map_err(|source| DataError::Image { path: rgb.clone(), source })?
+    };
+    let graph = order::read(&order_path)?;
+    let mut npz = Npz::open(&npz_path)?;
+    let instances = npz.array_i64("instances_objects")?;
+    let semantic = npz.array_i64("instances_semantic")?;
+    if instances.dim() != (height as usize, width as usize) {
+        return Err(DataError::SizeMismatch {
+            path: npz_path.clone(),
+            problem: format!(
+                "instances_objects is {}×{} (H×W) but {} is {height}×{width}",
+                instances.nrows(),
+                instances.ncols(),
+                rgb.display()
+            ),
+        });
+    }
+    let labels = sample::extract(&instances, &semantic, &graph, &npz_path, &order_path)?;
+    if let Some(cycle) = graph::find_cycle(&labels.graph) {
+        return Err(DataError::Cycle { path: order_path.clone(), cycle: graph::format_cycle(&cycle) });
+    }
+    let stats = GraphStats::compute(&labels.graph);
+    let crop = (task.domain == Domain::Real && width > height).then(|| [(width - height) / 2, 0, height, height]);
+    let record = ManifestRecord {
+        id,
+        domain: task.domain,
+        scene: task.scene,
+        view: task.view,
+        rgb_path: relative(root, &rgb),
+        npz_path: relative(root, &npz_path),
+        order_path: relative(root, &order_path),
+        width,
+        height,
+        crop,
+        boxes: labels.boxes,
+        labels: labels.labels,
+        object_ids: labels.object_ids,
+        graph: labels.graph,
+        level: Level::classify(&stats),
+        stats,
+        split: Split::Train,
+        fingerprint: print,
+    };
+    Ok((record, false))
+}
+
+/// Scans `root` and builds the manifest. `progress(done, total)` is called after each view
+/// (from worker threads). Only an unusable root is an error; bad samples are reported.
+pub fn build_manifest(root: &Path, cfg: &BuildConfig, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<BuildOutput> {
+    if !root.is_dir() {
+        return Err(DataError::Missing { path: root.to_path_buf(), what: "dataset root folder" });
+    }
+    let mut skipped = Vec::new();
+    let (tasks, sim_scenes) = discover(root, &mut skipped)?;
+    let previous: HashMap<&str, &ManifestRecord> = cfg
+        .previous
+        .iter()
+        .filter(|m| m.root == root)
+        .flat_map(|m| m.records.iter().map(|r| (r.id.as_str(), r)))
+        .collect();
+    let total = tasks.len() as u64;
+    let done = AtomicU64::new(0);
+    progress(0, total);
+    let results: Vec<(String, Result<(ManifestRecord, bool)>)> = tasks
+        .par_iter()
+        .map(|task| {
+            let result = read_view(root, task, cfg, &previous);
+            progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+            (task.id(), result)
+        })
+        .collect();
+    let splits: BTreeMap<u32, Split> = split::assign_scenes(&sim_scenes, cfg.seed);
+    let mut records = Vec::new();
+    let mut excluded_trivial = Vec::new();
+    let mut reused = 0;
+    for (id, result) in results {
+        match result {
+            Ok((mut record, was_reused)) => {
+                reused += usize::from(was_reused);
+                record.split = match record.domain {
+                    Domain::Real => Split::Real,
+                    Domain::Sim => splits.get(&record.scene).copied().unwrap_or(Split::Train),
+                };
+                if record.split.is_test() && record.level == Level::Trivial {
+                    excluded_trivial.push(record.id);
+                } else {
+                    records.push(record);
+                }
+            }
+            Err(e) => skipped.push(Skipped { id, kind: e.kind().into(), reason: e.to_string() }),
+        }
+    }
+    records.sort_by_key(|r| (r.domain == Domain::Real, r.scene, r.view));
+    skipped.sort_by(|a, b| a.id.cmp(&b.id));
+    let manifest = Manifest { version: MANIFEST_VERSION, root: root.to_path_buf(), seed: cfg.seed, records };
+    Ok(BuildOutput { manifest, skipped, excluded_trivial, reused })
+}
+
+/// Where the skipped-sample report of `manifest_path` goes: `<manifest>.skipped.json`.
+pub fn report_path(manifest_path: &Path) -> PathBuf {
+    let mut p = manifest_path.as_os_str().to_owned();
+    p.push(".skipped.json");
+    p.into()
+}
+
+/// Writes the skipped-sample report (pretty JSON list) atomically.
+pub fn write_report(path: &Path, skipped: &[Skipped]) -> Result<()> {
+    let bytes = serde_json::to_vec_pretty(skipped)
+        .map_err(|e| DataError::Manifest { path: path.to_path_buf(), problem: format!("serialize report: {e}") })?;
+    write_atomic(path, &bytes)
+}
+
+/// Counts of skipped samples per kind, for a one-line summary.
+pub fn skipped_by_kind(skipped: &[Skipped]) -> BTreeMap<String, usize> {
+    let mut counts = BTreeMap::new();
+    for s in skipped {
+        *counts.entry(s.kind.clone()).or_insert(0) += 1;
+    }
+    counts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::view_of;
+
+    #[test]
+    fn view_numbers_from_file_names() {
+        assert_eq!(view_of("12_rgb.png"), Some(12));
+        assert_eq!(view_of("3.npz"), Some(3));
+        assert_eq!(view_of("0_order.json"), Some(0));
+        assert_eq!(view_of("scene_gt.json"), None);
+        assert_eq!(view_of("12a.png"), None);
+    }
+}

@@ -1,0 +1,132 @@
+//! The one error type of `d3g-data`: every variant names the file (or record) and the problem.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong while reading, building, generating or loading data.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// A file or folder could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A file that a view needs is not there.
+    #[error("{}: missing {what}", path.display())]
+    Missing {
+        /// The path that was expected.
+        path: PathBuf,
+        /// What the file would have held.
+        what: &'static str,
+    },
+    /// An image could not be decoded or encoded.
+    #[error("{}: image error: {source}", path.display())]
+    Image {
+        /// The image file.
+        path: PathBuf,
+        /// The decoder's error.
+        source: image::ImageError,
+    },
+    /// An `.npz` archive or one of its arrays is unreadable.
+    #[error("{}: {problem}", path.display())]
+    Npz {
+        /// The archive.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// An `.npz` archive lacks an array the reader needs.
+    #[error("{}: no array `{key}` (arrays present: {present})", path.display())]
+    NpzKey {
+        /// The archive.
+        path: PathBuf,
+        /// The missing key.
+        key: String,
+        /// The keys that are there, comma separated.
+        present: String,
+    },
+    /// A malformed line of an order-matrix CSV.
+    #[error("{}: line {line}: {problem}", path.display())]
+    Csv {
+        /// The CSV file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// An order JSON that does not follow the MetaGraspNetV2 schema.
+    #[error("{}: {problem}", path.display())]
+    Json {
+        /// The JSON file.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// Two files of one view disagree on a size.
+    #[error("{}: {problem}", path.display())]
+    SizeMismatch {
+        /// The file that does not fit the others.
+        path: PathBuf,
+        /// Which sizes differ.
+        problem: String,
+    },
+    /// The dependency graph has a cycle, so it is not a valid pick order.
+    #[error("{}: the dependency graph has a cycle: {cycle}", path.display())]
+    Cycle {
+        /// The order file the graph came from.
+        path: PathBuf,
+        /// The objects on the cycle, e.g. `3 -> 5 -> 3` (1-based object ids, upper -> lower).
+        cycle: String,
+    },
+    /// A manifest that cannot be used.
+    #[error("{}: {problem}", path.display())]
+    Manifest {
+        /// The manifest file.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// A configuration value out of range.
+    #[error("invalid configuration: {problem}")]
+    Config {
+        /// Which value and why.
+        problem: String,
+    },
+    /// A dataset index past the end.
+    #[error("sample index {index} out of range for a dataset of {len} samples")]
+    Index {
+        /// The index asked for.
+        index: usize,
+        /// The dataset length.
+        len: usize,
+    },
+}
+
+/// Shorthand for results of this crate.
+pub type Result<T, E = DataError> = std::result::Result<T, E>;
+
+impl DataError {
+    /// Wraps an I/O error with the path it happened on.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        DataError::Io { path: path.into(), source }
+    }
+
+    /// A short machine-readable kind, used to group the builder's skipped-sample report.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            DataError::Io { .. } => "unreadable",
+            DataError::Missing { .. } => "missing_file",
+            DataError::Image { .. } => "corrupt_image",
+            DataError::Npz { .. } | DataError::NpzKey { .. } => "bad_npz",
+            DataError::Csv { .. } | DataError::Json { .. } => "bad_order",
+            DataError::SizeMismatch { .. } => "size_mismatch",
+            DataError::Cycle { .. } => "cycle",
+            DataError::Manifest { .. } => "bad_manifest",
+            DataError::Config { .. } => "config",
+            DataError::Index { .. } => "index",
+        }
+    }
+}

@@ -1,0 +1,108 @@
+//! The generator: determinism, physical consistency of the order matrix with depth, useful
+//! level proportions, and the on-disk layout `data build` reads.
+
+mod common;
+
+use std::collections::BTreeMap;
+
+use d3g_data::synth::{generate, SceneLayout, SynthConfig};
+use d3g_data::{GraphStats, Level};
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_scene() {
+    let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let cfg = SynthConfig { scenes: 3, views: 2, size: 64, seed: 11 };
+    let sa = generate(a.path(), &cfg).unwrap();
+    generate(b.path(), &cfg).unwrap();
+    generate(c.path(), &SynthConfig { seed: 12, ..cfg.clone() }).unwrap();
+    assert_eq!((sa.scenes, sa.views), (3, 6));
+    for f in ["scene0/0_rgb.png", "scene1/1.npz", "scene2/1_order.csv"] {
+        let read = |d: &tempfile::TempDir| std::fs::read(d.path().join("dataset_sim").join(f)).unwrap();
+        assert_eq!(read(&a), read(&b), "{f}");
+        assert_ne!(read(&a), read(&c), "{f}");
+    }
+}
+
+#[test]
+fn upper_objects_are_closer_to_the_camera() {
+    // j lies on i ⇒ j's visible surface is higher, so its mean depth is smaller.
+    let mut edges = 0;
+    for scene in 0..12 {
+        let layout = SceneLayout::new(5, scene, 128);
+        for view in 0..3 {
+            let v = layout.view(view);
+            let n = v.graph.len();
+            let mut sum = vec![0f64; n];
+            let mut count = vec![0f64; n];
+            for (&id, &d) in v.instances.iter().zip(v.depth.iter()) {
+                if id > 0 {
+                    sum[id as usize - 1] += f64::from(d);
+                    count[id as usize - 1] += 1.0;
+                }
+            }
+            assert!(count.iter().all(|&c| c > 0.0), "every written object is visible");
+            for i in 0..n {
+                for j in 0..n {
+                    if v.graph[i][j] == 1 {
+                        edges += 1;
+                        assert!(sum[j] / count[j] < sum[i] / count[i], "scene {scene} view {view}: {} on {}", j + 1, i + 1);
+                        // And j covers some of i's footprint: the two are adjacent in the image.
+                        let adjacent = v.instances.indexed_iter().any(|((y, x), &id)| {
+                            id as usize == j + 1
+                                && [(0i64, 1i64), (1, 0), (0, -1), (-1, 0)].iter().any(|(dy, dx)| {
+                                    let (yy, xx) = (y as i64 + dy, x as i64 + dx);
+                                    yy >= 0 && xx >= 0 && yy < 128 && xx < 128 && v.instances[[yy as usize, xx as usize]] as usize == i + 1
+                                })
+                        });
+                        assert!(adjacent, "scene {scene} view {view}: {} on {} but not touching", j + 1, i + 1);
+                    }
+                }
+            }
+        }
+    }
+    assert!(edges > 100, "only {edges} relations");
+}
+
+#[test]
+fn default_style_yields_easy_medium_and_hard() {
+    let mut levels: BTreeMap<Level, usize> = BTreeMap::new();
+    let mut categories = std::collections::BTreeSet::new();
+    for scene in 0..40 {
+        let layout = SceneLayout::new(0, scene, 128);
+        for view in 0..2 {
+            let v = layout.view(view);
+            *levels.entry(Level::classify(&GraphStats::compute(&v.graph))).or_insert(0) += 1;
+            categories.extend(v.semantic.iter().copied().filter(|&c| c > 0));
+        }
+    }
+    for level in [Level::Easy, Level::Medium, Level::Hard] {
+        let n = levels.get(&level).copied().unwrap_or(0);
+        assert!(n >= 10, "{level}: {n} of 80 views ({levels:?})");
+    }
+    assert!(categories.len() >= 15, "{} categories", categories.len());
+}
+
+#[test]
+fn views_differ_but_share_the_scene() {
+    let layout = SceneLayout::new(2, 9, 64);
+    let (a, b) = (layout.view(0), layout.view(1));
+    assert_ne!(a.rgb, b.rgb);
+    let cats = |v: &d3g_data::synth::SynthView| {
+        let mut c: Vec<u8> = v.semantic.iter().copied().filter(|&c| c > 0).collect();
+        c.sort_unstable();
+        c.dedup();
+        c
+    };
+    // Same objects (a view may lose one that became hidden).
+    let (ca, cb) = (cats(&a), cats(&b));
+    assert!(cb.iter().all(|c| ca.contains(c)) || ca.iter().all(|c| cb.contains(c)), "{ca:?} vs {cb:?}");
+}
+
+#[test]
+fn bad_config_is_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = generate(dir.path(), &SynthConfig { scenes: 0, views: 1, size: 64, seed: 0 }).unwrap_err().to_string();
+    assert!(err.contains("scenes (0)"), "{err}");
+    let err = generate(dir.path(), &SynthConfig { scenes: 1, views: 1, size: 8, seed: 0 }).unwrap_err().to_string();
+    assert!(err.contains("size 8 is outside"), "{err}");
+}

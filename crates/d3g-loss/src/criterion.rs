@@ -1,0 +1,263 @@
+//! The D3G training objective over every decoder layer: `SetCriterion`.
+//!
+//! Mirrors facebookresearch/detr `models/detr.py::SetCriterion.forward` together with
+//! paolotron/D3G `models/detr_graph.py::GraphSetCriterion` (losses `labels`, `boxes`,
+//! `graph`) and the two-stage branch of `deformable_detr.py::SetCriterion.forward`:
+//!
+//! - every layer is matched on its own (DETR rematches each `aux_outputs` entry);
+//! - `num_boxes` = total number of targets in the batch, at least 1;
+//! - keys: the final layer gives `loss_ce`, `loss_bbox`, `loss_giou`, `loss_graph`;
+//!   auxiliary layer `i` (first decoder layer = 0) the same with suffix `_i`; two-stage
+//!   encoder proposals the node terms with suffix `_enc`; plus `class_error` and
+//!   `cardinality_error` of the final layer (logged only, no gradient, as DETR);
+//! - `total = Σ_layers (weight_ce·ce + weight_bbox·l1 + weight_giou·giou)
+//!   + weight_relation · Σ_layers graph`: D3G scales every layer's graph loss (aux
+//!   included) by `GRAPH_WEIGHT` inside `loss_graph`, and detectron2 sums the dict.
+//!   `terms` hold the unweighted values.
+//!
+//! Two-stage proposals: Deformable DETR's reference matches them against class-agnostic
+//! copies of the targets (`bin_targets`, labels zeroed, for its sigmoid focal loss) and
+//! D3G's graph model never enables two-stage. Our detector uses DETR's softmax over
+//! `num_classes + 1` with a shared class head, so the proposals are matched and supervised
+//! with the **real labels** (as the project's two-stage design specifies); they get no
+//! relation loss unless `blocked_by_logits` is given for them.
+
+use candle_core::{DType, Tensor};
+
+use crate::config::LossConfig;
+use crate::error::{LossError, Result};
+use crate::losses::{loss_boxes, loss_graph, loss_labels};
+use crate::matcher::{dims3, HostPredictions, HungarianMatcher};
+use crate::target::{HostTarget, Target};
+
+/// The outputs of one prediction layer.
+#[derive(Debug, Clone, Copy)]
+pub struct LayerPrediction<'a> {
+    /// `(B, Q, num_classes + 1)` class logits, the last column is "no object".
+    pub logits: &'a Tensor,
+    /// `(B, Q, 4)` boxes, normalized `cx, cy, w, h`.
+    pub boxes: &'a Tensor,
+    /// `(B, Q, Q)` relation logits in our convention (`[i][j]`: query i is blocked by
+    /// query j), i.e. `d3g_model::graph_head::blocked_by_logits(raw)` of this layer.
+    pub blocked_by_logits: Option<&'a Tensor>,
+}
+
+/// Result of [`SetCriterion::loss`].
+#[derive(Debug, Clone)]
+pub struct LossOutput {
+    /// The weighted total, a scalar to call `backward` on.
+    pub total: Tensor,
+    /// Every unweighted term by DETR's key (`loss_ce`, `loss_bbox_0`, `loss_giou_enc`, …).
+    pub terms: Vec<(String, f32)>,
+    /// The final layer's `(query, target)` pairs per image, sorted by query.
+    pub indices: Vec<Vec<(usize, usize)>>,
+}
+
+impl LossOutput {
+    /// The value of the term `name`, if it was computed.
+    pub fn term(&self, name: &str) -> Option<f32> {
+        self.terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v)
+    }
+}
+
+/// DETR's set criterion with D3G's relation loss.
+#[derive(Debug, Clone)]
+pub struct SetCriterion {
+    num_classes: usize,
+    cfg: LossConfig,
+    matcher: HungarianMatcher,
+}
+
+impl SetCriterion {
+    /// A criterion for `num_classes` real classes (DETR's meaning: max id + 1; logits have
+    /// `num_classes + 1` columns, the last being no-object). Validates `cfg`.
+    pub fn new(num_classes: usize, cfg: LossConfig) -> Result<Self> {
+        cfg.validate()?;
+        if num_classes == 0 {
+            return Err(LossError::Config {
+                field: "num_classes",
+                value: 0.0,
+                reason: "needs at least one real class",
+            });
+        }
+        Ok(Self {
+            num_classes,
+            cfg,
+            matcher: HungarianMatcher::new(cfg.matcher)?,
+        })
+    }
+
+    /// The loss configuration.
+    pub fn config(&self) -> &LossConfig {
+        &self.cfg
+    }
+
+    /// The matcher (the same costs are used for every layer).
+    pub fn matcher(&self) -> &HungarianMatcher {
+        &self.matcher
+    }
+
+    /// Computes every term: `layers` are the decoder layers, first to last (the last is the
+    /// final prediction, the others auxiliary), `enc` the optional two-stage proposals,
+    /// `targets` one per image.
+    pub fn loss(
+        &self,
+        layers: &[LayerPrediction],
+        enc: Option<LayerPrediction>,
+        targets: &[Target],
+    ) -> Result<LossOutput> {
+        let Some(last) = layers.len().checked_sub(1) else {
+            return Err(LossError::NoLayers);
+        };
+        let host: Vec<HostTarget> = targets
+            .iter()
+            .enumerate()
+            .map(|(i, t)| HostTarget::new(t, i, self.num_classes))
+            .collect::<Result<_>>()?;
+        let num_boxes = (host.iter().map(|t| t.labels.len()).sum::<usize>()).max(1) as f64;
+
+        let mut named: Vec<(String, String, LayerPrediction)> =
+            vec![("final layer".into(), String::new(), layers[last])];
+        for (i, layer) in layers[..last].iter().enumerate() {
+            named.push((format!("aux layer {i}"), format!("_{i}"), *layer));
+        }
+        if let Some(enc) = enc {
+            named.push(("enc proposals".into(), "_enc".into(), enc));
+        }
+
+        let mut total: Option<Tensor> = None;
+        let mut terms = Vec::new();
+        let mut final_indices = Vec::new();
+        for (k, (layer_name, suffix, pred)) in named.iter().enumerate() {
+            self.check_layer(layer_name, pred, targets.len())?;
+            let host_pred = HostPredictions::new(pred.logits, pred.boxes)?;
+            let indices = self.matcher.match_host(layer_name, &host_pred, &host)?;
+            let ce = loss_labels(pred.logits, &indices, &host, self.cfg.eos_coef)?;
+            let (l1, giou) = loss_boxes(pred.boxes, &indices, &host, num_boxes)?;
+            let mut layer_total = ((ce.affine(f64::from(self.cfg.weight_ce), 0.0)?
+                + l1.affine(f64::from(self.cfg.weight_bbox), 0.0)?)?
+                + giou.affine(f64::from(self.cfg.weight_giou), 0.0)?)?;
+            terms.push((format!("loss_ce{suffix}"), scalar(&ce)?));
+            terms.push((format!("loss_bbox{suffix}"), scalar(&l1)?));
+            terms.push((format!("loss_giou{suffix}"), scalar(&giou)?));
+            if let Some(graph_logits) = pred.blocked_by_logits {
+                let graph = loss_graph(graph_logits, &indices, targets)?;
+                terms.push((format!("loss_graph{suffix}"), scalar(&graph)?));
+                layer_total =
+                    (layer_total + graph.affine(f64::from(self.cfg.weight_relation), 0.0)?)?;
+            }
+            total = Some(match total {
+                Some(t) => (t + layer_total)?,
+                None => layer_total,
+            });
+            if k == 0 {
+                terms.push((
+                    "class_error".into(),
+                    class_error(&host_pred, &indices, &host),
+                ));
+                terms.push((
+                    "cardinality_error".into(),
+                    cardinality_error(&host_pred, &host),
+                ));
+                final_indices = indices;
+            }
+        }
+        let total = total.ok_or(LossError::NoLayers)?;
+        Ok(LossOutput {
+            total,
+            terms,
+            indices: final_indices,
+        })
+    }
+
+    /// Shape checks of one layer against the batch.
+    fn check_layer(&self, layer: &str, pred: &LayerPrediction, batch: usize) -> Result<()> {
+        let c1 = self.num_classes + 1;
+        let (b, q, c) = dims3(pred.logits, layer, "logits", &format!("[{batch}, Q, {c1}]"))?;
+        let shape_err = |field, got: &Tensor, expected: String| LossError::PredictionShape {
+            layer: layer.into(),
+            field,
+            got: got.dims().to_vec(),
+            expected,
+        };
+        if b != batch || c != c1 || q == 0 {
+            return Err(shape_err(
+                "logits",
+                pred.logits,
+                format!(
+                    "[{batch}, Q ≥ 1, {c1}] ({batch} targets, {} classes + no-object)",
+                    self.num_classes
+                ),
+            ));
+        }
+        if pred.boxes.dims() != [b, q, 4] {
+            return Err(shape_err("boxes", pred.boxes, format!("[{b}, {q}, 4]")));
+        }
+        if let Some(g) = pred.blocked_by_logits {
+            if g.dims() != [b, q, q] {
+                return Err(shape_err(
+                    "blocked_by_logits",
+                    g,
+                    format!("[{b}, {q}, {q}]"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn scalar(t: &Tensor) -> Result<f32> {
+    Ok(t.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+}
+
+fn argmax(row: &[f32]) -> usize {
+    row.iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |best, (i, &v)| {
+            if v > best.1 {
+                (i, v)
+            } else {
+                best
+            }
+        })
+        .0
+}
+
+/// `100 − top-1 accuracy (%)` of the matched queries (DETR `class_error`; 100 when none).
+fn class_error(
+    pred: &HostPredictions,
+    indices: &[Vec<(usize, usize)>],
+    host: &[HostTarget],
+) -> f32 {
+    let (mut correct, mut total) = (0usize, 0usize);
+    for (image, pairs) in indices.iter().enumerate() {
+        for &(query, target) in pairs {
+            let start = (image * pred.queries + query) * pred.classes;
+            let row = &pred.logits[start..start + pred.classes];
+            correct += usize::from(argmax(row) == host[image].labels[target] as usize);
+            total += 1;
+        }
+    }
+    if total == 0 {
+        100.0
+    } else {
+        100.0 - 100.0 * correct as f32 / total as f32
+    }
+}
+
+/// Mean over images of `|#queries not predicting no-object − P|` (DETR `cardinality_error`).
+fn cardinality_error(pred: &HostPredictions, host: &[HostTarget]) -> f32 {
+    let no_object = pred.classes - 1;
+    let sum: f32 = (0..pred.batch)
+        .map(|image| {
+            let count = (0..pred.queries)
+                .filter(|&q| {
+                    let start = (image * pred.queries + q) * pred.classes;
+                    argmax(&pred.logits[start..start + pred.classes]) != no_object
+                })
+                .count();
+            (count as f32 - host[image].labels.len() as f32).abs()
+        })
+        .sum();
+    sum / pred.batch.max(1) as f32
+}

@@ -1,0 +1,276 @@
+//! Hungarian matching between the queries of one prediction layer and the targets.
+//!
+//! Mirrors facebookresearch/detr `models/matcher.py::HungarianMatcher.forward`. Per image
+//! the cost of query `i` and target `j` is
+//!
+//! `C[i][j] = cost_bbox·L1(cxcywh) − cost_class·softmax(logits_i)[label_j] − cost_giou·GIoU`
+//!
+//! solved as a linear sum assignment. DETR calls SciPy's `linear_sum_assignment` on the
+//! detached CPU cost; here the cost is built in plain `f32` from host copies of the detached
+//! tensors and solved with `pathfinding`'s Kuhn–Munkres, which needs integer weights and at
+//! most as many rows as columns. Costs are therefore shifted and scaled to `0..=2^40`
+//! (exact far beyond `f32` precision; shifting every entry by one constant cannot change the
+//! optimum because every row of the smaller side is assigned), and the matrix is transposed
+//! so that the smaller side forms the rows.
+//!
+//! Unlike DETR, non-finite costs (NaN or infinite predictions) are an error, not an endless
+//! loop, and an image with no targets (or no queries) simply has no pairs.
+
+use candle_core::{DType, Tensor};
+use pathfinding::prelude::{kuhn_munkres, Matrix};
+
+use crate::box_ops::plain;
+use crate::config::MatcherConfig;
+use crate::error::{LossError, Result};
+use crate::target::{HostTarget, Target};
+
+/// Resolution of the integer weights handed to Kuhn–Munkres.
+const SCALE: f64 = (1u64 << 40) as f64;
+
+/// The Hungarian matcher of DETR.
+#[derive(Debug, Clone)]
+pub struct HungarianMatcher {
+    cfg: MatcherConfig,
+}
+
+/// Detached CPU copy of one layer's predictions: `(B, Q, C+1)` logits and `(B, Q, 4)` boxes.
+#[derive(Debug, Clone)]
+pub(crate) struct HostPredictions {
+    pub batch: usize,
+    pub queries: usize,
+    pub classes: usize,
+    pub logits: Vec<f32>,
+    pub boxes: Vec<f32>,
+}
+
+impl HostPredictions {
+    /// Copies `logits` and `boxes` (shapes already checked by the caller) to the host.
+    pub fn new(logits: &Tensor, boxes: &Tensor) -> Result<Self> {
+        let (batch, queries, classes) = logits.dims3()?;
+        Ok(Self {
+            batch,
+            queries,
+            classes,
+            logits: logits
+                .detach()
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1()?,
+            boxes: boxes
+                .detach()
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1()?,
+        })
+    }
+
+    fn image_logits(&self, b: usize) -> &[f32] {
+        let n = self.queries * self.classes;
+        &self.logits[b * n..(b + 1) * n]
+    }
+
+    fn image_boxes(&self, b: usize) -> &[f32] {
+        let n = self.queries * 4;
+        &self.boxes[b * n..(b + 1) * n]
+    }
+}
+
+impl HungarianMatcher {
+    /// A matcher with the given costs (validated).
+    pub fn new(cfg: MatcherConfig) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self { cfg })
+    }
+
+    /// The matching costs.
+    pub fn config(&self) -> &MatcherConfig {
+        &self.cfg
+    }
+
+    /// Matches a batch: `logits` `(B, Q, C+1)`, `boxes` `(B, Q, 4)` normalized `cx, cy, w, h`,
+    /// one [`Target`] per image. Returns per image the `(query, target)` pairs, sorted by
+    /// query, `min(Q, P)` of them.
+    pub fn forward(
+        &self,
+        logits: &Tensor,
+        boxes: &Tensor,
+        targets: &[Target],
+    ) -> Result<Vec<Vec<(usize, usize)>>> {
+        let layer = "predictions";
+        let (b, q, c) = dims3(logits, layer, "logits", "(B, Q, C+1)")?;
+        if boxes.dims() != [b, q, 4] {
+            return Err(LossError::PredictionShape {
+                layer: layer.into(),
+                field: "boxes",
+                got: boxes.dims().to_vec(),
+                expected: format!("[{b}, {q}, 4]"),
+            });
+        }
+        if targets.len() != b {
+            return Err(LossError::PredictionShape {
+                layer: layer.into(),
+                field: "logits",
+                got: logits.dims().to_vec(),
+                expected: format!("batch size {} (one per target)", targets.len()),
+            });
+        }
+        let host: Vec<HostTarget> = targets
+            .iter()
+            .enumerate()
+            .map(|(i, t)| HostTarget::new(t, i, c.saturating_sub(1)))
+            .collect::<Result<_>>()?;
+        self.match_host(layer, &HostPredictions::new(logits, boxes)?, &host)
+    }
+
+    /// Matches host copies of a layer (the criterion's entry point).
+    pub(crate) fn match_host(
+        &self,
+        layer: &str,
+        preds: &HostPredictions,
+        targets: &[HostTarget],
+    ) -> Result<Vec<Vec<(usize, usize)>>> {
+        (0..preds.batch)
+            .map(|b| {
+                let t = &targets[b];
+                let cost = self.cost_matrix(
+                    preds.image_logits(b),
+                    preds.classes,
+                    preds.image_boxes(b),
+                    &t.labels,
+                    &t.boxes,
+                );
+                let p = t.labels.len();
+                if let Some(k) = cost.iter().position(|c| !c.is_finite()) {
+                    return Err(LossError::NonFiniteCost {
+                        layer: layer.into(),
+                        image: b,
+                        query: k / p,
+                        target: k % p,
+                        value: cost[k],
+                    });
+                }
+                Ok(solve(&cost, preds.queries, p))
+            })
+            .collect()
+    }
+
+    /// The `Q × P` cost matrix (row-major) of one image: `logits` is `Q × classes`
+    /// (row-major, including the no-object column), `boxes` is `Q × 4` normalized
+    /// `cx, cy, w, h`; target boxes are normalized `cx, cy, w, h` too.
+    pub fn cost_matrix(
+        &self,
+        logits: &[f32],
+        classes: usize,
+        boxes: &[f32],
+        tgt_labels: &[u32],
+        tgt_boxes: &[[f32; 4]],
+    ) -> Vec<f32> {
+        let queries = boxes.len() / 4;
+        let tgt_xyxy: Vec<[f32; 4]> = tgt_boxes
+            .iter()
+            .map(|&b| plain::box_cxcywh_to_xyxy(b))
+            .collect();
+        let mut cost = Vec::with_capacity(queries * tgt_labels.len());
+        for q in 0..queries {
+            let row = &logits[q * classes..(q + 1) * classes];
+            // softmax(row)[label] = exp(row[label] − max) / Σ exp(row − max)
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let sum: f32 = row.iter().map(|&x| (x - max).exp()).sum();
+            let pb = [
+                boxes[4 * q],
+                boxes[4 * q + 1],
+                boxes[4 * q + 2],
+                boxes[4 * q + 3],
+            ];
+            let pb_xyxy = plain::box_cxcywh_to_xyxy(pb);
+            for (t, (&label, tb)) in tgt_labels.iter().zip(tgt_boxes).enumerate() {
+                let prob = (row[label as usize] - max).exp() / sum;
+                let l1: f32 = (0..4).map(|k| (pb[k] - tb[k]).abs()).sum();
+                let giou = plain::generalized_box_iou(pb_xyxy, tgt_xyxy[t]);
+                cost.push(
+                    self.cfg.cost_bbox * l1
+                        - self.cfg.cost_class * prob
+                        - self.cfg.cost_giou * giou,
+                );
+            }
+        }
+        cost
+    }
+}
+
+/// Minimum-cost assignment of a `rows × cols` row-major cost matrix: `min(rows, cols)`
+/// `(row, col)` pairs sorted by row (SciPy's `linear_sum_assignment`).
+pub fn linear_sum_assignment(
+    cost: &[f32],
+    rows: usize,
+    cols: usize,
+) -> Result<Vec<(usize, usize)>> {
+    let bad = |reason: String| LossError::CostMatrix {
+        rows,
+        cols,
+        len: cost.len(),
+        reason,
+    };
+    if rows.checked_mul(cols) != Some(cost.len()) {
+        return Err(bad("entry count is not rows × cols".into()));
+    }
+    if let Some(k) = cost.iter().position(|c| !c.is_finite()) {
+        return Err(bad(format!(
+            "entry [{}][{}] = {} is not finite",
+            k / cols,
+            k % cols,
+            cost[k]
+        )));
+    }
+    Ok(solve(cost, rows, cols))
+}
+
+/// Kuhn–Munkres on a finite `rows × cols` cost matrix.
+fn solve(cost: &[f32], rows: usize, cols: usize) -> Vec<(usize, usize)> {
+    if rows == 0 || cols == 0 {
+        return Vec::new();
+    }
+    let (min, max) = cost
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &c| {
+            (lo.min(f64::from(c)), hi.max(f64::from(c)))
+        });
+    let range = max - min;
+    let scale = if range > 0.0 { SCALE / range } else { 0.0 };
+    // Maximize −cost: the weight of entry c is −round((c − min) · scale).
+    let weight =
+        |r: usize, c: usize| -((f64::from(cost[r * cols + c]) - min) * scale).round() as i64;
+    let mut pairs: Vec<(usize, usize)> = if cols >= rows {
+        let m = Matrix::from_fn(rows, cols, |(r, c)| weight(r, c));
+        let (_, assignment) = kuhn_munkres(&m);
+        assignment.into_iter().enumerate().collect()
+    } else {
+        let m = Matrix::from_fn(cols, rows, |(c, r)| weight(r, c));
+        let (_, assignment) = kuhn_munkres(&m);
+        assignment
+            .into_iter()
+            .enumerate()
+            .map(|(c, r)| (r, c))
+            .collect()
+    };
+    pairs.sort_unstable();
+    pairs
+}
+
+/// `dims3` with a named shape error.
+pub(crate) fn dims3(
+    t: &Tensor,
+    layer: &str,
+    field: &'static str,
+    expected: &str,
+) -> Result<(usize, usize, usize)> {
+    match t.dims() {
+        &[a, b, c] => Ok((a, b, c)),
+        other => Err(LossError::PredictionShape {
+            layer: layer.into(),
+            field,
+            got: other.to_vec(),
+            expected: expected.into(),
+        }),
+    }
+}

@@ -1,0 +1,380 @@
+//! The streaming evaluator: [`Evaluator::add`] scores one image at a time and keeps only
+//! what the dataset-level metrics need; [`Evaluator::finish`] pools it into a [`Report`].
+//!
+//! Kept per image (nothing else survives `add`):
+//! * COCO: per category, the score and a 10-bit TP mask of each of its ≤ 100 detections;
+//! * VOC: the score and TP flag of each prediction;
+//! * AP_rel and phrase AP: the score and TP flag of each ranked "rel" candidate (≤ 50 per
+//!   image under `d3g`; every predicted triplet, or `rel_top_k`, under `clean`);
+//! * R@K, OR, OP, IA and the counts: running sums (constant memory).
+
+use std::collections::{BTreeMap, HashMap};
+
+use crate::coco::{self, CocoThresholds};
+use crate::config::{EvalConfig, Protocol};
+use crate::error::MetricsError;
+use crate::record::ImageRecord;
+use crate::relation::{self, MatchMode, Side};
+use crate::report::{ClassReport, GroupReport, PrPoint, Report};
+use crate::vmrn::{self, VmrnImage, VmrnTotals};
+use crate::voc;
+
+/// One scored detection or candidate, with the keys that reproduce the reference's pooled
+/// order: score descending, then image order, then rank within the image.
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    score: f64,
+    img: u32,
+    rank: u32,
+    /// TP flags: bit t for COCO threshold t; bit 0 elsewhere.
+    tp: u16,
+}
+
+fn sort_entries(v: &mut [Entry]) {
+    v.sort_unstable_by(|a, b| {
+        b.score
+            .total_cmp(&a.score)
+            .then(a.img.cmp(&b.img))
+            .then(a.rank.cmp(&b.rank))
+    });
+}
+
+#[derive(Debug, Default)]
+struct ClassAcc {
+    npos: usize,
+    entries: Vec<Entry>,
+}
+
+/// What one subset (or the records without subset) accumulates.
+#[derive(Debug, Default)]
+struct Bucket {
+    images: u64,
+    gt_objects: u64,
+    predictions: u64,
+    gt_relations: u64,
+    coco: BTreeMap<u32, ClassAcc>,
+    voc: BTreeMap<u32, ClassAcc>,
+    rel: Vec<Entry>,
+    phr: Vec<Entry>,
+    recall_hits: u64,
+    vmrn: VmrnTotals,
+}
+
+impl Bucket {
+    fn merge(&mut self, o: Bucket) {
+        self.images += o.images;
+        self.gt_objects += o.gt_objects;
+        self.predictions += o.predictions;
+        self.gt_relations += o.gt_relations;
+        for (into, from) in [(&mut self.coco, o.coco), (&mut self.voc, o.voc)] {
+            for (label, acc) in from {
+                let e = into.entry(label).or_default();
+                e.npos += acc.npos;
+                e.entries.extend(acc.entries);
+            }
+        }
+        self.rel.extend(o.rel);
+        self.phr.extend(o.phr);
+        self.recall_hits += o.recall_hits;
+        self.vmrn.merge(&o.vmrn);
+    }
+}
+
+/// Scores images one at a time. See the crate documentation for an example.
+#[derive(Debug)]
+pub struct Evaluator {
+    cfg: EvalConfig,
+    cfg_problem: Option<(&'static str, String)>,
+    thresholds: CocoThresholds,
+    images: u32,
+    subsets: Vec<String>,
+    subset_index: HashMap<String, usize>,
+    /// `buckets[0]`: records without subset; `buckets[i + 1]`: `subsets[i]`.
+    buckets: Vec<Bucket>,
+}
+
+impl Evaluator {
+    /// A new evaluator. An invalid `cfg` is reported by the first `add` or by `finish`.
+    pub fn new(cfg: EvalConfig) -> Self {
+        let cfg_problem = match cfg.validate() {
+            Err(MetricsError::Config { field, problem }) => Some((field, problem)),
+            _ => None,
+        };
+        let thresholds = match cfg.protocol {
+            Protocol::D3g => CocoThresholds::torchmetrics(),
+            Protocol::Clean => CocoThresholds::pycocotools(),
+        };
+        Self {
+            cfg,
+            cfg_problem,
+            thresholds,
+            images: 0,
+            subsets: Vec::new(),
+            subset_index: HashMap::new(),
+            buckets: vec![Bucket::default()],
+        }
+    }
+
+    /// The settings in use.
+    pub fn config(&self) -> &EvalConfig {
+        &self.cfg
+    }
+
+    /// Number of images added so far.
+    pub fn len(&self) -> usize {
+        self.images as usize
+    }
+
+    /// Whether no image was added yet.
+    pub fn is_empty(&self) -> bool {
+        self.images == 0
+    }
+
+    /// Validates and scores one image. Errors name the record (`record <n>`, counting from
+    /// 1) and the field.
+    pub fn add(&mut self, record: &ImageRecord) -> Result<(), MetricsError> {
+        let n = self.images as usize + 1;
+        self.add_at(record, &|| format!("record {n}"))
+    }
+
+    /// As [`Evaluator::add`], with the location (e.g. `"preds.jsonl line 7"`) used in errors.
+    pub(crate) fn add_at(
+        &mut self,
+        record: &ImageRecord,
+        location: &dyn Fn() -> String,
+    ) -> Result<(), MetricsError> {
+        self.check_config()?;
+        record.validate().map_err(|e| MetricsError::InvalidRecord {
+            location: location(),
+            image_id: record.image_id.clone(),
+            field: e.field,
+            problem: e.problem,
+        })?;
+        let bucket = match &record.subset {
+            None => 0,
+            Some(name) => match self.subset_index.get(name) {
+                Some(&i) => i,
+                None => {
+                    self.subsets.push(name.clone());
+                    self.buckets.push(Bucket::default());
+                    let i = self.buckets.len() - 1;
+                    self.subset_index.insert(name.clone(), i);
+                    i
+                }
+            },
+        };
+        let img = self.images;
+        self.images += 1;
+        score_image(&self.cfg, &self.thresholds, record, img, &mut self.buckets[bucket]);
+        Ok(())
+    }
+
+    fn check_config(&self) -> Result<(), MetricsError> {
+        match &self.cfg_problem {
+            Some((field, problem)) => Err(MetricsError::Config {
+                field,
+                problem: problem.clone(),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Pools everything into the report: one group per subset (in order of first
+    /// appearance) and the overall group.
+    pub fn finish(self) -> Result<Report, MetricsError> {
+        self.check_config()?;
+        if self.images == 0 {
+            return Err(MetricsError::NoImages);
+        }
+        let mut buckets = self.buckets;
+        let mut subsets = Vec::with_capacity(self.subsets.len());
+        for (name, bucket) in self.subsets.iter().zip(buckets.iter_mut().skip(1)) {
+            subsets.push(group_report(name, bucket, &self.cfg, &self.thresholds));
+        }
+        let mut all = Bucket::default();
+        for b in buckets {
+            all.merge(b);
+        }
+        let overall = group_report("overall", &mut all, &self.cfg, &self.thresholds);
+        Ok(Report {
+            protocol: self.cfg.protocol,
+            config: self.cfg,
+            subsets,
+            overall,
+        })
+    }
+}
+
+/// Every per-image computation of one record, appended to `b`.
+fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord, img: u32, b: &mut Bucket) {
+    let zeros_gt;
+    let zeros_pred;
+    let (gt_labels, pred_labels): (&[u32], &[u32]) = if cfg.classless {
+        zeros_gt = vec![0u32; r.gt.labels.len()];
+        zeros_pred = vec![0u32; r.pred.labels.len()];
+        (&zeros_gt, &zeros_pred)
+    } else {
+        (&r.gt.labels, &r.pred.labels)
+    };
+    let (gt, pred) = (&r.gt, &r.pred);
+    b.images += 1;
+    b.gt_objects += gt.boxes.len() as u64;
+    b.predictions += pred.boxes.len() as u64;
+
+    let f32_inputs = cfg.protocol == Protocol::D3g;
+    for cat in coco::evaluate_image(&gt.boxes, gt_labels, &pred.boxes, pred_labels, &pred.scores, &thr.iou, f32_inputs) {
+        let acc = b.coco.entry(cat.label).or_default();
+        acc.npos += cat.npig;
+        acc.entries.extend(cat.dets.iter().enumerate().map(|(rank, d)| Entry {
+            score: d.score,
+            img,
+            rank: rank as u32,
+            tp: d.tp,
+        }));
+    }
+
+    let mut labels: Vec<u32> = gt_labels.iter().chain(pred_labels).copied().collect();
+    labels.sort_unstable();
+    labels.dedup();
+    for label in labels {
+        let acc = b.voc.entry(label).or_default();
+        acc.npos += gt_labels.iter().filter(|l| **l == label).count();
+        let m = voc::match_image_class(&gt.boxes, gt_labels, &pred.boxes, pred_labels, &pred.scores, label);
+        acc.entries.extend(m.iter().enumerate().map(|(rank, (score, tp))| Entry {
+            score: *score,
+            img,
+            rank: rank as u32,
+            tp: u16::from(*tp),
+        }));
+    }
+
+    let gts = relation::gt_triplets(&gt.graph);
+    b.gt_relations += gts.len() as u64;
+    let triplets = relation::pred_triplets(&pred.graph, cfg.edge_thresh, cfg.protocol);
+    let cands = relation::rank_candidates(&triplets, &pred.scores, cfg.protocol, cfg.rel_top_k, cfg.rank_by_edge_prob);
+    let pside = Side { boxes: &pred.boxes, labels: pred_labels };
+    let gside = Side { boxes: &gt.boxes, labels: gt_labels };
+    for (mode, out) in [(MatchMode::Relationship, &mut b.rel), (MatchMode::Phrase, &mut b.phr)] {
+        let tps = relation::match_candidates(&cands, pside, &gts, gside, mode, cfg.protocol);
+        out.extend(cands.iter().zip(tps).enumerate().map(|(rank, (c, tp))| Entry {
+            score: c.score,
+            img,
+            rank: rank as u32,
+            tp: u16::from(tp),
+        }));
+    }
+    b.recall_hits += relation::recall_hits(&cands, cfg.recall_k, pside, &gts, gside, cfg.protocol) as u64;
+
+    let vimg = VmrnImage {
+        gt_boxes: &gt.boxes,
+        gt_labels,
+        gt_graph: &gt.graph,
+        pred_boxes: &pred.boxes,
+        pred_labels,
+        pred_scores: &pred.scores,
+        pred_graph: &pred.graph,
+    };
+    if let Some(c) = vmrn::image_counts(&vimg, cfg.score_thresh, cfg.edge_thresh, cfg.protocol) {
+        b.vmrn.add(&c);
+    }
+}
+
+fn mean(v: impl IntoIterator<Item = f64>) -> Option<f64> {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in v {
+        s += x;
+        n += 1;
+    }
+    (n > 0).then(|| s / n as f64)
+}
+
+/// The dataset-level metrics of one group.
+fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThresholds) -> GroupReport {
+    let mut notes = Vec::new();
+    let mut per_class: BTreeMap<u32, ClassReport> = BTreeMap::new();
+    let mut coco_rows = Vec::new();
+    for (&label, acc) in b.coco.iter_mut() {
+        sort_entries(&mut acc.entries);
+        let aps: Option<Vec<f64>> = (0..thr.iou.len())
+            .map(|t| coco::interpolated_ap(acc.entries.iter().map(|e| e.tp >> t & 1 == 1), acc.npos, &thr.rec))
+            .collect();
+        let c = per_class.entry(label).or_insert_with(|| ClassReport::empty(label));
+        c.gt_objects = acc.npos as u64;
+        c.predictions = acc.entries.len() as u64;
+        if let Some(aps) = aps {
+            c.map = mean(aps.iter().copied());
+            c.map_50 = Some(aps[0]);
+            c.map_75 = Some(aps[5]);
+            coco_rows.push(aps);
+        }
+    }
+    for (&label, acc) in b.voc.iter_mut() {
+        if acc.npos == 0 {
+            continue;
+        }
+        sort_entries(&mut acc.entries);
+        let (rec, prec) = voc::pr_points(acc.entries.iter().map(|e| e.tp == 1), acc.npos);
+        let c = per_class.entry(label).or_insert_with(|| ClassReport::empty(label));
+        c.voc07_ap_50 = Some(voc::ap_voc07(&rec, &prec));
+        c.voc_ap_50 = Some(voc::ap_all_point(&rec, &prec));
+    }
+    let per_class: Vec<ClassReport> = per_class.into_values().collect();
+    let map = mean(coco_rows.iter().flatten().copied());
+    if map.is_none() {
+        notes.push("no GT object: mAP is undefined".to_string());
+    }
+
+    let eps = match cfg.protocol {
+        Protocol::D3g => 1e-12,
+        Protocol::Clean => 0.0,
+    };
+    let npos = b.gt_relations as usize;
+    sort_entries(&mut b.rel);
+    sort_entries(&mut b.phr);
+    let rel = relation::relation_ap(b.rel.iter().map(|e| e.tp == 1), npos, eps);
+    let phr = relation::relation_ap(b.phr.iter().map(|e| e.tp == 1), npos, eps);
+    let recall = (npos > 0).then(|| b.recall_hits as f64 / (npos as f64 + eps));
+    if npos == 0 {
+        notes.push("no GT relation: AP_rel, phrase AP, R@K and score are undefined".to_string());
+    }
+    let ap_rel = rel.as_ref().map(|r| r.0);
+    let phrase_ap = phr.as_ref().map(|r| r.0);
+    let score = match (ap_rel, phrase_ap, recall) {
+        (Some(a), Some(p), Some(r)) => Some(0.4 * a + 0.4 * p + 0.2 * r),
+        _ => None,
+    };
+    let ap_rel_curve = match (&rel, cfg.keep_pr_curve) {
+        (Some((_, rec, prec)), true) => rec
+            .iter()
+            .zip(prec)
+            .map(|(&recall, &precision)| PrPoint { recall, precision })
+            .collect(),
+        _ => Vec::new(),
+    };
+    if b.vmrn.images == 0 {
+        notes.push("no image with 2 or more GT objects: OR, OP and IA are undefined".to_string());
+    }
+    GroupReport {
+        name: name.to_string(),
+        images: b.images,
+        gt_objects: b.gt_objects,
+        gt_relations: b.gt_relations,
+        predictions: b.predictions,
+        map,
+        map_50: mean(coco_rows.iter().map(|r| r[0])),
+        map_75: mean(coco_rows.iter().map(|r| r[5])),
+        voc07_map_50: mean(per_class.iter().filter_map(|c| c.voc07_ap_50)),
+        voc_map_50: mean(per_class.iter().filter_map(|c| c.voc_ap_50)),
+        ap_rel,
+        phrase_ap,
+        recall_at_k: recall,
+        score,
+        or: b.vmrn.object_recall(),
+        op: b.vmrn.object_precision(),
+        ia: b.vmrn.image_accuracy(),
+        vmrn_images: b.vmrn.images,
+        per_class,
+        ap_rel_curve,
+        notes,
+    }
+}

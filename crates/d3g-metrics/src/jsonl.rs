@@ -1,0 +1,69 @@
+//! Reading the JSON Lines interchange file as a stream: one record per line, scored and
+//! dropped before the next is read. Blank lines are skipped.
+
+use std::fs::File;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+
+use crate::config::EvalConfig;
+use crate::error::MetricsError;
+use crate::evaluator::Evaluator;
+use crate::record::ImageRecord;
+use crate::report::Report;
+
+/// Scores every record of a JSONL file (see docs/metrics.md for the format). Errors name
+/// the file, the line (counting from 1) and the field.
+pub fn evaluate_jsonl(path: &Path, cfg: &EvalConfig) -> Result<Report, MetricsError> {
+    let file = File::open(path).map_err(|cause| MetricsError::Io {
+        path: path.to_path_buf(),
+        cause,
+    })?;
+    evaluate_reader(BufReader::new(file), path, cfg)
+}
+
+/// As [`evaluate_jsonl`] on any buffered reader; `path` only names the source in errors.
+pub fn evaluate_reader(
+    mut reader: impl BufRead,
+    path: &Path,
+    cfg: &EvalConfig,
+) -> Result<Report, MetricsError> {
+    let mut evaluator = Evaluator::new(cfg.clone());
+    let mut buf = Vec::new();
+    let mut line_no = 0usize;
+    loop {
+        buf.clear();
+        let n = reader.read_until(b'\n', &mut buf).map_err(|cause| MetricsError::Io {
+            path: path.to_path_buf(),
+            cause,
+        })?;
+        if n == 0 {
+            break;
+        }
+        line_no += 1;
+        if buf.iter().all(u8::is_ascii_whitespace) {
+            continue;
+        }
+        let location = || format!("{} line {line_no}", path.display());
+        let record: ImageRecord = serde_json::from_slice(&buf).map_err(|e| MetricsError::Json {
+            location: location(),
+            message: json_message(&e),
+        })?;
+        evaluator.add_at(&record, &location)?;
+    }
+    if evaluator.is_empty() {
+        return Err(MetricsError::EmptyFile {
+            path: path.to_path_buf(),
+        });
+    }
+    evaluator.finish()
+}
+
+/// serde_json's message without its "at line 1 column c" (we parse one line at a time).
+fn json_message(e: &serde_json::Error) -> String {
+    let full = e.to_string();
+    let suffix = format!(" at line {} column {}", e.line(), e.column());
+    match full.strip_suffix(&suffix) {
+        Some(msg) => format!("{msg} (column {})", e.column()),
+        None => full,
+    }
+}

@@ -1,0 +1,80 @@
+//! Detector speed: the paper's `detr_r50` + graph head forward at 512², batch 1, and the
+//! `cpu_small` training step (forward + backward, surrogate loss over every head) at batch
+//! 8, 128². Run with `RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 cargo bench -p d3g-model
+//! --bench detr -- --warm-up-time 1 --measurement-time 3`.
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use criterion::{criterion_group, criterion_main, Criterion};
+use d3g_model::config::D3gConfig;
+use d3g_model::d3g::{D3g, D3gOutput};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn build(cfg: &D3gConfig) -> D3g {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    D3g::new(cfg, vb).expect("model builds")
+}
+
+/// Touches every output so that backward reaches every parameter (the real loss lives in
+/// `d3g-loss`; matching costs are negligible next to the network).
+fn surrogate_loss(out: &D3gOutput) -> Result<Tensor> {
+    let mut terms = vec![
+        out.detr.pred_logits.sqr()?.mean_all()?,
+        out.detr.pred_boxes.mean_all()?,
+    ];
+    if let Some(g) = &out.graph_logits {
+        terms.push(g.sqr()?.mean_all()?);
+    }
+    for (l, b) in &out.detr.aux_outputs {
+        terms.push(l.sqr()?.mean_all()?);
+        terms.push(b.mean_all()?);
+    }
+    if let Some((l, b)) = &out.detr.enc_outputs {
+        terms.push(l.sqr()?.mean_all()?);
+        terms.push(b.mean_all()?);
+    }
+    Tensor::stack(&terms, 0)?.sum_all()
+}
+
+fn bench_detr(c: &mut Criterion) {
+    let mut group = c.benchmark_group("detr");
+    group.sample_size(10);
+
+    let cfg = D3gConfig::cpu_small();
+    let model = build(&cfg);
+    let s = cfg.detr.image_size;
+    let x = Tensor::randn(0f32, 1.0, (8, 3, s, s), &Device::Cpu).unwrap();
+    group.bench_function("cpu_small/forward/B8_128", |b| {
+        b.iter(|| model.forward(&x, true, true).unwrap())
+    });
+    group.bench_function("cpu_small/forward_backward/B8_128", |b| {
+        b.iter(|| {
+            let out = model.forward(&x, true, true).unwrap();
+            surrogate_loss(&out).unwrap().backward().unwrap()
+        })
+    });
+    let mut det_only = cfg.clone();
+    det_only.detr.backbone.stride16 = true;
+    let model16 = build(&det_only);
+    group.bench_function("cpu_small_stride16/forward_backward/B8_128", |b| {
+        b.iter(|| {
+            let out = model16.forward(&x, true, true).unwrap();
+            surrogate_loss(&out).unwrap().backward().unwrap()
+        })
+    });
+    drop((model, model16, x));
+
+    let cfg = D3gConfig::detr_r50();
+    let model = build(&cfg);
+    let x = Tensor::randn(0f32, 1.0, (1, 3, 512, 512), &Device::Cpu).unwrap();
+    group.bench_function("detr_r50/forward/B1_512", |b| {
+        b.iter(|| model.forward(&x, true, false).unwrap())
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_detr);
+criterion_main!(benches);

@@ -1,0 +1,182 @@
+//! One dense graph-transformer layer: `MultiHeadAttentionLayer` and
+//! `GraphTransformerLayerDense` of the D3G code (`models/graph_transformer_dense.py`).
+//!
+//! Order of operations, as the reference code (not the paper's text):
+//! 1. `Q, K, V` on the nodes and `proj_e` on the edges, all without bias, heads split as
+//!    `(H C)` in the feature dimension (z = F / S per head);
+//! 2. `score_ij = Q_i ⊙ K_j / √z ⊙ proj_e(e_ij)` (unsummed: this is the edge output);
+//! 3. `attn = softmax(clamp(Σ_c score, -5, 5))` **over i** (dim 2 of `B×S×N×N`), then
+//!    `h_i = Σ_j attn_ij V_j`;
+//! 4. dropout, `O_h` / `O_e` (with bias), residual, `norm1_*`;
+//! 5. `FFN_*_layer1` (F→2F), ReLU, dropout, `FFN_*_layer2` (2F→F), residual, `norm2_*`.
+//!
+//! Norms are LayerNorm (eps 1e-5) as the head builds them, or identity with
+//! `layer_norm: false`.
+
+use candle_core::{Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+use super::fused;
+use super::GraphHeadConfig;
+
+/// `nn.Linear` parameters, applied through the fused kernels.
+#[derive(Debug, Clone)]
+pub(crate) struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// Loads `weight` `(out, in)` and, if `bias`, `bias` `(out)`; initialised like PyTorch
+    /// (uniform in ±1/√in).
+    pub(crate) fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
+        let init = Init::Uniform { lo: -bound, up: bound };
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
+        let bias = bias.then(|| vb.get_with_hints(out_dim, "bias", init)).transpose()?;
+        Ok(Self { weight, bias })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        fused::linear(x, &self.weight, self.bias.as_ref(), None, false)
+    }
+
+    pub(crate) fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        fused::linear(x, &self.weight, self.bias.as_ref(), None, true)
+    }
+
+    /// `residual + self(x)`, fused.
+    pub(crate) fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        fused::linear(x, &self.weight, self.bias.as_ref(), Some(residual), false)
+    }
+}
+
+/// `nn.LayerNorm(F)` or `nn.Identity()`.
+#[derive(Debug, Clone)]
+struct Norm(Option<(Tensor, Tensor)>);
+
+impl Norm {
+    fn new(dim: usize, layer_norm: bool, vb: VarBuilder) -> Result<Self> {
+        if !layer_norm {
+            return Ok(Self(None));
+        }
+        let w = vb.get_with_hints(dim, "weight", Init::Const(1.0))?;
+        let b = vb.get_with_hints(dim, "bias", Init::Const(0.0))?;
+        Ok(Self(Some((w, b))))
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.0 {
+            Some((w, b)) => fused::layer_norm(x, w, b, 1e-5),
+            None => Ok(x.clone()),
+        }
+    }
+}
+
+fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
+    if train && p > 0.0 {
+        candle_nn::ops::dropout(x, p)
+    } else {
+        Ok(x.clone())
+    }
+}
+
+/// `MultiHeadAttentionLayer`: dense edge-aware attention (parameters `Q, K, V, proj_e`).
+#[derive(Debug, Clone)]
+pub struct MultiHeadAttentionLayer {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    proj_e: Linear,
+    num_heads: usize,
+    head_dim: usize,
+}
+
+impl MultiHeadAttentionLayer {
+    /// Builds the attention of width `cfg.hidden_dim` with `cfg.num_heads` heads under `vb`.
+    pub fn new(cfg: &GraphHeadConfig, vb: VarBuilder) -> Result<Self> {
+        let f = cfg.hidden_dim;
+        Ok(Self {
+            q: Linear::new(f, f, false, vb.pp("Q"))?,
+            k: Linear::new(f, f, false, vb.pp("K"))?,
+            v: Linear::new(f, f, false, vb.pp("V"))?,
+            proj_e: Linear::new(f, f, false, vb.pp("proj_e"))?,
+            num_heads: cfg.num_heads,
+            head_dim: f / cfg.num_heads.max(1),
+        })
+    }
+
+    /// `h: (B, N, F)`, `e: (B, N, N, F)` → `(h_out (B, N, F), e_out (B, N, N, F))`.
+    pub fn forward(&self, h: &Tensor, e: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, n, f) = h.dims3()?;
+        let (s, z) = (self.num_heads, self.head_dim);
+        let q = self.q.forward(h)?;
+        let k = self.k.forward(h)?;
+        let v = self.v.forward(h)?;
+        let p = self.proj_e.forward(e)?;
+        let e_out = fused::pairwise_score(&q, &k, &p, 1.0 / (z as f64).sqrt())?;
+        // Σ over the channels of each head: (B, Ni, Nj, S) -> (B, S, Ni, Nj).
+        let score = e_out.reshape((b, n, n, s, z))?.sum(4)?.permute((0, 3, 1, 2))?;
+        let score = score.clamp(-5f32, 5f32)?;
+        // Normalised over i (dim 2), exactly as `softmax(score, dim=2)` in the reference.
+        let attn = crate::ops::softmax(&score, D::Minus2)?;
+        let v = v.reshape((b, n, s, z))?.transpose(1, 2)?.contiguous()?;
+        let h_out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, f))?;
+        Ok((h_out, e_out))
+    }
+}
+
+/// `GraphTransformerLayerDense` with residual connections (as the head builds it).
+#[derive(Debug, Clone)]
+pub struct GraphTransformerLayer {
+    attention: MultiHeadAttentionLayer,
+    o_h: Linear,
+    o_e: Linear,
+    norm1_h: Norm,
+    norm1_e: Norm,
+    ffn_h_layer1: Linear,
+    ffn_h_layer2: Linear,
+    ffn_e_layer1: Linear,
+    ffn_e_layer2: Linear,
+    norm2_h: Norm,
+    norm2_e: Norm,
+    dropout: f32,
+}
+
+impl GraphTransformerLayer {
+    /// Builds one layer of width `cfg.hidden_dim` under `vb` (e.g.
+    /// `graph_embed.graph_transformer_layers.0`).
+    pub fn new(cfg: &GraphHeadConfig, vb: VarBuilder) -> Result<Self> {
+        let f = cfg.hidden_dim;
+        let ln = cfg.layer_norm;
+        Ok(Self {
+            attention: MultiHeadAttentionLayer::new(cfg, vb.pp("attention"))?,
+            o_h: Linear::new(f, f, true, vb.pp("O_h"))?,
+            o_e: Linear::new(f, f, true, vb.pp("O_e"))?,
+            norm1_h: Norm::new(f, ln, vb.pp("norm1_h"))?,
+            norm1_e: Norm::new(f, ln, vb.pp("norm1_e"))?,
+            ffn_h_layer1: Linear::new(f, 2 * f, true, vb.pp("FFN_h_layer1"))?,
+            ffn_h_layer2: Linear::new(2 * f, f, true, vb.pp("FFN_h_layer2"))?,
+            ffn_e_layer1: Linear::new(f, 2 * f, true, vb.pp("FFN_e_layer1"))?,
+            ffn_e_layer2: Linear::new(2 * f, f, true, vb.pp("FFN_e_layer2"))?,
+            norm2_h: Norm::new(f, ln, vb.pp("norm2_h"))?,
+            norm2_e: Norm::new(f, ln, vb.pp("norm2_e"))?,
+            dropout: cfg.dropout,
+        })
+    }
+
+    /// `h: (B, N, F)`, `e: (B, N, N, F)` → updated `(h, e)`; dropout only when `train`.
+    pub fn forward(&self, h: &Tensor, e: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let p = self.dropout;
+        let (h_attn, e_attn) = self.attention.forward(h, e)?;
+        let h_attn = dropout(&h_attn, p, train)?;
+        let e_attn = dropout(&e_attn, p, train)?;
+        let h1 = self.norm1_h.forward(&self.o_h.forward_residual(&h_attn, h)?)?;
+        let e1 = self.norm1_e.forward(&self.o_e.forward_residual(&e_attn, e)?)?;
+        let h2 = dropout(&self.ffn_h_layer1.forward_relu(&h1)?, p, train)?;
+        let h2 = self.norm2_h.forward(&self.ffn_h_layer2.forward_residual(&h2, &h1)?)?;
+        let e2 = dropout(&self.ffn_e_layer1.forward_relu(&e1)?, p, train)?;
+        let e2 = self.norm2_e.forward(&self.ffn_e_layer2.forward_residual(&e2, &e1)?)?;
+        Ok((h2, e2))
+    }
+}

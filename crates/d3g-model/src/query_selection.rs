@@ -1,0 +1,196 @@
+//! Two-stage query selection with per-layer box refinement (our CPU speed-up; not in the
+//! paper preset).
+//!
+//! Plain DETR needs hundreds of epochs; on a 2-core CPU budget it learns nothing useful (see
+//! `notes/detr-convergence-notes.md`). Following Deformable-/DINO-DETR's two-stage scheme,
+//! restricted to one feature level and DETR's dense attention:
+//! 1. **Proposals.** Every encoder token `t` (memory row) goes through
+//!    `enc_output_norm(enc_output(t))`; `enc_class_embed` (`num_classes + 1` logits, same
+//!    convention as `class_embed`) scores it and `enc_bbox_embed` (3-layer MLP) predicts a
+//!    box delta added, in inverse-sigmoid space, to the token's anchor (its cell centre,
+//!    w = h = 0.05). The top `num_queries` tokens by max real-class probability are kept; their
+//!    logits and boxes are returned as `enc_outputs` for the loss crate's matched encoder loss.
+//! 2. **Queries.** Reference boxes = the selected proposal boxes, detached. Content queries
+//!    are learned (`tgt_embed.weight`, `Q × d`); the query position of every decoder layer is
+//!    `ref_point_head(box_sine_embed(ref))` (2-layer MLP `2d → d → d`).
+//! 3. **Refinement.** After decoder layer `l`, `hs_l = decoder.norm(x_l)`, the detector's
+//!    shared `bbox_embed` gives a delta and `box_l = sigmoid(delta + inverse_sigmoid(ref_l))`
+//!    (gradient through the delta only); `ref_{l+1} = box_l.detach()`.
+//!
+//! Extra parameters (all under `transformer.`): `enc_output.{weight,bias}`,
+//! `enc_output_norm.{weight,bias}`, `enc_class_embed.{weight,bias}`,
+//! `enc_bbox_embed.layers.{0,1,2}.*`, `tgt_embed.weight`,
+//! `decoder.ref_point_head.layers.{0,1}.*`. `query_embed.weight` does not exist in this mode.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{Init, Linear, VarBuilder};
+
+use crate::mlp::{linear, Mlp};
+use crate::ops::{self, LayerNorm};
+use crate::position_encoding::box_sine_embed;
+use crate::transformer::TransformerDecoder;
+
+/// Side of the anchor box every encoder token starts from (normalized).
+const ANCHOR_WH: f64 = 0.05;
+const INV_SIGMOID_EPS: f64 = 1e-5;
+
+/// `log(x / (1 - x))` with `x` clamped to `[eps, 1 - eps]` (Deformable DETR's `inverse_sigmoid`).
+pub fn inverse_sigmoid(x: &Tensor) -> Result<Tensor> {
+    let x = x.clamp(INV_SIGMOID_EPS, 1.0 - INV_SIGMOID_EPS)?;
+    (&x / (1.0 - &x)?)?.log()
+}
+
+/// What two-stage decoding produces.
+#[derive(Debug, Clone)]
+pub struct TwoStageOutput {
+    /// Normed decoder outputs `(L, B, Q, d)`.
+    pub hs: Tensor,
+    /// Refined boxes of every layer `(L, B, Q, 4)`, normalized cxcywh.
+    pub boxes: Tensor,
+    /// Selected proposals: logits `(B, Q, C + 1)` and boxes `(B, Q, 4)`.
+    pub enc_outputs: (Tensor, Tensor),
+}
+
+/// The two-stage proposal head and query generator.
+#[derive(Debug, Clone)]
+pub struct TwoStageQueries {
+    enc_output: Linear,
+    enc_output_norm: LayerNorm,
+    enc_class_embed: Linear,
+    enc_bbox_embed: Mlp,
+    tgt_embed: Tensor,
+    ref_point_head: Mlp,
+    hidden_dim: usize,
+    num_queries: usize,
+    num_classes: usize,
+}
+
+impl TwoStageQueries {
+    /// Loads the extra parameters under `vb` = `transformer`.
+    pub fn new(hidden_dim: usize, num_queries: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
+        let d = hidden_dim;
+        Ok(Self {
+            enc_output: linear(d, d, vb.pp("enc_output"))?,
+            enc_output_norm: LayerNorm::new(d, 1e-5, vb.pp("enc_output_norm"))?,
+            enc_class_embed: linear(d, num_classes + 1, vb.pp("enc_class_embed"))?,
+            enc_bbox_embed: Mlp::new(d, d, 4, 3, vb.pp("enc_bbox_embed"))?,
+            tgt_embed: vb.pp("tgt_embed").get_with_hints(
+                (num_queries, d),
+                "weight",
+                Init::Randn { mean: 0.0, stdev: 1.0 },
+            )?,
+            ref_point_head: Mlp::new(2 * d, d, d, 2, vb.pp("decoder").pp("ref_point_head"))?,
+            hidden_dim,
+            num_queries,
+            num_classes,
+        })
+    }
+
+    /// Inverse-sigmoid anchors `(1, h*w, 4)`: cell centres with side [`ANCHOR_WH`].
+    fn anchors(h: usize, w: usize, dtype: DType, dev: &candle_core::Device) -> Result<Tensor> {
+        let logit = |p: f64| (p / (1.0 - p)).ln();
+        let mut v = Vec::with_capacity(h * w * 4);
+        for y in 0..h {
+            for x in 0..w {
+                v.extend_from_slice(&[
+                    logit((x as f64 + 0.5) / w as f64),
+                    logit((y as f64 + 0.5) / h as f64),
+                    logit(ANCHOR_WH),
+                    logit(ANCHOR_WH),
+                ]);
+            }
+        }
+        Tensor::from_vec(v, (1, h * w, 4), dev)?.to_dtype(dtype)
+    }
+
+    /// Indices of the `k` highest scores of each row, ties broken by the lower index.
+    fn top_k(scores: &[Vec<f32>], k: usize) -> Vec<Vec<u32>> {
+        scores
+            .iter()
+            .map(|row| {
+                let mut idx: Vec<u32> = (0..row.len() as u32).collect();
+                idx.sort_by(|&a, &b| row[b as usize].total_cmp(&row[a as usize]).then(a.cmp(&b)));
+                idx.truncate(k);
+                idx
+            })
+            .collect()
+    }
+
+    /// Proposals, selection and refined decoding over `memory (B, h*w, d)` with image
+    /// positions `pos (1, h*w, d)`; `bbox_embed` is the detector's shared box head.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        memory: &Tensor,
+        pos: &Tensor,
+        (h, w): (usize, usize),
+        decoder: &TransformerDecoder,
+        bbox_embed: &Mlp,
+        train: bool,
+    ) -> Result<TwoStageOutput> {
+        let (b, l, _) = memory.dims3()?;
+        let q = self.num_queries;
+        let out_mem = self.enc_output_norm.forward(&self.enc_output.forward(memory)?)?;
+        let enc_logits = self.enc_class_embed.forward(&out_mem)?; // (B, L, C+1)
+        let anchors = Self::anchors(h, w, memory.dtype(), memory.device())?;
+        let enc_unact = self.enc_bbox_embed.forward(&out_mem)?.broadcast_add(&anchors)?;
+
+        let probs = ops::softmax(&enc_logits.detach(), D::Minus1)?;
+        let scores = probs.narrow(2, 0, self.num_classes)?.max(D::Minus1)?;
+        let scores = scores.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let flat: Vec<u32> = Self::top_k(&scores, q)
+            .into_iter()
+            .enumerate()
+            .flat_map(|(bi, row)| row.into_iter().map(move |i| bi as u32 * l as u32 + i))
+            .collect();
+        let flat = Tensor::from_vec(flat, b * q, memory.device())?;
+        let select = |t: &Tensor| -> Result<Tensor> {
+            let c = t.dim(2)?;
+            t.reshape((b * l, c))?.index_select(&flat, 0)?.reshape((b, q, c))
+        };
+        let enc_logits = select(&enc_logits)?;
+        let enc_boxes = candle_nn::ops::sigmoid(&select(&enc_unact)?)?;
+
+        let mut reference = enc_boxes.detach();
+        let mut x = self.tgt_embed.unsqueeze(0)?.broadcast_as((b, q, self.hidden_dim))?.contiguous()?;
+        let mut hs = Vec::with_capacity(decoder.layers.len());
+        let mut boxes = Vec::with_capacity(decoder.layers.len());
+        for layer in &decoder.layers {
+            let sine = box_sine_embed(&reference, self.hidden_dim / 2, 10000.0)?;
+            let query_pos = self.ref_point_head.forward(&sine)?;
+            x = layer.forward(&x, memory, Some(pos), Some(&query_pos), train)?;
+            let normed = decoder.norm.forward(&x)?;
+            let delta = bbox_embed.forward(&normed)?;
+            let refined = candle_nn::ops::sigmoid(&(delta + inverse_sigmoid(&reference)?)?)?;
+            reference = refined.detach();
+            hs.push(normed);
+            boxes.push(refined);
+        }
+        Ok(TwoStageOutput {
+            hs: Tensor::stack(&hs, 0)?,
+            boxes: Tensor::stack(&boxes, 0)?,
+            enc_outputs: (enc_logits, enc_boxes),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_k_orders_by_score_then_index() {
+        let s = vec![vec![0.1, 0.9, 0.5, 0.9], vec![0.0, 0.0, 1.0, 0.2]];
+        assert_eq!(TwoStageQueries::top_k(&s, 3), vec![vec![1, 3, 2], vec![2, 3, 0]]);
+    }
+
+    #[test]
+    fn inverse_sigmoid_inverts_sigmoid() -> Result<()> {
+        let x = Tensor::new(&[-3.0f64, 0.0, 2.5], &candle_core::Device::Cpu)?;
+        let y = inverse_sigmoid(&candle_nn::ops::sigmoid(&x)?)?.to_vec1::<f64>()?;
+        for (a, b) in y.iter().zip([-3.0, 0.0, 2.5]) {
+            assert!((a - b).abs() < 1e-9);
+        }
+        Ok(())
+    }
+}
