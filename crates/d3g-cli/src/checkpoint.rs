@@ -38,7 +38,8 @@ pub fn write_atomic_with(
     File::open(&tmp)
         .and_then(|f| f.sync_all())
         .with_context(|| format!("syncing {}", tmp.display()))?;
-    fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     sync_parent(path);
     Ok(())
 }
@@ -66,7 +67,10 @@ pub fn read_json<T: DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
 }
 
 fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     name.push(".tmp");
     path.with_file_name(name)
 }
@@ -105,7 +109,12 @@ pub fn card_path(model: &Path) -> PathBuf {
 
 /// Saves every tensor of `varmap` under its name (safetensors, atomically, through
 /// `d3g_model::weights`) and the card beside it.
-pub fn save_model(varmap: &VarMap, path: &Path, card: &ModelCard, precision: Precision) -> anyhow::Result<()> {
+pub fn save_model(
+    varmap: &VarMap,
+    path: &Path,
+    card: &ModelCard,
+    precision: Precision,
+) -> anyhow::Result<()> {
     match precision {
         Precision::F32 => weights::save(varmap, path)?,
         Precision::F16 => {
@@ -134,8 +143,12 @@ pub fn load_model_into(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
 pub fn load_model(files: &ModelFiles) -> anyhow::Result<(D3g, VarMap)> {
     let varmap = VarMap::new();
     let vb = crate::train::init::seeded_var_builder(&varmap, 0, &candle_core::Device::Cpu);
-    let model = D3g::new(&files.card.model, vb)
-        .map_err(|e| anyhow::anyhow!("{}: cannot build the model: {e}", card_path(&files.weights).display()))?;
+    let model = D3g::new(&files.card.model, vb).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: cannot build the model: {e}",
+            card_path(&files.weights).display()
+        )
+    })?;
     load_model_into(&varmap, &files.weights)?;
     Ok((model, varmap))
 }
@@ -165,7 +178,10 @@ pub fn resolve_model(path: &Path) -> anyhow::Result<ModelFiles> {
         } else if let Some(latest) = latest_checkpoint(&path.join("checkpoints"))? {
             latest.join("model.safetensors")
         } else {
-            bail!("{}: no model.safetensors, best.safetensors or checkpoints/latest inside", path.display());
+            bail!(
+                "{}: no model.safetensors, best.safetensors or checkpoints/latest inside",
+                path.display()
+            );
         }
     } else if path.extension().is_some_and(|e| e == "json") {
         path.with_extension("safetensors")
@@ -174,12 +190,16 @@ pub fn resolve_model(path: &Path) -> anyhow::Result<ModelFiles> {
     };
     let card_file = card_path(&weights);
     if !card_file.is_file() {
-        bail!("{}: model card {} is missing (it holds the model configuration)", weights.display(), card_file.display());
+        bail!(
+            "{}: model card {} is missing (it holds the model configuration)",
+            weights.display(),
+            card_file.display()
+        );
     }
     let card: ModelCard = read_json(&card_file)?;
-    card.model
-        .validate()
-        .map_err(|e| anyhow::anyhow!("{}: invalid model configuration: {e}", card_file.display()))?;
+    card.model.validate().map_err(|e| {
+        anyhow::anyhow!("{}: invalid model configuration: {e}", card_file.display())
+    })?;
     Ok(ModelFiles { weights, card })
 }
 
@@ -189,10 +209,15 @@ pub fn latest_checkpoint(dir: &Path) -> anyhow::Result<Option<PathBuf>> {
     if !pointer.is_file() {
         return Ok(None);
     }
-    let name = fs::read_to_string(&pointer).with_context(|| format!("reading {}", pointer.display()))?;
+    let name =
+        fs::read_to_string(&pointer).with_context(|| format!("reading {}", pointer.display()))?;
     let folder = dir.join(name.trim());
     if !folder.join("state.json").is_file() {
-        bail!("{}: points at {}, which has no state.json", pointer.display(), folder.display());
+        bail!(
+            "{}: points at {}, which has no state.json",
+            pointer.display(),
+            folder.display()
+        );
     }
     Ok(Some(folder))
 }
@@ -286,28 +311,55 @@ mod tests {
         // A crash while filling leaves the previous checkpoint as latest.
         let crashed = commit_checkpoint(&ck, 40, 2, |_| bail!("killed"));
         assert!(crashed.is_err());
-        assert_eq!(latest_checkpoint(&ck).unwrap().unwrap(), ck.join("step-00000030"));
+        assert_eq!(
+            latest_checkpoint(&ck).unwrap().unwrap(),
+            ck.join("step-00000030")
+        );
     }
 
     #[test]
     fn model_weights_round_trip_in_f16_and_report_mismatches() {
         let dir = tempfile::tempdir().unwrap();
         let vm = VarMap::new();
-        vm.get((2, 2), "a.weight", candle_nn::Init::Const(0.5), DType::F32, &Device::Cpu).unwrap();
+        vm.get(
+            (2, 2),
+            "a.weight",
+            candle_nn::Init::Const(0.5),
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
         let path = dir.path().join("m.safetensors");
         let tensors = HashMap::from([(
             "a.weight".to_string(),
-            Tensor::new(&[[1f32, 2.0], [3.0, 0.25]], &Device::Cpu).unwrap().to_dtype(DType::F16).unwrap(),
+            Tensor::new(&[[1f32, 2.0], [3.0, 0.25]], &Device::Cpu)
+                .unwrap()
+                .to_dtype(DType::F16)
+                .unwrap(),
         )]);
         candle_core::safetensors::save(&tensors, &path).unwrap();
         load_model_into(&vm, &path).unwrap();
-        let got = vm.data().lock().unwrap()["a.weight"].as_tensor().to_vec2::<f32>().unwrap();
+        let got = vm.data().lock().unwrap()["a.weight"]
+            .as_tensor()
+            .to_vec2::<f32>()
+            .unwrap();
         assert_eq!(got, vec![vec![1.0, 2.0], vec![3.0, 0.25]]);
 
         let other = VarMap::new();
-        other.get((2, 2), "b.weight", candle_nn::Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
+        other
+            .get(
+                (2, 2),
+                "b.weight",
+                candle_nn::Init::Const(0.0),
+                DType::F32,
+                &Device::Cpu,
+            )
+            .unwrap();
         let err = load_model_into(&other, &path).unwrap_err().to_string();
-        assert!(err.contains("m.safetensors") && err.contains("b.weight") && err.contains("a.weight"), "{err}");
+        assert!(
+            err.contains("m.safetensors") && err.contains("b.weight") && err.contains("a.weight"),
+            "{err}"
+        );
 
         fs::write(&path, b"\x08\0\0\0\0\0\0\0{\"a\":").unwrap();
         let err = load_model_into(&vm, &path).unwrap_err();
@@ -317,8 +369,13 @@ mod tests {
     #[test]
     fn resolve_reports_missing_files_by_name() {
         let dir = tempfile::tempdir().unwrap();
-        let err = resolve_model(&dir.path().join("nope.safetensors")).unwrap_err().to_string();
-        assert!(err.contains("nope.safetensors") && err.contains("not found"), "{err}");
+        let err = resolve_model(&dir.path().join("nope.safetensors"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("nope.safetensors") && err.contains("not found"),
+            "{err}"
+        );
         let w = dir.path().join("w.safetensors");
         fs::write(&w, b"x").unwrap();
         let err = resolve_model(&w).unwrap_err().to_string();

@@ -52,12 +52,29 @@ pub fn subset_of(record: &ManifestRecord, split: Split) -> String {
 }
 
 /// Runs `model` (eval mode, with its graph head) over `split` of `manifest`.
-pub fn evaluate_model(model: &D3g, manifest: &Manifest, split: Split, opts: &EvalOptions) -> anyhow::Result<Evaluation> {
+pub fn evaluate_model(
+    model: &D3g,
+    manifest: &Manifest,
+    split: Split,
+    opts: &EvalOptions,
+) -> anyhow::Result<Evaluation> {
     let size = model.config().detr.image_size;
-    let dataset = Dataset::new(manifest, split, LoaderConfig { image_size: size as u32, augment: false, cache: false })?;
+    let dataset = Dataset::new(
+        manifest,
+        split,
+        LoaderConfig {
+            image_size: size as u32,
+            augment: false,
+            cache: false,
+        },
+    )?;
     let total = opts.limit.map_or(dataset.len(), |l| l.min(dataset.len()));
     if total == 0 {
-        anyhow::bail!("{}: the {} split is empty", manifest.root.display(), split.as_str());
+        anyhow::bail!(
+            "{}: the {} split is empty",
+            manifest.root.display(),
+            split.as_str()
+        );
     }
     let bar = progress::bar(total as u64, "eval", opts.progress);
     let mut evaluator = Evaluator::new(opts.metrics.clone());
@@ -65,7 +82,9 @@ pub fn evaluate_model(model: &D3g, manifest: &Manifest, split: Split, opts: &Eva
     let mut infer_secs = 0.0;
     for start in (0..total).step_by(opts.batch_size.max(1)) {
         let end = (start + opts.batch_size.max(1)).min(total);
-        let samples: Vec<Sample> = (start..end).map(|i| dataset.get(i, 0)).collect::<Result<_, _>>()?;
+        let samples: Vec<Sample> = (start..end)
+            .map(|i| dataset.get(i, 0))
+            .collect::<Result<_, _>>()?;
         let mut pixels = Vec::with_capacity(samples.len() * 3 * size * size);
         for s in &samples {
             pixels.extend_from_slice(&s.image);
@@ -75,22 +94,46 @@ pub fn evaluate_model(model: &D3g, manifest: &Manifest, split: Split, opts: &Eva
         let out = model.forward(&images, true, false)?;
         let mut batch_records = Vec::with_capacity(samples.len());
         for (k, sample) in samples.iter().enumerate() {
-            let record = dataset.record(start + k).context("dataset record out of range")?;
+            let record = dataset
+                .record(start + k)
+                .context("dataset record out of range")?;
             let [x0, y0, w, h] = record.crop.unwrap_or([0, 0, record.width, record.height]);
             let det = postprocess(&out, k, w as f64, h as f64)?;
-            let shift = |b: [f64; 4]| [b[0] + x0 as f64, b[1] + y0 as f64, b[2] + x0 as f64, b[3] + y0 as f64];
+            let shift = |b: [f64; 4]| {
+                [
+                    b[0] + x0 as f64,
+                    b[1] + y0 as f64,
+                    b[2] + x0 as f64,
+                    b[3] + y0 as f64,
+                ]
+            };
             let q = det.scores.len();
-            let graph = if det.blocked_by.is_empty() { vec![vec![0.0; q]; q] } else { det.blocked_by };
+            let graph = if det.blocked_by.is_empty() {
+                vec![vec![0.0; q]; q]
+            } else {
+                det.blocked_by
+            };
             let (sx, sy) = (w as f64 / size as f64, h as f64 / size as f64);
             let gt_boxes = sample
                 .boxes
                 .iter()
-                .map(|b| shift([b[0] as f64 * sx, b[1] as f64 * sy, b[2] as f64 * sx, b[3] as f64 * sy]))
+                .map(|b| {
+                    shift([
+                        b[0] as f64 * sx,
+                        b[1] as f64 * sy,
+                        b[2] as f64 * sx,
+                        b[3] as f64 * sy,
+                    ])
+                })
                 .collect();
             batch_records.push(ImageRecord {
                 image_id: sample.id.clone(),
                 subset: Some(subset_of(record, split)),
-                gt: GroundTruth { boxes: gt_boxes, labels: sample.labels.clone(), graph: sample.graph.clone() },
+                gt: GroundTruth {
+                    boxes: gt_boxes,
+                    labels: sample.labels.clone(),
+                    graph: sample.graph.clone(),
+                },
                 pred: Prediction {
                     boxes: det.boxes.into_iter().map(shift).collect(),
                     labels: det.labels,
@@ -101,14 +144,20 @@ pub fn evaluate_model(model: &D3g, manifest: &Manifest, split: Split, opts: &Eva
         }
         infer_secs += t0.elapsed().as_secs_f64();
         for r in batch_records {
-            evaluator.add(&r).with_context(|| format!("scoring {}", r.image_id))?;
+            evaluator
+                .add(&r)
+                .with_context(|| format!("scoring {}", r.image_id))?;
             records.push(r);
         }
         bar.set_position(end as u64);
     }
     bar.finish_and_clear();
     let report = evaluator.finish()?;
-    Ok(Evaluation { records, report, ms_per_image: infer_secs * 1000.0 / total as f64 })
+    Ok(Evaluation {
+        records,
+        report,
+        ms_per_image: infer_secs * 1000.0 / total as f64,
+    })
 }
 
 /// Writes records as interchange JSONL, atomically.

@@ -30,7 +30,12 @@ pub struct AdamWConfig {
 impl AdamWConfig {
     /// DETR's setting: betas (0.9, 0.999), eps 1e-8, weight decay 1e-4.
     pub fn detr() -> Self {
-        Self { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 1e-4 }
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 1e-4,
+        }
     }
 }
 
@@ -94,7 +99,11 @@ impl AdamW {
             .map(|(name, var)| (name.clone(), var.clone()))
             .collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        Self { cfg, params, state: BTreeMap::new() }
+        Self {
+            cfg,
+            params,
+            state: BTreeMap::new(),
+        }
     }
 
     /// The parameters this optimizer updates.
@@ -107,7 +116,11 @@ impl AdamW {
         let mut sum = 0f64;
         for (_, var) in &self.params {
             if let Some(g) = grads.get(var.as_tensor()) {
-                let sq = g.to_dtype(DType::F32)?.sqr()?.sum_all()?.to_scalar::<f32>()?;
+                let sq = g
+                    .to_dtype(DType::F32)?
+                    .sqr()?
+                    .sum_all()?
+                    .to_scalar::<f32>()?;
                 sum += sq as f64;
             }
         }
@@ -132,15 +145,26 @@ impl AdamW {
             Some(max) if max > 0.0 && grad_norm > max => max / (grad_norm + 1e-6),
             _ => 1.0,
         };
-        let AdamWConfig { beta1, beta2, eps, weight_decay } = self.cfg;
+        let AdamWConfig {
+            beta1,
+            beta2,
+            eps,
+            weight_decay,
+        } = self.cfg;
         let mut updated = 0;
         for (name, var) in &self.params {
             let lr = lr_of(name);
-            let Some(grad) = grads.get(var.as_tensor()) else { continue };
+            let Some(grad) = grads.get(var.as_tensor()) else {
+                continue;
+            };
             if lr == 0.0 {
                 continue;
             }
-            let grad = if clip != 1.0 { grad.affine(clip, 0.0)? } else { grad.clone() };
+            let grad = if clip != 1.0 {
+                grad.affine(clip, 0.0)?
+            } else {
+                grad.clone()
+            };
             let moments = match self.state.remove(name) {
                 Some(m) => m,
                 None => Moments {
@@ -158,7 +182,14 @@ impl AdamW {
             let update = ((&exp_avg / denom)? * (lr / bc1))?;
             let decayed = (var.as_tensor() * (1.0 - lr * weight_decay))?;
             var.set(&(decayed - update)?)?;
-            self.state.insert(name.clone(), Moments { exp_avg, exp_avg_sq, step });
+            self.state.insert(
+                name.clone(),
+                Moments {
+                    exp_avg,
+                    exp_avg_sq,
+                    step,
+                },
+            );
             updated += 1;
         }
         Ok(StepStats { grad_norm, updated })
@@ -166,7 +197,10 @@ impl AdamW {
 
     /// Per-parameter step counts (for the checkpoint JSON).
     pub fn step_counts(&self) -> BTreeMap<String, u64> {
-        self.state.iter().map(|(k, m)| (k.clone(), m.step)).collect()
+        self.state
+            .iter()
+            .map(|(k, m)| (k.clone(), m.step))
+            .collect()
     }
 
     /// Writes the moment tensors to `path` (safetensors, atomically): keys
@@ -188,11 +222,15 @@ impl AdamW {
     pub fn load_state(&mut self, path: &Path, steps: &BTreeMap<String, u64>) -> anyhow::Result<()> {
         let mut tensors = candle_core::safetensors::load(path, &Device::Cpu)
             .with_context(|| format!("reading optimizer state {}", path.display()))?;
-        let shapes: HashMap<&str, &Var> = self.params.iter().map(|(n, v)| (n.as_str(), v)).collect();
+        let shapes: HashMap<&str, &Var> =
+            self.params.iter().map(|(n, v)| (n.as_str(), v)).collect();
         let mut state = BTreeMap::new();
         for (name, &step) in steps {
             let Some(var) = shapes.get(name.as_str()) else {
-                bail!("{}: optimizer state for unknown parameter {name}", path.display());
+                bail!(
+                    "{}: optimizer state for unknown parameter {name}",
+                    path.display()
+                );
             };
             let mut take = |suffix: &str| -> anyhow::Result<Tensor> {
                 let key = format!("{name}.{suffix}");
@@ -211,7 +249,14 @@ impl AdamW {
             };
             let exp_avg = take("exp_avg")?;
             let exp_avg_sq = take("exp_avg_sq")?;
-            state.insert(name.clone(), Moments { exp_avg, exp_avg_sq, step });
+            state.insert(
+                name.clone(),
+                Moments {
+                    exp_avg,
+                    exp_avg_sq,
+                    step,
+                },
+            );
         }
         self.state = state;
         Ok(())
@@ -240,15 +285,28 @@ mod tests {
 
     fn quadratic_varmap() -> (VarMap, Tensor) {
         let varmap = VarMap::new();
-        let w = varmap.get((3,), "w", Init::Const(1.0), DType::F32, &Device::Cpu).unwrap();
-        varmap.get((2,), "bn.running_mean", Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
+        let w = varmap
+            .get((3,), "w", Init::Const(1.0), DType::F32, &Device::Cpu)
+            .unwrap();
+        varmap
+            .get(
+                (2,),
+                "bn.running_mean",
+                Init::Const(0.0),
+                DType::F32,
+                &Device::Cpu,
+            )
+            .unwrap();
         (varmap, w)
     }
 
     #[test]
     fn matches_scalar_reference_on_a_quadratic() {
         let (varmap, w) = quadratic_varmap();
-        let cfg = AdamWConfig { weight_decay: 0.1, ..AdamWConfig::detr() };
+        let cfg = AdamWConfig {
+            weight_decay: 0.1,
+            ..AdamWConfig::detr()
+        };
         let mut opt = AdamW::new(&varmap, cfg);
         assert_eq!(opt.params().len(), 1, "running stats are not parameters");
         let coef = Tensor::new(&[1f32, -2.0, 3.0], &Device::Cpu).unwrap();
@@ -266,7 +324,11 @@ mod tests {
         let got = w.to_vec1::<f32>().unwrap();
         for i in 0..3 {
             let want = reference(1.0, &seen[i], 0.05, cfg);
-            assert!((got[i] as f64 - want).abs() < 1e-5, "param {i}: {} vs {want}", got[i]);
+            assert!(
+                (got[i] as f64 - want).abs() < 1e-5,
+                "param {i}: {} vs {want}",
+                got[i]
+            );
         }
         assert_eq!(opt.step_counts()["w"], 5);
     }
@@ -274,12 +336,20 @@ mod tests {
     #[test]
     fn clipping_scales_to_max_norm_and_frozen_groups_stay() {
         let (varmap, w) = quadratic_varmap();
-        let cfg = AdamWConfig { weight_decay: 0.0, ..AdamWConfig::detr() };
+        let cfg = AdamWConfig {
+            weight_decay: 0.0,
+            ..AdamWConfig::detr()
+        };
         let mut opt = AdamW::new(&varmap, cfg);
         let loss = (w.clone() * 100.0).unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
-        let frozen = ParamGroups { groups: vec![("w".into(), 0.0)], default_mult: 1.0 };
-        let stats = opt.step(&grads, |n| 0.1 * frozen.mult(n), Some(0.1)).unwrap();
+        let frozen = ParamGroups {
+            groups: vec![("w".into(), 0.0)],
+            default_mult: 1.0,
+        };
+        let stats = opt
+            .step(&grads, |n| 0.1 * frozen.mult(n), Some(0.1))
+            .unwrap();
         assert!((stats.grad_norm - (3f64 * 100.0 * 100.0).sqrt()).abs() < 1e-3);
         assert_eq!(stats.updated, 0);
         assert_eq!(w.to_vec1::<f32>().unwrap(), vec![1.0; 3]);
@@ -309,10 +379,16 @@ mod tests {
         opt.step(&grads, |_| 0.01, None).unwrap();
         let a = w.to_vec1::<f32>().unwrap();
         w.as_ref();
-        varmap.data().lock().unwrap()["w"].set(&Tensor::new(before.as_slice(), &Device::Cpu).unwrap()).unwrap();
+        varmap.data().lock().unwrap()["w"]
+            .set(&Tensor::new(before.as_slice(), &Device::Cpu).unwrap())
+            .unwrap();
         let grads = w.sqr().unwrap().sum_all().unwrap().backward().unwrap();
         other.step(&grads, |_| 0.01, None).unwrap();
-        assert_eq!(a, w.to_vec1::<f32>().unwrap(), "restored optimizer steps identically");
+        assert_eq!(
+            a,
+            w.to_vec1::<f32>().unwrap(),
+            "restored optimizer steps identically"
+        );
         let bad = BTreeMap::from([("nope".to_string(), 1u64)]);
         let err = other.load_state(&path, &bad).unwrap_err().to_string();
         assert!(err.contains("unknown parameter nope"), "{err}");

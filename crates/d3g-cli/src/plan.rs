@@ -93,13 +93,22 @@ pub struct PlanConfig {
 }
 
 /// Plans on a prediction file (objects indexed as in `pred.objects`).
-pub fn plan_prediction(pred: &PredictionFile, cfg: &PlanConfig, target: Option<usize>) -> Result<Plan, PlanError> {
+pub fn plan_prediction(
+    pred: &PredictionFile,
+    cfg: &PlanConfig,
+    target: Option<usize>,
+) -> Result<Plan, PlanError> {
     let scores: Vec<f64> = pred.objects.iter().map(|o| o.score).collect();
     plan(&scores, &pred.edge_probs, cfg, target)
 }
 
 /// Plans on raw scores and an edge-probability matrix (`prob[i][j]`: i blocked by j).
-pub fn plan(scores: &[f64], prob: &[Vec<f64>], cfg: &PlanConfig, target: Option<usize>) -> Result<Plan, PlanError> {
+pub fn plan(
+    scores: &[f64],
+    prob: &[Vec<f64>],
+    cfg: &PlanConfig,
+    target: Option<usize>,
+) -> Result<Plan, PlanError> {
     let n = scores.len();
     if prob.len() != n || prob.iter().any(|r| r.len() != n) {
         return Err(PlanError::RaggedGraph {
@@ -130,34 +139,70 @@ pub fn plan(scores: &[f64], prob: &[Vec<f64>], cfg: &PlanConfig, target: Option<
     let edges = objects
         .iter()
         .flat_map(|&i| blocked_by[i].iter().map(move |&j| (i, j)))
-        .map(|(i, j)| Edge { blocked: i, blocker: j, prob: prob[i][j] })
+        .map(|(i, j)| Edge {
+            blocked: i,
+            blocker: j,
+            prob: prob[i][j],
+        })
         .collect();
-    let free_now = objects.iter().copied().filter(|&i| blocked_by[i].is_empty()).collect();
+    let free_now = objects
+        .iter()
+        .copied()
+        .filter(|&i| blocked_by[i].is_empty())
+        .collect();
     let target = match target {
         None => None,
-        Some(t) if !kept.contains(&t) => return Err(PlanError::UnknownTarget { target: t, kept: objects }),
-        Some(t) => Some(TargetPlan { target: t, removals: removal_sequence(t, &blocked_by) }),
+        Some(t) if !kept.contains(&t) => {
+            return Err(PlanError::UnknownTarget {
+                target: t,
+                kept: objects,
+            })
+        }
+        Some(t) => Some(TargetPlan {
+            target: t,
+            removals: removal_sequence(t, &blocked_by),
+        }),
     };
-    Ok(Plan { objects, edges, free_now, dropped_edges, target })
+    Ok(Plan {
+        objects,
+        edges,
+        free_now,
+        dropped_edges,
+        target,
+    })
 }
 
 /// Drops the least probable edge of a cycle until the graph is acyclic.
-fn break_cycles(objects: &[usize], blocked_by: &mut [BTreeSet<usize>], prob: &[Vec<f64>]) -> Vec<Edge> {
+fn break_cycles(
+    objects: &[usize],
+    blocked_by: &mut [BTreeSet<usize>],
+    prob: &[Vec<f64>],
+) -> Vec<Edge> {
     let mut dropped = Vec::new();
     loop {
         // Successors in "pick before" order: blocker -> blocked. Any orientation finds the
         // same cycles; we walk blocked -> blocker.
-        let cycle_node = match topological_sort(objects, |&i| blocked_by[i].iter().copied().collect::<Vec<_>>()) {
+        let cycle_node = match topological_sort(objects, |&i| {
+            blocked_by[i].iter().copied().collect::<Vec<_>>()
+        }) {
             Ok(_) => return dropped,
             Err(node) => node,
         };
-        let cycle = bfs_loop(&cycle_node, |&i| blocked_by[i].iter().copied().collect::<Vec<_>>())
-            .expect("topological_sort returns a node on a cycle");
+        let cycle = bfs_loop(&cycle_node, |&i| {
+            blocked_by[i].iter().copied().collect::<Vec<_>>()
+        })
+        .expect("topological_sort returns a node on a cycle");
         let weakest = cycle
             .windows(2)
-            .map(|w| Edge { blocked: w[0], blocker: w[1], prob: prob[w[0]][w[1]] })
+            .map(|w| Edge {
+                blocked: w[0],
+                blocker: w[1],
+                prob: prob[w[0]][w[1]],
+            })
             .min_by(|a, b| {
-                a.prob.total_cmp(&b.prob).then((a.blocked, a.blocker).cmp(&(b.blocked, b.blocker)))
+                a.prob
+                    .total_cmp(&b.prob)
+                    .then((a.blocked, a.blocker).cmp(&(b.blocked, b.blocker)))
             })
             .expect("a cycle has at least one edge");
         blocked_by[weakest.blocked].remove(&weakest.blocker);
@@ -168,9 +213,11 @@ fn break_cycles(objects: &[usize], blocked_by: &mut [BTreeSet<usize>], prob: &[V
 /// Every object `target` is transitively blocked by, blockers first; ties broken by the
 /// smallest id (Kahn's algorithm), so the output is deterministic.
 fn removal_sequence(target: usize, blocked_by: &[BTreeSet<usize>]) -> Vec<usize> {
-    let needed: BTreeSet<usize> = bfs_reach(target, |&i| blocked_by[i].iter().copied().collect::<Vec<_>>())
-        .filter(|&i| i != target)
-        .collect();
+    let needed: BTreeSet<usize> = bfs_reach(target, |&i| {
+        blocked_by[i].iter().copied().collect::<Vec<_>>()
+    })
+    .filter(|&i| i != target)
+    .collect();
     let mut remaining: BTreeSet<usize> = needed.clone();
     let mut order = Vec::with_capacity(needed.len());
     while !remaining.is_empty() {
@@ -187,7 +234,11 @@ fn removal_sequence(target: usize, blocked_by: &[BTreeSet<usize>]) -> Vec<usize>
 /// Human-readable summary of a plan.
 pub fn render_text(plan: &Plan, names: &dyn Fn(usize) -> String) -> String {
     let list = |ids: &[usize]| ids.iter().map(|&i| names(i)).collect::<Vec<_>>().join(", ");
-    let mut out = format!("objects: {}\nfree to pick now: {}\n", plan.objects.len(), list(&plan.free_now));
+    let mut out = format!(
+        "objects: {}\nfree to pick now: {}\n",
+        plan.objects.len(),
+        list(&plan.free_now)
+    );
     for e in &plan.dropped_edges {
         out.push_str(&format!(
             "cycle broken: dropped edge {} blocked by {} (p = {:.3})\n",
@@ -198,7 +249,10 @@ pub fn render_text(plan: &Plan, names: &dyn Fn(usize) -> String) -> String {
     }
     if let Some(t) = &plan.target {
         if t.removals.is_empty() {
-            out.push_str(&format!("target {} is free: pick it now\n", names(t.target)));
+            out.push_str(&format!(
+                "target {} is free: pick it now\n",
+                names(t.target)
+            ));
         } else {
             out.push_str(&format!(
                 "to free target {}: remove {} ({} picks), then pick it\n",
@@ -215,7 +269,10 @@ pub fn render_text(plan: &Plan, names: &dyn Fn(usize) -> String) -> String {
 mod tests {
     use super::*;
 
-    const CFG: PlanConfig = PlanConfig { score_thresh: 0.5, edge_thresh: 0.5 };
+    const CFG: PlanConfig = PlanConfig {
+        score_thresh: 0.5,
+        edge_thresh: 0.5,
+    };
 
     /// `edges` = (blocked, blocker, prob).
     fn graph(n: usize, edges: &[(usize, usize, f64)]) -> Vec<Vec<f64>> {
@@ -268,7 +325,14 @@ mod tests {
         // 0 blocked by 1 (0.9), 1 blocked by 2 (0.8), 2 blocked by 0 (0.6): a 3-cycle.
         let g = graph(3, &[(0, 1, 0.9), (1, 2, 0.8), (2, 0, 0.6)]);
         let p = plan(&[0.9; 3], &g, &CFG, Some(0)).unwrap();
-        assert_eq!(p.dropped_edges, vec![Edge { blocked: 2, blocker: 0, prob: 0.6 }]);
+        assert_eq!(
+            p.dropped_edges,
+            vec![Edge {
+                blocked: 2,
+                blocker: 0,
+                prob: 0.6
+            }]
+        );
         assert_eq!(p.free_now, vec![2]);
         assert_eq!(p.target.unwrap().removals, vec![2, 1]);
         assert_eq!(p.edges.len(), 2);
@@ -278,7 +342,11 @@ mod tests {
     fn two_cycles_sharing_a_node_are_both_broken() {
         let g = graph(3, &[(0, 1, 0.9), (1, 0, 0.55), (1, 2, 0.9), (2, 1, 0.7)]);
         let p = plan(&[0.9; 3], &g, &CFG, None).unwrap();
-        let mut dropped: Vec<(usize, usize)> = p.dropped_edges.iter().map(|e| (e.blocked, e.blocker)).collect();
+        let mut dropped: Vec<(usize, usize)> = p
+            .dropped_edges
+            .iter()
+            .map(|e| (e.blocked, e.blocker))
+            .collect();
         dropped.sort();
         assert_eq!(dropped, vec![(1, 0), (2, 1)]);
         assert_eq!(p.free_now, vec![2]);
@@ -298,13 +366,25 @@ mod tests {
     fn unknown_target_and_bad_graphs_are_errors() {
         let g = graph(2, &[]);
         let err = plan(&[0.9, 0.1], &g, &CFG, Some(1)).unwrap_err();
-        assert!(matches!(err, PlanError::UnknownTarget { target: 1, .. }), "{err}");
+        assert!(
+            matches!(err, PlanError::UnknownTarget { target: 1, .. }),
+            "{err}"
+        );
         let err = plan(&[0.9, 0.9], &g, &CFG, Some(7)).unwrap_err();
         assert!(err.to_string().contains("unknown target id 7"));
         let err = plan(&[0.9, 0.9], &[vec![0.0, 0.0], vec![0.0]], &CFG, None).unwrap_err();
         assert!(matches!(err, PlanError::RaggedGraph { .. }));
-        let err = plan(&[0.9, 0.9], &[vec![0.0, f64::NAN], vec![0.0, 0.0]], &CFG, None).unwrap_err();
-        assert!(matches!(err, PlanError::BadProbability { row: 0, col: 1, .. }));
+        let err = plan(
+            &[0.9, 0.9],
+            &[vec![0.0, f64::NAN], vec![0.0, 0.0]],
+            &CFG,
+            None,
+        )
+        .unwrap_err();
+        assert!(matches!(
+            err,
+            PlanError::BadProbability { row: 0, col: 1, .. }
+        ));
     }
 
     #[test]

@@ -61,40 +61,82 @@ impl PredictionFile {
         let pred: Self = checkpoint::read_json(path)?;
         let n = pred.objects.len();
         if pred.edge_probs.len() != n || pred.edge_probs.iter().any(|r| r.len() != n) {
-            anyhow::bail!("{}: edge_probs must be {n}×{n} for {n} objects", path.display());
+            anyhow::bail!(
+                "{}: edge_probs must be {n}×{n} for {n} objects",
+                path.display()
+            );
         }
         if let Some(e) = pred.edges.iter().find(|e| e.blocked >= n || e.blocker >= n) {
-            anyhow::bail!("{}: edge {} → {} names an object that does not exist", path.display(), e.blocker, e.blocked);
+            anyhow::bail!(
+                "{}: edge {} → {} names an object that does not exist",
+                path.display(),
+                e.blocker,
+                e.blocked
+            );
         }
         Ok(pred)
     }
 }
 
 /// Runs `model` on one image and keeps objects scoring at least `score_thresh`.
-pub fn predict_image(model: &D3g, img: &RgbImage, image_name: &str, score_thresh: f64, edge_thresh: f64) -> anyhow::Result<PredictionFile> {
+pub fn predict_image(
+    model: &D3g,
+    img: &RgbImage,
+    image_name: &str,
+    score_thresh: f64,
+    edge_thresh: f64,
+) -> anyhow::Result<PredictionFile> {
     let size = model.config().detr.image_size;
     let (pixels, _, _) = preprocess::to_model_input(img, size as u32);
     let input = Tensor::from_vec(pixels, (1, 3, size, size), &Device::Cpu)?;
     let out = model.forward(&input, true, false)?;
     let (w, h) = img.dimensions();
     let det = postprocess(&out, 0, w as f64, h as f64)?;
-    let mut keep: Vec<usize> = (0..det.scores.len()).filter(|&q| det.scores[q] >= score_thresh).collect();
+    let mut keep: Vec<usize> = (0..det.scores.len())
+        .filter(|&q| det.scores[q] >= score_thresh)
+        .collect();
     keep.sort_by(|&a, &b| det.scores[b].total_cmp(&det.scores[a]).then(a.cmp(&b)));
-    let clamp = |b: [f64; 4]| [b[0].clamp(0.0, w as f64), b[1].clamp(0.0, h as f64), b[2].clamp(0.0, w as f64), b[3].clamp(0.0, h as f64)];
+    let clamp = |b: [f64; 4]| {
+        [
+            b[0].clamp(0.0, w as f64),
+            b[1].clamp(0.0, h as f64),
+            b[2].clamp(0.0, w as f64),
+            b[3].clamp(0.0, h as f64),
+        ]
+    };
     let objects = keep
         .iter()
         .map(|&q| PredictedObject {
             bbox: clamp(det.boxes[q]),
             label: det.labels[q],
-            category: d3g_data::categories::name(det.labels[q]).unwrap_or("unknown").to_string(),
+            category: d3g_data::categories::name(det.labels[q])
+                .unwrap_or("unknown")
+                .to_string(),
             score: det.scores[q],
         })
         .collect();
     let edge_probs: Vec<Vec<f64>> = keep
         .iter()
-        .map(|&qi| keep.iter().map(|&qj| if qi == qj || det.blocked_by.is_empty() { 0.0 } else { det.blocked_by[qi][qj] }).collect())
+        .map(|&qi| {
+            keep.iter()
+                .map(|&qj| {
+                    if qi == qj || det.blocked_by.is_empty() {
+                        0.0
+                    } else {
+                        det.blocked_by[qi][qj]
+                    }
+                })
+                .collect()
+        })
         .collect();
-    Ok(assemble(image_name, (w, h), score_thresh, edge_thresh, objects, edge_probs))
+    Ok(assemble(
+        image_name,
+        (w, h),
+        score_thresh,
+        edge_thresh,
+        objects,
+        edge_probs,
+    ))
 }
 
 /// Fills `edges` and `free` from the objects and edge probabilities.
@@ -110,10 +152,26 @@ pub fn assemble(
     let edges: Vec<Edge> = (0..n)
         .flat_map(|i| (0..n).map(move |j| (i, j)))
         .filter(|&(i, j)| i != j && edge_probs[i][j] >= edge_thresh)
-        .map(|(i, j)| Edge { blocked: i, blocker: j, prob: edge_probs[i][j] })
+        .map(|(i, j)| Edge {
+            blocked: i,
+            blocker: j,
+            prob: edge_probs[i][j],
+        })
         .collect();
-    let free = (0..n).filter(|&i| !edges.iter().any(|e| e.blocked == i)).collect();
-    PredictionFile { image: image.to_string(), width, height, score_thresh, edge_thresh, objects, edge_probs, edges, free }
+    let free = (0..n)
+        .filter(|&i| !edges.iter().any(|e| e.blocked == i))
+        .collect();
+    PredictionFile {
+        image: image.to_string(),
+        width,
+        height,
+        score_thresh,
+        edge_thresh,
+        objects,
+        edge_probs,
+        edges,
+        free,
+    }
 }
 
 /// Settings of `d3g predict`.
@@ -148,12 +206,22 @@ pub struct PredictedImage {
 pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
     let files = checkpoint::resolve_model(&cfg.checkpoint)?;
     let (model, _) = checkpoint::load_model(&files)?;
-    std::fs::create_dir_all(&cfg.out_dir).with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+    std::fs::create_dir_all(&cfg.out_dir)
+        .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
     let mut out = Vec::with_capacity(cfg.images.len());
     for path in &cfg.images {
         let img = preprocess::load_rgb(path).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let prediction = predict_image(&model, &img, &path.display().to_string(), cfg.score_thresh, cfg.edge_thresh)?;
-        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
+        let prediction = predict_image(
+            &model,
+            &img,
+            &path.display().to_string(),
+            cfg.score_thresh,
+            cfg.edge_thresh,
+        )?;
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "image".into());
         let json = cfg.out_dir.join(format!("{stem}.json"));
         let overlay = cfg.out_dir.join(format!("{stem}.overlay.png"));
         let dot = cfg.out_dir.join(format!("{stem}.dot"));
@@ -164,7 +232,12 @@ pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
             Ok(())
         })?;
         write_bytes_atomic(&dot, render::dot(&prediction).as_bytes())?;
-        out.push(PredictedImage { json, overlay, dot, prediction });
+        out.push(PredictedImage {
+            json,
+            overlay,
+            dot,
+            prediction,
+        });
     }
     Ok(out)
 }
@@ -174,21 +247,58 @@ mod tests {
     use super::*;
 
     fn obj(score: f64) -> PredictedObject {
-        PredictedObject { bbox: [0.0, 0.0, 1.0, 1.0], label: 1, category: "x".into(), score }
+        PredictedObject {
+            bbox: [0.0, 0.0, 1.0, 1.0],
+            label: 1,
+            category: "x".into(),
+            score,
+        }
     }
 
     #[test]
     fn assemble_lists_edges_and_free_objects() {
-        let probs = vec![vec![0.0, 0.8, 0.2], vec![0.1, 0.0, 0.0], vec![0.0, 0.6, 0.0]];
-        let p = assemble("a.png", (4, 4), 0.5, 0.5, vec![obj(0.9), obj(0.8), obj(0.7)], probs);
-        assert_eq!(p.edges, vec![Edge { blocked: 0, blocker: 1, prob: 0.8 }, Edge { blocked: 2, blocker: 1, prob: 0.6 }]);
+        let probs = vec![
+            vec![0.0, 0.8, 0.2],
+            vec![0.1, 0.0, 0.0],
+            vec![0.0, 0.6, 0.0],
+        ];
+        let p = assemble(
+            "a.png",
+            (4, 4),
+            0.5,
+            0.5,
+            vec![obj(0.9), obj(0.8), obj(0.7)],
+            probs,
+        );
+        assert_eq!(
+            p.edges,
+            vec![
+                Edge {
+                    blocked: 0,
+                    blocker: 1,
+                    prob: 0.8
+                },
+                Edge {
+                    blocked: 2,
+                    blocker: 1,
+                    prob: 0.6
+                }
+            ]
+        );
         assert_eq!(p.free, vec![1]);
     }
 
     #[test]
     fn load_rejects_ragged_graphs_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
-        let mut p = assemble("a.png", (4, 4), 0.5, 0.5, vec![obj(0.9), obj(0.8)], vec![vec![0.0; 2]; 2]);
+        let mut p = assemble(
+            "a.png",
+            (4, 4),
+            0.5,
+            0.5,
+            vec![obj(0.9), obj(0.8)],
+            vec![vec![0.0; 2]; 2],
+        );
         let good = dir.path().join("good.json");
         write_json_atomic(&good, &p).unwrap();
         assert_eq!(PredictionFile::load(&good).unwrap(), p);

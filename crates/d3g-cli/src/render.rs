@@ -28,7 +28,11 @@ pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
         (((b[0] + b[2]) / 2.0) as i64, ((b[1] + b[3]) / 2.0) as i64)
     };
     for (i, obj) in pred.objects.iter().enumerate() {
-        let colour = if pred.free.contains(&i) { FREE } else { PALETTE[i % PALETTE.len()] };
+        let colour = if pred.free.contains(&i) {
+            FREE
+        } else {
+            PALETTE[i % PALETTE.len()]
+        };
         let [x1, y1, x2, y2] = obj.bbox.map(|v| v.round() as i64);
         for t in 0..thick {
             draw_rect(&mut out, x1 + t, y1 + t, x2 - t, y2 - t, colour);
@@ -40,8 +44,16 @@ pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
     }
     for (i, obj) in pred.objects.iter().enumerate() {
         let free = pred.free.contains(&i);
-        let colour = if free { FREE } else { PALETTE[i % PALETTE.len()] };
-        let tag = if free { format!("{i} free") } else { i.to_string() };
+        let colour = if free {
+            FREE
+        } else {
+            PALETTE[i % PALETTE.len()]
+        };
+        let tag = if free {
+            format!("{i} free")
+        } else {
+            i.to_string()
+        };
         let x = obj.bbox[0].max(0.0) as i64 + thick;
         let y = obj.bbox[1].max(0.0) as i64 + thick;
         draw_text(&mut out, x, y, &tag, scale, Rgb([255, 255, 255]), colour);
@@ -52,9 +64,15 @@ pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
 /// The graph as Graphviz DOT: one node per object (label "id: category score"), one edge
 /// blocker → blocked per kept dependency, labelled with its probability; free nodes green.
 pub fn dot(pred: &PredictionFile) -> String {
-    let mut s = String::from("digraph d3g {\n  rankdir=TB;\n  node [shape=box, style=filled, fillcolor=white];\n");
+    let mut s = String::from(
+        "digraph d3g {\n  rankdir=TB;\n  node [shape=box, style=filled, fillcolor=white];\n",
+    );
     for (i, obj) in pred.objects.iter().enumerate() {
-        let fill = if pred.free.contains(&i) { ", fillcolor=palegreen" } else { "" };
+        let fill = if pred.free.contains(&i) {
+            ", fillcolor=palegreen"
+        } else {
+            ""
+        };
         s.push_str(&format!(
             "  n{i} [label=\"{i}: {} ({:.2})\"{fill}];\n",
             escape(&obj.category),
@@ -62,7 +80,10 @@ pub fn dot(pred: &PredictionFile) -> String {
         ));
     }
     for e in &pred.edges {
-        s.push_str(&format!("  n{} -> n{} [label=\"{:.2}\"];\n", e.blocker, e.blocked, e.prob));
+        s.push_str(&format!(
+            "  n{} -> n{} [label=\"{:.2}\"];\n",
+            e.blocker, e.blocked, e.prob
+        ));
     }
     s.push_str("}\n");
     s
@@ -89,7 +110,13 @@ fn draw_rect(img: &mut RgbImage, x1: i64, y1: i64, x2: i64, y2: i64, c: Rgb<u8>)
     }
 }
 
-fn draw_line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>, thick: i64) {
+fn draw_line(
+    img: &mut RgbImage,
+    (x0, y0): (i64, i64),
+    (x1, y1): (i64, i64),
+    c: Rgb<u8>,
+    thick: i64,
+) {
     let steps = (x1 - x0).abs().max((y1 - y0).abs()).max(1);
     for s in 0..=steps {
         let x = x0 + (x1 - x0) * s / steps;
@@ -102,7 +129,14 @@ fn draw_line(img: &mut RgbImage, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: 
     }
 }
 
-fn draw_arrow(img: &mut RgbImage, from: (i64, i64), to: (i64, i64), c: Rgb<u8>, thick: i64, head: i64) {
+fn draw_arrow(
+    img: &mut RgbImage,
+    from: (i64, i64),
+    to: (i64, i64),
+    c: Rgb<u8>,
+    thick: i64,
+    head: i64,
+) {
     draw_line(img, from, to, c, thick);
     let (dx, dy) = ((to.0 - from.0) as f64, (to.1 - from.1) as f64);
     let len = (dx * dx + dy * dy).sqrt();
@@ -115,7 +149,10 @@ fn draw_arrow(img: &mut RgbImage, from: (i64, i64), to: (i64, i64), c: Rgb<u8>, 
         let (cos, sin) = (0.866, 0.5 * side);
         let bx = -(ux * cos - uy * sin);
         let by = -(uy * cos + ux * sin);
-        let tip = (to.0 + (bx * head as f64) as i64, to.1 + (by * head as f64) as i64);
+        let tip = (
+            to.0 + (bx * head as f64) as i64,
+            to.1 + (by * head as f64) as i64,
+        );
         draw_line(img, to, tip, c, thick);
     }
 }
@@ -129,13 +166,20 @@ fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, fg: Rgb
         }
     }
     for (k, ch) in text.chars().enumerate() {
-        let Some(rows) = font8x8::BASIC_FONTS.get(ch) else { continue };
+        let Some(rows) = font8x8::BASIC_FONTS.get(ch) else {
+            continue;
+        };
         for (row, bits) in rows.iter().enumerate() {
             for col in 0..8 {
                 if bits & (1 << col) != 0 {
                     for dy in 0..s {
                         for dx in 0..s {
-                            put(img, x + 1 + (k as i64 * 8 + col) * s + dx, y + 1 + row as i64 * s + dy, fg);
+                            put(
+                                img,
+                                x + 1 + (k as i64 * 8 + col) * s + dx,
+                                y + 1 + row as i64 * s + dy,
+                                fg,
+                            );
                         }
                     }
                 }
@@ -163,9 +207,16 @@ mod tests {
             height: 48,
             score_thresh: 0.5,
             edge_thresh: 0.5,
-            objects: vec![obj([4.0, 4.0, 40.0, 40.0], 1), obj([20.0, 10.0, 60.0, 30.0], 2)],
+            objects: vec![
+                obj([4.0, 4.0, 40.0, 40.0], 1),
+                obj([20.0, 10.0, 60.0, 30.0], 2),
+            ],
             edge_probs: vec![vec![0.0, 0.9], vec![0.1, 0.0]],
-            edges: vec![Edge { blocked: 0, blocker: 1, prob: 0.9 }],
+            edges: vec![Edge {
+                blocked: 0,
+                blocker: 1,
+                prob: 0.9,
+            }],
             free: vec![1],
         }
     }
@@ -190,7 +241,10 @@ mod tests {
         assert!(d.starts_with("digraph d3g {"));
         assert!(d.contains("n1 -> n0 [label=\"0.90\"]"), "{d}");
         assert!(d.contains("n0 [label=\"0: cat\\\"1 (0.90)\"]"), "{d}");
-        assert!(d.contains("n1 [label=\"1: cat\\\"2 (0.90)\", fillcolor=palegreen]"), "{d}");
+        assert!(
+            d.contains("n1 [label=\"1: cat\\\"2 (0.90)\", fillcolor=palegreen]"),
+            "{d}"
+        );
         assert_eq!(d.matches("->").count(), 1);
     }
 }

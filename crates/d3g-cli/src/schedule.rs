@@ -43,7 +43,11 @@ mod tests {
     use super::*;
 
     fn schedule() -> WarmupCosine {
-        WarmupCosine { warmup_steps: 4, total_steps: 14, final_ratio: 0.1 }
+        WarmupCosine {
+            warmup_steps: 4,
+            total_steps: 14,
+            final_ratio: 0.1,
+        }
     }
 
     #[test]
@@ -74,9 +78,17 @@ mod tests {
 
     #[test]
     fn degenerate_schedules_do_not_divide_by_zero() {
-        let none = WarmupCosine { warmup_steps: 0, total_steps: 0, final_ratio: 0.0 };
+        let none = WarmupCosine {
+            warmup_steps: 0,
+            total_steps: 0,
+            final_ratio: 0.0,
+        };
         assert_eq!(none.factor(5), 1.0);
-        let all_warmup = WarmupCosine { warmup_steps: 10, total_steps: 3, final_ratio: 0.0 };
+        let all_warmup = WarmupCosine {
+            warmup_steps: 10,
+            total_steps: 3,
+            final_ratio: 0.0,
+        };
         assert!((all_warmup.factor(2) - 1.0).abs() < 1e-12);
         assert!(all_warmup.factor(0) > 0.0);
     }

@@ -4,12 +4,17 @@
 use std::process::{Command, Output};
 
 fn d3g(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3g")).args(args).output().expect("run d3g")
+    Command::new(env!("CARGO_BIN_EXE_d3g"))
+        .args(args)
+        .output()
+        .expect("run d3g")
 }
 
 fn demo_image(dir: &std::path::Path) -> std::path::PathBuf {
     let path = dir.join("img.png");
-    image::RgbImage::from_pixel(40, 30, image::Rgb([90, 90, 90])).save(&path).unwrap();
+    image::RgbImage::from_pixel(40, 30, image::Rgb([90, 90, 90]))
+        .save(&path)
+        .unwrap();
     path
 }
 
@@ -25,7 +30,12 @@ fn missing_checkpoint_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let img = demo_image(dir.path());
     let ckpt = dir.path().join("nothing.safetensors");
-    let out = d3g(&["predict", "--checkpoint", ckpt.to_str().unwrap(), img.to_str().unwrap()]);
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
     assert_fails_naming(&out, "nothing.safetensors");
 }
 
@@ -39,7 +49,12 @@ fn corrupt_and_truncated_checkpoints_are_named() {
     let ckpt = dir.path().join("corrupt.safetensors");
     std::fs::write(dir.path().join("corrupt.json"), card.to_string()).unwrap();
     std::fs::write(&ckpt, b"this is not a safetensors file").unwrap();
-    let out = d3g(&["predict", "--checkpoint", ckpt.to_str().unwrap(), img.to_str().unwrap()]);
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
     assert_fails_naming(&out, "corrupt.safetensors");
 
     // A valid header announcing more data than the file holds.
@@ -50,7 +65,12 @@ fn corrupt_and_truncated_checkpoints_are_named() {
     bytes.extend_from_slice(header);
     bytes.extend_from_slice(&[0u8; 16]);
     std::fs::write(&trunc, bytes).unwrap();
-    let out = d3g(&["predict", "--checkpoint", trunc.to_str().unwrap(), img.to_str().unwrap()]);
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        trunc.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
     assert_fails_naming(&out, "trunc.safetensors");
 }
 
@@ -60,13 +80,23 @@ fn checkpoint_without_card_and_bad_card_are_named() {
     let img = demo_image(dir.path());
     let ckpt = dir.path().join("lonely.safetensors");
     std::fs::write(&ckpt, b"x").unwrap();
-    let out = d3g(&["predict", "--checkpoint", ckpt.to_str().unwrap(), img.to_str().unwrap()]);
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
     assert_fails_naming(&out, "lonely.json");
 
     let ckpt = dir.path().join("badcard.safetensors");
     std::fs::write(&ckpt, b"x").unwrap();
     std::fs::write(dir.path().join("badcard.json"), "{\"model\": 3}").unwrap();
-    let out = d3g(&["predict", "--checkpoint", ckpt.to_str().unwrap(), img.to_str().unwrap()]);
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
     assert_fails_naming(&out, "badcard.json");
 }
 
@@ -78,26 +108,53 @@ fn unreadable_image_is_named() {
     let vb = d3g_cli::train::init::seeded_var_builder(&varmap, 1, &candle_core::Device::Cpu);
     let cfg = d3g_model::config::D3gConfig::tiny();
     d3g_model::d3g::D3g::new(&cfg, vb).unwrap();
-    let card = d3g_cli::checkpoint::ModelCard { model: cfg, step: 0, note: "untrained".into() };
+    let card = d3g_cli::checkpoint::ModelCard {
+        model: cfg,
+        step: 0,
+        note: "untrained".into(),
+    };
     let ckpt = dir.path().join("m.safetensors");
-    d3g_cli::checkpoint::save_model(&varmap, &ckpt, &card, d3g_cli::checkpoint::Precision::F16).unwrap();
+    d3g_cli::checkpoint::save_model(&varmap, &ckpt, &card, d3g_cli::checkpoint::Precision::F16)
+        .unwrap();
     let bad = dir.path().join("garbage.png");
     std::fs::write(&bad, b"not a png").unwrap();
-    let out = d3g(&["predict", "--checkpoint", ckpt.to_str().unwrap(), bad.to_str().unwrap()]);
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        bad.to_str().unwrap(),
+    ]);
     assert_fails_naming(&out, "garbage.png");
     // The same model predicts on a good image of another size, writing all three files.
     let good = demo_image(dir.path());
     let out_dir = dir.path().join("out");
     let out = d3g(&[
-        "predict", "--checkpoint", ckpt.to_str().unwrap(), "--out-dir", out_dir.to_str().unwrap(),
-        "--score-thresh", "0", good.to_str().unwrap(),
+        "predict",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--out-dir",
+        out_dir.to_str().unwrap(),
+        "--score-thresh",
+        "0",
+        good.to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let pred = d3g_cli::predict::PredictionFile::load(&out_dir.join("img.json")).unwrap();
     assert_eq!((pred.width, pred.height), (40, 30));
-    assert_eq!(pred.objects.len(), d3g_model::config::D3gConfig::tiny().detr.num_queries);
+    assert_eq!(
+        pred.objects.len(),
+        d3g_model::config::D3gConfig::tiny().detr.num_queries
+    );
     for o in &pred.objects {
-        assert!(o.bbox[0] >= 0.0 && o.bbox[2] <= 40.0 && o.bbox[1] >= 0.0 && o.bbox[3] <= 30.0, "{:?}", o.bbox);
+        assert!(
+            o.bbox[0] >= 0.0 && o.bbox[2] <= 40.0 && o.bbox[1] >= 0.0 && o.bbox[3] <= 30.0,
+            "{:?}",
+            o.bbox
+        );
     }
     let overlay = image::open(out_dir.join("img.overlay.png")).unwrap();
     assert_eq!((overlay.width(), overlay.height()), (40, 30));

@@ -19,14 +19,21 @@ fn d3g(cache: &Path, args: &[&str]) -> Output {
 }
 
 fn ok(out: Output) -> Output {
-    assert!(out.status.success(), "d3g failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "d3g failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     out
 }
 
 fn first_png(dir: &Path) -> PathBuf {
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
-        let mut entries: Vec<_> = std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().path()).collect();
+        let mut entries: Vec<_> = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
         entries.sort();
         for p in entries {
             if p.is_dir() {
@@ -48,8 +55,20 @@ fn synth_train_eval_predict_plan() {
     let out = ok(d3g(
         &cache,
         &[
-            "train", "--preset", "tiny", "--steps", &steps.to_string(), "--phase1-steps", "6",
-            "--eval-every", "6", "--checkpoint-every", "5", "--out", run.to_str().unwrap(), "--json",
+            "train",
+            "--preset",
+            "tiny",
+            "--steps",
+            &steps.to_string(),
+            "--phase1-steps",
+            "6",
+            "--eval-every",
+            "6",
+            "--checkpoint-every",
+            "5",
+            "--out",
+            run.to_str().unwrap(),
+            "--json",
         ],
     ));
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -57,16 +76,30 @@ fn synth_train_eval_predict_plan() {
     assert_eq!(summary["interrupted"], false);
 
     // Run folder: config, metrics log, checkpoints, best and final weights, report, predictions.
-    for f in ["config.json", "metrics.jsonl", "best.safetensors", "best.json", "model.safetensors", "model.json", "report.json", "predictions.jsonl"] {
+    for f in [
+        "config.json",
+        "metrics.jsonl",
+        "best.safetensors",
+        "best.json",
+        "model.safetensors",
+        "model.json",
+        "report.json",
+        "predictions.jsonl",
+    ] {
         assert!(run.join(f).is_file(), "missing {f}");
     }
-    let config: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("config.json")).unwrap()).unwrap();
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["preset"], "tiny");
     assert_eq!(config["steps"], steps);
 
     let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    let lines: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    let step_lines: Vec<&serde_json::Value> = lines.iter().filter(|l| l["kind"] == "step").collect();
+    let lines: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let step_lines: Vec<&serde_json::Value> =
+        lines.iter().filter(|l| l["kind"] == "step").collect();
     assert_eq!(step_lines.len(), steps);
     for (k, l) in step_lines.iter().enumerate() {
         assert_eq!(l["step"], k + 1);
@@ -76,35 +109,67 @@ fn synth_train_eval_predict_plan() {
         assert!(l["it_per_s"].as_f64().unwrap() > 0.0);
         assert!(l["terms"]["loss_ce"].is_number());
         // The relation loss exists only in phase 2.
-        assert_eq!(l["terms"]["loss_graph"].is_number(), k >= 6, "step {}", k + 1);
+        assert_eq!(
+            l["terms"]["loss_graph"].is_number(),
+            k >= 6,
+            "step {}",
+            k + 1
+        );
     }
-    let evals: Vec<u64> = lines.iter().filter(|l| l["kind"] == "eval").map(|l| l["step"].as_u64().unwrap()).collect();
+    let evals: Vec<u64> = lines
+        .iter()
+        .filter(|l| l["kind"] == "eval")
+        .map(|l| l["step"].as_u64().unwrap())
+        .collect();
     assert_eq!(evals, vec![6, 12]);
-    let test = lines.iter().find(|l| l["kind"] == "test").expect("a test line");
+    let test = lines
+        .iter()
+        .find(|l| l["kind"] == "test")
+        .expect("a test line");
 
     // Checkpoints: the newest two are kept, `latest` points at the final one.
     let ck = run.join("checkpoints");
-    assert_eq!(std::fs::read_to_string(ck.join("latest")).unwrap().trim(), "step-00000012");
-    let state: serde_json::Value = serde_json::from_slice(&std::fs::read(ck.join("step-00000012/state.json")).unwrap()).unwrap();
+    assert_eq!(
+        std::fs::read_to_string(ck.join("latest")).unwrap().trim(),
+        "step-00000012"
+    );
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ck.join("step-00000012/state.json")).unwrap())
+            .unwrap();
     assert_eq!(state["step"], steps);
     assert!(ck.join("step-00000012/optim.safetensors").is_file());
 
     // Predictions: one record per test image, subsets are levels, Q predictions each.
     let jsonl = std::fs::read_to_string(run.join("predictions.jsonl")).unwrap();
-    let records: Vec<ImageRecord> = jsonl.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let records: Vec<ImageRecord> = jsonl
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert!(!records.is_empty());
     assert_eq!(test["images"], records.len());
     let q = d3g_model::config::D3gConfig::tiny().detr.num_queries;
     for r in &records {
-        assert!(matches!(r.subset.as_deref(), Some("trivial" | "easy" | "medium" | "hard")), "{:?}", r.subset);
+        assert!(
+            matches!(
+                r.subset.as_deref(),
+                Some("trivial" | "easy" | "medium" | "hard")
+            ),
+            "{:?}",
+            r.subset
+        );
         assert_eq!(r.pred.boxes.len(), q);
         assert_eq!(r.pred.graph.len(), q);
         assert_eq!(r.gt.graph.len(), r.gt.boxes.len());
     }
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["overall"]["images"], records.len());
     // Scoring the JSONL again gives the same report.
-    let rescored = d3g_metrics::evaluate_jsonl(&run.join("predictions.jsonl"), &d3g_metrics::EvalConfig::new(d3g_metrics::Protocol::D3g)).unwrap();
+    let rescored = d3g_metrics::evaluate_jsonl(
+        &run.join("predictions.jsonl"),
+        &d3g_metrics::EvalConfig::new(d3g_metrics::Protocol::D3g),
+    )
+    .unwrap();
     assert_eq!(serde_json::to_value(&rescored).unwrap(), report);
 
     // Predict on a generated image with the run folder as checkpoint, keeping every query.
@@ -113,15 +178,26 @@ fn synth_train_eval_predict_plan() {
     ok(d3g(
         &cache,
         &[
-            "predict", "--checkpoint", run.to_str().unwrap(), "--out-dir", pred_dir.to_str().unwrap(),
-            "--score-thresh", "0", "--edge-thresh", "0.5", image.to_str().unwrap(),
+            "predict",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--out-dir",
+            pred_dir.to_str().unwrap(),
+            "--score-thresh",
+            "0",
+            "--edge-thresh",
+            "0.5",
+            image.to_str().unwrap(),
         ],
     ));
     let stem = image.file_stem().unwrap().to_string_lossy().into_owned();
     let pred = PredictionFile::load(&pred_dir.join(format!("{stem}.json"))).unwrap();
     assert_eq!(pred.objects.len(), q);
     for o in &pred.objects {
-        assert_eq!(Some(o.category.as_str()), d3g_data::categories::name(o.label).or(Some("unknown")));
+        assert_eq!(
+            Some(o.category.as_str()),
+            d3g_data::categories::name(o.label).or(Some("unknown"))
+        );
     }
     for e in &pred.edges {
         assert!(pred.edge_probs[e.blocked][e.blocker] >= 0.5);
@@ -132,7 +208,17 @@ fn synth_train_eval_predict_plan() {
 
     // Plan: free objects agree with the prediction's own list when the graph is acyclic.
     let json = pred_dir.join(format!("{stem}.json"));
-    let out = ok(d3g(&cache, &["plan", "--prediction", json.to_str().unwrap(), "--target", "0", "--json"]));
+    let out = ok(d3g(
+        &cache,
+        &[
+            "plan",
+            "--prediction",
+            json.to_str().unwrap(),
+            "--target",
+            "0",
+            "--json",
+        ],
+    ));
     let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let removals: Vec<usize> = serde_json::from_value(plan["target"]["removals"].clone()).unwrap();
     assert!(!removals.contains(&0));

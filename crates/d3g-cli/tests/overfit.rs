@@ -19,8 +19,26 @@ fn iou(a: [f64; 4], b: [f64; 4]) -> f64 {
 
 /// The two fixture images: one synthetic scene, two views; both train, val and test.
 fn two_image_manifest(dir: &std::path::Path) -> std::path::PathBuf {
-    synth::generate(dir, &SynthConfig { scenes: 1, views: 2, size: 64, seed: 11 }).unwrap();
-    let built = build_manifest(dir, &BuildConfig { seed: 0, verify_images: false, previous: None }, &|_, _| {}).unwrap();
+    synth::generate(
+        dir,
+        &SynthConfig {
+            scenes: 1,
+            views: 2,
+            size: 64,
+            seed: 11,
+        },
+    )
+    .unwrap();
+    let built = build_manifest(
+        dir,
+        &BuildConfig {
+            seed: 0,
+            verify_images: false,
+            previous: None,
+        },
+        &|_, _| {},
+    )
+    .unwrap();
     let mut records = Vec::new();
     for split in [Split::Train, Split::Val, Split::Test] {
         for r in built.manifest.records.iter().take(2) {
@@ -30,7 +48,10 @@ fn two_image_manifest(dir: &std::path::Path) -> std::path::PathBuf {
         }
     }
     assert_eq!(records.len(), 6, "the generator gave two labelled views");
-    let manifest = Manifest { records, ..built.manifest };
+    let manifest = Manifest {
+        records,
+        ..built.manifest
+    };
     let path = dir.join("two.json");
     manifest.save(&path).unwrap();
     path
@@ -43,7 +64,11 @@ fn tiny_model_overfits_two_images() {
     let mut cfg = TrainConfig::preset("tiny").unwrap();
     cfg.data = Some(manifest);
     cfg.model.detr.num_queries = 12;
-    cfg.steps = 1000;
+    // The tiny preset's 16-wide, 1-layer graph head underfits the ~10-object scene; the
+    // test model keeps the tiny detector with a 32-wide, 2-layer head.
+    cfg.model.graph.hidden_dim = 32;
+    cfg.model.graph.num_layers = 2;
+    cfg.steps = 1200;
     cfg.phase1_steps = 400;
     cfg.batch_size = 2;
     cfg.lr = 2e-3;
@@ -55,26 +80,47 @@ fn tiny_model_overfits_two_images() {
     cfg.eval_every = 0;
     cfg.checkpoint_every = 10_000;
     let run = tmp.path().join("run");
-    let opts = TrainOptions { out: Some(run.clone()), ..TrainOptions::default() };
+    let opts = TrainOptions {
+        out: Some(run.clone()),
+        ..TrainOptions::default()
+    };
     let outcome = train::train(Some(cfg), &opts).unwrap();
     assert!(!outcome.interrupted);
 
     let text = std::fs::read_to_string(run.join("predictions.jsonl")).unwrap();
-    let records: Vec<ImageRecord> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let records: Vec<ImageRecord> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(records.len(), 2);
     for r in &records {
         let gt = &r.gt;
-        assert!(gt.boxes.len() >= 2, "{}: a scene with a graph to learn", r.image_id);
+        assert!(
+            gt.boxes.len() >= 2,
+            "{}: a scene with a graph to learn",
+            r.image_id
+        );
         // Greedy one-to-one match by IoU among confident predictions.
         let mut used = vec![false; r.pred.boxes.len()];
         let mut matched = Vec::new();
         for (g, gb) in gt.boxes.iter().enumerate() {
             let best = (0..r.pred.boxes.len())
-                .filter(|&q| !used[q] && r.pred.scores[q] >= 0.5 && r.pred.labels[q] == gt.labels[g])
+                .filter(|&q| {
+                    !used[q] && r.pred.scores[q] >= 0.5 && r.pred.labels[q] == gt.labels[g]
+                })
                 .max_by(|&a, &b| iou(r.pred.boxes[a], *gb).total_cmp(&iou(r.pred.boxes[b], *gb)));
-            let q = best.unwrap_or_else(|| panic!("{}: object {g} has no confident prediction of its class", r.image_id));
+            let q = best.unwrap_or_else(|| {
+                panic!(
+                    "{}: object {g} has no confident prediction of its class",
+                    r.image_id
+                )
+            });
             let overlap = iou(r.pred.boxes[q], *gb);
-            assert!(overlap > 0.7, "{}: object {g} best IoU {overlap:.3}", r.image_id);
+            assert!(
+                overlap > 0.7,
+                "{}: object {g} best IoU {overlap:.3}",
+                r.image_id
+            );
             used[q] = true;
             matched.push(q);
         }
@@ -82,7 +128,11 @@ fn tiny_model_overfits_two_images() {
             for (j, &qj) in matched.iter().enumerate() {
                 if i != j {
                     let predicted = u8::from(r.pred.graph[qi][qj] >= 0.5);
-                    assert_eq!(predicted, gt.graph[i][j], "{}: edge {i} blocked by {j} (p = {:.3})", r.image_id, r.pred.graph[qi][qj]);
+                    assert_eq!(
+                        predicted, gt.graph[i][j],
+                        "{}: edge {i} blocked by {j} (p = {:.3})",
+                        r.image_id, r.pred.graph[qi][qj]
+                    );
                 }
             }
         }

@@ -18,9 +18,9 @@ use crate::graph::{self, GraphStats};
 use crate::level::Level;
 use crate::manifest::{Domain, Manifest, ManifestRecord, MANIFEST_VERSION};
 use crate::npz::Npz;
+use crate::order;
 use crate::sample;
 use crate::split::{self, Split};
-use crate::order;
 
 /// Builder settings.
 #[derive(Clone, Debug)]
@@ -72,7 +72,9 @@ impl ViewTask {
 
 /// Leading decimal number of a file name (`12_rgb.png` → 12, `3.npz` → 3).
 fn view_of(name: &str) -> Option<u32> {
-    let digits: &str = &name[..name.find(|c: char| !c.is_ascii_digit()).unwrap_or(name.len())];
+    let digits: &str = &name[..name
+        .find(|c: char| !c.is_ascii_digit())
+        .unwrap_or(name.len())];
     let rest = &name[digits.len()..];
     if digits.is_empty() || !(rest.starts_with('_') || rest.starts_with('.')) {
         return None;
@@ -103,7 +105,12 @@ fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, V
         }
         any_tree = true;
         for name in list_dir(&tree)? {
-            let Some(scene) = name.strip_prefix("scene").and_then(|n| n.parse::<u32>().ok()) else { continue };
+            let Some(scene) = name
+                .strip_prefix("scene")
+                .and_then(|n| n.parse::<u32>().ok())
+            else {
+                continue;
+            };
             let dir = tree.join(&name);
             if !dir.is_dir() {
                 continue;
@@ -114,26 +121,44 @@ fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, V
             let files = match list_dir(&dir) {
                 Ok(files) => files,
                 Err(e) => {
-                    skipped.push(Skipped { id: format!("{}/scene{scene}", domain.as_str()), kind: e.kind().into(), reason: e.to_string() });
+                    skipped.push(Skipped {
+                        id: format!("{}/scene{scene}", domain.as_str()),
+                        kind: e.kind().into(),
+                        reason: e.to_string(),
+                    });
                     continue;
                 }
             };
             let mut views: Vec<u32> = files
                 .iter()
                 .filter(|f| match domain {
-                    Domain::Sim => f.ends_with(".npz") || f.ends_with("_rgb.png") || f.contains("_order."),
+                    Domain::Sim => {
+                        f.ends_with(".npz") || f.ends_with("_rgb.png") || f.contains("_order.")
+                    }
                     Domain::Real => f.ends_with("_order.csv") || f.ends_with("_order.json"),
                 })
-                .filter(|f| !f.ends_with("_amodal.npz") && !f.ends_with("_grasps.npz") && !f.ends_with("_mats.npz"))
+                .filter(|f| {
+                    !f.ends_with("_amodal.npz")
+                        && !f.ends_with("_grasps.npz")
+                        && !f.ends_with("_mats.npz")
+                })
                 .filter_map(|f| view_of(f))
                 .collect();
             views.sort_unstable();
             views.dedup();
-            tasks.extend(views.into_iter().map(|view| ViewTask { domain, scene, view, dir: dir.clone() }));
+            tasks.extend(views.into_iter().map(|view| ViewTask {
+                domain,
+                scene,
+                view,
+                dir: dir.clone(),
+            }));
         }
     }
     if !any_tree {
-        return Err(DataError::Missing { path: root.join("dataset_sim"), what: "dataset_sim/ or dataset_real/ folder" });
+        return Err(DataError::Missing {
+            path: root.join("dataset_sim"),
+            what: "dataset_sim/ or dataset_real/ folder",
+        });
     }
     Ok((tasks, sim_scenes))
 }
@@ -144,7 +169,10 @@ fn fingerprint(paths: &[&Path]) -> u64 {
     for path in paths {
         let (len, mtime) = std::fs::metadata(path)
             .map(|m| {
-                let t = m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+                let t = m
+                    .modified()
+                    .ok()
+                    .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
                 (m.len(), t.map_or(0, |d| d.as_nanos() as u64))
             })
             .unwrap_or((u64::MAX, 0));
@@ -160,12 +188,20 @@ fn relative(root: &Path, path: &Path) -> PathBuf {
 }
 
 /// Reads one viewpoint into a record (split is filled in later).
-fn read_view(root: &Path, task: &ViewTask, cfg: &BuildConfig, previous: &HashMap<&str, &ManifestRecord>) -> Result<(ManifestRecord, bool)> {
+fn read_view(
+    root: &Path,
+    task: &ViewTask,
+    cfg: &BuildConfig,
+    previous: &HashMap<&str, &ManifestRecord>,
+) -> Result<(ManifestRecord, bool)> {
     let rgb = task.dir.join(format!("{}_rgb.png", task.view));
     let npz_path = task.dir.join(format!("{}.npz", task.view));
     for (path, what) in [(&rgb, "RGB image"), (&npz_path, "label arrays (.npz)")] {
         if !path.exists() {
-            return Err(DataError::Missing { path: path.clone(), what });
+            return Err(DataError::Missing {
+                path: path.clone(),
+                what,
+            });
         }
     }
     let order_path = order::find(&task.dir, task.view).ok_or_else(|| DataError::Missing {
@@ -174,14 +210,23 @@ fn read_view(root: &Path, task: &ViewTask, cfg: &BuildConfig, previous: &HashMap
     })?;
     let print = fingerprint(&[&rgb, &npz_path, &order_path]);
     let id = task.id();
-    if let Some(old) = previous.get(id.as_str()).filter(|old| old.fingerprint == print) {
+    if let Some(old) = previous
+        .get(id.as_str())
+        .filter(|old| old.fingerprint == print)
+    {
         return Ok(((*old).clone(), true));
     }
     let (width, height) = if cfg.verify_images {
-        let img = image::open(&rgb).map_err(|source| DataError::Image { path: rgb.clone(), source })?;
+        let img = image::open(&rgb).map_err(|source| DataError::Image {
+            path: rgb.clone(),
+            source,
+        })?;
         (img.width(), img.height())
     } else {
-        image::image_dimensions(&rgb).map_err(|source| DataError::Image { path: rgb.clone(), source })?
+        image::image_dimensions(&rgb).map_err(|source| DataError::Image {
+            path: rgb.clone(),
+            source,
+        })?
     };
     let graph = order::read(&order_path)?;
     let mut npz = Npz::open(&npz_path)?;
@@ -200,10 +245,14 @@ fn read_view(root: &Path, task: &ViewTask, cfg: &BuildConfig, previous: &HashMap
     }
     let labels = sample::extract(&instances, &semantic, &graph, &npz_path, &order_path)?;
     if let Some(cycle) = graph::find_cycle(&labels.graph) {
-        return Err(DataError::Cycle { path: order_path.clone(), cycle: graph::format_cycle(&cycle) });
+        return Err(DataError::Cycle {
+            path: order_path.clone(),
+            cycle: graph::format_cycle(&cycle),
+        });
     }
     let stats = GraphStats::compute(&labels.graph);
-    let crop = (task.domain == Domain::Real && width > height).then(|| [(width - height) / 2, 0, height, height]);
+    let crop = (task.domain == Domain::Real && width > height)
+        .then(|| [(width - height) / 2, 0, height, height]);
     let record = ManifestRecord {
         id,
         domain: task.domain,
@@ -229,9 +278,16 @@ fn read_view(root: &Path, task: &ViewTask, cfg: &BuildConfig, previous: &HashMap
 
 /// Scans `root` and builds the manifest. `progress(done, total)` is called after each view
 /// (from worker threads). Only an unusable root is an error; bad samples are reported.
-pub fn build_manifest(root: &Path, cfg: &BuildConfig, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<BuildOutput> {
+pub fn build_manifest(
+    root: &Path,
+    cfg: &BuildConfig,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<BuildOutput> {
     if !root.is_dir() {
-        return Err(DataError::Missing { path: root.to_path_buf(), what: "dataset root folder" });
+        return Err(DataError::Missing {
+            path: root.to_path_buf(),
+            what: "dataset root folder",
+        });
     }
     let mut skipped = Vec::new();
     let (tasks, sim_scenes) = discover(root, &mut skipped)?;
@@ -270,13 +326,27 @@ pub fn build_manifest(root: &Path, cfg: &BuildConfig, progress: &(dyn Fn(u64, u6
                     records.push(record);
                 }
             }
-            Err(e) => skipped.push(Skipped { id, kind: e.kind().into(), reason: e.to_string() }),
+            Err(e) => skipped.push(Skipped {
+                id,
+                kind: e.kind().into(),
+                reason: e.to_string(),
+            }),
         }
     }
     records.sort_by_key(|r| (r.domain == Domain::Real, r.scene, r.view));
     skipped.sort_by(|a, b| a.id.cmp(&b.id));
-    let manifest = Manifest { version: MANIFEST_VERSION, root: root.to_path_buf(), seed: cfg.seed, records };
-    Ok(BuildOutput { manifest, skipped, excluded_trivial, reused })
+    let manifest = Manifest {
+        version: MANIFEST_VERSION,
+        root: root.to_path_buf(),
+        seed: cfg.seed,
+        records,
+    };
+    Ok(BuildOutput {
+        manifest,
+        skipped,
+        excluded_trivial,
+        reused,
+    })
 }
 
 /// Where the skipped-sample report of `manifest_path` goes: `<manifest>.skipped.json`.
@@ -288,8 +358,10 @@ pub fn report_path(manifest_path: &Path) -> PathBuf {
 
 /// Writes the skipped-sample report (pretty JSON list) atomically.
 pub fn write_report(path: &Path, skipped: &[Skipped]) -> Result<()> {
-    let bytes = serde_json::to_vec_pretty(skipped)
-        .map_err(|e| DataError::Manifest { path: path.to_path_buf(), problem: format!("serialize report: {e}") })?;
+    let bytes = serde_json::to_vec_pretty(skipped).map_err(|e| DataError::Manifest {
+        path: path.to_path_buf(),
+        problem: format!("serialize report: {e}"),
+    })?;
     write_atomic(path, &bytes)
 }
 

@@ -15,7 +15,9 @@ fn table() -> &'static [Option<&'static str>] {
     TABLE.get_or_init(|| {
         let mut table = vec![None; NUM_CLASSES];
         for line in LABELS_CSV.lines().skip(1) {
-            let Some((id, name)) = line.split_once(',') else { continue };
+            let Some((id, name)) = line.split_once(',') else {
+                continue;
+            };
             if let Ok(id) = id.trim().parse::<usize>() {
                 if id < NUM_CLASSES {
                     table[id] = Some(name.trim());
@@ -33,12 +35,18 @@ pub fn name(id: u32) -> Option<&'static str> {
 
 /// The id of a category name.
 pub fn id(name: &str) -> Option<u32> {
-    table().iter().position(|n| *n == Some(name)).map(|i| i as u32)
+    table()
+        .iter()
+        .position(|n| *n == Some(name))
+        .map(|i| i as u32)
 }
 
 /// All `(id, name)` pairs in id order.
 pub fn all() -> impl Iterator<Item = (u32, &'static str)> {
-    table().iter().enumerate().filter_map(|(i, n)| n.map(|n| (i as u32, n)))
+    table()
+        .iter()
+        .enumerate()
+        .filter_map(|(i, n)| n.map(|n| (i as u32, n)))
 }
 
 #[cfg(test)]

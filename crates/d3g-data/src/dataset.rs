@@ -85,8 +85,19 @@ fn target_of(record: &ManifestRecord, size: u32) -> Target {
     // Objects cropped away entirely leave the sample and the graph together.
     let keep: Vec<bool> = mapped.iter().map(|b| b[2] > b[0] && b[3] > b[1]).collect();
     Target {
-        boxes: mapped.iter().zip(&keep).filter(|(_, &k)| k).map(|(b, _)| *b).collect(),
-        labels: record.labels.iter().zip(&keep).filter(|(_, &k)| k).map(|(l, _)| *l).collect(),
+        boxes: mapped
+            .iter()
+            .zip(&keep)
+            .filter(|(_, &k)| k)
+            .map(|(b, _)| *b)
+            .collect(),
+        labels: record
+            .labels
+            .iter()
+            .zip(&keep)
+            .filter(|(_, &k)| k)
+            .map(|(l, _)| *l)
+            .collect(),
         graph: graph::retain(&record.graph, &keep),
     }
 }
@@ -95,12 +106,23 @@ impl Dataset {
     /// The records of `split`, ready to load at `config.image_size`.
     pub fn new(manifest: &Manifest, split: Split, config: LoaderConfig) -> Result<Dataset> {
         if config.image_size == 0 {
-            return Err(DataError::Config { problem: "image_size must be at least 1".into() });
+            return Err(DataError::Config {
+                problem: "image_size must be at least 1".into(),
+            });
         }
         let records: Vec<ManifestRecord> = manifest.split(split).cloned().collect();
-        let targets = records.iter().map(|r| target_of(r, config.image_size)).collect();
+        let targets = records
+            .iter()
+            .map(|r| target_of(r, config.image_size))
+            .collect();
         let cache = records.iter().map(|_| OnceLock::new()).collect();
-        Ok(Dataset { root: manifest.root.clone(), records, targets, cache, config })
+        Ok(Dataset {
+            root: manifest.root.clone(),
+            records,
+            targets,
+            cache,
+            config,
+        })
     }
 
     /// Number of samples.
@@ -139,7 +161,10 @@ impl Dataset {
     /// `(index, aug_seed)`, so a resumed run sees the same images.
     pub fn get(&self, index: usize, aug_seed: u64) -> Result<Sample> {
         if index >= self.len() {
-            return Err(DataError::Index { index, len: self.len() });
+            return Err(DataError::Index {
+                index,
+                len: self.len(),
+            });
         }
         let img = self.image(index)?;
         let record = &self.records[index];
@@ -147,7 +172,9 @@ impl Dataset {
         let s = self.config.image_size;
         let mut boxes = target.boxes.clone();
         let image = if self.config.augment {
-            let mut rng = ChaCha8Rng::seed_from_u64(aug_seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                aug_seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
             let flip = rng.random_bool(0.5);
             let factors = [0; 3].map(|_| rng.random_range(1.0 - JITTER..=1.0 + JITTER));
             if flip {
@@ -176,7 +203,10 @@ fn augment(img: &RgbImage, flip: bool, [brightness, contrast, saturation]: [f32;
     let (w, h) = img.dimensions();
     let plane = (w * h) as usize;
     let gray = |p: [f32; 3]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
-    let mut px: Vec<[f32; 3]> = img.pixels().map(|p| p.0.map(|v| f32::from(v) / 255.0 * brightness)).collect();
+    let mut px: Vec<[f32; 3]> = img
+        .pixels()
+        .map(|p| p.0.map(|v| f32::from(v) / 255.0 * brightness))
+        .collect();
     let mean = px.iter().map(|&p| gray(p)).sum::<f32>() / plane.max(1) as f32;
     let mut out = vec![0.0f32; 3 * plane];
     for (i, p) in px.iter_mut().enumerate() {
@@ -184,7 +214,11 @@ fn augment(img: &RgbImage, flip: bool, [brightness, contrast, saturation]: [f32;
         let g = gray(c);
         let sat = c.map(|v| ((v - g) * saturation + g).clamp(0.0, 1.0));
         let (x, y) = (i as u32 % w, i as u32 / w);
-        let dst = if flip { (y * w + (w - 1 - x)) as usize } else { i };
+        let dst = if flip {
+            (y * w + (w - 1 - x)) as usize
+        } else {
+            i
+        };
         for ch in 0..3 {
             out[ch * plane + dst] = (sat[ch] - IMAGENET_MEAN[ch]) / IMAGENET_STD[ch];
         }

@@ -41,7 +41,11 @@ pub struct GraphStats {
 
 /// The objects lying directly on object `i` (0-based): the blockers of i.
 fn uppers(graph: &Graph, i: usize) -> impl Iterator<Item = usize> + '_ {
-    graph[i].iter().enumerate().filter(|(_, &c)| c == 1).map(|(j, _)| j)
+    graph[i]
+        .iter()
+        .enumerate()
+        .filter(|(_, &c)| c == 1)
+        .map(|(j, _)| j)
 }
 
 /// The objects that object `a` lies on (0-based): successors along upper→lower edges.
@@ -51,12 +55,18 @@ fn lowers(graph: &Graph, a: usize) -> impl Iterator<Item = usize> + '_ {
 
 /// Objects with nothing on top of them (1-based ids, ascending).
 pub fn leaves(graph: &Graph) -> Vec<usize> {
-    (0..graph.len()).filter(|&i| uppers(graph, i).next().is_none()).map(|i| i + 1).collect()
+    (0..graph.len())
+        .filter(|&i| uppers(graph, i).next().is_none())
+        .map(|i| i + 1)
+        .collect()
 }
 
 /// Objects lying on nothing (1-based ids, ascending).
 pub fn roots(graph: &Graph) -> Vec<usize> {
-    (0..graph.len()).filter(|&a| lowers(graph, a).next().is_none()).map(|a| a + 1).collect()
+    (0..graph.len())
+        .filter(|&a| lowers(graph, a).next().is_none())
+        .map(|a| a + 1)
+        .collect()
 }
 
 /// A directed cycle (1-based ids, upper→lower, first id repeated at the end), if any.
@@ -70,7 +80,11 @@ pub fn find_cycle(graph: &Graph) -> Option<Vec<usize>> {
 
 /// Formats a cycle as `3 -> 5 -> 3`.
 pub fn format_cycle(cycle: &[usize]) -> String {
-    cycle.iter().map(usize::to_string).collect::<Vec<_>>().join(" -> ")
+    cycle
+        .iter()
+        .map(usize::to_string)
+        .collect::<Vec<_>>()
+        .join(" -> ")
 }
 
 /// The depth in nodes and the first (leaf, root) pair realising it, leaves and roots taken
@@ -79,9 +93,15 @@ pub fn depth_witness(graph: &Graph) -> Option<(usize, usize, usize)> {
     let root_set = roots(graph);
     let mut best: Option<(usize, usize, usize)> = None;
     for leaf in leaves(graph) {
-        let reached = dijkstra_all(&(leaf - 1), |&a| lowers(graph, a).map(|b| (b, 1usize)).collect::<Vec<_>>());
+        let reached = dijkstra_all(&(leaf - 1), |&a| {
+            lowers(graph, a).map(|b| (b, 1usize)).collect::<Vec<_>>()
+        });
         for &root in &root_set {
-            let edges = if root == leaf { Some(0) } else { reached.get(&(root - 1)).map(|(_, c)| *c) };
+            let edges = if root == leaf {
+                Some(0)
+            } else {
+                reached.get(&(root - 1)).map(|(_, c)| *c)
+            };
             if let Some(edges) = edges {
                 if best.is_none_or(|(d, _, _)| edges + 1 > d) {
                     best = Some((edges + 1, leaf, root));
@@ -116,7 +136,13 @@ impl GraphStats {
             uppers(graph, a).chain(lowers(graph, a)).collect::<Vec<_>>()
         });
         let width = components.iter().map(|c| c.len()).max().unwrap_or(0);
-        let ratio = |x: usize| if objects == 0 { 0.0 } else { x as f64 / objects as f64 };
+        let ratio = |x: usize| {
+            if objects == 0 {
+                0.0
+            } else {
+                x as f64 / objects as f64
+            }
+        };
         GraphStats {
             objects,
             edges,
@@ -142,7 +168,13 @@ pub fn retain(graph: &Graph, keep: &[bool]) -> Graph {
         .iter()
         .zip(keep)
         .filter(|(_, &k)| k)
-        .map(|(row, _)| row.iter().zip(keep).filter(|(_, &k)| k).map(|(&c, _)| c).collect())
+        .map(|(row, _)| {
+            row.iter()
+                .zip(keep)
+                .filter(|(_, &k)| k)
+                .map(|(&c, _)| c)
+                .collect()
+        })
         .collect()
 }
 
@@ -165,16 +197,25 @@ mod tests {
         // for that pair; but leaf 1 reaches root 4 only, so depth = 2 and longest chain = 3.
         let g = from_edges(4, &[(1, 2), (2, 3), (3, 4), (1, 4)]);
         let s = GraphStats::compute(&g);
-        assert_eq!((s.objects, s.edges, s.depth, s.longest_chain, s.width), (4, 4, 2, 3, 4));
+        assert_eq!(
+            (s.objects, s.edges, s.depth, s.longest_chain, s.width),
+            (4, 4, 2, 3, 4)
+        );
         assert_eq!(depth_witness(&g), Some((2, 1, 4)));
     }
 
     #[test]
     fn isolated_and_empty() {
         let s = GraphStats::compute(&vec![vec![0]]);
-        assert_eq!((s.depth, s.width, s.relative_width, s.components), (1, 1, 1.0, 1));
+        assert_eq!(
+            (s.depth, s.width, s.relative_width, s.components),
+            (1, 1, 1.0, 1)
+        );
         let e = GraphStats::compute(&Graph::new());
-        assert_eq!((e.objects, e.depth, e.width, e.relative_width), (0, 0, 0, 0.0));
+        assert_eq!(
+            (e.objects, e.depth, e.width, e.relative_width),
+            (0, 0, 0, 0.0)
+        );
     }
 
     #[test]
@@ -191,7 +232,10 @@ mod tests {
     #[test]
     fn retain_drops_rows_and_columns() {
         let g = from_edges(3, &[(1, 2), (2, 3)]);
-        assert_eq!(retain(&g, &[true, false, true]), vec![vec![0, 0], vec![0, 0]]);
+        assert_eq!(
+            retain(&g, &[true, false, true]),
+            vec![vec![0, 0], vec![0, 0]]
+        );
         assert_eq!(retain(&g, &[true, true, false]), from_edges(2, &[(1, 2)]));
     }
 }

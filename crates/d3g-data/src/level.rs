@@ -79,7 +79,11 @@ mod tests {
             longest_chain: 0,
             edges_per_object: 0.0,
         };
-        assert_eq!(Level::classify(&stats), expected, "{objects} objects, width {width}, depth {depth}");
+        assert_eq!(
+            Level::classify(&stats),
+            expected,
+            "{objects} objects, width {width}, depth {depth}"
+        );
     }
 
     #[test]

@@ -89,7 +89,11 @@ impl ManifestRecord {
     /// Checks that boxes, labels, object ids and graph agree in size.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let n = self.boxes.len();
-        if self.labels.len() != n || self.object_ids.len() != n || self.graph.len() != n || !graph::is_square(&self.graph) {
+        if self.labels.len() != n
+            || self.object_ids.len() != n
+            || self.graph.len() != n
+            || !graph::is_square(&self.graph)
+        {
             return Err(format!(
                 "record {}: {} boxes, {} labels, {} object ids and a {}-row graph do not match",
                 self.id,
@@ -119,11 +123,18 @@ pub struct Manifest {
 impl Manifest {
     /// Loads and validates a manifest.
     pub fn load(path: &Path) -> Result<Manifest> {
-        let bad = |problem: String| DataError::Manifest { path: path.to_path_buf(), problem };
+        let bad = |problem: String| DataError::Manifest {
+            path: path.to_path_buf(),
+            problem,
+        };
         let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-        let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| bad(format!("not a d3g manifest: {e}")))?;
+        let manifest: Manifest =
+            serde_json::from_slice(&bytes).map_err(|e| bad(format!("not a d3g manifest: {e}")))?;
         if manifest.version != MANIFEST_VERSION {
-            return Err(bad(format!("manifest version {} (this build reads {MANIFEST_VERSION})", manifest.version)));
+            return Err(bad(format!(
+                "manifest version {} (this build reads {MANIFEST_VERSION})",
+                manifest.version
+            )));
         }
         for record in &manifest.records {
             record.validate().map_err(bad)?;
@@ -133,8 +144,10 @@ impl Manifest {
 
     /// Saves atomically (compact JSON).
     pub fn save(&self, path: &Path) -> Result<()> {
-        let bytes = serde_json::to_vec(self)
-            .map_err(|e| DataError::Manifest { path: path.to_path_buf(), problem: format!("serialize: {e}") })?;
+        let bytes = serde_json::to_vec(self).map_err(|e| DataError::Manifest {
+            path: path.to_path_buf(),
+            problem: format!("serialize: {e}"),
+        })?;
         write_atomic(path, &bytes)
     }
 

@@ -26,27 +26,43 @@ impl Npz {
     /// Opens an archive (reads the file into memory).
     pub fn open(path: &Path) -> Result<Npz> {
         let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-        let reader = NpzReader::new(Cursor::new(bytes))
-            .map_err(|e| DataError::Npz { path: path.to_path_buf(), problem: format!("not a valid npz archive: {e}") })?;
-        Ok(Npz { path: path.to_path_buf(), reader })
+        let reader = NpzReader::new(Cursor::new(bytes)).map_err(|e| DataError::Npz {
+            path: path.to_path_buf(),
+            problem: format!("not a valid npz archive: {e}"),
+        })?;
+        Ok(Npz {
+            path: path.to_path_buf(),
+            reader,
+        })
     }
 
     /// The array names in the archive.
     pub fn names(&mut self) -> Result<Vec<String>> {
-        self.reader
-            .names()
-            .map_err(|e| DataError::Npz { path: self.path.clone(), problem: format!("cannot list arrays: {e}") })
+        self.reader.names().map_err(|e| DataError::Npz {
+            path: self.path.clone(),
+            problem: format!("cannot list arrays: {e}"),
+        })
     }
 
     fn attempt<T: ReadableElement>(&mut self, key: &str) -> Attempt<T> {
-        match self.reader.by_name::<ndarray::OwnedRepr<T>, ndarray::Ix2>(key) {
+        match self
+            .reader
+            .by_name::<ndarray::OwnedRepr<T>, ndarray::Ix2>(key)
+        {
             Ok(a) => Attempt::Ok(a),
             Err(ReadNpzError::Npy(ReadNpyError::WrongDescriptor(_))) => Attempt::WrongType,
             Err(ReadNpzError::Zip(_)) => {
                 let present = self.names().map(|n| n.join(", ")).unwrap_or_default();
-                Attempt::Err(DataError::NpzKey { path: self.path.clone(), key: key.to_string(), present })
+                Attempt::Err(DataError::NpzKey {
+                    path: self.path.clone(),
+                    key: key.to_string(),
+                    present,
+                })
             }
-            Err(e) => Attempt::Err(DataError::Npz { path: self.path.clone(), problem: format!("array `{key}`: {e}") }),
+            Err(e) => Attempt::Err(DataError::Npz {
+                path: self.path.clone(),
+                problem: format!("array `{key}`: {e}"),
+            }),
         }
     }
 
@@ -115,11 +131,18 @@ pub fn write_view(
     instances: ArrayView2<u8>,
     semantic: ArrayView2<u8>,
 ) -> Result<()> {
-    let npz_err = |e: ndarray_npy::WriteNpzError| DataError::Npz { path: path.to_path_buf(), problem: format!("write: {e}") };
+    let npz_err = |e: ndarray_npy::WriteNpzError| DataError::Npz {
+        path: path.to_path_buf(),
+        problem: format!("write: {e}"),
+    };
     let mut writer = NpzWriter::new_compressed(Cursor::new(Vec::new()));
     writer.add_array("depth", &depth).map_err(npz_err)?;
-    writer.add_array("instances_objects", &instances).map_err(npz_err)?;
-    writer.add_array("instances_semantic", &semantic).map_err(npz_err)?;
+    writer
+        .add_array("instances_objects", &instances)
+        .map_err(npz_err)?;
+    writer
+        .add_array("instances_semantic", &semantic)
+        .map_err(npz_err)?;
     let bytes = writer.finish().map_err(npz_err)?.into_inner();
     std::fs::write(path, bytes).map_err(|e| DataError::io(path, e))
 }
@@ -140,13 +163,26 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.npz");
         write_one(&p, "m", &array![[0u16, 3], [2, 1]]);
-        assert_eq!(Npz::open(&p).unwrap().array_i64("m").unwrap(), array![[0i64, 3], [2, 1]]);
+        assert_eq!(
+            Npz::open(&p).unwrap().array_i64("m").unwrap(),
+            array![[0i64, 3], [2, 1]]
+        );
         write_one(&p, "m", &array![[0.0f32, 3.0], [2.0, 1.0]]);
-        assert_eq!(Npz::open(&p).unwrap().array_i64("m").unwrap(), array![[0i64, 3], [2, 1]]);
+        assert_eq!(
+            Npz::open(&p).unwrap().array_i64("m").unwrap(),
+            array![[0i64, 3], [2, 1]]
+        );
         write_one(&p, "m", &array![[-1i32, 7]]);
-        assert_eq!(Npz::open(&p).unwrap().array_f32("m").unwrap(), array![[-1.0f32, 7.0]]);
+        assert_eq!(
+            Npz::open(&p).unwrap().array_f32("m").unwrap(),
+            array![[-1.0f32, 7.0]]
+        );
         write_one(&p, "m", &array![[f64::NAN, 1.0]]);
-        let err = Npz::open(&p).unwrap().array_i64("m").unwrap_err().to_string();
+        let err = Npz::open(&p)
+            .unwrap()
+            .array_i64("m")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("a.npz") && err.contains("NaN"), "{err}");
     }
 
@@ -155,8 +191,15 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("0.npz");
         write_one(&p, "depth", &array![[1.0f32]]);
-        let err = Npz::open(&p).unwrap().array_i64("instances_objects").unwrap_err().to_string();
-        assert!(err.contains("0.npz: no array `instances_objects` (arrays present: depth)"), "{err}");
+        let err = Npz::open(&p)
+            .unwrap()
+            .array_i64("instances_objects")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("0.npz: no array `instances_objects` (arrays present: depth)"),
+            "{err}"
+        );
     }
 
     #[test]

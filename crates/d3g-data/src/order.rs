@@ -14,7 +14,11 @@ use crate::graph::Graph;
 ///
 /// Empty text is a 0×0 matrix and a single value a 1×1 matrix, as `np.atleast_2d` gives.
 pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
-    let csv_err = |line: usize, problem: String| DataError::Csv { path: path.to_path_buf(), line, problem };
+    let csv_err = |line: usize, problem: String| DataError::Csv {
+        path: path.to_path_buf(),
+        line,
+        problem,
+    };
     let mut order: Vec<Vec<i8>> = Vec::new();
     for (index, line) in text.lines().enumerate() {
         let line_no = index + 1;
@@ -27,20 +31,35 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
         let mut row = Vec::new();
         for (col, field) in line.split(',').enumerate() {
             let field = field.trim();
-            let value: f64 = field
-                .parse()
-                .map_err(|_| csv_err(line_no, format!("column {}: `{field}` is not a number", col + 1)))?;
+            let value: f64 = field.parse().map_err(|_| {
+                csv_err(
+                    line_no,
+                    format!("column {}: `{field}` is not a number", col + 1),
+                )
+            })?;
             let cell = match value {
-                v if v == -1.0 => -1,
-                v if v == 0.0 => 0,
-                v if v == 1.0 => 1,
-                _ => return Err(csv_err(line_no, format!("column {}: value {field} is not -1, 0 or 1", col + 1))),
+                -1.0 => -1,
+                0.0 => 0,
+                1.0 => 1,
+                _ => {
+                    return Err(csv_err(
+                        line_no,
+                        format!("column {}: value {field} is not -1, 0 or 1", col + 1),
+                    ))
+                }
             };
             row.push(cell);
         }
         if let Some(first) = order.first() {
             if row.len() != first.len() {
-                return Err(csv_err(line_no, format!("ragged row: {} values, line 1 has {}", row.len(), first.len())));
+                return Err(csv_err(
+                    line_no,
+                    format!(
+                        "ragged row: {} values, line 1 has {}",
+                        row.len(),
+                        first.len()
+                    ),
+                ));
             }
         }
         order.push(row);
@@ -48,7 +67,10 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
     let n = order.len();
     if let Some(first) = order.first() {
         if first.len() != n {
-            return Err(csv_err(n, format!("matrix is not square: {n} rows of {} columns", first.len())));
+            return Err(csv_err(
+                n,
+                format!("matrix is not square: {n} rows of {} columns", first.len()),
+            ));
         }
     }
     for (i, row) in order.iter().enumerate() {
@@ -56,20 +78,35 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
             if cell == 1 && order[j][i] != -1 {
                 return Err(csv_err(
                     i + 1,
-                    format!("cell ({}, {}) is +1 but its mirror ({}, {}) is not -1", i + 1, j + 1, j + 1, i + 1),
+                    format!(
+                        "cell ({}, {}) is +1 but its mirror ({}, {}) is not -1",
+                        i + 1,
+                        j + 1,
+                        j + 1,
+                        i + 1
+                    ),
                 ));
             }
         }
     }
-    Ok(order.iter().map(|row| row.iter().map(|&c| u8::from(c == -1)).collect()).collect())
+    Ok(order
+        .iter()
+        .map(|row| row.iter().map(|&c| u8::from(c == -1)).collect())
+        .collect())
 }
 
 /// Parses the text of a sim `<v>_order.json` (edges from the `parents` lists; id 0 is the
 /// "no parent" sentinel and is skipped).
 pub fn parse_json(text: &str, path: &Path) -> Result<Graph> {
-    let json_err = |problem: String| DataError::Json { path: path.to_path_buf(), problem };
-    let value: serde_json::Value = serde_json::from_str(text).map_err(|e| json_err(format!("invalid JSON: {e}")))?;
-    let objects = value.as_object().ok_or_else(|| json_err("top level is not an object".into()))?;
+    let json_err = |problem: String| DataError::Json {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let value: serde_json::Value =
+        serde_json::from_str(text).map_err(|e| json_err(format!("invalid JSON: {e}")))?;
+    let objects = value
+        .as_object()
+        .ok_or_else(|| json_err("top level is not an object".into()))?;
     let n = objects.len();
     let mut graph = vec![vec![0u8; n]; n];
     for (key, entry) in objects {
@@ -92,7 +129,9 @@ pub fn parse_json(text: &str, path: &Path) -> Result<Graph> {
                 continue;
             }
             if pid > n {
-                return Err(json_err(format!("object {id}: parent {pid} is not an object id in 1..={n}")));
+                return Err(json_err(format!(
+                    "object {id}: parent {pid} is not an object id in 1..={n}"
+                )));
             }
             graph[id - 1][pid - 1] = 1;
         }
@@ -124,7 +163,10 @@ pub fn to_sim_csv(graph: &Graph) -> String {
     const MINUS_ONE: &str = "-1.000000000000000000e+00";
     let mut out = String::with_capacity(graph.len() * graph.len() * 26);
     for row in graph {
-        let cells: Vec<&str> = row.iter().map(|&c| if c == 1 { MINUS_ONE } else { ZERO }).collect();
+        let cells: Vec<&str> = row
+            .iter()
+            .map(|&c| if c == 1 { MINUS_ONE } else { ZERO })
+            .collect();
         out.push_str(&cells.join(","));
         out.push('\n');
     }
@@ -143,7 +185,10 @@ mod tests {
     fn empty_and_single_value_files() {
         assert_eq!(parse_csv("", p()).unwrap(), Graph::new());
         assert_eq!(parse_csv("\n", p()).unwrap(), Graph::new());
-        assert_eq!(parse_csv("0.000000000000000000e+00\n", p()).unwrap(), vec![vec![0]]);
+        assert_eq!(
+            parse_csv("0.000000000000000000e+00\n", p()).unwrap(),
+            vec![vec![0]]
+        );
         assert_eq!(parse_csv("00", p()).unwrap(), vec![vec![0]]);
     }
 
@@ -156,11 +201,17 @@ mod tests {
     #[test]
     fn bad_csvs_name_file_and_line() {
         let ragged = parse_csv("0,0\n0\n", p()).unwrap_err().to_string();
-        assert!(ragged.contains("t_order.csv: line 2: ragged row"), "{ragged}");
+        assert!(
+            ragged.contains("t_order.csv: line 2: ragged row"),
+            "{ragged}"
+        );
         let rect = parse_csv("0,0\n0,0\n0,0\n", p()).unwrap_err().to_string();
         assert!(rect.contains("not square: 3 rows of 2 columns"), "{rect}");
         let nan = parse_csv("0,x\n0,0\n", p()).unwrap_err().to_string();
-        assert!(nan.contains("line 1: column 2: `x` is not a number"), "{nan}");
+        assert!(
+            nan.contains("line 1: column 2: `x` is not a number"),
+            "{nan}"
+        );
         let two = parse_csv("0,2\n0,0\n", p()).unwrap_err().to_string();
         assert!(two.contains("not -1, 0 or 1"), "{two}");
         let unmirrored = parse_csv("00,01\n00,00\n", p()).unwrap_err().to_string();
@@ -169,9 +220,12 @@ mod tests {
 
     #[test]
     fn json_parents_skip_sentinel() {
-        let text = r#"{"1": {"id": 1, "parents": [{"id": 0}]}, "2": {"id": 2, "parents": [{"id": 1}]}}"#;
+        let text =
+            r#"{"1": {"id": 1, "parents": [{"id": 0}]}, "2": {"id": 2, "parents": [{"id": 1}]}}"#;
         assert_eq!(parse_json(text, p()).unwrap(), vec![vec![0, 0], vec![1, 0]]);
-        let bad = parse_json(r#"{"1": {"parents": [{"id": 4}]}}"#, p()).unwrap_err().to_string();
+        let bad = parse_json(r#"{"1": {"parents": [{"id": 4}]}}"#, p())
+            .unwrap_err()
+            .to_string();
         assert!(bad.contains("parent 4 is not an object id"), "{bad}");
     }
 }

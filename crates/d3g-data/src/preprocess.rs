@@ -15,7 +15,10 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// Decodes an image file as 8-bit RGB.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).map_err(|source| DataError::Image { path: path.to_path_buf(), source })?;
+    let img = image::open(path).map_err(|source| DataError::Image {
+        path: path.to_path_buf(),
+        source,
+    })?;
     Ok(img.into_rgb8())
 }
 

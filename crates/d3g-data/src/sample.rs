@@ -70,10 +70,17 @@ pub fn extract(
         e[2] = e[2].max(x);
         e[3] = e[3].max(y);
         e[4] += 1;
-        *votes[k].entry(semantic[[y as usize, x as usize]]).or_insert(0) += 1;
+        *votes[k]
+            .entry(semantic[[y as usize, x as usize]])
+            .or_insert(0) += 1;
     }
     let keep: Vec<bool> = extents.iter().map(|e| e[4] > 0).collect();
-    let mut labels_out = ViewLabels { boxes: Vec::new(), labels: Vec::new(), object_ids: Vec::new(), graph: Vec::new() };
+    let mut labels_out = ViewLabels {
+        boxes: Vec::new(),
+        labels: Vec::new(),
+        object_ids: Vec::new(),
+        graph: Vec::new(),
+    };
     for k in (0..n).filter(|&k| keep[k]) {
         let e = extents[k];
         // Majority vote over non-background categories (ties → smaller id).
@@ -83,13 +90,22 @@ pub fn extract(
             .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
             .map(|(&c, _)| c)
             .unwrap_or(0);
-        if u32::try_from(label).ok().and_then(categories::name).is_none() {
+        if u32::try_from(label)
+            .ok()
+            .and_then(categories::name)
+            .is_none()
+        {
             return Err(DataError::Npz {
                 path: npz_path.to_path_buf(),
                 problem: format!("object {} has category id {label} in instances_semantic, not an id of labels.csv", k + 1),
             });
         }
-        labels_out.boxes.push([e[0] as f32, e[1] as f32, e[2] as f32 + 1.0, e[3] as f32 + 1.0]);
+        labels_out.boxes.push([
+            e[0] as f32,
+            e[1] as f32,
+            e[2] as f32 + 1.0,
+            e[3] as f32 + 1.0,
+        ]);
         labels_out.labels.push(label as u32);
         labels_out.object_ids.push(k as u32 + 1);
     }
@@ -110,7 +126,14 @@ mod tests {
         let sem = array![[0i64, 0, 60], [5, 5, 0], [5, 3, 0]];
         // 1 lies on 3, 3 lies on 2, 1 lies on 2.
         let order: Graph = vec![vec![0, 0, 0], vec![1, 0, 1], vec![1, 0, 0]];
-        let v = extract(&inst, &sem, &order, Path::new("0.npz"), Path::new("0_order.csv")).unwrap();
+        let v = extract(
+            &inst,
+            &sem,
+            &order,
+            Path::new("0.npz"),
+            Path::new("0_order.csv"),
+        )
+        .unwrap();
         assert_eq!(v.boxes, vec![[2.0, 0.0, 3.0, 1.0], [0.0, 1.0, 2.0, 3.0]]);
         assert_eq!(v.labels, vec![60, 5]);
         assert_eq!(v.object_ids, vec![1, 2]);
@@ -122,17 +145,33 @@ mod tests {
         let inst = array![[1i64, 3]];
         let sem = array![[60i64, 60]];
         let order: Graph = vec![vec![0, 0], vec![0, 0]];
-        let err = extract(&inst, &sem, &order, Path::new("s/0.npz"), Path::new("s/0_order.csv")).unwrap_err();
+        let err = extract(
+            &inst,
+            &sem,
+            &order,
+            Path::new("s/0.npz"),
+            Path::new("s/0_order.csv"),
+        )
+        .unwrap_err();
         let msg = err.to_string();
-        assert!(msg.starts_with("s/0_order.csv: order matrix is 2×2 but s/0.npz has object id 3"), "{msg}");
+        assert!(
+            msg.starts_with("s/0_order.csv: order matrix is 2×2 but s/0.npz has object id 3"),
+            "{msg}"
+        );
         assert_eq!(err.kind(), "size_mismatch");
     }
 
     #[test]
     fn unknown_category_is_an_error() {
-        let err = extract(&array![[1i64]], &array![[33i64]], &vec![vec![0]], Path::new("0.npz"), Path::new("o"))
-            .unwrap_err()
-            .to_string();
+        let err = extract(
+            &array![[1i64]],
+            &array![[33i64]],
+            &vec![vec![0]],
+            Path::new("0.npz"),
+            Path::new("o"),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(err.contains("object 1 has category id 33"), "{err}");
     }
 }

@@ -70,7 +70,13 @@ pub fn assign_scenes(scenes: &[u32], seed: u64) -> BTreeMap<u32, Split> {
     ids.dedup();
     ids.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
     let n = ids.len();
-    let tenth = |n: usize| if n >= 3 { ((n as f64 * 0.1).round() as usize).max(1) } else { 0 };
+    let tenth = |n: usize| {
+        if n >= 3 {
+            ((n as f64 * 0.1).round() as usize).max(1)
+        } else {
+            0
+        }
+    };
     let (n_val, n_test) = (tenth(n), tenth(n));
     let n_train = n - n_val - n_test;
     ids.iter()
@@ -97,8 +103,15 @@ mod tests {
         let scenes: Vec<u32> = (0..100).rev().collect();
         let a = assign_scenes(&scenes, 7);
         let count = |s: Split| a.values().filter(|&&x| x == s).count();
-        assert_eq!((count(Split::Train), count(Split::Val), count(Split::Test)), (80, 10, 10));
-        assert_eq!(a, assign_scenes(&(0..100).collect::<Vec<_>>(), 7), "order of input must not matter");
+        assert_eq!(
+            (count(Split::Train), count(Split::Val), count(Split::Test)),
+            (80, 10, 10)
+        );
+        assert_eq!(
+            a,
+            assign_scenes(&(0..100).collect::<Vec<_>>(), 7),
+            "order of input must not matter"
+        );
         assert_ne!(a, assign_scenes(&scenes, 8), "seed must matter");
     }
 
@@ -107,6 +120,12 @@ mod tests {
         let a = assign_scenes(&[4, 9, 11], 0);
         assert_eq!(a.values().filter(|&&x| x == Split::Test).count(), 1);
         assert_eq!(a.values().filter(|&&x| x == Split::Val).count(), 1);
-        assert_eq!(assign_scenes(&[1, 2], 0).values().filter(|&&x| x == Split::Train).count(), 2);
+        assert_eq!(
+            assign_scenes(&[1, 2], 0)
+                .values()
+                .filter(|&&x| x == Split::Train)
+                .count(),
+            2
+        );
     }
 }

@@ -35,8 +35,19 @@ pub struct Summary {
     pub total: SplitSummary,
 }
 
-fn summarise<'a>(split: &str, records: impl Iterator<Item = &'a crate::ManifestRecord>) -> SplitSummary {
-    let mut s = SplitSummary { split: split.to_string(), samples: 0, levels: [0; 4], avg_relations: 0.0, avg_objects: 0.0, avg_depth: 0.0, avg_width: 0.0 };
+fn summarise<'a>(
+    split: &str,
+    records: impl Iterator<Item = &'a crate::ManifestRecord>,
+) -> SplitSummary {
+    let mut s = SplitSummary {
+        split: split.to_string(),
+        samples: 0,
+        levels: [0; 4],
+        avg_relations: 0.0,
+        avg_objects: 0.0,
+        avg_depth: 0.0,
+        avg_width: 0.0,
+    };
     for r in records {
         s.samples += 1;
         s.levels[r.level as usize] += 1;
@@ -68,18 +79,30 @@ impl Summary {
     /// Plain-text tables for the terminal.
     pub fn to_table(&self) -> String {
         let mut out = String::from("Table I: samples per level\n");
-        out.push_str(&format!("{:<7} {:>8} {:>8} {:>8} {:>8} {:>8}\n", "split", "trivial", "easy", "medium", "hard", "total"));
+        out.push_str(&format!(
+            "{:<7} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+            "split", "trivial", "easy", "medium", "hard", "total"
+        ));
         let row = |name: &str, s: &SplitSummary| {
-            format!("{:<7} {:>8} {:>8} {:>8} {:>8} {:>8}\n", name, s.levels[0], s.levels[1], s.levels[2], s.levels[3], s.samples)
+            format!(
+                "{:<7} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+                name, s.levels[0], s.levels[1], s.levels[2], s.levels[3], s.samples
+            )
         };
         for s in &self.splits {
             out.push_str(&row(&s.split, s));
         }
         out.push_str(&row("all", &self.total));
         out.push_str("\nTable II: averages per sample\n");
-        out.push_str(&format!("{:<7} {:>10} {:>9} {:>7} {:>7}\n", "split", "relations", "objects", "depth", "width"));
+        out.push_str(&format!(
+            "{:<7} {:>10} {:>9} {:>7} {:>7}\n",
+            "split", "relations", "objects", "depth", "width"
+        ));
         let avg = |name: &str, s: &SplitSummary| {
-            format!("{:<7} {:>10.2} {:>9.2} {:>7.2} {:>7.2}\n", name, s.avg_relations, s.avg_objects, s.avg_depth, s.avg_width)
+            format!(
+                "{:<7} {:>10.2} {:>9.2} {:>7.2} {:>7.2}\n",
+                name, s.avg_relations, s.avg_objects, s.avg_depth, s.avg_width
+            )
         };
         for s in &self.splits {
             out.push_str(&avg(&s.split, s));

@@ -25,7 +25,11 @@ fn records_match_an_independent_scan_of_the_arrays() {
         let inst = npz.array_i64("instances_objects").unwrap();
         let sem = npz.array_i64("instances_semantic").unwrap();
         for (k, &id) in r.object_ids.iter().enumerate() {
-            let px: Vec<(usize, usize)> = inst.indexed_iter().filter(|(_, &v)| v == i64::from(id)).map(|(p, _)| p).collect();
+            let px: Vec<(usize, usize)> = inst
+                .indexed_iter()
+                .filter(|(_, &v)| v == i64::from(id))
+                .map(|(p, _)| p)
+                .collect();
             let x1 = px.iter().map(|p| p.1).min().unwrap() as f32;
             let x2 = px.iter().map(|p| p.1).max().unwrap() as f32 + 1.0;
             let y1 = px.iter().map(|p| p.0).min().unwrap() as f32;
@@ -65,8 +69,14 @@ fn write_real_scene(root: &Path) {
     let dir = root.join("dataset_real/scene418");
     std::fs::create_dir_all(&dir).unwrap();
     let (w, h) = (48usize, 24usize);
-    RgbImage::from_fn(w as u32, h as u32, |x, _| image::Rgb([(x * 5) as u8, 80, 120])).save(dir.join("3_rgb.png")).unwrap();
-    RgbImage::new(w as u32, h as u32).save(dir.join("28_rgb.png")).unwrap();
+    RgbImage::from_fn(w as u32, h as u32, |x, _| {
+        image::Rgb([(x * 5) as u8, 80, 120])
+    })
+    .save(dir.join("3_rgb.png"))
+    .unwrap();
+    RgbImage::new(w as u32, h as u32)
+        .save(dir.join("28_rgb.png"))
+        .unwrap();
     // Objects: 1 at x 14..20 (lies on 2), 2 at x 16..30, 3 at x 40..44 (outside the crop).
     let inst = Array2::from_shape_fn((h, w), |(y, x)| match (x, y) {
         (14..=19, 4..=9) => 1u8,
@@ -75,7 +85,13 @@ fn write_real_scene(root: &Path) {
         _ => 0,
     });
     let sem = inst.mapv(|v| [0u8, 47, 60, 62][v as usize]);
-    npz::write_view(&dir.join("3.npz"), Array2::<f32>::zeros((h, w)).view(), inst.view(), sem.view()).unwrap();
+    npz::write_view(
+        &dir.join("3.npz"),
+        Array2::<f32>::zeros((h, w)).view(),
+        inst.view(),
+        sem.view(),
+    )
+    .unwrap();
     std::fs::write(dir.join("3_order.csv"), "00,01,00\n-1,00,00\n00,00,00\n").unwrap();
     std::fs::write(dir.join("scene_gt.json"), "{}").unwrap();
 }
@@ -91,7 +107,14 @@ fn real_view_three_is_read_with_crop_and_antisymmetric_csv() {
     assert_eq!(r.id, "real/scene418/3");
     assert_eq!(r.split, Split::Real);
     assert_eq!(r.crop, Some([12, 0, 24, 24]));
-    assert_eq!(r.boxes, vec![[14.0, 4.0, 20.0, 10.0], [16.0, 4.0, 30.0, 16.0], [40.0, 2.0, 44.0, 6.0]]);
+    assert_eq!(
+        r.boxes,
+        vec![
+            [14.0, 4.0, 20.0, 10.0],
+            [16.0, 4.0, 30.0, 16.0],
+            [40.0, 2.0, 44.0, 6.0]
+        ]
+    );
     assert_eq!(r.labels, vec![47, 60, 62]);
     // Object 1 lies on object 2: 2 is blocked by 1.
     assert_eq!(r.graph, vec![vec![0, 0, 0], vec![1, 0, 0], vec![0, 0, 0]]);
@@ -105,7 +128,10 @@ fn every_bad_input_is_reported_with_its_file() {
     // Four copies of the tiny tree's scenes, renumbered, each broken in its own way.
     let tiny = fixture("synth/tiny/dataset_sim");
     for scene in 0..4 {
-        copy_tree(&tiny.join(format!("scene{}", scene % 2)), &root.join(format!("dataset_sim/scene{scene}")));
+        copy_tree(
+            &tiny.join(format!("scene{}", scene % 2)),
+            &root.join(format!("dataset_sim/scene{scene}")),
+        );
     }
     let s = |n: u32, f: &str| root.join(format!("dataset_sim/scene{n}/{f}"));
     // Corrupt PNG: truncated after the header.
@@ -122,7 +148,10 @@ fn every_bad_input_is_reported_with_its_file() {
     // Matrix smaller than the object count.
     std::fs::write(s(1, "1_order.csv"), "0,0\n0,0\n").unwrap();
     // Cycle: objects 1 and 2 on each other.
-    let n = std::fs::read_to_string(s(2, "0_order.csv")).unwrap().lines().count();
+    let n = std::fs::read_to_string(s(2, "0_order.csv"))
+        .unwrap()
+        .lines()
+        .count();
     let mut g = vec![vec![0u8; n]; n];
     g[0][1] = 1;
     g[1][0] = 1;
@@ -135,46 +164,108 @@ fn every_bad_input_is_reported_with_its_file() {
     std::fs::create_dir(s(3, "1.npz")).unwrap();
 
     let out = build(root);
-    assert!(out.manifest.records.is_empty(), "{:?}", out.manifest.records.iter().map(|r| &r.id).collect::<Vec<_>>());
-    let find = |id: &str| out.skipped.iter().find(|k| k.id == id).unwrap_or_else(|| panic!("{id} not skipped"));
+    assert!(
+        out.manifest.records.is_empty(),
+        "{:?}",
+        out.manifest
+            .records
+            .iter()
+            .map(|r| &r.id)
+            .collect::<Vec<_>>()
+    );
+    let find = |id: &str| {
+        out.skipped
+            .iter()
+            .find(|k| k.id == id)
+            .unwrap_or_else(|| panic!("{id} not skipped"))
+    };
     let expect = [
-        ("sim/scene0/0", "corrupt_image", "scene0/0_rgb.png: image error"),
-        ("sim/scene0/1", "bad_npz", "scene0/1.npz: no array `instances_objects`"),
-        ("sim/scene1/0", "bad_order", "scene1/0_order.csv: line 3: ragged row"),
-        ("sim/scene1/1", "size_mismatch", "scene1/1_order.csv: order matrix is 2×2"),
-        ("sim/scene2/0", "cycle", "scene2/0_order.csv: the dependency graph has a cycle: "),
-        ("sim/scene2/1", "bad_order", "scene2/1_order.csv: line 2: matrix is not square"),
-        ("sim/scene3/0", "missing_file", "scene3/0_rgb.png: missing RGB image"),
+        (
+            "sim/scene0/0",
+            "corrupt_image",
+            "scene0/0_rgb.png: image error",
+        ),
+        (
+            "sim/scene0/1",
+            "bad_npz",
+            "scene0/1.npz: no array `instances_objects`",
+        ),
+        (
+            "sim/scene1/0",
+            "bad_order",
+            "scene1/0_order.csv: line 3: ragged row",
+        ),
+        (
+            "sim/scene1/1",
+            "size_mismatch",
+            "scene1/1_order.csv: order matrix is 2×2",
+        ),
+        (
+            "sim/scene2/0",
+            "cycle",
+            "scene2/0_order.csv: the dependency graph has a cycle: ",
+        ),
+        (
+            "sim/scene2/1",
+            "bad_order",
+            "scene2/1_order.csv: line 2: matrix is not square",
+        ),
+        (
+            "sim/scene3/0",
+            "missing_file",
+            "scene3/0_rgb.png: missing RGB image",
+        ),
         ("sim/scene3/1", "unreadable", "scene3/1.npz: "),
     ];
     for (id, kind, text) in expect {
         let k = find(id);
         assert_eq!(k.kind, kind, "{id}: {}", k.reason);
-        assert!(k.reason.contains(text), "{id}: `{}` lacks `{text}`", k.reason);
+        assert!(
+            k.reason.contains(text),
+            "{id}: `{}` lacks `{text}`",
+            k.reason
+        );
     }
-    assert!(find("sim/scene2/0").reason.ends_with("1 -> 2 -> 1") || find("sim/scene2/0").reason.ends_with("2 -> 1 -> 2"));
+    assert!(
+        find("sim/scene2/0").reason.ends_with("1 -> 2 -> 1")
+            || find("sim/scene2/0").reason.ends_with("2 -> 1 -> 2")
+    );
     // The report round-trips through its file.
     let report = report_path(&root.join("m.json"));
     write_report(&report, &out.skipped).unwrap();
-    let back: Vec<d3g_data::Skipped> = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let back: Vec<d3g_data::Skipped> =
+        serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert_eq!(back, out.skipped);
 }
 
 fn npz_without_instances(path: &Path) {
     let mut w = ndarray_npy::NpzWriter::new(std::fs::File::create(path).unwrap());
-    w.add_array("depth", &Array2::<f32>::zeros((64, 64))).unwrap();
-    w.add_array("instances_semantic", &Array2::<u8>::zeros((64, 64))).unwrap();
+    w.add_array("depth", &Array2::<f32>::zeros((64, 64)))
+        .unwrap();
+    w.add_array("instances_semantic", &Array2::<u8>::zeros((64, 64)))
+        .unwrap();
     w.finish().unwrap();
 }
 
 #[test]
 fn unusable_root_is_an_error() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = BuildConfig { seed: 0, verify_images: false, previous: None };
-    let err = build_manifest(&dir.path().join("nope"), &cfg, &|_, _| {}).unwrap_err().to_string();
+    let cfg = BuildConfig {
+        seed: 0,
+        verify_images: false,
+        previous: None,
+    };
+    let err = build_manifest(&dir.path().join("nope"), &cfg, &|_, _| {})
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("nope: missing dataset root folder"), "{err}");
-    let err = build_manifest(dir.path(), &cfg, &|_, _| {}).unwrap_err().to_string();
-    assert!(err.contains("missing dataset_sim/ or dataset_real/ folder"), "{err}");
+    let err = build_manifest(dir.path(), &cfg, &|_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("missing dataset_sim/ or dataset_real/ folder"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -183,7 +274,11 @@ fn rerun_reuses_records_and_is_idempotent() {
     copy_tree(&fixture("synth/tiny"), dir.path());
     write_real_scene(dir.path());
     let calls = std::sync::atomic::AtomicU64::new(0);
-    let cfg = BuildConfig { seed: 3, verify_images: true, previous: None };
+    let cfg = BuildConfig {
+        seed: 3,
+        verify_images: true,
+        previous: None,
+    };
     let first = build_manifest(dir.path(), &cfg, &|done, total| {
         assert!(done <= total);
         calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -194,13 +289,32 @@ fn rerun_reuses_records_and_is_idempotent() {
     first.manifest.save(&path).unwrap();
     let loaded = Manifest::load(&path).unwrap();
     assert_eq!(loaded, first.manifest);
-    let second = build_manifest(dir.path(), &BuildConfig { previous: Some(loaded), ..cfg.clone() }, &|_, _| {}).unwrap();
+    let second = build_manifest(
+        dir.path(),
+        &BuildConfig {
+            previous: Some(loaded),
+            ..cfg.clone()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
     assert_eq!(second.reused, 5);
     second.manifest.save(&dir.path().join("m2.json")).unwrap();
-    assert_eq!(std::fs::read(&path).unwrap(), std::fs::read(dir.path().join("m2.json")).unwrap());
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        std::fs::read(dir.path().join("m2.json")).unwrap()
+    );
     // A changed file is re-read, not reused.
     std::fs::write(dir.path().join("dataset_sim/scene0/0_order.csv"), "bad\n").unwrap();
-    let third = build_manifest(dir.path(), &BuildConfig { previous: Some(second.manifest), ..cfg }, &|_, _| {}).unwrap();
+    let third = build_manifest(
+        dir.path(),
+        &BuildConfig {
+            previous: Some(second.manifest),
+            ..cfg
+        },
+        &|_, _| {},
+    )
+    .unwrap();
     assert_eq!(third.reused, 4);
     assert_eq!(third.skipped.len(), 1);
 }

@@ -12,7 +12,11 @@ fn manifest() -> Manifest {
 }
 
 fn loader(size: u32, augment: bool) -> LoaderConfig {
-    LoaderConfig { image_size: size, augment, cache: true }
+    LoaderConfig {
+        image_size: size,
+        augment,
+        cache: true,
+    }
 }
 
 #[test]
@@ -27,13 +31,20 @@ fn plain_sample_is_the_normalised_image() {
     assert_eq!(s.image.len(), 3 * 64 * 64);
     assert_eq!(s.boxes, record.boxes);
     assert_eq!(s.graph, record.graph);
-    let rgb = image::open(m.root.join(&record.rgb_path)).unwrap().into_rgb8();
+    let rgb = image::open(m.root.join(&record.rgb_path))
+        .unwrap()
+        .into_rgb8();
     let (x, y) = (10u32, 37u32);
     for c in 0..3 {
-        let expected = (f32::from(rgb.get_pixel(x, y)[c]) / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        let expected =
+            (f32::from(rgb.get_pixel(x, y)[c]) / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
         assert!((s.image[c * 4096 + (y * 64 + x) as usize] - expected).abs() < 1e-5);
     }
-    assert!(ds.get(4, 0).unwrap_err().to_string().contains("index 4 out of range"));
+    assert!(ds
+        .get(4, 0)
+        .unwrap_err()
+        .to_string()
+        .contains("index 4 out of range"));
 }
 
 #[test]
@@ -62,7 +73,11 @@ fn augmentation_is_seeded_and_flips_boxes() {
             keeps += 1;
         } else {
             flips += 1;
-            let mirrored: Vec<[f32; 4]> = base.boxes.iter().map(|b| [64.0 - b[2], b[1], 64.0 - b[0], b[3]]).collect();
+            let mirrored: Vec<[f32; 4]> = base
+                .boxes
+                .iter()
+                .map(|b| [64.0 - b[2], b[1], 64.0 - b[0], b[3]])
+                .collect();
             assert_eq!(a.boxes, mirrored);
         }
         assert_eq!(a.graph, base.graph);
@@ -80,8 +95,13 @@ fn flip_without_jitter_mirrors_pixels() {
     // is not available, so check the mirror relation on the box-free background corner.
     let m = manifest();
     let aug = Dataset::new(&m, Split::Train, loader(64, true)).unwrap();
-    let plain = Dataset::new(&m, Split::Train, loader(64, false)).unwrap().get(0, 0).unwrap();
-    let seed = (0..32u64).find(|&s| aug.get(0, s).unwrap().boxes != plain.boxes).unwrap();
+    let plain = Dataset::new(&m, Split::Train, loader(64, false))
+        .unwrap()
+        .get(0, 0)
+        .unwrap();
+    let seed = (0..32u64)
+        .find(|&s| aug.get(0, s).unwrap().boxes != plain.boxes)
+        .unwrap();
     let a = aug.get(0, seed).unwrap();
     // Jitter is monotone per channel, so the ordering of two pixels' values is kept: compare
     // a pixel pair in the plain image with the mirrored pair in the flipped one.
@@ -103,6 +123,9 @@ fn flip_without_jitter_mirrors_pixels() {
 
 #[test]
 fn zero_size_is_a_config_error() {
-    let err = Dataset::new(&manifest(), Split::Train, loader(0, false)).err().unwrap().to_string();
+    let err = Dataset::new(&manifest(), Split::Train, loader(0, false))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("image_size must be at least 1"), "{err}");
 }

@@ -10,14 +10,31 @@ use d3g_data::{GraphStats, Level};
 
 #[test]
 fn same_seed_same_bytes_other_seed_other_scene() {
-    let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let cfg = SynthConfig { scenes: 3, views: 2, size: 64, seed: 11 };
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let cfg = SynthConfig {
+        scenes: 3,
+        views: 2,
+        size: 64,
+        seed: 11,
+    };
     let sa = generate(a.path(), &cfg).unwrap();
     generate(b.path(), &cfg).unwrap();
-    generate(c.path(), &SynthConfig { seed: 12, ..cfg.clone() }).unwrap();
+    generate(
+        c.path(),
+        &SynthConfig {
+            seed: 12,
+            ..cfg.clone()
+        },
+    )
+    .unwrap();
     assert_eq!((sa.scenes, sa.views), (3, 6));
     for f in ["scene0/0_rgb.png", "scene1/1.npz", "scene2/1_order.csv"] {
-        let read = |d: &tempfile::TempDir| std::fs::read(d.path().join("dataset_sim").join(f)).unwrap();
+        let read =
+            |d: &tempfile::TempDir| std::fs::read(d.path().join("dataset_sim").join(f)).unwrap();
         assert_eq!(read(&a), read(&b), "{f}");
         assert_ne!(read(&a), read(&c), "{f}");
     }
@@ -40,21 +57,41 @@ fn upper_objects_are_closer_to_the_camera() {
                     count[id as usize - 1] += 1.0;
                 }
             }
-            assert!(count.iter().all(|&c| c > 0.0), "every written object is visible");
+            assert!(
+                count.iter().all(|&c| c > 0.0),
+                "every written object is visible"
+            );
             for i in 0..n {
                 for j in 0..n {
                     if v.graph[i][j] == 1 {
                         edges += 1;
-                        assert!(sum[j] / count[j] < sum[i] / count[i], "scene {scene} view {view}: {} on {}", j + 1, i + 1);
+                        assert!(
+                            sum[j] / count[j] < sum[i] / count[i],
+                            "scene {scene} view {view}: {} on {}",
+                            j + 1,
+                            i + 1
+                        );
                         // And j covers some of i's footprint: the two are adjacent in the image.
                         let adjacent = v.instances.indexed_iter().any(|((y, x), &id)| {
                             id as usize == j + 1
-                                && [(0i64, 1i64), (1, 0), (0, -1), (-1, 0)].iter().any(|(dy, dx)| {
-                                    let (yy, xx) = (y as i64 + dy, x as i64 + dx);
-                                    yy >= 0 && xx >= 0 && yy < 128 && xx < 128 && v.instances[[yy as usize, xx as usize]] as usize == i + 1
-                                })
+                                && [(0i64, 1i64), (1, 0), (0, -1), (-1, 0)].iter().any(
+                                    |(dy, dx)| {
+                                        let (yy, xx) = (y as i64 + dy, x as i64 + dx);
+                                        yy >= 0
+                                            && xx >= 0
+                                            && yy < 128
+                                            && xx < 128
+                                            && v.instances[[yy as usize, xx as usize]] as usize
+                                                == i + 1
+                                    },
+                                )
                         });
-                        assert!(adjacent, "scene {scene} view {view}: {} on {} but not touching", j + 1, i + 1);
+                        assert!(
+                            adjacent,
+                            "scene {scene} view {view}: {} on {} but not touching",
+                            j + 1,
+                            i + 1
+                        );
                     }
                 }
             }
@@ -71,7 +108,9 @@ fn default_style_yields_easy_medium_and_hard() {
         let layout = SceneLayout::new(0, scene, 128);
         for view in 0..2 {
             let v = layout.view(view);
-            *levels.entry(Level::classify(&GraphStats::compute(&v.graph))).or_insert(0) += 1;
+            *levels
+                .entry(Level::classify(&GraphStats::compute(&v.graph)))
+                .or_insert(0) += 1;
             categories.extend(v.semantic.iter().copied().filter(|&c| c > 0));
         }
     }
@@ -95,14 +134,37 @@ fn views_differ_but_share_the_scene() {
     };
     // Same objects (a view may lose one that became hidden).
     let (ca, cb) = (cats(&a), cats(&b));
-    assert!(cb.iter().all(|c| ca.contains(c)) || ca.iter().all(|c| cb.contains(c)), "{ca:?} vs {cb:?}");
+    assert!(
+        cb.iter().all(|c| ca.contains(c)) || ca.iter().all(|c| cb.contains(c)),
+        "{ca:?} vs {cb:?}"
+    );
 }
 
 #[test]
 fn bad_config_is_rejected() {
     let dir = tempfile::tempdir().unwrap();
-    let err = generate(dir.path(), &SynthConfig { scenes: 0, views: 1, size: 64, seed: 0 }).unwrap_err().to_string();
+    let err = generate(
+        dir.path(),
+        &SynthConfig {
+            scenes: 0,
+            views: 1,
+            size: 64,
+            seed: 0,
+        },
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("scenes (0)"), "{err}");
-    let err = generate(dir.path(), &SynthConfig { scenes: 1, views: 1, size: 8, seed: 0 }).unwrap_err().to_string();
+    let err = generate(
+        dir.path(),
+        &SynthConfig {
+            scenes: 1,
+            views: 1,
+            size: 8,
+            seed: 0,
+        },
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("size 8 is outside"), "{err}");
 }

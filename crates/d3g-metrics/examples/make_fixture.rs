@@ -9,7 +9,9 @@ mod common;
 use std::path::PathBuf;
 
 fn main() -> std::io::Result<()> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..").join(common::FIXTURE);
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(common::FIXTURE);
     let tmp = path.with_extension("jsonl.tmp");
     std::fs::write(&tmp, common::to_jsonl(&common::fixture_records()))?;
     std::fs::rename(&tmp, &path)?;

@@ -103,7 +103,12 @@ pub fn iou_voc(a: &Box4, b: &Box4) -> f64 {
 pub fn union_box<T: Copy + PartialOrd>(a: &[T; 4], b: &[T; 4]) -> [T; 4] {
     let lo = |x: T, y: T| if y < x { y } else { x };
     let hi = |x: T, y: T| if y > x { y } else { x };
-    [lo(a[0], b[0]), lo(a[1], b[1]), hi(a[2], b[2]), hi(a[3], b[3])]
+    [
+        lo(a[0], b[0]),
+        lo(a[1], b[1]),
+        hi(a[2], b[2]),
+        hi(a[3], b[3]),
+    ]
 }
 
 #[cfg(test)]
@@ -149,7 +154,10 @@ mod tests {
         let want = 2601.0 / (2.0 * 10201.0 - 2601.0);
         assert_eq!(iou_voc(&A, &B), want);
         assert_eq!(iou_legacy(&to_f32(&A), &to_f32(&B)), want as f32);
-        assert_eq!(iou_legacy(&to_f32(&A), &to_f32(&[102.0, 0.0, 200.0, 9.0])), 0.0);
+        assert_eq!(
+            iou_legacy(&to_f32(&A), &to_f32(&[102.0, 0.0, 200.0, 9.0])),
+            0.0
+        );
         assert_eq!(union_box(&A, &B), [0.0, 0.0, 150.0, 150.0]);
     }
 }

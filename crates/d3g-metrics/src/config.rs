@@ -149,10 +149,18 @@ mod tests {
         let mut c = EvalConfig::new(Protocol::D3g);
         c.validate().unwrap();
         c.score_thresh = f64::NAN;
-        assert!(c.validate().unwrap_err().to_string().contains("score_thresh"));
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("score_thresh"));
         let mut c = EvalConfig::new(Protocol::D3g);
         c.rank_by_edge_prob = true;
-        assert!(c.validate().unwrap_err().to_string().contains("rank_by_edge_prob"));
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("rank_by_edge_prob"));
         c.protocol = Protocol::Clean;
         c.validate().unwrap();
         c.rel_top_k = Some(0);

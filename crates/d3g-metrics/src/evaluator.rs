@@ -165,7 +165,13 @@ impl Evaluator {
         };
         let img = self.images;
         self.images += 1;
-        score_image(&self.cfg, &self.thresholds, record, img, &mut self.buckets[bucket]);
+        score_image(
+            &self.cfg,
+            &self.thresholds,
+            record,
+            img,
+            &mut self.buckets[bucket],
+        );
         Ok(())
     }
 
@@ -222,15 +228,24 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord, img: u32
     b.predictions += pred.boxes.len() as u64;
 
     let f32_inputs = cfg.protocol == Protocol::D3g;
-    for cat in coco::evaluate_image(&gt.boxes, gt_labels, &pred.boxes, pred_labels, &pred.scores, &thr.iou, f32_inputs) {
+    for cat in coco::evaluate_image(
+        &gt.boxes,
+        gt_labels,
+        &pred.boxes,
+        pred_labels,
+        &pred.scores,
+        &thr.iou,
+        f32_inputs,
+    ) {
         let acc = b.coco.entry(cat.label).or_default();
         acc.npos += cat.npig;
-        acc.entries.extend(cat.dets.iter().enumerate().map(|(rank, d)| Entry {
-            score: d.score,
-            img,
-            rank: rank as u32,
-            tp: d.tp,
-        }));
+        acc.entries
+            .extend(cat.dets.iter().enumerate().map(|(rank, d)| Entry {
+                score: d.score,
+                img,
+                rank: rank as u32,
+                tp: d.tp,
+            }));
     }
 
     let mut labels: Vec<u32> = gt_labels.iter().chain(pred_labels).copied().collect();
@@ -239,31 +254,61 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord, img: u32
     for label in labels {
         let acc = b.voc.entry(label).or_default();
         acc.npos += gt_labels.iter().filter(|l| **l == label).count();
-        let m = voc::match_image_class(&gt.boxes, gt_labels, &pred.boxes, pred_labels, &pred.scores, label);
-        acc.entries.extend(m.iter().enumerate().map(|(rank, (score, tp))| Entry {
-            score: *score,
-            img,
-            rank: rank as u32,
-            tp: u16::from(*tp),
-        }));
+        let m = voc::match_image_class(
+            &gt.boxes,
+            gt_labels,
+            &pred.boxes,
+            pred_labels,
+            &pred.scores,
+            label,
+        );
+        acc.entries
+            .extend(m.iter().enumerate().map(|(rank, (score, tp))| Entry {
+                score: *score,
+                img,
+                rank: rank as u32,
+                tp: u16::from(*tp),
+            }));
     }
 
     let gts = relation::gt_triplets(&gt.graph);
     b.gt_relations += gts.len() as u64;
     let triplets = relation::pred_triplets(&pred.graph, cfg.edge_thresh, cfg.protocol);
-    let cands = relation::rank_candidates(&triplets, &pred.scores, cfg.protocol, cfg.rel_top_k, cfg.rank_by_edge_prob);
-    let pside = Side { boxes: &pred.boxes, labels: pred_labels };
-    let gside = Side { boxes: &gt.boxes, labels: gt_labels };
-    for (mode, out) in [(MatchMode::Relationship, &mut b.rel), (MatchMode::Phrase, &mut b.phr)] {
+    let cands = relation::rank_candidates(
+        &triplets,
+        &pred.scores,
+        cfg.protocol,
+        cfg.rel_top_k,
+        cfg.rank_by_edge_prob,
+    );
+    let pside = Side {
+        boxes: &pred.boxes,
+        labels: pred_labels,
+    };
+    let gside = Side {
+        boxes: &gt.boxes,
+        labels: gt_labels,
+    };
+    for (mode, out) in [
+        (MatchMode::Relationship, &mut b.rel),
+        (MatchMode::Phrase, &mut b.phr),
+    ] {
         let tps = relation::match_candidates(&cands, pside, &gts, gside, mode, cfg.protocol);
-        out.extend(cands.iter().zip(tps).enumerate().map(|(rank, (c, tp))| Entry {
-            score: c.score,
-            img,
-            rank: rank as u32,
-            tp: u16::from(tp),
-        }));
+        out.extend(
+            cands
+                .iter()
+                .zip(tps)
+                .enumerate()
+                .map(|(rank, (c, tp))| Entry {
+                    score: c.score,
+                    img,
+                    rank: rank as u32,
+                    tp: u16::from(tp),
+                }),
+        );
     }
-    b.recall_hits += relation::recall_hits(&cands, cfg.recall_k, pside, &gts, gside, cfg.protocol) as u64;
+    b.recall_hits +=
+        relation::recall_hits(&cands, cfg.recall_k, pside, &gts, gside, cfg.protocol) as u64;
 
     let vimg = VmrnImage {
         gt_boxes: &gt.boxes,
@@ -296,9 +341,17 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
     for (&label, acc) in b.coco.iter_mut() {
         sort_entries(&mut acc.entries);
         let aps: Option<Vec<f64>> = (0..thr.iou.len())
-            .map(|t| coco::interpolated_ap(acc.entries.iter().map(|e| e.tp >> t & 1 == 1), acc.npos, &thr.rec))
+            .map(|t| {
+                coco::interpolated_ap(
+                    acc.entries.iter().map(|e| e.tp >> t & 1 == 1),
+                    acc.npos,
+                    &thr.rec,
+                )
+            })
             .collect();
-        let c = per_class.entry(label).or_insert_with(|| ClassReport::empty(label));
+        let c = per_class
+            .entry(label)
+            .or_insert_with(|| ClassReport::empty(label));
         c.gt_objects = acc.npos as u64;
         c.predictions = acc.entries.len() as u64;
         if let Some(aps) = aps {
@@ -314,7 +367,9 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
         }
         sort_entries(&mut acc.entries);
         let (rec, prec) = voc::pr_points(acc.entries.iter().map(|e| e.tp == 1), acc.npos);
-        let c = per_class.entry(label).or_insert_with(|| ClassReport::empty(label));
+        let c = per_class
+            .entry(label)
+            .or_insert_with(|| ClassReport::empty(label));
         c.voc07_ap_50 = Some(voc::ap_voc07(&rec, &prec));
         c.voc_ap_50 = Some(voc::ap_all_point(&rec, &prec));
     }

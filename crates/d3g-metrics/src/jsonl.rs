@@ -32,10 +32,12 @@ pub fn evaluate_reader(
     let mut line_no = 0usize;
     loop {
         buf.clear();
-        let n = reader.read_until(b'\n', &mut buf).map_err(|cause| MetricsError::Io {
-            path: path.to_path_buf(),
-            cause,
-        })?;
+        let n = reader
+            .read_until(b'\n', &mut buf)
+            .map_err(|cause| MetricsError::Io {
+                path: path.to_path_buf(),
+                cause,
+            })?;
         if n == 0 {
             break;
         }

@@ -94,7 +94,10 @@ fn check_boxes(field: &str, boxes: &[[f64; 4]]) -> Result<(), FieldError> {
     for (i, b) in boxes.iter().enumerate() {
         let field = || format!("{field}[{i}]");
         if b.iter().any(|v| !v.is_finite()) {
-            return Err(FieldError::new(field(), format!("{b:?} has a non-finite coordinate")));
+            return Err(FieldError::new(
+                field(),
+                format!("{b:?} has a non-finite coordinate"),
+            ));
         }
         if b[2] < b[0] {
             return Err(FieldError::new(field(), format!("{b:?} has x2 < x1")));
@@ -185,15 +188,27 @@ mod tests {
     fn each_problem_names_its_field() {
         check(|r| r.gt.boxes[1][2] = 1.0, "gt.boxes[1]", "x2 < x1");
         check(|r| r.pred.boxes[0][3] = -1.0, "pred.boxes[0]", "y2 < y1");
-        check(|r| r.pred.boxes[0][0] = f64::NAN, "pred.boxes[0]", "non-finite");
+        check(
+            |r| r.pred.boxes[0][0] = f64::NAN,
+            "pred.boxes[0]",
+            "non-finite",
+        );
         check(|r| r.pred.scores[0] = f64::NAN, "pred.scores[0]", "NaN");
-        check(|r| r.pred.scores[0] = 1.5, "pred.scores[0]", "outside [0, 1]");
+        check(
+            |r| r.pred.scores[0] = 1.5,
+            "pred.scores[0]",
+            "outside [0, 1]",
+        );
         check(|r| r.pred.scores.push(0.1), "pred.scores", "has 2 entries");
         check(|r| r.gt.labels.pop(), "gt.labels", "has 1 entries");
         check(|r| r.pred.labels.clear(), "pred.labels", "has 0 entries");
         check(|r| r.gt.graph.pop(), "gt.graph", "1 rows but there are 2");
         check(|r| r.gt.graph[1].pop(), "gt.graph[1]", "ragged");
-        check(|r| r.gt.graph[0][0] = 2, "gt.graph[0][0]", "expected 0 or 1");
+        check(
+            |r| r.gt.graph[0][0] = 2,
+            "gt.graph[0][0]",
+            "expected 0 or 1",
+        );
         check(|r| r.pred.graph[0][0] = f64::NAN, "pred.graph[0][0]", "NaN");
         check(|r| r.pred.graph[0][0] = -0.1, "pred.graph[0][0]", "outside");
         check(|r| r.pred.graph.push(vec![0.0]), "pred.graph", "2 rows");

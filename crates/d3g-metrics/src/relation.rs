@@ -7,6 +7,8 @@
 //! against the GT ([`match_candidates`]) and counted for recall ([`recall_hits`]). Over the
 //! dataset: the candidates are pooled, sorted by score and integrated by [`relation_ap`].
 
+use std::collections::HashMap;
+
 use crate::boxes::{iou, iou_legacy, iou_rel_d3g, to_f32, union_box, Box4};
 use crate::config::Protocol;
 
@@ -22,15 +24,22 @@ pub struct Triplet {
 /// GT triplets (spec §3.1): for each pair x < y in row-major upper-triangle order, `(x, y)`
 /// if x lies on y (`graph[y][x] = 1`), else `(y, x)` if y lies on x (`graph[x][y] = 1`).
 /// A pair set both ways yields only `(x, y)`.
+#[allow(clippy::needless_range_loop)] // reads graph[x][y] and graph[y][x]
 pub fn gt_triplets(graph: &[Vec<u8>]) -> Vec<Triplet> {
     let n = graph.len();
     let mut out = Vec::new();
     for x in 0..n {
         for y in x + 1..n {
             if graph[y][x] == 1 {
-                out.push(Triplet { subject: x, object: y });
+                out.push(Triplet {
+                    subject: x,
+                    object: y,
+                });
             } else if graph[x][y] == 1 {
-                out.push(Triplet { subject: y, object: x });
+                out.push(Triplet {
+                    subject: y,
+                    object: x,
+                });
             }
         }
     }
@@ -41,7 +50,12 @@ pub fn gt_triplets(graph: &[Vec<u8>]) -> Vec<Triplet> {
 /// probability is `> edge_thresh`. For a pair x < y predicted both ways the `d3g` protocol
 /// keeps only `(x, y)` (quirk Q5); `clean` keeps the more probable direction (`(x, y)` on a
 /// tie).
-pub fn pred_triplets(graph: &[Vec<f64>], edge_thresh: f64, protocol: Protocol) -> Vec<(Triplet, f64)> {
+#[allow(clippy::needless_range_loop)] // reads graph[x][y] and graph[y][x]
+pub fn pred_triplets(
+    graph: &[Vec<f64>],
+    edge_thresh: f64,
+    protocol: Protocol,
+) -> Vec<(Triplet, f64)> {
     let n = graph.len();
     let mut out = Vec::new();
     for x in 0..n {
@@ -55,9 +69,21 @@ pub fn pred_triplets(graph: &[Vec<f64>], edge_thresh: f64, protocol: Protocol) -
                 Protocol::Clean => a && (!b || x_on_y >= y_on_x),
             };
             if keep_xy {
-                out.push((Triplet { subject: x, object: y }, x_on_y));
+                out.push((
+                    Triplet {
+                        subject: x,
+                        object: y,
+                    },
+                    x_on_y,
+                ));
             } else if b {
-                out.push((Triplet { subject: y, object: x }, y_on_x));
+                out.push((
+                    Triplet {
+                        subject: y,
+                        object: x,
+                    },
+                    y_on_x,
+                ));
             }
         }
     }
@@ -96,7 +122,8 @@ pub fn rank_candidates(
         Protocol::Clean if by_edge_prob => scores[t.subject] * scores[t.object] * p,
         Protocol::Clean => scores[t.subject] * scores[t.object],
     };
-    let mut ranked: Vec<(Triplet, f64)> = triplets.iter().map(|(t, p)| (*t, score(t, *p))).collect();
+    let mut ranked: Vec<(Triplet, f64)> =
+        triplets.iter().map(|(t, p)| (*t, score(t, *p))).collect();
     ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
     match protocol {
         Protocol::D3g => {
@@ -106,14 +133,22 @@ pub fn rank_candidates(
                 .step_by(2)
                 .map(|e| (e, ranked[e / 2]))
                 .filter(|(_, (_, s))| *s > 1e-5)
-                .map(|(e, (triplet, score))| Candidate { triplet, score, position: e })
+                .map(|(e, (triplet, score))| Candidate {
+                    triplet,
+                    score,
+                    position: e,
+                })
                 .collect()
         }
         Protocol::Clean => ranked
             .into_iter()
             .take(top_k.unwrap_or(usize::MAX))
             .enumerate()
-            .map(|(i, (triplet, score))| Candidate { triplet, score, position: i })
+            .map(|(i, (triplet, score))| Candidate {
+                triplet,
+                score,
+                position: i,
+            })
             .collect(),
     }
 }
@@ -178,9 +213,26 @@ pub fn match_candidates(
         MatchMode::Phrase => Vec::new(),
     };
     let gt_union: Vec<Box4> = match mode {
-        MatchMode::Phrase => gts.iter().map(|g| union(&gt.boxes[g.subject], &gt.boxes[g.object])).collect(),
+        MatchMode::Phrase => gts
+            .iter()
+            .map(|g| union(&gt.boxes[g.subject], &gt.boxes[g.object]))
+            .collect(),
         MatchMode::Relationship => Vec::new(),
     };
+    // An entry whose labels differ counts as 0·overlap: exactly 0 unless the overlap is
+    // ±inf or NaN, which IoU′ gives only for boxes under 4 px. Without such boxes only the
+    // label-matching GT can change the outcome, so only those are visited.
+    let tiny = |b: &Box4| b[2] - b[0] < 4.0 || b[3] - b[1] < 4.0;
+    let exhaustive =
+        protocol == Protocol::D3g && (pred.boxes.iter().any(tiny) || gt.boxes.iter().any(tiny));
+    let mut by_labels: HashMap<(u32, u32), Vec<usize>> = HashMap::new();
+    for (j, g) in gts.iter().enumerate() {
+        by_labels
+            .entry((gt.labels[g.subject], gt.labels[g.object]))
+            .or_default()
+            .push(j);
+    }
+    let all: Vec<usize> = (0..gts.len()).collect();
     let mut taken = vec![false; gts.len()];
     cands
         .iter()
@@ -190,9 +242,18 @@ pub fn match_candidates(
                 MatchMode::Phrase => union(&pred.boxes[s], &pred.boxes[o]),
                 MatchMode::Relationship => [0.0; 4],
             };
+            let visit: &[usize] = if exhaustive {
+                &all
+            } else {
+                by_labels
+                    .get(&(pred.labels[s], pred.labels[o]))
+                    .map_or(&[], Vec::as_slice)
+            };
             let mut best: Option<(usize, f64)> = None;
-            for (j, g) in gts.iter().enumerate() {
-                let valid = pred.labels[s] == gt.labels[g.subject] && pred.labels[o] == gt.labels[g.object];
+            for &j in visit {
+                let g = &gts[j];
+                let valid =
+                    pred.labels[s] == gt.labels[g.subject] && pred.labels[o] == gt.labels[g.object];
                 // clean overlaps are finite, so an invalid entry is exactly 0
                 let v = if !valid && protocol == Protocol::Clean {
                     0.0
@@ -312,7 +373,10 @@ mod tests {
         // 1 lies on 0 with 0.95, 0 lies on 1 with 0.9
         let g = vec![vec![0.0, 0.95], vec![0.9, 0.0]];
         assert_eq!(pred_triplets(&g, 0.5, Protocol::D3g), vec![(t(0, 1), 0.9)]);
-        assert_eq!(pred_triplets(&g, 0.5, Protocol::Clean), vec![(t(1, 0), 0.95)]);
+        assert_eq!(
+            pred_triplets(&g, 0.5, Protocol::Clean),
+            vec![(t(1, 0), 0.95)]
+        );
         let g = vec![vec![0.0, 0.5], vec![0.3, 0.0]];
         assert!(pred_triplets(&g, 0.5, Protocol::D3g).is_empty());
     }
@@ -324,7 +388,10 @@ mod tests {
         let c = rank_candidates(&triplets, &scores, Protocol::D3g, Some(6), false);
         let order: Vec<usize> = c.iter().map(|c| c.triplet.subject).collect();
         assert_eq!(order, vec![1, 3, 2]);
-        assert_eq!(c.iter().map(|c| c.position).collect::<Vec<_>>(), vec![1, 3, 5]);
+        assert_eq!(
+            c.iter().map(|c| c.position).collect::<Vec<_>>(),
+            vec![1, 3, 5]
+        );
         assert_eq!(c[0].score, (0.9f32 * 1.0f32) as f64);
         let c = rank_candidates(&triplets, &scores, Protocol::Clean, None, false);
         assert_eq!(c.len(), 5);
@@ -332,6 +399,128 @@ mod tests {
         // tiny scores are dropped by d3g only
         let c = rank_candidates(&triplets, &[0.001; 6], Protocol::D3g, None, false);
         assert!(c.is_empty());
+    }
+
+    /// The matching loop of spec §3.4 written plainly: every GT visited, every overlap
+    /// computed, invalid ones multiplied by 0.
+    fn naive_match(
+        cands: &[Candidate],
+        pred: Side<'_>,
+        gts: &[Triplet],
+        gt: Side<'_>,
+        mode: MatchMode,
+    ) -> Vec<bool> {
+        let f = |b: &Box4| to_f32(b);
+        let mut taken = vec![false; gts.len()];
+        let mut out = Vec::new();
+        for c in cands {
+            let (s, o) = (c.triplet.subject, c.triplet.object);
+            let ovs: Vec<f32> = gts
+                .iter()
+                .map(|g| {
+                    let v = match mode {
+                        MatchMode::Relationship => {
+                            let a = iou_rel_d3g(&f(&pred.boxes[s]), &f(&gt.boxes[g.subject]));
+                            let b = iou_rel_d3g(&f(&pred.boxes[o]), &f(&gt.boxes[g.object]));
+                            if a.is_nan() || b.is_nan() {
+                                f32::NAN
+                            } else {
+                                a.min(b)
+                            }
+                        }
+                        MatchMode::Phrase => iou_rel_d3g(
+                            &union_box(&f(&pred.boxes[s]), &f(&pred.boxes[o])),
+                            &union_box(&f(&gt.boxes[g.subject]), &f(&gt.boxes[g.object])),
+                        ),
+                    };
+                    let valid = pred.labels[s] == gt.labels[g.subject]
+                        && pred.labels[o] == gt.labels[g.object];
+                    v * if valid { 1.0 } else { 0.0 }
+                })
+                .collect();
+            if ovs.is_empty() || ovs.iter().any(|v| v.is_nan()) {
+                out.push(false);
+                continue;
+            }
+            let max = ovs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let j = ovs.iter().position(|&v| v == max).unwrap();
+            let tp = max > 0.5 && !taken[j];
+            if tp {
+                taken[j] = true;
+            }
+            out.push(tp);
+        }
+        out
+    }
+
+    #[test]
+    fn fast_matching_equals_the_plain_loop() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut tps = 0;
+        for case in 0..300 {
+            let tiny = case % 3 == 0;
+            let boxes = |n: usize, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Box4> {
+                (0..n)
+                    .map(|_| {
+                        let (x, y) = (
+                            rng.random_range(0..40) as f64,
+                            rng.random_range(0..40) as f64,
+                        );
+                        let (lo, hi) = if tiny { (1, 5) } else { (4, 30) };
+                        let (w, h) = (
+                            rng.random_range(lo..hi) as f64,
+                            rng.random_range(lo..hi) as f64,
+                        );
+                        [x, y, x + w, y + h]
+                    })
+                    .collect()
+            };
+            let (n_gt, n_pred) = (rng.random_range(2..8), rng.random_range(2..10));
+            let gt_boxes = boxes(n_gt, &mut rng);
+            let pred_boxes = boxes(n_pred, &mut rng);
+            let gt_labels: Vec<u32> = (0..n_gt).map(|_| rng.random_range(0..2)).collect();
+            let pred_labels: Vec<u32> = (0..n_pred).map(|_| rng.random_range(0..2)).collect();
+            let graph = |n: usize, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Vec<u8>> {
+                (0..n)
+                    .map(|_| (0..n).map(|_| u8::from(rng.random_bool(0.4))).collect())
+                    .collect()
+            };
+            let gts = gt_triplets(&graph(n_gt, &mut rng));
+            let pg: Vec<Vec<f64>> = graph(n_pred, &mut rng)
+                .into_iter()
+                .map(|r| r.into_iter().map(f64::from).collect())
+                .collect();
+            let scores: Vec<f64> = (0..n_pred).map(|_| rng.random_range(0.0..1.0)).collect();
+            let cands = rank_candidates(
+                &pred_triplets(&pg, 0.5, Protocol::D3g),
+                &scores,
+                Protocol::D3g,
+                Some(100),
+                false,
+            );
+            let pred = Side {
+                boxes: &pred_boxes,
+                labels: &pred_labels,
+            };
+            let gt = Side {
+                boxes: &gt_boxes,
+                labels: &gt_labels,
+            };
+            for mode in [MatchMode::Relationship, MatchMode::Phrase] {
+                let got = match_candidates(&cands, pred, &gts, gt, mode, Protocol::D3g);
+                tps += got.iter().filter(|t| **t).count();
+                assert_eq!(
+                    match_candidates(&cands, pred, &gts, gt, mode, Protocol::D3g),
+                    naive_match(&cands, pred, &gts, gt, mode),
+                    "case {case} {mode:?}"
+                );
+            }
+        }
+        assert!(
+            tps > 100,
+            "{tps} true positives: the cases are too easy to fail"
+        );
     }
 
     #[test]

@@ -48,7 +48,11 @@ pub struct VmrnImage<'a> {
 /// The pair is read in upper-triangle order, so a doubly-set pair x < y is code 1 for
 /// (x, y) and code 2 for (y, x).
 fn gt_code(graph: &[Vec<u8>], g1: usize, g2: usize) -> u8 {
-    let (x, y, swapped) = if g1 < g2 { (g1, g2, false) } else { (g2, g1, true) };
+    let (x, y, swapped) = if g1 < g2 {
+        (g1, g2, false)
+    } else {
+        (g2, g1, true)
+    };
     let code = if graph[y][x] == 1 {
         1
     } else if graph[x][y] == 1 {
@@ -97,7 +101,12 @@ pub fn image_counts(
         .collect();
     let k = kept.len() as u64;
     if kept.len() < 2 {
-        return Some(VmrnCounts { tp: 0, fp: 0, ngt_rel, all_correct: false });
+        return Some(VmrnCounts {
+            tp: 0,
+            fp: 0,
+            ngt_rel,
+            all_correct: false,
+        });
     }
     let mut order = kept.clone();
     if protocol == Protocol::Clean {
@@ -149,7 +158,12 @@ pub fn image_counts(
         }
     }
     let fp = k * (k - 1) / 2 - tp;
-    Some(VmrnCounts { tp, fp, ngt_rel, all_correct: fp == 0 && tp == ngt_rel })
+    Some(VmrnCounts {
+        tp,
+        fp,
+        ngt_rel,
+        all_correct: fp == 0 && tp == ngt_rel,
+    })
 }
 
 /// Running sums over the images with n_gt ≥ 2.
@@ -194,7 +208,13 @@ impl VmrnTotals {
     /// `OP = ΣTP / Σ(TP + FP)`, 0 when no pair was predicted; `None` without any image.
     pub fn object_precision(&self) -> Option<f64> {
         let d = self.tp + self.fp;
-        (self.images > 0).then(|| if d == 0 { 0.0 } else { self.tp as f64 / d as f64 })
+        (self.images > 0).then(|| {
+            if d == 0 {
+                0.0
+            } else {
+                self.tp as f64 / d as f64
+            }
+        })
     }
 
     /// `IA = #all_correct / #images`; `None` without any image.
@@ -238,7 +258,15 @@ mod tests {
             pred_graph: &[vec![0.0, 0.0], vec![0.0, 0.0]],
         };
         let c = image_counts(&img, 0.5, 0.5, Protocol::D3g).unwrap();
-        assert_eq!(c, VmrnCounts { tp: 0, fp: 1, ngt_rel: 1, all_correct: false });
+        assert_eq!(
+            c,
+            VmrnCounts {
+                tp: 0,
+                fp: 1,
+                ngt_rel: 1,
+                all_correct: false
+            }
+        );
         let mut t = VmrnTotals::default();
         t.add(&c);
         assert_eq!(t.object_recall(), Some(0.0));

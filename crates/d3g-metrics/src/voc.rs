@@ -137,7 +137,14 @@ mod tests {
         let m = match_image_class(&gt, &[1, 1], &dets, &[1, 1], &[0.9, 0.8], 1);
         assert_eq!(m, vec![(0.9, true), (0.8, false)]);
         // +1 IoU exactly 0.5: [0,0,99,99] (100×100) vs [0,0,99,199] (100×200) → not a match.
-        let m = match_image_class(&[[0.0, 0.0, 99.0, 199.0]], &[1], &dets[..1], &[1], &[0.9], 1);
+        let m = match_image_class(
+            &[[0.0, 0.0, 99.0, 199.0]],
+            &[1],
+            &dets[..1],
+            &[1],
+            &[0.9],
+            1,
+        );
         assert_eq!(m, vec![(0.9, false)]);
     }
 }

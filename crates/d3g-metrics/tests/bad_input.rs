@@ -39,19 +39,74 @@ fn check(bad: &str, field: &str, problem: &str) {
 
 #[test]
 fn each_bad_field_is_named_with_its_line() {
-    check(&edited("[[0,0,10,10]],\"labels\":[1],", "[[10,0,0,10]],\"labels\":[1],"), "pred.boxes[0]", "x2 < x1");
-    check(&edited("[20,0,30,10]", "[20,0,30,-10]"), "gt.boxes[1]", "y2 < y1");
-    check(&edited("\"scores\":[0.9]", "\"scores\":[1.5]"), "pred.scores[0]", "outside [0, 1]");
-    check(&edited("\"scores\":[0.9]", "\"scores\":[-0.1]"), "pred.scores[0]", "outside [0, 1]");
-    check(&edited("\"scores\":[0.9]", "\"scores\":[0.9,0.8]"), "pred.scores", "has 2 entries but pred.boxes has 1");
-    check(&edited("\"labels\":[1,2]", "\"labels\":[1]"), "gt.labels", "has 1 entries but gt.boxes has 2");
-    check(&edited("\"labels\":[1],", "\"labels\":[],"), "pred.labels", "has 0 entries");
-    check(&edited("\"graph\":[[0,1],[0,0]]", "\"graph\":[[0,1]]"), "gt.graph", "1 rows but there are 2 boxes");
-    check(&edited("\"graph\":[[0,1],[0,0]]", "\"graph\":[[0,1],[0]]"), "gt.graph[1]", "ragged");
-    check(&edited("\"graph\":[[0,1],[0,0]]", "\"graph\":[[0,3],[0,0]]"), "gt.graph[0][1]", "expected 0 or 1");
-    check(&edited("\"graph\":[[0.0]]", "\"graph\":[[0.0,0.5]]"), "pred.graph[0]", "ragged");
-    check(&edited("\"graph\":[[0.0]]", "\"graph\":[]"), "pred.graph", "0 rows");
-    check(&edited("\"graph\":[[0.0]]", "\"graph\":[[2.0]]"), "pred.graph[0][0]", "outside [0, 1]");
+    check(
+        &edited(
+            "[[0,0,10,10]],\"labels\":[1],",
+            "[[10,0,0,10]],\"labels\":[1],",
+        ),
+        "pred.boxes[0]",
+        "x2 < x1",
+    );
+    check(
+        &edited("[20,0,30,10]", "[20,0,30,-10]"),
+        "gt.boxes[1]",
+        "y2 < y1",
+    );
+    check(
+        &edited("\"scores\":[0.9]", "\"scores\":[1.5]"),
+        "pred.scores[0]",
+        "outside [0, 1]",
+    );
+    check(
+        &edited("\"scores\":[0.9]", "\"scores\":[-0.1]"),
+        "pred.scores[0]",
+        "outside [0, 1]",
+    );
+    check(
+        &edited("\"scores\":[0.9]", "\"scores\":[0.9,0.8]"),
+        "pred.scores",
+        "has 2 entries but pred.boxes has 1",
+    );
+    check(
+        &edited("\"labels\":[1,2]", "\"labels\":[1]"),
+        "gt.labels",
+        "has 1 entries but gt.boxes has 2",
+    );
+    check(
+        &edited("\"labels\":[1],", "\"labels\":[],"),
+        "pred.labels",
+        "has 0 entries",
+    );
+    check(
+        &edited("\"graph\":[[0,1],[0,0]]", "\"graph\":[[0,1]]"),
+        "gt.graph",
+        "1 rows but there are 2 boxes",
+    );
+    check(
+        &edited("\"graph\":[[0,1],[0,0]]", "\"graph\":[[0,1],[0]]"),
+        "gt.graph[1]",
+        "ragged",
+    );
+    check(
+        &edited("\"graph\":[[0,1],[0,0]]", "\"graph\":[[0,3],[0,0]]"),
+        "gt.graph[0][1]",
+        "expected 0 or 1",
+    );
+    check(
+        &edited("\"graph\":[[0.0]]", "\"graph\":[[0.0,0.5]]"),
+        "pred.graph[0]",
+        "ragged",
+    );
+    check(
+        &edited("\"graph\":[[0.0]]", "\"graph\":[]"),
+        "pred.graph",
+        "0 rows",
+    );
+    check(
+        &edited("\"graph\":[[0.0]]", "\"graph\":[[2.0]]"),
+        "pred.graph[0][0]",
+        "outside [0, 1]",
+    );
 }
 
 #[test]
@@ -65,15 +120,24 @@ fn nan_values_are_rejected() {
     r.pred.scores[0] = f64::NAN;
     let mut ev = Evaluator::new(EvalConfig::new(Protocol::D3g));
     let msg = ev.add(&r).unwrap_err().to_string();
-    assert!(msg.contains("record 1") && msg.contains("`pred.scores[0]`") && msg.contains("NaN"), "{msg}");
+    assert!(
+        msg.contains("record 1") && msg.contains("`pred.scores[0]`") && msg.contains("NaN"),
+        "{msg}"
+    );
     let mut r: ImageRecord = serde_json::from_str(GOOD).unwrap();
     r.pred.graph[0][0] = f64::NAN;
     let msg = ev.add(&r).unwrap_err().to_string();
-    assert!(msg.contains("`pred.graph[0][0]`") && msg.contains("NaN"), "{msg}");
+    assert!(
+        msg.contains("`pred.graph[0][0]`") && msg.contains("NaN"),
+        "{msg}"
+    );
     let mut r: ImageRecord = serde_json::from_str(GOOD).unwrap();
     r.gt.boxes[0][1] = f64::INFINITY;
     let msg = ev.add(&r).unwrap_err().to_string();
-    assert!(msg.contains("`gt.boxes[0]`") && msg.contains("non-finite"), "{msg}");
+    assert!(
+        msg.contains("`gt.boxes[0]`") && msg.contains("non-finite"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -81,12 +145,21 @@ fn malformed_lines_name_file_and_line() {
     for (bad, want) in [
         ("{\"image_id\": \"x\", ", "EOF"),
         ("not json", "expected"),
-        (&edited(",\"scores\":[0.9]", "") as &str, "missing field `scores`"),
-        (&edited("\"labels\":[1,2]", "\"labels\":[1,-2]") as &str, "invalid value"),
+        (
+            &edited(",\"scores\":[0.9]", "") as &str,
+            "missing field `scores`",
+        ),
+        (
+            &edited("\"labels\":[1,2]", "\"labels\":[1,-2]") as &str,
+            "invalid value",
+        ),
     ] {
         let (err, msg, path) = error_for(bad);
         assert!(matches!(err, MetricsError::Json { .. }), "{msg}");
-        assert!(msg.contains(&format!("{} line 2: malformed JSON record", path.display())), "{msg}");
+        assert!(
+            msg.contains(&format!("{} line 2: malformed JSON record", path.display())),
+            "{msg}"
+        );
         assert!(msg.contains(want), "{msg}");
         assert!(!msg.contains("line 1 column"), "{msg}");
     }
@@ -105,11 +178,22 @@ fn empty_and_missing_files() {
     let err = evaluate_jsonl(&path, &EvalConfig::new(Protocol::D3g)).unwrap_err();
     assert!(matches!(err, MetricsError::Io { .. }));
     assert!(err.to_string().contains("nope.jsonl"), "{err}");
-    let err = Evaluator::new(EvalConfig::new(Protocol::D3g)).finish().unwrap_err();
+    let err = Evaluator::new(EvalConfig::new(Protocol::D3g))
+        .finish()
+        .unwrap_err();
     assert!(matches!(err, MetricsError::NoImages));
     // blank lines between records are fine and do not shift line numbers
-    let path = write(dir.path(), "gaps.jsonl", &format!("\n{GOOD}\n\n{}\n", edited("\"scores\":[0.9]", "\"scores\":[9]")));
-    let err = evaluate_jsonl(&path, &EvalConfig::new(Protocol::D3g)).unwrap_err().to_string();
+    let path = write(
+        dir.path(),
+        "gaps.jsonl",
+        &format!(
+            "\n{GOOD}\n\n{}\n",
+            edited("\"scores\":[0.9]", "\"scores\":[9]")
+        ),
+    );
+    let err = evaluate_jsonl(&path, &EvalConfig::new(Protocol::D3g))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("gaps.jsonl line 4"), "{err}");
 }
 
@@ -120,7 +204,16 @@ fn invalid_settings_are_reported() {
     let r: ImageRecord = serde_json::from_str(GOOD).unwrap();
     let mut ev = Evaluator::new(cfg.clone());
     let err = ev.add(&r).unwrap_err();
-    assert!(matches!(err, MetricsError::Config { field: "score_thresh", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            MetricsError::Config {
+                field: "score_thresh",
+                ..
+            }
+        ),
+        "{err}"
+    );
     assert!(Evaluator::new(cfg).finish().is_err());
 }
 
@@ -132,14 +225,23 @@ fn no_gt_relation_or_object_gives_undefined_metrics_not_a_crash() {
     for protocol in [Protocol::D3g, Protocol::Clean] {
         let report = evaluate_jsonl(&path, &EvalConfig::new(protocol)).unwrap();
         let g = &report.overall;
-        assert_eq!((g.ap_rel, g.phrase_ap, g.recall_at_k, g.score), (None, None, None, None));
-        assert!(g.notes.iter().any(|n| n.contains("no GT relation")), "{:?}", g.notes);
+        assert_eq!(
+            (g.ap_rel, g.phrase_ap, g.recall_at_k, g.score),
+            (None, None, None, None)
+        );
+        assert!(
+            g.notes.iter().any(|n| n.contains("no GT relation")),
+            "{:?}",
+            g.notes
+        );
         assert!(g.map.is_some() && g.or.is_some());
         assert!(report.to_table().contains("note (overall): no GT relation"));
     }
     let empty_gt = r#"{"image_id":"e","gt":{"boxes":[],"labels":[],"graph":[]},"pred":{"boxes":[[0,0,5,5]],"labels":[3],"scores":[0.7],"graph":[[0]]}}"#;
     let path = write(dir.path(), "nogt.jsonl", &format!("{empty_gt}\n"));
-    let g = evaluate_jsonl(&path, &EvalConfig::new(Protocol::D3g)).unwrap().overall;
+    let g = evaluate_jsonl(&path, &EvalConfig::new(Protocol::D3g))
+        .unwrap()
+        .overall;
     assert_eq!((g.map, g.ap_rel, g.or, g.ia), (None, None, None, None));
     assert_eq!(g.notes.len(), 3, "{:?}", g.notes);
 }

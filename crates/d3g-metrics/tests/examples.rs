@@ -9,7 +9,9 @@ use std::path::PathBuf;
 use d3g_metrics::{evaluate_jsonl, EvalConfig, Evaluator, GroupReport, ImageRecord, Protocol};
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/metrics").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/metrics")
+        .join(name)
 }
 
 fn run(name: &str, cfg: &EvalConfig) -> GroupReport {
@@ -53,7 +55,15 @@ fn ex1_every_metric() {
         .iter()
         .map(|p| format!("({:.1}, {:.3})", p.recall, p.precision))
         .collect();
-    assert_eq!(pts, ["(0.5, 1.000)", "(0.5, 0.500)", "(1.0, 0.667)", "(1.0, 0.500)"]);
+    assert_eq!(
+        pts,
+        [
+            "(0.5, 1.000)",
+            "(0.5, 0.500)",
+            "(1.0, 0.667)",
+            "(1.0, 0.500)"
+        ]
+    );
     let want = 0.4 * g.ap_rel.unwrap() + 0.4 * g.phrase_ap.unwrap() + 0.2 * g.recall_at_k.unwrap();
     assert_eq!(g.score, Some(want));
     digits(g.score, "0.8667");
@@ -67,7 +77,10 @@ fn ex2_top50_truncation() {
         digits(g.ap_rel, "0.7576");
         assert!((g.ap_rel.unwrap() - 50.0 / 66.0).abs() < 1e-12);
         digits(g.recall_at_k, "0.3788");
-        assert_eq!((g.or, g.op, g.ia, g.map), (Some(1.0), Some(1.0), Some(1.0), Some(1.0)));
+        assert_eq!(
+            (g.or, g.op, g.ia, g.map),
+            (Some(1.0), Some(1.0), Some(1.0), Some(1.0))
+        );
     }
     // clean: no duplication, no cut; R@50 counts 50 relations
     let g = clean("ex2_distinct.jsonl");
@@ -101,7 +114,10 @@ fn tiny_boxes_iou_prime_degeneracy() {
     let g = d3g("tiny2.jsonl");
     digits(g.ap_rel, "0.0");
     digits(g.phrase_ap, "1.0");
-    assert_eq!((g.or, g.op, g.ia, g.map), (Some(1.0), Some(1.0), Some(1.0), Some(1.0)));
+    assert_eq!(
+        (g.or, g.op, g.ia, g.map),
+        (Some(1.0), Some(1.0), Some(1.0), Some(1.0))
+    );
     digits(d3g("tiny3.jsonl").ap_rel, "1.0");
     // clean: standard IoU, no degeneracy
     assert_eq!(clean("tiny2.jsonl").ap_rel, Some(1.0));
@@ -135,10 +151,21 @@ fn float32_coco_thresholds() {
 #[test]
 fn hard_coded_thresholds_equal_the_json() {
     let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture("coco_thresholds.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(fixture("coco_thresholds.json")).unwrap())
+            .unwrap();
     let list = |k: &str| -> Vec<f64> {
-        v[k].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+        v[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
     };
-    assert_eq!(list("iou_thresholds"), d3g_metrics::coco::TORCHMETRICS_IOU_THRESHOLDS);
-    assert_eq!(list("rec_thresholds"), d3g_metrics::coco::TORCHMETRICS_REC_THRESHOLDS);
+    assert_eq!(
+        list("iou_thresholds"),
+        d3g_metrics::coco::TORCHMETRICS_IOU_THRESHOLDS
+    );
+    assert_eq!(
+        list("rec_thresholds"),
+        d3g_metrics::coco::TORCHMETRICS_REC_THRESHOLDS
+    );
 }

@@ -27,7 +27,12 @@ fn perfect_set(seed: u64) -> Vec<ImageRecord> {
             let gt = common::grid_scene(&mut rng, n, 3, rel);
             let tied = rng.random_bool(0.3);
             let pred = common::perfect(&mut rng, &gt, tied);
-            ImageRecord { image_id: format!("{seed}/{k}"), subset: None, gt, pred }
+            ImageRecord {
+                image_id: format!("{seed}/{k}"),
+                subset: None,
+                gt,
+                pred,
+            }
         })
         .collect()
 }
@@ -62,7 +67,11 @@ fn perfect_prediction_scores_one_everywhere() {
                 ] {
                     one(v, &format!("{name} ({ctx})"));
                 }
-                assert_eq!((g.or, g.op, g.ia), (Some(1.0), Some(1.0), Some(1.0)), "{ctx}");
+                assert_eq!(
+                    (g.or, g.op, g.ia),
+                    (Some(1.0), Some(1.0), Some(1.0)),
+                    "{ctx}"
+                );
             }
         }
     }
@@ -74,7 +83,10 @@ fn transposing_the_predicted_graph_drops_ap_rel() {
         let records = perfect_set(seed);
         let flipped: Vec<ImageRecord> = records
             .iter()
-            .map(|r| ImageRecord { pred: common::transposed(&r.pred), ..r.clone() })
+            .map(|r| ImageRecord {
+                pred: common::transposed(&r.pred),
+                ..r.clone()
+            })
             .collect();
         for protocol in [Protocol::D3g, Protocol::Clean] {
             let cfg = EvalConfig::new(protocol);
@@ -118,13 +130,18 @@ fn same_metrics(a: &GroupReport, b: &GroupReport, ctx: &str) {
 #[test]
 fn transposing_gt_and_prediction_changes_nothing() {
     for seed in 0..4 {
-        let records: Vec<ImageRecord> = common::dataset(seed, 12, 12, 30, 4).into_iter().map(one_way).collect();
+        let records: Vec<ImageRecord> = common::dataset(seed, 12, 12, 30, 4)
+            .into_iter()
+            .map(one_way)
+            .collect();
         let flipped: Vec<ImageRecord> = records
             .iter()
             .map(|r| {
                 let n = r.gt.boxes.len();
                 let mut t = r.clone();
-                t.gt.graph = (0..n).map(|i| (0..n).map(|j| r.gt.graph[j][i]).collect()).collect();
+                t.gt.graph = (0..n)
+                    .map(|i| (0..n).map(|j| r.gt.graph[j][i]).collect())
+                    .collect();
                 t.pred = common::transposed(&r.pred);
                 t
             })
@@ -148,16 +165,29 @@ fn each_subset_is_scored_as_if_alone() {
         assert_eq!(report.subsets.len(), 3);
         assert_eq!(report.overall.images, 30);
         for g in &report.subsets {
-            let alone: Vec<ImageRecord> =
-                records.iter().filter(|r| r.subset.as_deref() == Some(&g.name)).cloned().collect();
+            let alone: Vec<ImageRecord> = records
+                .iter()
+                .filter(|r| r.subset.as_deref() == Some(&g.name))
+                .cloned()
+                .collect();
             let solo = evaluate(&alone, &cfg).group(&g.name).unwrap().clone();
             same_metrics(g, &solo, &format!("{protocol} {}", g.name));
         }
         // the overall group ignores subsets
-        let plain: Vec<ImageRecord> = records.iter().map(|r| ImageRecord { subset: None, ..r.clone() }).collect();
+        let plain: Vec<ImageRecord> = records
+            .iter()
+            .map(|r| ImageRecord {
+                subset: None,
+                ..r.clone()
+            })
+            .collect();
         let solo = evaluate(&plain, &cfg);
         assert!(solo.subsets.is_empty());
-        same_metrics(&report.overall, &solo.overall, &format!("{protocol} overall"));
+        same_metrics(
+            &report.overall,
+            &solo.overall,
+            &format!("{protocol} overall"),
+        );
     }
 }
 

@@ -31,7 +31,10 @@ fn python() -> Option<PathBuf> {
         return Some(py);
     }
     if std::env::var_os("CI").is_some() {
-        panic!("CI is set but {} cannot import pycocotools (run scripts/test.sh)", py.display());
+        panic!(
+            "CI is set but {} cannot import pycocotools (run scripts/test.sh)",
+            py.display()
+        );
     }
     eprintln!(
         "SKIPPED pycocotools cross-check: {} cannot import pycocotools; run scripts/test.sh \
@@ -69,11 +72,18 @@ fn cases(seed: u64) -> Vec<ImageRecord> {
                 let dx: f64 = rng.random_range(0.0..0.01);
                 b[2] += dx;
             }
-            ImageRecord { image_id: format!("{seed}/{k}"), subset: None, gt, pred }
+            ImageRecord {
+                image_id: format!("{seed}/{k}"),
+                subset: None,
+                gt,
+                pred,
+            }
         })
         .collect();
     // IoUs exactly at thresholds: GT [0,0,100,100] against [0,0,100,h]
-    let hs = [50.0, 55.0, 60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0, 95.0, 100.0];
+    let hs = [
+        50.0, 55.0, 60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0, 95.0, 100.0,
+    ];
     out.push(ImageRecord {
         image_id: format!("{seed}/thresholds"),
         subset: None,
@@ -112,7 +122,12 @@ fn cases(seed: u64) -> Vec<ImageRecord> {
 }
 
 fn empty_pred() -> Prediction {
-    Prediction { boxes: vec![], labels: vec![], scores: vec![], graph: vec![] }
+    Prediction {
+        boxes: vec![],
+        labels: vec![],
+        scores: vec![],
+        graph: vec![],
+    }
 }
 
 fn reference(py: &Path, cases: &Path, mode: &str, dir: &Path) -> serde_json::Value {
@@ -127,7 +142,11 @@ fn reference(py: &Path, cases: &Path, mode: &str, dir: &Path) -> serde_json::Val
         .arg(&out)
         .output()
         .expect("run python");
-    assert!(o.status.success(), "pycocotools_check.py failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "pycocotools_check.py failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap()
 }
 
@@ -148,9 +167,14 @@ fn coco_map_equals_pycocotools() {
         let records = cases(seed);
         let path = dir.path().join(format!("cases{seed}.jsonl"));
         std::fs::write(&path, common::to_jsonl(&records)).unwrap();
-        for (protocol, mode) in [(Protocol::D3g, "torchmetrics"), (Protocol::Clean, "pycocotools")] {
+        for (protocol, mode) in [
+            (Protocol::D3g, "torchmetrics"),
+            (Protocol::Clean, "pycocotools"),
+        ] {
             let want = reference(&py, &path, mode, dir.path());
-            let got = evaluate_jsonl(&path, &EvalConfig::new(protocol)).unwrap().overall;
+            let got = evaluate_jsonl(&path, &EvalConfig::new(protocol))
+                .unwrap()
+                .overall;
             let ctx = format!("seed {seed} {mode}");
             close(got.map, &want["map"], &format!("{ctx} map"));
             close(got.map_50, &want["map_50"], &format!("{ctx} map_50"));
@@ -158,7 +182,11 @@ fn coco_map_equals_pycocotools() {
             let per_class = want["per_class"].as_object().unwrap();
             assert_eq!(per_class.len(), got.per_class.len(), "{ctx}");
             for c in &got.per_class {
-                close(c.map, &per_class[&c.label.to_string()], &format!("{ctx} class {}", c.label));
+                close(
+                    c.map,
+                    &per_class[&c.label.to_string()],
+                    &format!("{ctx} class {}", c.label),
+                );
             }
         }
     }

@@ -1,6 +1,6 @@
-//! Detector speed: the paper's `detr_r50` + graph head forward at 512², batch 1, and the
-//! `cpu_small` training step (forward + backward, surrogate loss over every head) at batch
-//! 8, 128². Run with `RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 cargo bench -p d3g-model
+//! Detector speed: the paper's `detr_r50` + graph head forward at 512², batch 1 (and the
+//! detector alone), and the `cpu_small` training step (forward + backward, surrogate loss
+//! over every head) at batch 8, 128² (also at stride 8, and without the graph head). Run with `RAYON_NUM_THREADS=2 CANDLE_NUM_THREADS=1 cargo bench -p d3g-model
 //! --bench detr -- --warm-up-time 1 --measurement-time 3`.
 
 use candle_core::{DType, Device, Result, Tensor};
@@ -56,22 +56,31 @@ fn bench_detr(c: &mut Criterion) {
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
-    let mut det_only = cfg.clone();
-    det_only.detr.backbone.stride16 = true;
-    let model16 = build(&det_only);
-    group.bench_function("cpu_small_stride16/forward_backward/B8_128", |b| {
+    let mut stride8 = cfg.clone();
+    stride8.detr.backbone.stride16 = false;
+    let model8 = build(&stride8);
+    group.bench_function("cpu_small_stride8/forward_backward/B8_128", |b| {
         b.iter(|| {
-            let out = model16.forward(&x, true, true).unwrap();
+            let out = model8.forward(&x, true, true).unwrap();
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
-    drop((model, model16, x));
+    group.bench_function("cpu_small/detector_forward_backward/B8_128", |b| {
+        b.iter(|| {
+            let out = model.forward(&x, false, true).unwrap();
+            surrogate_loss(&out).unwrap().backward().unwrap()
+        })
+    });
+    drop((model, model8, x));
 
     let cfg = D3gConfig::detr_r50();
     let model = build(&cfg);
     let x = Tensor::randn(0f32, 1.0, (1, 3, 512, 512), &Device::Cpu).unwrap();
     group.bench_function("detr_r50/forward/B1_512", |b| {
         b.iter(|| model.forward(&x, true, false).unwrap())
+    });
+    group.bench_function("detr_r50/detector_forward/B1_512", |b| {
+        b.iter(|| model.forward(&x, false, false).unwrap())
     });
     group.finish();
 }

@@ -34,8 +34,11 @@ fn bench_layer(c: &mut Criterion) {
     group.sample_size(10);
     for (b, n, f, s) in [(1, 100, 256, 2), (8, 100, 256, 2), (8, 16, 128, 2)] {
         let vm = VarMap::new();
-        let layer = GraphTransformerLayer::new(&head_cfg(f, s, 1), VarBuilder::from_varmap(&vm, DType::F32, &dev))
-            .expect("layer builds");
+        let layer = GraphTransformerLayer::new(
+            &head_cfg(f, s, 1),
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+        )
+        .expect("layer builds");
         let h = Tensor::rand(0f32, 1.0, (b, n, f), &dev).expect("rand");
         let e = Tensor::rand(0f32, 1.0, (b, n, n, f), &dev).expect("rand");
         let id = format!("B{b}_N{n}_F{f}_S{s}");
@@ -61,8 +64,11 @@ fn bench_head(c: &mut Criterion) {
     // paper's head at batch 1 (L = 6, B = 8 would need ~10 GB for one backward pass).
     for (l, b, n, f, layers) in [(2, 8, 16, 128, 2), (6, 1, 100, 256, 2)] {
         let vm = VarMap::new();
-        let head = GraphHead::new(&head_cfg(f, 2, layers), VarBuilder::from_varmap(&vm, DType::F32, &dev))
-            .expect("head builds");
+        let head = GraphHead::new(
+            &head_cfg(f, 2, layers),
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+        )
+        .expect("head builds");
         let hs = Tensor::rand(0f32, 1.0, (l, b, n, f), &dev).expect("rand");
         let id = format!("L{l}_B{b}_N{n}_F{f}");
         group.bench_function(BenchmarkId::new("forward", &id), |bench| {

@@ -70,9 +70,16 @@ struct Args {
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     if args.module != "graph_head" {
-        bail!("unsupported --module {:?} (supported: graph_head)", args.module);
+        bail!(
+            "unsupported --module {:?} (supported: graph_head)",
+            args.module
+        );
     }
-    let edge_init = args.edge_init.as_deref().map(str::parse::<EdgeInit>).transpose()?;
+    let edge_init = args
+        .edge_init
+        .as_deref()
+        .map(str::parse::<EdgeInit>)
+        .transpose()?;
     let report = parity::run(&ParityArgs {
         heads: args.heads,
         weights: args.weights,

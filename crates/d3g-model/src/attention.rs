@@ -29,14 +29,17 @@ impl MultiheadAttention {
     /// Loads `in_proj_weight`, `in_proj_bias`, `out_proj.*` under `vb` (xavier weights, zero
     /// biases, as DETR initialises them).
     pub fn new(embed_dim: usize, num_heads: usize, dropout: f32, vb: VarBuilder) -> Result<Self> {
-        if num_heads == 0 || embed_dim % num_heads != 0 {
+        if num_heads == 0 || !embed_dim.is_multiple_of(num_heads) {
             candle_core::bail!("embed_dim {embed_dim} is not divisible by num_heads {num_heads}");
         }
         let d = embed_dim;
         let w = vb.get_with_hints((3 * d, d), "in_proj_weight", xavier(d, 3 * d))?;
         let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
         let part = |i: usize| -> Result<Linear> {
-            Ok(Linear::new(w.narrow(0, i * d, d)?, Some(b.narrow(0, i * d, d)?)))
+            Ok(Linear::new(
+                w.narrow(0, i * d, d)?,
+                Some(b.narrow(0, i * d, d)?),
+            ))
         };
         let out_vb = vb.pp("out_proj");
         let out_w = out_vb.get_with_hints((d, d), "weight", xavier(d, d))?;
@@ -53,7 +56,13 @@ impl MultiheadAttention {
     }
 
     /// `(B, Lq, d)` queries attend over `(B, Lk, d)` keys / values → `(B, Lq, d)`.
-    pub fn forward(&self, query: &Tensor, key: &Tensor, value: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        query: &Tensor,
+        key: &Tensor,
+        value: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
         let (b, lq, d) = query.dims3()?;
         let lk = key.dim(1)?;
         let heads = |x: Tensor, l: usize| -> Result<Tensor> {

@@ -78,12 +78,19 @@ impl BackboneConfig {
 
 /// torchvision's conv init: normal, std `√(2 / (Cout·k·k))`.
 fn kaiming_fan_out(c_out: usize, k: usize) -> Init {
-    Init::Randn { mean: 0.0, stdev: (2.0 / (c_out * k * k) as f64).sqrt() }
+    Init::Randn {
+        mean: 0.0,
+        stdev: (2.0 / (c_out * k * k) as f64).sqrt(),
+    }
 }
 
 /// A bias-free `k×k` convolution with torchvision's init.
 fn conv(c_in: usize, c_out: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    let cfg = Conv2dConfig { stride, padding: k / 2, dilation: 1 };
+    let cfg = Conv2dConfig {
+        stride,
+        padding: k / 2,
+        dilation: 1,
+    };
     Conv2d::new(c_in, c_out, k, cfg, false, kaiming_fan_out(c_out, k), vb)
 }
 
@@ -96,7 +103,10 @@ struct Downsample {
 
 impl Downsample {
     fn new(c_in: usize, c_out: usize, stride: usize, frozen: bool, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { conv: conv(c_in, c_out, 1, stride, vb.pp(0))?, bn: Norm2d::new(c_out, frozen, vb.pp(1))? })
+        Ok(Self {
+            conv: conv(c_in, c_out, 1, stride, vb.pp(0))?,
+            bn: Norm2d::new(c_out, frozen, vb.pp(1))?,
+        })
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -113,28 +123,67 @@ struct Block {
 }
 
 impl Block {
-    fn basic(c_in: usize, c_out: usize, stride: usize, frozen: bool, vb: VarBuilder) -> Result<Self> {
+    fn basic(
+        c_in: usize,
+        c_out: usize,
+        stride: usize,
+        frozen: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let layers = vec![
-            (conv(c_in, c_out, 3, stride, vb.pp("conv1"))?, Norm2d::new(c_out, frozen, vb.pp("bn1"))?),
-            (conv(c_out, c_out, 3, 1, vb.pp("conv2"))?, Norm2d::new(c_out, frozen, vb.pp("bn2"))?),
+            (
+                conv(c_in, c_out, 3, stride, vb.pp("conv1"))?,
+                Norm2d::new(c_out, frozen, vb.pp("bn1"))?,
+            ),
+            (
+                conv(c_out, c_out, 3, 1, vb.pp("conv2"))?,
+                Norm2d::new(c_out, frozen, vb.pp("bn2"))?,
+            ),
         ];
         let downsample = if stride != 1 || c_in != c_out {
-            Some(Downsample::new(c_in, c_out, stride, frozen, vb.pp("downsample"))?)
+            Some(Downsample::new(
+                c_in,
+                c_out,
+                stride,
+                frozen,
+                vb.pp("downsample"),
+            )?)
         } else {
             None
         };
         Ok(Self { layers, downsample })
     }
 
-    fn bottleneck(c_in: usize, width: usize, stride: usize, frozen: bool, vb: VarBuilder) -> Result<Self> {
+    fn bottleneck(
+        c_in: usize,
+        width: usize,
+        stride: usize,
+        frozen: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let c_out = width * 4;
         let layers = vec![
-            (conv(c_in, width, 1, 1, vb.pp("conv1"))?, Norm2d::new(width, frozen, vb.pp("bn1"))?),
-            (conv(width, width, 3, stride, vb.pp("conv2"))?, Norm2d::new(width, frozen, vb.pp("bn2"))?),
-            (conv(width, c_out, 1, 1, vb.pp("conv3"))?, Norm2d::new(c_out, frozen, vb.pp("bn3"))?),
+            (
+                conv(c_in, width, 1, 1, vb.pp("conv1"))?,
+                Norm2d::new(width, frozen, vb.pp("bn1"))?,
+            ),
+            (
+                conv(width, width, 3, stride, vb.pp("conv2"))?,
+                Norm2d::new(width, frozen, vb.pp("bn2"))?,
+            ),
+            (
+                conv(width, c_out, 1, 1, vb.pp("conv3"))?,
+                Norm2d::new(c_out, frozen, vb.pp("bn3"))?,
+            ),
         ];
         let downsample = if stride != 1 || c_in != c_out {
-            Some(Downsample::new(c_in, c_out, stride, frozen, vb.pp("downsample"))?)
+            Some(Downsample::new(
+                c_in,
+                c_out,
+                stride,
+                frozen,
+                vb.pp("downsample"),
+            )?)
         } else {
             None
         };
@@ -212,19 +261,33 @@ impl Backbone {
                     ]);
                     c_in = c;
                 }
-                Ok(Self { stem, stages, out_channels: c_in, stride })
+                Ok(Self {
+                    stem,
+                    stages,
+                    out_channels: c_in,
+                    stride,
+                })
             }
         }
     }
 
-    fn resnet(depths: &[usize; 4], bottleneck: bool, cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
+    fn resnet(
+        depths: &[usize; 4],
+        bottleneck: bool,
+        cfg: &BackboneConfig,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let frozen = cfg.frozen_bn;
         let stem = Stem {
             conv: Conv2d::new(
                 3,
                 64,
                 7,
-                Conv2dConfig { stride: 2, padding: 3, dilation: 1 },
+                Conv2dConfig {
+                    stride: 2,
+                    padding: 3,
+                    dilation: 1,
+                },
                 false,
                 kaiming_fan_out(64, 7),
                 vb.pp("conv1"),
@@ -253,7 +316,12 @@ impl Backbone {
             }
             stages.push(blocks);
         }
-        Ok(Self { stem, stages, out_channels: c_in, stride })
+        Ok(Self {
+            stem,
+            stages,
+            out_channels: c_in,
+            stride,
+        })
     }
 
     /// Feature map of `x` (B, 3, H, W): (B, [`out_channels`](Self::out_channels),

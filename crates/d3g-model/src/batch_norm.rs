@@ -16,7 +16,9 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var, WithDType};
+use candle_core::{
+    bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var, WithDType,
+};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
@@ -106,14 +108,29 @@ impl BatchNorm2d {
         let (b, c, h, w) = x.dims4()?;
         let count = b * h * w;
         if count < 2 {
-            bail!("batch norm in train mode needs more than one value per channel, got input {:?}", x.dims());
+            bail!(
+                "batch norm in train mode needs more than one value per channel, got input {:?}",
+                x.dims()
+            );
         }
-        let (y, mean, var) = if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+        let (y, mean, var) = if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)
+        {
             let stats = Arc::new(Mutex::new(None));
-            let op = BatchNormTrainOp { relu, stats: stats.clone() };
-            let y = x.contiguous()?.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, op)?;
-            let guard = stats.lock().map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
-            let Some(s) = guard.as_ref() else { bail!("batch norm forward did not record statistics") };
+            let op = BatchNormTrainOp {
+                relu,
+                stats: stats.clone(),
+            };
+            let y = x.contiguous()?.apply_op3(
+                &self.weight.contiguous()?,
+                &self.bias.contiguous()?,
+                op,
+            )?;
+            let guard = stats
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
+            let Some(s) = guard.as_ref() else {
+                bail!("batch norm forward did not record statistics")
+            };
             let dev = x.device();
             let mean = Tensor::from_vec(s.mean.clone(), c, dev)?;
             let var = Tensor::from_vec(s.var.clone(), c, dev)?;
@@ -121,7 +138,11 @@ impl BatchNorm2d {
         } else {
             let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let centered = x.broadcast_sub(&mean)?;
-            let var = centered.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
+            let var = centered
+                .sqr()?
+                .mean_keepdim(0)?
+                .mean_keepdim(2)?
+                .mean_keepdim(3)?;
             let normed = centered.broadcast_div(&(&var + EPS)?.sqrt()?)?;
             let shape = (1, c, 1, 1);
             let y = normed
@@ -176,14 +197,22 @@ impl Norm2d {
 pub fn channel_affine(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) -> Result<Tensor> {
     let c = x.dim(1)?;
     if scale.dims() != [c] || shift.dims() != [c] {
-        bail!("channel affine: scale {:?} / shift {:?} must have {c} entries", scale.dims(), shift.dims());
+        bail!(
+            "channel affine: scale {:?} / shift {:?} must have {c} entries",
+            scale.dims(),
+            shift.dims()
+        );
     }
     if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) && x.rank() == 4 {
         let op = ChannelAffineOp { relu };
-        return x.contiguous()?.apply_op3(&scale.contiguous()?, &shift.contiguous()?, op);
+        return x
+            .contiguous()?
+            .apply_op3(&scale.contiguous()?, &shift.contiguous()?, op);
     }
     let shape = (1, c, 1, 1);
-    let y = x.broadcast_mul(&scale.reshape(shape)?)?.broadcast_add(&shift.reshape(shape)?)?;
+    let y = x
+        .broadcast_mul(&scale.reshape(shape)?)?
+        .broadcast_add(&shift.reshape(shape)?)?;
     if relu {
         y.relu()
     } else {
@@ -219,9 +248,14 @@ fn channel_stats<T: WithDType>(x: &[T], (b, c, hw): (usize, usize, usize)) -> St
         .into_par_iter()
         .map(|ch| {
             let planes = (0..b).map(|bi| &x[(bi * c + ch) * hw..(bi * c + ch + 1) * hw]);
-            let sum: f64 = planes.clone().map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>()).sum();
+            let sum: f64 = planes
+                .clone()
+                .map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>())
+                .sum();
             let mean = sum / m;
-            let ss: f64 = planes.map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>()).sum();
+            let ss: f64 = planes
+                .map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>())
+                .sum();
             (mean, ss / m)
         })
         .unzip();
@@ -229,15 +263,25 @@ fn channel_stats<T: WithDType>(x: &[T], (b, c, hw): (usize, usize, usize)) -> St
 }
 
 /// Writes `y = x·a[c] + s[c]` (ReLU optional) plane by plane.
-fn affine_planes<T: WithDType>(x: &[T], a: &[T], s: &[T], c: usize, hw: usize, relu: bool) -> Vec<T> {
+fn affine_planes<T: WithDType>(
+    x: &[T],
+    a: &[T],
+    s: &[T],
+    c: usize,
+    hw: usize,
+    relu: bool,
+) -> Vec<T> {
     let mut y = vec![T::zero(); x.len()];
-    y.par_chunks_mut(hw.max(1)).zip(x.par_chunks(hw.max(1))).enumerate().for_each(|(p, (yo, xi))| {
-        let (a, s) = (a[p % c], s[p % c]);
-        for (o, &v) in yo.iter_mut().zip(xi) {
-            let r = v * a + s;
-            *o = if relu && r < T::zero() { T::zero() } else { r };
-        }
-    });
+    y.par_chunks_mut(hw.max(1))
+        .zip(x.par_chunks(hw.max(1)))
+        .enumerate()
+        .for_each(|(p, (yo, xi))| {
+            let (a, s) = (a[p % c], s[p % c]);
+            for (o, &v) in yo.iter_mut().zip(xi) {
+                let r = v * a + s;
+                *o = if relu && r < T::zero() { T::zero() } else { r };
+            }
+        });
     y
 }
 
@@ -262,15 +306,25 @@ impl CustomOp3 for BatchNormTrainOp {
             let w = cpu_slice::<T>(s2, l2, "batch norm weight")?;
             let b = cpu_slice::<T>(s3, l3, "batch norm bias")?;
             if w.len() != c || b.len() != c {
-                bail!("batch norm: weight/bias have {}/{} entries for {c} channels", w.len(), b.len());
+                bail!(
+                    "batch norm: weight/bias have {}/{} entries for {c} channels",
+                    w.len(),
+                    b.len()
+                );
             }
             let st = channel_stats(x, dims);
             let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + EPS).sqrt()).collect();
-            let a: Vec<T> = (0..c).map(|i| T::from_f64(w[i].to_f64() * inv[i])).collect();
-            let s: Vec<T> =
-                (0..c).map(|i| T::from_f64(b[i].to_f64() - st.mean[i] * w[i].to_f64() * inv[i])).collect();
+            let a: Vec<T> = (0..c)
+                .map(|i| T::from_f64(w[i].to_f64() * inv[i]))
+                .collect();
+            let s: Vec<T> = (0..c)
+                .map(|i| T::from_f64(b[i].to_f64() - st.mean[i] * w[i].to_f64() * inv[i]))
+                .collect();
             let y = affine_planes(x, &a, &s, c, hw, self.relu);
-            *self.stats.lock().map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))? =
+            *self
+                .stats
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))? =
                 Some(st);
             Ok((T::to_cpu_storage_owned(y), l1.shape().clone()))
         })
@@ -284,8 +338,13 @@ impl CustomOp3 for BatchNormTrainOp {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let guard = self.stats.lock().map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
-        let Some(st) = guard.as_ref() else { bail!("batch norm backward before forward") };
+        let guard = self
+            .stats
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
+        let Some(st) = guard.as_ref() else {
+            bail!("batch norm backward before forward")
+        };
         match x.dtype() {
             DType::F32 => bn_backward::<f32>(x, w, res, grad, st, self.relu),
             DType::F64 => bn_backward::<f64>(x, w, res, grad, st, self.relu),
@@ -362,7 +421,8 @@ fn bn_backward<T: WithDType>(
     } else {
         None
     };
-    let to_t = |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
+    let to_t =
+        |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
     Ok((dx, Some(to_t(dgamma)?), Some(to_t(dbeta)?)))
 }
 
@@ -391,9 +451,16 @@ impl CustomOp3 for ChannelAffineOp {
             let a = cpu_slice::<T>(s2, l2, "channel affine scale")?;
             let s = cpu_slice::<T>(s3, l3, "channel affine shift")?;
             if a.len() != c || s.len() != c {
-                bail!("channel affine: scale/shift have {}/{} entries for {c} channels", a.len(), s.len());
+                bail!(
+                    "channel affine: scale/shift have {}/{} entries for {c} channels",
+                    a.len(),
+                    s.len()
+                );
             }
-            Ok((T::to_cpu_storage_owned(affine_planes(x, a, s, c, hw, self.relu)), l1.shape().clone()))
+            Ok((
+                T::to_cpu_storage_owned(affine_planes(x, a, s, c, hw, self.relu)),
+                l1.shape().clone(),
+            ))
         })
     }
 
@@ -428,10 +495,13 @@ fn affine_backward<T: WithDType>(
     let dx = if x.track_op() {
         let a = cpu_vec::<T>(scale, "channel affine scale")?;
         let mut dx = vec![T::zero(); g.len()];
-        dx.par_chunks_mut(hw.max(1)).zip(g.par_chunks(hw.max(1))).enumerate().for_each(|(p, (o, gi))| {
-            let a = a[p % c];
-            o.iter_mut().zip(gi).for_each(|(o, &gv)| *o = gv * a);
-        });
+        dx.par_chunks_mut(hw.max(1))
+            .zip(g.par_chunks(hw.max(1)))
+            .enumerate()
+            .for_each(|(p, (o, gi))| {
+                let a = a[p % c];
+                o.iter_mut().zip(gi).for_each(|(o, &gv)| *o = gv * a);
+            });
         Some(Tensor::from_vec(dx, x.shape(), dev)?)
     } else {
         None
@@ -454,8 +524,17 @@ fn affine_backward<T: WithDType>(
             (sg, sgx)
         })
         .unzip();
-    let to_t = |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
-    let dscale = if scale.track_op() { Some(to_t(dscale)?) } else { None };
-    let dshift = if shift.track_op() { Some(to_t(dshift)?) } else { None };
+    let to_t =
+        |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
+    let dscale = if scale.track_op() {
+        Some(to_t(dscale)?)
+    } else {
+        None
+    };
+    let dshift = if shift.track_op() {
+        Some(to_t(dshift)?)
+    } else {
+        None
+    };
     Ok((dx, dscale, dshift))
 }

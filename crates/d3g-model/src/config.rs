@@ -67,7 +67,10 @@ pub struct D3gConfig {
 }
 
 fn bad(field: &str, reason: impl Into<String>) -> ModelError {
-    ModelError::Config { field: field.to_string(), reason: reason.into() }
+    ModelError::Config {
+        field: field.to_string(),
+        reason: reason.into(),
+    }
 }
 
 /// Output stride of a backbone configuration, as [`crate::backbone::Backbone::stride`] will
@@ -77,7 +80,9 @@ pub fn backbone_stride(cfg: &BackboneConfig) -> usize {
     match &cfg.kind {
         BackboneKind::Small { channels } => {
             let target = if cfg.stride16 { 16 } else { 8 };
-            channels.iter().fold(2, |s, _| if s < target { s * 2 } else { s })
+            channels
+                .iter()
+                .fold(2, |s, _| if s < target { s * 2 } else { s })
         }
         _ if cfg.stride16 => 16,
         _ => 32,
@@ -89,7 +94,11 @@ impl DetrConfig {
     /// 100 learned queries, 98 classes, dropout 0.1, 512² input.
     pub fn detr_r50() -> Self {
         Self {
-            backbone: BackboneConfig { kind: BackboneKind::ResNet50, stride16: false, frozen_bn: true },
+            backbone: BackboneConfig {
+                kind: BackboneKind::ResNet50,
+                stride16: false,
+                frozen_bn: true,
+            },
             hidden_dim: 256,
             nheads: 8,
             enc_layers: 6,
@@ -104,14 +113,22 @@ impl DetrConfig {
         }
     }
 
-    /// The default CPU training detector: the small 32/48/96/160 CNN at stride 8, d=128,
-    /// 8 heads, 2+2 layers, FFN 512, 20 two-stage queries, 98 classes, no dropout
-    /// (deterministic training), 128² input.
+    /// The default CPU training detector: the small 32/48/96/160 CNN at stride 16 (8×8
+    /// tokens), d=128, 8 heads, 2+2 layers, FFN 512, 20 two-stage queries, 98 classes, no
+    /// dropout (deterministic training), 128² input.
+    ///
+    /// Stride 16 rather than 8: the convergence notes find stride 8 better per iteration
+    /// (COCO mAP .41 vs .24 at 2,000 iterations) at 1.5× the PyTorch cost, but here a stride-8
+    /// training step measured ~2.8× a stride-16 one (`docs/benchmarks.md`, Detector), so in a
+    /// fixed CPU budget stride 16 runs ~2.8× more iterations, which the notes' table favours
+    /// (mAP@50 .48 after 1,000 stride-8 iterations vs ≈ .70 after 2,800 stride-16 ones).
     pub fn cpu_small() -> Self {
         Self {
             backbone: BackboneConfig {
-                kind: BackboneKind::Small { channels: vec![32, 48, 96, 160] },
-                stride16: false,
+                kind: BackboneKind::Small {
+                    channels: vec![32, 48, 96, 160],
+                },
+                stride16: true,
                 frozen_bn: false,
             },
             hidden_dim: 128,
@@ -134,7 +151,9 @@ impl DetrConfig {
     pub fn tiny() -> Self {
         Self {
             backbone: BackboneConfig {
-                kind: BackboneKind::Small { channels: vec![8, 8, 16, 16] },
+                kind: BackboneKind::Small {
+                    channels: vec![8, 8, 16, 16],
+                },
                 stride16: false,
                 frozen_bn: false,
             },
@@ -160,11 +179,17 @@ impl DetrConfig {
     /// Checks every rule; the first broken one is returned.
     pub fn validate(&self) -> Result<()> {
         self.backbone.validate()?;
-        if self.hidden_dim == 0 || self.hidden_dim % 2 != 0 {
+        if self.hidden_dim == 0 || !self.hidden_dim.is_multiple_of(2) {
             return Err(bad("detr.hidden_dim", format!("must be a positive even number (sine encoding uses hidden_dim / 2 per axis), got {}", self.hidden_dim)));
         }
-        if self.nheads == 0 || self.hidden_dim % self.nheads != 0 {
-            return Err(bad("detr.nheads", format!("must be positive and divide hidden_dim {}, got {}", self.hidden_dim, self.nheads)));
+        if self.nheads == 0 || !self.hidden_dim.is_multiple_of(self.nheads) {
+            return Err(bad(
+                "detr.nheads",
+                format!(
+                    "must be positive and divide hidden_dim {}, got {}",
+                    self.hidden_dim, self.nheads
+                ),
+            ));
         }
         if self.dec_layers == 0 {
             return Err(bad("detr.dec_layers", "must be at least 1"));
@@ -173,7 +198,10 @@ impl DetrConfig {
             return Err(bad("detr.dim_feedforward", "must be positive"));
         }
         if !(0.0..1.0).contains(&self.dropout) {
-            return Err(bad("detr.dropout", format!("must be in [0, 1), got {}", self.dropout)));
+            return Err(bad(
+                "detr.dropout",
+                format!("must be in [0, 1), got {}", self.dropout),
+            ));
         }
         if self.num_queries == 0 {
             return Err(bad("detr.num_queries", "must be at least 1"));
@@ -182,12 +210,24 @@ impl DetrConfig {
             return Err(bad("detr.num_classes", "must be at least 1"));
         }
         let stride = backbone_stride(&self.backbone);
-        if self.image_size == 0 || self.image_size % stride != 0 {
-            return Err(bad("detr.image_size", format!("must be a positive multiple of the backbone stride {stride}, got {}", self.image_size)));
+        if self.image_size == 0 || !self.image_size.is_multiple_of(stride) {
+            return Err(bad(
+                "detr.image_size",
+                format!(
+                    "must be a positive multiple of the backbone stride {stride}, got {}",
+                    self.image_size
+                ),
+            ));
         }
         let tokens = self.feature_size() * self.feature_size();
         if self.query_selection == QuerySelection::TwoStage && self.num_queries > tokens {
-            return Err(bad("detr.num_queries", format!("two-stage selection picks queries among the {tokens} encoder tokens, got {}", self.num_queries)));
+            return Err(bad(
+                "detr.num_queries",
+                format!(
+                    "two-stage selection picks queries among the {tokens} encoder tokens, got {}",
+                    self.num_queries
+                ),
+            ));
         }
         Ok(())
     }
@@ -218,7 +258,12 @@ impl D3gConfig {
         Self { detr, graph }
     }
 
-    fn graph_for(detr: &DetrConfig, hidden_dim: usize, num_heads: usize, num_layers: usize) -> GraphHeadConfig {
+    fn graph_for(
+        detr: &DetrConfig,
+        hidden_dim: usize,
+        num_heads: usize,
+        num_layers: usize,
+    ) -> GraphHeadConfig {
         GraphHeadConfig {
             in_dim: detr.hidden_dim,
             hidden_dim,
@@ -235,7 +280,13 @@ impl D3gConfig {
         self.detr.validate()?;
         self.graph.validate()?;
         if self.graph.in_dim != self.detr.hidden_dim {
-            return Err(bad("graph.in_dim", format!("must equal detr.hidden_dim {} (the head reads decoder outputs), got {}", self.detr.hidden_dim, self.graph.in_dim)));
+            return Err(bad(
+                "graph.in_dim",
+                format!(
+                    "must equal detr.hidden_dim {} (the head reads decoder outputs), got {}",
+                    self.detr.hidden_dim, self.graph.in_dim
+                ),
+            ));
         }
         Ok(())
     }

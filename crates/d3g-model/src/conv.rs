@@ -37,7 +37,11 @@ pub struct Conv2dConfig {
 
 impl Default for Conv2dConfig {
     fn default() -> Self {
-        Self { stride: 1, padding: 0, dilation: 1 }
+        Self {
+            stride: 1,
+            padding: 0,
+            dilation: 1,
+        }
     }
 }
 
@@ -75,7 +79,10 @@ impl Conv2d {
             vb.get_with_hints((out_channels, in_channels, kernel, kernel), "weight", init)?;
         let bias = if bias {
             let bound = 1.0 / ((in_channels * kernel * kernel) as f64).sqrt();
-            let init = Init::Uniform { lo: -bound, up: bound };
+            let init = Init::Uniform {
+                lo: -bound,
+                up: bound,
+            };
             Some(vb.get_with_hints(out_channels, "bias", init)?)
         } else {
             None
@@ -137,9 +144,14 @@ pub fn conv2d_with(
         return x.conv2d(kernel, cfg.padding, cfg.stride, cfg.dilation, 1);
     }
     if x.dtype() != kernel.dtype() || !matches!(x.dtype(), DType::F32 | DType::F64) {
-        bail!("conv2d: input {:?} and kernel {:?} must both be f32 or f64", x.dtype(), kernel.dtype());
+        bail!(
+            "conv2d: input {:?} and kernel {:?} must both be f32 or f64",
+            x.dtype(),
+            kernel.dtype()
+        );
     }
-    x.contiguous()?.apply_op2(&kernel.contiguous()?, ConvOp { cfg, par })
+    x.contiguous()?
+        .apply_op2(&kernel.contiguous()?, ConvOp { cfg, par })
 }
 
 /// Shapes of one convolution, checked.
@@ -175,7 +187,18 @@ impl Geometry {
         }
         let ho = (h + 2 * cfg.padding - span_h) / cfg.stride + 1;
         let wo = (w + 2 * cfg.padding - span_w) / cfg.stride + 1;
-        Ok(Self { b, c_in, h, w, c_out, kh, kw, cfg, ho, wo })
+        Ok(Self {
+            b,
+            c_in,
+            h,
+            w,
+            c_out,
+            kh,
+            kw,
+            cfg,
+            ho,
+            wo,
+        })
     }
 
     /// Rows of the column matrix.
@@ -196,8 +219,15 @@ impl Geometry {
     fn valid_range(off: isize, s: usize, len: usize, out: usize) -> (usize, usize) {
         let s = s as isize;
         let lo = if off >= 0 { 0 } else { (-off + s - 1) / s };
-        let hi = if off >= len as isize { 0 } else { (len as isize - 1 - off) / s + 1 };
-        let (lo, hi) = (lo.min(out as isize) as usize, hi.clamp(0, out as isize) as usize);
+        let hi = if off >= len as isize {
+            0
+        } else {
+            (len as isize - 1 - off) / s + 1
+        };
+        let (lo, hi) = (
+            lo.min(out as isize) as usize,
+            hi.clamp(0, out as isize) as usize,
+        );
         (lo, hi.max(lo))
     }
 
@@ -344,13 +374,23 @@ fn for_each_image<T: Send>(
     f: impl Fn(usize, &mut [T]) + Sync + Send,
 ) {
     match par {
-        ConvParallelism::Batch => out.par_chunks_mut(per_image).enumerate().for_each(|(b, o)| f(b, o)),
-        ConvParallelism::Gemm => out.chunks_mut(per_image).enumerate().for_each(|(b, o)| f(b, o)),
+        ConvParallelism::Batch => out
+            .par_chunks_mut(per_image)
+            .enumerate()
+            .for_each(|(b, o)| f(b, o)),
+        ConvParallelism::Gemm => out
+            .chunks_mut(per_image)
+            .enumerate()
+            .for_each(|(b, o)| f(b, o)),
     }
 }
 
 /// The contiguous slice of a CPU storage described by `l`.
-pub(crate) fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [T]> {
+pub(crate) fn cpu_slice<'a, T: WithDType>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> Result<&'a [T]> {
     let data = s.as_slice::<T>()?;
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&data[a..b]),
@@ -409,7 +449,11 @@ fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParalleli
     let img = g.c_in * g.h * g.w;
     let partial = |images: std::ops::Range<usize>, gp: Parallelism| {
         let mut dw = vec![T::zero(); g.c_out * k];
-        let mut col = if g.is_pointwise() { Vec::new() } else { vec![T::zero(); k * n] };
+        let mut col = if g.is_pointwise() {
+            Vec::new()
+        } else {
+            vec![T::zero(); k * n]
+        };
         for (i, b) in images.enumerate() {
             let xb = &x[b * img..(b + 1) * img];
             let cols: &[T] = if g.is_pointwise() {
@@ -419,7 +463,16 @@ fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParalleli
                 &col
             };
             let dyb = &dy[b * g.c_out * n..(b + 1) * g.c_out * n];
-            matmul((g.c_out, k, n), &mut dw, i > 0, dyb, (n, 1), cols, (1, n), gp);
+            matmul(
+                (g.c_out, k, n),
+                &mut dw,
+                i > 0,
+                dyb,
+                (n, 1),
+                cols,
+                (1, n),
+                gp,
+            );
         }
         dw
     };
@@ -454,7 +507,11 @@ macro_rules! by_dtype {
                 type $t = f64;
                 $body
             }
-            other => bail!("{}: unsupported dtype {:?}", $op, candle_core::backend::BackendStorage::dtype(other)),
+            other => bail!(
+                "{}: unsupported dtype {:?}",
+                $op,
+                candle_core::backend::BackendStorage::dtype(other)
+            ),
         }
     };
 }
@@ -471,7 +528,13 @@ impl CustomOp2 for ConvOp {
         "d3g-conv2d"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let g = Geometry::new(l1.dims(), l2.dims(), self.cfg)?;
         let shape = Shape::from((g.b, g.c_out, g.ho, g.wo));
         by_dtype!(s1, self.name(), |T| {
@@ -481,16 +544,30 @@ impl CustomOp2 for ConvOp {
         })
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
         let dx = if x.track_op() {
-            let op = ConvInputGradOp { cfg: self.cfg, par: self.par, input_hw: (x.dim(2)?, x.dim(3)?) };
+            let op = ConvInputGradOp {
+                cfg: self.cfg,
+                par: self.par,
+                input_hw: (x.dim(2)?, x.dim(3)?),
+            };
             Some(w.apply_op2_no_bwd(&grad, &op)?)
         } else {
             None
         };
         let dw = if w.track_op() {
-            let op = ConvKernelGradOp { cfg: self.cfg, par: self.par, kernel_hw: (w.dim(2)?, w.dim(3)?) };
+            let op = ConvKernelGradOp {
+                cfg: self.cfg,
+                par: self.par,
+                kernel_hw: (w.dim(2)?, w.dim(3)?),
+            };
             Some(x.apply_op2_no_bwd(&grad, &op)?)
         } else {
             None
@@ -511,7 +588,13 @@ impl CustomOp2 for ConvInputGradOp {
         "d3g-conv2d-input-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (kd, gd) = (l1.dims(), l2.dims());
         let (&[_, c_in, _, _], &[b, _, _, _]) = (kd, gd) else {
             bail!("conv2d input grad: bad shapes {kd:?} {gd:?}");
@@ -519,12 +602,18 @@ impl CustomOp2 for ConvInputGradOp {
         let (h, w) = self.input_hw;
         let g = Geometry::new(&[b, c_in, h, w], kd, self.cfg)?;
         if gd != [g.b, g.c_out, g.ho, g.wo] {
-            bail!("conv2d input grad: gradient shape {gd:?} does not match the output {:?}", [g.b, g.c_out, g.ho, g.wo]);
+            bail!(
+                "conv2d input grad: gradient shape {gd:?} does not match the output {:?}",
+                [g.b, g.c_out, g.ho, g.wo]
+            );
         }
         by_dtype!(s1, self.name(), |T| {
             let k = cpu_slice::<T>(s1, l1, "conv2d kernel")?;
             let dy = cpu_slice::<T>(s2, l2, "conv2d output gradient")?;
-            Ok((T::to_cpu_storage_owned(input_grad(&g, k, dy, self.par)), Shape::from((b, c_in, h, w))))
+            Ok((
+                T::to_cpu_storage_owned(input_grad(&g, k, dy, self.par)),
+                Shape::from((b, c_in, h, w)),
+            ))
         })
     }
 }
@@ -541,7 +630,13 @@ impl CustomOp2 for ConvKernelGradOp {
         "d3g-conv2d-kernel-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (xd, gd) = (l1.dims(), l2.dims());
         let (&[_, c_in, _, _], &[_, c_out, _, _]) = (xd, gd) else {
             bail!("conv2d kernel grad: bad shapes {xd:?} {gd:?}");
@@ -549,12 +644,18 @@ impl CustomOp2 for ConvKernelGradOp {
         let (kh, kw) = self.kernel_hw;
         let g = Geometry::new(xd, &[c_out, c_in, kh, kw], self.cfg)?;
         if gd != [g.b, g.c_out, g.ho, g.wo] {
-            bail!("conv2d kernel grad: gradient shape {gd:?} does not match the output {:?}", [g.b, g.c_out, g.ho, g.wo]);
+            bail!(
+                "conv2d kernel grad: gradient shape {gd:?} does not match the output {:?}",
+                [g.b, g.c_out, g.ho, g.wo]
+            );
         }
         by_dtype!(s1, self.name(), |T| {
             let x = cpu_slice::<T>(s1, l1, "conv2d input")?;
             let dy = cpu_slice::<T>(s2, l2, "conv2d output gradient")?;
-            Ok((T::to_cpu_storage_owned(kernel_grad(&g, x, dy, self.par)), Shape::from((c_out, c_in, kh, kw))))
+            Ok((
+                T::to_cpu_storage_owned(kernel_grad(&g, x, dy, self.par)),
+                Shape::from((c_out, c_in, kh, kw)),
+            ))
         })
     }
 }

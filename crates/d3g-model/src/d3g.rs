@@ -106,7 +106,13 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
         let (arg, best) = p
             .iter()
             .enumerate()
-            .fold((0usize, f64::NEG_INFINITY), |acc, (i, &v)| if v > acc.1 { (i, v) } else { acc });
+            .fold((0usize, f64::NEG_INFINITY), |acc, (i, &v)| {
+                if v > acc.1 {
+                    (i, v)
+                } else {
+                    acc
+                }
+            });
         labels.push(arg as u32);
         scores.push(best);
     }
@@ -114,7 +120,12 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
         .into_iter()
         .map(|r| {
             let (cx, cy, w, h) = (r[0], r[1], r[2], r[3]);
-            [(cx - w / 2.0) * width, (cy - h / 2.0) * height, (cx + w / 2.0) * width, (cy + h / 2.0) * height]
+            [
+                (cx - w / 2.0) * width,
+                (cy - h / 2.0) * height,
+                (cx + w / 2.0) * width,
+                (cy + h / 2.0) * height,
+            ]
         })
         .collect();
     let blocked_by = match &out.graph_logits {
@@ -130,5 +141,10 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
         }
         None => Vec::new(),
     };
-    Ok(Detections { boxes, labels, scores, blocked_by })
+    Ok(Detections {
+        boxes,
+        labels,
+        scores,
+        blocked_by,
+    })
 }

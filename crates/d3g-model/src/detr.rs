@@ -65,8 +65,22 @@ impl Detr {
         let input_proj = {
             let vb = vb.pp("input_proj");
             let bound = 1.0 / (c as f64).sqrt();
-            let w = vb.get_with_hints((d, c, 1, 1), "weight", Init::Uniform { lo: -bound, up: bound })?;
-            let b = vb.get_with_hints(d, "bias", Init::Uniform { lo: -bound, up: bound })?;
+            let w = vb.get_with_hints(
+                (d, c, 1, 1),
+                "weight",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?;
+            let b = vb.get_with_hints(
+                d,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?;
             Linear::new(w.reshape((d, c))?, Some(b))
         };
         let tcfg = TransformerConfig {
@@ -84,7 +98,10 @@ impl Detr {
                 query_embed: vb.pp("query_embed").get_with_hints(
                     (cfg.num_queries, d),
                     "weight",
-                    Init::Randn { mean: 0.0, stdev: 1.0 },
+                    Init::Randn {
+                        mean: 0.0,
+                        stdev: 1.0,
+                    },
                 )?,
             },
             QuerySelection::TwoStage => Queries::TwoStage(TwoStageQueries::new(

@@ -11,7 +11,10 @@ use candle_nn::{Init, Linear, VarBuilder};
 /// (weight and bias uniform in `±1/sqrt(in_dim)`).
 pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
     let bound = 1.0 / (in_dim as f64).sqrt();
-    let init = Init::Uniform { lo: -bound, up: bound };
+    let init = Init::Uniform {
+        lo: -bound,
+        up: bound,
+    };
     let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
     let bias = vb.get_with_hints(out_dim, "bias", init)?;
     Ok(Linear::new(weight, Some(bias)))
@@ -27,7 +30,14 @@ pub fn xavier(fan_in: usize, fan_out: usize) -> Init {
 pub fn linear_xavier(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
     let weight = vb.get_with_hints((out_dim, in_dim), "weight", xavier(in_dim, out_dim))?;
     let bound = 1.0 / (in_dim as f64).sqrt();
-    let bias = vb.get_with_hints(out_dim, "bias", Init::Uniform { lo: -bound, up: bound })?;
+    let bias = vb.get_with_hints(
+        out_dim,
+        "bias",
+        Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )?;
     Ok(Linear::new(weight, Some(bias)))
 }
 
@@ -53,7 +63,11 @@ impl Mlp {
         let layers = (0..num_layers)
             .map(|i| {
                 let n = if i == 0 { input_dim } else { hidden_dim };
-                let k = if i + 1 == num_layers { output_dim } else { hidden_dim };
+                let k = if i + 1 == num_layers {
+                    output_dim
+                } else {
+                    hidden_dim
+                };
                 linear(n, k, vb.pp(i))
             })
             .collect::<Result<Vec<_>>>()?;

@@ -77,7 +77,10 @@ mod tests {
         let x = Var::from_slice(&[1.0f32, 2.0, 3.0, -1.0, 0.5, 0.0], (2, 3), &dev)?;
         let ours = softmax(x.as_tensor(), D::Minus1)?;
         let fused = candle_nn::ops::softmax_last_dim(x.as_tensor())?;
-        let diff = (ours.clone() - fused)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let diff = (ours.clone() - fused)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
         assert!(diff < 1e-6);
         let w = Tensor::new(&[[1.0f32, 0.0, 2.0], [0.0, 3.0, 1.0]], &dev)?;
         let grads = (ours * w)?.sum_all()?.backward()?;
@@ -94,7 +97,10 @@ mod tests {
         let b = Tensor::new(&[0.1f32, 0.0, -0.2], &dev)?;
         let ours = layer_norm(x.as_tensor(), &w, &b, 1e-5)?;
         let fused = candle_nn::ops::layer_norm(x.as_tensor(), &w, &b, 1e-5)?;
-        let diff = (ours.clone() - fused)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let diff = (ours.clone() - fused)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
         assert!(diff < 1e-5, "{diff}");
         let m = Tensor::new(&[[1.0f32, 0.0, 2.0], [0.0, 3.0, 1.0]], &dev)?;
         let grads = (ours * m)?.sum_all()?.backward()?;

@@ -5,7 +5,9 @@
 //! the gradient of each output goes to the first maximum of its window in row-major order
 //! (PyTorch's tie rule). On other devices, only the unpadded case falls back to candle.
 
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType,
+};
 use rayon::prelude::*;
 
 use crate::conv::{by_dtype, cpu_slice};
@@ -24,7 +26,11 @@ pub struct MaxPool2dConfig {
 impl MaxPool2dConfig {
     /// ResNet's stem pool: 3×3, stride 2, padding 1.
     pub fn resnet_stem() -> Self {
-        Self { kernel: 3, stride: 2, padding: 1 }
+        Self {
+            kernel: 3,
+            stride: 2,
+            padding: 1,
+        }
     }
 
     /// Output side for an input side `n`.
@@ -57,7 +63,12 @@ pub fn max_pool2d(x: &Tensor, cfg: MaxPool2dConfig) -> Result<Tensor> {
 }
 
 /// For every output of one plane, the flat index of its window's first maximum.
-fn argmax_plane<T: WithDType>(x: &[T], (h, w): (usize, usize), cfg: MaxPool2dConfig, out: &mut [usize]) {
+fn argmax_plane<T: WithDType>(
+    x: &[T],
+    (h, w): (usize, usize),
+    cfg: MaxPool2dConfig,
+    out: &mut [usize],
+) {
     let (ho, wo) = (cfg.out_len(h), cfg.out_len(w));
     let p = cfg.padding as isize;
     for oy in 0..ho {
@@ -71,7 +82,7 @@ fn argmax_plane<T: WithDType>(x: &[T], (h, w): (usize, usize), cfg: MaxPool2dCon
                 for ix in xs.clone() {
                     let i = iy * w + ix;
                     // NaN propagates like PyTorch: a NaN wins its window.
-                    if x[i] > x[best] || (x[i] != x[i] && x[best] == x[best]) {
+                    if x[i] > x[best] || (x[i].to_f64().is_nan() && !x[best].to_f64().is_nan()) {
                         best = i;
                     }
                 }
@@ -105,19 +116,27 @@ impl CustomOp1 for MaxPoolOp {
         by_dtype!(s, self.name(), |T| {
             let x = cpu_slice::<T>(s, l, "max pool input")?;
             let mut y = vec![T::default(); planes * ho * wo];
-            y.par_chunks_mut((ho * wo).max(1)).enumerate().for_each(|(p, yo)| {
-                let plane = &x[p * h * w..(p + 1) * h * w];
-                let mut idx = vec![0usize; ho * wo];
-                argmax_plane(plane, (h, w), cfg, &mut idx);
-                yo.iter_mut().zip(&idx).for_each(|(o, &i)| *o = plane[i]);
-            });
+            y.par_chunks_mut((ho * wo).max(1))
+                .enumerate()
+                .for_each(|(p, yo)| {
+                    let plane = &x[p * h * w..(p + 1) * h * w];
+                    let mut idx = vec![0usize; ho * wo];
+                    argmax_plane(plane, (h, w), cfg, &mut idx);
+                    yo.iter_mut().zip(&idx).for_each(|(o, &i)| *o = plane[i]);
+                });
             let d = l.dims();
-            Ok((T::to_cpu_storage_owned(y), Shape::from((d[0], d[1], ho, wo))))
+            Ok((
+                T::to_cpu_storage_owned(y),
+                Shape::from((d[0], d[1], ho, wo)),
+            ))
         })
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(x.apply_op2_no_bwd(&grad.contiguous()?, &MaxPoolGradOp { cfg: self.cfg })?))
+        Ok(Some(x.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &MaxPoolGradOp { cfg: self.cfg },
+        )?))
     }
 }
 
@@ -131,25 +150,37 @@ impl CustomOp2 for MaxPoolGradOp {
         "d3g-max-pool2d-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (planes, h, w) = dims(l1, self.name())?;
         let (ho, wo) = (self.cfg.out_len(h), self.cfg.out_len(w));
         let d = l1.dims();
         if l2.dims() != [d[0], d[1], ho, wo] {
-            bail!("max pool backward: gradient {:?} does not match output {:?}", l2.dims(), [d[0], d[1], ho, wo]);
+            bail!(
+                "max pool backward: gradient {:?} does not match output {:?}",
+                l2.dims(),
+                [d[0], d[1], ho, wo]
+            );
         }
         let cfg = self.cfg;
         by_dtype!(s1, self.name(), |T| {
             let x = cpu_slice::<T>(s1, l1, "max pool input")?;
             let g = cpu_slice::<T>(s2, l2, "max pool gradient")?;
             let mut dx = vec![T::default(); planes * h * w];
-            dx.par_chunks_mut((h * w).max(1)).enumerate().for_each(|(p, dxp)| {
-                let mut idx = vec![0usize; ho * wo];
-                argmax_plane(&x[p * h * w..(p + 1) * h * w], (h, w), cfg, &mut idx);
-                for (&i, &gv) in idx.iter().zip(&g[p * ho * wo..(p + 1) * ho * wo]) {
-                    dxp[i] += gv;
-                }
-            });
+            dx.par_chunks_mut((h * w).max(1))
+                .enumerate()
+                .for_each(|(p, dxp)| {
+                    let mut idx = vec![0usize; ho * wo];
+                    argmax_plane(&x[p * h * w..(p + 1) * h * w], (h, w), cfg, &mut idx);
+                    for (&i, &gv) in idx.iter().zip(&g[p * ho * wo..(p + 1) * ho * wo]) {
+                        dxp[i] += gv;
+                    }
+                });
             Ok((T::to_cpu_storage_owned(dx), l1.shape().clone()))
         })
     }

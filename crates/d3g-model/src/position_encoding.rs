@@ -96,7 +96,10 @@ impl PositionEmbeddingSine {
 pub fn box_sine_embed(boxes: &Tensor, num_pos_feats: usize, temperature: f64) -> Result<Tensor> {
     let (b, q, four) = boxes.dims3()?;
     if four != 4 {
-        candle_core::bail!("box_sine_embed expects (B, Q, 4) boxes, got {:?}", boxes.dims());
+        candle_core::bail!(
+            "box_sine_embed expects (B, Q, 4) boxes, got {:?}",
+            boxes.dims()
+        );
     }
     let scale = 2.0 * std::f64::consts::PI;
     let n = num_pos_feats as f64;
@@ -143,7 +146,9 @@ mod tests {
     #[test]
     fn box_embedding_orders_cy_cx_w_h() -> Result<()> {
         let boxes = Tensor::new(&[[[0.1f32, 0.2, 0.3, 0.4]]], &Device::Cpu)?;
-        let e = box_sine_embed(&boxes, 2, 10000.0)?.flatten_all()?.to_vec1::<f32>()?;
+        let e = box_sine_embed(&boxes, 2, 10000.0)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let s = 2.0 * std::f32::consts::PI;
         let want = [
             (0.2 * s).sin(),

@@ -67,7 +67,12 @@ pub struct TwoStageQueries {
 
 impl TwoStageQueries {
     /// Loads the extra parameters under `vb` = `transformer`.
-    pub fn new(hidden_dim: usize, num_queries: usize, num_classes: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        hidden_dim: usize,
+        num_queries: usize,
+        num_classes: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let d = hidden_dim;
         Ok(Self {
             enc_output: linear(d, d, vb.pp("enc_output"))?,
@@ -77,7 +82,10 @@ impl TwoStageQueries {
             tgt_embed: vb.pp("tgt_embed").get_with_hints(
                 (num_queries, d),
                 "weight",
-                Init::Randn { mean: 0.0, stdev: 1.0 },
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                },
             )?,
             ref_point_head: Mlp::new(2 * d, d, d, 2, vb.pp("decoder").pp("ref_point_head"))?,
             hidden_dim,
@@ -130,10 +138,15 @@ impl TwoStageQueries {
     ) -> Result<TwoStageOutput> {
         let (b, l, _) = memory.dims3()?;
         let q = self.num_queries;
-        let out_mem = self.enc_output_norm.forward(&self.enc_output.forward(memory)?)?;
+        let out_mem = self
+            .enc_output_norm
+            .forward(&self.enc_output.forward(memory)?)?;
         let enc_logits = self.enc_class_embed.forward(&out_mem)?; // (B, L, C+1)
         let anchors = Self::anchors(h, w, memory.dtype(), memory.device())?;
-        let enc_unact = self.enc_bbox_embed.forward(&out_mem)?.broadcast_add(&anchors)?;
+        let enc_unact = self
+            .enc_bbox_embed
+            .forward(&out_mem)?
+            .broadcast_add(&anchors)?;
 
         let probs = ops::softmax(&enc_logits.detach(), D::Minus1)?;
         let scores = probs.narrow(2, 0, self.num_classes)?.max(D::Minus1)?;
@@ -146,13 +159,19 @@ impl TwoStageQueries {
         let flat = Tensor::from_vec(flat, b * q, memory.device())?;
         let select = |t: &Tensor| -> Result<Tensor> {
             let c = t.dim(2)?;
-            t.reshape((b * l, c))?.index_select(&flat, 0)?.reshape((b, q, c))
+            t.reshape((b * l, c))?
+                .index_select(&flat, 0)?
+                .reshape((b, q, c))
         };
         let enc_logits = select(&enc_logits)?;
         let enc_boxes = candle_nn::ops::sigmoid(&select(&enc_unact)?)?;
 
         let mut reference = enc_boxes.detach();
-        let mut x = self.tgt_embed.unsqueeze(0)?.broadcast_as((b, q, self.hidden_dim))?.contiguous()?;
+        let mut x = self
+            .tgt_embed
+            .unsqueeze(0)?
+            .broadcast_as((b, q, self.hidden_dim))?
+            .contiguous()?;
         let mut hs = Vec::with_capacity(decoder.layers.len());
         let mut boxes = Vec::with_capacity(decoder.layers.len());
         for layer in &decoder.layers {
@@ -181,7 +200,10 @@ mod tests {
     #[test]
     fn top_k_orders_by_score_then_index() {
         let s = vec![vec![0.1, 0.9, 0.5, 0.9], vec![0.0, 0.0, 1.0, 0.2]];
-        assert_eq!(TwoStageQueries::top_k(&s, 3), vec![vec![1, 3, 2], vec![2, 3, 0]]);
+        assert_eq!(
+            TwoStageQueries::top_k(&s, 3),
+            vec![vec![1, 3, 2], vec![2, 3, 0]]
+        );
     }
 
     #[test]

@@ -90,7 +90,12 @@ impl TransformerEncoderLayer {
     /// Loads one layer under `vb` (e.g. `transformer.encoder.layers.0`).
     pub fn new(cfg: &TransformerConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            self_attn: MultiheadAttention::new(cfg.d_model, cfg.nhead, cfg.dropout, vb.pp("self_attn"))?,
+            self_attn: MultiheadAttention::new(
+                cfg.d_model,
+                cfg.nhead,
+                cfg.dropout,
+                vb.pp("self_attn"),
+            )?,
             ffn: FeedForward::new(cfg, &vb)?,
             norm1: LayerNorm::new(cfg.d_model, LN_EPS, vb.pp("norm1"))?,
             norm2: LayerNorm::new(cfg.d_model, LN_EPS, vb.pp("norm2"))?,
@@ -137,7 +142,12 @@ impl TransformerDecoderLayer {
         let d = cfg.d_model;
         Ok(Self {
             self_attn: MultiheadAttention::new(d, cfg.nhead, cfg.dropout, vb.pp("self_attn"))?,
-            multihead_attn: MultiheadAttention::new(d, cfg.nhead, cfg.dropout, vb.pp("multihead_attn"))?,
+            multihead_attn: MultiheadAttention::new(
+                d,
+                cfg.nhead,
+                cfg.dropout,
+                vb.pp("multihead_attn"),
+            )?,
             ffn: FeedForward::new(cfg, &vb)?,
             norm1: LayerNorm::new(d, LN_EPS, vb.pp("norm1"))?,
             norm2: LayerNorm::new(d, LN_EPS, vb.pp("norm2"))?,
@@ -164,7 +174,9 @@ impl TransformerDecoderLayer {
             let qk = with_pos(&t, query_pos)?;
             let tgt = (tgt + dropout(&self.self_attn.forward(&qk, &qk, &t, train)?, p, train)?)?;
             let t = self.norm2.forward(&tgt)?;
-            let a = self.multihead_attn.forward(&with_pos(&t, query_pos)?, &mem_k, memory, train)?;
+            let a =
+                self.multihead_attn
+                    .forward(&with_pos(&t, query_pos)?, &mem_k, memory, train)?;
             let tgt = (&tgt + dropout(&a, p, train)?)?;
             let t = self.norm3.forward(&tgt)?;
             &tgt + dropout(&self.ffn.forward(&t, train)?, p, train)?
@@ -172,7 +184,9 @@ impl TransformerDecoderLayer {
             let qk = with_pos(tgt, query_pos)?;
             let a = self.self_attn.forward(&qk, &qk, tgt, train)?;
             let tgt = self.norm1.forward(&(tgt + dropout(&a, p, train)?)?)?;
-            let a = self.multihead_attn.forward(&with_pos(&tgt, query_pos)?, &mem_k, memory, train)?;
+            let a =
+                self.multihead_attn
+                    .forward(&with_pos(&tgt, query_pos)?, &mem_k, memory, train)?;
             let tgt = self.norm2.forward(&(&tgt + dropout(&a, p, train)?)?)?;
             let f = self.ffn.forward(&tgt, train)?;
             self.norm3.forward(&(&tgt + dropout(&f, p, train)?)?)
@@ -229,7 +243,10 @@ impl TransformerDecoder {
         let layers = (0..cfg.num_decoder_layers)
             .map(|i| TransformerDecoderLayer::new(cfg, vb.pp("layers").pp(i)))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { layers, norm: LayerNorm::new(cfg.d_model, LN_EPS, vb.pp("norm"))? })
+        Ok(Self {
+            layers,
+            norm: LayerNorm::new(cfg.d_model, LN_EPS, vb.pp("norm"))?,
+        })
     }
 
     /// `return_intermediate`: every layer's output through `norm`, stacked `(L, B, Q, d)`.

@@ -35,12 +35,19 @@ pub struct LoadOptions {
 impl LoadOptions {
     /// Every key must match exactly (resuming our own checkpoints).
     pub fn strict() -> Self {
-        Self { strict: true, reinit_prefixes: Vec::new(), allow_missing_prefixes: Vec::new() }
+        Self {
+            strict: true,
+            reinit_prefixes: Vec::new(),
+            allow_missing_prefixes: Vec::new(),
+        }
     }
 
     /// Load what matches, report the rest (never fails on key differences).
     pub fn lenient() -> Self {
-        Self { strict: false, ..Self::strict() }
+        Self {
+            strict: false,
+            ..Self::strict()
+        }
     }
 
     /// Detector weights from a converted COCO DETR checkpoint: strict on the detector,
@@ -82,11 +89,17 @@ pub struct LoadReport {
 }
 
 fn io_err(path: &Path, source: std::io::Error) -> ModelError {
-    ModelError::Io { path: path.to_path_buf(), source }
+    ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     name.push(".tmp");
     path.with_file_name(name)
 }
@@ -98,8 +111,10 @@ pub fn save_tensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<(
         .map(|(k, t)| Ok((k.clone(), t.contiguous()?)))
         .collect::<Result<HashMap<String, Tensor>>>()?;
     let tmp = tmp_path(path);
-    candle_core::safetensors::save(&contiguous, &tmp)
-        .map_err(|e| ModelError::Safetensors { path: tmp.clone(), reason: e.to_string() })?;
+    candle_core::safetensors::save(&contiguous, &tmp).map_err(|e| ModelError::Safetensors {
+        path: tmp.clone(),
+        reason: e.to_string(),
+    })?;
     let f = fs::File::open(&tmp).map_err(|e| io_err(&tmp, e))?;
     f.sync_all().map_err(|e| io_err(&tmp, e))?;
     drop(f);
@@ -109,8 +124,10 @@ pub fn save_tensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<(
 /// Saves every variable of `varmap` under its name, atomically.
 pub fn save(varmap: &VarMap, path: &Path) -> Result<()> {
     let data = varmap.data().lock().map_err(|_| poisoned())?;
-    let tensors: BTreeMap<String, Tensor> =
-        data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+    let tensors: BTreeMap<String, Tensor> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
     drop(data);
     save_tensors(&tensors, path)
 }
@@ -122,8 +139,12 @@ fn poisoned() -> ModelError {
 /// Reads every tensor of a safetensors file (on the CPU).
 pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     let bytes = fs::read(path).map_err(|e| io_err(path, e))?;
-    candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
-        .map_err(|e| ModelError::Safetensors { path: path.to_path_buf(), reason: e.to_string() })
+    candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).map_err(|e| {
+        ModelError::Safetensors {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        }
+    })
 }
 
 fn starts_with_any(key: &str, prefixes: &[String]) -> bool {
@@ -154,7 +175,11 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
             Some(t) => to_set.push((key.clone(), var.clone(), t)),
         }
     }
-    report.unexpected = file.keys().filter(|k| !data.contains_key(*k)).cloned().collect();
+    report.unexpected = file
+        .keys()
+        .filter(|k| !data.contains_key(*k))
+        .cloned()
+        .collect();
     drop(data);
     report.missing.sort();
     report.unexpected.sort();
@@ -172,13 +197,22 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
             details.push_str(&format!("\n  missing keys: {}", join(&missing)));
         }
         if !report.unexpected.is_empty() {
-            details.push_str(&format!("\n  unexpected keys: {}", join(&report.unexpected.iter().collect::<Vec<_>>())));
+            details.push_str(&format!(
+                "\n  unexpected keys: {}",
+                join(&report.unexpected.iter().collect::<Vec<_>>())
+            ));
         }
         for m in &report.shape_mismatches {
-            details.push_str(&format!("\n  shape mismatch: {} model {:?} file {:?}", m.key, m.model, m.file));
+            details.push_str(&format!(
+                "\n  shape mismatch: {} model {:?} file {:?}",
+                m.key, m.model, m.file
+            ));
         }
         if !details.is_empty() {
-            return Err(ModelError::StateDict { path: path.to_path_buf(), details });
+            return Err(ModelError::StateDict {
+                path: path.to_path_buf(),
+                details,
+            });
         }
     }
     for (key, var, t) in to_set {
@@ -191,5 +225,8 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
 }
 
 fn join(keys: &[&String]) -> String {
-    keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(", ")
+    keys.iter()
+        .map(|k| k.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
 }

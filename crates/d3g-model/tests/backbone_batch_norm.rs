@@ -31,11 +31,19 @@ fn trainable(weight: &[f64], bias: &[f64]) -> Result<(VarMap, BatchNorm2d)> {
 }
 
 /// Reference train-mode batch norm with loops: returns (y, mean, biased var).
-fn reference(x: &[f64], (b, c, hw): (usize, usize, usize), w: &[f64], bias: &[f64], relu: bool) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+fn reference(
+    x: &[f64],
+    (b, c, hw): (usize, usize, usize),
+    w: &[f64],
+    bias: &[f64],
+    relu: bool,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let mut y = vec![0.0; x.len()];
     let (mut means, mut vars) = (vec![0.0; c], vec![0.0; c]);
     for ch in 0..c {
-        let idx: Vec<usize> = (0..b).flat_map(|bi| (0..hw).map(move |p| (bi * c + ch) * hw + p)).collect();
+        let idx: Vec<usize> = (0..b)
+            .flat_map(|bi| (0..hw).map(move |p| (bi * c + ch) * hw + p))
+            .collect();
         let mean = idx.iter().map(|&i| x[i]).sum::<f64>() / idx.len() as f64;
         let var = idx.iter().map(|&i| (x[i] - mean).powi(2)).sum::<f64>() / idx.len() as f64;
         for &i in &idx {
@@ -49,7 +57,10 @@ fn reference(x: &[f64], (b, c, hw): (usize, usize, usize), w: &[f64], bias: &[f6
 }
 
 fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 const SHAPE: [usize; 4] = [3, 4, 3, 5];
@@ -62,7 +73,10 @@ fn train_forward_matches_loops_and_updates_running_stats() -> Result<()> {
     for relu in [false, true] {
         let (map, bn) = trainable(&w, &b)?;
         let x = tensor(xs.clone(), &SHAPE)?;
-        let y = bn.forward(&x, true, relu)?.flatten_all()?.to_vec1::<f64>()?;
+        let y = bn
+            .forward(&x, true, relu)?
+            .flatten_all()?
+            .to_vec1::<f64>()?;
         let (want, mean, var) = reference(&xs, (3, 4, 15), &w, &b, relu);
         assert!(max_diff(&y, &want) < 1e-12, "relu {relu}");
         // PyTorch: running = 0.9·running + 0.1·batch (unbiased variance for running_var).
@@ -76,16 +90,28 @@ fn train_forward_matches_loops_and_updates_running_stats() -> Result<()> {
         assert!(max_diff(&data["bn.running_mean"].as_tensor().to_vec1::<f64>()?, &rm) < 1e-12);
         drop(data);
         // Eval mode uses the running statistics.
-        let e = bn.forward(&x, false, false)?.flatten_all()?.to_vec1::<f64>()?;
-        let want_e: Vec<f64> =
-            (0..n).map(|i| (xs[i] - rm[(i / 15) % 4]) / (rv[(i / 15) % 4] + EPS).sqrt() * w[(i / 15) % 4] + b[(i / 15) % 4]).collect();
+        let e = bn
+            .forward(&x, false, false)?
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        let want_e: Vec<f64> = (0..n)
+            .map(|i| {
+                (xs[i] - rm[(i / 15) % 4]) / (rv[(i / 15) % 4] + EPS).sqrt() * w[(i / 15) % 4]
+                    + b[(i / 15) % 4]
+            })
+            .collect();
         assert!(max_diff(&e, &want_e) < 1e-12);
     }
     Ok(())
 }
 
 /// Central differences of `L = Σ f(..) ⊙ r` at every entry of `at`, compared with `analytic`.
-fn check_fd(at: &[f64], analytic: &[f64], loss: impl Fn(&[f64]) -> Result<f64>, what: &str) -> Result<()> {
+fn check_fd(
+    at: &[f64],
+    analytic: &[f64],
+    loss: impl Fn(&[f64]) -> Result<f64>,
+    what: &str,
+) -> Result<()> {
     let eps = 1e-6;
     for j in 0..at.len() {
         let mut p = at.to_vec();
@@ -94,7 +120,11 @@ fn check_fd(at: &[f64], analytic: &[f64], loss: impl Fn(&[f64]) -> Result<f64>, 
         p[j] -= 2.0 * eps;
         let lm = loss(&p)?;
         let fd = (lp - lm) / (2.0 * eps);
-        assert!((fd - analytic[j]).abs() < 1e-6 * (1.0 + fd.abs()), "{what}[{j}]: fd {fd} vs {}", analytic[j]);
+        assert!(
+            (fd - analytic[j]).abs() < 1e-6 * (1.0 + fd.abs()),
+            "{what}[{j}]: fd {fd} vs {}",
+            analytic[j]
+        );
     }
     Ok(())
 }
@@ -109,14 +139,28 @@ fn train_gradients_match_finite_differences() -> Result<()> {
         let r = tensor(rs.clone(), &SHAPE)?;
         let loss_of = |x: &[f64], w: &[f64], b: &[f64]| -> Result<f64> {
             let (_, bn) = trainable(w, b)?;
-            (bn.forward(&tensor(x.to_vec(), &SHAPE)?, true, relu)? * &r)?.sum_all()?.to_scalar::<f64>()
+            (bn.forward(&tensor(x.to_vec(), &SHAPE)?, true, relu)? * &r)?
+                .sum_all()?
+                .to_scalar::<f64>()
         };
         let (map, bn) = trainable(&w, &b)?;
         let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
-        let grads = (bn.forward(x.as_tensor(), true, relu)? * &r)?.sum_all()?.backward()?;
+        let grads = (bn.forward(x.as_tensor(), true, relu)? * &r)?
+            .sum_all()?
+            .backward()?;
         let data = map.data().lock().unwrap();
-        let g = |t: &Tensor| -> Result<Vec<f64>> { grads.get(t).expect("gradient").flatten_all()?.to_vec1::<f64>() };
-        let (gx, gw, gb) = (g(x.as_tensor())?, g(data["bn.weight"].as_tensor())?, g(data["bn.bias"].as_tensor())?);
+        let g = |t: &Tensor| -> Result<Vec<f64>> {
+            grads
+                .get(t)
+                .expect("gradient")
+                .flatten_all()?
+                .to_vec1::<f64>()
+        };
+        let (gx, gw, gb) = (
+            g(x.as_tensor())?,
+            g(data["bn.weight"].as_tensor())?,
+            g(data["bn.bias"].as_tensor())?,
+        );
         assert!(grads.get(data["bn.running_mean"].as_tensor()).is_none());
         assert!(grads.get(data["bn.running_var"].as_tensor()).is_none());
         drop(data);
@@ -140,15 +184,29 @@ fn eval_mode_gradients_reach_weight_bias_and_input() -> Result<()> {
     let loss_of = |x: &[f64], w: &[f64], b: &[f64]| -> Result<f64> {
         let (map, bn) = trainable(w, b)?;
         stats(&map)?;
-        (bn.forward(&tensor(x.to_vec(), &SHAPE)?, false, true)? * &r)?.sum_all()?.to_scalar::<f64>()
+        (bn.forward(&tensor(x.to_vec(), &SHAPE)?, false, true)? * &r)?
+            .sum_all()?
+            .to_scalar::<f64>()
     };
     let (map, bn) = trainable(&w, &b)?;
     stats(&map)?;
     let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
-    let grads = (bn.forward(x.as_tensor(), false, true)? * &r)?.sum_all()?.backward()?;
+    let grads = (bn.forward(x.as_tensor(), false, true)? * &r)?
+        .sum_all()?
+        .backward()?;
     let data = map.data().lock().unwrap();
-    let g = |t: &Tensor| -> Result<Vec<f64>> { grads.get(t).expect("gradient").flatten_all()?.to_vec1::<f64>() };
-    let (gx, gw, gb) = (g(x.as_tensor())?, g(data["bn.weight"].as_tensor())?, g(data["bn.bias"].as_tensor())?);
+    let g = |t: &Tensor| -> Result<Vec<f64>> {
+        grads
+            .get(t)
+            .expect("gradient")
+            .flatten_all()?
+            .to_vec1::<f64>()
+    };
+    let (gx, gw, gb) = (
+        g(x.as_tensor())?,
+        g(data["bn.weight"].as_tensor())?,
+        g(data["bn.bias"].as_tensor())?,
+    );
     assert!(grads.get(data["bn.running_var"].as_tensor()).is_none());
     drop(data);
     check_fd(&xs, &gx, |p| loss_of(p, &w, &b), "dx")?;
@@ -164,9 +222,22 @@ fn frozen_batch_norm_is_detr_formula_with_input_gradient_only() -> Result<()> {
     let bn = FrozenBatchNorm2d::new(2, vb.pp("bn1"))?;
     let mut names: Vec<String> = map.data().lock().unwrap().keys().cloned().collect();
     names.sort();
-    assert_eq!(names, ["bn1.bias", "bn1.running_mean", "bn1.running_var", "bn1.weight"]);
+    assert_eq!(
+        names,
+        [
+            "bn1.bias",
+            "bn1.running_mean",
+            "bn1.running_var",
+            "bn1.weight"
+        ]
+    );
     // A checkpoint loaded into the map after construction, as `weights::load_into` does.
-    for (k, v) in [("weight", [2.0, 0.5]), ("bias", [1.0, -1.0]), ("running_mean", [0.5, 0.0]), ("running_var", [4.0, 0.25])] {
+    for (k, v) in [
+        ("weight", [2.0, 0.5]),
+        ("bias", [1.0, -1.0]),
+        ("running_mean", [0.5, 0.0]),
+        ("running_var", [4.0, 0.25]),
+    ] {
         set(&map, &format!("bn1.{k}"), &v)?;
     }
     let xs = vec![1.0, -2.0, 3.0, 0.5];
@@ -174,13 +245,25 @@ fn frozen_batch_norm_is_detr_formula_with_input_gradient_only() -> Result<()> {
     let y = bn.forward(x.as_tensor(), false)?;
     // scale = w / √(rv + eps), shift = b − rm·scale, as DETR's FrozenBatchNorm2d.
     let s = [2.0 / (4.0 + EPS).sqrt(), 0.5 / (0.25 + EPS).sqrt()];
-    let want = [xs[0] * s[0] + 1.0 - 0.5 * s[0], xs[1] * s[0] + 1.0 - 0.5 * s[0], xs[2] * s[1] - 1.0, xs[3] * s[1] - 1.0];
+    let want = [
+        xs[0] * s[0] + 1.0 - 0.5 * s[0],
+        xs[1] * s[0] + 1.0 - 0.5 * s[0],
+        xs[2] * s[1] - 1.0,
+        xs[3] * s[1] - 1.0,
+    ];
     assert!(max_diff(&y.flatten_all()?.to_vec1::<f64>()?, &want) < 1e-12);
     let grads = y.sum_all()?.backward()?;
-    let gx = grads.get(x.as_tensor()).expect("input gradient").flatten_all()?.to_vec1::<f64>()?;
+    let gx = grads
+        .get(x.as_tensor())
+        .expect("input gradient")
+        .flatten_all()?
+        .to_vec1::<f64>()?;
     assert!(max_diff(&gx, &[s[0], s[0], s[1], s[1]]) < 1e-12);
     for (_, v) in map.data().lock().unwrap().iter() {
-        assert!(grads.get(v.as_tensor()).is_none(), "frozen buffers get no gradient");
+        assert!(
+            grads.get(v.as_tensor()).is_none(),
+            "frozen buffers get no gradient"
+        );
     }
     Ok(())
 }
@@ -191,9 +274,14 @@ fn channel_affine_f32_matches_f64_and_checks_shapes() -> Result<()> {
     let x = tensor(xs, &[2, 3, 2, 2])?;
     let a = tensor(vec![1.0, -2.0, 0.5], &[3])?;
     let s = tensor(vec![0.0, 0.1, -0.1], &[3])?;
-    let y64 = channel_affine(&x, &a, &s, true)?.flatten_all()?.to_vec1::<f64>()?;
+    let y64 = channel_affine(&x, &a, &s, true)?
+        .flatten_all()?
+        .to_vec1::<f64>()?;
     let f = |t: &Tensor| t.to_dtype(DType::F32);
-    let y32 = channel_affine(&f(&x)?, &f(&a)?, &f(&s)?, true)?.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+    let y32 = channel_affine(&f(&x)?, &f(&a)?, &f(&s)?, true)?
+        .to_dtype(DType::F64)?
+        .flatten_all()?
+        .to_vec1::<f64>()?;
     assert!(max_diff(&y64, &y32) < 1e-6);
     assert!(y64.iter().all(|&v| v >= 0.0));
     assert!(channel_affine(&x, &tensor(vec![1.0, 2.0], &[2])?, &s, false).is_err());
@@ -203,6 +291,8 @@ fn channel_affine_f32_matches_f64_and_checks_shapes() -> Result<()> {
 #[test]
 fn train_mode_rejects_a_single_value_per_channel() -> Result<()> {
     let (_, bn) = trainable(&[1.0, 1.0], &[0.0, 0.0])?;
-    assert!(bn.forward(&tensor(vec![1.0, 2.0], &[1, 2, 1, 1])?, true, false).is_err());
+    assert!(bn
+        .forward(&tensor(vec![1.0, 2.0], &[1, 2, 1, 1])?, true, false)
+        .is_err());
     Ok(())
 }

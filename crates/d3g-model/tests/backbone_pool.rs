@@ -16,7 +16,13 @@ fn distinct(shape: &[usize], seed: u64) -> Result<Vec<f64>> {
 }
 
 /// Brute force: −∞ outside the image, max over each window.
-fn reference(x: &[f64], (planes, h, w): (usize, usize, usize), k: usize, s: usize, p: usize) -> Vec<f64> {
+fn reference(
+    x: &[f64],
+    (planes, h, w): (usize, usize, usize),
+    k: usize,
+    s: usize,
+    p: usize,
+) -> Vec<f64> {
     let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
     let mut out = Vec::new();
     for pl in 0..planes {
@@ -25,7 +31,10 @@ fn reference(x: &[f64], (planes, h, w): (usize, usize, usize), k: usize, s: usiz
                 let mut m = f64::NEG_INFINITY;
                 for dy in 0..k {
                     for dx in 0..k {
-                        let (iy, ix) = ((oy * s + dy) as isize - p as isize, (ox * s + dx) as isize - p as isize);
+                        let (iy, ix) = (
+                            (oy * s + dy) as isize - p as isize,
+                            (ox * s + dx) as isize - p as isize,
+                        );
                         if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
                             m = m.max(x[pl * h * w + iy as usize * w + ix as usize]);
                         }
@@ -46,7 +55,11 @@ fn stem_pool_matches_brute_force_at_every_parity() -> Result<()> {
         let x = Tensor::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
         let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?;
         assert_eq!(y.dims(), [2, 3, h.div_ceil(2), w.div_ceil(2)]);
-        assert_eq!(y.flatten_all()?.to_vec1::<f64>()?, reference(&xs, (6, h, w), 3, 2, 1), "{h}×{w}");
+        assert_eq!(
+            y.flatten_all()?.to_vec1::<f64>()?,
+            reference(&xs, (6, h, w), 3, 2, 1),
+            "{h}×{w}"
+        );
         let y32 = max_pool2d(&x.to_dtype(DType::F32)?, MaxPool2dConfig::resnet_stem())?;
         let want32 = y.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         assert_eq!(y32.flatten_all()?.to_vec1::<f32>()?, want32);
@@ -58,9 +71,19 @@ fn stem_pool_matches_brute_force_at_every_parity() -> Result<()> {
 fn unpadded_pool_matches_candle() -> Result<()> {
     let xs = distinct(&[1, 2, 6, 7], 9)?;
     let x = Tensor::from_vec(xs, (1, 2, 6, 7), &Device::Cpu)?;
-    let ours = max_pool2d(&x, MaxPool2dConfig { kernel: 2, stride: 2, padding: 0 })?;
+    let ours = max_pool2d(
+        &x,
+        MaxPool2dConfig {
+            kernel: 2,
+            stride: 2,
+            padding: 0,
+        },
+    )?;
     let theirs = x.max_pool2d_with_stride(2, 2)?;
-    assert_eq!(ours.flatten_all()?.to_vec1::<f64>()?, theirs.flatten_all()?.to_vec1::<f64>()?);
+    assert_eq!(
+        ours.flatten_all()?.to_vec1::<f64>()?,
+        theirs.flatten_all()?.to_vec1::<f64>()?
+    );
     Ok(())
 }
 
@@ -68,15 +91,25 @@ fn unpadded_pool_matches_candle() -> Result<()> {
 fn gradient_matches_finite_differences() -> Result<()> {
     let shape = [1, 2, 7, 8];
     let xs = distinct(&shape, 3)?;
-    let r: Vec<f64> = (0..2 * 4 * 4).map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.4).collect();
+    let r: Vec<f64> = (0..2 * 4 * 4)
+        .map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.4)
+        .collect();
     let rt = Tensor::from_vec(r, (1, 2, 4, 4), &Device::Cpu)?;
     let loss = |v: &[f64]| -> Result<f64> {
         let x = Tensor::from_vec(v.to_vec(), &shape[..], &Device::Cpu)?;
-        (max_pool2d(&x, MaxPool2dConfig::resnet_stem())? * &rt)?.sum_all()?.to_scalar::<f64>()
+        (max_pool2d(&x, MaxPool2dConfig::resnet_stem())? * &rt)?
+            .sum_all()?
+            .to_scalar::<f64>()
     };
     let x = Var::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
-    let g = (max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())? * &rt)?.sum_all()?.backward()?;
-    let gx = g.get(x.as_tensor()).expect("gradient").flatten_all()?.to_vec1::<f64>()?;
+    let g = (max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())? * &rt)?
+        .sum_all()?
+        .backward()?;
+    let gx = g
+        .get(x.as_tensor())
+        .expect("gradient")
+        .flatten_all()?
+        .to_vec1::<f64>()?;
     let eps = 1e-4; // values are ≥ 0.37 apart: the argmax never changes
     for j in 0..xs.len() {
         let mut p = xs.clone();
@@ -94,10 +127,18 @@ fn gradient_matches_finite_differences() -> Result<()> {
 fn ties_send_the_gradient_to_the_first_maximum() -> Result<()> {
     // A constant 4×4 image: every window's first (top-left-most) element takes its gradient.
     let x = Var::from_vec(vec![1.0f64; 16], (1, 1, 4, 4), &Device::Cpu)?;
-    let g = max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())?.sum_all()?.backward()?;
-    let gx = g.get(x.as_tensor()).expect("gradient").flatten_all()?.to_vec1::<f64>()?;
+    let g = max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())?
+        .sum_all()?
+        .backward()?;
+    let gx = g
+        .get(x.as_tensor())
+        .expect("gradient")
+        .flatten_all()?
+        .to_vec1::<f64>()?;
     // Windows start at rows/cols −1, 1 (clipped to 0, 1): first maxima at (0,0), (0,1), (1,0), (1,1).
-    let want = [1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let want = [
+        1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+    ];
     assert_eq!(gx, want);
     Ok(())
 }
@@ -105,9 +146,44 @@ fn ties_send_the_gradient_to_the_first_maximum() -> Result<()> {
 #[test]
 fn bad_configs_are_errors() -> Result<()> {
     let x = Tensor::zeros((1, 1, 4, 4), DType::F32, &Device::Cpu)?;
-    assert!(max_pool2d(&x, MaxPool2dConfig { kernel: 3, stride: 0, padding: 1 }).is_err());
-    assert!(max_pool2d(&x, MaxPool2dConfig { kernel: 3, stride: 2, padding: 2 }).is_err());
-    assert!(max_pool2d(&x, MaxPool2dConfig { kernel: 7, stride: 1, padding: 0 }).is_err());
+    assert!(max_pool2d(
+        &x,
+        MaxPool2dConfig {
+            kernel: 3,
+            stride: 0,
+            padding: 1
+        }
+    )
+    .is_err());
+    assert!(max_pool2d(
+        &x,
+        MaxPool2dConfig {
+            kernel: 3,
+            stride: 2,
+            padding: 2
+        }
+    )
+    .is_err());
+    assert!(max_pool2d(
+        &x,
+        MaxPool2dConfig {
+            kernel: 7,
+            stride: 1,
+            padding: 0
+        }
+    )
+    .is_err());
     assert!(max_pool2d(&x.flatten_all()?, MaxPool2dConfig::resnet_stem()).is_err());
+    Ok(())
+}
+
+#[test]
+fn nan_wins_its_window() -> Result<()> {
+    let mut v = vec![0.0f32; 16];
+    v[5] = f32::NAN;
+    let x = Tensor::from_vec(v, (1, 1, 4, 4), &Device::Cpu)?;
+    let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?.flatten_all()?.to_vec1::<f32>()?;
+    // (1,1) lies in all four windows (rows/cols −1..1 and 1..3).
+    assert!(y.iter().all(|v| v.is_nan()), "{y:?}");
     Ok(())
 }

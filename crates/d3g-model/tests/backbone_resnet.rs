@@ -10,7 +10,11 @@ use d3g_model::backbone::{Backbone, BackboneConfig, BackboneKind};
 fn build(kind: BackboneKind, stride16: bool, frozen_bn: bool) -> Result<(VarMap, Backbone)> {
     let map = VarMap::new();
     let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
-    let cfg = BackboneConfig { kind, stride16, frozen_bn };
+    let cfg = BackboneConfig {
+        kind,
+        stride16,
+        frozen_bn,
+    };
     let bb = Backbone::new(&cfg, vb.pp("backbone").pp(0).pp("body"))?;
     Ok((map, bb))
 }
@@ -22,13 +26,18 @@ fn keys(map: &VarMap) -> BTreeSet<String> {
 /// Parameters in the PyTorch sense: everything but the batch-norm running statistics.
 fn param_count(map: &VarMap) -> usize {
     let data = map.data().lock().unwrap();
-    data.iter().filter(|(k, _)| !k.contains("running_")).map(|(_, v)| v.elem_count()).sum()
+    data.iter()
+        .filter(|(k, _)| !k.contains("running_"))
+        .map(|(_, v)| v.elem_count())
+        .sum()
 }
 
 /// torchvision's ResNet-50 `state_dict()` keys minus `fc.*` and the `num_batches_tracked`
 /// buffers (DETR's FrozenBatchNorm2d has none), written out from the torchvision layout.
 fn torchvision_resnet50_keys(prefix: &str, layers: usize) -> BTreeSet<String> {
-    let bn = |p: &str| ["weight", "bias", "running_mean", "running_var"].map(|s| format!("{prefix}.{p}.{s}"));
+    let bn = |p: &str| {
+        ["weight", "bias", "running_mean", "running_var"].map(|s| format!("{prefix}.{p}.{s}"))
+    };
     let mut k = BTreeSet::new();
     k.insert(format!("{prefix}.conv1.weight"));
     k.extend(bn("bn1"));
@@ -92,7 +101,9 @@ fn resnet18_and_34_parameter_counts_match_torchvision() -> Result<()> {
 }
 
 fn small() -> BackboneKind {
-    BackboneKind::Small { channels: vec![32, 48, 96, 160] }
+    BackboneKind::Small {
+        channels: vec![32, 48, 96, 160],
+    }
 }
 
 #[test]
@@ -111,10 +122,18 @@ fn every_kind_has_the_announced_shape_and_stride() -> Result<()> {
     for (kind, stride16, c, s) in cases {
         for frozen in [false, true] {
             let (_, bb) = build(kind.clone(), stride16, frozen)?;
-            assert_eq!((bb.out_channels(), bb.stride()), (c, s), "{kind:?} stride16 {stride16}");
+            assert_eq!(
+                (bb.out_channels(), bb.stride()),
+                (c, s),
+                "{kind:?} stride16 {stride16}"
+            );
             for train in [false, true] {
                 let y = bb.forward(&x, train)?;
-                assert_eq!(y.dims(), [2, c, 65usize.div_ceil(s), 50usize.div_ceil(s)], "{kind:?} {stride16}");
+                assert_eq!(
+                    y.dims(),
+                    [2, c, 65usize.div_ceil(s), 50usize.div_ceil(s)],
+                    "{kind:?} {stride16}"
+                );
             }
         }
     }
@@ -125,9 +144,14 @@ fn every_kind_has_the_announced_shape_and_stride() -> Result<()> {
 fn small_backbone_names_and_size() -> Result<()> {
     let (map, _) = build(small(), true, false)?;
     let k = keys(&map);
-    for name in ["stem.conv.weight", "stem.bn.running_var", "stages.0.0.conv1.weight", "stages.1.0.downsample.0.weight",
-        "stages.3.1.bn2.bias", "stages.3.0.downsample.1.weight"]
-    {
+    for name in [
+        "stem.conv.weight",
+        "stem.bn.running_var",
+        "stages.0.0.conv1.weight",
+        "stages.1.0.downsample.0.weight",
+        "stages.3.1.bn2.bias",
+        "stages.3.0.downsample.1.weight",
+    ] {
         assert!(k.contains(&format!("backbone.0.body.{name}")), "{name}");
     }
     // Hand count: stem conv + bn, then per stage two basic blocks. Every block 0 has a
@@ -147,7 +171,13 @@ fn small_backbone_names_and_size() -> Result<()> {
 
 #[test]
 fn train_mode_gradients_reach_every_parameter_and_update_running_stats() -> Result<()> {
-    let (map, bb) = build(BackboneKind::Small { channels: vec![8, 12] }, true, false)?;
+    let (map, bb) = build(
+        BackboneKind::Small {
+            channels: vec![8, 12],
+        },
+        true,
+        false,
+    )?;
     let x = Tensor::randn(0f32, 1.0, (2, 3, 32, 24), &Device::Cpu)?;
     let y = bb.forward(&x, true)?;
     let r = Tensor::randn(0f32, 1.0, y.dims(), &Device::Cpu)?;
@@ -163,7 +193,10 @@ fn train_mode_gradients_reach_every_parameter_and_update_running_stats() -> Resu
             }
         } else {
             let g = g.unwrap_or_else(|| panic!("{name} has no gradient"));
-            assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0, "{name}: zero gradient");
+            assert!(
+                g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0,
+                "{name}: zero gradient"
+            );
         }
     }
     Ok(())
@@ -176,10 +209,15 @@ fn frozen_resnet_trains_convs_only_and_leaves_stats_alone() -> Result<()> {
     let grads = bb.forward(&x, true)?.sqr()?.sum_all()?.backward()?;
     let data = map.data().lock().unwrap();
     for (name, var) in data.iter() {
-        let is_conv = name.ends_with(".weight") && (name.contains("conv") || name.contains("downsample.0"));
+        let is_conv =
+            name.ends_with(".weight") && (name.contains("conv") || name.contains("downsample.0"));
         assert_eq!(grads.get(var.as_tensor()).is_some(), is_conv, "{name}");
         if name.ends_with("running_var") {
-            assert_eq!(var.as_tensor().min(0)?.to_scalar::<f32>()?, 1.0, "{name} changed");
+            assert_eq!(
+                var.as_tensor().min(0)?.to_scalar::<f32>()?,
+                1.0,
+                "{name} changed"
+            );
         }
     }
     Ok(())
@@ -187,11 +225,20 @@ fn frozen_resnet_trains_convs_only_and_leaves_stats_alone() -> Result<()> {
 
 #[test]
 fn eval_mode_is_deterministic_and_does_not_touch_running_stats() -> Result<()> {
-    let (map, bb) = build(BackboneKind::Small { channels: vec![8, 12] }, false, false)?;
+    let (map, bb) = build(
+        BackboneKind::Small {
+            channels: vec![8, 12],
+        },
+        false,
+        false,
+    )?;
     let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 16), &Device::Cpu)?;
     let a = bb.forward(&x, false)?;
     let b = bb.forward(&x, false)?;
-    assert_eq!(a.flatten_all()?.to_vec1::<f32>()?, b.flatten_all()?.to_vec1::<f32>()?);
+    assert_eq!(
+        a.flatten_all()?.to_vec1::<f32>()?,
+        b.flatten_all()?.to_vec1::<f32>()?
+    );
     let data = map.data().lock().unwrap();
     let rm = &data["backbone.0.body.stem.bn.running_mean"];
     assert_eq!(rm.as_tensor().abs()?.sum_all()?.to_scalar::<f32>()?, 0.0);
@@ -201,9 +248,16 @@ fn eval_mode_is_deterministic_and_does_not_touch_running_stats() -> Result<()> {
 #[test]
 fn invalid_small_configs_are_config_errors() {
     for channels in [vec![], vec![16, 0]] {
-        let cfg = BackboneConfig { kind: BackboneKind::Small { channels }, stride16: true, frozen_bn: false };
+        let cfg = BackboneConfig {
+            kind: BackboneKind::Small { channels },
+            stride16: true,
+            frozen_bn: false,
+        };
         let err = cfg.validate().expect_err("invalid config");
-        assert!(err.to_string().contains("backbone.kind.Small.channels"), "{err}");
+        assert!(
+            err.to_string().contains("backbone.kind.Small.channels"),
+            "{err}"
+        );
         let map = VarMap::new();
         let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
         assert!(Backbone::new(&cfg, vb).is_err());
@@ -212,9 +266,14 @@ fn invalid_small_configs_are_config_errors() {
 
 #[test]
 fn config_round_trips_through_json() {
-    let cfg = BackboneConfig { kind: small(), stride16: false, frozen_bn: false };
+    let cfg = BackboneConfig {
+        kind: small(),
+        stride16: false,
+        frozen_bn: false,
+    };
     let json = serde_json::to_string(&cfg).unwrap();
     assert_eq!(serde_json::from_str::<BackboneConfig>(&json).unwrap(), cfg);
-    let r50: BackboneConfig = serde_json::from_str(r#"{"kind":"ResNet50","stride16":false,"frozen_bn":true}"#).unwrap();
+    let r50: BackboneConfig =
+        serde_json::from_str(r#"{"kind":"ResNet50","stride16":false,"frozen_bn":true}"#).unwrap();
     assert_eq!(r50.kind, BackboneKind::ResNet50);
 }

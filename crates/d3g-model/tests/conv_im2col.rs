@@ -18,8 +18,22 @@ struct Case {
     dilation: usize,
 }
 
-const fn case(x: (usize, usize, usize, usize), c_out: usize, k: (usize, usize), s: usize, p: usize, d: usize) -> Case {
-    Case { x, c_out, k, stride: s, padding: p, dilation: d }
+const fn case(
+    x: (usize, usize, usize, usize),
+    c_out: usize,
+    k: (usize, usize),
+    s: usize,
+    p: usize,
+    d: usize,
+) -> Case {
+    Case {
+        x,
+        c_out,
+        k,
+        stride: s,
+        padding: p,
+        dilation: d,
+    }
 }
 
 /// Shapes of a ResNet (stem, 3×3 s1/s2, 1×1 s1/s2) at every H/W parity, plus dilation and
@@ -54,12 +68,21 @@ fn inputs(c: &Case, seed: u64, dtype: DType) -> Result<(Tensor, Tensor)> {
 }
 
 fn cfg(c: &Case) -> Conv2dConfig {
-    Conv2dConfig { stride: c.stride, padding: c.padding, dilation: c.dilation }
+    Conv2dConfig {
+        stride: c.stride,
+        padding: c.padding,
+        dilation: c.dilation,
+    }
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
     assert_eq!(a.dims(), b.dims());
-    (a - b)?.abs()?.flatten_all()?.max(0)?.to_dtype(DType::F64)?.to_scalar::<f64>()
+    (a - b)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()
 }
 
 #[test]
@@ -79,7 +102,12 @@ fn forward_matches_candle_builtin_f32_and_f64() -> Result<()> {
 }
 
 /// Gradients of `L = Σ conv(x, k) ⊙ r` with respect to x and k.
-fn grads(x: &Tensor, k: &Tensor, r: &Tensor, f: impl Fn(&Tensor, &Tensor) -> Result<Tensor>) -> Result<(Tensor, Tensor)> {
+fn grads(
+    x: &Tensor,
+    k: &Tensor,
+    r: &Tensor,
+    f: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
+) -> Result<(Tensor, Tensor)> {
     let xv = Var::from_tensor(x)?;
     let kv = Var::from_tensor(k)?;
     let loss = (f(xv.as_tensor(), kv.as_tensor())? * r)?.sum_all()?;
@@ -99,9 +127,17 @@ fn gradients_match_builtin_where_it_works_and_finite_differences_everywhere() ->
         for par in [ConvParallelism::Batch, ConvParallelism::Gemm] {
             let (gx, gk) = grads(&x, &k, &r, |x, k| conv2d_with(x, k, cfg(c), par))?;
             // Built-in backward fails for stride > 1 with mixed parity: compare where it runs.
-            if let Ok((bx, bk)) = grads(&x, &k, &r, |x, k| x.conv2d(k, c.padding, c.stride, c.dilation, 1)) {
-                assert!(max_abs_diff(&gx, &bx)? < 1e-11, "{c:?}: input grad vs builtin");
-                assert!(max_abs_diff(&gk, &bk)? < 1e-11, "{c:?}: kernel grad vs builtin");
+            if let Ok((bx, bk)) = grads(&x, &k, &r, |x, k| {
+                x.conv2d(k, c.padding, c.stride, c.dilation, 1)
+            }) {
+                assert!(
+                    max_abs_diff(&gx, &bx)? < 1e-11,
+                    "{c:?}: input grad vs builtin"
+                );
+                assert!(
+                    max_abs_diff(&gk, &bk)? < 1e-11,
+                    "{c:?}: kernel grad vs builtin"
+                );
                 compared_with_builtin += 1;
             }
             // L is linear in each operand: central differences are exact up to rounding.
@@ -118,7 +154,11 @@ fn gradients_match_builtin_where_it_works_and_finite_differences_everywhere() ->
                 p[j] -= 2.0 * eps;
                 let lm = loss(&Tensor::from_vec(p, x.shape(), &Device::Cpu)?, &k)?;
                 let fd = (lp - lm) / (2.0 * eps);
-                assert!((fd - gxs[j]).abs() < 1e-8, "{c:?} dx[{j}]: fd {fd} vs {}", gxs[j]);
+                assert!(
+                    (fd - gxs[j]).abs() < 1e-8,
+                    "{c:?} dx[{j}]: fd {fd} vs {}",
+                    gxs[j]
+                );
             }
             let ks = k.flatten_all()?.to_vec1::<f64>()?;
             let gks = gk.flatten_all()?.to_vec1::<f64>()?;
@@ -129,11 +169,18 @@ fn gradients_match_builtin_where_it_works_and_finite_differences_everywhere() ->
                 p[j] -= 2.0 * eps;
                 let lm = loss(&x, &Tensor::from_vec(p, k.shape(), &Device::Cpu)?)?;
                 let fd = (lp - lm) / (2.0 * eps);
-                assert!((fd - gks[j]).abs() < 1e-8, "{c:?} dk[{j}]: fd {fd} vs {}", gks[j]);
+                assert!(
+                    (fd - gks[j]).abs() < 1e-8,
+                    "{c:?} dk[{j}]: fd {fd} vs {}",
+                    gks[j]
+                );
             }
         }
     }
-    assert!(compared_with_builtin >= GRID.len(), "only {compared_with_builtin} builtin comparisons ran");
+    assert!(
+        compared_with_builtin >= GRID.len(),
+        "only {compared_with_builtin} builtin comparisons ran"
+    );
     Ok(())
 }
 
@@ -157,7 +204,9 @@ fn f32_gradients_match_f64() -> Result<()> {
     let r = random(&[2, 4, 5, 4], 4, DType::F64)?;
     let (gx64, gk64) = grads(&x, &k, &r, |x, k| conv2d(x, k, cfg(&c)))?;
     let f32s = |t: &Tensor| t.to_dtype(DType::F32);
-    let (gx32, gk32) = grads(&f32s(&x)?, &f32s(&k)?, &f32s(&r)?, |x, k| conv2d(x, k, cfg(&c)))?;
+    let (gx32, gk32) = grads(&f32s(&x)?, &f32s(&k)?, &f32s(&r)?, |x, k| {
+        conv2d(x, k, cfg(&c))
+    })?;
     assert!(max_abs_diff(&gx32.to_dtype(DType::F64)?, &gx64)? < 1e-5);
     assert!(max_abs_diff(&gk32.to_dtype(DType::F64)?, &gk64)? < 1e-5);
     Ok(())
@@ -182,15 +231,32 @@ fn only_operands_in_autograd_get_gradients() -> Result<()> {
 fn layer_has_torch_names_and_adds_its_bias() -> Result<()> {
     let map = VarMap::new();
     let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
-    let cfg = Conv2dConfig { stride: 2, padding: 1, dilation: 1 };
-    let conv = Conv2d::new(3, 5, 3, cfg, true, Init::Randn { mean: 0.0, stdev: 0.1 }, vb.pp("proj"))?;
+    let cfg = Conv2dConfig {
+        stride: 2,
+        padding: 1,
+        dilation: 1,
+    };
+    let conv = Conv2d::new(
+        3,
+        5,
+        3,
+        cfg,
+        true,
+        Init::Randn {
+            mean: 0.0,
+            stdev: 0.1,
+        },
+        vb.pp("proj"),
+    )?;
     let mut names: Vec<String> = map.data().lock().unwrap().keys().cloned().collect();
     names.sort();
     assert_eq!(names, ["proj.bias", "proj.weight"]);
     let bias = conv.bias().expect("bias").clone();
     assert!(bias.abs()?.max(0)?.to_scalar::<f32>()? <= 1.0 / 27f32.sqrt());
     let x = random(&[2, 3, 7, 8], 5, DType::F32)?;
-    let want = x.conv2d(conv.weight(), 1, 2, 1, 1)?.broadcast_add(&bias.reshape((1, 5, 1, 1))?)?;
+    let want = x
+        .conv2d(conv.weight(), 1, 2, 1, 1)?
+        .broadcast_add(&bias.reshape((1, 5, 1, 1))?)?;
     assert!(max_abs_diff(&conv.forward(&x)?, &want)? < 1e-5);
     Ok(())
 }
@@ -199,12 +265,32 @@ fn layer_has_torch_names_and_adds_its_bias() -> Result<()> {
 fn bad_shapes_are_errors_not_panics() -> Result<()> {
     let x = random(&[1, 3, 4, 4], 1, DType::F32)?;
     let small = Conv2dConfig::default();
-    assert!(conv2d(&x, &random(&[2, 3, 5, 5], 2, DType::F32)?, small).is_err(), "kernel larger than input");
-    assert!(conv2d(&x, &random(&[2, 4, 3, 3], 2, DType::F32)?, small).is_err(), "channel mismatch");
+    assert!(
+        conv2d(&x, &random(&[2, 3, 5, 5], 2, DType::F32)?, small).is_err(),
+        "kernel larger than input"
+    );
+    assert!(
+        conv2d(&x, &random(&[2, 4, 3, 3], 2, DType::F32)?, small).is_err(),
+        "channel mismatch"
+    );
     let zero_stride = Conv2dConfig { stride: 0, ..small };
-    assert!(conv2d(&x, &random(&[2, 3, 3, 3], 2, DType::F32)?, zero_stride).is_err(), "stride 0");
-    assert!(conv2d(&x, &random(&[2, 3, 3, 3], 2, DType::F64)?, small).is_err(), "dtype mismatch");
-    assert!(conv2d(&x.flatten_all()?, &random(&[2, 3, 3, 3], 2, DType::F32)?, small).is_err(), "rank");
+    assert!(
+        conv2d(&x, &random(&[2, 3, 3, 3], 2, DType::F32)?, zero_stride).is_err(),
+        "stride 0"
+    );
+    assert!(
+        conv2d(&x, &random(&[2, 3, 3, 3], 2, DType::F64)?, small).is_err(),
+        "dtype mismatch"
+    );
+    assert!(
+        conv2d(
+            &x.flatten_all()?,
+            &random(&[2, 3, 3, 3], 2, DType::F32)?,
+            small
+        )
+        .is_err(),
+        "rank"
+    );
     Ok(())
 }
 
@@ -213,7 +299,11 @@ fn non_contiguous_input_is_handled() -> Result<()> {
     let x = random(&[1, 3, 6, 5], 9, DType::F32)?.transpose(2, 3)?;
     assert!(!x.is_contiguous());
     let k = random(&[2, 3, 3, 3], 10, DType::F32)?;
-    let cfg = Conv2dConfig { stride: 2, padding: 1, dilation: 1 };
+    let cfg = Conv2dConfig {
+        stride: 2,
+        padding: 1,
+        dilation: 1,
+    };
     let want = x.contiguous()?.conv2d(&k, 1, 2, 1, 1)?;
     assert!(max_abs_diff(&conv2d(&x, &k, cfg)?, &want)? < 1e-5);
     Ok(())

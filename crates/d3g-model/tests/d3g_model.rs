@@ -23,22 +23,54 @@ fn images(b: usize, s: usize) -> Tensor {
 
 #[test]
 fn presets_validate_and_match_the_paper() {
-    for cfg in [D3gConfig::detr_r50(), D3gConfig::cpu_small(), D3gConfig::tiny()] {
+    for cfg in [
+        D3gConfig::detr_r50(),
+        D3gConfig::cpu_small(),
+        D3gConfig::tiny(),
+    ] {
         cfg.validate().expect("preset is valid");
     }
     let p = D3gConfig::detr_r50();
     let d = &p.detr;
     assert_eq!(
-        (d.hidden_dim, d.nheads, d.enc_layers, d.dec_layers, d.dim_feedforward, d.num_queries, d.num_classes, d.image_size),
+        (
+            d.hidden_dim,
+            d.nheads,
+            d.enc_layers,
+            d.dec_layers,
+            d.dim_feedforward,
+            d.num_queries,
+            d.num_classes,
+            d.image_size
+        ),
         (256, 8, 6, 6, 2048, 100, 98, 512)
     );
     assert_eq!(d.query_selection, QuerySelection::Learned);
     assert!((d.dropout - 0.1).abs() < 1e-9 && !d.pre_norm && d.backbone.frozen_bn);
-    assert_eq!((p.graph.in_dim, p.graph.hidden_dim, p.graph.num_heads, p.graph.num_layers), (256, 256, 2, 2));
+    assert_eq!(
+        (
+            p.graph.in_dim,
+            p.graph.hidden_dim,
+            p.graph.num_heads,
+            p.graph.num_layers
+        ),
+        (256, 256, 2, 2)
+    );
     let s = D3gConfig::cpu_small();
     assert_eq!(s.detr.query_selection, QuerySelection::TwoStage);
-    assert_eq!((s.detr.hidden_dim, s.detr.num_queries, s.detr.image_size, s.detr.dropout), (128, 20, 128, 0.0));
-    assert_eq!((s.graph.hidden_dim, s.graph.num_heads, s.graph.num_layers), (128, 2, 2));
+    assert_eq!(
+        (
+            s.detr.hidden_dim,
+            s.detr.num_queries,
+            s.detr.image_size,
+            s.detr.dropout
+        ),
+        (128, 20, 128, 0.0)
+    );
+    assert_eq!(
+        (s.graph.hidden_dim, s.graph.num_heads, s.graph.num_layers),
+        (128, 2, 2)
+    );
 }
 
 #[test]
@@ -87,7 +119,8 @@ fn validate_names_the_broken_rule() {
     let mut cfg = D3gConfig::tiny();
     cfg.detr.query_selection = QuerySelection::Learned;
     cfg.detr.num_queries = 65;
-    cfg.validate().expect("learned queries may outnumber tokens");
+    cfg.validate()
+        .expect("learned queries may outnumber tokens");
 }
 
 #[test]
@@ -143,7 +176,10 @@ fn learned_query_forward_shapes_and_eval_is_deterministic() -> CResult<()> {
     check_shapes(&a, &cfg, 2)?;
     assert!(a.detr.enc_outputs.is_none());
     let b = model.forward(&x, true, false).unwrap();
-    let diff = (a.detr.pred_logits - b.detr.pred_logits)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    let diff = (a.detr.pred_logits - b.detr.pred_logits)?
+        .abs()?
+        .max_all()?
+        .to_scalar::<f32>()?;
     assert_eq!(diff, 0.0, "eval mode has no dropout");
     Ok(())
 }
@@ -190,14 +226,22 @@ fn every_trainable_parameter_gets_a_gradient() -> CResult<()> {
             }
             // The last graph layer's node stream feeds nothing (only edges reach `edge_cls`),
             // as in the reference: its V / O_h / norm*_h / FFN_h get no gradient.
-            let last = format!("graph_embed.graph_transformer_layers.{}.", cfg.graph.num_layers - 1);
+            let last = format!(
+                "graph_embed.graph_transformer_layers.{}.",
+                cfg.graph.num_layers - 1
+            );
             let node_path = ["attention.V.", "O_h.", "norm1_h.", "norm2_h.", "FFN_h_"];
             if name.starts_with(&last) && node_path.iter().any(|p| name.contains(p)) {
                 continue;
             }
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{qs:?}: no gradient for {name}"));
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{qs:?}: no gradient for {name}"));
             let n = g.abs()?.sum_all()?.to_scalar::<f32>()?;
-            assert!(n > 0.0 && n.is_finite(), "{qs:?}: gradient of {name} is {n}");
+            assert!(
+                n > 0.0 && n.is_finite(),
+                "{qs:?}: gradient of {name} is {n}"
+            );
             checked += 1;
         }
         assert!(checked > 40, "{checked}");

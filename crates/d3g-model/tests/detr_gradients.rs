@@ -56,7 +56,9 @@ fn check(vars: &[(String, Var)], f: &dyn Fn() -> Result<Tensor>) -> Result<()> {
         assert!(norm > 1e-10, "gradient of {name} is zero");
         let n = gv.len();
         for _ in 0..PROBES.min(n) {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let i = (seed >> 33) as usize % n;
             let orig = var.as_tensor().flatten_all()?.to_vec1::<f64>()?[i];
             set_elem(var, i, orig + EPS)?;
@@ -66,15 +68,24 @@ fn check(vars: &[(String, Var)], f: &dyn Fn() -> Result<Tensor>) -> Result<()> {
             set_elem(var, i, orig)?;
             let num = (lp - lm) / (2.0 * EPS);
             let tol = 1e-6 + 1e-5 * num.abs().max(gv[i].abs());
-            assert!((num - gv[i]).abs() < tol, "{name}[{i}]: autograd {} vs finite difference {num}", gv[i]);
+            assert!(
+                (num - gv[i]).abs() < tol,
+                "{name}[{i}]: autograd {} vs finite difference {num}",
+                gv[i]
+            );
         }
     }
     Ok(())
 }
 
 fn params(vm: &VarMap) -> Vec<(String, Var)> {
-    let mut v: Vec<(String, Var)> =
-        vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    let mut v: Vec<(String, Var)> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
@@ -94,8 +105,14 @@ fn multihead_attention_gradients_match_finite_differences() -> Result<()> {
     let k = rand_var(&[2, 4, 8])?;
     let v = rand_var(&[2, 4, 8])?;
     let vars = with_inputs(&vm, &[("query", &q), ("key", &k), ("value", &v)]);
-    assert_eq!(vars.len(), 4 + 3, "in_proj_weight/bias, out_proj.weight/bias + inputs");
-    check(&vars, &|| mha.forward(q.as_tensor(), k.as_tensor(), v.as_tensor(), false))
+    assert_eq!(
+        vars.len(),
+        4 + 3,
+        "in_proj_weight/bias, out_proj.weight/bias + inputs"
+    );
+    check(&vars, &|| {
+        mha.forward(q.as_tensor(), k.as_tensor(), v.as_tensor(), false)
+    })
 }
 
 #[test]
@@ -160,7 +177,9 @@ fn decoder_stack_returns_normed_layers_and_has_gradients() -> Result<()> {
     assert!(mean < 1e-9, "{mean}");
     assert!(var.iter().all(|v| (v - 1.0).abs() < 1e-3), "{var:?}");
     let vars = with_inputs(&vm, &[("memory", &memory)]);
-    check(&vars, &|| dec.forward(&tgt, memory.as_tensor(), None, Some(&qpos), false))
+    check(&vars, &|| {
+        dec.forward(&tgt, memory.as_tensor(), None, Some(&qpos), false)
+    })
 }
 
 #[test]
@@ -177,7 +196,9 @@ fn mlp_gradients_match_finite_differences() -> Result<()> {
 #[test]
 fn box_sine_embedding_gradient_matches_finite_differences() -> Result<()> {
     let boxes = Var::from_tensor(&Tensor::rand(0f64, 1.0, (2, 3, 4), &Device::Cpu)?)?;
-    check(&[("boxes".to_string(), boxes.clone())], &|| box_sine_embed(boxes.as_tensor(), 6, 10000.0))
+    check(&[("boxes".to_string(), boxes.clone())], &|| {
+        box_sine_embed(boxes.as_tensor(), 6, 10000.0)
+    })
 }
 
 #[test]
@@ -188,7 +209,10 @@ fn two_stage_query_selection_gradients_match_finite_differences() -> Result<()> 
     // parameters that do not feed the (detached) reference.
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu);
-    let c = TransformerConfig { num_decoder_layers: 1, ..cfg(false) };
+    let c = TransformerConfig {
+        num_decoder_layers: 1,
+        ..cfg(false)
+    };
     let dec = TransformerDecoder::new(&c, vb.pp("transformer").pp("decoder"))?;
     let bbox = Mlp::new(8, 8, 4, 3, vb.pp("bbox_embed"))?;
     let two = TwoStageQueries::new(8, 3, 5, vb.pp("transformer"))?;
@@ -218,8 +242,11 @@ fn two_stage_query_selection_gradients_match_finite_differences() -> Result<()> 
         let (l, b) = run()?.enc_outputs;
         Tensor::cat(&[l.flatten_all()?, b.flatten_all()?], 0)
     })?;
-    let decoding: Vec<(String, Var)> =
-        all.iter().filter(|(k, _)| !k.starts_with("transformer.enc_")).cloned().collect();
+    let decoding: Vec<(String, Var)> = all
+        .iter()
+        .filter(|(k, _)| !k.starts_with("transformer.enc_"))
+        .cloned()
+        .collect();
     check(&decoding, &|| {
         let out = run()?;
         assert_eq!(out.hs.dims(), &[1, 2, 3, 8]);

@@ -13,15 +13,39 @@ fn detr_r50_keys_and_shapes_match_the_reference_state_dict() {
     let _model = D3g::new(&D3gConfig::detr_r50(), vb).expect("detr_r50 builds");
     let data = vm.data().lock().unwrap();
     let shape = |k: &str| -> Vec<usize> {
-        data.get(k).unwrap_or_else(|| panic!("missing key {k}")).dims().to_vec()
+        data.get(k)
+            .unwrap_or_else(|| panic!("missing key {k}"))
+            .dims()
+            .to_vec()
     };
-    assert_eq!(shape("backbone.0.body.layer1.0.conv1.weight"), vec![64, 64, 1, 1]);
-    assert_eq!(shape("backbone.0.body.layer4.2.bn3.running_var"), vec![2048]);
-    assert_eq!(shape("transformer.encoder.layers.0.self_attn.in_proj_weight"), vec![768, 256]);
-    assert_eq!(shape("transformer.encoder.layers.5.self_attn.out_proj.bias"), vec![256]);
-    assert_eq!(shape("transformer.decoder.layers.5.multihead_attn.in_proj_bias"), vec![768]);
-    assert_eq!(shape("transformer.decoder.layers.0.linear1.weight"), vec![2048, 256]);
-    assert_eq!(shape("transformer.decoder.layers.3.norm3.weight"), vec![256]);
+    assert_eq!(
+        shape("backbone.0.body.layer1.0.conv1.weight"),
+        vec![64, 64, 1, 1]
+    );
+    assert_eq!(
+        shape("backbone.0.body.layer4.2.bn3.running_var"),
+        vec![2048]
+    );
+    assert_eq!(
+        shape("transformer.encoder.layers.0.self_attn.in_proj_weight"),
+        vec![768, 256]
+    );
+    assert_eq!(
+        shape("transformer.encoder.layers.5.self_attn.out_proj.bias"),
+        vec![256]
+    );
+    assert_eq!(
+        shape("transformer.decoder.layers.5.multihead_attn.in_proj_bias"),
+        vec![768]
+    );
+    assert_eq!(
+        shape("transformer.decoder.layers.0.linear1.weight"),
+        vec![2048, 256]
+    );
+    assert_eq!(
+        shape("transformer.decoder.layers.3.norm3.weight"),
+        vec![256]
+    );
     assert_eq!(shape("transformer.decoder.norm.bias"), vec![256]);
     assert_eq!(shape("class_embed.weight"), vec![99, 256]);
     assert_eq!(shape("bbox_embed.layers.0.weight"), vec![256, 256]);
@@ -34,7 +58,9 @@ fn detr_r50_keys_and_shapes_match_the_reference_state_dict() {
     assert!(data.contains_key("graph_embed.graph_transformer_layers.1.attention.Q.weight"));
     // post-norm DETR has no encoder norm, learned queries no two-stage parameters
     assert!(!data.contains_key("transformer.encoder.norm.weight"));
-    assert!(data.keys().all(|k| !k.contains("enc_output") && !k.contains("tgt_embed")));
+    assert!(data
+        .keys()
+        .all(|k| !k.contains("enc_output") && !k.contains("tgt_embed")));
     assert!(data.keys().all(|k| !k.contains("num_batches_tracked")));
     // Parameter count, as arithmetic: torchvision ResNet-50 without `fc` (25,557,032 - 2,049,000,
     // conv weights plus batch-norm weight/bias), DETR's transformer and heads (d = 256, FFN 2048).

@@ -46,11 +46,17 @@ fn layer_norm(x: &[f64], w: &Weights, name: &str, enabled: bool) -> Vec<f64> {
     if !enabled {
         return x.to_vec();
     }
-    let (g, b) = (w1(w, &format!("{name}.weight")), w1(w, &format!("{name}.bias")));
+    let (g, b) = (
+        w1(w, &format!("{name}.weight")),
+        w1(w, &format!("{name}.bias")),
+    );
     let n = x.len() as f64;
     let mean = x.iter().sum::<f64>() / n;
     let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n;
-    x.iter().enumerate().map(|(c, v)| (v - mean) / (var + 1e-5).sqrt() * g[c] + b[c]).collect()
+    x.iter()
+        .enumerate()
+        .map(|(c, v)| (v - mean) / (var + 1e-5).sqrt() * g[c] + b[c])
+        .collect()
 }
 
 fn relu(v: Vec<f64>) -> Vec<f64> {
@@ -63,16 +69,29 @@ fn add(a: &[f64], b: &[f64]) -> Vec<f64> {
 
 /// One `GraphTransformerLayerDense` (residual, norms as configured) on `(B, N, F)` nodes and
 /// `(B, N, N, F)` edges.
-fn ref_layer(w: &Weights, p: &str, h: &Array3<f64>, e: &Array4<f64>, heads: usize, ln: bool) -> (Array3<f64>, Array4<f64>) {
+fn ref_layer(
+    w: &Weights,
+    p: &str,
+    h: &Array3<f64>,
+    e: &Array4<f64>,
+    heads: usize,
+    ln: bool,
+) -> (Array3<f64>, Array4<f64>) {
     let (nb, n, f) = h.dim();
     let z = f / heads;
     let mut h_out = Array3::<f64>::zeros((nb, n, f));
     let mut e_out = Array4::<f64>::zeros((nb, n, n, f));
     for b in 0..nb {
         let row = |t: &Array3<f64>, i: usize| t.index_axis(Axis(0), b).row(i).to_vec();
-        let q: Vec<Vec<f64>> = (0..n).map(|i| lin(&row(h, i), w, &format!("{p}.attention.Q"), false)).collect();
-        let k: Vec<Vec<f64>> = (0..n).map(|i| lin(&row(h, i), w, &format!("{p}.attention.K"), false)).collect();
-        let v: Vec<Vec<f64>> = (0..n).map(|i| lin(&row(h, i), w, &format!("{p}.attention.V"), false)).collect();
+        let q: Vec<Vec<f64>> = (0..n)
+            .map(|i| lin(&row(h, i), w, &format!("{p}.attention.Q"), false))
+            .collect();
+        let k: Vec<Vec<f64>> = (0..n)
+            .map(|i| lin(&row(h, i), w, &format!("{p}.attention.K"), false))
+            .collect();
+        let v: Vec<Vec<f64>> = (0..n)
+            .map(|i| lin(&row(h, i), w, &format!("{p}.attention.V"), false))
+            .collect();
         // score[i][j][c] = Q_i,c K_j,c / sqrt(z) * proj_e(e_ij)_c
         let mut score = vec![vec![vec![0.0; f]; n]; n];
         for i in 0..n {
@@ -88,7 +107,16 @@ fn ref_layer(w: &Weights, p: &str, h: &Array3<f64>, e: &Array4<f64>, heads: usiz
         let mut attn_h = vec![vec![0.0; f]; n];
         for s in 0..heads {
             let raw: Vec<Vec<f64>> = (0..n)
-                .map(|i| (0..n).map(|j| score[i][j][s * z..(s + 1) * z].iter().sum::<f64>().clamp(-5.0, 5.0)).collect())
+                .map(|i| {
+                    (0..n)
+                        .map(|j| {
+                            score[i][j][s * z..(s + 1) * z]
+                                .iter()
+                                .sum::<f64>()
+                                .clamp(-5.0, 5.0)
+                        })
+                        .collect()
+                })
                 .collect();
             for j in 0..n {
                 let mx = (0..n).map(|i| raw[i][j]).fold(f64::NEG_INFINITY, f64::max);
@@ -102,17 +130,37 @@ fn ref_layer(w: &Weights, p: &str, h: &Array3<f64>, e: &Array4<f64>, heads: usiz
             }
         }
         for i in 0..n {
-            let h1 = layer_norm(&add(&row(h, i), &lin(&attn_h[i], w, &format!("{p}.O_h"), true)), w, &format!("{p}.norm1_h"), ln);
+            let h1 = layer_norm(
+                &add(&row(h, i), &lin(&attn_h[i], w, &format!("{p}.O_h"), true)),
+                w,
+                &format!("{p}.norm1_h"),
+                ln,
+            );
             let f1 = relu(lin(&h1, w, &format!("{p}.FFN_h_layer1"), true));
-            let h2 = layer_norm(&add(&h1, &lin(&f1, w, &format!("{p}.FFN_h_layer2"), true)), w, &format!("{p}.norm2_h"), ln);
+            let h2 = layer_norm(
+                &add(&h1, &lin(&f1, w, &format!("{p}.FFN_h_layer2"), true)),
+                w,
+                &format!("{p}.norm2_h"),
+                ln,
+            );
             for c in 0..f {
                 h_out[[b, i, c]] = h2[c];
             }
             for j in 0..n {
                 let eij: Vec<f64> = (0..f).map(|c| e[[b, i, j, c]]).collect();
-                let e1 = layer_norm(&add(&eij, &lin(&score[i][j], w, &format!("{p}.O_e"), true)), w, &format!("{p}.norm1_e"), ln);
+                let e1 = layer_norm(
+                    &add(&eij, &lin(&score[i][j], w, &format!("{p}.O_e"), true)),
+                    w,
+                    &format!("{p}.norm1_e"),
+                    ln,
+                );
                 let g1 = relu(lin(&e1, w, &format!("{p}.FFN_e_layer1"), true));
-                let e2 = layer_norm(&add(&e1, &lin(&g1, w, &format!("{p}.FFN_e_layer2"), true)), w, &format!("{p}.norm2_e"), ln);
+                let e2 = layer_norm(
+                    &add(&e1, &lin(&g1, w, &format!("{p}.FFN_e_layer2"), true)),
+                    w,
+                    &format!("{p}.norm2_e"),
+                    ln,
+                );
                 for c in 0..f {
                     e_out[[b, i, j, c]] = e2[c];
                 }
@@ -130,7 +178,12 @@ fn ref_head(w: &Weights, cfg: &GraphHeadConfig, hs: &Array4<f64>) -> Array4<f64>
     let mut e = Array4::<f64>::zeros((nl * nb, n, n, f));
     for l in 0..nl {
         for b in 0..nb {
-            let x = |i: usize| hs.index_axis(Axis(0), l).index_axis(Axis(0), b).row(i).to_vec();
+            let x = |i: usize| {
+                hs.index_axis(Axis(0), l)
+                    .index_axis(Axis(0), b)
+                    .row(i)
+                    .to_vec()
+            };
             let e1: Vec<Vec<f64>> = (0..n).map(|i| lin(&x(i), w, "proj_e1", true)).collect();
             let e2: Vec<Vec<f64>> = (0..n).map(|i| lin(&x(i), w, "proj_e2", true)).collect();
             for i in 0..n {
@@ -153,7 +206,14 @@ fn ref_head(w: &Weights, cfg: &GraphHeadConfig, hs: &Array4<f64>) -> Array4<f64>
         }
     }
     for layer in 0..cfg.num_layers {
-        (h, e) = ref_layer(w, &format!("graph_transformer_layers.{layer}"), &h, &e, cfg.num_heads, cfg.layer_norm);
+        (h, e) = ref_layer(
+            w,
+            &format!("graph_transformer_layers.{layer}"),
+            &h,
+            &e,
+            cfg.num_heads,
+            cfg.layer_norm,
+        );
     }
     let mut out = Array4::<f64>::zeros((nl, nb, n, n));
     for lb in 0..nl * nb {
@@ -175,7 +235,13 @@ fn ref_head(w: &Weights, cfg: &GraphHeadConfig, hs: &Array4<f64>) -> Array4<f64>
 fn param_shapes(cfg: &GraphHeadConfig) -> Vec<(String, Vec<usize>)> {
     let vm = VarMap::new();
     GraphHead::new(cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu)).unwrap();
-    let mut v: Vec<_> = vm.data().lock().unwrap().iter().map(|(k, t)| (k.clone(), t.dims().to_vec())).collect();
+    let mut v: Vec<_> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, t)| (k.clone(), t.dims().to_vec()))
+        .collect();
     v.sort();
     v
 }
@@ -191,7 +257,9 @@ fn random_weights(cfg: &GraphHeadConfig, seed: u64, scale: f64) -> Weights {
             let data: Vec<f64> = if name.contains("norm") && name.ends_with("weight") {
                 (0..n).map(|_| 1.0 + rng.random_range(-0.3..0.3)).collect()
             } else {
-                (0..n).map(|_| rng.random_range(-1.0..1.0) * scale / (fan_in as f64).sqrt()).collect()
+                (0..n)
+                    .map(|_| rng.random_range(-1.0..1.0) * scale / (fan_in as f64).sqrt())
+                    .collect()
             };
             (name, ArrayD::from_shape_vec(shape, data).unwrap())
         })
@@ -201,7 +269,12 @@ fn random_weights(cfg: &GraphHeadConfig, seed: u64, scale: f64) -> Weights {
 fn to_tensors(w: &Weights, dtype: DType, prefix: &str) -> HashMap<String, Tensor> {
     w.iter()
         .map(|(k, a)| {
-            let t = Tensor::from_vec(a.iter().copied().collect::<Vec<f64>>(), a.shape(), &Device::Cpu).unwrap();
+            let t = Tensor::from_vec(
+                a.iter().copied().collect::<Vec<f64>>(),
+                a.shape(),
+                &Device::Cpu,
+            )
+            .unwrap();
             (format!("{prefix}{k}"), t.to_dtype(dtype).unwrap())
         })
         .collect()
@@ -214,17 +287,41 @@ fn random_array(shape: &[usize], seed: u64) -> ArrayD<f64> {
 }
 
 fn tensor_of(a: &ArrayD<f64>, dtype: DType) -> Tensor {
-    Tensor::from_vec(a.iter().copied().collect::<Vec<_>>(), a.shape(), &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    Tensor::from_vec(
+        a.iter().copied().collect::<Vec<_>>(),
+        a.shape(),
+        &Device::Cpu,
+    )
+    .unwrap()
+    .to_dtype(dtype)
+    .unwrap()
 }
 
 fn max_abs_diff(t: &Tensor, a: &ArrayD<f64>) -> f64 {
     assert_eq!(t.dims(), a.shape());
-    let v = t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
-    v.iter().zip(a.iter()).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+    let v = t
+        .to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap();
+    v.iter()
+        .zip(a.iter())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 fn cfg(edge_init: EdgeInit, layers: usize) -> GraphHeadConfig {
-    GraphHeadConfig { in_dim: 6, hidden_dim: 8, num_heads: 2, num_layers: layers, edge_init, layer_norm: true, dropout: 0.0 }
+    GraphHeadConfig {
+        in_dim: 6,
+        hidden_dim: 8,
+        num_heads: 2,
+        num_layers: layers,
+        edge_init,
+        layer_norm: true,
+        dropout: 0.0,
+    }
 }
 
 // ------------------------------------------------------------------ tests
@@ -235,17 +332,27 @@ fn layer_matches_ndarray_reference_f64_and_f32() {
     // Large weights so that some summed scores leave [-5, 5] and the clamp matters.
     let w = random_weights(&c, 7, 3.0);
     let h = random_array(&[2, 4, 8], 1).into_dimensionality().unwrap();
-    let e = random_array(&[2, 4, 4, 8], 2).into_dimensionality().unwrap();
+    let e = random_array(&[2, 4, 4, 8], 2)
+        .into_dimensionality()
+        .unwrap();
     let (h_ref, e_ref) = ref_layer(&w, "graph_transformer_layers.0", &h, &e, 2, true);
     let (h_ref, e_ref) = (h_ref.into_dyn(), e_ref.into_dyn());
     for (dtype, tol) in [(DType::F64, 1e-10), (DType::F32, 1e-5)] {
         let vb = VarBuilder::from_tensors(to_tensors(&w, dtype, ""), dtype, &Device::Cpu);
-        let layer = GraphTransformerLayer::new(&c, vb.pp("graph_transformer_layers").pp(0)).unwrap();
+        let layer =
+            GraphTransformerLayer::new(&c, vb.pp("graph_transformer_layers").pp(0)).unwrap();
         let (ho, eo) = layer
-            .forward(&tensor_of(&h.clone().into_dyn(), dtype), &tensor_of(&e.clone().into_dyn(), dtype), false)
+            .forward(
+                &tensor_of(&h.clone().into_dyn(), dtype),
+                &tensor_of(&e.clone().into_dyn(), dtype),
+                false,
+            )
             .unwrap();
         let (dh, de) = (max_abs_diff(&ho, &h_ref), max_abs_diff(&eo, &e_ref));
-        assert!(dh < tol && de < tol, "{dtype:?}: h diff {dh:e}, e diff {de:e}");
+        assert!(
+            dh < tol && de < tol,
+            "{dtype:?}: h diff {dh:e}, e diff {de:e}"
+        );
     }
 }
 
@@ -257,14 +364,27 @@ fn clamp_is_active_in_the_parity_case() {
     let w = random_weights(&c, 7, 3.0);
     let h = random_array(&[2, 4, 8], 1);
     let e = random_array(&[2, 4, 4, 8], 2);
-    let (hv, ev) = (h.iter().copied().collect::<Vec<_>>(), e.iter().copied().collect::<Vec<_>>());
+    let (hv, ev) = (
+        h.iter().copied().collect::<Vec<_>>(),
+        e.iter().copied().collect::<Vec<_>>(),
+    );
     let p = "graph_transformer_layers.0.attention";
     let mut max_raw: f64 = 0.0;
     for b in 0..2 {
         for i in 0..4 {
-            let q = lin(&hv[(b * 4 + i) * 8..(b * 4 + i + 1) * 8], &w, &format!("{p}.Q"), false);
+            let q = lin(
+                &hv[(b * 4 + i) * 8..(b * 4 + i + 1) * 8],
+                &w,
+                &format!("{p}.Q"),
+                false,
+            );
             for j in 0..4 {
-                let k = lin(&hv[(b * 4 + j) * 8..(b * 4 + j + 1) * 8], &w, &format!("{p}.K"), false);
+                let k = lin(
+                    &hv[(b * 4 + j) * 8..(b * 4 + j + 1) * 8],
+                    &w,
+                    &format!("{p}.K"),
+                    false,
+                );
                 let at = ((b * 4 + i) * 4 + j) * 8;
                 let pe = lin(&ev[at..at + 8], &w, &format!("{p}.proj_e"), false);
                 let raw: f64 = (0..4).map(|c| q[c] * k[c] * pe[c] / 2f64.sqrt()).sum();
@@ -278,7 +398,12 @@ fn clamp_is_active_in_the_parity_case() {
 #[test]
 fn head_matches_ndarray_reference_for_every_edge_init() {
     let hs = random_array(&[2, 2, 3, 6], 3);
-    for (mode, seed) in [(EdgeInit::Concat, 11), (EdgeInit::Sum, 12), (EdgeInit::Diff, 13), (EdgeInit::Mul, 14)] {
+    for (mode, seed) in [
+        (EdgeInit::Concat, 11),
+        (EdgeInit::Sum, 12),
+        (EdgeInit::Diff, 13),
+        (EdgeInit::Mul, 14),
+    ] {
         let c = cfg(mode, 2);
         let w = random_weights(&c, seed, 2.0);
         let expected = ref_head(&w, &c, &hs.clone().into_dimensionality().unwrap()).into_dyn();
@@ -294,12 +419,22 @@ fn head_matches_ndarray_reference_for_every_edge_init() {
 
 #[test]
 fn head_without_layer_norm_matches_reference() {
-    let c = GraphHeadConfig { layer_norm: false, ..cfg(EdgeInit::Concat, 1) };
+    let c = GraphHeadConfig {
+        layer_norm: false,
+        ..cfg(EdgeInit::Concat, 1)
+    };
     let w = random_weights(&c, 21, 1.0);
     let hs = random_array(&[1, 2, 3, 6], 4);
     let expected = ref_head(&w, &c, &hs.clone().into_dimensionality().unwrap()).into_dyn();
-    let head = GraphHead::new(&c, VarBuilder::from_tensors(to_tensors(&w, DType::F64, ""), DType::F64, &Device::Cpu)).unwrap();
-    let d = max_abs_diff(&head.forward(&tensor_of(&hs, DType::F64), false).unwrap(), &expected);
+    let head = GraphHead::new(
+        &c,
+        VarBuilder::from_tensors(to_tensors(&w, DType::F64, ""), DType::F64, &Device::Cpu),
+    )
+    .unwrap();
+    let d = max_abs_diff(
+        &head.forward(&tensor_of(&hs, DType::F64), false).unwrap(),
+        &expected,
+    );
     assert!(d < 1e-10, "diff {d:e}");
 }
 
@@ -310,13 +445,31 @@ fn parity_run_round_trips_through_safetensors() {
         let c = cfg(EdgeInit::Concat, 2);
         let w = random_weights(&c, 31, 2.0);
         let hs = random_array(&[2, 1, 4, 6], 5);
-        let (wp, ip, op) = (dir.path().join("w.safetensors"), dir.path().join("i.safetensors"), dir.path().join("o.safetensors"));
+        let (wp, ip, op) = (
+            dir.path().join("w.safetensors"),
+            dir.path().join("i.safetensors"),
+            dir.path().join("o.safetensors"),
+        );
         let mut tensors = to_tensors(&w, dtype, "graph_embed.");
         // Keys outside the head (a whole D3G state dict) are ignored.
-        tensors.insert("class_embed.weight".into(), Tensor::zeros((3, 2), dtype, &Device::Cpu).unwrap());
+        tensors.insert(
+            "class_embed.weight".into(),
+            Tensor::zeros((3, 2), dtype, &Device::Cpu).unwrap(),
+        );
         candle_core::safetensors::save(&tensors, &wp).unwrap();
-        candle_core::safetensors::save(&HashMap::from([("hs".to_string(), tensor_of(&hs, dtype))]), &ip).unwrap();
-        let report = parity::run(&ParityArgs { heads: 2, weights: wp, inputs: ip, out: op.clone(), edge_init: None }).unwrap();
+        candle_core::safetensors::save(
+            &HashMap::from([("hs".to_string(), tensor_of(&hs, dtype))]),
+            &ip,
+        )
+        .unwrap();
+        let report = parity::run(&ParityArgs {
+            heads: 2,
+            weights: wp,
+            inputs: ip,
+            out: op.clone(),
+            edge_init: None,
+        })
+        .unwrap();
         assert_eq!(report.config, c);
         assert_eq!(report.output_shape, vec![2, 1, 4, 4]);
         let out = candle_core::safetensors::load(&op, &Device::Cpu).unwrap();
@@ -334,13 +487,34 @@ fn parity_run_needs_the_edge_mode_when_it_cannot_be_inferred() {
     let c = cfg(EdgeInit::Mul, 1);
     let w = random_weights(&c, 41, 1.0);
     let hs = random_array(&[1, 1, 3, 6], 6);
-    let (wp, ip, op) = (dir.path().join("w.safetensors"), dir.path().join("i.safetensors"), dir.path().join("o.safetensors"));
+    let (wp, ip, op) = (
+        dir.path().join("w.safetensors"),
+        dir.path().join("i.safetensors"),
+        dir.path().join("o.safetensors"),
+    );
     candle_core::safetensors::save(&to_tensors(&w, DType::F64, "graph_embed."), &wp).unwrap();
-    candle_core::safetensors::save(&HashMap::from([("hs".to_string(), tensor_of(&hs, DType::F64))]), &ip).unwrap();
-    let args = ParityArgs { heads: 2, weights: wp, inputs: ip, out: op.clone(), edge_init: None };
+    candle_core::safetensors::save(
+        &HashMap::from([("hs".to_string(), tensor_of(&hs, DType::F64))]),
+        &ip,
+    )
+    .unwrap();
+    let args = ParityArgs {
+        heads: 2,
+        weights: wp,
+        inputs: ip,
+        out: op.clone(),
+        edge_init: None,
+    };
     let err = parity::run(&args).unwrap_err().to_string();
-    assert!(err.contains("proj_e1") && err.contains("w.safetensors"), "{err}");
-    parity::run(&ParityArgs { edge_init: Some(EdgeInit::Mul), ..args }).unwrap();
+    assert!(
+        err.contains("proj_e1") && err.contains("w.safetensors"),
+        "{err}"
+    );
+    parity::run(&ParityArgs {
+        edge_init: Some(EdgeInit::Mul),
+        ..args
+    })
+    .unwrap();
     let logits = &candle_core::safetensors::load(&op, &Device::Cpu).unwrap()["edge_logits"];
     let expected = ref_head(&w, &c, &hs.into_dimensionality().unwrap()).into_dyn();
     assert!(max_abs_diff(logits, &expected) < 1e-10);
@@ -361,7 +535,10 @@ fn parity_run_reports_bad_files_by_name() {
         out: op.clone(),
         edge_init: None,
     };
-    let hs = HashMap::from([("hs".to_string(), Tensor::zeros((1, 1, 3, 6), DType::F32, &Device::Cpu).unwrap())]);
+    let hs = HashMap::from([(
+        "hs".to_string(),
+        Tensor::zeros((1, 1, 3, 6), DType::F32, &Device::Cpu).unwrap(),
+    )]);
     candle_core::safetensors::save(&hs, &ip).unwrap();
 
     // A missing parameter is named.
@@ -369,31 +546,61 @@ fn parity_run_reports_bad_files_by_name() {
     t.remove("graph_embed.graph_transformer_layers.0.O_e.bias");
     candle_core::safetensors::save(&t, &wp).unwrap();
     let err = parity::run(&args(&wp, &ip)).unwrap_err().to_string();
-    assert!(err.contains("missing: graph_embed.graph_transformer_layers.0.O_e.bias"), "{err}");
+    assert!(
+        err.contains("missing: graph_embed.graph_transformer_layers.0.O_e.bias"),
+        "{err}"
+    );
 
     // A mis-shaped and an unexpected parameter are named.
     let mut t = to_tensors(&w, DType::F32, "graph_embed.");
-    t.insert("graph_embed.edge_cls.layers.1.weight".into(), Tensor::zeros((4, 3), DType::F32, &Device::Cpu).unwrap());
-    t.insert("graph_embed.extra.weight".into(), Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap());
+    t.insert(
+        "graph_embed.edge_cls.layers.1.weight".into(),
+        Tensor::zeros((4, 3), DType::F32, &Device::Cpu).unwrap(),
+    );
+    t.insert(
+        "graph_embed.extra.weight".into(),
+        Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap(),
+    );
     candle_core::safetensors::save(&t, &wp).unwrap();
     let err = parity::run(&args(&wp, &ip)).unwrap_err().to_string();
-    assert!(err.contains("shape mismatch: graph_embed.edge_cls.layers.1.weight"), "{err}");
-    assert!(err.contains("unexpected: graph_embed.extra.weight"), "{err}");
+    assert!(
+        err.contains("shape mismatch: graph_embed.edge_cls.layers.1.weight"),
+        "{err}"
+    );
+    assert!(
+        err.contains("unexpected: graph_embed.extra.weight"),
+        "{err}"
+    );
 
     // Wrong rank of a parameter used for inference is named.
     let mut t = to_tensors(&w, DType::F32, "graph_embed.");
-    t.insert("graph_embed.proj_node_input.weight".into(), Tensor::zeros(8, DType::F32, &Device::Cpu).unwrap());
+    t.insert(
+        "graph_embed.proj_node_input.weight".into(),
+        Tensor::zeros(8, DType::F32, &Device::Cpu).unwrap(),
+    );
     candle_core::safetensors::save(&t, &wp).unwrap();
     let err = parity::run(&args(&wp, &ip)).unwrap_err().to_string();
-    assert!(err.contains("graph_embed.proj_node_input.weight") && err.contains("rank 2"), "{err}");
+    assert!(
+        err.contains("graph_embed.proj_node_input.weight") && err.contains("rank 2"),
+        "{err}"
+    );
 
     // Inputs: wrong rank of hs, missing hs, truncated file, absent file.
     candle_core::safetensors::save(&to_tensors(&w, DType::F32, "graph_embed."), &wp).unwrap();
-    let bad = HashMap::from([("hs".to_string(), Tensor::zeros((1, 3, 6), DType::F32, &Device::Cpu).unwrap())]);
+    let bad = HashMap::from([(
+        "hs".to_string(),
+        Tensor::zeros((1, 3, 6), DType::F32, &Device::Cpu).unwrap(),
+    )]);
     candle_core::safetensors::save(&bad, &ip).unwrap();
     let err = parity::run(&args(&wp, &ip)).unwrap_err().to_string();
-    assert!(err.contains("hs") && err.contains("rank 4") && err.contains("i.safetensors"), "{err}");
-    let other = HashMap::from([("x".to_string(), Tensor::zeros((1, 1, 3, 6), DType::F32, &Device::Cpu).unwrap())]);
+    assert!(
+        err.contains("hs") && err.contains("rank 4") && err.contains("i.safetensors"),
+        "{err}"
+    );
+    let other = HashMap::from([(
+        "x".to_string(),
+        Tensor::zeros((1, 1, 3, 6), DType::F32, &Device::Cpu).unwrap(),
+    )]);
     candle_core::safetensors::save(&other, &ip).unwrap();
     let err = parity::run(&args(&wp, &ip)).unwrap_err().to_string();
     assert!(err.contains("no tensor named hs"), "{err}");
@@ -401,8 +608,13 @@ fn parity_run_reports_bad_files_by_name() {
     let truncated = dir.path().join("truncated.safetensors");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
     let err = parity::run(&args(&truncated, &ip)).unwrap_err().to_string();
-    assert!(err.contains("truncated.safetensors") && err.contains("safetensors"), "{err}");
-    let err = parity::run(&args(&dir.path().join("absent.safetensors"), &ip)).unwrap_err().to_string();
+    assert!(
+        err.contains("truncated.safetensors") && err.contains("safetensors"),
+        "{err}"
+    );
+    let err = parity::run(&args(&dir.path().join("absent.safetensors"), &ip))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("absent.safetensors"), "{err}");
     assert!(!op.exists(), "no output is written on error");
 }

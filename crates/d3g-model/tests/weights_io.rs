@@ -20,16 +20,32 @@ fn build(cfg: &D3gConfig) -> (VarMap, D3g) {
 }
 
 fn tensors(vm: &VarMap) -> BTreeMap<String, Tensor> {
-    vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().copy().unwrap())).collect()
+    vm.data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().copy().unwrap()))
+        .collect()
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 fn outputs(model: &D3g, x: &Tensor) -> Vec<Tensor> {
     let out = model.forward(x, true, false).unwrap();
-    vec![out.detr.pred_logits, out.detr.pred_boxes, out.graph_logits.unwrap()]
+    vec![
+        out.detr.pred_logits,
+        out.detr.pred_boxes,
+        out.graph_logits.unwrap(),
+    ]
 }
 
 #[test]
@@ -45,9 +61,16 @@ fn round_trip_gives_identical_outputs() -> CResult<()> {
 
     let (vm2, m2) = build(&cfg);
     let fresh = outputs(&m2, &x);
-    assert!(max_diff(&before[0], &fresh[0]) > 0.0, "fresh init must differ, or this test proves nothing");
+    assert!(
+        max_diff(&before[0], &fresh[0]) > 0.0,
+        "fresh init must differ, or this test proves nothing"
+    );
     let report = load_into(&vm2, &path, &LoadOptions::strict()).unwrap();
-    assert!(report.missing.is_empty() && report.unexpected.is_empty() && report.shape_mismatches.is_empty());
+    assert!(
+        report.missing.is_empty()
+            && report.unexpected.is_empty()
+            && report.shape_mismatches.is_empty()
+    );
     assert_eq!(report.loaded.len(), vm1.all_vars().len());
     let after = outputs(&m2, &x);
     for (a, b) in before.iter().zip(&after) {
@@ -84,13 +107,23 @@ fn missing_unexpected_and_mismatched_keys_are_named() {
     missing.remove("transformer.decoder.norm.weight");
     let p = dir.path().join("missing.safetensors");
     save_tensors(&missing, &p).unwrap();
-    expect_state_dict_error(&vm, &p, &["missing keys", "transformer.decoder.norm.weight"]);
+    expect_state_dict_error(
+        &vm,
+        &p,
+        &["missing keys", "transformer.decoder.norm.weight"],
+    );
     let r = load_into(&vm, &p, &LoadOptions::lenient()).unwrap();
-    assert_eq!(r.missing, vec!["transformer.decoder.norm.weight".to_string()]);
+    assert_eq!(
+        r.missing,
+        vec!["transformer.decoder.norm.weight".to_string()]
+    );
     assert_eq!(r.loaded.len(), all.len() - 1);
 
     let mut extra = all.clone();
-    extra.insert("foo.bar".into(), Tensor::zeros(3, DType::F32, &dev).unwrap());
+    extra.insert(
+        "foo.bar".into(),
+        Tensor::zeros(3, DType::F32, &dev).unwrap(),
+    );
     let p = dir.path().join("extra.safetensors");
     save_tensors(&extra, &p).unwrap();
     expect_state_dict_error(&vm, &p, &["unexpected keys: foo.bar"]);
@@ -98,10 +131,17 @@ fn missing_unexpected_and_mismatched_keys_are_named() {
     assert_eq!(r.unexpected, vec!["foo.bar".to_string()]);
 
     let mut wrong = all.clone();
-    wrong.insert("class_embed.weight".into(), Tensor::zeros((5, 32), DType::F32, &dev).unwrap());
+    wrong.insert(
+        "class_embed.weight".into(),
+        Tensor::zeros((5, 32), DType::F32, &dev).unwrap(),
+    );
     let p = dir.path().join("wrong.safetensors");
     save_tensors(&wrong, &p).unwrap();
-    expect_state_dict_error(&vm, &p, &["shape mismatch: class_embed.weight model [99, 32] file [5, 32]"]);
+    expect_state_dict_error(
+        &vm,
+        &p,
+        &["shape mismatch: class_embed.weight model [99, 32] file [5, 32]"],
+    );
     let r = load_into(&vm, &p, &LoadOptions::lenient()).unwrap();
     assert_eq!(r.shape_mismatches.len(), 1);
     assert_eq!(r.shape_mismatches[0].key, "class_embed.weight");
@@ -143,11 +183,17 @@ fn corrupt_and_truncated_files_name_the_file() {
             Err(e @ ModelError::Safetensors { .. }) => {
                 assert!(e.to_string().contains(&p.display().to_string()), "{e}");
             }
-            other => panic!("expected a safetensors error for {}, got {other:?}", p.display()),
+            other => panic!(
+                "expected a safetensors error for {}, got {other:?}",
+                p.display()
+            ),
         }
     }
     let absent = dir.path().join("absent.safetensors");
-    assert!(matches!(load_into(&vm, &absent, &LoadOptions::strict()), Err(ModelError::Io { .. })));
+    assert!(matches!(
+        load_into(&vm, &absent, &LoadOptions::strict()),
+        Err(ModelError::Io { .. })
+    ));
 }
 
 #[test]
@@ -159,8 +205,10 @@ fn coco_shaped_detector_checkpoint_loads_with_class_head_reinitialised() -> CRes
     coco.detr.query_selection = QuerySelection::Learned;
     coco.detr.num_classes = 91;
     let (vm_coco, _c) = build(&coco);
-    let detector: BTreeMap<String, Tensor> =
-        tensors(&vm_coco).into_iter().filter(|(k, _)| !k.starts_with("graph_embed.")).collect();
+    let detector: BTreeMap<String, Tensor> = tensors(&vm_coco)
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("graph_embed."))
+        .collect();
     assert_eq!(detector["class_embed.weight"].dims(), &[92, 32]);
     let p = dir.path().join("detr-coco.safetensors");
     save_tensors(&detector, &p).unwrap();
@@ -172,7 +220,13 @@ fn coco_shaped_detector_checkpoint_loads_with_class_head_reinitialised() -> CRes
     expect_state_dict_error(&vm, &p, &["class_embed.weight", "graph_embed."]);
 
     let r = load_into(&vm, &p, &LoadOptions::detector_from_coco()).unwrap();
-    assert_eq!(r.reinitialised, vec!["class_embed.bias".to_string(), "class_embed.weight".to_string()]);
+    assert_eq!(
+        r.reinitialised,
+        vec![
+            "class_embed.bias".to_string(),
+            "class_embed.weight".to_string()
+        ]
+    );
     assert!(r.unexpected.is_empty() && r.shape_mismatches.is_empty());
     assert!(!r.missing.is_empty() && r.missing.iter().all(|k| k.starts_with("graph_embed.")));
     assert_eq!(r.loaded.len(), detector.len() - 2);
@@ -181,7 +235,13 @@ fn coco_shaped_detector_checkpoint_loads_with_class_head_reinitialised() -> CRes
         assert_eq!(max_diff(&now[k], &detector[k]), 0.0, "{k}");
     }
     assert_eq!(max_diff(&now["class_embed.weight"], &class_before), 0.0);
-    let out = model.forward(&Tensor::randn(0f32, 1.0, (1, 3, 64, 64), &Device::Cpu)?, true, false).unwrap();
+    let out = model
+        .forward(
+            &Tensor::randn(0f32, 1.0, (1, 3, 64, 64), &Device::Cpu)?,
+            true,
+            false,
+        )
+        .unwrap();
     assert_eq!(out.detr.pred_logits.dims(), &[1, 8, 99]);
     Ok(())
 }

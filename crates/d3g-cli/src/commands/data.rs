@@ -73,7 +73,13 @@ enum Command {
 /// Runs `d3g data`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     match args.command {
-        Command::Build { root, out, seed, fresh, no_verify } => run_build(root, out, seed, fresh, no_verify),
+        Command::Build {
+            root,
+            out,
+            seed,
+            fresh,
+            no_verify,
+        } => run_build(root, out, seed, fresh, no_verify),
         Command::Stats { manifest, json } => {
             let manifest = Manifest::load(&manifest)?;
             let summary = Summary::of(&manifest);
@@ -85,9 +91,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Graph { order: path, json } => run_graph(path, json),
-        Command::Synth { out, scenes, views, size, seed } => {
-            let cfg = SynthConfig { scenes, views, size, seed };
-            let summary = synth::generate(&out, &cfg).with_context(|| format!("generating into {}", out.display()))?;
+        Command::Synth {
+            out,
+            scenes,
+            views,
+            size,
+            seed,
+        } => {
+            let cfg = SynthConfig {
+                scenes,
+                views,
+                size,
+                seed,
+            };
+            let summary = synth::generate(&out, &cfg)
+                .with_context(|| format!("generating into {}", out.display()))?;
             let pct = |k: usize| 100.0 * summary.levels[k] as f64 / summary.views.max(1) as f64;
             eprintln!(
                 "wrote {} views of {} scenes to {} ({:.1} objects/view; trivial {:.0}%, easy {:.0}%, medium {:.0}%, hard {:.0}%)",
@@ -105,7 +123,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
 }
 
-fn run_build(root: PathBuf, out: PathBuf, seed: u64, fresh: bool, no_verify: bool) -> anyhow::Result<()> {
+fn run_build(
+    root: PathBuf,
+    out: PathBuf,
+    seed: u64,
+    fresh: bool,
+    no_verify: bool,
+) -> anyhow::Result<()> {
     let previous = if !fresh && out.is_file() {
         match Manifest::load(&out) {
             Ok(m) => Some(m),
@@ -118,8 +142,15 @@ fn run_build(root: PathBuf, out: PathBuf, seed: u64, fresh: bool, no_verify: boo
         None
     };
     let bar = ProgressBar::new(0);
-    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} views ({eta})").expect("static template"));
-    let cfg = build::BuildConfig { seed, verify_images: !no_verify, previous };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} views ({eta})")
+            .expect("static template"),
+    );
+    let cfg = build::BuildConfig {
+        seed,
+        verify_images: !no_verify,
+        previous,
+    };
     let output = build::build_manifest(&root, &cfg, &|done, total| {
         bar.set_length(total);
         bar.set_position(done);
@@ -138,9 +169,16 @@ fn run_build(root: PathBuf, out: PathBuf, seed: u64, fresh: bool, no_verify: boo
     if output.skipped.is_empty() {
         eprintln!("no samples skipped");
     } else {
-        let kinds: Vec<String> =
-            build::skipped_by_kind(&output.skipped).into_iter().map(|(k, n)| format!("{n} {k}")).collect();
-        eprintln!("skipped {} samples ({}); see {}", output.skipped.len(), kinds.join(", "), report.display());
+        let kinds: Vec<String> = build::skipped_by_kind(&output.skipped)
+            .into_iter()
+            .map(|(k, n)| format!("{n} {k}"))
+            .collect();
+        eprintln!(
+            "skipped {} samples ({}); see {}",
+            output.skipped.len(),
+            kinds.join(", "),
+            report.display()
+        );
         for s in output.skipped.iter().take(5) {
             eprintln!("  {}: {}", s.id, s.reason);
         }
@@ -169,7 +207,10 @@ fn run_graph(path: PathBuf, json: bool) -> anyhow::Result<()> {
             Some(c) => println!("is_dag         no (cycle {})", graph::format_cycle(c)),
         }
         println!("depth          {} nodes", stats.depth);
-        println!("width          {} ({} components)", stats.width, stats.components);
+        println!(
+            "width          {} ({} components)",
+            stats.width, stats.components
+        );
         println!("relative width {:.3}", stats.relative_width);
         println!("longest chain  {} edges", stats.longest_chain);
         println!("level          {level}");

@@ -34,7 +34,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         score_thresh: args.score_thresh.unwrap_or(pred.score_thresh),
         edge_thresh: args.edge_thresh.unwrap_or(pred.edge_thresh),
     };
-    let plan = plan_prediction(&pred, &cfg, args.target).with_context(|| format!("planning on {}", args.prediction.display()))?;
+    let plan = plan_prediction(&pred, &cfg, args.target)
+        .with_context(|| format!("planning on {}", args.prediction.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&plan)?);
     } else {

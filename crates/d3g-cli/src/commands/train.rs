@@ -55,6 +55,10 @@ pub struct Args {
     /// Stop with a checkpoint after this many steps, as if interrupted (resume later).
     #[arg(long)]
     pub stop_after: Option<u64>,
+    /// When training completes, also write the final weights in f16 to this file (plus its
+    /// .json card): how fixtures/demo/ is made. With --resume on a finished run, exports it.
+    #[arg(long)]
+    pub export_demo: Option<PathBuf>,
     /// Print the final summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -64,7 +68,8 @@ impl Args {
     fn config(&self) -> anyhow::Result<TrainConfig> {
         let mut cfg = match &self.config {
             Some(path) => {
-                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
                 TrainConfig::from_toml(self.preset.as_deref(), &text, path)?
             }
             None => TrainConfig::preset(self.preset.as_deref().unwrap_or("cpu_small"))?,
@@ -81,7 +86,14 @@ impl Args {
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = self.$field { cfg.$field = v; })* };
         }
-        set!(phase1_steps, batch_size, lr, eval_every, checkpoint_every, seed);
+        set!(
+            phase1_steps,
+            batch_size,
+            lr,
+            eval_every,
+            checkpoint_every,
+            seed
+        );
         if self.threads.is_some() {
             cfg.threads = self.threads;
         }
@@ -104,7 +116,11 @@ fn configure_threads(threads: Option<usize>) {
 
 /// Runs `d3g train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cfg = if args.resume.is_some() { None } else { Some(args.config()?) };
+    let cfg = if args.resume.is_some() {
+        None
+    } else {
+        Some(args.config()?)
+    };
     let threads = match &args.resume {
         Some(dir) => {
             let saved: TrainConfig = crate::checkpoint::read_json(&dir.join("config.json"))?;
@@ -119,10 +135,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if flag.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
         }
-        eprintln!("\nd3g: interrupt: saving a checkpoint after this step (Ctrl-C again to quit now)");
+        eprintln!(
+            "\nd3g: interrupt: saving a checkpoint after this step (Ctrl-C again to quit now)"
+        );
     })
     .context("installing the Ctrl-C handler")?;
-    let opts = TrainOptions { out: args.out.clone(), resume: args.resume.clone(), stop_after: args.stop_after, progress: true, cancel };
+    let opts = TrainOptions {
+        out: args.out.clone(),
+        resume: args.resume.clone(),
+        stop_after: args.stop_after,
+        progress: true,
+        cancel,
+    };
     let outcome = train::train(cfg, &opts)?;
     let dir = outcome.run_dir.display();
     if args.json {
@@ -132,7 +156,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else if outcome.interrupted {
-        println!("stopped after {} steps; resume with: d3g train --resume {dir}", outcome.steps);
+        println!(
+            "stopped after {} steps; resume with: d3g train --resume {dir}",
+            outcome.steps
+        );
     } else if let Some(report) = &outcome.report {
         println!("{}", report.to_table());
         println!("run folder: {dir}");

@@ -84,7 +84,12 @@ impl TrainConfig {
             model: D3gConfig::cpu_small(),
             loss: LossConfig::d3g(),
             data: None,
-            synth: SynthParams { scenes: 800, views: 5, size: 128, seed: 1 },
+            synth: SynthParams {
+                scenes: 800,
+                views: 5,
+                size: 128,
+                seed: 1,
+            },
             steps: 900,
             phase1_steps: 650,
             batch_size: 8,
@@ -108,7 +113,12 @@ impl TrainConfig {
             "cpu_small" => base,
             "tiny" => Self {
                 model: D3gConfig::tiny(),
-                synth: SynthParams { scenes: 24, views: 2, size: 64, seed: 1 },
+                synth: SynthParams {
+                    scenes: 24,
+                    views: 2,
+                    size: 64,
+                    seed: 1,
+                },
                 steps: 40,
                 phase1_steps: 20,
                 batch_size: 4,
@@ -140,33 +150,47 @@ impl TrainConfig {
 
     /// The preset's defaults overlaid with a TOML document (any subset of the fields).
     pub fn from_toml(preset: Option<&str>, toml_text: &str, source: &Path) -> anyhow::Result<Self> {
-        let user: toml::Table =
-            toml::from_str(toml_text).with_context(|| format!("{}: not valid TOML", source.display()))?;
+        let user: toml::Table = toml::from_str(toml_text)
+            .with_context(|| format!("{}: not valid TOML", source.display()))?;
         let name = match (preset, user.get("preset")) {
             (Some(p), _) => p.to_string(),
             (None, Some(toml::Value::String(p))) => p.clone(),
-            (None, Some(other)) => bail!("{}: preset must be a string, got {other}", source.display()),
+            (None, Some(other)) => {
+                bail!("{}: preset must be a string, got {other}", source.display())
+            }
             (None, None) => "cpu_small".to_string(),
         };
-        let defaults = Self::preset(&name).with_context(|| format!("{}: bad preset", source.display()))?;
+        let defaults =
+            Self::preset(&name).with_context(|| format!("{}: bad preset", source.display()))?;
         let mut merged = toml::Table::try_from(&defaults)?;
         merge(&mut merged, user);
         merged.insert("preset".into(), toml::Value::String(name));
-        let cfg: Self = toml::Value::Table(merged)
-            .try_into()
-            .with_context(|| format!("{}: does not describe a training configuration", source.display()))?;
+        let cfg: Self = toml::Value::Table(merged).try_into().with_context(|| {
+            format!(
+                "{}: does not describe a training configuration",
+                source.display()
+            )
+        })?;
         Ok(cfg)
     }
 
     /// Checks the combination of settings.
     pub fn validate(&self) -> anyhow::Result<()> {
-        self.model.validate().map_err(|e| anyhow::anyhow!("model: {e}"))?;
-        self.loss.validate().map_err(|e| anyhow::anyhow!("loss: {e}"))?;
+        self.model
+            .validate()
+            .map_err(|e| anyhow::anyhow!("model: {e}"))?;
+        self.loss
+            .validate()
+            .map_err(|e| anyhow::anyhow!("loss: {e}"))?;
         if self.steps == 0 {
             bail!("steps must be at least 1");
         }
         if self.phase1_steps > self.steps {
-            bail!("phase1_steps ({}) exceeds steps ({})", self.phase1_steps, self.steps);
+            bail!(
+                "phase1_steps ({}) exceeds steps ({})",
+                self.phase1_steps,
+                self.steps
+            );
         }
         if self.batch_size == 0 || self.eval_batch_size == 0 {
             bail!("batch_size and eval_batch_size must be at least 1");
@@ -232,11 +256,16 @@ mod tests {
 
     #[test]
     fn bad_toml_names_the_file_and_field() {
-        let err = TrainConfig::from_toml(None, "steps = \"many\"", Path::new("bad.toml")).unwrap_err();
+        let err =
+            TrainConfig::from_toml(None, "steps = \"many\"", Path::new("bad.toml")).unwrap_err();
         assert!(format!("{err:#}").contains("bad.toml"), "{err:#}");
         let err = TrainConfig::from_toml(None, "steps = [", Path::new("broken.toml")).unwrap_err();
         assert!(format!("{err:#}").contains("broken.toml"), "{err:#}");
         let cfg = TrainConfig::from_toml(None, "phase1_steps = 5000", Path::new("x.toml")).unwrap();
-        assert!(cfg.validate().unwrap_err().to_string().contains("phase1_steps"));
+        assert!(cfg
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("phase1_steps"));
     }
 }

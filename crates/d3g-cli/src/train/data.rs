@@ -33,7 +33,12 @@ impl DataOrder {
     /// A fresh stream over `len` samples.
     pub fn new(len: usize, seed: u64) -> Self {
         let rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, "data-order"));
-        Self { epoch: 0, cursor: len, perm: (0..len).collect(), rng }
+        Self {
+            epoch: 0,
+            cursor: len,
+            perm: (0..len).collect(),
+            rng,
+        }
     }
 
     /// The next `batch` indices, reshuffling at each epoch boundary.
@@ -55,7 +60,10 @@ impl DataOrder {
 
 /// Augmentation seed of the sample in `slot` of the batch of `step`.
 pub fn aug_seed(seed: u64, step: u64, slot: usize) -> u64 {
-    stream_seed(seed ^ step.wrapping_mul(0x2545_f491_4f6c_dd1d), &format!("aug/{slot}"))
+    stream_seed(
+        seed ^ step.wrapping_mul(0x2545_f491_4f6c_dd1d),
+        &format!("aug/{slot}"),
+    )
 }
 
 /// A collated batch.
@@ -72,7 +80,11 @@ pub fn collate(samples: &[Sample], size: usize, device: &Device) -> anyhow::Resu
     let mut targets = Vec::with_capacity(samples.len());
     for s in samples {
         if s.image.len() != 3 * size * size {
-            anyhow::bail!("sample {}: image has {} values, expected 3×{size}×{size}", s.id, s.image.len());
+            anyhow::bail!(
+                "sample {}: image has {} values, expected 3×{size}×{size}",
+                s.id,
+                s.image.len()
+            );
         }
         pixels.extend_from_slice(&s.image);
         targets.push(target(s, size, device)?);

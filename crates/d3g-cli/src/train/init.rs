@@ -31,14 +31,17 @@ impl SeededVarMap {
     fn draw(&self, shape: &Shape, name: &str, init: Init) -> Vec<f32> {
         let n = shape.elem_count();
         let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(self.seed, name));
-        let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| (0..n).map(|_| rng.random_range(lo..up) as f32).collect();
+        let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| {
+            (0..n).map(|_| rng.random_range(lo..up) as f32).collect()
+        };
         let normal = |rng: &mut ChaCha8Rng, mean: f64, std: f64| {
             (0..n)
                 .map(|_| {
                     // Box–Muller on two uniforms in (0, 1].
                     let u1: f64 = 1.0 - rng.random::<f64>();
                     let u2: f64 = rng.random::<f64>();
-                    (mean + std * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+                    (mean + std * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos())
+                        as f32
                 })
                 .collect()
         };
@@ -47,7 +50,11 @@ impl SeededVarMap {
             Init::Uniform { lo, up } if up > lo => uniform(&mut rng, lo, up),
             Init::Uniform { lo, .. } => vec![lo as f32; n],
             Init::Randn { mean, stdev } => normal(&mut rng, mean, stdev),
-            Init::Kaiming { dist, fan, non_linearity } => {
+            Init::Kaiming {
+                dist,
+                fan,
+                non_linearity,
+            } => {
                 let fan = match fan {
                     FanInOut::FanIn => FanInOut::FanIn.for_shape(shape),
                     FanInOut::FanOut => FanInOut::FanOut.for_shape(shape),
@@ -66,7 +73,14 @@ impl SeededVarMap {
 }
 
 impl SimpleBackend for SeededVarMap {
-    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let mut data = self.varmap.data().lock().expect("VarMap lock poisoned");
         if let Some(var) = data.get(name) {
             if var.shape() != &s {
@@ -82,22 +96,40 @@ impl SimpleBackend for SeededVarMap {
         Ok(out)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let data = self.varmap.data().lock().expect("VarMap lock poisoned");
         match data.get(name) {
             Some(var) => Ok(var.as_tensor().clone()),
-            None => candle_core::bail!("no variable {name} (seeded VarMap cannot create without a shape)"),
+            None => candle_core::bail!(
+                "no variable {name} (seeded VarMap cannot create without a shape)"
+            ),
         }
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap.data().lock().expect("VarMap lock poisoned").contains_key(name)
+        self.varmap
+            .data()
+            .lock()
+            .expect("VarMap lock poisoned")
+            .contains_key(name)
     }
 }
 
 /// A `VarBuilder` that fills `varmap` with variables drawn from seeded streams.
 pub fn seeded_var_builder(varmap: &VarMap, seed: u64, device: &Device) -> VarBuilder<'static> {
-    VarBuilder::from_backend(Box::new(SeededVarMap { varmap: varmap.clone(), seed }), DType::F32, device.clone())
+    VarBuilder::from_backend(
+        Box::new(SeededVarMap {
+            varmap: varmap.clone(),
+            seed,
+        }),
+        DType::F32,
+        device.clone(),
+    )
 }
 
 #[cfg(test)]
@@ -107,14 +139,28 @@ mod tests {
     fn build(seed: u64) -> VarMap {
         let vm = VarMap::new();
         let vb = seeded_var_builder(&vm, seed, &Device::Cpu);
-        vb.get_with_hints((4, 3), "a.weight", candle_nn::init::DEFAULT_KAIMING_NORMAL).unwrap();
-        vb.get_with_hints((500,), "b", Init::Randn { mean: 1.0, stdev: 2.0 }).unwrap();
+        vb.get_with_hints((4, 3), "a.weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)
+            .unwrap();
+        vb.get_with_hints(
+            (500,),
+            "b",
+            Init::Randn {
+                mean: 1.0,
+                stdev: 2.0,
+            },
+        )
+        .unwrap();
         vb.get_with_hints((3,), "c", Init::Const(0.5)).unwrap();
         vm
     }
 
     fn values(vm: &VarMap, name: &str) -> Vec<f32> {
-        vm.data().lock().unwrap()[name].as_tensor().flatten_all().unwrap().to_vec1().unwrap()
+        vm.data().lock().unwrap()[name]
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
     }
 
     #[test]

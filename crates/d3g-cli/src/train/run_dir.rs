@@ -31,9 +31,14 @@ impl RunDir {
     pub fn create(out: Option<PathBuf>) -> anyhow::Result<Self> {
         let path = out.unwrap_or_else(|| PathBuf::from("runs").join(timestamp(SystemTime::now())));
         if path.join("config.json").exists() {
-            anyhow::bail!("{}: already holds a run (use --resume {} to continue it, or another --out)", path.display(), path.display());
+            anyhow::bail!(
+                "{}: already holds a run (use --resume {} to continue it, or another --out)",
+                path.display(),
+                path.display()
+            );
         }
-        std::fs::create_dir_all(&path).with_context(|| format!("creating run folder {}", path.display()))?;
+        std::fs::create_dir_all(&path)
+            .with_context(|| format!("creating run folder {}", path.display()))?;
         Ok(Self { path })
     }
 
@@ -42,7 +47,9 @@ impl RunDir {
         if !path.join("config.json").is_file() {
             anyhow::bail!("{}: not a run folder (no config.json)", path.display());
         }
-        Ok(Self { path: path.to_path_buf() })
+        Ok(Self {
+            path: path.to_path_buf(),
+        })
     }
 
     /// The folder.
@@ -100,14 +107,19 @@ impl MetricsLog {
             .append(true)
             .open(path)
             .with_context(|| format!("opening {}", path.display()))?;
-        Ok(Self { file, path: path.to_path_buf() })
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+        })
     }
 
     /// Appends one JSON value as a line.
     pub fn write(&mut self, value: &serde_json::Value) -> anyhow::Result<()> {
         let mut line = serde_json::to_string(value)?;
         line.push('\n');
-        self.file.write_all(line.as_bytes()).with_context(|| format!("writing {}", self.path.display()))?;
+        self.file
+            .write_all(line.as_bytes())
+            .with_context(|| format!("writing {}", self.path.display()))?;
         self.file.flush()?;
         Ok(())
     }
@@ -115,12 +127,18 @@ impl MetricsLog {
 
 /// The two headline numbers of a report: overall COCO mAP@50 and AP_rel (0 when undefined).
 pub fn headline(report: &Report) -> anyhow::Result<(f64, f64)> {
-    Ok((report.overall.map_50.unwrap_or(0.0), report.overall.ap_rel.unwrap_or(0.0)))
+    Ok((
+        report.overall.map_50.unwrap_or(0.0),
+        report.overall.ap_rel.unwrap_or(0.0),
+    ))
 }
 
 /// `YYYYMMDD-HHMMSS` (UTC) of a time.
 pub fn timestamp(t: SystemTime) -> String {
-    let secs = t.duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let secs = t
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
     let (days, rem) = (secs / 86_400, secs % 86_400);
     // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
     let z = days as i64 + 719_468;
@@ -132,7 +150,12 @@ pub fn timestamp(t: SystemTime) -> String {
     let day = doy - (153 * mp + 2) / 5 + 1;
     let month = if mp < 10 { mp + 3 } else { mp - 9 };
     let year = yoe + era * 400 + i64::from(month <= 2);
-    format!("{year:04}{month:02}{day:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
+    format!(
+        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
 }
 
 #[cfg(test)]
@@ -144,7 +167,10 @@ mod tests {
     fn timestamps_are_civil_utc() {
         assert_eq!(timestamp(UNIX_EPOCH), "19700101-000000");
         // 2024-02-29 12:34:56 UTC = 1709210096.
-        assert_eq!(timestamp(UNIX_EPOCH + Duration::from_secs(1_709_210_096)), "20240229-123456");
+        assert_eq!(
+            timestamp(UNIX_EPOCH + Duration::from_secs(1_709_210_096)),
+            "20240229-123456"
+        );
     }
 
     #[test]
@@ -152,9 +178,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let run = RunDir::create(Some(dir.path().join("r"))).unwrap();
         std::fs::write(run.config_path(), "{}").unwrap();
-        let err = RunDir::create(Some(dir.path().join("r"))).unwrap_err().to_string();
+        let err = RunDir::create(Some(dir.path().join("r")))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("--resume"), "{err}");
         assert!(RunDir::open(run.path()).is_ok());
-        assert!(RunDir::open(dir.path()).unwrap_err().to_string().contains("not a run folder"));
+        assert!(RunDir::open(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("not a run folder"));
     }
 }

@@ -25,7 +25,10 @@ pub fn cache_root() -> PathBuf {
 
 /// Folder of the synthetic testbed with these parameters.
 pub fn synth_dir(root: &Path, p: &SynthParams) -> PathBuf {
-    root.join("synth-v1").join(format!("scenes{}-views{}-size{}-seed{}", p.scenes, p.views, p.size, p.seed))
+    root.join("synth-v1").join(format!(
+        "scenes{}-views{}-size{}-seed{}",
+        p.scenes, p.views, p.size, p.seed
+    ))
 }
 
 /// The manifest of the synthetic testbed, generating and building it when absent.
@@ -38,17 +41,48 @@ pub fn ensure(root: &Path, p: &SynthParams) -> anyhow::Result<(PathBuf, Manifest
     }
     let tmp = dir.with_extension("tmp");
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).with_context(|| format!("removing stale {}", tmp.display()))?;
+        std::fs::remove_dir_all(&tmp)
+            .with_context(|| format!("removing stale {}", tmp.display()))?;
     }
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    tracing::info!("generating {} synthetic scenes × {} views into {}", p.scenes, p.views, dir.display());
-    eprintln!("d3g: generating synthetic data ({} scenes × {} views) into {}", p.scenes, p.views, dir.display());
-    synth::generate(&tmp, &SynthConfig { scenes: p.scenes, views: p.views, size: p.size, seed: p.seed })?;
-    let built = build_manifest(&tmp, &BuildConfig { seed: p.seed, verify_images: false, previous: None }, &|_, _| {})?;
+    tracing::info!(
+        "generating {} synthetic scenes × {} views into {}",
+        p.scenes,
+        p.views,
+        dir.display()
+    );
+    eprintln!(
+        "d3g: generating synthetic data ({} scenes × {} views) into {}",
+        p.scenes,
+        p.views,
+        dir.display()
+    );
+    synth::generate(
+        &tmp,
+        &SynthConfig {
+            scenes: p.scenes,
+            views: p.views,
+            size: p.size,
+            seed: p.seed,
+        },
+    )?;
+    let built = build_manifest(
+        &tmp,
+        &BuildConfig {
+            seed: p.seed,
+            verify_images: false,
+            previous: None,
+        },
+        &|_, _| {},
+    )?;
     if !built.skipped.is_empty() {
-        tracing::warn!("{} synthetic samples skipped by the builder", built.skipped.len());
+        tracing::warn!(
+            "{} synthetic samples skipped by the builder",
+            built.skipped.len()
+        );
     }
-    std::fs::rename(&tmp, &dir).with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))?;
+    std::fs::rename(&tmp, &dir)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))?;
     let mut manifest = built.manifest;
     manifest.root = dir.clone();
     manifest.save(&manifest_path)?;

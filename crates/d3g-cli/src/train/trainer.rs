@@ -43,6 +43,9 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Set (e.g. by Ctrl-C) to save a checkpoint and stop after the current step.
     pub cancel: Arc<AtomicBool>,
+    /// When training completes, also write the final weights in f16 here (with a card):
+    /// the small demo checkpoint of `fixtures/demo/`.
+    pub export_demo: Option<PathBuf>,
 }
 
 /// The best validation result so far.
@@ -106,24 +109,53 @@ pub fn phase_of(cfg: &TrainConfig, step: u64) -> u8 {
 pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
     let (groups, schedule, local) = if phase_of(cfg, step) == 1 {
         let groups = ParamGroups {
-            groups: vec![("graph_embed.".into(), 0.0), ("backbone.".into(), cfg.backbone_lr_mult)],
+            groups: vec![
+                ("graph_embed.".into(), 0.0),
+                ("backbone.".into(), cfg.backbone_lr_mult),
+            ],
             default_mult: 1.0,
         };
-        (groups, WarmupCosine { warmup_steps: cfg.warmup_steps, total_steps: cfg.phase1_steps, final_ratio: cfg.final_lr_ratio }, step)
+        (
+            groups,
+            WarmupCosine {
+                warmup_steps: cfg.warmup_steps,
+                total_steps: cfg.phase1_steps,
+                final_ratio: cfg.final_lr_ratio,
+            },
+            step,
+        )
     } else {
         let det = cfg.phase2_detector_lr_mult;
         let groups = ParamGroups {
-            groups: vec![("graph_embed.".into(), 1.0), ("backbone.".into(), det * cfg.backbone_lr_mult)],
+            groups: vec![
+                ("graph_embed.".into(), 1.0),
+                ("backbone.".into(), det * cfg.backbone_lr_mult),
+            ],
             default_mult: det,
         };
         let len = cfg.steps - cfg.phase1_steps;
-        (groups, WarmupCosine { warmup_steps: cfg.warmup_steps, total_steps: len, final_ratio: cfg.final_lr_ratio }, step - cfg.phase1_steps)
+        (
+            groups,
+            WarmupCosine {
+                warmup_steps: cfg.warmup_steps,
+                total_steps: len,
+                final_ratio: cfg.final_lr_ratio,
+            },
+            step - cfg.phase1_steps,
+        )
     };
     cfg.lr * schedule.factor(local) * groups.mult(name)
 }
 
 fn criterion(cfg: &TrainConfig, phase: u8) -> anyhow::Result<SetCriterion> {
-    let loss = if phase == 1 { LossConfig { weight_relation: 0.0, ..cfg.loss } } else { cfg.loss };
+    let loss = if phase == 1 {
+        LossConfig {
+            weight_relation: 0.0,
+            ..cfg.loss
+        }
+    } else {
+        cfg.loss
+    };
     Ok(SetCriterion::new(cfg.model.detr.num_classes, loss)?)
 }
 
@@ -170,10 +202,19 @@ impl Session {
         let run = RunDir::create(out)?;
         checkpoint::write_json_atomic(&run.config_path(), &cfg)?;
         let (model, varmap) = build_model(&cfg)?;
-        let optim = AdamW::new(&varmap, AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::detr() });
+        let optim = AdamW::new(
+            &varmap,
+            AdamWConfig {
+                weight_decay: cfg.weight_decay,
+                ..AdamWConfig::detr()
+            },
+        );
         let train_len = manifest.split(Split::Train).count();
         if train_len == 0 {
-            bail!("{}: the manifest has no training samples", manifest.root.display());
+            bail!(
+                "{}: the manifest has no training samples",
+                manifest.root.display()
+            );
         }
         let state = TrainState {
             step: 0,
@@ -183,44 +224,92 @@ impl Session {
             best: None,
             elapsed_s: 0.0,
         };
-        Ok(Self { cfg, run, manifest, model, varmap, optim, state })
+        Ok(Self {
+            cfg,
+            run,
+            manifest,
+            model,
+            varmap,
+            optim,
+            state,
+        })
     }
 
     fn resume(dir: &Path) -> anyhow::Result<Self> {
         let run = RunDir::open(dir)?;
         let cfg: TrainConfig = checkpoint::read_json(&run.config_path())?;
-        cfg.validate().with_context(|| format!("{}: invalid configuration", run.config_path().display()))?;
-        let ckpt = checkpoint::latest_checkpoint(&run.checkpoints())?
-            .with_context(|| format!("{}: no checkpoint to resume from", run.checkpoints().display()))?;
+        cfg.validate()
+            .with_context(|| format!("{}: invalid configuration", run.config_path().display()))?;
+        let ckpt = checkpoint::latest_checkpoint(&run.checkpoints())?.with_context(|| {
+            format!(
+                "{}: no checkpoint to resume from",
+                run.checkpoints().display()
+            )
+        })?;
         let state: TrainState = checkpoint::read_json(&ckpt.join("state.json"))?;
         let manifest = load_manifest(&cfg)?;
         let (model, varmap) = build_model(&cfg)?;
         checkpoint::load_model_into(&varmap, &ckpt.join("model.safetensors"))?;
-        let mut optim = AdamW::new(&varmap, AdamWConfig { weight_decay: cfg.weight_decay, ..AdamWConfig::detr() });
+        let mut optim = AdamW::new(
+            &varmap,
+            AdamWConfig {
+                weight_decay: cfg.weight_decay,
+                ..AdamWConfig::detr()
+            },
+        );
         optim.load_state(&ckpt.join("optim.safetensors"), &state.optim_steps)?;
         if state.data.perm.len() != manifest.split(Split::Train).count() {
-            bail!("{}: the training split changed size since the checkpoint", ckpt.display());
+            bail!(
+                "{}: the training split changed size since the checkpoint",
+                ckpt.display()
+            );
         }
-        Ok(Self { cfg, run, manifest, model, varmap, optim, state })
+        Ok(Self {
+            cfg,
+            run,
+            manifest,
+            model,
+            varmap,
+            optim,
+            state,
+        })
     }
 
     fn card(&self, note: &str) -> ModelCard {
-        ModelCard { model: self.cfg.model.clone(), step: self.state.step, note: note.to_string() }
+        ModelCard {
+            model: self.cfg.model.clone(),
+            step: self.state.step,
+            note: note.to_string(),
+        }
     }
 
     fn save_checkpoint(&mut self) -> anyhow::Result<PathBuf> {
         self.state.optim_steps = self.optim.step_counts();
         let card = self.card("training checkpoint");
         let (varmap, optim, state) = (&self.varmap, &self.optim, &self.state);
-        checkpoint::commit_checkpoint(&self.run.checkpoints(), state.step, self.cfg.keep_checkpoints, |tmp| {
-            checkpoint::save_model(varmap, &tmp.join("model.safetensors"), &card, Precision::F32)?;
-            optim.save_moments(&tmp.join("optim.safetensors"))?;
-            checkpoint::write_json_atomic(&tmp.join("state.json"), state)
-        })
+        checkpoint::commit_checkpoint(
+            &self.run.checkpoints(),
+            state.step,
+            self.cfg.keep_checkpoints,
+            |tmp| {
+                checkpoint::save_model(
+                    varmap,
+                    &tmp.join("model.safetensors"),
+                    &card,
+                    Precision::F32,
+                )?;
+                optim.save_moments(&tmp.join("optim.safetensors"))?;
+                checkpoint::write_json_atomic(&tmp.join("state.json"), state)
+            },
+        )
     }
 
     fn validate(&mut self, log: &mut MetricsLog, opts: &TrainOptions) -> anyhow::Result<()> {
-        let split = if self.manifest.split(Split::Val).next().is_some() { Split::Val } else { Split::Test };
+        let split = if self.manifest.split(Split::Val).next().is_some() {
+            Split::Val
+        } else {
+            Split::Test
+        };
         let eval_opts = EvalOptions {
             batch_size: self.cfg.eval_batch_size,
             limit: self.cfg.val_limit,
@@ -233,10 +322,20 @@ impl Session {
             "kind": "eval", "split": split.as_str(), "step": self.state.step, "images": eval.records.len(),
             "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
         }))?;
-        let candidate = BestScore { step: self.state.step, map50, ap_rel };
-        if self.state.best.is_none_or(|b| candidate.score() > b.score()) {
+        let candidate = BestScore {
+            step: self.state.step,
+            map50,
+            ap_rel,
+        };
+        if self
+            .state
+            .best
+            .is_none_or(|b| candidate.score() > b.score())
+        {
             self.state.best = Some(candidate);
-            let card = self.card(&format!("best validation (mAP@50 {map50:.3}, AP_rel {ap_rel:.3})"));
+            let card = self.card(&format!(
+                "best validation (mAP@50 {map50:.3}, AP_rel {ap_rel:.3})"
+            ));
             checkpoint::save_model(&self.varmap, &self.run.best_path(), &card, Precision::F32)?;
         }
         Ok(())
@@ -248,7 +347,9 @@ impl Session {
             .iter()
             .enumerate()
             .map(|(slot, &i)| {
-                train.get(i, aug_seed(self.cfg.seed, self.state.step, slot)).map_err(|e| anyhow::anyhow!("{e}"))
+                train
+                    .get(i, aug_seed(self.cfg.seed, self.state.step, slot))
+                    .map_err(|e| anyhow::anyhow!("{e}"))
             })
             .collect()
     }
@@ -258,7 +359,11 @@ impl Session {
         let train = Dataset::new(
             &self.manifest,
             Split::Train,
-            LoaderConfig { image_size: size as u32, augment: self.cfg.augment, cache: true },
+            LoaderConfig {
+                image_size: size as u32,
+                augment: self.cfg.augment,
+                cache: true,
+            },
         )?;
         let mut log = MetricsLog::open(&self.run.metrics_path())?;
         let bar = progress::bar(self.cfg.steps, "train", opts.progress);
@@ -277,28 +382,50 @@ impl Session {
             let out = self.model.forward(&batch.images, phase == 2, true)?;
             let detr = &out.detr;
             let graphs = match &out.graph_logits {
-                Some(g) => (0..g.dim(0)?).map(|l| blocked_by_logits(&g.get(l)?)).collect::<Result<Vec<_>, _>>()?,
+                Some(g) => (0..g.dim(0)?)
+                    .map(|l| blocked_by_logits(&g.get(l)?))
+                    .collect::<Result<Vec<_>, _>>()?,
                 None => Vec::new(),
             };
             let mut layers: Vec<LayerPrediction> = detr
                 .aux_outputs
                 .iter()
-                .map(|(logits, boxes)| LayerPrediction { logits, boxes, blocked_by_logits: None })
+                .map(|(logits, boxes)| LayerPrediction {
+                    logits,
+                    boxes,
+                    blocked_by_logits: None,
+                })
                 .collect();
-            layers.push(LayerPrediction { logits: &detr.pred_logits, boxes: &detr.pred_boxes, blocked_by_logits: None });
+            layers.push(LayerPrediction {
+                logits: &detr.pred_logits,
+                boxes: &detr.pred_boxes,
+                blocked_by_logits: None,
+            });
             for (layer, graph) in layers.iter_mut().zip(&graphs) {
                 layer.blocked_by_logits = Some(graph);
             }
-            let enc = detr.enc_outputs.as_ref().map(|(logits, boxes)| LayerPrediction { logits, boxes, blocked_by_logits: None });
+            let enc = detr
+                .enc_outputs
+                .as_ref()
+                .map(|(logits, boxes)| LayerPrediction {
+                    logits,
+                    boxes,
+                    blocked_by_logits: None,
+                });
             let loss = criteria[phase as usize - 1].loss(&layers, enc, &batch.targets)?;
             let total = loss.total.to_scalar::<f32>()?;
             if !total.is_finite() {
-                bail!("loss is {total} at step {}: training diverged (try a lower --lr)", step + 1);
+                bail!(
+                    "loss is {total} at step {}: training diverged (try a lower --lr)",
+                    step + 1
+                );
             }
             let grads = loss.total.backward()?;
             let cfg = &self.cfg;
             let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
-            let stats = self.optim.step(&grads, |name| lr_of(cfg, step, name), clip)?;
+            let stats = self
+                .optim
+                .step(&grads, |name| lr_of(cfg, step, name), clip)?;
             self.state.step += 1;
             let dt = t0.elapsed().as_secs_f64();
             let mut terms = serde_json::Map::new();
@@ -317,36 +444,61 @@ impl Session {
                 let l1 = loss.term("loss_bbox").unwrap_or(f32::NAN);
                 let gi = loss.term("loss_giou").unwrap_or(f32::NAN);
                 let gr = loss.term("loss_graph").unwrap_or(0.0);
-                bar.set_message(format!("p{phase} loss {total:.3} ce {ce:.3} l1 {l1:.3} giou {gi:.3} graph {gr:.3}"));
+                bar.set_message(format!(
+                    "p{phase} loss {total:.3} ce {ce:.3} l1 {l1:.3} giou {gi:.3} graph {gr:.3}"
+                ));
                 window = (Instant::now(), self.state.step);
             }
             self.state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
             let done = self.state.step == self.cfg.steps;
             let eval_now = done
-                || (self.cfg.eval_every > 0 && self.state.step % self.cfg.eval_every == 0)
+                || (self.cfg.eval_every > 0 && self.state.step.is_multiple_of(self.cfg.eval_every))
                 || self.state.step == self.cfg.phase1_steps;
             if eval_now {
                 self.validate(&mut log, opts)?;
             }
-            let stop = opts.cancel.load(Ordering::SeqCst) || opts.stop_after.is_some_and(|s| self.state.step >= s);
-            if done || stop || self.state.step % self.cfg.checkpoint_every.max(1) == 0 {
+            let stop = opts.cancel.load(Ordering::SeqCst)
+                || opts.stop_after.is_some_and(|s| self.state.step >= s);
+            if done || stop || self.state.step.is_multiple_of(self.cfg.checkpoint_every.max(1)) {
                 self.state.phase = phase_of(&self.cfg, self.state.step);
                 self.save_checkpoint()?;
             }
             if stop && !done {
                 bar.finish_and_clear();
-                return Ok(TrainOutcome { run_dir: self.run.path().to_path_buf(), steps: self.state.step, interrupted: true, report: None });
+                return Ok(TrainOutcome {
+                    run_dir: self.run.path().to_path_buf(),
+                    steps: self.state.step,
+                    interrupted: true,
+                    report: None,
+                });
             }
         }
         bar.finish_and_clear();
         let report = self.finish(&mut log, opts)?;
-        Ok(TrainOutcome { run_dir: self.run.path().to_path_buf(), steps: self.state.step, interrupted: false, report: Some(report) })
+        Ok(TrainOutcome {
+            run_dir: self.run.path().to_path_buf(),
+            steps: self.state.step,
+            interrupted: false,
+            report: Some(report),
+        })
     }
 
     /// Final model, test evaluation, `report.json` and `predictions.jsonl`.
     fn finish(&mut self, log: &mut MetricsLog, opts: &TrainOptions) -> anyhow::Result<Report> {
         let card = self.card(&format!("final weights after {} steps", self.state.step));
         checkpoint::save_model(&self.varmap, &self.run.model_path(), &card, Precision::F32)?;
+        if let Some(path) = &opts.export_demo {
+            let note = format!(
+                "f16 copy of the final weights of `d3g train` run {} after {} steps (preset {})",
+                self.run.path().display(),
+                self.state.step,
+                self.cfg.preset
+            );
+            if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+                std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+            }
+            checkpoint::save_model(&self.varmap, path, &self.card(&note), Precision::F16)?;
+        }
         let eval_opts = EvalOptions {
             batch_size: self.cfg.eval_batch_size,
             limit: None,

@@ -48,7 +48,10 @@ impl SynthConfig {
     pub fn validate(&self) -> Result<()> {
         let bad = |problem: String| Err(DataError::Config { problem });
         if self.scenes == 0 || self.views == 0 {
-            return bad(format!("scenes ({}) and views ({}) must be at least 1", self.scenes, self.views));
+            return bad(format!(
+                "scenes ({}) and views ({}) must be at least 1",
+                self.scenes, self.views
+            ));
         }
         if !(32..=1024).contains(&self.size) {
             return bad(format!("size {} is outside 32..=1024", self.size));
@@ -95,7 +98,9 @@ pub struct SceneLayout {
 }
 
 fn mix_seed(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_mul(0xD6E8_FEB8_6659_FD93);
+    let mut z = a ^ b
+        .wrapping_add(0x9E37_79B9_7F4A_7C15)
+        .wrapping_mul(0xD6E8_FEB8_6659_FD93);
     z = (z ^ (z >> 32)).wrapping_mul(0xD6E8_FEB8_6659_FD93);
     z ^ (z >> 32)
 }
@@ -107,7 +112,10 @@ fn extents(o: &Object) -> (f32, f32) {
         return (r, r);
     }
     let (s, c) = o.angle.sin_cos();
-    (c.abs() * o.hu + s.abs() * o.hv, s.abs() * o.hu + c.abs() * o.hv)
+    (
+        c.abs() * o.hu + s.abs() * o.hv,
+        s.abs() * o.hu + c.abs() * o.hv,
+    )
 }
 
 fn clamp_into(o: &mut Object, inner: [f32; 4]) -> bool {
@@ -129,10 +137,27 @@ impl SceneLayout {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let m = rng.random_range(0.025..0.05) * sz;
         let wall = rng.random_range(0.06..0.08) * sz;
-        let outer = [m, m * rng.random_range(0.8..1.2), sz - m, sz - m * rng.random_range(0.8..1.2)];
-        let inner = [outer[0] + wall, outer[1] + wall, outer[2] - wall, outer[3] - wall];
-        let palette = [[0.42, 0.47, 0.55], [0.35, 0.5, 0.42], [0.55, 0.55, 0.57], [0.62, 0.42, 0.28], [0.3, 0.36, 0.5]];
-        let floor = palette[rng.random_range(0..palette.len())].map(|c: f32| c * rng.random_range(0.85..1.15));
+        let outer = [
+            m,
+            m * rng.random_range(0.8..1.2),
+            sz - m,
+            sz - m * rng.random_range(0.8..1.2),
+        ];
+        let inner = [
+            outer[0] + wall,
+            outer[1] + wall,
+            outer[2] - wall,
+            outer[3] - wall,
+        ];
+        let palette = [
+            [0.42, 0.47, 0.55],
+            [0.35, 0.5, 0.42],
+            [0.55, 0.55, 0.57],
+            [0.62, 0.42, 0.28],
+            [0.3, 0.36, 0.5],
+        ];
+        let floor = palette[rng.random_range(0..palette.len())]
+            .map(|c: f32| c * rng.random_range(0.85..1.15));
         let bin = Bin {
             outer,
             inner,
@@ -165,7 +190,11 @@ impl SceneLayout {
             let mut placed = false;
             for _ in 0..16 {
                 if !objects.is_empty() && rng.random_bool(p_cluster) {
-                    let anchor = if rng.random_bool(p_chain) { objects.len() - 1 } else { rng.random_range(0..objects.len()) };
+                    let anchor = if rng.random_bool(p_chain) {
+                        objects.len() - 1
+                    } else {
+                        rng.random_range(0..objects.len())
+                    };
                     let a = &objects[anchor];
                     let dir = rng.random_range(0.0..std::f32::consts::TAU);
                     let reach = (a.hu * a.hv).sqrt() + (obj.hu * obj.hv).sqrt();
@@ -182,7 +211,11 @@ impl SceneLayout {
                 }
                 objects.push(obj.clone());
                 let d = drop_all(&objects, size, &heights);
-                let ok = d.visible.iter().zip(&d.area).all(|(&v, &a)| v >= min_visible.min(a) && v * 10 >= a * 3);
+                let ok = d
+                    .visible
+                    .iter()
+                    .zip(&d.area)
+                    .all(|(&v, &a)| v >= min_visible.min(a) && v * 10 >= a * 3);
                 if ok {
                     placed = true;
                     break;
@@ -191,7 +224,14 @@ impl SceneLayout {
             }
             let _ = placed;
         }
-        SceneLayout { size, seed, bin, light, camera_height: rng.random_range(95.0..105.0), objects }
+        SceneLayout {
+            size,
+            seed,
+            bin,
+            light,
+            camera_height: rng.random_range(95.0..105.0),
+            objects,
+        }
     }
 
     /// Renders viewpoint `view` (view 0 is the layout as dropped).
@@ -205,11 +245,24 @@ impl SceneLayout {
         let mut exposure = 1.0;
         if view > 0 {
             // Camera jitter: shift and zoom about the centre; object pose jitter; re-drop.
-            let (dx, dy) = (rng.random_range(-0.02..0.02) * sz, rng.random_range(-0.02..0.02) * sz);
+            let (dx, dy) = (
+                rng.random_range(-0.02..0.02) * sz,
+                rng.random_range(-0.02..0.02) * sz,
+            );
             let zoom = rng.random_range(0.97..1.03);
             let cam = |x: f32, d: f32| (x - sz / 2.0) * zoom + sz / 2.0 + d;
-            bin.outer = [cam(bin.outer[0], dx), cam(bin.outer[1], dy), cam(bin.outer[2], dx), cam(bin.outer[3], dy)];
-            bin.inner = [cam(bin.inner[0], dx), cam(bin.inner[1], dy), cam(bin.inner[2], dx), cam(bin.inner[3], dy)];
+            bin.outer = [
+                cam(bin.outer[0], dx),
+                cam(bin.outer[1], dy),
+                cam(bin.outer[2], dx),
+                cam(bin.outer[3], dy),
+            ];
+            bin.inner = [
+                cam(bin.inner[0], dx),
+                cam(bin.inner[1], dy),
+                cam(bin.inner[2], dx),
+                cam(bin.inner[3], dy),
+            ];
             for o in &mut objects {
                 o.cx = cam(o.cx + rng.random_range(-0.012..0.012) * sz, dx);
                 o.cy = cam(o.cy + rng.random_range(-0.012..0.012) * sz, dy);
@@ -229,23 +282,61 @@ impl SceneLayout {
         let min_visible = (12.0 * sz * sz / (128.0 * 128.0)).max(4.0) as u32;
         let mut drop = drop_all(&objects, size, &heights);
         for _ in 0..4 {
-            let keep: Vec<bool> = drop.visible.iter().zip(&drop.area).map(|(&v, &a)| v >= min_visible.min(a).max(1) && v * 100 >= a * 12).collect();
+            let keep: Vec<bool> = drop
+                .visible
+                .iter()
+                .zip(&drop.area)
+                .map(|(&v, &a)| v >= min_visible.min(a).max(1) && v * 100 >= a * 12)
+                .collect();
             if keep.iter().all(|&k| k) {
                 break;
             }
-            objects = objects.into_iter().zip(&keep).filter(|(_, &k)| k).map(|(o, _)| o).collect();
+            objects = objects
+                .into_iter()
+                .zip(&keep)
+                .filter(|(_, &k)| k)
+                .map(|(o, _)| o)
+                .collect();
             drop = drop_all(&objects, size, &heights);
         }
-        let rgb = render::render(&objects, &drop, &bin, self.light, exposure, size, mix_seed(self.seed, u64::from(view)));
-        let at = |x: usize, y: usize| if mirror { y * size + (size - 1 - x) } else { y * size + x };
-        let depth = Array2::from_shape_fn((size, size), |(y, x)| self.camera_height - drop.height[at(x, y)]);
+        let rgb = render::render(
+            &objects,
+            &drop,
+            &bin,
+            self.light,
+            exposure,
+            size,
+            mix_seed(self.seed, u64::from(view)),
+        );
+        let at = |x: usize, y: usize| {
+            if mirror {
+                y * size + (size - 1 - x)
+            } else {
+                y * size + x
+            }
+        };
+        let depth = Array2::from_shape_fn((size, size), |(y, x)| {
+            self.camera_height - drop.height[at(x, y)]
+        });
         let instances = Array2::from_shape_fn((size, size), |(y, x)| drop.top[at(x, y)]);
-        let semantic = instances.mapv(|t| if t == 0 { 0 } else { objects[t as usize - 1].kind.id as u8 });
+        let semantic = instances.mapv(|t| {
+            if t == 0 {
+                0
+            } else {
+                objects[t as usize - 1].kind.id as u8
+            }
+        });
         let rgb = RgbImage::from_fn(size as u32, size as u32, |x, y| {
             let i = at(x as usize, y as usize) * 3;
             image::Rgb([rgb[i], rgb[i + 1], rgb[i + 2]])
         });
-        SynthView { rgb, depth, instances, semantic, graph: drop.graph }
+        SynthView {
+            rgb,
+            depth,
+            instances,
+            semantic,
+            graph: drop.graph,
+        }
     }
 }
 
@@ -255,10 +346,22 @@ pub fn write_view(dir: &Path, view: u32, v: &SynthView) -> Result<()> {
     let rgb_path = dir.join(format!("{view}_rgb.png"));
     let mut png = Vec::new();
     v.rgb
-        .write_with_encoder(PngEncoder::new_with_quality(&mut png, CompressionType::Fast, FilterType::Sub))
-        .map_err(|source| DataError::Image { path: rgb_path.clone(), source })?;
+        .write_with_encoder(PngEncoder::new_with_quality(
+            &mut png,
+            CompressionType::Fast,
+            FilterType::Sub,
+        ))
+        .map_err(|source| DataError::Image {
+            path: rgb_path.clone(),
+            source,
+        })?;
     std::fs::write(&rgb_path, png).map_err(|e| DataError::io(&rgb_path, e))?;
-    crate::npz::write_view(&dir.join(format!("{view}.npz")), v.depth.view(), v.instances.view(), v.semantic.view())?;
+    crate::npz::write_view(
+        &dir.join(format!("{view}.npz")),
+        v.depth.view(),
+        v.instances.view(),
+        v.semantic.view(),
+    )?;
     let csv_path = dir.join(format!("{view}_order.csv"));
     std::fs::write(&csv_path, order::to_sim_csv(&v.graph)).map_err(|e| DataError::io(&csv_path, e))
 }
@@ -274,7 +377,10 @@ pub fn generate(out_root: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
             let dir = tree.join(format!("scene{scene}"));
             std::fs::create_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
             let layout = SceneLayout::new(cfg.seed, scene, cfg.size);
-            let mut s = SynthSummary { scenes: 1, ..SynthSummary::default() };
+            let mut s = SynthSummary {
+                scenes: 1,
+                ..SynthSummary::default()
+            };
             for view in 0..cfg.views {
                 let v = layout.view(view);
                 write_view(&dir, view, &v)?;
@@ -286,13 +392,15 @@ pub fn generate(out_root: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
             Ok(s)
         })
         .collect::<Result<_>>()?;
-    Ok(per_scene.into_iter().fold(SynthSummary::default(), |mut acc, s| {
-        acc.scenes += s.scenes;
-        acc.views += s.views;
-        acc.objects += s.objects;
-        for (a, b) in acc.levels.iter_mut().zip(s.levels) {
-            *a += b;
-        }
-        acc
-    }))
+    Ok(per_scene
+        .into_iter()
+        .fold(SynthSummary::default(), |mut acc, s| {
+            acc.scenes += s.scenes;
+            acc.views += s.views;
+            acc.objects += s.objects;
+            for (a, b) in acc.levels.iter_mut().zip(s.levels) {
+                *a += b;
+            }
+            acc
+        }))
 }

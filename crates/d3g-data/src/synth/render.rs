@@ -111,21 +111,46 @@ fn surface(obj: &Object, u: f32, v: f32) -> ([f32; 3], [f32; 3]) {
             };
             let albedo = match obj.kind.texture {
                 Texture::Tape if v.abs() < 0.16 * hv => accent,
-                Texture::Band if (u - (p[1] - 3.14) * 0.05 * hu).abs() < 0.28 * hu => accent,
+                Texture::Band
+                    if (u - (p[1] - std::f32::consts::PI) * 0.05 * hu).abs() < 0.28 * hu =>
+                {
+                    accent
+                }
                 Texture::Print if u > -0.75 * hu && u < -0.1 * hu && v.abs() < 0.5 * hv => accent,
-                Texture::Print if u > 0.1 * hu && u < 0.8 * hu && (v / (0.25 * hv)).rem_euclid(1.0) < 0.3 => scale(base, 0.55),
-                Texture::Grain => scale(base, 0.84 + 0.16 * ((u / hu * 14.0 + 1.5 * (v / hv * 3.0 + p[1]).sin()).sin())),
+                Texture::Print
+                    if u > 0.1 * hu && u < 0.8 * hu && (v / (0.25 * hv)).rem_euclid(1.0) < 0.3 =>
+                {
+                    scale(base, 0.55)
+                }
+                Texture::Grain => scale(
+                    base,
+                    0.84 + 0.16 * ((u / hu * 14.0 + 1.5 * (v / hv * 3.0 + p[1]).sin()).sin()),
+                ),
                 Texture::Dots => {
                     let cell = 0.28 * hv;
-                    let (fu, fv) = ((u / cell).rem_euclid(1.0) - 0.5, (v / cell).rem_euclid(1.0) - 0.5);
-                    if fu * fu + fv * fv < 0.1 { accent } else { base }
+                    let (fu, fv) = (
+                        (u / cell).rem_euclid(1.0) - 0.5,
+                        (v / cell).rem_euclid(1.0) - 0.5,
+                    );
+                    if fu * fu + fv * fv < 0.1 {
+                        accent
+                    } else {
+                        base
+                    }
                 }
                 Texture::Keys => {
                     if v < -0.45 * hv && u.abs() < 0.8 * hu {
                         [0.45, 0.55, 0.45]
                     } else if v > -0.3 * hv && u.abs() < 0.85 * hu {
-                        let (fu, fv) = (((u / hu + 1.0) * 2.0).rem_euclid(1.0), ((v / hv + 1.0) * 3.0).rem_euclid(1.0));
-                        if fu > 0.15 && fu < 0.85 && fv > 0.15 && fv < 0.85 { accent } else { base }
+                        let (fu, fv) = (
+                            ((u / hu + 1.0) * 2.0).rem_euclid(1.0),
+                            ((v / hv + 1.0) * 3.0).rem_euclid(1.0),
+                        );
+                        if fu > 0.15 && fu < 0.85 && fv > 0.15 && fv < 0.85 {
+                            accent
+                        } else {
+                            base
+                        }
                     } else {
                         base
                     }
@@ -137,7 +162,10 @@ fn surface(obj: &Object, u: f32, v: f32) -> ([f32; 3], [f32; 3]) {
         Shape::Can => {
             let rho = (u * u + v * v).sqrt() / hu;
             if rho > 0.86 {
-                (accent, normalize([u / (rho * hu) * 0.5, v / (rho * hu) * 0.5, 0.85]))
+                (
+                    accent,
+                    normalize([u / (rho * hu) * 0.5, v / (rho * hu) * 0.5, 0.85]),
+                )
             } else if rho > 0.76 {
                 (scale(base, 0.7), flat)
             } else if (rho - 0.45).abs() < 0.04 {
@@ -151,7 +179,11 @@ fn surface(obj: &Object, u: f32, v: f32) -> ([f32; 3], [f32; 3]) {
             let nz = (1.0 - nu * nu - nv * nv).max(0.0).sqrt();
             let albedo = match obj.kind.texture {
                 Texture::Seam if (nv - 0.45 * (nu * 3.8 + p[1]).sin()).abs() < 0.07 => accent,
-                _ if obj.kind.texture == Texture::Plain && (nu - 0.1).powi(2) + (nv + 0.1).powi(2) < 0.012 => accent,
+                _ if obj.kind.texture == Texture::Plain
+                    && (nu - 0.1).powi(2) + (nv + 0.1).powi(2) < 0.012 =>
+                {
+                    accent
+                }
                 _ => base,
             };
             (albedo, [nu, nv, nz])
@@ -161,9 +193,20 @@ fn surface(obj: &Object, u: f32, v: f32) -> ([f32; 3], [f32; 3]) {
             let t = (v / w).clamp(-1.0, 1.0);
             let normal = [0.0, t, (1.0 - t * t).max(0.0).sqrt()];
             let albedo = match obj.kind.texture {
-                Texture::Band if obj.kind.shape == Shape::Bottle && u > -0.55 * hu && u < 0.25 * hu => accent,
+                Texture::Band
+                    if obj.kind.shape == Shape::Bottle && u > -0.55 * hu && u < 0.25 * hu =>
+                {
+                    accent
+                }
                 Texture::Band if obj.kind.shape == Shape::Capsule && u > 0.6 * hu => accent,
-                Texture::Ribs => scale(base, if (u / hv * 2.5).sin() > 0.0 { 1.0 } else { 0.84 }),
+                Texture::Ribs => scale(
+                    base,
+                    if (u / hv * 2.5).sin() > 0.0 {
+                        1.0
+                    } else {
+                        0.84
+                    },
+                ),
                 _ if obj.kind.shape == Shape::Bottle && u > 0.85 * hu => accent,
                 _ => base,
             };
@@ -173,11 +216,22 @@ fn surface(obj: &Object, u: f32, v: f32) -> ([f32; 3], [f32; 3]) {
             let (nu, nv) = (u / hu, v / hv);
             let r = (nu * nu + nv * nv).sqrt();
             let rho = (r / obj.bag_factor(nv.atan2(nu))).min(1.0);
-            let radial = if r > 1e-4 { [nu / r, nv / r] } else { [0.0, 0.0] };
-            let wr = 0.35 * (nu * 7.0 + nv * 3.0 + p[1] * 3.0).sin() + 0.25 * (nv * 9.0 - nu * 2.0 + p[3]).sin();
-            let normal = normalize([radial[0] * 0.8 * rho + wr * 0.6, radial[1] * 0.8 * rho + wr * 0.4, 1.0]);
+            let radial = if r > 1e-4 {
+                [nu / r, nv / r]
+            } else {
+                [0.0, 0.0]
+            };
+            let wr = 0.35 * (nu * 7.0 + nv * 3.0 + p[1] * 3.0).sin()
+                + 0.25 * (nv * 9.0 - nu * 2.0 + p[3]).sin();
+            let normal = normalize([
+                radial[0] * 0.8 * rho + wr * 0.6,
+                radial[1] * 0.8 * rho + wr * 0.4,
+                1.0,
+            ]);
             let albedo = match obj.kind.texture {
-                Texture::Cables if (nu * 9.0 + 2.5 * (nv * 4.0 + p[1]).sin()).sin().abs() < 0.2 => accent,
+                Texture::Cables if (nu * 9.0 + 2.5 * (nv * 4.0 + p[1]).sin()).sin().abs() < 0.2 => {
+                    accent
+                }
                 _ => base,
             };
             (albedo, normal)
@@ -187,7 +241,10 @@ fn surface(obj: &Object, u: f32, v: f32) -> ([f32; 3], [f32; 3]) {
             let t = ((rho - 0.75) / 0.25).clamp(-1.0, 1.0);
             let radial = [u / (rho * hu).max(1e-4), v / (rho * hu).max(1e-4)];
             let albedo = if rho < 0.58 { accent } else { base };
-            (albedo, normalize([radial[0] * t * 0.7, radial[1] * t * 0.7, 1.0]))
+            (
+                albedo,
+                normalize([radial[0] * t * 0.7, radial[1] * t * 0.7, 1.0]),
+            )
         }
         Shape::Banana => {
             let (rho, t) = banana_polar(u, v, hu);
@@ -198,7 +255,14 @@ fn surface(obj: &Object, u: f32, v: f32) -> ([f32; 3], [f32; 3]) {
                 [du / n, dv / n]
             };
             let albedo = if t.abs() > 0.86 { accent } else { base };
-            (albedo, normalize([dir[0] * across, dir[1] * across, (1.0 - across * across).max(0.05).sqrt()]))
+            (
+                albedo,
+                normalize([
+                    dir[0] * across,
+                    dir[1] * across,
+                    (1.0 - across * across).max(0.05).sqrt(),
+                ]),
+            )
         }
     }
 }
@@ -228,7 +292,11 @@ pub(crate) fn render(
         .iter()
         .map(|o| {
             let (s, c) = o.angle.sin_cos();
-            [c * light[0] + s * light[1], -s * light[0] + c * light[1], light[2]]
+            [
+                c * light[0] + s * light[1],
+                -s * light[0] + c * light[1],
+                light[2],
+            ]
         })
         .collect();
     let shadow_dir = {
@@ -252,14 +320,27 @@ pub(crate) fn render(
                     Region::Table => scale(bin.table, 1.0 + 0.06 * grain),
                     Region::Rim => lit(scale(bin.wall, 1.12), [0.0, 0.0, 1.0], light, 0.1),
                     Region::Wall(n, _) => lit(bin.wall, normalize(n), light, 0.05),
-                    Region::Floor(ao) => lit(scale(bin.floor, (0.72 + 0.28 * ao) * (1.0 + 0.03 * grain)), [0.0, 0.0, 1.0], light, 0.0),
+                    Region::Floor(ao) => lit(
+                        scale(bin.floor, (0.72 + 0.28 * ao) * (1.0 + 0.03 * grain)),
+                        [0.0, 0.0, 1.0],
+                        light,
+                        0.0,
+                    ),
                 }
             };
             // Cast shadow: something higher lies toward the light.
             let h = drop.height[i];
             for (d, dark) in [(step, 0.72f32), (2.5 * step, 0.86)] {
-                let (qx, qy) = ((fx + shadow_dir[0] * d) as isize, (fy + shadow_dir[1] * d) as isize);
-                if qx >= 0 && qy >= 0 && (qx as usize) < size && (qy as usize) < size && drop.height[qy as usize * size + qx as usize] > h + 1.5 {
+                let (qx, qy) = (
+                    (fx + shadow_dir[0] * d) as isize,
+                    (fy + shadow_dir[1] * d) as isize,
+                );
+                if qx >= 0
+                    && qy >= 0
+                    && (qx as usize) < size
+                    && (qy as usize) < size
+                    && drop.height[qy as usize * size + qx as usize] > h + 1.5
+                {
                     colour = scale(colour, dark);
                     break;
                 }

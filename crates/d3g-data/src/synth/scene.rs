@@ -44,7 +44,9 @@ impl Object {
     /// Bag outline radius factor at angle `theta`.
     pub fn bag_factor(&self, theta: f32) -> f32 {
         let p = &self.params;
-        1.0 + p[0] * (2.0 * theta + p[1]).cos() + p[2] * (3.0 * theta + p[3]).cos() + p[4] * (5.0 * theta + p[5]).cos()
+        1.0 + p[0] * (2.0 * theta + p[1]).cos()
+            + p[2] * (3.0 * theta + p[3]).cos()
+            + p[4] * (5.0 * theta + p[5]).cos()
     }
 
     /// Whether the local point lies inside the outline.
@@ -81,7 +83,11 @@ impl Object {
         }
         let cap = hv.min(hu);
         let end = hu - cap;
-        let round = if u.abs() > end { (1.0 - ((u.abs() - end) / cap).powi(2)).max(0.0).sqrt() } else { 1.0 };
+        let round = if u.abs() > end {
+            (1.0 - ((u.abs() - end) / cap).powi(2)).max(0.0).sqrt()
+        } else {
+            1.0
+        };
         let neck = if self.kind.shape == Shape::Bottle && u > 0.35 * hu {
             let t = ((u - 0.35 * hu) / (0.3 * hu)).min(1.0);
             1.0 - 0.5 * t * t * (3.0 - 2.0 * t)
@@ -91,7 +97,13 @@ impl Object {
         let w = hv * neck;
         if self.kind.shape == Shape::Bottle && u > 0.35 * hu {
             // The neck keeps its width up to the (round) cap.
-            w * if u.abs() > hu - 0.5 * w { (1.0 - ((u - (hu - 0.5 * w)) / (0.5 * w)).powi(2)).max(0.0).sqrt() } else { 1.0 }
+            w * if u.abs() > hu - 0.5 * w {
+                (1.0 - ((u - (hu - 0.5 * w)) / (0.5 * w)).powi(2))
+                    .max(0.0)
+                    .sqrt()
+            } else {
+                1.0
+            }
         } else {
             w * round
         }
@@ -115,7 +127,8 @@ const SIZE_GAIN: f32 = 1.25;
 /// Draws a fresh object of a random kind.
 pub(crate) fn random_object(rng: &mut ChaCha8Rng, size: f32) -> Object {
     let kind = &KINDS[rng.random_range(0..KINDS.len())];
-    let pick = |rng: &mut ChaCha8Rng, (a, b): (f32, f32)| if b > a { rng.random_range(a..b) } else { a };
+    let pick =
+        |rng: &mut ChaCha8Rng, (a, b): (f32, f32)| if b > a { rng.random_range(a..b) } else { a };
     let hu = pick(rng, kind.half_u) * size * SIZE_GAIN;
     let hv = match kind.shape {
         Shape::Can | Shape::Ball | Shape::Ring => hu,
@@ -128,16 +141,21 @@ pub(crate) fn random_object(rng: &mut ChaCha8Rng, size: f32) -> Object {
     let mut base = jitter(rng, kind.base, 0.12);
     if kind.id == 87 {
         // Markers come in several colours.
-        base = [[0.12, 0.35, 0.8], [0.8, 0.15, 0.12], [0.1, 0.6, 0.25], [0.1, 0.1, 0.1]][rng.random_range(0..4)];
+        base = [
+            [0.12, 0.35, 0.8],
+            [0.8, 0.15, 0.12],
+            [0.1, 0.6, 0.25],
+            [0.1, 0.1, 0.1],
+        ][rng.random_range(0..4)];
     }
     let params = [0; 6].map(|_| rng.random::<f32>());
     let params = [
         0.05 + 0.1 * params[0],
-        params[1] * 6.283,
+        params[1] * std::f32::consts::TAU,
         0.03 + 0.07 * params[2],
-        params[3] * 6.283,
+        params[3] * std::f32::consts::TAU,
         0.02 + 0.04 * params[4],
-        params[5] * 6.283,
+        params[5] * std::f32::consts::TAU,
     ];
     Object {
         kind,
@@ -187,7 +205,9 @@ pub(crate) fn footprint(obj: &Object, size: usize, out: &mut Vec<u32>) {
 
 /// Minimum shared pixels for "lies on".
 pub(crate) fn min_overlap(size: usize) -> u32 {
-    ((2 * size * size) as f32 / (128.0 * 128.0)).round().max(2.0) as u32
+    ((2 * size * size) as f32 / (128.0 * 128.0))
+        .round()
+        .max(2.0) as u32
 }
 
 /// Drops `objects` in order onto a bin whose height map is `base_height`. Object k lies on
@@ -237,9 +257,12 @@ pub(crate) fn drop_all(objects: &[Object], size: usize, base_height: &[f32]) -> 
     for y in 0..size {
         for x in 0..size {
             let a = top[y * size + x] as usize;
-            for b in [(x + 1 < size).then(|| top[y * size + x + 1]), (y + 1 < size).then(|| top[(y + 1) * size + x])]
-                .into_iter()
-                .flatten()
+            for b in [
+                (x + 1 < size).then(|| top[y * size + x + 1]),
+                (y + 1 < size).then(|| top[(y + 1) * size + x]),
+            ]
+            .into_iter()
+            .flatten()
             {
                 let b = b as usize;
                 if a > 0 && b > 0 && a != b {
@@ -254,5 +277,11 @@ pub(crate) fn drop_all(objects: &[Object], size: usize, base_height: &[f32]) -> 
             *cell &= u8::from(touching[i][j]);
         }
     }
-    Drop { top, height, graph, visible, area }
+    Drop {
+        top,
+        height,
+        graph,
+        visible,
+        area,
+    }
 }

@@ -7,7 +7,9 @@ use d3g_data::build::{build_manifest, BuildConfig, BuildOutput};
 
 /// `fixtures/<rel>` at the workspace root.
 pub fn fixture(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures").join(rel)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures")
+        .join(rel)
 }
 
 /// Recursively copies a folder.
@@ -26,5 +28,14 @@ pub fn copy_tree(from: &Path, to: &Path) {
 
 /// Builds with default settings and no progress output.
 pub fn build(root: &Path) -> BuildOutput {
-    build_manifest(root, &BuildConfig { seed: 0, verify_images: true, previous: None }, &|_, _| {}).unwrap()
+    build_manifest(
+        root,
+        &BuildConfig {
+            seed: 0,
+            verify_images: true,
+            previous: None,
+        },
+        &|_, _| {},
+    )
+    .unwrap()
 }

@@ -41,7 +41,11 @@ pub fn scene(rng: &mut ChaCha8Rng, n: usize, classes: u32, p_on: f64) -> GroundT
             }
         }
     }
-    GroundTruth { boxes, labels, graph }
+    GroundTruth {
+        boxes,
+        labels,
+        graph,
+    }
 }
 
 /// A scene of `n` disjoint boxes (a grid of 60×50 cells) whose graph has `relations` random
@@ -68,7 +72,11 @@ pub fn grid_scene(rng: &mut ChaCha8Rng, n: usize, classes: u32, relations: usize
             placed += 1;
         }
     }
-    GroundTruth { boxes, labels, graph }
+    GroundTruth {
+        boxes,
+        labels,
+        graph,
+    }
 }
 
 /// The perfect prediction of `gt`: same boxes, labels and graph, scores > 0.5 (distinct
@@ -76,20 +84,37 @@ pub fn grid_scene(rng: &mut ChaCha8Rng, n: usize, classes: u32, relations: usize
 pub fn perfect(rng: &mut ChaCha8Rng, gt: &GroundTruth, tied: bool) -> Prediction {
     let n = gt.boxes.len();
     let scores = (0..n)
-        .map(|_| if tied { 1.0 } else { rng.random_range(0.55..1.0) })
+        .map(|_| {
+            if tied {
+                1.0
+            } else {
+                rng.random_range(0.55..1.0)
+            }
+        })
         .collect();
     let graph = gt
         .graph
         .iter()
-        .map(|row| row.iter().map(|&v| if v == 1 { 0.99 } else { 0.01 }).collect())
+        .map(|row| {
+            row.iter()
+                .map(|&v| if v == 1 { 0.99 } else { 0.01 })
+                .collect()
+        })
         .collect();
-    Prediction { boxes: gt.boxes.clone(), labels: gt.labels.clone(), scores, graph }
+    Prediction {
+        boxes: gt.boxes.clone(),
+        labels: gt.labels.clone(),
+        scores,
+        graph,
+    }
 }
 
 /// `p` with its graph transposed (every relation reversed).
 pub fn transposed(p: &Prediction) -> Prediction {
     let n = p.boxes.len();
-    let graph = (0..n).map(|i| (0..n).map(|j| p.graph[j][i]).collect()).collect();
+    let graph = (0..n)
+        .map(|i| (0..n).map(|j| p.graph[j][i]).collect())
+        .collect();
     Prediction { graph, ..p.clone() }
 }
 
@@ -123,7 +148,11 @@ pub fn noisy(rng: &mut ChaCha8Rng, gt: &GroundTruth, slots: usize, classes: u32)
             let x2 = (b[2] + dx + rng.random_range(-0.1..0.1) * w).max(x1 + 1.0);
             let y2 = (b[3] + dy + rng.random_range(-0.1..0.1) * h).max(y1 + 1.0);
             boxes.push([round(x1, 2), round(y1, 2), round(x2, 2), round(y2, 2)]);
-            labels.push(if rng.random_bool(0.9) { gt.labels[g] } else { rng.random_range(0..classes) });
+            labels.push(if rng.random_bool(0.9) {
+                gt.labels[g]
+            } else {
+                rng.random_range(0..classes)
+            });
             scores.push(round(rng.random_range(0.3..1.0), 4));
             source.push(Some(g));
         }
@@ -161,17 +190,32 @@ pub fn noisy(rng: &mut ChaCha8Rng, gt: &GroundTruth, slots: usize, classes: u32)
                         Some(_) => rng.random_range(0.0..1.0),
                         None => rng.random_range(0.0..0.6),
                     };
-                    if i == j { 0.0 } else { round(p, 3) }
+                    if i == j {
+                        0.0
+                    } else {
+                        round(p, 3)
+                    }
                 })
                 .collect()
         })
         .collect();
-    Prediction { boxes, labels, scores, graph }
+    Prediction {
+        boxes,
+        labels,
+        scores,
+        graph,
+    }
 }
 
 /// `images` noisy records with up to `max_gt` objects (at least 1) and `slots` prediction
 /// slots, subsets by difficulty ("easy" ≤ 5 objects, "medium" ≤ 10, "hard" above).
-pub fn dataset(seed: u64, images: usize, max_gt: usize, slots: usize, classes: u32) -> Vec<ImageRecord> {
+pub fn dataset(
+    seed: u64,
+    images: usize,
+    max_gt: usize,
+    slots: usize,
+    classes: u32,
+) -> Vec<ImageRecord> {
     let mut rng = rng(seed);
     (0..images)
         .map(|k| {
@@ -183,7 +227,12 @@ pub fn dataset(seed: u64, images: usize, max_gt: usize, slots: usize, classes: u
                 6..=10 => "medium",
                 _ => "hard",
             };
-            ImageRecord { image_id: format!("synthetic/{k}"), subset: Some(subset.into()), gt, pred }
+            ImageRecord {
+                image_id: format!("synthetic/{k}"),
+                subset: Some(subset.into()),
+                gt,
+                pred,
+            }
         })
         .collect()
 }

@@ -31,9 +31,14 @@ impl Linear {
     /// (uniform in ±1/√in).
     pub(crate) fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
-        let init = Init::Uniform { lo: -bound, up: bound };
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
         let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
-        let bias = bias.then(|| vb.get_with_hints(out_dim, "bias", init)).transpose()?;
+        let bias = bias
+            .then(|| vb.get_with_hints(out_dim, "bias", init))
+            .transpose()?;
         Ok(Self { weight, bias })
     }
 
@@ -116,7 +121,10 @@ impl MultiHeadAttentionLayer {
         let p = self.proj_e.forward(e)?;
         let e_out = fused::pairwise_score(&q, &k, &p, 1.0 / (z as f64).sqrt())?;
         // Σ over the channels of each head: (B, Ni, Nj, S) -> (B, S, Ni, Nj).
-        let score = e_out.reshape((b, n, n, s, z))?.sum(4)?.permute((0, 3, 1, 2))?;
+        let score = e_out
+            .reshape((b, n, n, s, z))?
+            .sum(4)?
+            .permute((0, 3, 1, 2))?;
         let score = score.clamp(-5f32, 5f32)?;
         // Normalised over i (dim 2), exactly as `softmax(score, dim=2)` in the reference.
         let attn = crate::ops::softmax(&score, D::Minus2)?;
@@ -171,12 +179,20 @@ impl GraphTransformerLayer {
         let (h_attn, e_attn) = self.attention.forward(h, e)?;
         let h_attn = dropout(&h_attn, p, train)?;
         let e_attn = dropout(&e_attn, p, train)?;
-        let h1 = self.norm1_h.forward(&self.o_h.forward_residual(&h_attn, h)?)?;
-        let e1 = self.norm1_e.forward(&self.o_e.forward_residual(&e_attn, e)?)?;
+        let h1 = self
+            .norm1_h
+            .forward(&self.o_h.forward_residual(&h_attn, h)?)?;
+        let e1 = self
+            .norm1_e
+            .forward(&self.o_e.forward_residual(&e_attn, e)?)?;
         let h2 = dropout(&self.ffn_h_layer1.forward_relu(&h1)?, p, train)?;
-        let h2 = self.norm2_h.forward(&self.ffn_h_layer2.forward_residual(&h2, &h1)?)?;
+        let h2 = self
+            .norm2_h
+            .forward(&self.ffn_h_layer2.forward_residual(&h2, &h1)?)?;
         let e2 = dropout(&self.ffn_e_layer1.forward_relu(&e1)?, p, train)?;
-        let e2 = self.norm2_e.forward(&self.ffn_e_layer2.forward_residual(&e2, &e1)?)?;
+        let e2 = self
+            .norm2_e
+            .forward(&self.ffn_e_layer2.forward_residual(&e2, &e1)?)?;
         Ok((h2, e2))
     }
 }

@@ -29,8 +29,8 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-pub use layer::{GraphTransformerLayer, MultiHeadAttentionLayer};
 use layer::Linear;
+pub use layer::{GraphTransformerLayer, MultiHeadAttentionLayer};
 
 /// How the initial edge features are built from the two edge projections.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -69,7 +69,9 @@ impl std::str::FromStr for EdgeInit {
             "mul" => Ok(Self::Mul),
             other => Err(config_error(
                 "edge_init",
-                format!("unknown edge initialisation {other:?} (expected concat, sum, diff or mul)"),
+                format!(
+                    "unknown edge initialisation {other:?} (expected concat, sum, diff or mul)"
+                ),
             )),
         }
     }
@@ -95,7 +97,10 @@ pub struct GraphHeadConfig {
 }
 
 fn config_error(field: &str, reason: String) -> ModelError {
-    ModelError::Config { field: field.to_string(), reason }
+    ModelError::Config {
+        field: field.to_string(),
+        reason,
+    }
 }
 
 impl GraphHeadConfig {
@@ -116,7 +121,11 @@ impl GraphHeadConfig {
     /// A small head for CPU training on a `in_dim`-wide decoder: F = 128, 2 heads, 2 layers,
     /// concat, no dropout.
     pub fn cpu_small(in_dim: usize) -> Self {
-        Self { in_dim, hidden_dim: 128, ..Self::d3g() }
+        Self {
+            in_dim,
+            hidden_dim: 128,
+            ..Self::d3g()
+        }
     }
 
     /// Checks every rule; the first broken one is returned.
@@ -127,26 +136,38 @@ impl GraphHeadConfig {
         if self.hidden_dim < 2 {
             return Err(config_error(
                 "hidden_dim",
-                format!("must be at least 2 (edge_cls has hidden_dim / 2 units), got {}", self.hidden_dim),
+                format!(
+                    "must be at least 2 (edge_cls has hidden_dim / 2 units), got {}",
+                    self.hidden_dim
+                ),
             ));
         }
         if self.num_heads == 0 {
             return Err(config_error("num_heads", "must be positive".into()));
         }
-        if self.hidden_dim % self.num_heads != 0 {
+        if !self.hidden_dim.is_multiple_of(self.num_heads) {
             return Err(config_error(
                 "num_heads",
-                format!("hidden_dim {} is not divisible by num_heads {}", self.hidden_dim, self.num_heads),
+                format!(
+                    "hidden_dim {} is not divisible by num_heads {}",
+                    self.hidden_dim, self.num_heads
+                ),
             ));
         }
-        if self.edge_init == EdgeInit::Concat && self.hidden_dim % 2 != 0 {
+        if self.edge_init == EdgeInit::Concat && !self.hidden_dim.is_multiple_of(2) {
             return Err(config_error(
                 "hidden_dim",
-                format!("concat edge init needs an even hidden_dim, got {}", self.hidden_dim),
+                format!(
+                    "concat edge init needs an even hidden_dim, got {}",
+                    self.hidden_dim
+                ),
             ));
         }
         if !(self.dropout.is_finite() && (0.0..1.0).contains(&self.dropout)) {
-            return Err(config_error("dropout", format!("must lie in [0, 1), got {}", self.dropout)));
+            return Err(config_error(
+                "dropout",
+                format!("must lie in [0, 1), got {}", self.dropout),
+            ));
         }
         Ok(())
     }
@@ -224,12 +245,18 @@ impl GraphHead {
     pub fn forward(&self, hs: &Tensor, train: bool) -> Result<Tensor> {
         let dims = hs.dims();
         let [l, b, n, f0] = *dims else {
-            return Err(config_error("hs", format!("expected rank 4 (L, B, N, F0), got shape {dims:?}")));
+            return Err(config_error(
+                "hs",
+                format!("expected rank 4 (L, B, N, F0), got shape {dims:?}"),
+            ));
         };
         if f0 != self.cfg.in_dim {
             return Err(config_error(
                 "hs",
-                format!("last dimension {f0} does not match in_dim {}", self.cfg.in_dim),
+                format!(
+                    "last dimension {f0} does not match in_dim {}",
+                    self.cfg.in_dim
+                ),
             ));
         }
         let x = hs.reshape((l * b, n, f0))?;
@@ -251,7 +278,10 @@ impl GraphHead {
 pub fn blocked_by_logits(raw: &Tensor) -> Result<Tensor> {
     let rank = raw.rank();
     if rank < 2 {
-        return Err(config_error("graph logits", format!("need rank >= 2, got shape {:?}", raw.dims())));
+        return Err(config_error(
+            "graph logits",
+            format!("need rank >= 2, got shape {:?}", raw.dims()),
+        ));
     }
     Ok(raw.transpose(rank - 2, rank - 1)?.contiguous()?)
 }
@@ -267,12 +297,50 @@ mod tests {
         let ok = GraphHeadConfig::d3g();
         assert!(ok.validate().is_ok());
         let cases: [(GraphHeadConfig, &str); 6] = [
-            (GraphHeadConfig { in_dim: 0, ..ok.clone() }, "in_dim"),
-            (GraphHeadConfig { hidden_dim: 1, num_heads: 1, ..ok.clone() }, "hidden_dim"),
-            (GraphHeadConfig { num_heads: 0, ..ok.clone() }, "num_heads"),
-            (GraphHeadConfig { num_heads: 3, ..ok.clone() }, "num_heads"),
-            (GraphHeadConfig { hidden_dim: 9, num_heads: 3, ..ok.clone() }, "hidden_dim"),
-            (GraphHeadConfig { dropout: 1.0, ..ok.clone() }, "dropout"),
+            (
+                GraphHeadConfig {
+                    in_dim: 0,
+                    ..ok.clone()
+                },
+                "in_dim",
+            ),
+            (
+                GraphHeadConfig {
+                    hidden_dim: 1,
+                    num_heads: 1,
+                    ..ok.clone()
+                },
+                "hidden_dim",
+            ),
+            (
+                GraphHeadConfig {
+                    num_heads: 0,
+                    ..ok.clone()
+                },
+                "num_heads",
+            ),
+            (
+                GraphHeadConfig {
+                    num_heads: 3,
+                    ..ok.clone()
+                },
+                "num_heads",
+            ),
+            (
+                GraphHeadConfig {
+                    hidden_dim: 9,
+                    num_heads: 3,
+                    ..ok.clone()
+                },
+                "hidden_dim",
+            ),
+            (
+                GraphHeadConfig {
+                    dropout: 1.0,
+                    ..ok.clone()
+                },
+                "dropout",
+            ),
         ];
         for (cfg, field) in cases {
             match cfg.validate() {
@@ -281,13 +349,21 @@ mod tests {
             }
         }
         // Odd widths are fine when the edge features are not split in halves.
-        let sum = GraphHeadConfig { hidden_dim: 9, num_heads: 3, edge_init: EdgeInit::Sum, ..ok };
+        let sum = GraphHeadConfig {
+            hidden_dim: 9,
+            num_heads: 3,
+            edge_init: EdgeInit::Sum,
+            ..ok
+        };
         assert!(sum.validate().is_ok());
     }
 
     #[test]
     fn config_serde_round_trip() {
-        let cfg = GraphHeadConfig { edge_init: EdgeInit::Diff, ..GraphHeadConfig::cpu_small(64) };
+        let cfg = GraphHeadConfig {
+            edge_init: EdgeInit::Diff,
+            ..GraphHeadConfig::cpu_small(64)
+        };
         let json = serde_json::to_string(&cfg).unwrap();
         assert!(json.contains("\"edge_init\":\"diff\""), "{json}");
         assert_eq!(serde_json::from_str::<GraphHeadConfig>(&json).unwrap(), cfg);
@@ -297,12 +373,20 @@ mod tests {
 
     #[test]
     fn parameter_names_follow_the_reference_state_dict() -> Result<()> {
-        let cfg = GraphHeadConfig { num_layers: 1, ..GraphHeadConfig::cpu_small(16) };
+        let cfg = GraphHeadConfig {
+            num_layers: 1,
+            ..GraphHeadConfig::cpu_small(16)
+        };
         let vm = VarMap::new();
-        GraphHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("graph_embed"))?;
+        GraphHead::new(
+            &cfg,
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu).pp("graph_embed"),
+        )?;
         let data = vm.data().lock().unwrap();
-        let mut names: Vec<(String, Vec<usize>)> =
-            data.iter().map(|(k, v)| (k.clone(), v.dims().to_vec())).collect();
+        let mut names: Vec<(String, Vec<usize>)> = data
+            .iter()
+            .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+            .collect();
         names.sort();
         let l = "graph_embed.graph_transformer_layers.0";
         let mut expected: Vec<(String, Vec<usize>)> = vec![
@@ -345,20 +429,37 @@ mod tests {
     fn blocked_by_is_the_transpose() -> Result<()> {
         let raw = Tensor::arange(0f32, 8.0, &Device::Cpu)?.reshape((1, 2, 2, 2))?;
         let t = blocked_by_logits(&raw)?;
-        assert_eq!(t.squeeze(0)?.to_vec3::<f32>()?, vec![vec![vec![0., 2.], vec![1., 3.]], vec![vec![4., 6.], vec![5., 7.]]]);
+        assert_eq!(
+            t.squeeze(0)?.to_vec3::<f32>()?,
+            vec![
+                vec![vec![0., 2.], vec![1., 3.]],
+                vec![vec![4., 6.], vec![5., 7.]]
+            ]
+        );
         assert!(blocked_by_logits(&Tensor::zeros(3, DType::F32, &Device::Cpu)?).is_err());
         Ok(())
     }
 
     #[test]
     fn forward_rejects_bad_input_by_name() -> Result<()> {
-        let cfg = GraphHeadConfig { num_layers: 1, ..GraphHeadConfig::cpu_small(8) };
+        let cfg = GraphHeadConfig {
+            num_layers: 1,
+            ..GraphHeadConfig::cpu_small(8)
+        };
         let vm = VarMap::new();
         let head = GraphHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
         let bad = Tensor::zeros((2, 3, 8), DType::F32, &Device::Cpu)?;
-        assert!(head.forward(&bad, false).unwrap_err().to_string().contains("hs"));
+        assert!(head
+            .forward(&bad, false)
+            .unwrap_err()
+            .to_string()
+            .contains("hs"));
         let bad = Tensor::zeros((1, 2, 3, 7), DType::F32, &Device::Cpu)?;
-        assert!(head.forward(&bad, false).unwrap_err().to_string().contains("in_dim"));
+        assert!(head
+            .forward(&bad, false)
+            .unwrap_err()
+            .to_string()
+            .contains("in_dim"));
         let ok = Tensor::zeros((2, 1, 3, 8), DType::F32, &Device::Cpu)?;
         assert_eq!(head.forward(&ok, false)?.dims(), &[2, 1, 3, 3]);
         Ok(())

@@ -46,14 +46,22 @@ pub struct ParityReport {
 
 fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
     if let Err(source) = std::fs::metadata(path) {
-        return Err(ModelError::Io { path: path.to_path_buf(), source });
+        return Err(ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        });
     }
-    candle_core::safetensors::load(path, &Device::Cpu)
-        .map_err(|e| ModelError::Safetensors { path: path.to_path_buf(), reason: e.to_string() })
+    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| ModelError::Safetensors {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
 }
 
 fn state_dict_error(path: &Path, details: String) -> ModelError {
-    ModelError::StateDict { path: path.to_path_buf(), details }
+    ModelError::StateDict {
+        path: path.to_path_buf(),
+        details,
+    }
 }
 
 /// Infers the head's configuration from its tensors (keys relative to `graph_embed.`).
@@ -64,13 +72,18 @@ pub fn infer_config(
     path: &Path,
 ) -> Result<GraphHeadConfig> {
     let get = |name: &str| {
-        weights.get(name).ok_or_else(|| state_dict_error(path, format!(" missing tensor {PREFIX}.{name}")))
+        weights
+            .get(name)
+            .ok_or_else(|| state_dict_error(path, format!(" missing tensor {PREFIX}.{name}")))
     };
     let matrix = |name: &str| -> Result<(usize, usize)> {
         let t = get(name)?;
         match *t.dims() {
             [r, c] => Ok((r, c)),
-            ref d => Err(state_dict_error(path, format!(" tensor {PREFIX}.{name} has shape {d:?}, expected rank 2"))),
+            ref d => Err(state_dict_error(
+                path,
+                format!(" tensor {PREFIX}.{name} has shape {d:?}, expected rank 2"),
+            )),
         }
     };
     let (hidden_dim, in_dim) = matrix("proj_node_input.weight")?;
@@ -89,16 +102,31 @@ pub fn infer_config(
         }
     };
     let layer_key = |l: usize| format!("graph_transformer_layers.{l}.attention.Q.weight");
-    let num_layers = (0..).take_while(|&l| weights.contains_key(&layer_key(l))).count();
-    let layer_norm = num_layers == 0 || weights.contains_key("graph_transformer_layers.0.norm1_h.weight");
-    let cfg = GraphHeadConfig { in_dim, hidden_dim, num_heads: heads, num_layers, edge_init, layer_norm, dropout: 0.0 };
+    let num_layers = (0..)
+        .take_while(|&l| weights.contains_key(&layer_key(l)))
+        .count();
+    let layer_norm =
+        num_layers == 0 || weights.contains_key("graph_transformer_layers.0.norm1_h.weight");
+    let cfg = GraphHeadConfig {
+        in_dim,
+        hidden_dim,
+        num_heads: heads,
+        num_layers,
+        edge_init,
+        layer_norm,
+        dropout: 0.0,
+    };
     cfg.validate()?;
     Ok(cfg)
 }
 
 /// Compares the file's tensors with the parameters `cfg` implies; all missing, unexpected
 /// and mis-shaped tensors are reported together, by full name.
-pub fn check_keys(weights: &HashMap<String, Tensor>, cfg: &GraphHeadConfig, path: &Path) -> Result<()> {
+pub fn check_keys(
+    weights: &HashMap<String, Tensor>,
+    cfg: &GraphHeadConfig,
+    path: &Path,
+) -> Result<()> {
     let vm = VarMap::new();
     GraphHead::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
     let expected: HashMap<String, Vec<usize>> = vm
@@ -122,9 +150,16 @@ pub fn check_keys(weights: &HashMap<String, Tensor>, cfg: &GraphHeadConfig, path
             Some(_) => {}
         }
     }
-    let mut extra: Vec<&String> = weights.keys().filter(|k| !expected.contains_key(*k)).collect();
+    let mut extra: Vec<&String> = weights
+        .keys()
+        .filter(|k| !expected.contains_key(*k))
+        .collect();
     extra.sort();
-    problems.extend(extra.into_iter().map(|k| format!("\n  unexpected: {PREFIX}.{k}")));
+    problems.extend(
+        extra
+            .into_iter()
+            .map(|k| format!("\n  unexpected: {PREFIX}.{k}")),
+    );
     if problems.is_empty() {
         Ok(())
     } else {
@@ -141,16 +176,27 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
         .filter_map(|(k, v)| k.strip_prefix(&prefix).map(|s| (s.to_string(), v)))
         .collect();
     if weights.is_empty() {
-        return Err(state_dict_error(&args.weights, format!(" no tensor starts with {prefix}")));
+        return Err(state_dict_error(
+            &args.weights,
+            format!(" no tensor starts with {prefix}"),
+        ));
     }
     let cfg = infer_config(&weights, args.heads, args.edge_init, &args.weights)?;
     check_keys(&weights, &cfg, &args.weights)?;
 
     let inputs = load(&args.inputs)?;
-    let bad_input = |reason: String| ModelError::Safetensors { path: args.inputs.clone(), reason };
-    let hs = inputs.get("hs").ok_or_else(|| bad_input("no tensor named hs".into()))?;
+    let bad_input = |reason: String| ModelError::Safetensors {
+        path: args.inputs.clone(),
+        reason,
+    };
+    let hs = inputs
+        .get("hs")
+        .ok_or_else(|| bad_input("no tensor named hs".into()))?;
     if hs.rank() != 4 {
-        return Err(bad_input(format!("tensor hs has shape {:?}, expected rank 4 (L, B, N, F0)", hs.dims())));
+        return Err(bad_input(format!(
+            "tensor hs has shape {:?}, expected rank 4 (L, B, N, F0)",
+            hs.dims()
+        )));
     }
     if hs.dim(3)? != cfg.in_dim {
         return Err(bad_input(format!(
@@ -159,7 +205,11 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
             cfg.in_dim
         )));
     }
-    let dtype = if hs.dtype() == DType::F64 { DType::F64 } else { DType::F32 };
+    let dtype = if hs.dtype() == DType::F64 {
+        DType::F64
+    } else {
+        DType::F32
+    };
     let hs = hs.to_dtype(dtype)?;
     let weights = weights
         .into_iter()
@@ -169,17 +219,27 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
     let logits = head.forward(&hs, false)?;
     let output_shape = logits.dims().to_vec();
     write_atomic(&args.out, &logits)?;
-    Ok(ParityReport { config: cfg, output_shape })
+    Ok(ParityReport {
+        config: cfg,
+        output_shape,
+    })
 }
 
 fn write_atomic(path: &Path, logits: &Tensor) -> Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
-    let io = |source| ModelError::Io { path: path.to_path_buf(), source };
+    let io = |source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     let map = HashMap::from([("edge_logits".to_string(), logits.clone())]);
-    candle_core::safetensors::save(&map, &tmp)
-        .map_err(|e| ModelError::Safetensors { path: tmp.clone(), reason: e.to_string() })?;
-    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
+    candle_core::safetensors::save(&map, &tmp).map_err(|e| ModelError::Safetensors {
+        path: tmp.clone(),
+        reason: e.to_string(),
+    })?;
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
 }

@@ -1,0 +1,111 @@
+//! Fused CPU kernels for the dense graph transformer, with hand-written backward passes.
+//!
+//! The edge stream of a D3G layer works on `B·N·N` rows of `F` features (80 000 × 256 for
+//! B = 8, N = 100), so every elementwise pass and every extra saved tensor counts. Three
+//! custom ops cover the hot parts:
+//!
+//! - [`linear`]: `y = x·Wᵀ + b (+ residual)`, optionally followed by ReLU, as one `gemm`
+//!   writing into a destination pre-filled with the bias (and residual). Its backward skips
+//!   the input gradient when the input does not need one.
+//! - [`pairwise_score`]: `out[b,i,j,c] = s · q[b,i,c] · k[b,j,c] · p[b,i,j,c]`, the unsummed
+//!   attention score, computed by indexing `q` and `k` directly (no repeated copies).
+//! - [`layer_norm`]: the last-dimension layer norm; the backward recomputes the row
+//!   statistics from the saved input instead of storing them.
+//!
+//! On other devices each function falls back to plain candle ops (same maths, autograd
+//! derived), so the model still runs with the `cuda` feature.
+
+mod linear;
+mod norm;
+mod pairwise;
+
+pub use linear::{linear, linear_plain};
+pub use norm::layer_norm;
+pub use pairwise::{pairwise_score, pairwise_score_plain};
+
+use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
+use gemm::Parallelism;
+
+/// Rows handed to one rayon task in the row-parallel kernels.
+pub(super) const ROW_CHUNK: usize = 256;
+
+fn parallelism() -> Parallelism {
+    match candle_core::utils::get_num_threads() {
+        0 | 1 => Parallelism::None,
+        n => Parallelism::Rayon(n),
+    }
+}
+
+/// Runs `f` on the contiguous CPU slices of `ts` (all of dtype `T`).
+pub(super) fn with_slices<T: WithDType, R>(
+    ts: &[&Tensor],
+    f: impl FnOnce(&[&[T]]) -> Result<R>,
+) -> Result<R> {
+    let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(ts.len());
+    for (storage, layout) in guards.iter() {
+        let Storage::Cpu(cpu) = &**storage else {
+            bail!("fused graph kernels run on the CPU only")
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            bail!("fused graph kernels need contiguous tensors")
+        };
+        slices.push(&cpu.as_slice::<T>()?[start..end]);
+    }
+    f(&slices)
+}
+
+pub(super) fn slice_of<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    let Some((start, end)) = l.contiguous_offsets() else {
+        bail!("fused graph kernels need contiguous tensors")
+    };
+    Ok(&s.as_slice::<T>()?[start..end])
+}
+
+/// Row-major `dst (m×n) (+)= lhs (m×k) · rhs (k×n)`; each operand is given with its row and
+/// column strides, so transposed views need no copy.
+pub(super) fn gemm_rm<T: WithDType>(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [T],
+    dst_rs: usize,
+    read_dst: bool,
+    (lhs, lhs_rs, lhs_cs): (&[T], usize, usize),
+    (rhs, rhs_rs, rhs_cs): (&[T], usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !read_dst {
+            for r in 0..m {
+                dst[r * dst_rs..r * dst_rs + n].fill(T::zero());
+            }
+        }
+        return;
+    }
+    // SAFETY: every slice covers the strided extent gemm reads or writes: callers pass
+    // row-major (or transposed row-major) views whose last element is in bounds.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            read_dst,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            T::one(),
+            T::one(),
+            false,
+            false,
+            false,
+            parallelism(),
+        )
+    }
+}
