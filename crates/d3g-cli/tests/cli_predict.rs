@@ -161,3 +161,66 @@ fn unreadable_image_is_named() {
     let dot = std::fs::read_to_string(out_dir.join("img.dot")).unwrap();
     assert_eq!(dot.matches("->").count(), pred.edges.len());
 }
+
+/// The demo checkpoint of `fixtures/demo/` (f16, converted on load) reproduces the
+/// prediction stored beside it, and `d3g plan` runs on it.
+#[test]
+fn demo_checkpoint_reproduces_its_stored_prediction() {
+    let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/demo");
+    let stored = d3g_cli::predict::PredictionFile::load(&demo.join("scene59_1.json")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let thresh = stored.score_thresh.to_string();
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        demo.join("d3g-demo.safetensors").to_str().unwrap(),
+        "--out-dir",
+        dir.path().to_str().unwrap(),
+        "--score-thresh",
+        &thresh,
+        demo.join("scene59_1.png").to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let fresh = d3g_cli::predict::PredictionFile::load(&dir.path().join("scene59_1.json")).unwrap();
+    assert_eq!(fresh.objects.len(), stored.objects.len());
+    assert!(
+        !fresh.objects.is_empty(),
+        "the demo keeps some objects at its threshold"
+    );
+    for (a, b) in fresh.objects.iter().zip(&stored.objects) {
+        assert_eq!(a.label, b.label);
+        assert!(
+            (a.score - b.score).abs() < 1e-3,
+            "{} vs {}",
+            a.score,
+            b.score
+        );
+        for k in 0..4 {
+            assert!(
+                (a.bbox[k] - b.bbox[k]).abs() < 0.05,
+                "{:?} vs {:?}",
+                a.bbox,
+                b.bbox
+            );
+        }
+    }
+    let out = d3g(&[
+        "plan",
+        "--prediction",
+        demo.join("scene59_1.json").to_str().unwrap(),
+        "--target",
+        "0",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(plan["target"]["target"], 0);
+}

@@ -71,17 +71,18 @@ fn resumed_run_matches_uninterrupted_run_bit_for_bit() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");
     let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
+    let (steps, phase1) = (STEPS.to_string(), (STEPS * 3 / 5).to_string());
     let common = [
         "--preset",
         "tiny",
         "--steps",
-        "200",
+        steps.as_str(),
         "--phase1-steps",
-        "120",
+        phase1.as_str(),
         "--eval-every",
         "0",
         "--checkpoint-every",
-        "40",
+        "100",
     ];
     let with_out = |dir: &Path, extra: &[&str]| -> Vec<String> {
         common
@@ -128,4 +129,76 @@ fn resumed_run_matches_uninterrupted_run_bit_for_bit() {
         std::fs::read(one.join("report.json")).unwrap(),
         std::fs::read(two.join("report.json")).unwrap()
     );
+}
+
+/// Ctrl-C (SIGINT) saves a checkpoint and exits cleanly; the run then resumes from it.
+#[cfg(unix)]
+#[test]
+fn interrupt_saves_a_resumable_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let run = tmp.path().join("run");
+    let child = Command::new(env!("CARGO_BIN_EXE_d3g"))
+        .args([
+            "train",
+            "--preset",
+            "tiny",
+            "--steps",
+            "100000",
+            "--eval-every",
+            "0",
+            "--checkpoint-every",
+            "100000",
+        ])
+        .arg("--out")
+        .arg(&run)
+        .env("D3G_CACHE", &cache)
+        .env("RAYON_NUM_THREADS", "1")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn d3g");
+    // Wait until it is training (a few logged steps), then interrupt.
+    let log = run.join("metrics.jsonl");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 5 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "training never started"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("resume with: d3g train --resume"),
+        "{stdout}"
+    );
+    let latest = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap();
+    let state: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(
+            run.join("checkpoints")
+                .join(latest.trim())
+                .join("state.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let saved = state["step"].as_u64().unwrap();
+    assert!(saved >= 5 && saved < 100_000, "{saved}");
+    assert!(!run.join("checkpoints").read_dir().unwrap().any(|e| e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .starts_with(".tmp")));
 }

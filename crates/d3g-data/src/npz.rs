@@ -124,7 +124,7 @@ impl Npz {
 }
 
 /// Writes `depth` (f32), `instances_objects` and `instances_semantic` (u8) as a compressed
-/// npz that NumPy's `np.load` reads.
+/// npz (deflate level 1, which NumPy's `np.load` reads like any other).
 pub fn write_view(
     path: &Path,
     depth: ArrayView2<f32>,
@@ -135,7 +135,10 @@ pub fn write_view(
         path: path.to_path_buf(),
         problem: format!("write: {e}"),
     };
-    let mut writer = NpzWriter::new_compressed(Cursor::new(Vec::new()));
+    let options = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated)
+        .compression_level(Some(1));
+    let mut writer = NpzWriter::new_with_options(Cursor::new(Vec::new()), options);
     writer.add_array("depth", &depth).map_err(npz_err)?;
     writer
         .add_array("instances_objects", &instances)

@@ -88,11 +88,9 @@ fn augmentation_is_seeded_and_flips_boxes() {
 }
 
 #[test]
-fn flip_without_jitter_mirrors_pixels() {
-    // Find a seed that flips; the mirrored normalised image, de-jittered by comparing
-    // ranks, must put the brightest column on the other side. Simpler exact check: the
-    // flipped image of a seed equals the horizontally mirrored layout of itself un-flipped
-    // is not available, so check the mirror relation on the box-free background corner.
+fn flip_mirrors_pixels() {
+    // Colour jitter nearly preserves the order of two neighbouring pixels. values
+    // survives it: in a flipped sample, the pair at (x, x+1) appears mirrored at (63-x, 62-x).
     let m = manifest();
     let aug = Dataset::new(&m, Split::Train, loader(64, true)).unwrap();
     let plain = Dataset::new(&m, Split::Train, loader(64, false))
@@ -103,8 +101,6 @@ fn flip_without_jitter_mirrors_pixels() {
         .find(|&s| aug.get(0, s).unwrap().boxes != plain.boxes)
         .unwrap();
     let a = aug.get(0, seed).unwrap();
-    // Jitter is monotone per channel, so the ordering of two pixels' values is kept: compare
-    // a pixel pair in the plain image with the mirrored pair in the flipped one.
     let px = |img: &[f32], x: usize, y: usize| img[y * 64 + x];
     let mut agree = 0;
     let mut total = 0;

@@ -6,6 +6,7 @@
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, Criterion};
+use d3g_model::backbone::Backbone;
 use d3g_model::config::D3gConfig;
 use d3g_model::d3g::{D3g, D3gOutput};
 
@@ -65,13 +66,23 @@ fn bench_detr(c: &mut Criterion) {
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
+    // breakdown: the backbone alone (same config, fresh weights)
+    let bb_vm = VarMap::new();
+    let bb_vb = VarBuilder::from_varmap(&bb_vm, DType::F32, &Device::Cpu);
+    let backbone = Backbone::new(&cfg.detr.backbone, bb_vb).unwrap();
+    group.bench_function("cpu_small/backbone_forward_backward/B8_128", |b| {
+        b.iter(|| {
+            let f = backbone.forward(&x, true).unwrap();
+            f.sqr().unwrap().mean_all().unwrap().backward().unwrap()
+        })
+    });
     group.bench_function("cpu_small/detector_forward_backward/B8_128", |b| {
         b.iter(|| {
             let out = model.forward(&x, false, true).unwrap();
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
-    drop((model, model8, x));
+    drop((model, model8, backbone, x));
 
     let cfg = D3gConfig::detr_r50();
     let model = build(&cfg);

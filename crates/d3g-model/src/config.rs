@@ -119,9 +119,9 @@ impl DetrConfig {
     ///
     /// Stride 16 rather than 8: the convergence notes find stride 8 better per iteration
     /// (COCO mAP .41 vs .24 at 2,000 iterations) at 1.5× the PyTorch cost, but here a stride-8
-    /// training step measured ~2.8× a stride-16 one (`docs/benchmarks.md`, Detector), so in a
-    /// fixed CPU budget stride 16 runs ~2.8× more iterations, which the notes' table favours
-    /// (mAP@50 .48 after 1,000 stride-8 iterations vs ≈ .70 after 2,800 stride-16 ones).
+    /// training step measured 2.3–2.8× a stride-16 one (`docs/benchmarks.md`, Detector), so in a
+    /// fixed CPU budget stride 16 runs 2.3–2.8× more iterations, which the notes' table favours
+    /// (mAP@50 .48 after 1,000 stride-8 iterations vs .65–.72 after 2,000–3,000 stride-16 ones).
     pub fn cpu_small() -> Self {
         Self {
             backbone: BackboneConfig {

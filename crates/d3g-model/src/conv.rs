@@ -12,9 +12,10 @@
 //! - kernel gradient: `dW = Σ_b g_b · col_bᵀ` (im2col recomputed, accumulated over the batch).
 //!
 //! Gradients are only computed for the operands that take part in autograd (the image fed to
-//! the stem gets none). Work is spread over rayon either across the images of the batch
-//! ([`ConvParallelism::Batch`], the default: faster on this project's 2-core machine, see
-//! `docs/benchmarks.md`) or inside each gemm ([`ConvParallelism::Gemm`]). On other devices
+//! the stem gets none). Work is spread over rayon either inside each gemm, im2col and
+//! col2im running channel-parallel ([`ConvParallelism::Gemm`], the default: faster on the
+//! heavy layers on this project's 2-core machine, see `docs/benchmarks.md`) or across the
+//! images of the batch ([`ConvParallelism::Batch`]). On other devices
 //! the layer falls back to candle's built-in `conv2d`. Only `groups = 1` is supported.
 
 use candle_core::{
@@ -48,10 +49,11 @@ impl Default for Conv2dConfig {
 /// How the CPU convolution spreads its work over rayon's threads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum ConvParallelism {
-    /// One image per task, each gemm single-threaded (the default).
-    #[default]
+    /// One image per task, each gemm single-threaded.
     Batch,
-    /// Images one after another, each gemm parallel over `get_num_threads()` threads.
+    /// Images one after another, each gemm parallel over `get_num_threads()` threads and
+    /// im2col / col2im parallel over channels (the default).
+    #[default]
     Gemm,
 }
 
@@ -177,6 +179,9 @@ impl Geometry {
         if k_in != c_in {
             bail!("conv2d: input has {c_in} channels but the kernel expects {k_in}");
         }
+        if [b, c_in, h, w, c_out].contains(&0) {
+            bail!("conv2d: empty input {x:?} or kernel {k:?}");
+        }
         if cfg.stride == 0 || cfg.dilation == 0 || kh == 0 || kw == 0 {
             bail!("conv2d: stride, dilation and kernel size must be positive ({cfg:?}, {kh}×{kw})");
         }
@@ -231,24 +236,35 @@ impl Geometry {
         (lo, hi.max(lo))
     }
 
-    /// Every kernel tap as `(row, channel, dy, dx)`: its row of the column matrix, the input
-    /// channel it reads and its dilated offset inside the window.
-    fn taps(&self) -> impl Iterator<Item = (usize, usize, usize, usize)> + '_ {
+    /// Every kernel tap of one channel as `(row, dy, dx)`: its row among the channel's
+    /// `kh·kw` rows of the column matrix and its dilated offset inside the window.
+    fn taps(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
         let d = self.cfg.dilation;
-        (0..self.c_in).flat_map(move |c| {
-            (0..self.kh).flat_map(move |ki| {
-                (0..self.kw).map(move |kj| ((c * self.kh + ki) * self.kw + kj, c, ki * d, kj * d))
-            })
-        })
+        (0..self.kh)
+            .flat_map(move |ki| (0..self.kw).map(move |kj| (ki * self.kw + kj, ki * d, kj * d)))
     }
 
-    /// Fills the column matrix (K, N) of one image `x` (Cin, H, W).
-    fn im2col<T: WithDType>(&self, x: &[T], col: &mut [T]) {
+    /// Fills the column matrix (K, N) of one image `x` (Cin, H, W), channels in parallel
+    /// when `parallel`.
+    fn im2col<T: WithDType>(&self, x: &[T], col: &mut [T], parallel: bool) {
+        let (hw, rows) = (self.h * self.w, self.kh * self.kw * self.n());
+        if parallel {
+            col.par_chunks_mut(rows)
+                .zip(x.par_chunks(hw))
+                .for_each(|(c, p)| self.im2col_channel(p, c));
+        } else {
+            col.chunks_mut(rows)
+                .zip(x.chunks(hw))
+                .for_each(|(c, p)| self.im2col_channel(p, c));
+        }
+    }
+
+    /// The `kh·kw` rows of the column matrix that read one input channel `plane` (H, W).
+    fn im2col_channel<T: WithDType>(&self, plane: &[T], col: &mut [T]) {
         let n = self.n();
         let (s, p) = (self.cfg.stride, self.cfg.padding as isize);
-        for (row, c, oi, oj) in self.taps() {
+        for (row, oi, oj) in self.taps() {
             let dst = &mut col[row * n..(row + 1) * n];
-            let plane = &x[c * self.h * self.w..(c + 1) * self.h * self.w];
             let off_x = oj as isize - p;
             let (lo, hi) = Self::valid_range(off_x, s, self.w, self.wo);
             for oy in 0..self.ho {
@@ -261,25 +277,39 @@ impl Geometry {
                 let src = &plane[iy as usize * self.w..(iy as usize + 1) * self.w];
                 line[..lo].fill(T::zero());
                 line[hi..].fill(T::zero());
-                let start = (lo * s) as isize + off_x;
+                let start = ((lo * s) as isize + off_x) as usize;
                 if s == 1 {
-                    line[lo..hi].copy_from_slice(&src[start as usize..start as usize + hi - lo]);
+                    line[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
                 } else {
-                    for (i, v) in line[lo..hi].iter_mut().enumerate() {
-                        *v = src[start as usize + i * s];
+                    for (v, &x) in line[lo..hi].iter_mut().zip(src[start..].iter().step_by(s)) {
+                        *v = x;
                     }
                 }
             }
         }
     }
 
-    /// Adds the column matrix (K, N) back into one image gradient `dx` (Cin, H, W).
-    fn col2im<T: WithDType>(&self, col: &[T], dx: &mut [T]) {
+    /// Adds the column matrix (K, N) back into one image gradient `dx` (Cin, H, W),
+    /// channels in parallel when `parallel`.
+    fn col2im<T: WithDType>(&self, col: &[T], dx: &mut [T], parallel: bool) {
+        let (hw, rows) = (self.h * self.w, self.kh * self.kw * self.n());
+        if parallel {
+            dx.par_chunks_mut(hw)
+                .zip(col.par_chunks(rows))
+                .for_each(|(p, c)| self.col2im_channel(c, p));
+        } else {
+            dx.chunks_mut(hw)
+                .zip(col.chunks(rows))
+                .for_each(|(p, c)| self.col2im_channel(c, p));
+        }
+    }
+
+    /// Scatter-adds one channel's `kh·kw` rows of the column matrix into `plane` (H, W).
+    fn col2im_channel<T: WithDType>(&self, col: &[T], plane: &mut [T]) {
         let n = self.n();
         let (s, p) = (self.cfg.stride, self.cfg.padding as isize);
-        for (row, c, oi, oj) in self.taps() {
+        for (row, oi, oj) in self.taps() {
             let src = &col[row * n..(row + 1) * n];
-            let plane = &mut dx[c * self.h * self.w..(c + 1) * self.h * self.w];
             let off_x = oj as isize - p;
             let (lo, hi) = Self::valid_range(off_x, s, self.w, self.wo);
             if lo == hi {
@@ -293,8 +323,8 @@ impl Geometry {
                 let line = &src[oy * self.wo..(oy + 1) * self.wo];
                 let dst = &mut plane[iy as usize * self.w..(iy as usize + 1) * self.w];
                 let start = ((lo * s) as isize + off_x) as usize;
-                for (i, &v) in line[lo..hi].iter().enumerate() {
-                    dst[start + i * s] += v;
+                for (d, &v) in dst[start..].iter_mut().step_by(s).zip(&line[lo..hi]) {
+                    *d += v;
                 }
             }
         }
@@ -419,7 +449,7 @@ fn forward<T: WithDType>(g: &Geometry, x: &[T], w: &[T], par: ConvParallelism) -
             matmul((g.c_out, n, k), o, false, w, (k, 1), xb, (n, 1), gp);
         } else {
             let mut col = vec![T::zero(); k * n];
-            g.im2col(xb, &mut col);
+            g.im2col(xb, &mut col, par == ConvParallelism::Gemm);
             matmul((g.c_out, n, k), o, false, w, (k, 1), &col, (n, 1), gp);
         }
     });
@@ -438,7 +468,7 @@ fn input_grad<T: WithDType>(g: &Geometry, w: &[T], dy: &[T], par: ConvParallelis
         } else {
             let mut col = vec![T::zero(); k * n];
             matmul((k, n, g.c_out), &mut col, false, w, (1, k), dyb, (n, 1), gp);
-            g.col2im(&col, dxb);
+            g.col2im(&col, dxb, par == ConvParallelism::Gemm);
         }
     });
     dx
@@ -459,7 +489,7 @@ fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParalleli
             let cols: &[T] = if g.is_pointwise() {
                 xb
             } else {
-                g.im2col(xb, &mut col);
+                g.im2col(xb, &mut col, par == ConvParallelism::Gemm);
                 &col
             };
             let dyb = &dy[b * g.c_out * n..(b + 1) * g.c_out * n];

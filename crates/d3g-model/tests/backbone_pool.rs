@@ -182,7 +182,9 @@ fn nan_wins_its_window() -> Result<()> {
     let mut v = vec![0.0f32; 16];
     v[5] = f32::NAN;
     let x = Tensor::from_vec(v, (1, 1, 4, 4), &Device::Cpu)?;
-    let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?.flatten_all()?.to_vec1::<f32>()?;
+    let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     // (1,1) lies in all four windows (rows/cols −1..1 and 1..3).
     assert!(y.iter().all(|v| v.is_nan()), "{y:?}");
     Ok(())

@@ -146,6 +146,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         stop_after: args.stop_after,
         progress: true,
         cancel,
+        export_demo: args.export_demo.clone(),
     };
     let outcome = train::train(cfg, &opts)?;
     let dir = outcome.run_dir.display();

@@ -459,7 +459,13 @@ impl Session {
             }
             let stop = opts.cancel.load(Ordering::SeqCst)
                 || opts.stop_after.is_some_and(|s| self.state.step >= s);
-            if done || stop || self.state.step.is_multiple_of(self.cfg.checkpoint_every.max(1)) {
+            if done
+                || stop
+                || self
+                    .state
+                    .step
+                    .is_multiple_of(self.cfg.checkpoint_every.max(1))
+            {
                 self.state.phase = phase_of(&self.cfg, self.state.step);
                 self.save_checkpoint()?;
             }
@@ -495,7 +501,8 @@ impl Session {
                 self.cfg.preset
             );
             if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-                std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+                std::fs::create_dir_all(parent)
+                    .with_context(|| format!("creating {}", parent.display()))?;
             }
             checkpoint::save_model(&self.varmap, path, &self.card(&note), Precision::F16)?;
         }

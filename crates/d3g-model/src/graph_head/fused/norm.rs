@@ -40,24 +40,99 @@ fn row_stats<T: WithDType>(row: &[T], eps: f64) -> (f64, f64) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
-impl LnOp {
-    fn fwd<T: WithDType>(&self, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
-        let f = w.len();
-        let mut y = vec![T::zero(); x.len()];
-        y.par_chunks_mut(f * ROW_CHUNK)
-            .zip(x.par_chunks(f * ROW_CHUNK))
-            .for_each(|(yc, xc)| {
-                for (yr, xr) in yc.chunks_mut(f).zip(xc.chunks(f)) {
-                    let (mean, rstd) = row_stats(xr, self.eps);
-                    let (mean, rstd) = (T::from_f64(mean), T::from_f64(rstd));
+/// Row-wise layer norm of `x` (rows of `w.len()` values).
+pub(super) fn ln_rows_fwd<T: WithDType>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
+    let f = w.len();
+    let mut y = vec![T::zero(); x.len()];
+    y.par_chunks_mut(f * ROW_CHUNK)
+        .zip(x.par_chunks(f * ROW_CHUNK))
+        .for_each(|(yc, xc)| {
+            for (yr, xr) in yc.chunks_mut(f).zip(xc.chunks(f)) {
+                let (mean, rstd) = row_stats(xr, eps);
+                let (mean, rstd) = (T::from_f64(mean), T::from_f64(rstd));
+                for c in 0..f {
+                    yr[c] = (xr[c] - mean) * rstd * w[c] + b[c];
+                }
+            }
+        });
+    y
+}
+
+/// Row-wise layer-norm backward: `(dx, dw, db)` from the saved input `x` and the output
+/// gradient `g`, each only when asked for.
+#[allow(clippy::type_complexity)]
+pub(super) fn ln_rows_bwd<T: WithDType>(
+    xs: &[T],
+    ws: &[T],
+    gs: &[T],
+    eps: f64,
+    want_x: bool,
+    want_wb: bool,
+) -> (Option<Vec<T>>, Option<Vec<T>>, Option<Vec<T>>) {
+    let f = ws.len();
+    let m = xs.len() / f.max(1);
+    let mut dx = vec![T::zero(); if want_x { m * f } else { 0 }];
+    let chunk = f * ROW_CHUNK;
+    let dx_chunks: Vec<Option<&mut [T]>> = if want_x {
+        dx.chunks_mut(chunk).map(Some).collect()
+    } else {
+        (0..m.div_ceil(ROW_CHUNK)).map(|_| None).collect()
+    };
+    let (dw, db) = dx_chunks
+        .into_par_iter()
+        .zip(xs.par_chunks(chunk).zip(gs.par_chunks(chunk)))
+        .map(|(dxc, (xc, gc))| {
+            let mut dw = vec![T::zero(); if want_wb { f } else { 0 }];
+            let mut db = dw.clone();
+            let mut xhat = vec![T::zero(); f];
+            let mut dxc = dxc;
+            for (r, (xr, gr)) in xc.chunks(f).zip(gc.chunks(f)).enumerate() {
+                let (mean, rstd) = row_stats(xr, eps);
+                let (mean_t, rstd_t) = (T::from_f64(mean), T::from_f64(rstd));
+                let (mut a, mut bsum) = (0f64, 0f64);
+                for c in 0..f {
+                    xhat[c] = (xr[c] - mean_t) * rstd_t;
+                    let gw = (gr[c] * ws[c]).to_f64();
+                    a += gw;
+                    bsum += gw * xhat[c].to_f64();
+                }
+                let (a, bsum) = (T::from_f64(a / f as f64), T::from_f64(bsum / f as f64));
+                if let Some(d) = dxc.as_deref_mut() {
+                    let dr = &mut d[r * f..(r + 1) * f];
                     for c in 0..f {
-                        yr[c] = (xr[c] - mean) * rstd * w[c] + b[c];
+                        dr[c] = rstd_t * (gr[c] * ws[c] - a - xhat[c] * bsum);
                     }
                 }
-            });
-        y
-    }
+                if want_wb {
+                    for c in 0..f {
+                        dw[c] += gr[c] * xhat[c];
+                        db[c] += gr[c];
+                    }
+                }
+            }
+            (dw, db)
+        })
+        .reduce(
+            || {
+                (
+                    vec![T::zero(); if want_wb { f } else { 0 }],
+                    vec![T::zero(); if want_wb { f } else { 0 }],
+                )
+            },
+            |(mut dw, mut db), (dw2, db2)| {
+                dw.iter_mut().zip(&dw2).for_each(|(a, b)| *a += *b);
+                db.iter_mut().zip(&db2).for_each(|(a, b)| *a += *b);
+                (dw, db)
+            },
+        );
+    (
+        want_x.then_some(dx),
+        want_wb.then_some(dw),
+        want_wb.then_some(db),
+    )
+}
 
+impl LnOp {
     #[allow(clippy::type_complexity)]
     fn bwd_t<T: WithDType>(
         &self,
@@ -70,66 +145,7 @@ impl LnOp {
         let want_x = x.track_op();
         let want_wb = w.track_op() || b.track_op();
         let (dx, dw, db) = with_slices::<T, _>(&[x, w, g], |s| {
-            let (xs, ws, gs) = (s[0], s[1], s[2]);
-            let mut dx = vec![T::zero(); if want_x { m * f } else { 0 }];
-            let chunk = f * ROW_CHUNK;
-            let dx_chunks: Vec<Option<&mut [T]>> = if want_x {
-                dx.chunks_mut(chunk).map(Some).collect()
-            } else {
-                (0..m.div_ceil(ROW_CHUNK)).map(|_| None).collect()
-            };
-            let (dw, db) = dx_chunks
-                .into_par_iter()
-                .zip(xs.par_chunks(chunk).zip(gs.par_chunks(chunk)))
-                .map(|(dxc, (xc, gc))| {
-                    let mut dw = vec![T::zero(); if want_wb { f } else { 0 }];
-                    let mut db = dw.clone();
-                    let mut xhat = vec![T::zero(); f];
-                    let mut dxc = dxc;
-                    for (r, (xr, gr)) in xc.chunks(f).zip(gc.chunks(f)).enumerate() {
-                        let (mean, rstd) = row_stats(xr, self.eps);
-                        let (mean_t, rstd_t) = (T::from_f64(mean), T::from_f64(rstd));
-                        let (mut a, mut bsum) = (0f64, 0f64);
-                        for c in 0..f {
-                            xhat[c] = (xr[c] - mean_t) * rstd_t;
-                            let gw = (gr[c] * ws[c]).to_f64();
-                            a += gw;
-                            bsum += gw * xhat[c].to_f64();
-                        }
-                        let (a, bsum) = (T::from_f64(a / f as f64), T::from_f64(bsum / f as f64));
-                        if let Some(d) = dxc.as_deref_mut() {
-                            let dr = &mut d[r * f..(r + 1) * f];
-                            for c in 0..f {
-                                dr[c] = rstd_t * (gr[c] * ws[c] - a - xhat[c] * bsum);
-                            }
-                        }
-                        if want_wb {
-                            for c in 0..f {
-                                dw[c] += gr[c] * xhat[c];
-                                db[c] += gr[c];
-                            }
-                        }
-                    }
-                    (dw, db)
-                })
-                .reduce(
-                    || {
-                        (
-                            vec![T::zero(); if want_wb { f } else { 0 }],
-                            vec![T::zero(); if want_wb { f } else { 0 }],
-                        )
-                    },
-                    |(mut dw, mut db), (dw2, db2)| {
-                        dw.iter_mut().zip(&dw2).for_each(|(a, b)| *a += *b);
-                        db.iter_mut().zip(&db2).for_each(|(a, b)| *a += *b);
-                        (dw, db)
-                    },
-                );
-            Ok((
-                want_x.then_some(dx),
-                want_wb.then_some(dw),
-                want_wb.then_some(db),
-            ))
+            Ok(ln_rows_bwd(s[0], s[1], s[2], self.eps, want_x, want_wb))
         })?;
         let dev = x.device();
         let dx = dx.map(|v| Tensor::from_vec(v, (m, f), dev)).transpose()?;
@@ -154,15 +170,17 @@ impl CustomOp3 for LnOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let out = match s1.dtype() {
-            DType::F32 => CpuStorage::F32(self.fwd::<f32>(
+            DType::F32 => CpuStorage::F32(ln_rows_fwd::<f32>(
                 slice_of(s1, l1)?,
                 slice_of(s2, l2)?,
                 slice_of(s3, l3)?,
+                self.eps,
             )),
-            DType::F64 => CpuStorage::F64(self.fwd::<f64>(
+            DType::F64 => CpuStorage::F64(ln_rows_fwd::<f64>(
                 slice_of(s1, l1)?,
                 slice_of(s2, l2)?,
                 slice_of(s3, l3)?,
+                self.eps,
             )),
             dt => bail!("layer_norm: unsupported dtype {dt:?}"),
         };
