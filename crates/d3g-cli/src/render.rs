@@ -17,23 +17,41 @@ const PALETTE: [Rgb<u8>; 6] = [
     Rgb([240, 80, 150]),
 ];
 
+/// Smallest side of an overlay: smaller images are enlarged (pixel-exact, by an integer
+/// factor) so that the 8×8 labels stay readable.
+const MIN_OVERLAY_SIDE: u32 = 512;
+
 /// Draws the prediction onto a copy of `img` (which must be the original image: boxes are in
-/// its pixel frame). Free objects get a green box and a "free" tag.
+/// its pixel frame). Free objects get a green box and a "free" tag. Images smaller than
+/// 512 px are enlarged by an integer factor first.
 pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
-    let mut out = img.clone();
-    let scale = (img.width().min(img.height()) / 256).clamp(1, 4);
+    let min_side = img.width().min(img.height()).max(1);
+    let zoom = MIN_OVERLAY_SIDE.div_ceil(min_side).max(1);
+    if zoom == 1 {
+        return draw_overlay(img.clone(), pred, 1);
+    }
+    let (w, h) = (img.width() * zoom, img.height() * zoom);
+    let enlarged = image::imageops::resize(img, w, h, image::imageops::FilterType::Nearest);
+    draw_overlay(enlarged, pred, zoom)
+}
+
+/// Draws onto `out`, an image `zoom` times the size of the prediction's pixel frame.
+fn draw_overlay(mut out: RgbImage, pred: &PredictionFile, zoom: u32) -> RgbImage {
+    let z = f64::from(zoom);
+    let bbox = |i: usize| pred.objects[i].bbox.map(|v| v * z);
+    let scale = (out.width().min(out.height()) / 256).clamp(1, 4);
     let thick = scale as i64;
     let center = |i: usize| {
-        let b = pred.objects[i].bbox;
+        let b = bbox(i);
         (((b[0] + b[2]) / 2.0) as i64, ((b[1] + b[3]) / 2.0) as i64)
     };
-    for (i, obj) in pred.objects.iter().enumerate() {
+    for i in 0..pred.objects.len() {
         let colour = if pred.free.contains(&i) {
             FREE
         } else {
             PALETTE[i % PALETTE.len()]
         };
-        let [x1, y1, x2, y2] = obj.bbox.map(|v| v.round() as i64);
+        let [x1, y1, x2, y2] = bbox(i).map(|v| v.round() as i64);
         for t in 0..thick {
             draw_rect(&mut out, x1 + t, y1 + t, x2 - t, y2 - t, colour);
         }
@@ -42,7 +60,7 @@ pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
         let (from, to) = (center(e.blocker), center(e.blocked));
         draw_arrow(&mut out, from, to, ARROW, thick, 6 * thick);
     }
-    for (i, obj) in pred.objects.iter().enumerate() {
+    for i in 0..pred.objects.len() {
         let free = pred.free.contains(&i);
         let colour = if free {
             FREE
@@ -54,8 +72,9 @@ pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
         } else {
             i.to_string()
         };
-        let x = obj.bbox[0].max(0.0) as i64 + thick;
-        let y = obj.bbox[1].max(0.0) as i64 + thick;
+        let b = bbox(i);
+        let x = b[0].max(0.0) as i64 + thick;
+        let y = b[1].max(0.0) as i64 + thick;
         draw_text(&mut out, x, y, &tag, scale, Rgb([255, 255, 255]), colour);
     }
     out
@@ -222,9 +241,18 @@ mod tests {
     }
 
     #[test]
-    fn overlay_marks_boxes_free_objects_and_arrows() {
+    fn overlay_enlarges_small_images() {
         let img = RgbImage::from_pixel(64, 48, Rgb([0, 0, 0]));
         let out = overlay(&img, &two_stacked());
+        assert_eq!(out.dimensions(), (64 * 11, 48 * 11));
+        let big = RgbImage::from_pixel(640, 512, Rgb([0, 0, 0]));
+        assert_eq!(overlay(&big, &two_stacked()).dimensions(), (640, 512));
+    }
+
+    #[test]
+    fn overlay_marks_boxes_free_objects_and_arrows() {
+        let img = RgbImage::from_pixel(64, 48, Rgb([0, 0, 0]));
+        let out = draw_overlay(img, &two_stacked(), 1);
         assert_eq!(out.dimensions(), (64, 48));
         // Bottom edge of box 0 (not free) is in its palette colour, box 1's is green.
         assert_eq!(*out.get_pixel(20, 40), PALETTE[0]);

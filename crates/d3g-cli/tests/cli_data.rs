@@ -61,7 +61,7 @@ fn synth_build_stats_graph() {
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
     let records = m["records"].as_array().unwrap();
     let test_records = records.iter().filter(|r| r["split"] == "test").count();
-    assert!(test_records > 0 && records.len() <= 90 && records.len() >= 80);
+    assert!(test_records > 0 && (80..=90).contains(&records.len()));
 
     let (stats_json, _) = d3g(&["data", "stats", path(&manifest), "--json"]);
     let stats: serde_json::Value = serde_json::from_str(&stats_json).unwrap();

@@ -195,7 +195,7 @@ fn interrupt_saves_a_resumable_checkpoint() {
     )
     .unwrap();
     let saved = state["step"].as_u64().unwrap();
-    assert!(saved >= 5 && saved < 100_000, "{saved}");
+    assert!((5..100_000).contains(&saved), "{saved}");
     assert!(!run.join("checkpoints").read_dir().unwrap().any(|e| e
         .unwrap()
         .file_name()

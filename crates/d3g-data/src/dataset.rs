@@ -150,6 +150,15 @@ impl Dataset {
             Some(c) => preprocess::crop(&full, c),
             None => full,
         };
+        if cropped.width() == 0 || cropped.height() == 0 {
+            return Err(DataError::SizeMismatch {
+                path: self.root.join(&record.rgb_path),
+                problem: format!(
+                    "crop {:?} of record {} lies outside the image",
+                    record.crop, record.id
+                ),
+            });
+        }
         let img = Arc::new(preprocess::resize_square(&cropped, self.config.image_size));
         if self.config.cache {
             let _ = self.cache[index].set(img.clone());

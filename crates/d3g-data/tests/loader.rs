@@ -89,8 +89,8 @@ fn augmentation_is_seeded_and_flips_boxes() {
 
 #[test]
 fn flip_mirrors_pixels() {
-    // Colour jitter nearly preserves the order of two neighbouring pixels. values
-    // survives it: in a flipped sample, the pair at (x, x+1) appears mirrored at (63-x, 62-x).
+    // Colour jitter nearly preserves the order of two neighbouring pixels' values, so in a
+    // flipped sample the pair at (x, x+1) appears in the same order mirrored at (63-x, 62-x).
     let m = manifest();
     let aug = Dataset::new(&m, Split::Train, loader(64, true)).unwrap();
     let plain = Dataset::new(&m, Split::Train, loader(64, false))

@@ -348,7 +348,10 @@ mod tests {
         for (i, r) in TORCHMETRICS_REC_THRESHOLDS.iter().enumerate() {
             assert!((r - i as f64 / 100.0).abs() < 1e-7, "rec {i}");
         }
-        let above = TORCHMETRICS_IOU_THRESHOLDS.iter().filter(|t| **t > 0.05 * ((**t * 20.0).round())).count();
+        let above = TORCHMETRICS_IOU_THRESHOLDS
+            .iter()
+            .filter(|t| **t > 0.05 * ((**t * 20.0).round()))
+            .count();
         assert_eq!(above, 4, "0.55, 0.60, 0.80 and 0.85 lie above the decimal");
         assert_eq!(numpy_linspace(0.5, 0.95, 10)[9], 0.95);
         assert_eq!(numpy_linspace(0.0, 1.0, 101)[1], 0.01);

@@ -185,8 +185,9 @@ impl Evaluator {
         }
     }
 
-    /// Pools everything into the report: one group per subset (in order of first
-    /// appearance) and the overall group.
+    /// Pools everything into the report: one group per subset and the overall group.
+    /// Subsets come in the paper's Table III order (easy, medium, hard, real), then any
+    /// other names in order of first appearance.
     pub fn finish(self) -> Result<Report, MetricsError> {
         self.check_config()?;
         if self.images == 0 {
@@ -197,6 +198,8 @@ impl Evaluator {
         for (name, bucket) in self.subsets.iter().zip(buckets.iter_mut().skip(1)) {
             subsets.push(group_report(name, bucket, &self.cfg, &self.thresholds));
         }
+        // Stable: names outside the table keep their order of first appearance.
+        subsets.sort_by_key(|g| table_rank(&g.name));
         let mut all = Bucket::default();
         for b in buckets {
             all.merge(b);
@@ -209,6 +212,14 @@ impl Evaluator {
             overall,
         })
     }
+}
+
+/// Position of a subset name in the paper's Table III (unknown names after them).
+fn table_rank(name: &str) -> usize {
+    ["easy", "medium", "hard", "real"]
+        .iter()
+        .position(|known| name.eq_ignore_ascii_case(known))
+        .unwrap_or(4)
 }
 
 /// Every per-image computation of one record, appended to `b`.

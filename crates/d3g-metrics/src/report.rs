@@ -17,7 +17,8 @@ pub struct Report {
     pub protocol: Protocol,
     /// Every setting used.
     pub config: EvalConfig,
-    /// One group per `"subset"` value, in order of first appearance (empty without subsets).
+    /// One group per `"subset"` value: easy, medium, hard, real first (Table III order),
+    /// then other names in order of first appearance (empty without subsets).
     pub subsets: Vec<GroupReport>,
     /// All images together.
     pub overall: GroupReport,

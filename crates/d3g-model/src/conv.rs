@@ -331,10 +331,11 @@ impl Geometry {
     }
 }
 
-/// `dst (m×n) = [dst +] lhs · rhs`, all row-major unless the strides say otherwise.
+/// `dst (m×n) = [dst +] lhs · rhs` with `dst` row-major and `lhs`/`rhs` given by their
+/// (row, column) strides.
 ///
-/// # Safety-relevant contract
-/// Callers pass slices large enough for the given strides; the function checks the extents.
+/// Panics if a slice is too small for its extents: an internal invariant, since callers size
+/// every buffer from a checked `Geometry`.
 #[allow(clippy::too_many_arguments)]
 fn matmul<T: WithDType>(
     (m, n, k): (usize, usize, usize),

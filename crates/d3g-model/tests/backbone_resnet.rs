@@ -277,3 +277,87 @@ fn config_round_trips_through_json() {
         serde_json::from_str(r#"{"kind":"ResNet50","stride16":false,"frozen_bn":true}"#).unwrap();
     assert_eq!(r50.kind, BackboneKind::ResNet50);
 }
+
+/// Central differences through a whole backbone (f64, train-mode batch norm, odd/even input
+/// sides): the input gradient and a few stem weights.
+fn check_backbone_fd(
+    kind: BackboneKind,
+    stem: &str,
+    shape: (usize, usize, usize, usize),
+) -> Result<()> {
+    let map = VarMap::new();
+    let vb = VarBuilder::from_varmap(&map, DType::F64, &Device::Cpu);
+    let bb = Backbone::new(
+        &BackboneConfig {
+            kind,
+            stride16: true,
+            frozen_bn: false,
+        },
+        vb,
+    )?;
+    let x0 = Tensor::randn(0f64, 1.0, shape, &Device::Cpu)?;
+    let y0 = bb.forward(&x0, true)?;
+    let r = Tensor::randn(0f64, 1.0, y0.dims(), &Device::Cpu)?;
+    let xv = candle_core::Var::from_tensor(&x0)?;
+    let grads = (bb.forward(xv.as_tensor(), true)? * &r)?
+        .sum_all()?
+        .backward()?;
+    let w = map.data().lock().unwrap()[stem].clone();
+    let gx = grads
+        .get(xv.as_tensor())
+        .expect("input gradient")
+        .flatten_all()?
+        .to_vec1::<f64>()?;
+    let gw = grads
+        .get(w.as_tensor())
+        .expect("stem gradient")
+        .flatten_all()?
+        .to_vec1::<f64>()?;
+    let loss =
+        |x: &Tensor| -> Result<f64> { (bb.forward(x, true)? * &r)?.sum_all()?.to_scalar::<f64>() };
+    // Small steps: a ReLU or max-pool argmax crossing inside ±eps would spoil the difference.
+    let eps = 1e-7;
+    let xs = x0.flatten_all()?.to_vec1::<f64>()?;
+    for j in (0..xs.len()).step_by(xs.len() / 9) {
+        let mut p = xs.clone();
+        p[j] += eps;
+        let lp = loss(&Tensor::from_vec(p.clone(), shape, &Device::Cpu)?)?;
+        p[j] -= 2.0 * eps;
+        let fd = (lp - loss(&Tensor::from_vec(p, shape, &Device::Cpu)?)?) / (2.0 * eps);
+        assert!(
+            (fd - gx[j]).abs() < 1e-5 * (1.0 + fd.abs()),
+            "dx[{j}]: fd {fd} vs {}",
+            gx[j]
+        );
+    }
+    let ws = w.as_tensor().flatten_all()?.to_vec1::<f64>()?;
+    for j in (0..ws.len()).step_by(ws.len() / 7) {
+        let mut p = ws.clone();
+        let mut at = |v: f64| -> Result<f64> {
+            p[j] = v;
+            w.set(&Tensor::from_vec(p.clone(), w.shape(), &Device::Cpu)?)?;
+            loss(&x0)
+        };
+        let (lp, lm) = (at(ws[j] + eps)?, at(ws[j] - eps)?);
+        at(ws[j])?;
+        let fd = (lp - lm) / (2.0 * eps);
+        assert!(
+            (fd - gw[j]).abs() < 1e-5 * (1.0 + fd.abs()),
+            "dw[{j}]: fd {fd} vs {}",
+            gw[j]
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn whole_backbones_match_finite_differences() -> Result<()> {
+    check_backbone_fd(
+        BackboneKind::Small {
+            channels: vec![3, 4],
+        },
+        "stem.conv.weight",
+        (2, 3, 9, 8),
+    )?;
+    check_backbone_fd(BackboneKind::ResNet18, "conv1.weight", (2, 3, 33, 30))
+}

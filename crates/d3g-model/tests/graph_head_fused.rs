@@ -101,33 +101,3 @@ fn untracked_inputs_get_no_gradient() -> Result<()> {
     assert!(g.get(&w).is_some());
     Ok(())
 }
-
-/// `LayerNorm(residual + x·Wᵀ + b)` fused equals the two plain steps, with every gradient.
-#[test]
-fn fused_residual_norm_matches_plain_candle() -> Result<()> {
-    let x = Var::from_tensor(&randn(&[2, 3, 5], 21))?;
-    let w = Var::from_tensor(&randn(&[4, 5], 22))?;
-    let b = Var::from_tensor(&randn(&[4], 23))?;
-    let r = Var::from_tensor(&randn(&[2, 3, 4], 24))?;
-    let lw = Var::from_tensor(&(randn(&[4], 25) + 1.0)?)?;
-    let lb = Var::from_tensor(&randn(&[4], 26))?;
-    let m = randn(&[2, 3, 4], 27);
-    let fused = linear_residual_norm(&x, &w, &b, &r, &lw, &lb, 1e-5)?;
-    let plain = d3g_model::ops::layer_norm(
-        &linear_plain(&x, &w, Some(&b), Some(&r), false)?,
-        &lw,
-        &lb,
-        1e-5,
-    )?;
-    assert!(max_diff(&fused, &plain) < 1e-12);
-    let gf = (fused * &m)?.sum_all()?.backward()?;
-    let gp = (plain * &m)?.sum_all()?.backward()?;
-    for v in [&x, &w, &b, &r, &lw, &lb] {
-        let d = max_diff(
-            gf.get(v).expect("fused gradient"),
-            gp.get(v).expect("plain gradient"),
-        );
-        assert!(d < 1e-11, "{d}");
-    }
-    Ok(())
-}

@@ -585,7 +585,28 @@ fn parity_run_reports_bad_files_by_name() {
         "{err}"
     );
 
-    // Inputs: wrong rank of hs, missing hs, truncated file, absent file.
+    // A NaN in a weight is named.
+    let mut t = to_tensors(&w, DType::F32, "graph_embed.");
+    t.insert(
+        "graph_embed.proj_e2.bias".into(),
+        Tensor::new(&[f32::NAN, 0.0, 0.0, 0.0], &Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&t, &wp).unwrap();
+    let err = parity::run(&args(&wp, &ip)).unwrap_err().to_string();
+    assert!(
+        err.contains("graph_embed.proj_e2.bias") && err.contains("NaN"),
+        "{err}"
+    );
+
+    // Inputs: NaN, wrong rank of hs, missing hs, truncated file, absent file.
+    candle_core::safetensors::save(&to_tensors(&w, DType::F32, "graph_embed."), &wp).unwrap();
+    let nan = HashMap::from([(
+        "hs".to_string(),
+        Tensor::full(f32::NAN, (1, 1, 3, 6), &Device::Cpu).unwrap(),
+    )]);
+    candle_core::safetensors::save(&nan, &ip).unwrap();
+    let err = parity::run(&args(&wp, &ip)).unwrap_err().to_string();
+    assert!(err.contains("hs") && err.contains("NaN"), "{err}");
     candle_core::safetensors::save(&to_tensors(&w, DType::F32, "graph_embed."), &wp).unwrap();
     let bad = HashMap::from([(
         "hs".to_string(),

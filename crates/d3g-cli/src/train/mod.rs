@@ -4,6 +4,7 @@
 pub mod config;
 pub mod data;
 pub mod init;
+pub mod phases;
 pub mod progress;
 pub mod run_dir;
 pub mod synth_cache;

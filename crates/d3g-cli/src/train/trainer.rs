@@ -15,7 +15,7 @@ use candle_nn::VarMap;
 use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
-use d3g_loss::{LayerPrediction, LossConfig, SetCriterion};
+use d3g_loss::LayerPrediction;
 use d3g_metrics::{EvalConfig, Protocol, Report};
 use d3g_model::d3g::D3g;
 use d3g_model::graph_head::blocked_by_logits;
@@ -23,12 +23,12 @@ use serde::{Deserialize, Serialize};
 
 use super::config::TrainConfig;
 use super::data::{aug_seed, collate, DataOrder};
+use super::phases::{criterion, lr_of, phase_of};
 use super::run_dir::{headline, MetricsLog, RunDir};
 use super::{init, progress, synth_cache};
 use crate::checkpoint::{self, ModelCard, Precision};
 use crate::evaluate::{evaluate_model, write_jsonl, EvalOptions};
-use crate::optim::{AdamW, AdamWConfig, ParamGroups};
-use crate::schedule::WarmupCosine;
+use crate::optim::{AdamW, AdamWConfig};
 
 /// How a training run is started.
 #[derive(Debug, Clone, Default)]
@@ -94,69 +94,6 @@ pub struct TrainOutcome {
     pub interrupted: bool,
     /// The final test report (when training completed).
     pub report: Option<Report>,
-}
-
-/// Phase of the step with 0-based index `step`.
-pub fn phase_of(cfg: &TrainConfig, step: u64) -> u8 {
-    if step < cfg.phase1_steps {
-        1
-    } else {
-        2
-    }
-}
-
-/// Learning rate of parameter `name` at 0-based step `step`.
-pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
-    let (groups, schedule, local) = if phase_of(cfg, step) == 1 {
-        let groups = ParamGroups {
-            groups: vec![
-                ("graph_embed.".into(), 0.0),
-                ("backbone.".into(), cfg.backbone_lr_mult),
-            ],
-            default_mult: 1.0,
-        };
-        (
-            groups,
-            WarmupCosine {
-                warmup_steps: cfg.warmup_steps,
-                total_steps: cfg.phase1_steps,
-                final_ratio: cfg.final_lr_ratio,
-            },
-            step,
-        )
-    } else {
-        let det = cfg.phase2_detector_lr_mult;
-        let groups = ParamGroups {
-            groups: vec![
-                ("graph_embed.".into(), 1.0),
-                ("backbone.".into(), det * cfg.backbone_lr_mult),
-            ],
-            default_mult: det,
-        };
-        let len = cfg.steps - cfg.phase1_steps;
-        (
-            groups,
-            WarmupCosine {
-                warmup_steps: cfg.warmup_steps,
-                total_steps: len,
-                final_ratio: cfg.final_lr_ratio,
-            },
-            step - cfg.phase1_steps,
-        )
-    };
-    cfg.lr * schedule.factor(local) * groups.mult(name)
-}
-
-fn criterion(cfg: &TrainConfig, phase: u8) -> anyhow::Result<SetCriterion> {
-    let loss = if phase == 1 {
-        LossConfig {
-            weight_relation: 0.0,
-            ..cfg.loss
-        }
-    } else {
-        cfg.loss
-    };
-    Ok(SetCriterion::new(cfg.model.detr.num_classes, loss)?)
 }
 
 struct Session {
@@ -322,6 +259,13 @@ impl Session {
             "kind": "eval", "split": split.as_str(), "step": self.state.step, "images": eval.records.len(),
             "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
         }))?;
+        tracing::info!(
+            step = self.state.step,
+            split = split.as_str(),
+            map50,
+            ap_rel,
+            "validation"
+        );
         let candidate = BestScore {
             step: self.state.step,
             map50,
@@ -467,7 +411,8 @@ impl Session {
                     .is_multiple_of(self.cfg.checkpoint_every.max(1))
             {
                 self.state.phase = phase_of(&self.cfg, self.state.step);
-                self.save_checkpoint()?;
+                let dir = self.save_checkpoint()?;
+                tracing::info!(step = self.state.step, "checkpoint {}", dir.display());
             }
             if stop && !done {
                 bar.finish_and_clear();
@@ -522,32 +467,5 @@ impl Session {
             "train_s": self.state.elapsed_s,
         }))?;
         Ok(eval.report)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn phases_and_learning_rates_follow_the_paper_schedule() {
-        let mut cfg = TrainConfig::preset("tiny").unwrap();
-        cfg.steps = 20;
-        cfg.phase1_steps = 10;
-        cfg.warmup_steps = 0;
-        cfg.lr = 1e-3;
-        cfg.backbone_lr_mult = 0.5;
-        cfg.phase2_detector_lr_mult = 0.1;
-        assert_eq!(phase_of(&cfg, 9), 1);
-        assert_eq!(phase_of(&cfg, 10), 2);
-        // Phase 1: graph head frozen, backbone at its multiplier.
-        assert_eq!(lr_of(&cfg, 0, "graph_embed.proj_e1.weight"), 0.0);
-        assert!((lr_of(&cfg, 0, "transformer.x") - 1e-3).abs() < 1e-12);
-        assert!((lr_of(&cfg, 0, "backbone.0.body.conv1.weight") - 5e-4).abs() < 1e-12);
-        // Phase 2 restarts the cosine: graph head at full LR, detector × 0.1.
-        assert!((lr_of(&cfg, 10, "graph_embed.proj_e1.weight") - 1e-3).abs() < 1e-12);
-        assert!((lr_of(&cfg, 10, "class_embed.weight") - 1e-4).abs() < 1e-12);
-        assert!((lr_of(&cfg, 10, "backbone.0.body.conv1.weight") - 5e-5).abs() < 1e-12);
-        assert!(lr_of(&cfg, 19, "graph_embed.x") < lr_of(&cfg, 15, "graph_embed.x"));
     }
 }

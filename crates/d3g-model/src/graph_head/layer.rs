@@ -19,6 +19,9 @@ use candle_nn::{Init, VarBuilder};
 use super::fused;
 use super::GraphHeadConfig;
 
+/// `torch.nn.LayerNorm`'s default epsilon.
+const LN_EPS: f64 = 1e-5;
+
 /// `nn.Linear` parameters, applied through the fused kernels.
 #[derive(Debug, Clone)]
 pub(crate) struct Linear {
@@ -72,7 +75,7 @@ impl Norm {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match &self.0 {
-            Some((w, b)) => fused::layer_norm(x, w, b, 1e-5),
+            Some((w, b)) => fused::layer_norm(x, w, b, LN_EPS),
             None => Ok(x.clone()),
         }
     }

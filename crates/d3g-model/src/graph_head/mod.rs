@@ -259,6 +259,10 @@ impl GraphHead {
                 ),
             ));
         }
+        if l * b * n == 0 {
+            // No queries (or no images): nothing to relate.
+            return Ok(Tensor::zeros((l, b, n, n), hs.dtype(), hs.device())?);
+        }
         let x = hs.reshape((l * b, n, f0))?;
         let mut e = self.edge_features(&x)?;
         let mut h = self.proj_node_input.forward(&x)?;
@@ -442,6 +446,20 @@ mod tests {
 
     #[test]
     fn forward_rejects_bad_input_by_name() -> Result<()> {
+        // Degenerate but valid shapes give empty outputs rather than panics.
+        let cfg0 = GraphHeadConfig {
+            num_layers: 1,
+            ..GraphHeadConfig::cpu_small(8)
+        };
+        let vm0 = VarMap::new();
+        let head0 = GraphHead::new(
+            &cfg0,
+            VarBuilder::from_varmap(&vm0, DType::F32, &Device::Cpu),
+        )?;
+        let empty = Tensor::zeros((2, 1, 0, 8), DType::F32, &Device::Cpu)?;
+        assert_eq!(head0.forward(&empty, false)?.dims(), &[2, 1, 0, 0]);
+        let empty = Tensor::zeros((0, 3, 4, 8), DType::F32, &Device::Cpu)?;
+        assert_eq!(head0.forward(&empty, false)?.dims(), &[0, 3, 4, 4]);
         let cfg = GraphHeadConfig {
             num_layers: 1,
             ..GraphHeadConfig::cpu_small(8)

@@ -205,6 +205,22 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
             cfg.in_dim
         )));
     }
+    if !all_finite(hs)? {
+        return Err(bad_input(
+            "tensor hs contains NaN or infinite values".into(),
+        ));
+    }
+    let mut names: Vec<&String> = weights.keys().collect();
+    names.sort();
+    if let Some(name) = names
+        .into_iter()
+        .find(|k| !all_finite(&weights[*k]).unwrap_or(false))
+    {
+        return Err(state_dict_error(
+            &args.weights,
+            format!(" tensor {PREFIX}.{name} contains NaN or infinite values"),
+        ));
+    }
     let dtype = if hs.dtype() == DType::F64 {
         DType::F64
     } else {
@@ -223,6 +239,11 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
         config: cfg,
         output_shape,
     })
+}
+
+fn all_finite(t: &Tensor) -> Result<bool> {
+    let v = t.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+    Ok(v.iter().all(|x| x.is_finite()))
 }
 
 fn write_atomic(path: &Path, logits: &Tensor) -> Result<()> {

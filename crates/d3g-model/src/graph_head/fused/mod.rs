@@ -19,7 +19,7 @@ mod linear;
 mod norm;
 mod pairwise;
 
-pub use linear::{linear, linear_plain, linear_residual_norm};
+pub use linear::{linear, linear_plain};
 pub use norm::layer_norm;
 pub use pairwise::{pairwise_score, pairwise_score_plain};
 

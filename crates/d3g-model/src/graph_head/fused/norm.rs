@@ -10,7 +10,7 @@ use super::{slice_of, with_slices, ROW_CHUNK};
 
 /// `torch.nn.LayerNorm` over the last dimension (biased variance), fused on the CPU.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
-    if !x.device().is_cpu() {
+    if x.elem_count() == 0 || !x.device().is_cpu() {
         return crate::ops::layer_norm(x, w, b, eps);
     }
     let f = x.dim(D::Minus1)?;
@@ -41,7 +41,7 @@ fn row_stats<T: WithDType>(row: &[T], eps: f64) -> (f64, f64) {
 }
 
 /// Row-wise layer norm of `x` (rows of `w.len()` values).
-pub(super) fn ln_rows_fwd<T: WithDType>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
+fn ln_rows_fwd<T: WithDType>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
     let f = w.len();
     let mut y = vec![T::zero(); x.len()];
     y.par_chunks_mut(f * ROW_CHUNK)
@@ -61,7 +61,7 @@ pub(super) fn ln_rows_fwd<T: WithDType>(x: &[T], w: &[T], b: &[T], eps: f64) -> 
 /// Row-wise layer-norm backward: `(dx, dw, db)` from the saved input `x` and the output
 /// gradient `g`, each only when asked for.
 #[allow(clippy::type_complexity)]
-pub(super) fn ln_rows_bwd<T: WithDType>(
+fn ln_rows_bwd<T: WithDType>(
     xs: &[T],
     ws: &[T],
     gs: &[T],

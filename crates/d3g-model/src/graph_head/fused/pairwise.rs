@@ -18,7 +18,7 @@ pub fn pairwise_score(q: &Tensor, k: &Tensor, p: &Tensor, scale: f64) -> Result<
             p.shape()
         )
     }
-    if !q.device().is_cpu() {
+    if b * n * f == 0 || !q.device().is_cpu() {
         return pairwise_score_plain(q, k, p, scale);
     }
     let op = PairOp { b, n, f, scale };
