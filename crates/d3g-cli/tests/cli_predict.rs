@@ -157,7 +157,8 @@ fn unreadable_image_is_named() {
         );
     }
     let overlay = image::open(out_dir.join("img.overlay.png")).unwrap();
-    assert_eq!((overlay.width(), overlay.height()), (40, 30));
+    // Small images are enlarged by an integer factor (here 18) so the labels stay readable.
+    assert_eq!((overlay.width(), overlay.height()), (40 * 18, 30 * 18));
     let dot = std::fs::read_to_string(out_dir.join("img.dot")).unwrap();
     assert_eq!(dot.matches("->").count(), pred.edges.len());
 }
