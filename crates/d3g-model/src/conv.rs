@@ -332,10 +332,7 @@ impl Geometry {
 }
 
 /// `dst (m×n) = [dst +] lhs · rhs` with `dst` row-major and `lhs`/`rhs` given by their
-/// (row, column) strides.
-///
-/// Panics if a slice is too small for its extents: an internal invariant, since callers size
-/// every buffer from a checked `Geometry`.
+/// (row, column) strides (see [`crate::kernels::gemm_rm`]).
 #[allow(clippy::too_many_arguments)]
 fn matmul<T: WithDType>(
     (m, n, k): (usize, usize, usize),
@@ -347,53 +344,20 @@ fn matmul<T: WithDType>(
     (rhs_rs, rhs_cs): (usize, usize),
     par: Parallelism,
 ) {
-    let last = |rs: usize, cs: usize, r: usize, c: usize| (r - 1) * rs + (c - 1) * cs;
-    if m == 0 || n == 0 {
-        return;
-    }
-    assert!(dst.len() >= m * n, "gemm destination too small");
-    if k == 0 {
-        if !accumulate {
-            dst[..m * n].fill(T::zero());
-        }
-        return;
-    }
-    assert!(lhs.len() > last(lhs_rs, lhs_cs, m, k), "gemm lhs too small");
-    assert!(rhs.len() > last(rhs_rs, rhs_cs, k, n), "gemm rhs too small");
-    // SAFETY: the extents of all three operands were checked above; dst does not alias
-    // lhs or rhs (distinct borrows).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            T::one(),
-            T::one(),
-            false,
-            false,
-            false,
-            par,
-        )
-    }
+    crate::kernels::gemm_rm(
+        (m, n, k),
+        (dst, n),
+        accumulate,
+        (lhs, lhs_rs, lhs_cs),
+        (rhs, rhs_rs, rhs_cs),
+        par,
+    );
 }
 
 fn gemm_par(par: ConvParallelism) -> Parallelism {
     match par {
         ConvParallelism::Batch => Parallelism::None,
-        ConvParallelism::Gemm => match candle_core::utils::get_num_threads() {
-            0 | 1 => Parallelism::None,
-            n => Parallelism::Rayon(n),
-        },
+        ConvParallelism::Gemm => crate::kernels::gemm_parallelism(),
     }
 }
 

@@ -19,6 +19,7 @@ pub mod d3g;
 pub mod detr;
 pub mod error;
 pub mod graph_head;
+mod kernels;
 pub mod mlp;
 pub mod ops;
 pub mod pool;

@@ -7,11 +7,10 @@
 //! level as `subset`, and scores them (the paper's Table III layout), plus ms per image.
 //! Each mode is one function returning a `Report`; `run` prints and saves it.
 
-use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use d3g_data::split::Split;
 use d3g_metrics::{evaluate_jsonl, EvalConfig, Protocol, Report};
 
@@ -138,18 +137,9 @@ pub fn score_checkpoint(
     Ok(run.report)
 }
 
-/// Writes `report` as pretty JSON to `path.tmp`, syncs it and renames it onto `path`.
+/// Writes `report` as pretty JSON, atomically (temp file + rename).
 fn write_json_atomic(path: &Path, report: &Report) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let write = || -> std::io::Result<()> {
-        let mut f = File::create(&tmp)?;
-        serde_json::to_writer_pretty(&mut f, report)?;
-        f.write_all(b"\n")?;
-        f.sync_all()
-    };
-    write().with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))
+    let mut text = serde_json::to_string_pretty(report)?;
+    text.push('\n');
+    crate::checkpoint::write_bytes_atomic(path, text.as_bytes())
 }

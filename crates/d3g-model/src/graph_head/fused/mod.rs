@@ -23,18 +23,11 @@ pub use linear::{linear, linear_plain};
 pub use norm::layer_norm;
 pub use pairwise::{pairwise_score, pairwise_score_plain};
 
+use crate::kernels::gemm_parallelism;
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
-use gemm::Parallelism;
 
 /// Rows handed to one rayon task in the row-parallel kernels.
 pub(super) const ROW_CHUNK: usize = 256;
-
-fn parallelism() -> Parallelism {
-    match candle_core::utils::get_num_threads() {
-        0 | 1 => Parallelism::None,
-        n => Parallelism::Rayon(n),
-    }
-}
 
 /// Runs `f` on the contiguous CPU slices of `ts` (all of dtype `T`).
 pub(super) fn with_slices<T: WithDType, R>(
@@ -62,50 +55,15 @@ pub(super) fn slice_of<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Resul
     Ok(&s.as_slice::<T>()?[start..end])
 }
 
-/// Row-major `dst (m×n) (+)= lhs (m×k) · rhs (k×n)`; each operand is given with its row and
-/// column strides, so transposed views need no copy.
+/// Row-major `dst (m×n) (+)= lhs (m×k) · rhs (k×n)` with `dst` row stride `dst_rs`, at
+/// candle's thread count (see [`crate::kernels::gemm_rm`]).
 pub(super) fn gemm_rm<T: WithDType>(
-    (m, n, k): (usize, usize, usize),
+    mnk: (usize, usize, usize),
     dst: &mut [T],
     dst_rs: usize,
     read_dst: bool,
-    (lhs, lhs_rs, lhs_cs): (&[T], usize, usize),
-    (rhs, rhs_rs, rhs_cs): (&[T], usize, usize),
+    lhs: (&[T], usize, usize),
+    rhs: (&[T], usize, usize),
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !read_dst {
-            for r in 0..m {
-                dst[r * dst_rs..r * dst_rs + n].fill(T::zero());
-            }
-        }
-        return;
-    }
-    // SAFETY: every slice covers the strided extent gemm reads or writes: callers pass
-    // row-major (or transposed row-major) views whose last element is in bounds.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            read_dst,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            T::one(),
-            T::one(),
-            false,
-            false,
-            false,
-            parallelism(),
-        )
-    }
+    crate::kernels::gemm_rm(mnk, (dst, dst_rs), read_dst, lhs, rhs, gemm_parallelism());
 }
