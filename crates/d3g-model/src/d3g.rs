@@ -94,9 +94,10 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
     let logits = &out.detr.pred_logits;
     let (b, _, c1) = logits.dims3()?;
     if index >= b {
-        return Err(ModelError::Candle(candle_core::Error::Msg(format!(
-            "postprocess: image index {index} out of range for a batch of {b}"
-        ))));
+        return Err(ModelError::Input {
+            what: "postprocess index".into(),
+            reason: format!("image {index} is out of range for a batch of {b}"),
+        });
     }
     let probs = ops::softmax(&logits.get(index)?, D::Minus1)?.narrow(1, 0, c1 - 1)?;
     let probs = rows(&probs)?;

@@ -30,4 +30,7 @@ pub enum ModelError {
     /// A checkpoint does not match the model's parameters.
     #[error("{path}: checkpoint does not match the model:{details}")]
     StateDict { path: PathBuf, details: String },
+    /// A tensor handed to the model has the wrong shape, or an index lies past its batch.
+    #[error("invalid input {what}: {reason}")]
+    Input { what: String, reason: String },
 }

@@ -245,19 +245,19 @@ impl GraphHead {
     pub fn forward(&self, hs: &Tensor, train: bool) -> Result<Tensor> {
         let dims = hs.dims();
         let [l, b, n, f0] = *dims else {
-            return Err(config_error(
-                "hs",
-                format!("expected rank 4 (L, B, N, F0), got shape {dims:?}"),
-            ));
+            return Err(ModelError::Input {
+                what: "hs".into(),
+                reason: format!("expected rank 4 (L, B, N, F0), got shape {dims:?}"),
+            });
         };
         if f0 != self.cfg.in_dim {
-            return Err(config_error(
-                "hs",
-                format!(
+            return Err(ModelError::Input {
+                what: "hs".into(),
+                reason: format!(
                     "last dimension {f0} does not match in_dim {}",
                     self.cfg.in_dim
                 ),
-            ));
+            });
         }
         if l * b * n == 0 {
             // No queries (or no images): nothing to relate.
