@@ -90,8 +90,10 @@ impl TrainConfig {
                 size: 128,
                 seed: 1,
             },
-            steps: 900,
-            phase1_steps: 650,
+            // Sized to the 15-minute budget on 2 cores (docs/benchmarks.md, "Default
+            // training run"): ~0.3 s per phase-1 step, ~0.5 s per phase-2 step.
+            steps: 2400,
+            phase1_steps: 1900,
             batch_size: 8,
             lr: 5e-4,
             backbone_lr_mult: 1.0,
@@ -101,7 +103,7 @@ impl TrainConfig {
             weight_decay: 1e-4,
             clip_max_norm: 0.1,
             augment: true,
-            eval_every: 300,
+            eval_every: 600,
             val_limit: Some(100),
             eval_batch_size: 16,
             checkpoint_every: 100,
