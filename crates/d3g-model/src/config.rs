@@ -26,6 +26,19 @@ pub enum QuerySelection {
     /// content queries are learned, the query position is an MLP of the box's sine embedding
     /// and boxes are refined at every decoder layer. See [`crate::query_selection`].
     TwoStage,
+    /// [`QuerySelection::TwoStage`] whose content queries are the selected encoder tokens'
+    /// proposal features (`enc_output_norm(enc_output(memory))`, detached) instead of a
+    /// learned `tgt_embed`, as RT-DETR: each decoder query starts from its token's own
+    /// features, so it does not have to find its object's class by dense cross-attention
+    /// first. The default of the CPU preset.
+    TwoStageMemory,
+}
+
+impl QuerySelection {
+    /// Whether queries come from encoder proposals (either two-stage variant).
+    pub fn is_two_stage(self) -> bool {
+        matches!(self, Self::TwoStage | Self::TwoStageMemory)
+    }
 }
 
 /// The DETR detector.
@@ -141,7 +154,7 @@ impl DetrConfig {
             num_classes: 98,
             pre_norm: false,
             image_size: 128,
-            query_selection: QuerySelection::TwoStage,
+            query_selection: QuerySelection::TwoStageMemory,
         }
     }
 
@@ -220,7 +233,7 @@ impl DetrConfig {
             ));
         }
         let tokens = self.feature_size() * self.feature_size();
-        if self.query_selection == QuerySelection::TwoStage && self.num_queries > tokens {
+        if self.query_selection.is_two_stage() && self.num_queries > tokens {
             return Err(bad(
                 "detr.num_queries",
                 format!(

@@ -110,6 +110,14 @@ impl Detr {
                 cfg.num_classes,
                 vb.pp("transformer"),
             )?),
+            QuerySelection::TwoStageMemory => {
+                Queries::TwoStage(TwoStageQueries::with_memory_content(
+                    d,
+                    cfg.num_queries,
+                    cfg.num_classes,
+                    vb.pp("transformer"),
+                )?)
+            }
         };
         Ok(Self {
             backbone,

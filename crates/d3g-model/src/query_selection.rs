@@ -11,8 +11,10 @@
 //!    w = h = 0.05). The top `num_queries` tokens by max real-class probability are kept; their
 //!    logits and boxes are returned as `enc_outputs` for the loss crate's matched encoder loss.
 //! 2. **Queries.** Reference boxes = the selected proposal boxes, detached. Content queries
-//!    are learned (`tgt_embed.weight`, `Q × d`); the query position of every decoder layer is
-//!    `ref_point_head(box_sine_embed(ref))` (2-layer MLP `2d → d → d`).
+//!    are learned (`tgt_embed.weight`, `Q × d`) or, with
+//!    [`TwoStageQueries::with_memory_content`], the selected tokens' proposal features
+//!    `enc_output_norm(enc_output(t))`, detached (RT-DETR); the query position of every
+//!    decoder layer is `ref_point_head(box_sine_embed(ref))` (2-layer MLP `2d → d → d`).
 //! 3. **Refinement.** After decoder layer `l`, `hs_l = decoder.norm(x_l)`, the detector's
 //!    shared `bbox_embed` gives a delta and `box_l = sigmoid(delta + inverse_sigmoid(ref_l))`
 //!    (gradient through the delta only); `ref_{l+1} = box_l.detach()`.
@@ -58,7 +60,8 @@ pub struct TwoStageQueries {
     enc_output_norm: LayerNorm,
     enc_class_embed: Linear,
     enc_bbox_embed: Mlp,
-    tgt_embed: Tensor,
+    /// Learned content queries; `None`: the selected tokens' detached proposal features.
+    tgt_embed: Option<Tensor>,
     ref_point_head: Mlp,
     hidden_dim: usize,
     num_queries: usize,
@@ -66,27 +69,53 @@ pub struct TwoStageQueries {
 }
 
 impl TwoStageQueries {
-    /// Loads the extra parameters under `vb` = `transformer`.
+    /// Loads the extra parameters under `vb` = `transformer` (learned content queries).
     pub fn new(
         hidden_dim: usize,
         num_queries: usize,
         num_classes: usize,
         vb: VarBuilder,
     ) -> Result<Self> {
+        Self::build(hidden_dim, num_queries, num_classes, true, vb)
+    }
+
+    /// Like [`TwoStageQueries::new`], but the content queries are the selected tokens'
+    /// detached proposal features (no `tgt_embed.weight`).
+    pub fn with_memory_content(
+        hidden_dim: usize,
+        num_queries: usize,
+        num_classes: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        Self::build(hidden_dim, num_queries, num_classes, false, vb)
+    }
+
+    fn build(
+        hidden_dim: usize,
+        num_queries: usize,
+        num_classes: usize,
+        learned_content: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let d = hidden_dim;
-        Ok(Self {
-            enc_output: linear(d, d, vb.pp("enc_output"))?,
-            enc_output_norm: LayerNorm::new(d, 1e-5, vb.pp("enc_output_norm"))?,
-            enc_class_embed: linear(d, num_classes + 1, vb.pp("enc_class_embed"))?,
-            enc_bbox_embed: Mlp::new(d, d, 4, 3, vb.pp("enc_bbox_embed"))?,
-            tgt_embed: vb.pp("tgt_embed").get_with_hints(
+        let tgt_embed = if learned_content {
+            Some(vb.pp("tgt_embed").get_with_hints(
                 (num_queries, d),
                 "weight",
                 Init::Randn {
                     mean: 0.0,
                     stdev: 1.0,
                 },
-            )?,
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            enc_output: linear(d, d, vb.pp("enc_output"))?,
+            enc_output_norm: LayerNorm::new(d, 1e-5, vb.pp("enc_output_norm"))?,
+            enc_class_embed: linear(d, num_classes + 1, vb.pp("enc_class_embed"))?,
+            enc_bbox_embed: Mlp::new(d, d, 4, 3, vb.pp("enc_bbox_embed"))?,
+            tgt_embed,
             ref_point_head: Mlp::new(2 * d, d, d, 2, vb.pp("decoder").pp("ref_point_head"))?,
             hidden_dim,
             num_queries,
@@ -167,11 +196,13 @@ impl TwoStageQueries {
         let enc_boxes = candle_nn::ops::sigmoid(&select(&enc_unact)?)?;
 
         let mut reference = enc_boxes.detach();
-        let mut x = self
-            .tgt_embed
-            .unsqueeze(0)?
-            .broadcast_as((b, q, self.hidden_dim))?
-            .contiguous()?;
+        let mut x = match &self.tgt_embed {
+            Some(t) => t
+                .unsqueeze(0)?
+                .broadcast_as((b, q, self.hidden_dim))?
+                .contiguous()?,
+            None => select(&out_mem)?.detach(),
+        };
         let mut hs = Vec::with_capacity(decoder.layers.len());
         let mut boxes = Vec::with_capacity(decoder.layers.len());
         for layer in &decoder.layers {

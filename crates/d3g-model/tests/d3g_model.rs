@@ -57,7 +57,7 @@ fn presets_validate_and_match_the_paper() {
         (256, 256, 2, 2)
     );
     let s = D3gConfig::cpu_small();
-    assert_eq!(s.detr.query_selection, QuerySelection::TwoStage);
+    assert_eq!(s.detr.query_selection, QuerySelection::TwoStageMemory);
     assert_eq!(
         (
             s.detr.hidden_dim,
@@ -127,7 +127,10 @@ fn validate_names_the_broken_rule() {
 fn config_round_trips_through_json() {
     let cfg = D3gConfig::cpu_small();
     let json = serde_json::to_string(&cfg).unwrap();
-    assert!(json.contains("\"query_selection\":\"two_stage\""), "{json}");
+    assert!(
+        json.contains("\"query_selection\":\"two_stage_memory\""),
+        "{json}"
+    );
     let back: D3gConfig = serde_json::from_str(&json).unwrap();
     assert_eq!(serde_json::to_string(&back).unwrap(), json);
 }
@@ -204,7 +207,11 @@ fn surrogate_loss(out: &D3gOutput) -> CResult<Tensor> {
 
 #[test]
 fn every_trainable_parameter_gets_a_gradient() -> CResult<()> {
-    for qs in [QuerySelection::TwoStage, QuerySelection::Learned] {
+    for qs in [
+        QuerySelection::TwoStage,
+        QuerySelection::TwoStageMemory,
+        QuerySelection::Learned,
+    ] {
         let mut cfg = D3gConfig::tiny();
         cfg.detr.query_selection = qs;
         let (vm, model) = build(&cfg);

@@ -172,7 +172,6 @@ fn dropout_only_in_training() {
     let hs = random(&[1, 2, 4, 5], 9, 1.0).to_dtype(DType::F32).unwrap();
     let a = head.forward(&hs, false).unwrap();
     let b = head.forward(&hs, false).unwrap();
-    let t = head.forward(&hs, true).unwrap();
     let diff = |x: &Tensor, y: &Tensor| {
         (x - y)
             .unwrap()
@@ -184,7 +183,12 @@ fn dropout_only_in_training() {
             .unwrap()
     };
     assert_eq!(diff(&a, &b), 0.0, "eval mode is deterministic");
-    assert!(diff(&a, &t) > 1e-4, "training mode applies dropout");
+    // candle's dropout masks cannot be seeded: a single draw on a shape this small can
+    // leave the output (nearly) unchanged, so take the largest change over a few draws.
+    let changed = (0..8)
+        .map(|_| diff(&a, &head.forward(&hs, true).unwrap()))
+        .fold(0.0f32, f32::max);
+    assert!(changed > 1e-4, "training mode applies dropout");
     let no_drop = GraphHead::new(
         &GraphHeadConfig {
             dropout: 0.0,
