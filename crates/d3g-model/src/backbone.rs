@@ -102,6 +102,21 @@ struct Downsample {
 }
 
 impl Downsample {
+    /// The projection shortcut when the block changes resolution or width, else `None`.
+    fn if_needed(
+        c_in: usize,
+        c_out: usize,
+        stride: usize,
+        frozen: bool,
+        vb: VarBuilder,
+    ) -> Result<Option<Self>> {
+        if stride != 1 || c_in != c_out {
+            Self::new(c_in, c_out, stride, frozen, vb).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+
     fn new(c_in: usize, c_out: usize, stride: usize, frozen: bool, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             conv: conv(c_in, c_out, 1, stride, vb.pp(0))?,
@@ -140,17 +155,7 @@ impl Block {
                 Norm2d::new(c_out, frozen, vb.pp("bn2"))?,
             ),
         ];
-        let downsample = if stride != 1 || c_in != c_out {
-            Some(Downsample::new(
-                c_in,
-                c_out,
-                stride,
-                frozen,
-                vb.pp("downsample"),
-            )?)
-        } else {
-            None
-        };
+        let downsample = Downsample::if_needed(c_in, c_out, stride, frozen, vb.pp("downsample"))?;
         Ok(Self { layers, downsample })
     }
 
@@ -176,17 +181,7 @@ impl Block {
                 Norm2d::new(c_out, frozen, vb.pp("bn3"))?,
             ),
         ];
-        let downsample = if stride != 1 || c_in != c_out {
-            Some(Downsample::new(
-                c_in,
-                c_out,
-                stride,
-                frozen,
-                vb.pp("downsample"),
-            )?)
-        } else {
-            None
-        };
+        let downsample = Downsample::if_needed(c_in, c_out, stride, frozen, vb.pp("downsample"))?;
         Ok(Self { layers, downsample })
     }
 
