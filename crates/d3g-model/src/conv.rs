@@ -571,6 +571,15 @@ impl CustomOp2 for ConvOp {
     }
 }
 
+/// Fails unless `gd` is the shape of the convolution's output under `g`.
+fn check_output_grad(g: &Geometry, gd: &[usize], op: &str) -> Result<()> {
+    let out = [g.b, g.c_out, g.ho, g.wo];
+    if gd != out {
+        bail!("{op}: gradient shape {gd:?} does not match the output {out:?}");
+    }
+    Ok(())
+}
+
 /// Input gradient op on (kernel, output gradient).
 struct ConvInputGradOp {
     cfg: Conv2dConfig,
@@ -596,12 +605,7 @@ impl CustomOp2 for ConvInputGradOp {
         };
         let (h, w) = self.input_hw;
         let g = Geometry::new(&[b, c_in, h, w], kd, self.cfg)?;
-        if gd != [g.b, g.c_out, g.ho, g.wo] {
-            bail!(
-                "conv2d input grad: gradient shape {gd:?} does not match the output {:?}",
-                [g.b, g.c_out, g.ho, g.wo]
-            );
-        }
+        check_output_grad(&g, gd, "conv2d input grad")?;
         by_dtype!(s1, self.name(), |T| {
             let k = cpu_slice::<T>(s1, l1, "conv2d kernel")?;
             let dy = cpu_slice::<T>(s2, l2, "conv2d output gradient")?;
@@ -638,12 +642,7 @@ impl CustomOp2 for ConvKernelGradOp {
         };
         let (kh, kw) = self.kernel_hw;
         let g = Geometry::new(xd, &[c_out, c_in, kh, kw], self.cfg)?;
-        if gd != [g.b, g.c_out, g.ho, g.wo] {
-            bail!(
-                "conv2d kernel grad: gradient shape {gd:?} does not match the output {:?}",
-                [g.b, g.c_out, g.ho, g.wo]
-            );
-        }
+        check_output_grad(&g, gd, "conv2d kernel grad")?;
         by_dtype!(s1, self.name(), |T| {
             let x = cpu_slice::<T>(s1, l1, "conv2d input")?;
             let dy = cpu_slice::<T>(s2, l2, "conv2d output gradient")?;
