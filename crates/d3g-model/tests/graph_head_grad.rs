@@ -160,8 +160,6 @@ fn head_gradients_match_finite_differences() {
 }
 
 #[test]
-#[ignore = "flaky inside the full suite (passes alone): training-mode output sometimes \
-            equals eval-mode output; cause not found yet, see the closing note"]
 fn dropout_only_in_training() {
     let cfg = GraphHeadConfig {
         dropout: 0.5,
@@ -174,6 +172,14 @@ fn dropout_only_in_training() {
     let hs = random(&[1, 2, 4, 5], 9, 1.0).to_dtype(DType::F32).unwrap();
     let a = head.forward(&hs, false).unwrap();
     let b = head.forward(&hs, false).unwrap();
+    let spread = |x: &Tensor| {
+        let v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (lo, hi) = v.iter().fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+        hi - lo
+    };
+    // With every ReLU of `edge_cls` dead the logits are one constant and no dropout mask
+    // could change them: the weights must give a head whose output depends on its input.
+    assert!(spread(&a) > 1e-3, "the test head is degenerate (constant logits)");
     let diff = |x: &Tensor, y: &Tensor| {
         (x - y)
             .unwrap()
@@ -206,9 +212,13 @@ fn dropout_only_in_training() {
     );
 }
 
+/// Seeded values for every variable, in name order (a `VarMap` is a `HashMap`, whose
+/// iteration order changes from run to run).
 fn randomise_f32(vm: &VarMap) {
     let data = vm.data().lock().unwrap();
-    for (i, var) in data.values().enumerate() {
+    let mut vars: Vec<_> = data.iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(b.0));
+    for (i, (_, var)) in vars.into_iter().enumerate() {
         var.set(
             &random(var.dims(), 500 + i as u64, 0.7)
                 .to_dtype(DType::F32)
