@@ -71,6 +71,8 @@ fn tiny_model_overfits_two_images() {
     cfg.steps = 1200;
     cfg.phase1_steps = 400;
     cfg.batch_size = 2;
+    // One replica: a share of one image would normalise each batch norm over one image.
+    cfg.workers = 1;
     cfg.lr = 2e-3;
     cfg.phase2_detector_lr_mult = 0.5;
     cfg.warmup_steps = 20;

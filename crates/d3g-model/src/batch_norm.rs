@@ -14,6 +14,7 @@
 //! in a ResNet is fused in as well ([`Norm2d::forward`]'s `relu`). Elsewhere they fall back
 //! to plain (differentiable) tensor ops.
 
+use std::cell::Cell;
 use std::sync::{Arc, Mutex};
 
 use candle_core::{
@@ -58,6 +59,27 @@ impl FrozenBatchNorm2d {
         let shift = (self.bias.detach() - (self.running_mean.detach() * &scale)?)?;
         channel_affine(x, &scale, &shift, relu)
     }
+}
+
+thread_local! {
+    static TRACK_RUNNING_STATS: Cell<bool> = const { Cell::new(true) };
+}
+
+/// Runs `f` with every train-mode [`BatchNorm2d`] on this thread normalising by its batch
+/// statistics as usual but leaving the running statistics alone.
+///
+/// For data-parallel training: each replica normalises by its own share of the batch (as
+/// unsynchronised multi-GPU batch norm), and only the first replica moves the running
+/// statistics, so their value does not depend on which thread finishes first.
+pub fn without_running_stats<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            TRACK_RUNNING_STATS.with(|t| t.set(self.0));
+        }
+    }
+    let _restore = Restore(TRACK_RUNNING_STATS.with(|t| t.replace(false)));
+    f()
 }
 
 /// `torch.nn.BatchNorm2d` with affine parameters and running statistics.
@@ -153,6 +175,9 @@ impl BatchNorm2d {
             let var = var.flatten_all()?.detach().to_dtype(DType::F64)?;
             (y, mean, var)
         };
+        if !TRACK_RUNNING_STATS.with(Cell::get) {
+            return Ok(y);
+        }
         let dtype = self.running_mean.dtype();
         let unbiased = (var * (count as f64 / (count - 1) as f64))?;
         let rm = self.running_mean.as_tensor().to_dtype(DType::F64)?;

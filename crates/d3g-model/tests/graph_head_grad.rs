@@ -174,12 +174,17 @@ fn dropout_only_in_training() {
     let b = head.forward(&hs, false).unwrap();
     let spread = |x: &Tensor| {
         let v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let (lo, hi) = v.iter().fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+        let (lo, hi) = v
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
         hi - lo
     };
     // With every ReLU of `edge_cls` dead the logits are one constant and no dropout mask
     // could change them: the weights must give a head whose output depends on its input.
-    assert!(spread(&a) > 1e-3, "the test head is degenerate (constant logits)");
+    assert!(
+        spread(&a) > 1e-3,
+        "the test head is degenerate (constant logits)"
+    );
     let diff = |x: &Tensor, y: &Tensor| {
         (x - y)
             .unwrap()

@@ -26,7 +26,7 @@ pub struct Args {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this folder from its latest checkpoint (other flags ignored).
-    #[arg(long, conflicts_with_all = ["config", "preset", "data", "out"])]
+    #[arg(long, conflicts_with_all = ["config", "preset", "data", "out", "init_weights"])]
     pub resume: Option<PathBuf>,
     /// Total optimizer steps (both phases).
     #[arg(long)]
@@ -52,6 +52,14 @@ pub struct Args {
     /// Matrix-kernel threads (sets RAYON_NUM_THREADS; elementwise ops stay at 1).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Data-parallel replicas per step (the batch is split among them; default 2).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Start from these weights instead of a fresh initialisation: a d3g checkpoint or a
+    /// converted COCO DETR (safetensors; `graph_embed.*` may be absent and stays fresh,
+    /// `class_embed.*` is re-initialised when the class count differs).
+    #[arg(long)]
+    pub init_weights: Option<PathBuf>,
     /// Stop with a checkpoint after this many steps, as if interrupted (resume later).
     #[arg(long)]
     pub stop_after: Option<u64>,
@@ -96,6 +104,12 @@ impl Args {
         );
         if self.threads.is_some() {
             cfg.threads = self.threads;
+        }
+        if let Some(v) = self.workers {
+            cfg.workers = v;
+        }
+        if let Some(v) = &self.init_weights {
+            cfg.init_weights = Some(v.clone());
         }
         cfg.validate()?;
         Ok(cfg)

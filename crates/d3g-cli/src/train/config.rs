@@ -74,6 +74,17 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Worker threads of the matrix kernels (`None` = leave the environment's setting).
     pub threads: Option<usize>,
+    /// Data-parallel replicas per step: the batch is split into this many shares computed
+    /// side by side, each on its own share of the kernel threads (`train::replicas`).
+    /// Results depend on it (batch-norm statistics and loss normalisation are per share).
+    #[serde(default = "one_worker")]
+    pub workers: usize,
+    /// Weights to start from (`None`: the seeded fresh initialisation): our checkpoints or a
+    /// converted COCO DETR, loaded with `LoadOptions::detector_from_coco` (strict on the
+    /// detector; `graph_embed.*` may be absent; `class_embed.*` re-initialised when the
+    /// class count differs).
+    #[serde(default)]
+    pub init_weights: Option<PathBuf>,
 }
 
 impl TrainConfig {
@@ -85,15 +96,16 @@ impl TrainConfig {
             loss: LossConfig::d3g(),
             data: None,
             synth: SynthParams {
-                scenes: 800,
-                views: 5,
+                scenes: 5000,
+                views: 1,
                 size: 128,
                 seed: 1,
             },
             // Sized to the 15-minute budget on 2 cores (docs/benchmarks.md, "Default
-            // training run"): ~0.3 s per phase-1 step, ~0.5 s per phase-2 step.
-            steps: 2400,
-            phase1_steps: 1900,
+            // training run"): with two replicas ~0.17 s per phase-1 step, ~0.25 s per
+            // phase-2 step.
+            steps: 4200,
+            phase1_steps: 3600,
             batch_size: 8,
             lr: 5e-4,
             backbone_lr_mult: 1.0,
@@ -110,6 +122,8 @@ impl TrainConfig {
             keep_checkpoints: 2,
             seed: 42,
             threads: None,
+            workers: 2,
+            init_weights: None,
         };
         Ok(match name {
             "cpu_small" => base,
@@ -212,11 +226,19 @@ impl TrainConfig {
         if self.lr == 0.0 {
             bail!("lr must be positive");
         }
+        if self.workers == 0 {
+            bail!("workers must be at least 1");
+        }
         if self.threads == Some(0) {
             bail!("threads must be at least 1");
         }
         Ok(())
     }
+}
+
+/// Runs saved before `workers` existed computed each step in one share.
+fn one_worker() -> usize {
+    1
 }
 
 /// Recursive table merge: `over`'s values replace `base`'s, tables merge key by key.

@@ -6,6 +6,7 @@ pub mod data;
 pub mod init;
 pub mod phases;
 pub mod progress;
+pub mod replicas;
 pub mod run_dir;
 pub mod synth_cache;
 pub mod trainer;

@@ -15,15 +15,15 @@ use candle_nn::VarMap;
 use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
-use d3g_loss::LayerPrediction;
 use d3g_metrics::{EvalConfig, Protocol, Report};
 use d3g_model::d3g::D3g;
-use d3g_model::graph_head::blocked_by_logits;
+use d3g_model::weights::{load_into, LoadOptions};
 use serde::{Deserialize, Serialize};
 
 use super::config::TrainConfig;
-use super::data::{aug_seed, collate, DataOrder};
+use super::data::{aug_seed, DataOrder};
 use super::phases::{criterion, lr_of, phase_of};
+use super::replicas::{Replicas, StepGradients};
 use super::run_dir::{headline, MetricsLog, RunDir};
 use super::{init, progress, synth_cache};
 use crate::checkpoint::{self, ModelCard, Precision};
@@ -139,6 +139,23 @@ impl Session {
         let run = RunDir::create(out)?;
         checkpoint::write_json_atomic(&run.config_path(), &cfg)?;
         let (model, varmap) = build_model(&cfg)?;
+        if let Some(path) = &cfg.init_weights {
+            let report = load_into(&varmap, path, &LoadOptions::detector_from_coco())
+                .with_context(|| format!("initial weights {}", path.display()))?;
+            tracing::info!(
+                loaded = report.loaded.len(),
+                fresh = report.missing.len() + report.reinitialised.len(),
+                "initial weights from {}",
+                path.display()
+            );
+            if !report.reinitialised.is_empty() {
+                eprintln!(
+                    "d3g: {}: re-initialised (shape differs): {}",
+                    path.display(),
+                    report.reinitialised.join(", ")
+                );
+            }
+        }
         let optim = AdamW::new(
             &varmap,
             AdamWConfig {
@@ -313,6 +330,7 @@ impl Session {
         let bar = progress::bar(self.cfg.steps, "train", opts.progress);
         bar.set_position(self.state.step);
         let criteria = [criterion(&self.cfg, 1)?, criterion(&self.cfg, 2)?];
+        let replicas = Replicas::new(self.cfg.workers)?;
         let started = Instant::now();
         let elapsed_before = self.state.elapsed_s;
         let mut window = (Instant::now(), self.state.step);
@@ -322,49 +340,20 @@ impl Session {
             self.state.phase = phase;
             let t0 = Instant::now();
             let samples = self.load_batch(&train)?;
-            let batch = collate(&samples, size, &Device::Cpu)?;
-            let out = self.model.forward(&batch.images, phase == 2, true)?;
-            let detr = &out.detr;
-            let graphs = match &out.graph_logits {
-                Some(g) => (0..g.dim(0)?)
-                    .map(|l| blocked_by_logits(&g.get(l)?))
-                    .collect::<Result<Vec<_>, _>>()?,
-                None => Vec::new(),
-            };
-            let mut layers: Vec<LayerPrediction> = detr
-                .aux_outputs
-                .iter()
-                .map(|(logits, boxes)| LayerPrediction {
-                    logits,
-                    boxes,
-                    blocked_by_logits: None,
-                })
-                .collect();
-            layers.push(LayerPrediction {
-                logits: &detr.pred_logits,
-                boxes: &detr.pred_boxes,
-                blocked_by_logits: None,
-            });
-            for (layer, graph) in layers.iter_mut().zip(&graphs) {
-                layer.blocked_by_logits = Some(graph);
-            }
-            let enc = detr
-                .enc_outputs
-                .as_ref()
-                .map(|(logits, boxes)| LayerPrediction {
-                    logits,
-                    boxes,
-                    blocked_by_logits: None,
-                });
-            let loss = criteria[phase as usize - 1].loss(&layers, enc, &batch.targets)?;
-            let total = loss.total.to_scalar::<f32>()?;
-            if !total.is_finite() {
-                bail!(
-                    "loss is {total} at step {}: training diverged (try a lower --lr)",
-                    step + 1
-                );
-            }
-            let grads = loss.total.backward()?;
+            let StepGradients {
+                total,
+                terms: loss_terms,
+                grads,
+            } = replicas
+                .gradients(
+                    &self.model,
+                    &criteria[phase as usize - 1],
+                    &samples,
+                    size,
+                    phase == 2,
+                    self.optim.params(),
+                )
+                .with_context(|| format!("step {}", step + 1))?;
             let cfg = &self.cfg;
             let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
             let stats = self
@@ -373,7 +362,7 @@ impl Session {
             self.state.step += 1;
             let dt = t0.elapsed().as_secs_f64();
             let mut terms = serde_json::Map::new();
-            for (name, value) in &loss.terms {
+            for (name, value) in &loss_terms {
                 terms.insert(name.clone(), serde_json::json!(value));
             }
             log.write(&serde_json::json!({
@@ -384,10 +373,11 @@ impl Session {
             }))?;
             bar.set_position(self.state.step);
             if window.0.elapsed().as_secs_f64() > 2.0 || self.state.step == self.cfg.steps {
-                let ce = loss.term("loss_ce").unwrap_or(f32::NAN);
-                let l1 = loss.term("loss_bbox").unwrap_or(f32::NAN);
-                let gi = loss.term("loss_giou").unwrap_or(f32::NAN);
-                let gr = loss.term("loss_graph").unwrap_or(0.0);
+                let term = |name: &str| loss_terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v);
+                let ce = term("loss_ce").unwrap_or(f32::NAN);
+                let l1 = term("loss_bbox").unwrap_or(f32::NAN);
+                let gi = term("loss_giou").unwrap_or(f32::NAN);
+                let gr = term("loss_graph").unwrap_or(0.0);
                 bar.set_message(format!(
                     "p{phase} loss {total:.3} ce {ce:.3} l1 {l1:.3} giou {gi:.3} graph {gr:.3}"
                 ));

@@ -1,0 +1,332 @@
+//! Data-parallel gradients on one machine: the batch is split into `workers` shares, each
+//! share's forward pass, loss and backward pass run on their own thread (with their own
+//! rayon pool for the matrix kernels) over the same weights, and the gradients and loss
+//! terms are averaged, weighted by share size.
+//!
+//! Why: on the 2-core machine a `cpu_small` step takes as long with 2 kernel threads as
+//! with 1 (the small matrices of a batch of 8 do not split well), while two single-threaded
+//! replicas run side by side at full speed (`docs/benchmarks.md`, "Default training run").
+//!
+//! Semantics are those of unsynchronised multi-GPU DETR training: each share's loss is
+//! normalised by its own number of boxes, batch norm uses each share's statistics, and only
+//! the first replica moves the running statistics (so they do not depend on thread timing).
+//! With one worker everything runs on the calling thread, exactly as before. The result is
+//! deterministic for a given worker count: each replica computes alone, and the shares are
+//! combined in a fixed order.
+
+use anyhow::{bail, Context};
+use candle_core::backprop::GradStore;
+use candle_core::{Device, Var};
+use d3g_data::dataset::Sample;
+use d3g_loss::{LayerPrediction, SetCriterion};
+use d3g_model::batch_norm::without_running_stats;
+use d3g_model::d3g::D3g;
+use d3g_model::graph_head::blocked_by_logits;
+
+use super::data::collate;
+
+/// Loss and gradients of one optimizer step.
+pub struct StepGradients {
+    /// Weighted total loss (share-size weighted mean).
+    pub total: f32,
+    /// Every unweighted loss term (share-size weighted mean).
+    pub terms: Vec<(String, f32)>,
+    /// Averaged gradients of the parameters.
+    pub grads: GradStore,
+}
+
+/// The replicas of a data-parallel step: one thread pool per worker.
+pub struct Replicas {
+    pools: Vec<rayon::ThreadPool>,
+}
+
+impl Replicas {
+    /// `workers` replicas (at least 1); the matrix-kernel threads (`RAYON_NUM_THREADS`, else
+    /// the available cores) are divided among them, at least one each.
+    pub fn new(workers: usize) -> anyhow::Result<Self> {
+        let workers = workers.max(1);
+        if workers == 1 {
+            return Ok(Self { pools: Vec::new() });
+        }
+        let total = std::env::var("RAYON_NUM_THREADS")
+            .ok()
+            .and_then(|s| s.parse::<usize>().ok())
+            .filter(|&n| n > 0)
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let per_worker = (total / workers).max(1);
+        let pools = (0..workers)
+            .map(|i| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(per_worker)
+                    .thread_name(move |t| format!("d3g-replica{i}-{t}"))
+                    .build()
+                    .context("starting a replica thread pool")
+            })
+            .collect::<anyhow::Result<_>>()?;
+        Ok(Self { pools })
+    }
+
+    /// Number of replicas.
+    pub fn workers(&self) -> usize {
+        self.pools.len().max(1)
+    }
+
+    /// Loss and averaged gradients of `samples` (all of side `size`) for the parameters
+    /// `params`; the graph head runs when `with_graph`.
+    pub fn gradients(
+        &self,
+        model: &D3g,
+        criterion: &SetCriterion,
+        samples: &[Sample],
+        size: usize,
+        with_graph: bool,
+        params: &[(String, Var)],
+    ) -> anyhow::Result<StepGradients> {
+        let shares = split(samples, self.workers());
+        if shares.len() <= 1 {
+            return share_gradients(model, criterion, samples, size, with_graph);
+        }
+        let results: Vec<anyhow::Result<StepGradients>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = shares
+                .iter()
+                .zip(&self.pools)
+                .enumerate()
+                .map(|(i, (share, pool))| {
+                    scope.spawn(move || {
+                        pool.install(|| {
+                            let run = || share_gradients(model, criterion, share, size, with_graph);
+                            if i == 0 {
+                                run()
+                            } else {
+                                without_running_stats(run)
+                            }
+                        })
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("a training replica panicked")))
+                })
+                .collect()
+        });
+        let n = samples.len() as f64;
+        let weights: Vec<f64> = shares.iter().map(|s| s.len() as f64 / n).collect();
+        let results = results.into_iter().collect::<anyhow::Result<Vec<_>>>()?;
+        combine(results, &weights, params)
+    }
+}
+
+/// `samples` in `workers` contiguous shares of nearly equal size (none empty).
+fn split(samples: &[Sample], workers: usize) -> Vec<&[Sample]> {
+    let w = workers.min(samples.len()).max(1);
+    let (base, extra) = (samples.len() / w, samples.len() % w);
+    let mut out = Vec::with_capacity(w);
+    let mut start = 0;
+    for i in 0..w {
+        let len = base + usize::from(i < extra);
+        out.push(&samples[start..start + len]);
+        start += len;
+    }
+    out
+}
+
+/// Share-size weighted mean of the replicas' losses, terms and gradients.
+fn combine(
+    results: Vec<StepGradients>,
+    weights: &[f64],
+    params: &[(String, Var)],
+) -> anyhow::Result<StepGradients> {
+    let total = results
+        .iter()
+        .zip(weights)
+        .map(|(r, &w)| f64::from(r.total) * w)
+        .sum::<f64>() as f32;
+    let mut terms: Vec<(String, f32)> = Vec::new();
+    for (name, _) in &results[0].terms {
+        let mut v = 0f64;
+        for (r, &w) in results.iter().zip(weights) {
+            // A term missing from a share (it has no objects of that kind) counts as 0.
+            let x = r
+                .terms
+                .iter()
+                .find(|(k, _)| k == name)
+                .map_or(0.0, |&(_, x)| x);
+            v += f64::from(x) * w;
+        }
+        terms.push((name.clone(), v as f32));
+    }
+    let mut grads = GradStore::default();
+    for (_, var) in params {
+        let mut sum = None;
+        for (r, &w) in results.iter().zip(weights) {
+            if let Some(g) = r.grads.get(var.as_tensor()) {
+                let g = g.affine(w, 0.0)?;
+                sum = Some(match sum {
+                    None => g,
+                    Some(s) => (s + g)?,
+                });
+            }
+        }
+        if let Some(g) = sum {
+            grads.insert(var.as_tensor(), g);
+        }
+    }
+    Ok(StepGradients {
+        total,
+        terms,
+        grads,
+    })
+}
+
+/// Forward, loss and backward of one share on the current thread.
+fn share_gradients(
+    model: &D3g,
+    criterion: &SetCriterion,
+    samples: &[Sample],
+    size: usize,
+    with_graph: bool,
+) -> anyhow::Result<StepGradients> {
+    let batch = collate(samples, size, &Device::Cpu)?;
+    let out = model.forward(&batch.images, with_graph, true)?;
+    let detr = &out.detr;
+    let graphs = match &out.graph_logits {
+        Some(g) => (0..g.dim(0)?)
+            .map(|l| blocked_by_logits(&g.get(l)?))
+            .collect::<Result<Vec<_>, _>>()?,
+        None => Vec::new(),
+    };
+    let mut layers: Vec<LayerPrediction> = detr
+        .aux_outputs
+        .iter()
+        .map(|(logits, boxes)| LayerPrediction {
+            logits,
+            boxes,
+            blocked_by_logits: None,
+        })
+        .collect();
+    layers.push(LayerPrediction {
+        logits: &detr.pred_logits,
+        boxes: &detr.pred_boxes,
+        blocked_by_logits: None,
+    });
+    for (layer, graph) in layers.iter_mut().zip(&graphs) {
+        layer.blocked_by_logits = Some(graph);
+    }
+    let enc = detr
+        .enc_outputs
+        .as_ref()
+        .map(|(logits, boxes)| LayerPrediction {
+            logits,
+            boxes,
+            blocked_by_logits: None,
+        });
+    let loss = criterion.loss(&layers, enc, &batch.targets)?;
+    let total = loss.total.to_scalar::<f32>()?;
+    if !total.is_finite() {
+        bail!("loss is {total}: training diverged (try a lower --lr)");
+    }
+    let grads = loss.total.backward()?;
+    Ok(StepGradients {
+        total,
+        terms: loss.terms,
+        grads,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::config::TrainConfig;
+    use crate::train::init::seeded_var_builder;
+    use crate::train::phases::criterion;
+    use candle_nn::VarMap;
+    use d3g_data::level::Level;
+
+    fn sample(seed: u64, size: usize) -> Sample {
+        let image = (0..3 * size * size)
+            .map(|i| (((i as u64 * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0) - 1.0)
+            .collect();
+        let s = size as f32;
+        Sample {
+            id: format!("s{seed}"),
+            level: Level::Easy,
+            image,
+            size: (size as u32, size as u32),
+            boxes: vec![
+                [0.1 * s, 0.2 * s, 0.5 * s, 0.6 * s],
+                [0.3 * s + seed as f32, 0.1 * s, 0.9 * s, 0.7 * s],
+            ],
+            labels: vec![1 + seed as u32 % 3, 60],
+            graph: vec![vec![0, 1], vec![0, 0]],
+        }
+    }
+
+    #[test]
+    fn shares_are_contiguous_nearly_equal_and_never_empty() {
+        let samples: Vec<Sample> = (0..5).map(|i| sample(i, 8)).collect();
+        let ids = |shares: Vec<&[Sample]>| -> Vec<Vec<String>> {
+            shares
+                .iter()
+                .map(|s| s.iter().map(|x| x.id.clone()).collect())
+                .collect()
+        };
+        assert_eq!(
+            ids(split(&samples, 2)),
+            vec![vec!["s0", "s1", "s2"], vec!["s3", "s4"]]
+        );
+        assert_eq!(split(&samples, 8).len(), 5, "no empty shares");
+        assert_eq!(split(&samples, 1).len(), 1);
+    }
+
+    /// Two replicas give the share-size weighted mean of what each share gives alone.
+    #[test]
+    fn replica_gradients_are_the_weighted_mean_of_the_shares() -> anyhow::Result<()> {
+        let cfg = TrainConfig::preset("tiny")?;
+        let size = cfg.model.detr.image_size;
+        let varmap = VarMap::new();
+        let model = D3g::new(&cfg.model, seeded_var_builder(&varmap, 3, &Device::Cpu))?;
+        let params = crate::optim::AdamW::new(&varmap, crate::optim::AdamWConfig::detr())
+            .params()
+            .to_vec();
+        let crit = criterion(&cfg, 2)?;
+        let samples: Vec<Sample> = (0..3).map(|i| sample(i, size)).collect();
+
+        let both = Replicas::new(2)?.gradients(&model, &crit, &samples, size, true, &params)?;
+        let first = share_gradients(&model, &crit, &samples[..2], size, true)?;
+        let second = share_gradients(&model, &crit, &samples[2..], size, true)?;
+        let (w0, w1) = (2.0 / 3.0, 1.0 / 3.0);
+
+        let want = f64::from(first.total) * w0 + f64::from(second.total) * w1;
+        assert!((f64::from(both.total) - want).abs() < 1e-4 * want.abs().max(1.0));
+        let mut compared = 0;
+        for (name, var) in &params {
+            let (Some(a), Some(b)) = (
+                first.grads.get(var.as_tensor()),
+                second.grads.get(var.as_tensor()),
+            ) else {
+                continue;
+            };
+            let want = ((a * w0)? + (b * w1)?)?;
+            let got = both
+                .grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no combined gradient"));
+            let err = (got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            let scale = want.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
+            assert!(err <= 1e-5 * scale.max(1.0), "{name}: off by {err}");
+            compared += 1;
+        }
+        assert!(compared > 20, "only {compared} parameters had gradients");
+        // Graph-head parameters take part in phase 2.
+        assert!(
+            params
+                .iter()
+                .any(|(n, v)| n.starts_with("graph_embed.")
+                    && both.grads.get(v.as_tensor()).is_some())
+        );
+        Ok(())
+    }
+}
