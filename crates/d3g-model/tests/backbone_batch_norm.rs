@@ -2,7 +2,9 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use d3g_model::batch_norm::{channel_affine, BatchNorm2d, FrozenBatchNorm2d, EPS};
+use d3g_model::batch_norm::{
+    channel_affine, without_running_stats, BatchNorm2d, FrozenBatchNorm2d, EPS,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -294,5 +296,24 @@ fn train_mode_rejects_a_single_value_per_channel() -> Result<()> {
     assert!(bn
         .forward(&tensor(vec![1.0, 2.0], &[1, 2, 1, 1])?, true, false)
         .is_err());
+    Ok(())
+}
+
+#[test]
+fn running_stats_can_be_left_alone_per_thread() -> Result<()> {
+    let (_map, bn) = trainable(&[1.0, 2.0], &[0.0, 0.5])?;
+    let x = tensor(random_vec(2 * 2 * 3 * 3, 9, -2.0, 3.0), &[2, 2, 3, 3])?;
+    let stats = |bn: &BatchNorm2d| -> Result<Vec<f64>> {
+        let mut v = bn.running_mean().to_vec1::<f64>()?;
+        v.extend(bn.running_var().to_vec1::<f64>()?);
+        Ok(v)
+    };
+    let before = stats(&bn)?;
+    let y_frozen = without_running_stats(|| bn.forward(&x, true, false))?;
+    assert_eq!(stats(&bn)?, before, "no update inside without_running_stats");
+    let y = bn.forward(&x, true, false)?;
+    assert_ne!(stats(&bn)?, before, "updates again afterwards");
+    let same = (y - y_frozen)?.abs()?.max_all()?.to_scalar::<f64>()?;
+    assert_eq!(same, 0.0, "the output still uses the batch statistics");
     Ok(())
 }
