@@ -8,6 +8,20 @@ use d3g_cli::commands;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// mimalloc's `mi_option_purge_delay` (the same index in its v2 and v3 headers).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed memory mapped (`MIMALLOC_PURGE_DELAY=-1`) unless the environment says
+/// otherwise: training frees and reallocates tensors of tens of MB every step, and
+/// returning them to the OS made zeroing fresh huge pages a tenth of the step time.
+fn keep_freed_memory() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets one integer option of the allocator this binary links; called once
+        // at start-up, before any other thread exists.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    }
+}
+
 /// D3G: detect the objects in a bin and predict which lies on which, then plan the picks.
 #[derive(Debug, Parser)]
 #[command(name = "d3g", version, about, long_about = None, propagate_version = true)]
@@ -34,6 +48,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     d3g_cli::logging::init(cli.verbose);
     let result = match cli.command {

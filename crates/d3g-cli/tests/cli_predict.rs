@@ -168,7 +168,7 @@ fn unreadable_image_is_named() {
 #[test]
 fn demo_checkpoint_reproduces_its_stored_prediction() {
     let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/demo");
-    let stored = d3g_cli::predict::PredictionFile::load(&demo.join("scene59_1.json")).unwrap();
+    let stored = d3g_cli::predict::PredictionFile::load(&demo.join("scene561_0.json")).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let thresh = stored.score_thresh.to_string();
     let out = d3g(&[
@@ -179,14 +179,15 @@ fn demo_checkpoint_reproduces_its_stored_prediction() {
         dir.path().to_str().unwrap(),
         "--score-thresh",
         &thresh,
-        demo.join("scene59_1.png").to_str().unwrap(),
+        demo.join("scene561_0.png").to_str().unwrap(),
     ]);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let fresh = d3g_cli::predict::PredictionFile::load(&dir.path().join("scene59_1.json")).unwrap();
+    let fresh =
+        d3g_cli::predict::PredictionFile::load(&dir.path().join("scene561_0.json")).unwrap();
     assert_eq!(fresh.objects.len(), stored.objects.len());
     assert!(
         !fresh.objects.is_empty(),
@@ -212,7 +213,7 @@ fn demo_checkpoint_reproduces_its_stored_prediction() {
     let out = d3g(&[
         "plan",
         "--prediction",
-        demo.join("scene59_1.json").to_str().unwrap(),
+        demo.join("scene561_0.json").to_str().unwrap(),
         "--target",
         "0",
         "--json",

@@ -310,7 +310,11 @@ fn running_stats_can_be_left_alone_per_thread() -> Result<()> {
     };
     let before = stats(&bn)?;
     let y_frozen = without_running_stats(|| bn.forward(&x, true, false))?;
-    assert_eq!(stats(&bn)?, before, "no update inside without_running_stats");
+    assert_eq!(
+        stats(&bn)?,
+        before,
+        "no update inside without_running_stats"
+    );
     let y = bn.forward(&x, true, false)?;
     assert_ne!(stats(&bn)?, before, "updates again afterwards");
     let same = (y - y_frozen)?.abs()?.max_all()?.to_scalar::<f64>()?;
