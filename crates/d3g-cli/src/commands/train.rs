@@ -49,7 +49,8 @@ pub struct Args {
     /// Seed of weights, data order and augmentation.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Matrix-kernel threads (sets RAYON_NUM_THREADS; elementwise ops stay at 1).
+    /// Matrix-kernel threads in all, divided among the replicas (sets RAYON_NUM_THREADS;
+    /// elementwise ops stay at 1).
     #[arg(long)]
     pub threads: Option<usize>,
     /// Data-parallel replicas per step (the batch is split among them; default 2).
