@@ -35,25 +35,28 @@ pub struct StepGradients {
     pub grads: GradStore,
 }
 
+impl StepGradients {
+    /// The value of the term `name`, if it was computed (as `LossOutput::term`).
+    pub fn term(&self, name: &str) -> Option<f32> {
+        self.terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v)
+    }
+}
+
 /// The replicas of a data-parallel step: one thread pool per worker.
 pub struct Replicas {
     pools: Vec<rayon::ThreadPool>,
 }
 
 impl Replicas {
-    /// `workers` replicas (at least 1); the matrix-kernel threads (`RAYON_NUM_THREADS`, else
-    /// the available cores) are divided among them, at least one each.
+    /// `workers` replicas (at least 1); the matrix-kernel threads (candle's count:
+    /// `RAYON_NUM_THREADS`, else the physical cores) are divided among them, at least one
+    /// each.
     pub fn new(workers: usize) -> anyhow::Result<Self> {
         let workers = workers.max(1);
         if workers == 1 {
             return Ok(Self { pools: Vec::new() });
         }
-        let total = std::env::var("RAYON_NUM_THREADS")
-            .ok()
-            .and_then(|s| s.parse::<usize>().ok())
-            .filter(|&n| n > 0)
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-        let per_worker = (total / workers).max(1);
+        let per_worker = (candle_core::utils::get_num_threads() / workers).max(1);
         let pools = (0..workers)
             .map(|i| {
                 rayon::ThreadPoolBuilder::new()

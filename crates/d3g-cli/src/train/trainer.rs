@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use super::config::TrainConfig;
 use super::data::{aug_seed, DataOrder};
 use super::phases::{criterion, lr_of, phase_of};
-use super::replicas::{Replicas, StepGradients};
+use super::replicas::Replicas;
 use super::run_dir::{headline, MetricsLog, RunDir};
 use super::{init, progress, synth_cache};
 use crate::checkpoint::{self, ModelCard, Precision};
@@ -340,11 +340,7 @@ impl Session {
             self.state.phase = phase;
             let t0 = Instant::now();
             let samples = self.load_batch(&train)?;
-            let StepGradients {
-                total,
-                terms: loss_terms,
-                grads,
-            } = replicas
+            let step_grads = replicas
                 .gradients(
                     &self.model,
                     &criteria[phase as usize - 1],
@@ -354,15 +350,16 @@ impl Session {
                     self.optim.params(),
                 )
                 .with_context(|| format!("step {}", step + 1))?;
+            let total = step_grads.total;
             let cfg = &self.cfg;
             let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
             let stats = self
                 .optim
-                .step(&grads, |name| lr_of(cfg, step, name), clip)?;
+                .step(&step_grads.grads, |name| lr_of(cfg, step, name), clip)?;
             self.state.step += 1;
             let dt = t0.elapsed().as_secs_f64();
             let mut terms = serde_json::Map::new();
-            for (name, value) in &loss_terms {
+            for (name, value) in &step_grads.terms {
                 terms.insert(name.clone(), serde_json::json!(value));
             }
             log.write(&serde_json::json!({
@@ -373,11 +370,10 @@ impl Session {
             }))?;
             bar.set_position(self.state.step);
             if window.0.elapsed().as_secs_f64() > 2.0 || self.state.step == self.cfg.steps {
-                let term = |name: &str| loss_terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v);
-                let ce = term("loss_ce").unwrap_or(f32::NAN);
-                let l1 = term("loss_bbox").unwrap_or(f32::NAN);
-                let gi = term("loss_giou").unwrap_or(f32::NAN);
-                let gr = term("loss_graph").unwrap_or(0.0);
+                let ce = step_grads.term("loss_ce").unwrap_or(f32::NAN);
+                let l1 = step_grads.term("loss_bbox").unwrap_or(f32::NAN);
+                let gi = step_grads.term("loss_giou").unwrap_or(f32::NAN);
+                let gr = step_grads.term("loss_graph").unwrap_or(0.0);
                 bar.set_message(format!(
                     "p{phase} loss {total:.3} ce {ce:.3} l1 {l1:.3} giou {gi:.3} graph {gr:.3}"
                 ));
