@@ -68,8 +68,10 @@ fn tiny_model_overfits_two_images() {
     // test model keeps the tiny detector with a 32-wide, 2-layer head.
     cfg.model.graph.hidden_dim = 32;
     cfg.model.graph.num_layers = 2;
-    cfg.steps = 1200;
-    cfg.phase1_steps = 400;
+    // 1,200 steps sufficed but only just: one object stayed below the 0.5 score in two of
+    // ten runs whose rounding differed at the 1e-7 level; 1,500 passed every such run.
+    cfg.steps = 1500;
+    cfg.phase1_steps = 500;
     cfg.batch_size = 2;
     // One replica: a share of one image would normalise each batch norm over one image.
     cfg.workers = 1;

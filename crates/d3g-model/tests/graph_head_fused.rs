@@ -101,3 +101,109 @@ fn untracked_inputs_get_no_gradient() -> Result<()> {
     assert!(g.get(&w).is_some());
     Ok(())
 }
+
+/// Sets every variable of `vm` to seeded values (norm weights around 1).
+fn randomise(vm: &candle_nn::VarMap, seed: u64) -> Result<()> {
+    let data = vm.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for (i, name) in names.into_iter().enumerate() {
+        let var = &data[name];
+        let mut t = (randn(var.dims(), seed + i as u64) * 0.3)?;
+        if name.contains("norm") && name.ends_with("weight") {
+            t = (t + 1.0)?;
+        }
+        var.set(&t)?;
+    }
+    Ok(())
+}
+
+/// The fused edge stream (`GraphTransformerLayer::forward`) against the layer in separate
+/// ops (`forward_unfused`): outputs and the gradients of every parameter and both inputs,
+/// with and without layer norm, with the loss on both streams or on one, at a width with
+/// full vector lanes and a tail (F = 40, 2 heads of 20) and with more edge rows (2·17·17
+/// = 578) than one chunk, on 1 and 3 threads.
+#[test]
+fn fused_edge_stream_matches_the_unfused_layer() -> Result<()> {
+    use candle_nn::{VarBuilder, VarMap};
+    use d3g_model::graph_head::{EdgeInit, GraphHeadConfig, GraphTransformerLayer};
+    let (b, n, f) = (2, 17, 40);
+    for layer_norm in [true, false] {
+        let cfg = GraphHeadConfig {
+            in_dim: f,
+            hidden_dim: f,
+            num_heads: 2,
+            num_layers: 1,
+            edge_init: EdgeInit::Concat,
+            layer_norm,
+            dropout: 0.0,
+        };
+        let vm = VarMap::new();
+        let layer = GraphTransformerLayer::new(
+            &cfg,
+            VarBuilder::from_varmap(&vm, candle_core::DType::F64, &Device::Cpu),
+        )?;
+        randomise(&vm, 50)?;
+        let h = Var::from_tensor(&randn(&[b, n, f], 1))?;
+        let e = Var::from_tensor(&randn(&[b, n, n, f], 2))?;
+        let (mh, me) = (randn(&[b, n, f], 3), randn(&[b, n, n, f], 4));
+        let mut vars: Vec<(String, Tensor)> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        vars.push(("input h".into(), h.as_tensor().clone()));
+        vars.push(("input e".into(), e.as_tensor().clone()));
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            for (on_h, on_e) in [(true, true), (true, false), (false, true)] {
+                let run =
+                    |fused: bool| -> Result<(Tensor, Tensor, candle_core::backprop::GradStore)> {
+                        pool.install(|| {
+                            let (ho, eo) = if fused {
+                                layer.forward(&h, &e, true)?
+                            } else {
+                                layer.forward_unfused(&h, &e, true)?
+                            };
+                            let mut loss =
+                                Tensor::zeros((), candle_core::DType::F64, &Device::Cpu)?;
+                            if on_h {
+                                loss = (loss + (&ho * &mh)?.sum_all()?)?;
+                            }
+                            if on_e {
+                                loss = (loss + (&eo * &me)?.sum_all()?)?;
+                            }
+                            let grads = loss.backward()?;
+                            Ok((ho, eo, grads))
+                        })
+                    };
+                let (hf, ef, gf) = run(true)?;
+                let (hu, eu, gu) = run(false)?;
+                let what = format!(
+                    "layer_norm {layer_norm}, {threads} threads, loss on h {on_h} e {on_e}"
+                );
+                assert!(max_diff(&hf, &hu) < 1e-10, "h differs ({what})");
+                assert!(max_diff(&ef, &eu) < 1e-10, "e differs ({what})");
+                for (name, v) in &vars {
+                    // A parameter the loss does not reach has no gradient in the unfused
+                    // layer and a zero one in the fused op (its parameters travel together).
+                    let zero = v.zeros_like()?;
+                    let a = gf.get(v).unwrap_or(&zero);
+                    let c = gu.get(v).unwrap_or(&zero);
+                    let d = max_diff(a, c);
+                    assert!(d < 1e-9, "gradient of {name} differs by {d} ({what})");
+                    assert!(
+                        gu.get(v).is_none() || gf.get(v).is_some(),
+                        "fused op lost the gradient of {name} ({what})"
+                    );
+                }
+            }
+        }
+    }
+    Ok(())
+}

@@ -11,9 +11,10 @@
 //! 5. `FFN_*_layer1` (F→2F), ReLU, dropout, `FFN_*_layer2` (2F→F), residual, `norm2_*`.
 //!
 //! Norms are LayerNorm (eps 1e-5) as the head builds them, or identity with
-//! `layer_norm: false`.
+//! `layer_norm: false`. On the CPU without active dropout, steps 1–5 of the edge stream run
+//! as one op ([`fused::edge_stream`]); the node stream always runs in candle ops.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{DType, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use super::fused;
@@ -49,6 +50,12 @@ impl Linear {
         fused::linear(x, &self.weight, self.bias.as_ref(), None, false)
     }
 
+    fn bias(&self) -> Result<&Tensor> {
+        self.bias
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg("linear layer without bias".into()))
+    }
+
     pub(crate) fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
         fused::linear(x, &self.weight, self.bias.as_ref(), None, true)
     }
@@ -78,6 +85,10 @@ impl Norm {
             Some((w, b)) => fused::layer_norm(x, w, b, LN_EPS),
             None => Ok(x.clone()),
         }
+    }
+
+    fn params(&self) -> Option<(&Tensor, &Tensor)> {
+        self.0.as_ref().map(|(w, b)| (w, b))
     }
 }
 
@@ -116,24 +127,33 @@ impl MultiHeadAttentionLayer {
 
     /// `h: (B, N, F)`, `e: (B, N, N, F)` → `(h_out (B, N, F), e_out (B, N, N, F))`.
     pub fn forward(&self, h: &Tensor, e: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (b, n, f) = h.dims3()?;
+        let (b, n, _) = h.dims3()?;
         let (s, z) = (self.num_heads, self.head_dim);
         let q = self.q.forward(h)?;
         let k = self.k.forward(h)?;
-        let v = self.v.forward(h)?;
         let p = self.proj_e.forward(e)?;
-        let e_out = fused::pairwise_score(&q, &k, &p, 1.0 / (z as f64).sqrt())?;
-        // Σ over the channels of each head: (B, Ni, Nj, S) -> (B, S, Ni, Nj).
-        let score = e_out
-            .reshape((b, n, n, s, z))?
-            .sum(4)?
-            .permute((0, 3, 1, 2))?;
-        let score = score.clamp(-5f32, 5f32)?;
+        let e_out = fused::pairwise_score(&q, &k, &p, self.scale())?;
+        // Σ over the channels of each head.
+        let sums = e_out.reshape((b, n, n, s, z))?.sum(4)?;
+        Ok((self.attend(h, &sums)?, e_out))
+    }
+
+    /// `1/√z`, the score's scale.
+    fn scale(&self) -> f64 {
+        1.0 / (self.head_dim as f64).sqrt()
+    }
+
+    /// `h_out` from the per-head score sums `(B, Ni, Nj, S)`: softmax over i of the clamped
+    /// sums, applied to `V(h)`.
+    fn attend(&self, h: &Tensor, sums: &Tensor) -> Result<Tensor> {
+        let (b, n, f) = h.dims3()?;
+        let (s, z) = (self.num_heads, self.head_dim);
+        let score = sums.permute((0, 3, 1, 2))?.clamp(-5f32, 5f32)?;
         // Normalised over i (dim 2), exactly as `softmax(score, dim=2)` in the reference.
         let attn = crate::ops::softmax(&score, D::Minus2)?;
+        let v = self.v.forward(h)?;
         let v = v.reshape((b, n, s, z))?.transpose(1, 2)?.contiguous()?;
-        let h_out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, f))?;
-        Ok((h_out, e_out))
+        attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, f))
     }
 }
 
@@ -177,25 +197,61 @@ impl GraphTransformerLayer {
     }
 
     /// `h: (B, N, F)`, `e: (B, N, N, F)` → updated `(h, e)`; dropout only when `train`.
+    ///
+    /// On the CPU, without active dropout, the edge stream runs as one fused op
+    /// ([`fused::edge_stream`]); otherwise as [`Self::forward_unfused`].
     pub fn forward(&self, h: &Tensor, e: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let dropout_active = train && self.dropout > 0.0;
+        let fusable = e.device().is_cpu()
+            && matches!(e.dtype(), DType::F32 | DType::F64)
+            && e.elem_count() > 0;
+        if dropout_active || !fusable {
+            return self.forward_unfused(h, e, train);
+        }
+        let att = &self.attention;
+        let q = att.q.forward(h)?;
+        let k = att.k.forward(h)?;
+        let weights = fused::EdgeStreamWeights {
+            proj_e: &att.proj_e.weight,
+            o_e: (&self.o_e.weight, self.o_e.bias()?),
+            norm1: self.norm1_e.params(),
+            ffn1: (&self.ffn_e_layer1.weight, self.ffn_e_layer1.bias()?),
+            ffn2: (&self.ffn_e_layer2.weight, self.ffn_e_layer2.bias()?),
+            norm2: self.norm2_e.params(),
+        };
+        let (e2, sums) =
+            fused::edge_stream(e, &q, &k, &weights, att.num_heads, att.scale(), LN_EPS)?;
+        let h2 = self.node_update(h, &att.attend(h, &sums)?, train)?;
+        Ok((h2, e2))
+    }
+
+    /// The layer in separate ops (each fused kernel on its own), with dropout: the path
+    /// for training with dropout and for other devices, and the fused path's reference.
+    pub fn forward_unfused(&self, h: &Tensor, e: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let p = self.dropout;
         let (h_attn, e_attn) = self.attention.forward(h, e)?;
-        let h_attn = dropout(&h_attn, p, train)?;
+        let h2 = self.node_update(h, &h_attn, train)?;
         let e_attn = dropout(&e_attn, p, train)?;
-        let h1 = self
-            .norm1_h
-            .forward(&self.o_h.forward_residual(&h_attn, h)?)?;
         let e1 = self
             .norm1_e
             .forward(&self.o_e.forward_residual(&e_attn, e)?)?;
-        let h2 = dropout(&self.ffn_h_layer1.forward_relu(&h1)?, p, train)?;
-        let h2 = self
-            .norm2_h
-            .forward(&self.ffn_h_layer2.forward_residual(&h2, &h1)?)?;
         let e2 = dropout(&self.ffn_e_layer1.forward_relu(&e1)?, p, train)?;
         let e2 = self
             .norm2_e
             .forward(&self.ffn_e_layer2.forward_residual(&e2, &e1)?)?;
         Ok((h2, e2))
+    }
+
+    /// The node stream after the attention: dropout, `O_h`, residual, `norm1_h`, FFN,
+    /// residual, `norm2_h`.
+    fn node_update(&self, h: &Tensor, h_attn: &Tensor, train: bool) -> Result<Tensor> {
+        let p = self.dropout;
+        let h_attn = dropout(h_attn, p, train)?;
+        let h1 = self
+            .norm1_h
+            .forward(&self.o_h.forward_residual(&h_attn, h)?)?;
+        let h2 = dropout(&self.ffn_h_layer1.forward_relu(&h1)?, p, train)?;
+        self.norm2_h
+            .forward(&self.ffn_h_layer2.forward_residual(&h2, &h1)?)
     }
 }

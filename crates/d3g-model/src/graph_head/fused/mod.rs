@@ -11,14 +11,19 @@
 //!   attention score, computed by indexing `q` and `k` directly (no repeated copies).
 //! - [`layer_norm`]: the last-dimension layer norm; the backward recomputes the row
 //!   statistics from the saved input instead of storing them.
+//! - [`edge_stream`]: the whole edge stream of a layer (`proj_e`, score, `O_e`, norms, FFN)
+//!   in one op, row chunk by row chunk, so that none of its big intermediates goes
+//!   through candle's gradient store. The layer uses it whenever dropout is inactive.
 //!
 //! On other devices each function falls back to plain candle ops (same maths, autograd
 //! derived), so the model still runs with the `cuda` feature.
 
+mod edge_stream;
 mod linear;
 mod norm;
 mod pairwise;
 
+pub use edge_stream::{edge_stream, EdgeStreamWeights};
 pub use linear::{linear, linear_plain};
 pub use norm::layer_norm;
 pub use pairwise::{pairwise_score, pairwise_score_plain};
