@@ -8,9 +8,9 @@
 //! fused kernel, which drops gradients), dropout acts on the attention weights in training.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
-use crate::mlp::xavier;
+use crate::mlp::{xavier, Linear};
 use crate::ops;
 
 /// Multi-head attention with torch's parameter layout.

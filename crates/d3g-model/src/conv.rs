@@ -51,7 +51,7 @@ impl Default for Conv2dConfig {
 pub enum ConvParallelism {
     /// One image per task, each gemm single-threaded.
     Batch,
-    /// Images one after another, each gemm parallel over `get_num_threads()` threads and
+    /// Images one after another, each gemm parallel over the rayon pool's threads and
     /// im2col / col2im parallel over channels (the default).
     #[default]
     Gemm,
@@ -474,7 +474,7 @@ fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParalleli
     match par {
         ConvParallelism::Gemm => partial(0..g.b, gemm_par(par)),
         ConvParallelism::Batch => {
-            let tasks = candle_core::utils::get_num_threads().clamp(1, g.b.max(1));
+            let tasks = rayon::current_num_threads().clamp(1, g.b.max(1));
             let per = g.b.div_ceil(tasks);
             let parts: Vec<Vec<T>> = (0..tasks)
                 .into_par_iter()

@@ -10,7 +10,9 @@
 //! box refinement ([`crate::query_selection`]).
 
 use candle_core::{Module, Result as CResult, Tensor};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
+
+use crate::mlp::Linear;
 
 use crate::backbone::Backbone;
 use crate::config::{DetrConfig, QuerySelection};

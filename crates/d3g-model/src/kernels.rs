@@ -4,9 +4,13 @@
 use candle_core::WithDType;
 use gemm::Parallelism;
 
-/// `gemm` parallelism from candle's thread count (`RAYON_NUM_THREADS`): none for one thread.
+/// `gemm` parallelism over the threads of the current rayon pool (the global pool has
+/// `RAYON_NUM_THREADS`, a training replica's its own share): none for one thread.
+///
+/// Not `candle_core::utils::get_num_threads`, which re-reads the environment (and without
+/// `RAYON_NUM_THREADS`, `/proc/cpuinfo`) on every call: ~4 % of a training step.
 pub(crate) fn gemm_parallelism() -> Parallelism {
-    match candle_core::utils::get_num_threads() {
+    match rayon::current_num_threads() {
         0 | 1 => Parallelism::None,
         n => Parallelism::Rayon(n),
     }

@@ -5,7 +5,51 @@
 //! `layers.{0,1,…}` so `bbox_embed.layers.0.weight` loads without renaming.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
+
+use crate::graph_head::fused;
+
+/// `nn.Linear`: `y = x·Wᵀ + b`, computed by the fused CPU op ([`fused::linear`]: one gemm
+/// with the bias, a backward without broadcast reductions) and by plain candle ops on
+/// other devices.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// `weight` `(out, in)`, `bias` `(out)`.
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+
+    /// The weight `(out, in)`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias, if any.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
+    /// `relu(self(x))`, fused.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        fused::linear(x, &self.weight, self.bias.as_ref(), None, true)
+    }
+
+    /// `residual + self(x)`, fused.
+    pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        fused::linear(x, &self.weight, self.bias.as_ref(), Some(residual), false)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        fused::linear(x, &self.weight, self.bias.as_ref(), None, false)
+    }
+}
 
 /// `nn.Linear(in_dim, out_dim)` with PyTorch's default initialisation
 /// (weight and bias uniform in `±1/sqrt(in_dim)`).

@@ -45,8 +45,10 @@ impl LayerNorm {
 }
 
 impl Module for LayerNorm {
+    /// The fused CPU op ([`crate::graph_head::fused::layer_norm`]), which falls back to
+    /// [`layer_norm`] elsewhere.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        layer_norm(x, &self.weight, &self.bias, self.eps)
+        crate::graph_head::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 

@@ -25,7 +25,9 @@
 //! `decoder.ref_point_head.layers.{0,1}.*`. `query_embed.weight` does not exist in this mode.
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
+
+use crate::mlp::Linear;
 
 use crate::mlp::{linear, Mlp};
 use crate::ops::{self, LayerNorm};

@@ -10,7 +10,9 @@
 //! also `transformer.encoder.norm`. Tensors are batch-first `(B, L, d)`.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::mlp::Linear;
 
 use crate::attention::MultiheadAttention;
 use crate::mlp::linear_xavier;

@@ -121,8 +121,15 @@ impl Args {
 /// RAYON_NUM_THREADS; the elementwise pool spin-waits, so it stays at 1 unless set).
 fn configure_threads(threads: Option<usize>) {
     // SAFETY (edition 2021: safe API): called before any other thread is started.
-    if let Some(n) = threads {
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    match threads {
+        Some(n) => std::env::set_var("RAYON_NUM_THREADS", n.to_string()),
+        // candle looks the count up again for every matrix product, from /proc/cpuinfo
+        // when the variable is unset; resolve it once.
+        None if std::env::var_os("RAYON_NUM_THREADS").is_none() => std::env::set_var(
+            "RAYON_NUM_THREADS",
+            candle_core::utils::get_num_threads().to_string(),
+        ),
+        None => {}
     }
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         std::env::set_var("CANDLE_NUM_THREADS", "1");

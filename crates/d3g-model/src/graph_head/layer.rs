@@ -14,56 +14,35 @@
 //! `layer_norm: false`. On the CPU without active dropout, steps 1–5 of the edge stream run
 //! as one op ([`fused::edge_stream`]); the node stream always runs in candle ops.
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use super::fused;
 use super::GraphHeadConfig;
+use crate::mlp::Linear;
 
 /// `torch.nn.LayerNorm`'s default epsilon.
 const LN_EPS: f64 = 1e-5;
 
-/// `nn.Linear` parameters, applied through the fused kernels.
-#[derive(Debug, Clone)]
-pub(crate) struct Linear {
-    weight: Tensor,
-    bias: Option<Tensor>,
+/// `nn.Linear(in_dim, out_dim)` (with a bias if `bias`) under `vb`, initialised like
+/// PyTorch (uniform in ±1/√in).
+pub(crate) fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
+    let init = Init::Uniform {
+        lo: -bound,
+        up: bound,
+    };
+    let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
+    let bias = bias
+        .then(|| vb.get_with_hints(out_dim, "bias", init))
+        .transpose()?;
+    Ok(Linear::new(weight, bias))
 }
 
-impl Linear {
-    /// Loads `weight` `(out, in)` and, if `bias`, `bias` `(out)`; initialised like PyTorch
-    /// (uniform in ±1/√in).
-    pub(crate) fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
-        let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
-        let init = Init::Uniform {
-            lo: -bound,
-            up: bound,
-        };
-        let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
-        let bias = bias
-            .then(|| vb.get_with_hints(out_dim, "bias", init))
-            .transpose()?;
-        Ok(Self { weight, bias })
-    }
-
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        fused::linear(x, &self.weight, self.bias.as_ref(), None, false)
-    }
-
-    fn bias(&self) -> Result<&Tensor> {
-        self.bias
-            .as_ref()
-            .ok_or_else(|| candle_core::Error::Msg("linear layer without bias".into()))
-    }
-
-    pub(crate) fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        fused::linear(x, &self.weight, self.bias.as_ref(), None, true)
-    }
-
-    /// `residual + self(x)`, fused.
-    pub(crate) fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        fused::linear(x, &self.weight, self.bias.as_ref(), Some(residual), false)
-    }
+/// The bias of a layer built with one.
+fn bias_of(l: &Linear) -> Result<&Tensor> {
+    l.bias()
+        .ok_or_else(|| candle_core::Error::Msg("linear layer without bias".into()))
 }
 
 /// `nn.LayerNorm(F)` or `nn.Identity()`.
@@ -116,10 +95,10 @@ impl MultiHeadAttentionLayer {
     pub fn new(cfg: &GraphHeadConfig, vb: VarBuilder) -> Result<Self> {
         let f = cfg.hidden_dim;
         Ok(Self {
-            q: Linear::new(f, f, false, vb.pp("Q"))?,
-            k: Linear::new(f, f, false, vb.pp("K"))?,
-            v: Linear::new(f, f, false, vb.pp("V"))?,
-            proj_e: Linear::new(f, f, false, vb.pp("proj_e"))?,
+            q: linear(f, f, false, vb.pp("Q"))?,
+            k: linear(f, f, false, vb.pp("K"))?,
+            v: linear(f, f, false, vb.pp("V"))?,
+            proj_e: linear(f, f, false, vb.pp("proj_e"))?,
             num_heads: cfg.num_heads,
             head_dim: f / cfg.num_heads.max(1),
         })
@@ -182,14 +161,14 @@ impl GraphTransformerLayer {
         let ln = cfg.layer_norm;
         Ok(Self {
             attention: MultiHeadAttentionLayer::new(cfg, vb.pp("attention"))?,
-            o_h: Linear::new(f, f, true, vb.pp("O_h"))?,
-            o_e: Linear::new(f, f, true, vb.pp("O_e"))?,
+            o_h: linear(f, f, true, vb.pp("O_h"))?,
+            o_e: linear(f, f, true, vb.pp("O_e"))?,
             norm1_h: Norm::new(f, ln, vb.pp("norm1_h"))?,
             norm1_e: Norm::new(f, ln, vb.pp("norm1_e"))?,
-            ffn_h_layer1: Linear::new(f, 2 * f, true, vb.pp("FFN_h_layer1"))?,
-            ffn_h_layer2: Linear::new(2 * f, f, true, vb.pp("FFN_h_layer2"))?,
-            ffn_e_layer1: Linear::new(f, 2 * f, true, vb.pp("FFN_e_layer1"))?,
-            ffn_e_layer2: Linear::new(2 * f, f, true, vb.pp("FFN_e_layer2"))?,
+            ffn_h_layer1: linear(f, 2 * f, true, vb.pp("FFN_h_layer1"))?,
+            ffn_h_layer2: linear(2 * f, f, true, vb.pp("FFN_h_layer2"))?,
+            ffn_e_layer1: linear(f, 2 * f, true, vb.pp("FFN_e_layer1"))?,
+            ffn_e_layer2: linear(2 * f, f, true, vb.pp("FFN_e_layer2"))?,
             norm2_h: Norm::new(f, ln, vb.pp("norm2_h"))?,
             norm2_e: Norm::new(f, ln, vb.pp("norm2_e"))?,
             dropout: cfg.dropout,
@@ -212,11 +191,11 @@ impl GraphTransformerLayer {
         let q = att.q.forward(h)?;
         let k = att.k.forward(h)?;
         let weights = fused::EdgeStreamWeights {
-            proj_e: &att.proj_e.weight,
-            o_e: (&self.o_e.weight, self.o_e.bias()?),
+            proj_e: att.proj_e.weight(),
+            o_e: (self.o_e.weight(), bias_of(&self.o_e)?),
             norm1: self.norm1_e.params(),
-            ffn1: (&self.ffn_e_layer1.weight, self.ffn_e_layer1.bias()?),
-            ffn2: (&self.ffn_e_layer2.weight, self.ffn_e_layer2.bias()?),
+            ffn1: (self.ffn_e_layer1.weight(), bias_of(&self.ffn_e_layer1)?),
+            ffn2: (self.ffn_e_layer2.weight(), bias_of(&self.ffn_e_layer2)?),
             norm2: self.norm2_e.params(),
         };
         let (e2, sums) =

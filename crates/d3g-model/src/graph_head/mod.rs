@@ -29,7 +29,8 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use layer::Linear;
+use crate::mlp::Linear;
+use candle_core::Module;
 pub use layer::{GraphTransformerLayer, MultiHeadAttentionLayer};
 
 /// How the initial edge features are built from the two edge projections.
@@ -203,14 +204,14 @@ impl GraphHead {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let cls = vb.pp("edge_cls").pp("layers");
         Ok(Self {
-            proj_e1: Linear::new(f0, fe, true, vb.pp("proj_e1"))?,
-            proj_e2: Linear::new(f0, fe, true, vb.pp("proj_e2"))?,
-            proj_node_input: Linear::new(f0, f, true, vb.pp("proj_node_input"))?,
+            proj_e1: layer::linear(f0, fe, true, vb.pp("proj_e1"))?,
+            proj_e2: layer::linear(f0, fe, true, vb.pp("proj_e2"))?,
+            proj_node_input: layer::linear(f0, f, true, vb.pp("proj_node_input"))?,
             graph_transformer_layers: layers,
             edge_cls: [
-                Linear::new(f, f / 2, true, cls.pp(0))?,
-                Linear::new(f / 2, f / 2, true, cls.pp(1))?,
-                Linear::new(f / 2, 1, true, cls.pp(2))?,
+                layer::linear(f, f / 2, true, cls.pp(0))?,
+                layer::linear(f / 2, f / 2, true, cls.pp(1))?,
+                layer::linear(f / 2, 1, true, cls.pp(2))?,
             ],
             cfg: cfg.clone(),
         })
