@@ -7,7 +7,8 @@ use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, Criterion};
 use d3g_model::backbone::Backbone;
-use d3g_model::config::D3gConfig;
+use d3g_model::backbone::{BackboneConfig, BackboneKind};
+use d3g_model::config::{D3gConfig, QuerySelection};
 use d3g_model::d3g::{D3g, D3gOutput};
 
 #[global_allocator]
@@ -82,7 +83,59 @@ fn bench_detr(c: &mut Criterion) {
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
-    drop((model, model8, backbone, x));
+    drop((model, model8, backbone));
+
+    // The model of issue 4's speed goal, as `scripts/torch_small_detr_bench.py` builds it in
+    // PyTorch: ResNet-18 to layer3 (stride 16, trainable batch norm), d=128, 8 heads, FFN
+    // 512, 2+2 layers, 16 learned queries, graph head F=128 S=2 L=2 on both decoder layers.
+    let mut issue = D3gConfig::cpu_small();
+    issue.detr.backbone = BackboneConfig {
+        kind: BackboneKind::ResNet18,
+        stride16: true,
+        frozen_bn: false,
+    };
+    issue.detr.num_queries = 16;
+    issue.detr.query_selection = QuerySelection::Learned;
+    let model = build(&issue);
+    group.bench_function("issue_small/forward_backward/B8_128", |b| {
+        b.iter(|| {
+            let out = model.forward(&x, true, true).unwrap();
+            surrogate_loss(&out).unwrap().backward().unwrap()
+        })
+    });
+    // The same step as the trainer runs it (`d3g train --workers 2`): two halves of the
+    // batch side by side, each on a single-thread pool, gradients summed.
+    let halves = [x.narrow(0, 0, 4).unwrap(), x.narrow(0, 4, 4).unwrap()];
+    let pools: Vec<rayon::ThreadPool> = (0..2)
+        .map(|_| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .unwrap()
+        })
+        .collect();
+    group.bench_function("issue_small/forward_backward_2replicas/B8_128", |b| {
+        b.iter(|| {
+            let grads: Vec<_> = std::thread::scope(|sc| {
+                let jobs: Vec<_> = halves
+                    .iter()
+                    .zip(&pools)
+                    .map(|(half, pool)| {
+                        let model = &model;
+                        sc.spawn(move || {
+                            pool.install(|| {
+                                let out = model.forward(half, true, true).unwrap();
+                                surrogate_loss(&out).unwrap().backward().unwrap()
+                            })
+                        })
+                    })
+                    .collect();
+                jobs.into_iter().map(|j| j.join().unwrap()).collect()
+            });
+            grads
+        })
+    });
+    drop((model, x));
 
     let cfg = D3gConfig::detr_r50();
     let model = build(&cfg);

@@ -296,7 +296,7 @@ struct EdgeStreamOp {
     state: Shared,
 }
 
-/// `v.len()` uninitialised values, to be written (every one) before [`assume_init`].
+/// `len` uninitialised values, every one to be written before [`assume_init`].
 fn uninit<T>(len: usize) -> Vec<MaybeUninit<T>> {
     let mut v = Vec::with_capacity(len);
     // SAFETY: `MaybeUninit` needs no initialisation.
@@ -469,6 +469,68 @@ fn ln_row_bwd<T: WithDType>(
     }
 }
 
+/// `dst = residual + bias`, row by row (rows of `bias.len()`).
+#[inline(always)]
+fn residual_plus_bias<T: WithDType>(dst: &mut [T], residual: &[T], bias: &[T]) {
+    let f = bias.len();
+    for (d, r) in dst.chunks_exact_mut(f).zip(residual.chunks_exact(f)) {
+        for c in 0..f {
+            d[c] = r[c] + bias[c];
+        }
+    }
+}
+
+/// `y = norm(x)` row by row — layer norm with `(weight, bias)`, recording each row's mean
+/// and `1/std` at `stats[row·STATS + at..]`, or the identity without layer norm.
+#[inline(always)]
+fn norm_rows<T: WithDType>(
+    d: &Dims,
+    x: &[T],
+    (g, b): (&[T], &[T]),
+    y: &mut [T],
+    (stats, at): (&mut [T], usize),
+) {
+    if !d.layer_norm {
+        y.copy_from_slice(x);
+        return;
+    }
+    let f = d.f;
+    let rows = x.chunks_exact(f).zip(y.chunks_exact_mut(f));
+    for ((xr, yr), st) in rows.zip(stats.chunks_exact_mut(STATS)) {
+        let (mean, rstd) = ln_row(xr, g, b, d.eps, yr);
+        st[at] = mean;
+        st[at + 1] = rstd;
+    }
+}
+
+/// [`ln_row_bwd`] over the rows of `x`, whose statistics sit at `stats[row·STATS + at..]`;
+/// `norm` is the weight and the accumulators of its weight and bias gradients.
+#[inline(always)]
+fn ln_rows_bwd<T: WithDType>(
+    x: &[T],
+    (stats, at): (&[T], usize),
+    (g, (dg, db)): (&[T], (&mut [T], &mut [T])),
+    dy: &[T],
+    xh: &mut [T],
+    dx: &mut [T],
+) {
+    let f = g.len();
+    for (t, st) in stats.chunks_exact(STATS).enumerate() {
+        let r = t * f..(t + 1) * f;
+        let (mean, rstd) = (st[at], st[at + 1]);
+        ln_row_bwd(
+            &x[r.clone()],
+            (mean, rstd),
+            g,
+            &dy[r.clone()],
+            xh,
+            &mut dx[r],
+            dg,
+            db,
+        );
+    }
+}
+
 #[inline(always)]
 fn add_rows<T: WithDType>(acc: &mut [T], rows: &[T]) {
     for row in rows.chunks(acc.len()) {
@@ -572,52 +634,20 @@ fn forward_worker_body<T: WithDType>(d: &Dims, pr: &Params<T>, e: &[T], qk: &[T]
             for (hd, out) in sums[t * d.heads..(t + 1) * d.heads].iter_mut().enumerate() {
                 *out = sum(&st[hd * z..(hd + 1) * z]);
             }
-            let (ut, et, bo) = (
-                &mut u[t * f..(t + 1) * f],
-                &ec[t * f..(t + 1) * f],
-                &pr.b_o[..f],
-            );
-            for c in 0..f {
-                ut[c] = et[c] + bo[c];
-            }
         }
+        residual_plus_bias(u, ec, pr.b_o);
         gemm((m, f, f), u, f, true, (s, f, 1), (pr.w_o, 1, f));
-        for t in 0..m {
-            let (ut, e1t) = (&u[t * f..(t + 1) * f], &mut e1[t * f..(t + 1) * f]);
-            if d.layer_norm {
-                let (mean, rstd) = ln_row(ut, pr.g1, pr.be1, d.eps, e1t);
-                stats[t * STATS..t * STATS + 2].copy_from_slice(&[mean, rstd]);
-            } else {
-                e1t.copy_from_slice(ut);
-            }
-            fh[t * h..(t + 1) * h].copy_from_slice(pr.b1);
-        }
+        norm_rows(d, u, (pr.g1, pr.be1), e1, (stats, 0));
+        fh.chunks_mut(h).for_each(|row| row.copy_from_slice(pr.b1));
         gemm((m, h, f), fh, h, true, (e1, f, 1), (pr.w1, 1, f));
         fh.iter_mut().for_each(|x| {
             if *x < T::zero() {
                 *x = T::zero()
             }
         });
-        for t in 0..m {
-            let (vt, e1t, b2) = (
-                &mut v[t * f..(t + 1) * f],
-                &e1[t * f..(t + 1) * f],
-                &pr.b2[..f],
-            );
-            for c in 0..f {
-                vt[c] = e1t[c] + b2[c];
-            }
-        }
+        residual_plus_bias(v, e1, pr.b2);
         gemm((m, f, h), v, f, true, (fh, h, 1), (pr.w2, 1, h));
-        for t in 0..m {
-            let (vt, e2t) = (&v[t * f..(t + 1) * f], &mut e2[t * f..(t + 1) * f]);
-            if d.layer_norm {
-                let (mean, rstd) = ln_row(vt, pr.g2, pr.be2, d.eps, e2t);
-                stats[t * STATS + 2..t * STATS + 4].copy_from_slice(&[mean, rstd]);
-            } else {
-                e2t.copy_from_slice(vt);
-            }
-        }
+        norm_rows(d, v, (pr.g2, pr.be2), e2, (stats, 2));
         write(&mut e2_out[lo * f..hi * f], e2);
         write(&mut sums_out[lo * d.heads..hi * d.heads], sums);
         if let Some([sp, ss, su, sf, sv, sst]) = saved.as_mut() {
@@ -910,27 +940,15 @@ fn backward_worker_body<T: WithDType>(
             &sv[rf.clone()],
         );
         let fc = &sf[start * h..end * h];
+        let stc = &sst[start * STATS..end * STATS];
         let ap = &mut acc.params;
         // norm2_e
         match inp.edges_grad {
             Some(g) => {
                 let gc = &g[rf.clone()];
                 if d.layer_norm {
-                    let (dg, db) = two_mut(ap, g2.clone(), be2.clone());
-                    for t in 0..m {
-                        let r = t * f..(t + 1) * f;
-                        let st = &sst[(start + t) * STATS..(start + t + 1) * STATS];
-                        ln_row_bwd(
-                            &vc[r.clone()],
-                            (st[2], st[3]),
-                            pr.g2,
-                            &gc[r.clone()],
-                            &mut xh,
-                            &mut dv[r],
-                            dg,
-                            db,
-                        );
-                    }
+                    let norm = (pr.g2, two_mut(ap, g2.clone(), be2.clone()));
+                    ln_rows_bwd(vc, (stc, 2), norm, gc, &mut xh, dv);
                 } else {
                     dv.copy_from_slice(gc);
                 }
@@ -957,7 +975,7 @@ fn backward_worker_body<T: WithDType>(
         let e1: &[T] = if d.layer_norm {
             for t in 0..m {
                 let r = t * f..(t + 1) * f;
-                let st = &sst[(start + t) * STATS..(start + t + 1) * STATS];
+                let st = &stc[t * STATS..(t + 1) * STATS];
                 ln_apply(&uc[r.clone()], (st[0], st[1]), pr.g1, pr.be1, &mut e1[r]);
             }
             e1
@@ -977,21 +995,8 @@ fn backward_worker_body<T: WithDType>(
         gemm((m, f, h), de1, f, true, (dz, h, 1), (pr.w1, f, 1));
         // norm1_e
         if d.layer_norm {
-            let (dg, db) = two_mut(ap, g1.clone(), be1.clone());
-            for t in 0..m {
-                let r = t * f..(t + 1) * f;
-                let st = &sst[(start + t) * STATS..(start + t + 1) * STATS];
-                ln_row_bwd(
-                    &uc[r.clone()],
-                    (st[0], st[1]),
-                    pr.g1,
-                    &de1[r.clone()],
-                    &mut xh,
-                    &mut du[r],
-                    dg,
-                    db,
-                );
-            }
+            let norm = (pr.g1, two_mut(ap, g1.clone(), be1.clone()));
+            ln_rows_bwd(uc, (stc, 0), norm, de1, &mut xh, du);
         } else {
             du.copy_from_slice(de1);
         }

@@ -1,7 +1,8 @@
-//! Fused CPU kernels for the dense graph transformer, with hand-written backward passes.
+//! Fused CPU kernels for the dense graph transformer, with hand-written backward passes
+//! (the detector's linear layers and layer norms use the first and third as well).
 //!
 //! The edge stream of a D3G layer works on `B·N·N` rows of `F` features (80 000 × 256 for
-//! B = 8, N = 100), so every elementwise pass and every extra saved tensor counts. Three
+//! B = 8, N = 100), so every elementwise pass and every extra saved tensor counts. Four
 //! custom ops cover the hot parts:
 //!
 //! - [`linear`]: `y = x·Wᵀ + b (+ residual)`, optionally followed by ReLU, as one `gemm`
@@ -15,8 +16,9 @@
 //!   in one op, row chunk by row chunk, so that none of its big intermediates goes
 //!   through candle's gradient store. The layer uses it whenever dropout is inactive.
 //!
-//! On other devices each function falls back to plain candle ops (same maths, autograd
-//! derived), so the model still runs with the `cuda` feature.
+//! On other devices (and dtypes other than f32 / f64) `linear`, `pairwise_score` and
+//! `layer_norm` fall back to plain candle ops (same maths, autograd derived), and the layer
+//! does not call `edge_stream`, so the model still runs with the `cuda` feature.
 
 mod edge_stream;
 mod linear;
