@@ -24,13 +24,12 @@ pub mod fused;
 pub mod layer;
 pub mod parity;
 
-use candle_core::Tensor;
+use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 use crate::mlp::Linear;
-use candle_core::Module;
 pub use layer::{GraphTransformerLayer, MultiHeadAttentionLayer};
 
 /// How the initial edge features are built from the two edge projections.
