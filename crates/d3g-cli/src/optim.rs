@@ -10,8 +10,9 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use anyhow::{bail, Context};
-use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
+use candle_core::{backprop::GradStore, DType, Device, Storage, Tensor, Var};
 use candle_nn::VarMap;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Hyper-parameters of AdamW (PyTorch names and defaults, DETR's weight decay).
@@ -70,6 +71,112 @@ struct Moments {
     exp_avg: Tensor,
     exp_avg_sq: Tensor,
     step: u64,
+}
+
+/// The scalars of one parameter's AdamW update.
+#[derive(Debug, Clone, Copy)]
+struct Coeffs {
+    clip: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    /// `lr / (1 - beta1^t)`.
+    lr_bc1: f64,
+    /// `1 / (1 - beta2^t)`.
+    inv_bc2: f64,
+    /// `1 - lr · weight_decay`.
+    decay: f64,
+}
+
+/// `[param, exp_avg, exp_avg_sq]` after one AdamW step of `param` with gradient `grad`.
+///
+/// On the CPU in f32 this is one pass over the four buffers ([`update_f32`]) instead of a
+/// dozen tensor ops (each a pass and an allocation: ~13 % of a training step, run while
+/// the replicas' threads wait); elsewhere the same maths in tensor ops. Both round alike.
+fn update(param: &Tensor, grad: &Tensor, m: &Moments, k: &Coeffs) -> anyhow::Result<[Tensor; 3]> {
+    let tensors = [param, grad, &m.exp_avg, &m.exp_avg_sq];
+    let cpu_f32 = tensors
+        .iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous());
+    if !cpu_f32 {
+        return update_ops(param, grad, m, k);
+    }
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(4);
+    for (storage, layout) in &guards {
+        let (Storage::Cpu(cpu), Some((a, b))) = (&**storage, layout.contiguous_offsets()) else {
+            return update_ops(param, grad, m, k);
+        };
+        slices.push(&cpu.as_slice::<f32>()?[a..b]);
+    }
+    let [p, g, ea, eas] = [slices[0], slices[1], slices[2], slices[3]];
+    let (p, ea, eas) = update_f32(p, g, ea, eas, k);
+    drop(guards);
+    let (shape, dev) = (param.shape(), param.device());
+    Ok([
+        Tensor::from_vec(p, shape, dev)?,
+        Tensor::from_vec(ea, shape, dev)?,
+        Tensor::from_vec(eas, shape, dev)?,
+    ])
+}
+
+/// The update in tensor ops (any device and dtype).
+fn update_ops(
+    param: &Tensor,
+    grad: &Tensor,
+    m: &Moments,
+    k: &Coeffs,
+) -> anyhow::Result<[Tensor; 3]> {
+    let grad = if k.clip != 1.0 {
+        grad.affine(k.clip, 0.0)?
+    } else {
+        grad.clone()
+    };
+    let exp_avg = ((&m.exp_avg * k.beta1)? + (&grad * (1.0 - k.beta1))?)?;
+    let exp_avg_sq = ((&m.exp_avg_sq * k.beta2)? + (grad.sqr()? * (1.0 - k.beta2))?)?;
+    let denom = ((&exp_avg_sq * k.inv_bc2)?.sqrt()? + k.eps)?;
+    let update = ((&exp_avg / denom)? * k.lr_bc1)?;
+    let decayed = (param * k.decay)?;
+    Ok([(decayed - update)?, exp_avg, exp_avg_sq])
+}
+
+/// [`update_ops`] in one pass over f32 slices, operation for operation as candle computes
+/// it (`t * c` is `t·c + 0`, `t + c` is `t·1 + c`, all in f32), so the results are
+/// bit-identical.
+fn update_f32(
+    p: &[f32],
+    g: &[f32],
+    ea: &[f32],
+    eas: &[f32],
+    k: &Coeffs,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let f = |x: f64| x as f32;
+    let (clip, b1, ob1, b2, ob2) = (
+        f(k.clip),
+        f(k.beta1),
+        f(1.0 - k.beta1),
+        f(k.beta2),
+        f(1.0 - k.beta2),
+    );
+    let (inv_bc2, eps, lr_bc1, decay) = (f(k.inv_bc2), f(k.eps), f(k.lr_bc1), f(k.decay));
+    let clipped = k.clip != 1.0;
+    let n = p.len();
+    let (mut p_new, mut ea_new, mut eas_new) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
+    for i in 0..n {
+        let gi = if clipped { g[i] * clip + 0.0 } else { g[i] };
+        let m = (ea[i] * b1 + 0.0) + (gi * ob1 + 0.0);
+        let v = (eas[i] * b2 + 0.0) + ((gi * gi) * ob2 + 0.0);
+        let denom = (v * inv_bc2 + 0.0).sqrt() * 1.0 + eps;
+        let update = (m / denom) * lr_bc1 + 0.0;
+        p_new.push((p[i] * decay + 0.0) - update);
+        ea_new.push(m);
+        eas_new.push(v);
+    }
+    (p_new, ea_new, eas_new)
 }
 
 /// What one optimizer step did.
@@ -151,7 +258,8 @@ impl AdamW {
             eps,
             weight_decay,
         } = self.cfg;
-        let mut updated = 0;
+        // Each parameter's update is independent: computed side by side, applied in order.
+        let mut jobs = Vec::new();
         for (name, var) in &self.params {
             let lr = lr_of(name);
             let Some(grad) = grads.get(var.as_tensor()) else {
@@ -160,11 +268,6 @@ impl AdamW {
             if lr == 0.0 {
                 continue;
             }
-            let grad = if clip != 1.0 {
-                grad.affine(clip, 0.0)?
-            } else {
-                grad.clone()
-            };
             let moments = match self.state.remove(name) {
                 Some(m) => m,
                 None => Moments {
@@ -174,14 +277,25 @@ impl AdamW {
                 },
             };
             let step = moments.step + 1;
-            let exp_avg = ((moments.exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?;
-            let exp_avg_sq = ((moments.exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?;
-            let bc1 = 1.0 - beta1.powi(step as i32);
-            let bc2 = 1.0 - beta2.powi(step as i32);
-            let denom = ((&exp_avg_sq * (1.0 / bc2))?.sqrt()? + eps)?;
-            let update = ((&exp_avg / denom)? * (lr / bc1))?;
-            let decayed = (var.as_tensor() * (1.0 - lr * weight_decay))?;
-            var.set(&(decayed - update)?)?;
+            let coeffs = Coeffs {
+                clip,
+                beta1,
+                beta2,
+                eps,
+                lr_bc1: lr / (1.0 - beta1.powi(step as i32)),
+                inv_bc2: 1.0 / (1.0 - beta2.powi(step as i32)),
+                decay: 1.0 - lr * weight_decay,
+            };
+            jobs.push((name, var, grad, moments, step, coeffs));
+        }
+        let results: Vec<anyhow::Result<[Tensor; 3]>> = jobs
+            .par_iter()
+            .map(|(_, var, grad, m, _, k)| update(var.as_tensor(), grad, m, k))
+            .collect();
+        let updated = jobs.len();
+        for ((name, var, _, _, step, _), result) in jobs.into_iter().zip(results) {
+            let [param, exp_avg, exp_avg_sq] = result?;
+            var.set(&param)?;
             self.state.insert(
                 name.clone(),
                 Moments {
@@ -190,7 +304,6 @@ impl AdamW {
                     step,
                 },
             );
-            updated += 1;
         }
         Ok(StepStats { grad_norm, updated })
     }
@@ -281,6 +394,49 @@ mod tests {
             p -= lr * mhat / (vhat.sqrt() + cfg.eps);
         }
         p
+    }
+
+    /// The one-pass f32 update equals the tensor-op update bit for bit (clipped or not,
+    /// first step or later, with weight decay), on values of every sign and magnitude.
+    #[test]
+    fn fused_update_is_bit_identical_to_tensor_ops() {
+        let dev = Device::Cpu;
+        let n = 1000;
+        let wave = |seed: f32, scale: f32| -> Tensor {
+            let v: Vec<f32> = (0..n)
+                .map(|i| ((i as f32 * 0.37 + seed).sin() * scale) * (1.0 + (i % 7) as f32))
+                .collect();
+            Tensor::from_vec(v, n, &dev).unwrap()
+        };
+        let param = wave(0.1, 1.0);
+        let grad = wave(0.7, 0.03);
+        for (clip, step) in [(1.0, 1), (0.25, 1), (1.0, 40), (0.5, 300)] {
+            let m = Moments {
+                exp_avg: wave(1.3, 0.01),
+                exp_avg_sq: wave(2.1, 1e-4).abs().unwrap(),
+                step,
+            };
+            let (beta1, beta2, lr, wd) = (0.9f64, 0.999f64, 5e-4, 1e-4);
+            let k = Coeffs {
+                clip,
+                beta1,
+                beta2,
+                eps: 1e-8,
+                lr_bc1: lr / (1.0 - beta1.powi(step as i32 + 1)),
+                inv_bc2: 1.0 / (1.0 - beta2.powi(step as i32 + 1)),
+                decay: 1.0 - lr * wd,
+            };
+            let fused = update(&param, &grad, &m, &k).unwrap();
+            let ops = update_ops(&param, &grad, &m, &k).unwrap();
+            for (a, b) in fused.iter().zip(&ops) {
+                let (a, b) = (a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+                let same = a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(
+                    same,
+                    "clip {clip}, step {step}: fused and tensor-op updates differ"
+                );
+            }
+        }
     }
 
     fn quadratic_varmap() -> (VarMap, Tensor) {
