@@ -361,22 +361,28 @@ fn gemm_par(par: ConvParallelism) -> Parallelism {
     }
 }
 
-/// Runs `f(image_index, out_chunk)` over the batch, in parallel when `par` is `Batch`.
-fn for_each_image<T: Send>(
+/// Runs `f(image_index, out_chunk, scratch)` over the batch, in parallel when `par` is
+/// `Batch`. `scratch` holds `scratch_len` values that `f` must overwrite before reading;
+/// it is allocated (zeroed) once per task, not once per image.
+fn for_each_image<T: WithDType>(
     out: &mut [T],
     per_image: usize,
     par: ConvParallelism,
-    f: impl Fn(usize, &mut [T]) + Sync + Send,
+    scratch_len: usize,
+    f: impl Fn(usize, &mut [T], &mut [T]) + Sync + Send,
 ) {
+    let scratch = || vec![T::zero(); scratch_len];
     match par {
         ConvParallelism::Batch => out
             .par_chunks_mut(per_image)
             .enumerate()
-            .for_each(|(b, o)| f(b, o)),
-        ConvParallelism::Gemm => out
-            .chunks_mut(per_image)
-            .enumerate()
-            .for_each(|(b, o)| f(b, o)),
+            .for_each_init(scratch, |col, (b, o)| f(b, o, col)),
+        ConvParallelism::Gemm => {
+            let mut col = scratch();
+            out.chunks_mut(per_image)
+                .enumerate()
+                .for_each(|(b, o)| f(b, o, &mut col))
+        }
     }
 }
 
@@ -408,14 +414,15 @@ fn forward<T: WithDType>(g: &Geometry, x: &[T], w: &[T], par: ConvParallelism) -
     let img = g.c_in * g.h * g.w;
     let mut out = vec![T::zero(); g.b * g.c_out * n];
     let gp = gemm_par(par);
-    for_each_image(&mut out, g.c_out * n, par, |b, o| {
+    let col_len = if g.is_pointwise() { 0 } else { k * n };
+    for_each_image(&mut out, g.c_out * n, par, col_len, |b, o, col| {
         let xb = &x[b * img..(b + 1) * img];
         if g.is_pointwise() {
             matmul((g.c_out, n, k), o, false, w, (k, 1), xb, (n, 1), gp);
         } else {
-            let mut col = vec![T::zero(); k * n];
-            g.im2col(xb, &mut col, par == ConvParallelism::Gemm);
-            matmul((g.c_out, n, k), o, false, w, (k, 1), &col, (n, 1), gp);
+            // im2col writes every entry of the column matrix.
+            g.im2col(xb, col, par == ConvParallelism::Gemm);
+            matmul((g.c_out, n, k), o, false, w, (k, 1), col, (n, 1), gp);
         }
     });
     out
@@ -426,14 +433,15 @@ fn input_grad<T: WithDType>(g: &Geometry, w: &[T], dy: &[T], par: ConvParallelis
     let img = g.c_in * g.h * g.w;
     let mut dx = vec![T::zero(); g.b * img];
     let gp = gemm_par(par);
-    for_each_image(&mut dx, img, par, |b, dxb| {
+    let col_len = if g.is_pointwise() { 0 } else { k * n };
+    for_each_image(&mut dx, img, par, col_len, |b, dxb, col| {
         let dyb = &dy[b * g.c_out * n..(b + 1) * g.c_out * n];
         if g.is_pointwise() {
             matmul((k, n, g.c_out), dxb, false, w, (1, k), dyb, (n, 1), gp);
         } else {
-            let mut col = vec![T::zero(); k * n];
-            matmul((k, n, g.c_out), &mut col, false, w, (1, k), dyb, (n, 1), gp);
-            g.col2im(&col, dxb, par == ConvParallelism::Gemm);
+            // The product overwrites the whole column matrix (no accumulation).
+            matmul((k, n, g.c_out), col, false, w, (1, k), dyb, (n, 1), gp);
+            g.col2im(col, dxb, par == ConvParallelism::Gemm);
         }
     });
     dx
