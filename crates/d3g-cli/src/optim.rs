@@ -95,12 +95,10 @@ struct Coeffs {
 /// the replicas' threads wait); elsewhere the same maths in tensor ops. Both round alike.
 fn update(param: &Tensor, grad: &Tensor, m: &Moments, k: &Coeffs) -> anyhow::Result<[Tensor; 3]> {
     let tensors = [param, grad, &m.exp_avg, &m.exp_avg_sq];
-    let cpu_f32 = tensors
-        .iter()
-        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous());
-    if !cpu_f32 {
+    if !tensors.iter().all(|t| t.dtype() == DType::F32) {
         return update_ops(param, grad, m, k);
     }
+    // CPU and contiguous, else the tensor ops.
     let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
     let mut slices = Vec::with_capacity(4);
     for (storage, layout) in &guards {

@@ -54,14 +54,21 @@ impl Module for Linear {
 /// `nn.Linear(in_dim, out_dim)` with PyTorch's default initialisation
 /// (weight and bias uniform in `±1/sqrt(in_dim)`).
 pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
-    let bound = 1.0 / (in_dim as f64).sqrt();
+    linear_with(in_dim, out_dim, true, vb)
+}
+
+/// [`linear`], with a bias only if `bias` (`nn.Linear(in_dim, out_dim, bias=bias)`).
+pub fn linear_with(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
     let init = Init::Uniform {
         lo: -bound,
         up: bound,
     };
     let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
-    let bias = vb.get_with_hints(out_dim, "bias", init)?;
-    Ok(Linear::new(weight, Some(bias)))
+    let bias = bias
+        .then(|| vb.get_with_hints(out_dim, "bias", init))
+        .transpose()?;
+    Ok(Linear::new(weight, bias))
 }
 
 /// Xavier-uniform bound `sqrt(6 / (fan_in + fan_out))` (DETR's transformer `_reset_parameters`).

@@ -152,12 +152,7 @@ fn combine(
         let mut v = 0f64;
         for (r, &w) in results.iter().zip(weights) {
             // A term missing from a share (it has no objects of that kind) counts as 0.
-            let x = r
-                .terms
-                .iter()
-                .find(|(k, _)| k == name)
-                .map_or(0.0, |&(_, x)| x);
-            v += f64::from(x) * w;
+            v += f64::from(r.term(name).unwrap_or(0.0)) * w;
         }
         terms.push((name.clone(), v as f32));
     }

@@ -106,6 +106,27 @@ struct Session {
     state: TrainState,
 }
 
+/// Overwrites the fresh weights in `varmap` with those of `path` (`--init-weights`): a d3g
+/// checkpoint or a converted COCO DETR, as `LoadOptions::detector_from_coco` allows.
+fn load_initial_weights(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
+    let report = load_into(varmap, path, &LoadOptions::detector_from_coco())
+        .with_context(|| format!("initial weights {}", path.display()))?;
+    tracing::info!(
+        loaded = report.loaded.len(),
+        fresh = report.missing.len() + report.reinitialised.len(),
+        "initial weights from {}",
+        path.display()
+    );
+    if !report.reinitialised.is_empty() {
+        eprintln!(
+            "d3g: {}: re-initialised (shape differs): {}",
+            path.display(),
+            report.reinitialised.join(", ")
+        );
+    }
+    Ok(())
+}
+
 /// Trains as configured (new run) or resumes `opts.resume`.
 pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
     let mut session = match &opts.resume {
@@ -140,21 +161,7 @@ impl Session {
         checkpoint::write_json_atomic(&run.config_path(), &cfg)?;
         let (model, varmap) = build_model(&cfg)?;
         if let Some(path) = &cfg.init_weights {
-            let report = load_into(&varmap, path, &LoadOptions::detector_from_coco())
-                .with_context(|| format!("initial weights {}", path.display()))?;
-            tracing::info!(
-                loaded = report.loaded.len(),
-                fresh = report.missing.len() + report.reinitialised.len(),
-                "initial weights from {}",
-                path.display()
-            );
-            if !report.reinitialised.is_empty() {
-                eprintln!(
-                    "d3g: {}: re-initialised (shape differs): {}",
-                    path.display(),
-                    report.reinitialised.join(", ")
-                );
-            }
+            load_initial_weights(&varmap, path)?;
         }
         let optim = AdamW::new(
             &varmap,

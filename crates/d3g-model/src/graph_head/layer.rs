@@ -14,30 +14,15 @@
 //! `layer_norm: false`. On the CPU without active dropout, steps 1–5 of the edge stream run
 //! as one op ([`fused::edge_stream`]); the node stream always runs in candle ops.
 
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use super::fused;
 use super::GraphHeadConfig;
-use crate::mlp::Linear;
+use crate::mlp::{linear_with, Linear};
 
 /// `torch.nn.LayerNorm`'s default epsilon.
 const LN_EPS: f64 = 1e-5;
-
-/// `nn.Linear(in_dim, out_dim)` (with a bias if `bias`) under `vb`, initialised like
-/// PyTorch (uniform in ±1/√in).
-pub(crate) fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
-    let bound = 1.0 / (in_dim.max(1) as f64).sqrt();
-    let init = Init::Uniform {
-        lo: -bound,
-        up: bound,
-    };
-    let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
-    let bias = bias
-        .then(|| vb.get_with_hints(out_dim, "bias", init))
-        .transpose()?;
-    Ok(Linear::new(weight, bias))
-}
 
 /// The bias of a layer built with one.
 fn bias_of(l: &Linear) -> Result<&Tensor> {
@@ -95,10 +80,10 @@ impl MultiHeadAttentionLayer {
     pub fn new(cfg: &GraphHeadConfig, vb: VarBuilder) -> Result<Self> {
         let f = cfg.hidden_dim;
         Ok(Self {
-            q: linear(f, f, false, vb.pp("Q"))?,
-            k: linear(f, f, false, vb.pp("K"))?,
-            v: linear(f, f, false, vb.pp("V"))?,
-            proj_e: linear(f, f, false, vb.pp("proj_e"))?,
+            q: linear_with(f, f, false, vb.pp("Q"))?,
+            k: linear_with(f, f, false, vb.pp("K"))?,
+            v: linear_with(f, f, false, vb.pp("V"))?,
+            proj_e: linear_with(f, f, false, vb.pp("proj_e"))?,
             num_heads: cfg.num_heads,
             head_dim: f / cfg.num_heads.max(1),
         })
@@ -161,14 +146,14 @@ impl GraphTransformerLayer {
         let ln = cfg.layer_norm;
         Ok(Self {
             attention: MultiHeadAttentionLayer::new(cfg, vb.pp("attention"))?,
-            o_h: linear(f, f, true, vb.pp("O_h"))?,
-            o_e: linear(f, f, true, vb.pp("O_e"))?,
+            o_h: linear_with(f, f, true, vb.pp("O_h"))?,
+            o_e: linear_with(f, f, true, vb.pp("O_e"))?,
             norm1_h: Norm::new(f, ln, vb.pp("norm1_h"))?,
             norm1_e: Norm::new(f, ln, vb.pp("norm1_e"))?,
-            ffn_h_layer1: linear(f, 2 * f, true, vb.pp("FFN_h_layer1"))?,
-            ffn_h_layer2: linear(2 * f, f, true, vb.pp("FFN_h_layer2"))?,
-            ffn_e_layer1: linear(f, 2 * f, true, vb.pp("FFN_e_layer1"))?,
-            ffn_e_layer2: linear(2 * f, f, true, vb.pp("FFN_e_layer2"))?,
+            ffn_h_layer1: linear_with(f, 2 * f, true, vb.pp("FFN_h_layer1"))?,
+            ffn_h_layer2: linear_with(2 * f, f, true, vb.pp("FFN_h_layer2"))?,
+            ffn_e_layer1: linear_with(f, 2 * f, true, vb.pp("FFN_e_layer1"))?,
+            ffn_e_layer2: linear_with(2 * f, f, true, vb.pp("FFN_e_layer2"))?,
             norm2_h: Norm::new(f, ln, vb.pp("norm2_h"))?,
             norm2_e: Norm::new(f, ln, vb.pp("norm2_e"))?,
             dropout: cfg.dropout,
@@ -181,9 +166,7 @@ impl GraphTransformerLayer {
     /// ([`fused::edge_stream`]); otherwise as [`Self::forward_unfused`].
     pub fn forward(&self, h: &Tensor, e: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let dropout_active = train && self.dropout > 0.0;
-        let fusable = e.device().is_cpu()
-            && matches!(e.dtype(), DType::F32 | DType::F64)
-            && e.elem_count() > 0;
+        let fusable = fused::runs_fused(e) && e.elem_count() > 0;
         if dropout_active || !fusable {
             return self.forward_unfused(h, e, train);
         }

@@ -29,7 +29,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::mlp::Linear;
+use crate::mlp::{linear_with, Linear};
 pub use layer::{GraphTransformerLayer, MultiHeadAttentionLayer};
 
 /// How the initial edge features are built from the two edge projections.
@@ -203,14 +203,14 @@ impl GraphHead {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let cls = vb.pp("edge_cls").pp("layers");
         Ok(Self {
-            proj_e1: layer::linear(f0, fe, true, vb.pp("proj_e1"))?,
-            proj_e2: layer::linear(f0, fe, true, vb.pp("proj_e2"))?,
-            proj_node_input: layer::linear(f0, f, true, vb.pp("proj_node_input"))?,
+            proj_e1: linear_with(f0, fe, true, vb.pp("proj_e1"))?,
+            proj_e2: linear_with(f0, fe, true, vb.pp("proj_e2"))?,
+            proj_node_input: linear_with(f0, f, true, vb.pp("proj_node_input"))?,
             graph_transformer_layers: layers,
             edge_cls: [
-                layer::linear(f, f / 2, true, cls.pp(0))?,
-                layer::linear(f / 2, f / 2, true, cls.pp(1))?,
-                layer::linear(f / 2, 1, true, cls.pp(2))?,
+                linear_with(f, f / 2, true, cls.pp(0))?,
+                linear_with(f / 2, f / 2, true, cls.pp(1))?,
+                linear_with(f / 2, 1, true, cls.pp(2))?,
             ],
             cfg: cfg.clone(),
         })

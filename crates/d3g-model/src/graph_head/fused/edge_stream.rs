@@ -538,12 +538,17 @@ fn add_rows<T: WithDType>(acc: &mut [T], rows: &[T]) {
     }
 }
 
-/// `q_i` and `k_j` of edge row `r`.
+/// The node rows `(b·N + i, b·N + j)` of edge row `r = (b, i, j)`.
+#[inline(always)]
+fn edge_nodes(d: &Dims, r: usize) -> (usize, usize) {
+    let bi = r / d.n;
+    (bi, (bi / d.n) * d.n + r % d.n)
+}
+
+/// `q_i` and `k_j` of edge row `r` (`qk` holds `[q | k]` rows).
 #[inline(always)]
 fn q_k<'a, T>(qk: &'a [T], d: &Dims, r: usize) -> (&'a [T], &'a [T]) {
-    let (n, f) = (d.n, d.f);
-    let bi = r / n;
-    let bj = (bi / n) * n + r % n;
+    let ((bi, bj), f) = (edge_nodes(d, r), d.f);
     (
         &qk[bi * 2 * f..bi * 2 * f + f],
         &qk[bj * 2 * f + f..bj * 2 * f + 2 * f],
@@ -589,7 +594,7 @@ fn forward_worker<T: WithDType>(d: &Dims, pr: &Params<T>, e: &[T], qk: &[T], out
 #[inline(always)]
 fn forward_worker_body<T: WithDType>(d: &Dims, pr: &Params<T>, e: &[T], qk: &[T], out: FwdOut<T>) {
     let (f, h, z) = (d.f, d.hid, d.f / d.heads);
-    let sc = T::from_f64(d.scale);
+    let scale = T::from_f64(d.scale);
     let c = CHUNK.min(out.rows.len());
     let mut p = vec![T::zero(); c * f];
     let mut s = vec![T::zero(); c * f];
@@ -629,7 +634,7 @@ fn forward_worker_body<T: WithDType>(d: &Dims, pr: &Params<T>, e: &[T], qk: &[T]
             let (pt, st) = (&p[t * f..(t + 1) * f], &mut s[t * f..(t + 1) * f]);
             let (qi, kj, pt) = (&qi[..f], &kj[..f], &pt[..f]);
             for c in 0..f {
-                st[c] = sc * qi[c] * kj[c] * pt[c];
+                st[c] = scale * qi[c] * kj[c] * pt[c];
             }
             for (hd, out) in sums[t * d.heads..(t + 1) * d.heads].iter_mut().enumerate() {
                 *out = sum(&st[hd * z..(hd + 1) * z]);
@@ -683,20 +688,19 @@ impl EdgeStreamOp {
             let pr = Params::new(params, &self.layout);
             let e2p = split_rows(&mut e2, f, &parts);
             let sump = split_rows(&mut sums, d.heads, &parts);
+            // Per part, its rows of each saved buffer (widths in the order of `saved`).
+            let widths = [f, f, f, h, f, STATS];
             let mut savedp: Vec<Option<[&mut [MaybeUninit<T>]; 6]>> = match saved.as_mut() {
-                Some([a, b, c, g, v, st]) => {
-                    let mut it = [
-                        split_rows(a, f, &parts).into_iter(),
-                        split_rows(b, f, &parts).into_iter(),
-                        split_rows(c, f, &parts).into_iter(),
-                        split_rows(g, h, &parts).into_iter(),
-                        split_rows(v, f, &parts).into_iter(),
-                        split_rows(st, STATS, &parts).into_iter(),
-                    ];
+                Some(bufs) => {
+                    let mut by_buf: Vec<_> = bufs
+                        .iter_mut()
+                        .zip(widths)
+                        .map(|(buf, w)| split_rows(buf, w, &parts).into_iter())
+                        .collect();
                     (0..parts.len())
                         .map(|_| {
                             Some(std::array::from_fn(|i| {
-                                it[i].next().expect("one slice per part")
+                                by_buf[i].next().expect("one slice per part")
                             }))
                         })
                         .collect()
@@ -889,7 +893,7 @@ fn backward_worker_body<T: WithDType>(
     mut de_out: Option<&mut [MaybeUninit<T>]>,
 ) -> Acc<T> {
     let (f, h, z, heads) = (d.f, d.hid, d.f / d.heads, d.heads);
-    let sc = T::from_f64(d.scale);
+    let scale = T::from_f64(d.scale);
     let [sst, sp, ss, su, sf, sv] = *inp.saved;
     let mut xh = vec![T::zero(); f];
     let mut acc = Acc::new(d, pl);
@@ -932,7 +936,7 @@ fn backward_worker_body<T: WithDType>(
             &mut de[..m * f],
         );
         let rf = start * f..end * f;
-        let (ec, pc, sc_, uc, vc) = (
+        let (ec, pc, sc, uc, vc) = (
             &inp.e[rf.clone()],
             &sp[rf.clone()],
             &ss[rf.clone()],
@@ -973,10 +977,12 @@ fn backward_worker_body<T: WithDType>(
         });
         // FFN_e_layer1: f = relu(e1·W1ᵀ + b1), from e1 = norm1_e(u) recomputed
         let e1: &[T] = if d.layer_norm {
-            for t in 0..m {
-                let r = t * f..(t + 1) * f;
-                let st = &stc[t * STATS..(t + 1) * STATS];
-                ln_apply(&uc[r.clone()], (st[0], st[1]), pr.g1, pr.be1, &mut e1[r]);
+            for ((ur, er), st) in uc
+                .chunks_exact(f)
+                .zip(e1.chunks_exact_mut(f))
+                .zip(stc.chunks_exact(STATS))
+            {
+                ln_apply(ur, (st[0], st[1]), pr.g1, pr.be1, er);
             }
             e1
         } else {
@@ -1007,7 +1013,7 @@ fn backward_worker_body<T: WithDType>(
             f,
             true,
             (du, 1, f),
-            (sc_, f, 1),
+            (sc, f, 1),
         );
         add_rows(&mut ap[b_o.clone()], du);
         for t in 0..m {
@@ -1022,21 +1028,20 @@ fn backward_worker_body<T: WithDType>(
         for t in 0..m {
             let r = start + t;
             let (qi, kj) = q_k(inp.qk, d, r);
-            let bi = r / d.n;
-            let bj = (bi / d.n) * d.n + r % d.n;
+            let (bi, bj) = edge_nodes(d, r);
             let (dst, pt) = (&ds[t * f..(t + 1) * f], &pc[t * f..(t + 1) * f]);
             let dpt = &mut dp[t * f..(t + 1) * f];
             let (qi, kj) = (&qi[..f], &kj[..f]);
             for c in 0..f {
-                dpt[c] = sc * dst[c] * qi[c] * kj[c];
+                dpt[c] = scale * dst[c] * qi[c] * kj[c];
             }
             let dq = &mut acc.qk[bi * 2 * f..bi * 2 * f + f];
             for c in 0..f {
-                dq[c] += sc * dst[c] * kj[c] * pt[c];
+                dq[c] += scale * dst[c] * kj[c] * pt[c];
             }
             let dk = &mut acc.qk[bj * 2 * f + f..bj * 2 * f + 2 * f];
             for c in 0..f {
-                dk[c] += sc * dst[c] * qi[c] * pt[c];
+                dk[c] += scale * dst[c] * qi[c] * pt[c];
             }
         }
         let ap = &mut acc.params;

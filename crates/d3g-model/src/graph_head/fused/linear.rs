@@ -27,8 +27,7 @@ pub fn linear(
     if relu && residual.is_some() {
         bail!("linear: relu and residual cannot be fused together")
     }
-    let cpu_float = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
-    if x.elem_count() == 0 || n == 0 || k == 0 || !cpu_float {
+    if x.elem_count() == 0 || n == 0 || k == 0 || !super::runs_fused(x) {
         return linear_plain(x, w, b, residual, relu);
     }
     let m = x.elem_count() / k.max(1);

@@ -31,7 +31,13 @@ pub use norm::layer_norm;
 pub use pairwise::{pairwise_score, pairwise_score_plain};
 
 use crate::kernels::gemm_parallelism;
-use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Storage, Tensor, WithDType};
+
+/// Whether the fused CPU kernels take `t`: on the CPU, in f32 or f64 (elsewhere the ops
+/// fall back to plain candle ops).
+pub fn runs_fused(t: &Tensor) -> bool {
+    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
+}
 
 /// Rows handed to one rayon task in the row-parallel kernels.
 pub(super) const ROW_CHUNK: usize = 256;

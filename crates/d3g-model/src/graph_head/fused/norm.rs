@@ -10,8 +10,7 @@ use super::{slice_of, with_slices, ROW_CHUNK};
 
 /// `torch.nn.LayerNorm` over the last dimension (biased variance), fused on the CPU.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
-    let cpu_float = x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64);
-    if x.elem_count() == 0 || !cpu_float {
+    if x.elem_count() == 0 || !super::runs_fused(x) {
         return crate::ops::layer_norm(x, w, b, eps);
     }
     let f = x.dim(D::Minus1)?;

@@ -18,8 +18,7 @@ pub fn pairwise_score(q: &Tensor, k: &Tensor, p: &Tensor, scale: f64) -> Result<
             p.shape()
         )
     }
-    let cpu_float = q.device().is_cpu() && matches!(q.dtype(), DType::F32 | DType::F64);
-    if b * n * f == 0 || !cpu_float {
+    if b * n * f == 0 || !super::runs_fused(q) {
         return pairwise_score_plain(q, k, p, scale);
     }
     let op = PairOp { b, n, f, scale };
