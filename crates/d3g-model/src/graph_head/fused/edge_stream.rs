@@ -26,7 +26,6 @@ use std::mem::MaybeUninit;
 use std::ops::Range;
 use std::sync::{Arc, Mutex, MutexGuard};
 
-use candle_core::backend::BackendStorage as _;
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
 };
@@ -34,6 +33,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::{slice_of, with_slices};
+use crate::conv::by_dtype;
 
 /// Edge rows one worker computes at a time (its buffers stay in L2).
 const CHUNK: usize = 512;
@@ -1085,20 +1085,11 @@ impl CustomOp3 for EdgeStreamOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let sums = match s1.dtype() {
-            DType::F32 => CpuStorage::F32(self.fwd::<f32>(
-                slice_of(s1, l1)?,
-                slice_of(s2, l2)?,
-                slice_of(s3, l3)?,
-            )?),
-            DType::F64 => CpuStorage::F64(self.fwd::<f64>(
-                slice_of(s1, l1)?,
-                slice_of(s2, l2)?,
-                slice_of(s3, l3)?,
-            )?),
-            dt => bail!("edge_stream: unsupported dtype {dt:?}"),
-        };
-        Ok((sums, Shape::from((self.d.rows(), self.d.heads))))
+        let shape = Shape::from((self.d.rows(), self.d.heads));
+        by_dtype!(s1, self.name(), |T| {
+            let sums = self.fwd::<T>(slice_of(s1, l1)?, slice_of(s2, l2)?, slice_of(s3, l3)?)?;
+            Ok((T::to_cpu_storage_owned(sums), shape))
+        })
     }
 
     fn bwd(
