@@ -23,7 +23,8 @@ use candle_core::{
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
-use crate::conv::{by_dtype, cpu_slice, cpu_vec};
+use crate::conv::{by_dtype, cpu_slice};
+use crate::kernels::with_slices;
 
 /// PyTorch's default epsilon.
 pub const EPS: f64 = 1e-5;
@@ -273,18 +274,135 @@ fn channel_stats<T: WithDType>(x: &[T], (b, c, hw): (usize, usize, usize)) -> St
         .into_par_iter()
         .map(|ch| {
             let planes = (0..b).map(|bi| &x[(bi * c + ch) * hw..(bi * c + ch + 1) * hw]);
-            let sum: f64 = planes
-                .clone()
-                .map(|p| p.iter().map(|v| v.to_f64()).sum::<f64>())
-                .sum();
+            let sum: f64 = planes.clone().map(|p| plane_sums(p, Sums::Values).0).sum();
             let mean = sum / m;
             let ss: f64 = planes
-                .map(|p| p.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>())
+                .map(|p| plane_sums(p, Sums::SquaredDeviations(mean)).0)
                 .sum();
             (mean, ss / m)
         })
         .unzip();
     Stats { mean, var }
+}
+
+/// What [`plane_sums`] adds up over a plane `p`.
+#[derive(Clone, Copy)]
+enum Sums<'a, T> {
+    /// `(Σ p, 0)`.
+    Values,
+    /// `(Σ (p − μ)², 0)`.
+    SquaredDeviations(f64),
+    /// `(Σ g', Σ g'·(x − center))` for the gradient `p`: `g'` is `p` through the ReLU that
+    /// ended the op (zero where its output `y` is not positive), when there was one.
+    Gradient {
+        x: &'a [T],
+        y: Option<&'a [T]>,
+        center: f64,
+    },
+}
+
+/// The sums `what` over one plane `p`, in f64.
+fn plane_sums<T: WithDType>(p: &[T], what: Sums<'_, T>) -> (f64, f64) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::kernels::has_avx512() {
+        // SAFETY: the CPU has every feature the function is compiled for.
+        return unsafe { plane_sums_avx512(p, what) };
+    }
+    plane_sums_body(p, what)
+}
+
+crate::kernels::multiversion!(plane_sums_avx512, plane_sums_body,
+    (p: &[T], what: Sums<'_, T>) -> (f64, f64));
+
+#[inline(always)]
+fn plane_sums_body<T: WithDType>(p: &[T], what: Sums<'_, T>) -> (f64, f64) {
+    match what {
+        Sums::Values => lane_sums([p, p, p], |v, _, _| (v.to_f64(), 0.0)),
+        Sums::SquaredDeviations(mu) => {
+            lane_sums([p, p, p], |v, _, _| ((v.to_f64() - mu).powi(2), 0.0))
+        }
+        Sums::Gradient { x, y: None, center } => lane_sums([p, x, x], |g, x, _| {
+            let g = g.to_f64();
+            (g, g * (x.to_f64() - center))
+        }),
+        Sums::Gradient {
+            x,
+            y: Some(y),
+            center,
+        } => lane_sums([p, x, y], |g, x, y| {
+            let g = through_relu(g, Some(y)).to_f64();
+            (g, g * (x.to_f64() - center))
+        }),
+    }
+}
+
+/// `(Σ u_i, Σ v_i)` for `(u_i, v_i) = term(a_i, b_i, c_i)` over three equally long slices
+/// (callers pass one slice twice where they need fewer), in f64 with eight accumulators
+/// side by side: one chain of dependent adds made these reductions latency-bound (batch norm
+/// was ~10 % of a training step). Fixed-width chunks let the compiler vectorise the terms.
+#[inline(always)]
+fn lane_sums<T: WithDType>(
+    [a, b, c]: [&[T]; 3],
+    term: impl Fn(T, T, T) -> (f64, f64),
+) -> (f64, f64) {
+    const LANES: usize = 8;
+    let n = a.len().min(b.len()).min(c.len());
+    let (a, b, c) = (&a[..n], &b[..n], &c[..n]);
+    let (mut su, mut sv) = ([0f64; LANES], [0f64; LANES]);
+    let chunks = a
+        .chunks_exact(LANES)
+        .zip(b.chunks_exact(LANES))
+        .zip(c.chunks_exact(LANES));
+    for ((a, b), c) in chunks {
+        for j in 0..LANES {
+            let (u, v) = term(a[j], b[j], c[j]);
+            su[j] += u;
+            sv[j] += v;
+        }
+    }
+    let (mut u, mut v) = (su.iter().sum::<f64>(), sv.iter().sum::<f64>());
+    for i in n - n % LANES..n {
+        let (du, dv) = term(a[i], b[i], c[i]);
+        u += du;
+        v += dv;
+    }
+    (u, v)
+}
+
+/// The gradient at one position through the optional ReLU that ended the forward op: zero
+/// where its output `y` is not positive.
+#[inline(always)]
+fn through_relu<T: WithDType>(g: T, y: Option<T>) -> T {
+    match y {
+        Some(y) if y <= T::zero() => T::zero(),
+        _ => g,
+    }
+}
+
+/// Per channel, `(Σ g', Σ g'·(x − center[c]))` over the batch and the plane, where `g'` is
+/// the gradient `g` through the ReLU (`y` the op's output, when it ended in one).
+fn channel_grad_sums<T: WithDType>(
+    (g, x, y): (&[T], &[T], Option<&[T]>),
+    (b, c, hw): (usize, usize, usize),
+    center: impl Fn(usize) -> f64 + Sync,
+) -> (Vec<f64>, Vec<f64>) {
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let mu = center(ch);
+            (0..b)
+                .map(|bi| {
+                    let r = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
+                    let what = Sums::Gradient {
+                        x: &x[r.clone()],
+                        y: y.map(|y| &y[r.clone()]),
+                        center: mu,
+                    };
+                    plane_sums(&g[r], what)
+                })
+                .fold((0.0, 0.0), |(a, b), (u, v)| (a + u, b + v))
+        })
+        .unzip()
 }
 
 /// Writes `y = x·a[c] + s[c]` (ReLU optional) plane by plane.
@@ -378,20 +496,6 @@ impl CustomOp3 for BatchNormTrainOp {
     }
 }
 
-/// Masks the gradient by `res > 0` when the op ended in a ReLU.
-fn relu_masked<T: WithDType>(grad: &Tensor, res: &Tensor, relu: bool) -> Result<Vec<T>> {
-    let mut g = cpu_vec::<T>(grad, "gradient")?;
-    if relu {
-        let y = cpu_vec::<T>(res, "forward result")?;
-        g.par_iter_mut().zip(y.par_iter()).for_each(|(g, &y)| {
-            if y <= T::zero() {
-                *g = T::zero();
-            }
-        });
-    }
-    Ok(g)
-}
-
 fn bn_backward<T: WithDType>(
     x: &Tensor,
     w: &Tensor,
@@ -401,54 +505,58 @@ fn bn_backward<T: WithDType>(
     relu: bool,
 ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
     let (b, c, h, wd) = x.dims4()?;
-    let hw = h * wd;
-    let m = (b * hw) as f64;
-    let xs = cpu_vec::<T>(x, "batch norm input")?;
-    let ws = cpu_vec::<T>(w, "batch norm weight")?;
-    let g = relu_masked::<T>(grad, res, relu)?;
+    let dims = (b, c, h * wd);
+    let m = (b * h * wd) as f64;
     let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + EPS).sqrt()).collect();
-    // Per channel: Σ g (= dβ) and Σ g·x̂ (= dγ).
-    let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = (0..c)
-        .into_par_iter()
-        .map(|ch| {
-            let (mut sg, mut sgx) = (0.0, 0.0);
-            for bi in 0..b {
-                let r = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
-                for (&gv, &xv) in g[r.clone()].iter().zip(&xs[r]) {
-                    let gv = gv.to_f64();
-                    sg += gv;
-                    sgx += gv * (xv.to_f64() - st.mean[ch]) * inv[ch];
-                }
-            }
-            (sg, sgx)
-        })
-        .unzip();
+    let (x, w, res, grad) = (
+        x.contiguous()?,
+        w.contiguous()?,
+        res.contiguous()?,
+        grad.contiguous()?,
+    );
     let dev = x.device();
-    // dx = γ·inv/M · (M·g − dβ − x̂·dγ) = k1·g + k2·x + k3 per channel.
-    let dx = if x.track_op() {
-        let coef: Vec<(T, T, T)> = (0..c)
-            .map(|ch| {
-                let k1 = ws[ch].to_f64() * inv[ch];
-                let k2 = -k1 * inv[ch] * dgamma[ch] / m;
-                let k3 = -k1 * dbeta[ch] / m - k2 * st.mean[ch];
-                (T::from_f64(k1), T::from_f64(k2), T::from_f64(k3))
-            })
-            .collect();
-        let mut dx = vec![T::zero(); xs.len()];
-        dx.par_chunks_mut(hw.max(1)).enumerate().for_each(|(p, o)| {
-            let (k1, k2, k3) = coef[p % c];
-            let r = p * hw..(p + 1) * hw;
-            for ((o, &gv), &xv) in o.iter_mut().zip(&g[r.clone()]).zip(&xs[r]) {
-                *o = k1 * gv + k2 * xv + k3;
-            }
-        });
-        Some(Tensor::from_vec(dx, x.shape(), dev)?)
-    } else {
-        None
-    };
-    let to_t =
-        |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
-    Ok((dx, Some(to_t(dgamma)?), Some(to_t(dbeta)?)))
+    with_slices::<T, _>(&[&x, &w, &grad, &res], |s| {
+        let (xs, ws, g) = (s[0], s[1], s[2]);
+        let y = relu.then_some(s[3]);
+        // Per channel: Σ g (= dβ) and Σ g·(x − μ), which times 1/σ is dγ.
+        let (dbeta, mut dgamma) = channel_grad_sums((g, xs, y), dims, |ch| st.mean[ch]);
+        dgamma.iter_mut().zip(&inv).for_each(|(d, i)| *d *= i);
+        // dx = γ·inv/M · (M·g − dβ − x̂·dγ) = k1·g + k2·x + k3 per channel.
+        let dx = if x.track_op() {
+            let coef: Vec<(T, T, T)> = (0..c)
+                .map(|ch| {
+                    let k1 = ws[ch].to_f64() * inv[ch];
+                    let k2 = -k1 * inv[ch] * dgamma[ch] / m;
+                    let k3 = -k1 * dbeta[ch] / m - k2 * st.mean[ch];
+                    (T::from_f64(k1), T::from_f64(k2), T::from_f64(k3))
+                })
+                .collect();
+            let hw = dims.2.max(1);
+            let mut dx = vec![T::zero(); xs.len()];
+            dx.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
+                let (k1, k2, k3) = coef[p % c];
+                let r = p * hw..(p + 1) * hw;
+                let (g, x, y) = (&g[r.clone()], &xs[r.clone()], y.map(|y| &y[r]));
+                for (i, o) in o.iter_mut().enumerate() {
+                    *o = k1 * through_relu(g[i], y.map(|y| y[i])) + k2 * x[i] + k3;
+                }
+            });
+            Some(Tensor::from_vec(dx, x.shape(), dev)?)
+        } else {
+            None
+        };
+        Ok((
+            dx,
+            Some(per_channel::<T>(dgamma, dev)?),
+            Some(per_channel::<T>(dbeta, dev)?),
+        ))
+    })
+}
+
+/// A (C) tensor of dtype `T` from f64 values.
+fn per_channel<T: WithDType>(v: Vec<f64>, dev: &candle_core::Device) -> Result<Tensor> {
+    let n = v.len();
+    Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), n, dev)
 }
 
 /// (x, scale, shift) → `x·scale[c] + shift[c]`, ReLU optional.
@@ -514,52 +622,43 @@ fn affine_backward<T: WithDType>(
     relu: bool,
 ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
     let (b, c, h, w) = x.dims4()?;
-    let hw = h * w;
-    let g = relu_masked::<T>(grad, res, relu)?;
+    let dims = (b, c, h * w);
     let dev = x.device();
-    let dx = if x.track_op() {
-        let a = cpu_vec::<T>(scale, "channel affine scale")?;
-        let mut dx = vec![T::zero(); g.len()];
-        dx.par_chunks_mut(hw.max(1))
-            .zip(g.par_chunks(hw.max(1)))
-            .enumerate()
-            .for_each(|(p, (o, gi))| {
-                let a = a[p % c];
-                o.iter_mut().zip(gi).for_each(|(o, &gv)| *o = gv * a);
-            });
-        Some(Tensor::from_vec(dx, x.shape(), dev)?)
-    } else {
-        None
-    };
-    if !scale.track_op() && !shift.track_op() {
-        return Ok((dx, None, None));
-    }
-    let xs = cpu_vec::<T>(x, "channel affine input")?;
-    let (dshift, dscale): (Vec<f64>, Vec<f64>) = (0..c)
-        .into_par_iter()
-        .map(|ch| {
-            let (mut sg, mut sgx) = (0.0, 0.0);
-            for bi in 0..b {
-                let r = (bi * c + ch) * hw..(bi * c + ch + 1) * hw;
-                for (&gv, &xv) in g[r.clone()].iter().zip(&xs[r]) {
-                    sg += gv.to_f64();
-                    sgx += gv.to_f64() * xv.to_f64();
+    let (xc, a, res, grad) = (
+        x.contiguous()?,
+        scale.contiguous()?,
+        res.contiguous()?,
+        grad.contiguous()?,
+    );
+    with_slices::<T, _>(&[&xc, &a, &grad, &res], |s| {
+        let (xs, a, g) = (s[0], s[1], s[2]);
+        let y = relu.then_some(s[3]);
+        let dx = if x.track_op() {
+            let hw = dims.2.max(1);
+            let mut dx = vec![T::zero(); g.len()];
+            dx.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
+                let r = p * hw..(p + 1) * hw;
+                let (g, y, a) = (&g[r.clone()], y.map(|y| &y[r]), a[p % c]);
+                for (i, o) in o.iter_mut().enumerate() {
+                    *o = through_relu(g[i], y.map(|y| y[i])) * a;
                 }
-            }
-            (sg, sgx)
-        })
-        .unzip();
-    let to_t =
-        |v: Vec<f64>| Tensor::from_vec(v.into_iter().map(T::from_f64).collect::<Vec<T>>(), c, dev);
-    let dscale = if scale.track_op() {
-        Some(to_t(dscale)?)
-    } else {
-        None
-    };
-    let dshift = if shift.track_op() {
-        Some(to_t(dshift)?)
-    } else {
-        None
-    };
-    Ok((dx, dscale, dshift))
+            });
+            Some(Tensor::from_vec(dx, x.shape(), dev)?)
+        } else {
+            None
+        };
+        if !scale.track_op() && !shift.track_op() {
+            return Ok((dx, None, None));
+        }
+        let (dshift, dscale) = channel_grad_sums((g, xs, y), dims, |_| 0.0);
+        let dscale = match scale.track_op() {
+            true => Some(per_channel::<T>(dscale, dev)?),
+            false => None,
+        };
+        let dshift = match shift.track_op() {
+            true => Some(per_channel::<T>(dshift, dev)?),
+            false => None,
+        };
+        Ok((dx, dscale, dshift))
+    })
 }

@@ -18,9 +18,7 @@
 //! images of the batch ([`ConvParallelism::Batch`]). On other devices
 //! the layer falls back to candle's built-in `conv2d`. Only `groups = 1` is supported.
 
-use candle_core::{
-    bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Storage, Tensor, WithDType,
-};
+use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, WithDType};
 use candle_nn::{Init, VarBuilder};
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -323,8 +321,16 @@ impl Geometry {
                 let line = &src[oy * self.wo..(oy + 1) * self.wo];
                 let dst = &mut plane[iy as usize * self.w..(iy as usize + 1) * self.w];
                 let start = ((lo * s) as isize + off_x) as usize;
-                for (d, &v) in dst[start..].iter_mut().step_by(s).zip(&line[lo..hi]) {
-                    *d += v;
+                if s == 1 {
+                    // Contiguous: a loop the compiler vectorises (`step_by` defeats it).
+                    let dst = &mut dst[start..start + hi - lo];
+                    dst.iter_mut()
+                        .zip(&line[lo..hi])
+                        .for_each(|(d, &v)| *d += v);
+                } else {
+                    for (d, &v) in dst[start..].iter_mut().step_by(s).zip(&line[lo..hi]) {
+                        *d += v;
+                    }
                 }
             }
         }
@@ -396,16 +402,6 @@ pub(crate) fn cpu_slice<'a, T: WithDType>(
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&data[a..b]),
         None => bail!("{what}: expected a contiguous tensor"),
-    }
-}
-
-/// Copies a contiguous CPU tensor out as a vector (used inside `bwd`).
-pub(crate) fn cpu_vec<T: WithDType>(t: &Tensor, what: &str) -> Result<Vec<T>> {
-    let t = t.contiguous()?;
-    let (s, l) = t.storage_and_layout();
-    match &*s {
-        Storage::Cpu(cs) => Ok(cpu_slice::<T>(cs, l, what)?.to_vec()),
-        _ => bail!("{what}: expected a CPU tensor"),
     }
 }
 

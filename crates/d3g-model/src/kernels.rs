@@ -1,8 +1,29 @@
 //! CPU kernels shared by the custom ops (convolution, fused graph-transformer ops): one
-//! strided row-major `gemm` wrapper and the thread setting it runs with.
+//! strided row-major `gemm` wrapper, the thread setting it runs with, and the AVX-512
+//! second compilation of hot loops.
 
-use candle_core::WithDType;
+use candle_core::{bail, Result, Storage, Tensor, WithDType};
 use gemm::Parallelism;
+
+/// Runs `f` on the contiguous CPU slices of `ts` (all of dtype `T`), for the backward
+/// passes of custom ops (which receive tensors, not storages).
+pub(crate) fn with_slices<T: WithDType, R>(
+    ts: &[&Tensor],
+    f: impl FnOnce(&[&[T]]) -> Result<R>,
+) -> Result<R> {
+    let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(ts.len());
+    for (storage, layout) in guards.iter() {
+        let Storage::Cpu(cpu) = &**storage else {
+            bail!("CPU kernels run on CPU tensors only")
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            bail!("CPU kernels need contiguous tensors")
+        };
+        slices.push(&cpu.as_slice::<T>()?[start..end]);
+    }
+    f(&slices)
+}
 
 /// `gemm` parallelism over the threads of the current rayon pool (the global pool has
 /// `RAYON_NUM_THREADS`, a training replica's its own share): none for one thread.
@@ -74,3 +95,25 @@ pub(crate) fn gemm_rm<T: WithDType>(
         )
     }
 }
+
+/// Whether this CPU runs the functions that [`multiversion!`] compiles for AVX-512.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+        && std::arch::is_x86_feature_detected!("avx512dq")
+        && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// Defines `$avx512`, which is `$body` compiled for AVX-512: the default x86-64 target has
+/// only SSE2, so the row loops would otherwise run four lanes wide.
+macro_rules! multiversion {
+    ($avx512:ident, $body:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+        unsafe fn $avx512<T: WithDType>($($arg: $ty),*) -> $ret {
+            $body($($arg),*)
+        }
+    };
+}
+pub(crate) use multiversion;

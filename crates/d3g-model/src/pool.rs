@@ -45,6 +45,9 @@ impl MaxPool2dConfig {
         if h + 2 * self.padding < self.kernel || w + 2 * self.padding < self.kernel {
             bail!("max pool: input {h}×{w} is smaller than the window {self:?}");
         }
+        if u32::try_from(h * w).is_err() {
+            bail!("max pool: a {h}×{w} plane has more pixels than a u32 index holds");
+        }
         Ok(())
     }
 }
@@ -63,32 +66,144 @@ pub fn max_pool2d(x: &Tensor, cfg: MaxPool2dConfig) -> Result<Tensor> {
 }
 
 /// For every output of one plane, the flat index of its window's first maximum.
-fn argmax_plane<T: WithDType>(
+///
+/// The taps are visited in row-major order, each for a whole output row at once
+/// ([`PoolElem::update_maxima`]): outputs are independent of each other, so that loop runs
+/// 16 outputs per AVX-512 instruction for f32. One output at a time, the unpredictable "is
+/// this tap the new maximum?" branch made the pool ~6 % of a training step.
+fn argmax_plane<T: PoolElem>(
     x: &[T],
     (h, w): (usize, usize),
     cfg: MaxPool2dConfig,
-    out: &mut [usize],
+    out: &mut [u32],
+    best_v: &mut Vec<T>,
 ) {
     let (ho, wo) = (cfg.out_len(h), cfg.out_len(w));
-    let p = cfg.padding as isize;
-    for oy in 0..ho {
-        let y0 = (oy * cfg.stride) as isize - p;
-        let ys = y0.max(0) as usize..((y0 + cfg.kernel as isize).min(h as isize)) as usize;
-        for ox in 0..wo {
-            let x0 = (ox * cfg.stride) as isize - p;
-            let xs = x0.max(0) as usize..((x0 + cfg.kernel as isize).min(w as isize)) as usize;
-            let mut best = ys.start * w + xs.start;
-            for iy in ys.clone() {
-                for ix in xs.clone() {
-                    let i = iy * w + ix;
-                    // NaN propagates like PyTorch: a NaN wins its window.
-                    if x[i] > x[best] || (x[i].to_f64().is_nan() && !x[best].to_f64().is_nan()) {
-                        best = i;
-                    }
-                }
-            }
-            out[oy * wo + ox] = best;
+    let (s, p) = (cfg.stride, cfg.padding);
+    let first = |o: usize| (o * s).saturating_sub(p);
+    // Outputs `lo..hi` whose tap `kx` lies inside the row (column `o·s + kx − p`).
+    let valid = |kx: usize| {
+        let lo = p.saturating_sub(kx).div_ceil(s);
+        let hi = if w + p > kx {
+            ((w + p - kx - 1) / s + 1).min(wo)
+        } else {
+            0
+        };
+        (lo.min(hi), hi)
+    };
+    best_v.resize(wo, T::zero());
+    for (oy, out_row) in out[..ho * wo].chunks_exact_mut(wo).enumerate() {
+        let y0 = first(oy);
+        let y1 = (oy * s + cfg.kernel).saturating_sub(p).min(h);
+        for (ox, (o, bv)) in out_row.iter_mut().zip(best_v.iter_mut()).enumerate() {
+            let i = y0 * w + first(ox);
+            *o = i as u32;
+            *bv = x[i];
         }
+        for iy in y0..y1 {
+            let row = &x[iy * w..(iy + 1) * w];
+            for kx in 0..cfg.kernel {
+                let (lo, hi) = valid(kx);
+                if lo == hi {
+                    continue;
+                }
+                let start = lo * s + kx - p;
+                // Sliced to exactly the taps read.
+                let taps = &row[start..start + (hi - lo - 1) * s + 1];
+                let base = (iy * w + start) as u32;
+                T::update_maxima(taps, s, base, &mut out_row[lo..hi], &mut best_v[lo..hi]);
+            }
+        }
+    }
+}
+
+/// The element types of the pool, each with its row update.
+trait PoolElem: WithDType {
+    /// For every output `j < idx.len()`, takes tap `taps[j·s]` (flat index `base + j·s`) as
+    /// its window's maximum so far if it is larger than `best[j]`, or the first NaN.
+    /// `taps` holds exactly `(idx.len() − 1)·s + 1` values and `best` as many as `idx`.
+    fn update_maxima(taps: &[Self], s: usize, base: u32, idx: &mut [u32], best: &mut [Self]) {
+        update_maxima_scalar(taps, s, base, idx, best)
+    }
+}
+
+impl PoolElem for f64 {}
+
+impl PoolElem for f32 {
+    fn update_maxima(taps: &[f32], s: usize, base: u32, idx: &mut [u32], best: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::kernels::has_avx512() && idx.len() == best.len() {
+            // SAFETY: the CPU has AVX-512F; the extents are as the trait documents, checked
+            // by the caller's slicing (`taps`) and above (`best`).
+            return unsafe { update_maxima_avx512(taps, s, base, idx, best) };
+        }
+        update_maxima_scalar(taps, s, base, idx, best)
+    }
+}
+
+fn update_maxima_scalar<T: WithDType>(
+    taps: &[T],
+    s: usize,
+    base: u32,
+    idx: &mut [u32],
+    best: &mut [T],
+) {
+    for (j, (i, b)) in idx.iter_mut().zip(best.iter_mut()).enumerate() {
+        let v = taps[j * s];
+        // NaN propagates like PyTorch: the first NaN wins its window (`v != v` holds
+        // exactly for NaN).
+        #[allow(clippy::eq_op)]
+        if v > *b || (v != v && *b == *b) {
+            *i = base + (j * s) as u32;
+            *b = v;
+        }
+    }
+}
+
+/// [`PoolElem::update_maxima`] for f32, 16 outputs at a time (strided taps gathered).
+///
+/// # Safety
+/// The CPU must have AVX-512F, `best.len() == idx.len()`, and `taps` must hold
+/// `(idx.len() − 1)·s + 1` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn update_maxima_avx512(
+    taps: &[f32],
+    s: usize,
+    base: u32,
+    idx: &mut [u32],
+    best: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let len = idx.len();
+    debug_assert!(best.len() == len && taps.len() > (len - 1) * s);
+    let lanes = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    let stride = _mm512_set1_epi32(s as i32);
+    let offsets = _mm512_mullo_epi32(lanes, stride);
+    for j0 in (0..len).step_by(16) {
+        let n = (len - j0).min(16);
+        let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+        // SAFETY (all accesses): lanes beyond `n` are masked off; lane `l < n` reads
+        // `taps[(j0 + l)·s]`, `best[j0 + l]` and `idx[j0 + l]`, all in bounds.
+        let t = taps.as_ptr().add(j0 * s);
+        let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, offsets, t);
+        let b = _mm512_maskz_loadu_ps(m, best.as_ptr().add(j0));
+        let i = _mm512_maskz_loadu_epi32(m, idx.as_ptr().add(j0) as *const i32);
+        let larger = _mm512_mask_cmp_ps_mask::<_CMP_GT_OQ>(m, v, b);
+        let nan_first = _mm512_mask_cmp_ps_mask::<_CMP_UNORD_Q>(m, v, v)
+            & _mm512_mask_cmp_ps_mask::<_CMP_ORD_Q>(m, b, b);
+        let take = larger | nan_first;
+        let here = _mm512_add_epi32(_mm512_set1_epi32((base as usize + j0 * s) as i32), offsets);
+        _mm512_mask_storeu_ps(
+            best.as_mut_ptr().add(j0),
+            take,
+            _mm512_mask_mov_ps(b, take, v),
+        );
+        _mm512_mask_storeu_epi32(
+            idx.as_mut_ptr().add(j0) as *mut i32,
+            take,
+            _mm512_mask_mov_epi32(i, take, here),
+        );
     }
 }
 
@@ -118,12 +233,16 @@ impl CustomOp1 for MaxPoolOp {
             let mut y = vec![T::default(); planes * ho * wo];
             y.par_chunks_mut((ho * wo).max(1))
                 .enumerate()
-                .for_each(|(p, yo)| {
-                    let plane = &x[p * h * w..(p + 1) * h * w];
-                    let mut idx = vec![0usize; ho * wo];
-                    argmax_plane(plane, (h, w), cfg, &mut idx);
-                    yo.iter_mut().zip(&idx).for_each(|(o, &i)| *o = plane[i]);
-                });
+                .for_each_init(
+                    || (vec![0u32; ho * wo], Vec::new()),
+                    |(idx, best), (p, yo)| {
+                        let plane = &x[p * h * w..(p + 1) * h * w];
+                        argmax_plane(plane, (h, w), cfg, idx, best);
+                        yo.iter_mut()
+                            .zip(idx.iter())
+                            .for_each(|(o, &i)| *o = plane[i as usize]);
+                    },
+                );
             let d = l.dims();
             Ok((
                 T::to_cpu_storage_owned(y),
@@ -172,15 +291,15 @@ impl CustomOp2 for MaxPoolGradOp {
             let x = cpu_slice::<T>(s1, l1, "max pool input")?;
             let g = cpu_slice::<T>(s2, l2, "max pool gradient")?;
             let mut dx = vec![T::default(); planes * h * w];
-            dx.par_chunks_mut((h * w).max(1))
-                .enumerate()
-                .for_each(|(p, dxp)| {
-                    let mut idx = vec![0usize; ho * wo];
-                    argmax_plane(&x[p * h * w..(p + 1) * h * w], (h, w), cfg, &mut idx);
+            dx.par_chunks_mut((h * w).max(1)).enumerate().for_each_init(
+                || (vec![0u32; ho * wo], Vec::new()),
+                |(idx, best), (p, dxp)| {
+                    argmax_plane(&x[p * h * w..(p + 1) * h * w], (h, w), cfg, idx, best);
                     for (&i, &gv) in idx.iter().zip(&g[p * ho * wo..(p + 1) * ho * wo]) {
-                        dxp[i] += gv;
+                        dxp[i as usize] += gv;
                     }
-                });
+                },
+            );
             Ok((T::to_cpu_storage_owned(dx), l1.shape().clone()))
         })
     }

@@ -189,3 +189,54 @@ fn nan_wins_its_window() -> Result<()> {
     assert!(y.iter().all(|v| v.is_nan()), "{y:?}");
     Ok(())
 }
+
+/// Rows wide enough for the f32 kernel's full 16-output blocks (and a masked tail), with
+/// ties (values on a coarse grid) and NaNs: output values and gradients equal the f64 path,
+/// which runs the scalar loop.
+#[test]
+fn f32_rows_of_many_outputs_match_the_f64_path() -> Result<()> {
+    let configs = [
+        MaxPool2dConfig::resnet_stem(),
+        MaxPool2dConfig {
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+        },
+        MaxPool2dConfig {
+            kernel: 2,
+            stride: 2,
+            padding: 0,
+        },
+    ];
+    let shape = [2, 2, 37, 71];
+    let n: usize = shape.iter().product();
+    let mut xs: Vec<f64> = (0..n).map(|i| ((i * 7919) % 23) as f64 - 11.0).collect();
+    for i in [5, 400, 2701, 9000] {
+        xs[i] = f64::NAN;
+    }
+    for cfg in configs {
+        let x64 = Var::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
+        let x32 = Var::from_tensor(&x64.as_tensor().to_dtype(DType::F32)?)?;
+        let y64 = max_pool2d(x64.as_tensor(), cfg)?;
+        let y32 = max_pool2d(x32.as_tensor(), cfg)?;
+        let values = |t: &Tensor| t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>();
+        let (v32, v64) = (values(&y32)?, values(&y64)?);
+        let mismatch = v32
+            .iter()
+            .zip(&v64)
+            .position(|(a, b)| !(a == b || (a.is_nan() && b.is_nan())));
+        assert_eq!(mismatch, None, "{cfg:?}: first differing output");
+        let r = Tensor::rand(0.5f32, 1.0, y32.dims(), &Device::Cpu)?;
+        let g32 = (&y32 * &r)?.sum_all()?.backward()?;
+        let g64 = (&y64 * r.to_dtype(DType::F64)?)?.sum_all()?.backward()?;
+        let (g32, g64) = (
+            values(g32.get(x32.as_tensor()).expect("gradient"))?,
+            values(g64.get(x64.as_tensor()).expect("gradient"))?,
+        );
+        // Overlapping windows sum several output gradients into one input: in f32 and f64
+        // the sums round differently; a gradient sent to another tap would be off by ≥ 0.5.
+        let mismatch = g32.iter().zip(&g64).position(|(a, b)| (a - b).abs() > 1e-5);
+        assert_eq!(mismatch, None, "{cfg:?}: first differing input gradient");
+    }
+    Ok(())
+}

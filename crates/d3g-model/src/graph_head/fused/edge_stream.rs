@@ -563,28 +563,12 @@ struct FwdOut<'a, T> {
     saved: Option<[&'a mut [MaybeUninit<T>]; 6]>,
 }
 
-/// Defines `$avx512`, which is `$body` compiled for AVX-512: the default x86-64 target has
-/// only SSE2, so the row loops would otherwise run four lanes wide.
-macro_rules! multiversion {
-    ($avx512:ident, $body:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-        unsafe fn $avx512<T: WithDType>($($arg: $ty),*) -> $ret {
-            $body($($arg),*)
-        }
-    };
-}
-
-multiversion!(forward_worker_avx512, forward_worker_body,
+crate::kernels::multiversion!(forward_worker_avx512, forward_worker_body,
     (d: &Dims, pr: &Params<T>, e: &[T], qk: &[T], out: FwdOut<T>) -> ());
 
 fn forward_worker<T: WithDType>(d: &Dims, pr: &Params<T>, e: &[T], qk: &[T], out: FwdOut<T>) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512vl")
-        && std::arch::is_x86_feature_detected!("avx512dq")
-        && std::arch::is_x86_feature_detected!("fma")
-    {
+    if crate::kernels::has_avx512() {
         // SAFETY: the CPU has every feature the function is compiled for.
         return unsafe { forward_worker_avx512(d, pr, e, qk, out) };
     }
@@ -859,7 +843,7 @@ struct BwdIn<'a, T> {
     saved: &'a [&'a [T]; 6],
 }
 
-multiversion!(backward_worker_avx512, backward_worker_body,
+crate::kernels::multiversion!(backward_worker_avx512, backward_worker_body,
     (d: &Dims, pl: &ParamLayout, pr: &Params<T>, inp: &BwdIn<T>, rows: Range<usize>,
      de_out: Option<&mut [MaybeUninit<T>]>) -> Acc<T>);
 
@@ -872,11 +856,7 @@ fn backward_worker<T: WithDType>(
     de_out: Option<&mut [MaybeUninit<T>]>,
 ) -> Acc<T> {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512vl")
-        && std::arch::is_x86_feature_detected!("avx512dq")
-        && std::arch::is_x86_feature_detected!("fma")
-    {
+    if crate::kernels::has_avx512() {
         // SAFETY: the CPU has every feature the function is compiled for.
         return unsafe { backward_worker_avx512(d, pl, pr, inp, rows, de_out) };
     }

@@ -31,7 +31,7 @@ pub use norm::layer_norm;
 pub use pairwise::{pairwise_score, pairwise_score_plain};
 
 use crate::kernels::gemm_parallelism;
-use candle_core::{bail, CpuStorage, DType, Layout, Result, Storage, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Tensor, WithDType};
 
 /// Whether the fused CPU kernels take `t`: on the CPU, in f32 or f64 (elsewhere the ops
 /// fall back to plain candle ops).
@@ -42,24 +42,7 @@ pub fn runs_fused(t: &Tensor) -> bool {
 /// Rows handed to one rayon task in the row-parallel kernels.
 pub(super) const ROW_CHUNK: usize = 256;
 
-/// Runs `f` on the contiguous CPU slices of `ts` (all of dtype `T`).
-pub(super) fn with_slices<T: WithDType, R>(
-    ts: &[&Tensor],
-    f: impl FnOnce(&[&[T]]) -> Result<R>,
-) -> Result<R> {
-    let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
-    let mut slices = Vec::with_capacity(ts.len());
-    for (storage, layout) in guards.iter() {
-        let Storage::Cpu(cpu) = &**storage else {
-            bail!("fused graph kernels run on the CPU only")
-        };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            bail!("fused graph kernels need contiguous tensors")
-        };
-        slices.push(&cpu.as_slice::<T>()?[start..end]);
-    }
-    f(&slices)
-}
+pub(super) use crate::kernels::with_slices;
 
 pub(super) fn slice_of<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     let Some((start, end)) = l.contiguous_offsets() else {
