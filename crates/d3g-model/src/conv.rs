@@ -263,6 +263,10 @@ impl Geometry {
         let (s, p) = (self.cfg.stride, self.cfg.padding as isize);
         for (row, oi, oj) in self.taps() {
             let dst = &mut col[row * n..(row + 1) * n];
+            if s == 1 && self.wo == self.w && self.ho == self.h {
+                self.shifted_plane(plane, oi as isize - p, oj as isize - p, dst);
+                continue;
+            }
             let off_x = oj as isize - p;
             let (lo, hi) = Self::valid_range(off_x, s, self.w, self.wo);
             for oy in 0..self.ho {
@@ -279,11 +283,35 @@ impl Geometry {
                 if s == 1 {
                     line[lo..hi].copy_from_slice(&src[start..start + hi - lo]);
                 } else {
-                    for (v, &x) in line[lo..hi].iter_mut().zip(src[start..].iter().step_by(s)) {
-                        *v = x;
-                    }
+                    copy_strided(&src[start..], s, &mut line[lo..hi]);
                 }
             }
+        }
+    }
+
+    /// One tap's row of the column matrix for a "same" stride-1 convolution (output and input
+    /// planes equal in size): `dst[y·W + x] = plane[(y + dy)·W + x + dx]`, zero outside the
+    /// plane. Row after row this is one shifted copy of the whole plane; only the columns
+    /// that the shift carries across a row's end need zeroing afterwards (copied row by row,
+    /// small maps spent most of im2col in per-row overhead).
+    fn shifted_plane<T: WithDType>(&self, plane: &[T], dy: isize, dx: isize, dst: &mut [T]) {
+        let (h, w) = (self.h as isize, self.w as isize);
+        let hw = h * w;
+        // Output rows whose source row lies inside the plane.
+        let (y0, y1) = ((-dy).clamp(0, h), (h - dy).clamp(0, h));
+        let (q0, q1) = (y0 * w, y1.max(y0) * w);
+        let off = dy * w + dx;
+        // The contiguous copy, clipped to the plane (what it leaves out is border).
+        let (a, b) = (q0.max(-off), q1.min(hw - off).max(q0.max(-off)));
+        dst[..a as usize].fill(T::zero());
+        dst[a as usize..b as usize].copy_from_slice(&plane[(a + off) as usize..(b + off) as usize]);
+        dst[b as usize..].fill(T::zero());
+        // Columns whose source column `x + dx` lies outside the row.
+        let (x0, x1) = ((-dx).clamp(0, w) as usize, (w - dx).clamp(0, w) as usize);
+        let w = w as usize;
+        for line in dst[q0 as usize..q1 as usize].chunks_exact_mut(w) {
+            line[..x0].fill(T::zero());
+            line[x1.max(x0)..].fill(T::zero());
         }
     }
 
@@ -328,12 +356,67 @@ impl Geometry {
                         .zip(&line[lo..hi])
                         .for_each(|(d, &v)| *d += v);
                 } else {
-                    for (d, &v) in dst[start..].iter_mut().step_by(s).zip(&line[lo..hi]) {
-                        *d += v;
-                    }
+                    add_strided(&line[lo..hi], s, &mut dst[start..]);
                 }
             }
         }
+    }
+}
+
+/// `dst[j] = src[j·s]` for every `j < dst.len()` (`src` holds at least `(len − 1)·s + 1`).
+fn copy_strided<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::kernels::has_avx512() {
+        // SAFETY: the CPU has every feature the function is compiled for.
+        return unsafe { copy_strided_avx512(src, s, dst) };
+    }
+    copy_strided_body(src, s, dst)
+}
+
+crate::kernels::multiversion!(copy_strided_avx512, copy_strided_body,
+    (src: &[T], s: usize, dst: &mut [T]) -> ());
+
+/// Stride 2 (every strided layer of a ResNet) as a constant, so that the loads vectorise.
+#[inline(always)]
+fn copy_strided_body<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
+    let Some(last) = dst.len().checked_sub(1) else {
+        return;
+    };
+    let src = &src[..last * s + 1];
+    if s == 2 {
+        dst.iter_mut()
+            .enumerate()
+            .for_each(|(j, d)| *d = src[2 * j]);
+    } else {
+        dst.iter_mut()
+            .enumerate()
+            .for_each(|(j, d)| *d = src[s * j]);
+    }
+}
+
+/// `dst[j·s] += src[j]` for every `j < src.len()` (`dst` holds at least `(len − 1)·s + 1`).
+fn add_strided<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::kernels::has_avx512() {
+        // SAFETY: the CPU has every feature the function is compiled for.
+        return unsafe { add_strided_avx512(src, s, dst) };
+    }
+    add_strided_body(src, s, dst)
+}
+
+crate::kernels::multiversion!(add_strided_avx512, add_strided_body,
+    (src: &[T], s: usize, dst: &mut [T]) -> ());
+
+#[inline(always)]
+fn add_strided_body<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
+    let Some(last) = src.len().checked_sub(1) else {
+        return;
+    };
+    let dst = &mut dst[..last * s + 1];
+    if s == 2 {
+        src.iter().enumerate().for_each(|(j, &v)| dst[2 * j] += v);
+    } else {
+        src.iter().enumerate().for_each(|(j, &v)| dst[s * j] += v);
     }
 }
 
