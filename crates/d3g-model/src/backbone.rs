@@ -18,7 +18,7 @@
 //! Convolutions initialise as torchvision (`kaiming_normal_`, fan-out, ReLU gain), batch
 //! norms to the identity.
 
-use candle_core::{Result, Tensor};
+use candle_core::{bail, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -186,16 +186,18 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let last = self.layers.len() - 1;
+        let Some(((c_last, bn_last), inner)) = self.layers.split_last() else {
+            bail!("a residual block needs at least one convolution")
+        };
         let mut out = x.clone();
-        for (i, (c, bn)) in self.layers.iter().enumerate() {
-            out = bn.forward(&out.apply(c)?, train, i != last)?;
+        for (c, bn) in inner {
+            out = bn.forward(&out.apply(c)?, train, true)?;
         }
         let identity = match &self.downsample {
             Some(d) => d.forward(x, train)?,
             None => x.clone(),
         };
-        (out + identity)?.relu()
+        bn_last.forward_add_relu(&out.apply(c_last)?, &identity, train)
     }
 }
 

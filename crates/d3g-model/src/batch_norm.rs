@@ -123,10 +123,39 @@ impl BatchNorm2d {
     /// Normalises `x` (B, C, H, W): batch statistics and a running-stat update when `train`,
     /// running statistics otherwise; then ReLU when `relu`.
     pub fn forward(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
+        self.forward_with(x, None, train, relu)
+    }
+
+    /// `ReLU(bn(x) + shortcut)`, the end of a residual block.
+    pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_with(x, Some(shortcut), train, true)
+    }
+
+    /// [`Self::forward`] with `shortcut` added before the ReLU. In train mode on the CPU the
+    /// sum is part of the fused op; otherwise it is a separate tensor op.
+    fn forward_with(
+        &self,
+        x: &Tensor,
+        shortcut: Option<&Tensor>,
+        train: bool,
+        relu: bool,
+    ) -> Result<Tensor> {
         if !train {
             let scale = (&self.weight / (self.running_var.as_tensor().detach() + EPS)?.sqrt()?)?;
             let shift = (&self.bias - (self.running_mean.as_tensor().detach() * &scale)?)?;
-            return channel_affine(x, &scale, &shift, relu);
+            return match shortcut {
+                None => channel_affine(x, &scale, &shift, relu),
+                Some(r) => add_relu(&channel_affine(x, &scale, &shift, false)?, r, relu),
+            };
+        }
+        if let Some(r) = shortcut {
+            if r.dims() != x.dims() {
+                bail!(
+                    "batch norm: shortcut {:?} does not match the input {:?}",
+                    r.dims(),
+                    x.dims()
+                );
+            }
         }
         let (b, c, h, w) = x.dims4()?;
         let count = b * h * w;
@@ -143,11 +172,14 @@ impl BatchNorm2d {
                 relu,
                 stats: stats.clone(),
             };
-            let y = x.contiguous()?.apply_op3(
-                &self.weight.contiguous()?,
-                &self.bias.contiguous()?,
-                op,
-            )?;
+            let x = x.contiguous()?;
+            let y = match shortcut {
+                None => x.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, op)?,
+                Some(r) => {
+                    let params = Tensor::cat(&[&self.weight, &self.bias], 0)?;
+                    x.apply_op3(&params, &r.contiguous()?, BatchNormAddOp(op))?
+                }
+            };
             let guard = stats
                 .lock()
                 .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
@@ -171,7 +203,11 @@ impl BatchNorm2d {
             let y = normed
                 .broadcast_mul(&self.weight.reshape(shape)?)?
                 .broadcast_add(&self.bias.reshape(shape)?)?;
-            let y = if relu { y.relu()? } else { y };
+            let y = match shortcut {
+                Some(r) => add_relu(&y, r, relu)?,
+                None if relu => y.relu()?,
+                None => y,
+            };
             let mean = mean.flatten_all()?.detach().to_dtype(DType::F64)?;
             let var = var.flatten_all()?.detach().to_dtype(DType::F64)?;
             (y, mean, var)
@@ -216,6 +252,26 @@ impl Norm2d {
             Self::Frozen(bn) => bn.forward(x, relu),
             Self::Train(bn) => bn.forward(x, train, relu),
         }
+    }
+
+    /// `ReLU(norm(x) + shortcut)`, the end of a residual block (one fused op for train-mode
+    /// batch norm on the CPU: the sum and the ReLU as separate tensor ops were two more
+    /// full-size nodes per block, each with its own gradient buffers).
+    pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor, train: bool) -> Result<Tensor> {
+        match self {
+            Self::Frozen(bn) => add_relu(&bn.forward(x, false)?, shortcut, true),
+            Self::Train(bn) => bn.forward_add_relu(x, shortcut, train),
+        }
+    }
+}
+
+/// `y + shortcut`, then ReLU when `relu`, as tensor ops.
+fn add_relu(y: &Tensor, shortcut: &Tensor, relu: bool) -> Result<Tensor> {
+    let sum = (y + shortcut)?;
+    if relu {
+        sum.relu()
+    } else {
+        Ok(sum)
     }
 }
 
@@ -405,27 +461,87 @@ fn channel_grad_sums<T: WithDType>(
         .unzip()
 }
 
-/// Writes `y = x·a[c] + s[c]` (ReLU optional) plane by plane.
+/// Writes `y = x·a[c] + s[c] (+ shortcut)` (ReLU optional) plane by plane.
 fn affine_planes<T: WithDType>(
     x: &[T],
-    a: &[T],
-    s: &[T],
-    c: usize,
-    hw: usize,
+    (a, s): (&[T], &[T]),
+    shortcut: Option<&[T]>,
+    (c, hw): (usize, usize),
     relu: bool,
 ) -> Vec<T> {
+    let hw = hw.max(1);
     let mut y = vec![T::zero(); x.len()];
-    y.par_chunks_mut(hw.max(1))
-        .zip(x.par_chunks(hw.max(1)))
+    y.par_chunks_mut(hw)
+        .zip(x.par_chunks(hw))
         .enumerate()
         .for_each(|(p, (yo, xi))| {
             let (a, s) = (a[p % c], s[p % c]);
-            for (o, &v) in yo.iter_mut().zip(xi) {
-                let r = v * a + s;
-                *o = if relu && r < T::zero() { T::zero() } else { r };
+            let r = shortcut.map(|r| &r[p * hw..(p + 1) * hw]);
+            for (i, (o, &v)) in yo.iter_mut().zip(xi).enumerate() {
+                let v = v * a + s + r.map_or(T::zero(), |r| r[i]);
+                *o = if relu && v < T::zero() { T::zero() } else { v };
             }
         });
     y
+}
+
+impl BatchNormTrainOp {
+    /// Normalises `x` with its batch statistics (recorded for `bwd` and the running-stat
+    /// update), scales by `w`, shifts by `b`, adds `shortcut`, then the optional ReLU.
+    fn forward<T: WithDType>(
+        &self,
+        x: &[T],
+        (w, b): (&[T], &[T]),
+        shortcut: Option<&[T]>,
+        dims: (usize, usize, usize),
+    ) -> Result<Vec<T>> {
+        let (_, c, hw) = dims;
+        if w.len() != c || b.len() != c {
+            bail!(
+                "batch norm: weight/bias have {}/{} entries for {c} channels",
+                w.len(),
+                b.len()
+            );
+        }
+        let st = channel_stats(x, dims);
+        let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + EPS).sqrt()).collect();
+        let a: Vec<T> = (0..c)
+            .map(|i| T::from_f64(w[i].to_f64() * inv[i]))
+            .collect();
+        let s: Vec<T> = (0..c)
+            .map(|i| T::from_f64(b[i].to_f64() - st.mean[i] * w[i].to_f64() * inv[i]))
+            .collect();
+        let y = affine_planes(x, (&a, &s), shortcut, (c, hw), self.relu);
+        *self
+            .stats
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))? =
+            Some(st);
+        Ok(y)
+    }
+
+    /// The gradients of [`Self::forward`]; the shortcut's (the output gradient through the
+    /// ReLU) only when `shortcut_grad`.
+    fn backward(
+        &self,
+        (x, w): (&Tensor, &Tensor),
+        res: &Tensor,
+        grad: &Tensor,
+        shortcut_grad: bool,
+    ) -> Result<BnGrads> {
+        let guard = self
+            .stats
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
+        let Some(st) = guard.as_ref() else {
+            bail!("batch norm backward before forward")
+        };
+        match x.dtype() {
+            DType::F32 => bn_backward::<f32>(x, w, res, grad, st, self.relu, shortcut_grad),
+            DType::F64 => bn_backward::<f64>(x, w, res, grad, st, self.relu, shortcut_grad),
+            d => bail!("batch norm backward: unsupported dtype {d:?}"),
+        }
+    }
 }
 
 impl CustomOp3 for BatchNormTrainOp {
@@ -443,32 +559,11 @@ impl CustomOp3 for BatchNormTrainOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let dims = bchw(l1, self.name())?;
-        let (_, c, hw) = dims;
         by_dtype!(s1, self.name(), |T| {
             let x = cpu_slice::<T>(s1, l1, "batch norm input")?;
             let w = cpu_slice::<T>(s2, l2, "batch norm weight")?;
             let b = cpu_slice::<T>(s3, l3, "batch norm bias")?;
-            if w.len() != c || b.len() != c {
-                bail!(
-                    "batch norm: weight/bias have {}/{} entries for {c} channels",
-                    w.len(),
-                    b.len()
-                );
-            }
-            let st = channel_stats(x, dims);
-            let inv: Vec<f64> = st.var.iter().map(|v| 1.0 / (v + EPS).sqrt()).collect();
-            let a: Vec<T> = (0..c)
-                .map(|i| T::from_f64(w[i].to_f64() * inv[i]))
-                .collect();
-            let s: Vec<T> = (0..c)
-                .map(|i| T::from_f64(b[i].to_f64() - st.mean[i] * w[i].to_f64() * inv[i]))
-                .collect();
-            let y = affine_planes(x, &a, &s, c, hw, self.relu);
-            *self
-                .stats
-                .lock()
-                .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))? =
-                Some(st);
+            let y = self.forward(x, (w, b), None, dims)?;
             Ok((T::to_cpu_storage_owned(y), l1.shape().clone()))
         })
     }
@@ -481,19 +576,72 @@ impl CustomOp3 for BatchNormTrainOp {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let guard = self
-            .stats
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("batch norm stats lock poisoned".into()))?;
-        let Some(st) = guard.as_ref() else {
-            bail!("batch norm backward before forward")
-        };
-        match x.dtype() {
-            DType::F32 => bn_backward::<f32>(x, w, res, grad, st, self.relu),
-            DType::F64 => bn_backward::<f64>(x, w, res, grad, st, self.relu),
-            d => bail!("batch norm backward: unsupported dtype {d:?}"),
-        }
+        let g = self.backward((x, w), res, grad, false)?;
+        Ok((g.dx, Some(g.dgamma), Some(g.dbeta)))
     }
+}
+
+/// (x, [weight ‖ bias], shortcut) → `ReLU(bn(x) + shortcut)` (ReLU as the wrapped op's
+/// `relu`): the batch norm that ends a residual block.
+struct BatchNormAddOp(BatchNormTrainOp);
+
+impl CustomOp3 for BatchNormAddOp {
+    fn name(&self) -> &'static str {
+        "d3g-batch-norm-add-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = bchw(l1, self.name())?;
+        if l3.dims() != l1.dims() {
+            bail!(
+                "{}: shortcut {:?} does not match the input {:?}",
+                self.name(),
+                l3.dims(),
+                l1.dims()
+            );
+        }
+        by_dtype!(s1, self.name(), |T| {
+            let x = cpu_slice::<T>(s1, l1, "batch norm input")?;
+            let wb = cpu_slice::<T>(s2, l2, "batch norm weight and bias")?;
+            let r = cpu_slice::<T>(s3, l3, "batch norm shortcut")?;
+            let (w, b) = wb.split_at(wb.len() / 2);
+            let y = self.0.forward(x, (w, b), Some(r), dims)?;
+            Ok((T::to_cpu_storage_owned(y), l1.shape().clone()))
+        })
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        _shortcut: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let c = x.dim(1)?;
+        let g = self
+            .0
+            .backward((x, &wb.narrow(0, 0, c)?), res, grad, true)?;
+        let dwb = Tensor::cat(&[&g.dgamma, &g.dbeta], 0)?;
+        Ok((g.dx, Some(dwb), g.dshortcut))
+    }
+}
+
+/// Gradients of a train-mode batch norm.
+struct BnGrads {
+    dx: Option<Tensor>,
+    dgamma: Tensor,
+    dbeta: Tensor,
+    /// The gradient of the added shortcut (the output gradient through the ReLU).
+    dshortcut: Option<Tensor>,
 }
 
 fn bn_backward<T: WithDType>(
@@ -503,7 +651,8 @@ fn bn_backward<T: WithDType>(
     grad: &Tensor,
     st: &Stats,
     relu: bool,
-) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    shortcut_grad: bool,
+) -> Result<BnGrads> {
     let (b, c, h, wd) = x.dims4()?;
     let dims = (b, c, h * wd);
     let m = (b * h * wd) as f64;
@@ -545,11 +694,25 @@ fn bn_backward<T: WithDType>(
         } else {
             None
         };
-        Ok((
+        let dshortcut = if shortcut_grad {
+            let gs: Vec<T> = match y {
+                Some(y) => g
+                    .iter()
+                    .zip(y)
+                    .map(|(&g, &y)| through_relu(g, Some(y)))
+                    .collect(),
+                None => g.to_vec(),
+            };
+            Some(Tensor::from_vec(gs, x.shape(), dev)?)
+        } else {
+            None
+        };
+        Ok(BnGrads {
             dx,
-            Some(per_channel::<T>(dgamma, dev)?),
-            Some(per_channel::<T>(dbeta, dev)?),
-        ))
+            dgamma: per_channel::<T>(dgamma, dev)?,
+            dbeta: per_channel::<T>(dbeta, dev)?,
+            dshortcut,
+        })
     })
 }
 
@@ -591,7 +754,7 @@ impl CustomOp3 for ChannelAffineOp {
                 );
             }
             Ok((
-                T::to_cpu_storage_owned(affine_planes(x, a, s, c, hw, self.relu)),
+                T::to_cpu_storage_owned(affine_planes(x, (a, s), None, (c, hw), self.relu)),
                 l1.shape().clone(),
             ))
         })

@@ -321,3 +321,79 @@ fn running_stats_can_be_left_alone_per_thread() -> Result<()> {
     assert_eq!(same, 0.0, "the output still uses the batch statistics");
     Ok(())
 }
+
+/// One run of [`add_relu_is_batch_norm_then_sum_then_relu`].
+struct Outcome {
+    y: Vec<f64>,
+    /// Running mean and variance after the step.
+    stats: [Vec<f64>; 2],
+    /// dx, dshortcut, dweight, dbias.
+    grads: Vec<Vec<f64>>,
+}
+
+/// The fused end of a residual block, `ReLU(bn(x) + shortcut)`, equals batch norm followed by
+/// the sum and the ReLU as tensor ops (values, running statistics and every gradient,
+/// shortcut included), in train and eval mode; the fused gradients also match finite
+/// differences.
+#[test]
+fn add_relu_is_batch_norm_then_sum_then_relu() -> Result<()> {
+    let n = SHAPE.iter().product();
+    let xs = random_vec(n, 12, -2.0, 2.0);
+    let ss = random_vec(n, 13, -1.5, 1.5);
+    let r = tensor(random_vec(n, 14, -1.0, 1.0), &SHAPE)?;
+    let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.2, -0.3, 0.7]);
+    for train in [true, false] {
+        let run = |fused: bool| -> Result<Outcome> {
+            let (map, bn) = trainable(&w, &b)?;
+            let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
+            let s = Var::from_vec(ss.clone(), &SHAPE[..], &Device::Cpu)?;
+            let y = if fused {
+                bn.forward_add_relu(x.as_tensor(), s.as_tensor(), train)?
+            } else {
+                (bn.forward(x.as_tensor(), train, false)? + s.as_tensor())?.relu()?
+            };
+            let grads = (&y * &r)?.sum_all()?.backward()?;
+            let data = map.data().lock().unwrap();
+            let params = [
+                x.as_tensor(),
+                s.as_tensor(),
+                data["bn.weight"].as_tensor(),
+                data["bn.bias"].as_tensor(),
+            ];
+            let g = params
+                .iter()
+                .map(|t| grads.get(t).expect("gradient").flatten_all()?.to_vec1())
+                .collect::<Result<Vec<Vec<f64>>>>()?;
+            let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f64>();
+            Ok(Outcome {
+                y: flat(&y)?,
+                stats: [flat(bn.running_mean())?, flat(bn.running_var())?],
+                grads: g,
+            })
+        };
+        let (fused, plain) = (run(true)?, run(false)?);
+        assert!(
+            max_diff(&fused.y, &plain.y) < 1e-12,
+            "train {train}: output"
+        );
+        assert!(fused.y.contains(&0.0), "the ReLU clips something");
+        assert_eq!(fused.stats, plain.stats, "running stats");
+        for (i, (a, p)) in fused.grads.iter().zip(&plain.grads).enumerate() {
+            assert!(max_diff(a, p) < 1e-10, "train {train}: gradient {i}");
+        }
+        if train {
+            let loss_of = |x: &[f64], s: &[f64]| -> Result<f64> {
+                let (_, bn) = trainable(&w, &b)?;
+                let y = bn.forward_add_relu(
+                    &tensor(x.to_vec(), &SHAPE)?,
+                    &tensor(s.to_vec(), &SHAPE)?,
+                    true,
+                )?;
+                (y * &r)?.sum_all()?.to_scalar::<f64>()
+            };
+            check_fd(&xs, &fused.grads[0], |p| loss_of(p, &ss), "dx")?;
+            check_fd(&ss, &fused.grads[1], |p| loss_of(&xs, p), "dshortcut")?;
+        }
+    }
+    Ok(())
+}
