@@ -14,8 +14,9 @@ that the same data and metric compare both implementations:
     python scripts/torch_reference_detr.py MANIFEST_DIR STEPS OUT.jsonl
     d3g eval --input OUT.jsonl
 
-MANIFEST_DIR holds `manifest.json` (e.g. `$D3G_CACHE/synth-v1/<params>/`). Environment:
-TH (torch threads, 1), MEM (1: content queries from the memory, as `two_stage_memory`;
+MANIFEST_DIR holds `manifest.json` (e.g. `$D3G_CACHE/synth-v1/<params>/`). Every 150
+steps it prints s/step as the mean since the start and the median of the last 150 steps.
+Environment: TH (torch threads, 1), MEM (1: content queries from the memory, as `two_stage_memory`;
 0: learned), LR (5e-4), COS (1: cosine; 0: constant after warmup), STRIDE (16 or 8),
 O2M (0; k > 0 adds a one-to-many loss on every encoder token with each target repeated
 k times). Prints class error and proposal CE every 150 steps. Not used by the tests;
@@ -168,8 +169,9 @@ def lr_at(s):
     if s < 50: return (s + 1) / 50
     if not COS: return 1.0
     p = (s - 50) / max(1, STEPS - 50); return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p))
-perm = []; t0 = time.time(); log = []
+perm = []; t0 = time.time(); log = []; step_s = []
 for step in range(STEPS):
+    ts = time.perf_counter()
     if len(perm) < 8: perm += random.sample(range(len(train)), len(train))
     bi = [perm.pop() for _ in range(8)]; xs, tg = zip(*[sample(train[i], True) for i in bi])
     x = torch.stack(xs); nb = max(1, sum(len(t["labels"]) for t in tg))
@@ -182,9 +184,10 @@ for step in range(STEPS):
         rep = [{"labels": t["labels"].repeat(O2M), "boxes": t["boxes"].repeat(O2M, 1)} for t in tg]
         ld, _, _ = losses(dl, db, rep, nb * O2M, C); tot = tot + ld
     opt.zero_grad(); tot.backward(); torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1); opt.step()
-    log.append((err, cee))
+    log.append((err, cee)); step_s.append(time.perf_counter() - ts)
     if (step + 1) % 150 == 0:
-        a = np.array(log[-150:]); print(f"step {step+1} cls_err {a[:,0].mean():.2f} ce_enc {a[:,1].mean():.2f} s/step {(time.time()-t0)/(step+1):.2f}", flush=True)
+        a = np.array(log[-150:]); med = float(np.median(step_s[-150:]))
+        print(f"step {step+1} cls_err {a[:,0].mean():.2f} ce_enc {a[:,1].mean():.2f} s/step {(time.time()-t0)/(step+1):.2f} (median of the last 150: {med:.4f})", flush=True)
 model.eval()
 with open(OUT, "w") as f, torch.no_grad():
     for r in val:
