@@ -357,18 +357,9 @@ enum Sums<'a, T> {
     },
 }
 
-/// The sums `what` over one plane `p`, in f64.
-fn plane_sums<T: WithDType>(p: &[T], what: Sums<'_, T>) -> (f64, f64) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
-        // SAFETY: the CPU has every feature the function is compiled for.
-        return unsafe { plane_sums_avx512(p, what) };
-    }
-    plane_sums_body(p, what)
-}
-
-crate::kernels::multiversion!(plane_sums_avx512, plane_sums_body,
-    (p: &[T], what: Sums<'_, T>) -> (f64, f64));
+crate::kernels::multiversion!(
+    /// The sums `what` over one plane `p`, in f64.
+    fn plane_sums = plane_sums_body, (p: &[T], what: Sums<'_, T>) -> (f64, f64));
 
 #[inline(always)]
 fn plane_sums_body<T: WithDType>(p: &[T], what: Sums<'_, T>) -> (f64, f64) {
@@ -476,10 +467,16 @@ fn affine_planes<T: WithDType>(
         .enumerate()
         .for_each(|(p, (yo, xi))| {
             let (a, s) = (a[p % c], s[p % c]);
-            let r = shortcut.map(|r| &r[p * hw..(p + 1) * hw]);
-            for (i, (o, &v)) in yo.iter_mut().zip(xi).enumerate() {
-                let v = v * a + s + r.map_or(T::zero(), |r| r[i]);
-                *o = if relu && v < T::zero() { T::zero() } else { v };
+            let clip = |v: T| if relu && v < T::zero() { T::zero() } else { v };
+            match shortcut.map(|r| &r[p * hw..(p + 1) * hw]) {
+                Some(r) => yo
+                    .iter_mut()
+                    .zip(xi.iter().zip(r))
+                    .for_each(|(o, (&v, &r))| *o = clip(v * a + s + r)),
+                None => yo
+                    .iter_mut()
+                    .zip(xi)
+                    .for_each(|(o, &v)| *o = clip(v * a + s)),
             }
         });
     y

@@ -363,18 +363,9 @@ impl Geometry {
     }
 }
 
-/// `dst[j] = src[j·s]` for every `j < dst.len()` (`src` holds at least `(len − 1)·s + 1`).
-fn copy_strided<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
-        // SAFETY: the CPU has every feature the function is compiled for.
-        return unsafe { copy_strided_avx512(src, s, dst) };
-    }
-    copy_strided_body(src, s, dst)
-}
-
-crate::kernels::multiversion!(copy_strided_avx512, copy_strided_body,
-    (src: &[T], s: usize, dst: &mut [T]) -> ());
+crate::kernels::multiversion!(
+    /// `dst[j] = src[j·s]` for every `j < dst.len()` (`src` holds at least `(len − 1)·s + 1`).
+    fn copy_strided = copy_strided_body, (src: &[T], s: usize, dst: &mut [T]) -> ());
 
 /// Stride 2 (every strided layer of a ResNet) as a constant, so that the loads vectorise.
 #[inline(always)]
@@ -394,18 +385,9 @@ fn copy_strided_body<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
     }
 }
 
-/// `dst[j·s] += src[j]` for every `j < src.len()` (`dst` holds at least `(len − 1)·s + 1`).
-fn add_strided<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
-        // SAFETY: the CPU has every feature the function is compiled for.
-        return unsafe { add_strided_avx512(src, s, dst) };
-    }
-    add_strided_body(src, s, dst)
-}
-
-crate::kernels::multiversion!(add_strided_avx512, add_strided_body,
-    (src: &[T], s: usize, dst: &mut [T]) -> ());
+crate::kernels::multiversion!(
+    /// `dst[j·s] += src[j]` for every `j < src.len()` (`dst` holds at least `(len − 1)·s + 1`).
+    fn add_strided = add_strided_body, (src: &[T], s: usize, dst: &mut [T]) -> ());
 
 #[inline(always)]
 fn add_strided_body<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {

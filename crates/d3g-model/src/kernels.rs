@@ -105,13 +105,25 @@ pub(crate) fn has_avx512() -> bool {
         && std::arch::is_x86_feature_detected!("fma")
 }
 
-/// Defines `$avx512`, which is `$body` compiled for AVX-512: the default x86-64 target has
-/// only SSE2, so the row loops would otherwise run four lanes wide.
+/// Defines `fn $name<T: WithDType>(args) -> ret`, which runs `$body` compiled a second time
+/// for AVX-512 when the CPU has it (picked at run time; the default x86-64 target has only
+/// SSE2, so the row loops would otherwise run four lanes wide), else `$body` as compiled.
+/// `$body` should be `#[inline(always)]` so that each version inlines it.
 macro_rules! multiversion {
-    ($avx512:ident, $body:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-        unsafe fn $avx512<T: WithDType>($($arg: $ty),*) -> $ret {
+    ($(#[$meta:meta])* fn $name:ident = $body:ident, ($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty) => {
+        $(#[$meta])*
+        fn $name<T: WithDType>($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+                unsafe fn avx512<T: WithDType>($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                if $crate::kernels::has_avx512() {
+                    // SAFETY: the CPU has every feature `avx512` is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+            }
             $body($($arg),*)
         }
     };

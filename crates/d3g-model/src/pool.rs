@@ -132,10 +132,12 @@ impl PoolElem for f64 {}
 impl PoolElem for f32 {
     fn update_maxima(taps: &[f32], s: usize, base: u32, idx: &mut [u32], best: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
-        if crate::kernels::has_avx512() && idx.len() == best.len() {
-            // SAFETY: the CPU has AVX-512F; the extents are as the trait documents, checked
-            // by the caller's slicing (`taps`) and above (`best`).
-            return unsafe { update_maxima_avx512(taps, s, base, idx, best) };
+        {
+            let fits = |n: usize| best.len() == n && taps.len() > (n - 1) * s;
+            if crate::kernels::has_avx512() && !idx.is_empty() && fits(idx.len()) {
+                // SAFETY: the CPU has AVX-512F and the extents were checked just above.
+                return unsafe { update_maxima_avx512(taps, s, base, idx, best) };
+            }
         }
         update_maxima_scalar(taps, s, base, idx, best)
     }
@@ -163,8 +165,8 @@ fn update_maxima_scalar<T: WithDType>(
 /// [`PoolElem::update_maxima`] for f32, 16 outputs at a time (strided taps gathered).
 ///
 /// # Safety
-/// The CPU must have AVX-512F, `best.len() == idx.len()`, and `taps` must hold
-/// `(idx.len() − 1)·s + 1` values.
+/// The CPU must have AVX-512F, `idx` must not be empty, `best.len() == idx.len()`, and
+/// `taps` must hold at least `(idx.len() − 1)·s + 1` values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn update_maxima_avx512(

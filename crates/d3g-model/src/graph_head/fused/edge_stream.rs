@@ -563,17 +563,8 @@ struct FwdOut<'a, T> {
     saved: Option<[&'a mut [MaybeUninit<T>]; 6]>,
 }
 
-crate::kernels::multiversion!(forward_worker_avx512, forward_worker_body,
+crate::kernels::multiversion!(fn forward_worker = forward_worker_body,
     (d: &Dims, pr: &Params<T>, e: &[T], qk: &[T], out: FwdOut<T>) -> ());
-
-fn forward_worker<T: WithDType>(d: &Dims, pr: &Params<T>, e: &[T], qk: &[T], out: FwdOut<T>) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
-        // SAFETY: the CPU has every feature the function is compiled for.
-        return unsafe { forward_worker_avx512(d, pr, e, qk, out) };
-    }
-    forward_worker_body(d, pr, e, qk, out)
-}
 
 #[inline(always)]
 fn forward_worker_body<T: WithDType>(d: &Dims, pr: &Params<T>, e: &[T], qk: &[T], out: FwdOut<T>) {
@@ -843,25 +834,9 @@ struct BwdIn<'a, T> {
     saved: &'a [&'a [T]; 6],
 }
 
-crate::kernels::multiversion!(backward_worker_avx512, backward_worker_body,
+crate::kernels::multiversion!(fn backward_worker = backward_worker_body,
     (d: &Dims, pl: &ParamLayout, pr: &Params<T>, inp: &BwdIn<T>, rows: Range<usize>,
      de_out: Option<&mut [MaybeUninit<T>]>) -> Acc<T>);
-
-fn backward_worker<T: WithDType>(
-    d: &Dims,
-    pl: &ParamLayout,
-    pr: &Params<T>,
-    inp: &BwdIn<T>,
-    rows: Range<usize>,
-    de_out: Option<&mut [MaybeUninit<T>]>,
-) -> Acc<T> {
-    #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
-        // SAFETY: the CPU has every feature the function is compiled for.
-        return unsafe { backward_worker_avx512(d, pl, pr, inp, rows, de_out) };
-    }
-    backward_worker_body(d, pl, pr, inp, rows, de_out)
-}
 
 #[inline(always)]
 fn backward_worker_body<T: WithDType>(
