@@ -11,8 +11,9 @@
 //!
 //! On the CPU both are fused custom ops with an analytic backward (written as plain tensor
 //! ops, batch norm took half of the backbone's time); the ReLU that follows most batch norms
-//! in a ResNet is fused in as well ([`Norm2d::forward`]'s `relu`). Elsewhere they fall back
-//! to plain (differentiable) tensor ops.
+//! in a ResNet is fused in as well ([`Norm2d::forward`]'s `relu`), and in train mode so is
+//! the shortcut sum that ends a residual block ([`Norm2d::forward_add_relu`]). Elsewhere
+//! they fall back to plain (differentiable) tensor ops.
 
 use std::cell::Cell;
 use std::sync::{Arc, Mutex};
