@@ -397,3 +397,18 @@ fn add_relu_is_batch_norm_then_sum_then_relu() -> Result<()> {
     }
     Ok(())
 }
+
+#[test]
+fn a_shortcut_of_another_shape_is_an_error() -> Result<()> {
+    let (_, bn) = trainable(&[1.0; 4], &[0.0; 4])?;
+    let x = tensor(random_vec(SHAPE.iter().product(), 15, -1.0, 1.0), &SHAPE)?;
+    let wrong = Tensor::zeros((3, 4, 3, 4), DType::F64, &Device::Cpu)?;
+    for train in [true, false] {
+        let err = bn
+            .forward_add_relu(&x, &wrong, train)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("shape") || err.contains("match"), "{err}");
+    }
+    Ok(())
+}
