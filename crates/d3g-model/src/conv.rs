@@ -249,15 +249,16 @@ impl Geometry {
         if parallel {
             col.par_chunks_mut(rows)
                 .zip(x.par_chunks(hw))
-                .for_each(|(c, p)| self.im2col_channel(p, c));
+                .for_each(|(c, p)| im2col_plane(self, p, c));
         } else {
             col.chunks_mut(rows)
                 .zip(x.chunks(hw))
-                .for_each(|(c, p)| self.im2col_channel(p, c));
+                .for_each(|(c, p)| im2col_plane(self, p, c));
         }
     }
 
     /// The `kh·kw` rows of the column matrix that read one input channel `plane` (H, W).
+    #[inline(always)]
     fn im2col_channel<T: WithDType>(&self, plane: &[T], col: &mut [T]) {
         let n = self.n();
         let (s, p) = (self.cfg.stride, self.cfg.padding as isize);
@@ -294,6 +295,7 @@ impl Geometry {
     /// plane. Row after row this is one shifted copy of the whole plane; only the columns
     /// that the shift carries across a row's end need zeroing afterwards (copied row by row,
     /// small maps spent most of im2col in per-row overhead).
+    #[inline(always)]
     fn shifted_plane<T: WithDType>(&self, plane: &[T], dy: isize, dx: isize, dst: &mut [T]) {
         let (h, w) = (self.h as isize, self.w as isize);
         let hw = h * w;
@@ -322,15 +324,16 @@ impl Geometry {
         if parallel {
             dx.par_chunks_mut(hw)
                 .zip(col.par_chunks(rows))
-                .for_each(|(p, c)| self.col2im_channel(c, p));
+                .for_each(|(p, c)| col2im_plane(self, c, p));
         } else {
             dx.chunks_mut(hw)
                 .zip(col.chunks(rows))
-                .for_each(|(p, c)| self.col2im_channel(c, p));
+                .for_each(|(p, c)| col2im_plane(self, c, p));
         }
     }
 
     /// Scatter-adds one channel's `kh·kw` rows of the column matrix into `plane` (H, W).
+    #[inline(always)]
     fn col2im_channel<T: WithDType>(&self, col: &[T], plane: &mut [T]) {
         let n = self.n();
         let (s, p) = (self.cfg.stride, self.cfg.padding as isize);
@@ -364,12 +367,28 @@ impl Geometry {
 }
 
 crate::kernels::multiversion!(
-    /// `dst[j] = src[j·s]` for every `j < dst.len()` (`src` holds at least `(len − 1)·s + 1`).
-    fn copy_strided = copy_strided_body, (src: &[T], s: usize, dst: &mut [T]) -> ());
+    /// [`Geometry::im2col_channel`], compiled for AVX-512 where the CPU has it (one choice
+    /// per channel: per copied row, the dispatch itself showed in profiles).
+    fn im2col_plane = im2col_plane_body, (g: &Geometry, plane: &[T], col: &mut [T]) -> ());
 
-/// Stride 2 (every strided layer of a ResNet) as a constant, so that the loads vectorise.
 #[inline(always)]
-fn copy_strided_body<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
+fn im2col_plane_body<T: WithDType>(g: &Geometry, plane: &[T], col: &mut [T]) {
+    g.im2col_channel(plane, col)
+}
+
+crate::kernels::multiversion!(
+    /// [`Geometry::col2im_channel`], compiled for AVX-512 where the CPU has it.
+    fn col2im_plane = col2im_plane_body, (g: &Geometry, col: &[T], plane: &mut [T]) -> ());
+
+#[inline(always)]
+fn col2im_plane_body<T: WithDType>(g: &Geometry, col: &[T], plane: &mut [T]) {
+    g.col2im_channel(col, plane)
+}
+
+/// `dst[j] = src[j·s]` for every `j < dst.len()` (`src` holds at least `(len − 1)·s + 1`);
+/// stride 2 (every strided layer of a ResNet) as a constant, so that the loads vectorise.
+#[inline(always)]
+fn copy_strided<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
     let Some(last) = dst.len().checked_sub(1) else {
         return;
     };
@@ -385,12 +404,9 @@ fn copy_strided_body<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
     }
 }
 
-crate::kernels::multiversion!(
-    /// `dst[j·s] += src[j]` for every `j < src.len()` (`dst` holds at least `(len − 1)·s + 1`).
-    fn add_strided = add_strided_body, (src: &[T], s: usize, dst: &mut [T]) -> ());
-
+/// `dst[j·s] += src[j]` for every `j < src.len()` (`dst` holds at least `(len − 1)·s + 1`).
 #[inline(always)]
-fn add_strided_body<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
+fn add_strided<T: WithDType>(src: &[T], s: usize, dst: &mut [T]) {
     let Some(last) = src.len().checked_sub(1) else {
         return;
     };

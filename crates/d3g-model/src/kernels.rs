@@ -96,13 +96,18 @@ pub(crate) fn gemm_rm<T: WithDType>(
     }
 }
 
-/// Whether this CPU runs the functions that [`multiversion!`] compiles for AVX-512.
+/// Whether this CPU runs the functions that [`multiversion!`] compiles for AVX-512
+/// (detected once: hot loops ask for every row).
 #[cfg(target_arch = "x86_64")]
+#[inline]
 pub(crate) fn has_avx512() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512vl")
-        && std::arch::is_x86_feature_detected!("avx512dq")
-        && std::arch::is_x86_feature_detected!("fma")
+    static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(|| {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+            && std::arch::is_x86_feature_detected!("fma")
+    })
 }
 
 /// Defines `fn $name<T: WithDType>(args) -> ret`, which runs `$body` compiled a second time
