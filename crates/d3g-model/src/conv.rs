@@ -324,11 +324,11 @@ impl Geometry {
         if parallel {
             dx.par_chunks_mut(hw)
                 .zip(col.par_chunks(rows))
-                .for_each(|(p, c)| col2im_plane(self, c, p));
+                .for_each(|(p, c)| self.col2im_channel(c, p));
         } else {
             dx.chunks_mut(hw)
                 .zip(col.chunks(rows))
-                .for_each(|(p, c)| col2im_plane(self, c, p));
+                .for_each(|(p, c)| self.col2im_channel(c, p));
         }
     }
 
@@ -368,21 +368,14 @@ impl Geometry {
 
 crate::kernels::multiversion!(
     /// [`Geometry::im2col_channel`], compiled for AVX-512 where the CPU has it (one choice
-    /// per channel: per copied row, the dispatch itself showed in profiles).
+    /// per channel: per copied row, the dispatch itself showed in profiles). col2im stays
+    /// as compiled: built for AVX-512 it changed training runs from step 8 on (at the
+    /// rounding level; the cause was not found), which no timing here justified.
     fn im2col_plane = im2col_plane_body, (g: &Geometry, plane: &[T], col: &mut [T]) -> ());
 
 #[inline(always)]
 fn im2col_plane_body<T: WithDType>(g: &Geometry, plane: &[T], col: &mut [T]) {
     g.im2col_channel(plane, col)
-}
-
-crate::kernels::multiversion!(
-    /// [`Geometry::col2im_channel`], compiled for AVX-512 where the CPU has it.
-    fn col2im_plane = col2im_plane_body, (g: &Geometry, col: &[T], plane: &mut [T]) -> ());
-
-#[inline(always)]
-fn col2im_plane_body<T: WithDType>(g: &Geometry, col: &[T], plane: &mut [T]) {
-    g.col2im_channel(col, plane)
 }
 
 /// `dst[j] = src[j·s]` for every `j < dst.len()` (`src` holds at least `(len − 1)·s + 1`);
