@@ -24,8 +24,7 @@ use candle_core::{
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
-use crate::conv::{by_dtype, cpu_slice};
-use crate::kernels::with_slices;
+use crate::kernels::{by_dtype, cpu_slice, runs_fused, with_slices};
 
 /// PyTorch's default epsilon.
 pub const EPS: f64 = 1e-5;
@@ -166,8 +165,7 @@ impl BatchNorm2d {
                 x.dims()
             );
         }
-        let (y, mean, var) = if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64)
-        {
+        let (y, mean, var) = if runs_fused(x) {
             let stats = Arc::new(Mutex::new(None));
             let op = BatchNormTrainOp {
                 relu,
@@ -286,7 +284,7 @@ pub fn channel_affine(x: &Tensor, scale: &Tensor, shift: &Tensor, relu: bool) ->
             shift.dims()
         );
     }
-    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) && x.rank() == 4 {
+    if runs_fused(x) && x.rank() == 4 {
         let op = ChannelAffineOp { relu };
         return x
             .contiguous()?

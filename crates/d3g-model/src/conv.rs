@@ -23,6 +23,8 @@ use candle_nn::{Init, VarBuilder};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use crate::kernels::{by_dtype, cpu_slice};
+
 /// Stride, padding and dilation of a convolution (the same in both spatial dimensions).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Conv2dConfig {
@@ -466,19 +468,6 @@ fn for_each_image<T: WithDType>(
     }
 }
 
-/// The contiguous slice of a CPU storage described by `l`.
-pub(crate) fn cpu_slice<'a, T: WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> Result<&'a [T]> {
-    let data = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("{what}: expected a contiguous tensor"),
-    }
-}
-
 fn forward<T: WithDType>(g: &Geometry, x: &[T], w: &[T], par: ConvParallelism) -> Vec<T> {
     let (k, n) = (g.k(), g.n());
     let img = g.c_in * g.h * g.w;
@@ -567,28 +556,6 @@ fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParalleli
         }
     }
 }
-
-/// Dispatches `f` on the dtype of a CPU storage (f32 or f64).
-macro_rules! by_dtype {
-    ($s:expr, $op:expr, |$t:ident| $body:expr) => {
-        match $s {
-            CpuStorage::F32(_) => {
-                type $t = f32;
-                $body
-            }
-            CpuStorage::F64(_) => {
-                type $t = f64;
-                $body
-            }
-            other => bail!(
-                "{}: unsupported dtype {:?}",
-                $op,
-                candle_core::backend::BackendStorage::dtype(other)
-            ),
-        }
-    };
-}
-pub(crate) use by_dtype;
 
 /// Forward op on (input, kernel).
 struct ConvOp {

@@ -12,11 +12,9 @@
 use candle_core::{Module, Result as CResult, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::mlp::Linear;
-
 use crate::backbone::Backbone;
 use crate::config::{DetrConfig, QuerySelection};
-use crate::mlp::{linear, Mlp};
+use crate::mlp::{linear, Linear, Mlp};
 use crate::position_encoding::PositionEmbeddingSine;
 use crate::query_selection::TwoStageQueries;
 use crate::transformer::{Transformer, TransformerConfig};

@@ -2,8 +2,50 @@
 //! strided row-major `gemm` wrapper, the thread setting it runs with, and the AVX-512
 //! second compilation of hot loops.
 
-use candle_core::{bail, Result, Storage, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Storage, Tensor, WithDType};
 use gemm::Parallelism;
+
+/// Whether the CPU kernels take `t`: on the CPU, in f32 or f64 (elsewhere the ops fall
+/// back to plain candle ops).
+pub fn runs_fused(t: &Tensor) -> bool {
+    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
+}
+
+/// The contiguous slice of a CPU storage described by `l` (`what` names it in the error).
+pub(crate) fn cpu_slice<'a, T: WithDType>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> Result<&'a [T]> {
+    let data = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+/// Dispatches `$body` on the dtype of a CPU storage, with `$t` the element type (f32 or
+/// f64); other dtypes are an error naming `$op`.
+macro_rules! by_dtype {
+    ($s:expr, $op:expr, |$t:ident| $body:expr) => {
+        match $s {
+            candle_core::CpuStorage::F32(_) => {
+                type $t = f32;
+                $body
+            }
+            candle_core::CpuStorage::F64(_) => {
+                type $t = f64;
+                $body
+            }
+            other => candle_core::bail!(
+                "{}: unsupported dtype {:?}",
+                $op,
+                candle_core::backend::BackendStorage::dtype(other)
+            ),
+        }
+    };
+}
+pub(crate) use by_dtype;
 
 /// Runs `f` on the contiguous CPU slices of `ts` (all of dtype `T`), for the backward
 /// passes of custom ops (which receive tensors, not storages).

@@ -10,7 +10,7 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
-use crate::conv::{by_dtype, cpu_slice};
+use crate::kernels::{by_dtype, cpu_slice};
 
 /// Window size, stride and padding of a square max pool.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -27,9 +27,7 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
-use crate::mlp::Linear;
-
-use crate::mlp::{linear, Mlp};
+use crate::mlp::{linear, Linear, Mlp};
 use crate::ops::{self, LayerNorm};
 use crate::position_encoding::box_sine_embed;
 use crate::transformer::TransformerDecoder;

@@ -12,10 +12,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::mlp::Linear;
-
 use crate::attention::MultiheadAttention;
-use crate::mlp::linear_xavier;
+use crate::mlp::{linear_xavier, Linear};
 use crate::ops::LayerNorm;
 
 const LN_EPS: f64 = 1e-5;

@@ -102,8 +102,8 @@ impl TrainConfig {
                 seed: 1,
             },
             // Sized to the 15-minute budget on 2 cores (docs/benchmarks.md, "Default
-            // training run"): with two replicas ~0.13–0.14 s per phase-1 step, ~0.19–0.23 s
-            // per phase-2 step, ~11 minutes in all (14 before session 3's kernels).
+            // training run"): with two replicas ~0.11–0.13 s per phase-1 step, ~0.18–0.20 s
+            // per phase-2 step, under 10 minutes in all (14 before session 3's kernels).
             steps: 4200,
             phase1_steps: 3600,
             batch_size: 8,

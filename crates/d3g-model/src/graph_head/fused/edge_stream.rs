@@ -33,7 +33,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::{slice_of, with_slices};
-use crate::conv::by_dtype;
+use crate::kernels::by_dtype;
 
 /// Edge rows one worker computes at a time (its buffers stay in L2).
 const CHUNK: usize = 512;

@@ -31,24 +31,18 @@ pub use norm::layer_norm;
 pub use pairwise::{pairwise_score, pairwise_score_plain};
 
 use crate::kernels::gemm_parallelism;
-use candle_core::{bail, CpuStorage, DType, Layout, Result, Tensor, WithDType};
+use candle_core::{CpuStorage, Layout, Result, WithDType};
 
-/// Whether the fused CPU kernels take `t`: on the CPU, in f32 or f64 (elsewhere the ops
-/// fall back to plain candle ops).
-pub fn runs_fused(t: &Tensor) -> bool {
-    t.device().is_cpu() && matches!(t.dtype(), DType::F32 | DType::F64)
-}
+pub use crate::kernels::runs_fused;
 
 /// Rows handed to one rayon task in the row-parallel kernels.
 pub(super) const ROW_CHUNK: usize = 256;
 
 pub(super) use crate::kernels::with_slices;
 
+/// The contiguous slice of a CPU storage ([`crate::kernels::cpu_slice`]).
 pub(super) fn slice_of<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    let Some((start, end)) = l.contiguous_offsets() else {
-        bail!("fused graph kernels need contiguous tensors")
-    };
-    Ok(&s.as_slice::<T>()?[start..end])
+    crate::kernels::cpu_slice(s, l, "fused graph kernel input")
 }
 
 /// Row-major `dst (m×n) (+)= lhs (m×k) · rhs (k×n)` with `dst` row stride `dst_rs`, at
