@@ -9,7 +9,9 @@
 //! - forward: per image, im2col `(Cin·kh·kw, Ho·Wo)` then `out = W · col` (a 1×1 stride-1
 //!   convolution skips im2col: the image already is the column matrix);
 //! - input gradient: `gcol = Wᵀ · g` per image, then col2im (scatter-add) into `dx`;
-//! - kernel gradient: `dW = Σ_b g_b · col_bᵀ` (im2col recomputed, accumulated over the batch).
+//! - kernel gradient: `dW = Σ_b g_b · rows_b`, the patches recomputed as rows
+//!   `(Ho·Wo, kh·kw·Cin)` from the image in channels-last layout (so that the gemm reads
+//!   both operands with their inner dimension contiguous), accumulated over the batch.
 //!
 //! Gradients are only computed for the operands that take part in autograd (the image fed to
 //! the stem gets none). Work is spread over rayon either inside each gemm, im2col and
@@ -319,6 +321,53 @@ impl Geometry {
         }
     }
 
+    /// Fills the patch rows `(N, kh·kw·Cin)` of one image in channels-last layout `hwc`
+    /// (H·W, Cin): row `oy·Wo + ox` holds the receptive field of that output, tap after tap
+    /// (row-major in the window), each tap's `Cin` channels contiguous; zero in the padding.
+    /// Output rows in parallel when `parallel`.
+    fn im2row<T: WithDType>(&self, hwc: &[T], rows: &mut [T], parallel: bool) {
+        let (c, k) = (self.c_in, self.k());
+        let (s, d, p) = (
+            self.cfg.stride,
+            self.cfg.dilation,
+            self.cfg.padding as isize,
+        );
+        // With dilation 1 the taps of one kernel row are one contiguous run of the input row.
+        let run = if d == 1 { self.kw } else { 1 };
+        let line = |(oy, out): (usize, &mut [T])| {
+            for (ox, row) in out.chunks_exact_mut(k).enumerate() {
+                for ki in 0..self.kh {
+                    let iy = (oy * s + ki * d) as isize - p;
+                    let dst_row = &mut row[ki * self.kw * c..(ki + 1) * self.kw * c];
+                    if iy < 0 || iy >= self.h as isize {
+                        dst_row.fill(T::zero());
+                        continue;
+                    }
+                    let src_row = &hwc[iy as usize * self.w * c..(iy as usize + 1) * self.w * c];
+                    for kj in (0..self.kw).step_by(run) {
+                        let dst = &mut dst_row[kj * c..(kj + run) * c];
+                        // Input columns ix0 .. ix0 + run, clipped to the row.
+                        let ix0 = (ox * s + kj * d) as isize - p;
+                        let lo = (-ix0).clamp(0, run as isize) as usize;
+                        let hi = (self.w as isize - ix0).clamp(lo as isize, run as isize) as usize;
+                        dst[..lo * c].fill(T::zero());
+                        dst[hi * c..].fill(T::zero());
+                        if hi > lo {
+                            let a = (ix0 + lo as isize) as usize * c;
+                            dst[lo * c..hi * c].copy_from_slice(&src_row[a..a + (hi - lo) * c]);
+                        }
+                    }
+                }
+            }
+        };
+        let per_line = self.wo * k;
+        if parallel {
+            rows.par_chunks_mut(per_line).enumerate().for_each(line);
+        } else {
+            rows.chunks_mut(per_line).enumerate().for_each(line);
+        }
+    }
+
     /// Adds the column matrix (K, N) back into one image gradient `dx` (Cin, H, W),
     /// channels in parallel when `parallel`.
     fn col2im<T: WithDType>(&self, col: &[T], dx: &mut [T], parallel: bool) {
@@ -506,39 +555,47 @@ fn input_grad<T: WithDType>(g: &Geometry, w: &[T], dy: &[T], par: ConvParallelis
     dx
 }
 
+/// `dW = Σ_b g_b · rows_b` with the image's patches as *rows* `(Ho·Wo, kh·kw·Cin)`, taps
+/// outer and channels inner (from the image in channels-last layout), then permuted to
+/// `(Cout, Cin, kh, kw)`. With the im2col matrix `(K, N)` instead, the gemm's right operand
+/// is read transposed (its reduction dimension contiguous) and `gemm` re-packs it through a
+/// generic strided loop, which had taken more time than the product itself.
 fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParallelism) -> Vec<T> {
     let (k, n) = (g.k(), g.n());
     let img = g.c_in * g.h * g.w;
     let partial = |images: std::ops::Range<usize>, gp: Parallelism| {
-        let mut dw = vec![T::zero(); g.c_out * k];
-        let mut col = if g.is_pointwise() {
+        let parallel = !matches!(gp, Parallelism::None);
+        // dW with its columns in (tap, channel) order.
+        let mut dw_taps = vec![T::zero(); g.c_out * k];
+        let mut hwc = vec![T::zero(); img];
+        let mut rows = if g.is_pointwise() {
             Vec::new()
         } else {
-            vec![T::zero(); k * n]
+            vec![T::zero(); n * k]
         };
         for (i, b) in images.enumerate() {
-            let xb = &x[b * img..(b + 1) * img];
-            let cols: &[T] = if g.is_pointwise() {
-                xb
+            channels_last(&x[b * img..(b + 1) * img], g.c_in, &mut hwc, parallel);
+            let patches: &[T] = if g.is_pointwise() {
+                &hwc
             } else {
-                g.im2col(xb, &mut col, par == ConvParallelism::Gemm);
-                &col
+                g.im2row(&hwc, &mut rows, parallel);
+                &rows
             };
             let dyb = &dy[b * g.c_out * n..(b + 1) * g.c_out * n];
             matmul(
                 (g.c_out, k, n),
-                &mut dw,
+                &mut dw_taps,
                 i > 0,
                 dyb,
                 (n, 1),
-                cols,
-                (1, n),
+                patches,
+                (k, 1),
                 gp,
             );
         }
-        dw
+        dw_taps
     };
-    match par {
+    let dw_taps = match par {
         ConvParallelism::Gemm => partial(0..g.b, gemm_par(par)),
         ConvParallelism::Batch => {
             let tasks = rayon::current_num_threads().clamp(1, g.b.max(1));
@@ -554,6 +611,41 @@ fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParalleli
             }
             dw
         }
+    };
+    // (Cout, kh·kw, Cin) → (Cout, Cin, kh·kw).
+    let taps = g.kh * g.kw;
+    let mut dw = vec![T::zero(); g.c_out * k];
+    for (dst, src) in dw.chunks_exact_mut(k).zip(dw_taps.chunks_exact(k)) {
+        for (t, tap) in src.chunks_exact(g.c_in).enumerate() {
+            for (c, &v) in tap.iter().enumerate() {
+                dst[c * taps + t] = v;
+            }
+        }
+    }
+    dw
+}
+
+/// `hwc (H·W, C) = chw (C, H·W)ᵀ`, in tiles so that both sides stay in cache; position
+/// blocks in parallel when `parallel`.
+fn channels_last<T: WithDType>(chw: &[T], c: usize, hwc: &mut [T], parallel: bool) {
+    const TILE: usize = 32;
+    let hw = chw.len() / c;
+    let block = |(bi, out): (usize, &mut [T])| {
+        let p0 = bi * TILE;
+        let len = out.len() / c;
+        for c0 in (0..c).step_by(TILE) {
+            for ci in c0..(c0 + TILE).min(c) {
+                let src = &chw[ci * hw + p0..ci * hw + p0 + len];
+                for (pi, &v) in src.iter().enumerate() {
+                    out[pi * c + ci] = v;
+                }
+            }
+        }
+    };
+    if parallel {
+        hwc.par_chunks_mut(TILE * c).enumerate().for_each(block);
+    } else {
+        hwc.chunks_mut(TILE * c).enumerate().for_each(block);
     }
 }
 

@@ -36,8 +36,9 @@ const fn case(
     }
 }
 
-/// Shapes of a ResNet (stem, 3×3 s1/s2, 1×1 s1/s2) at every H/W parity, plus dilation and
-/// non-square kernels.
+/// Shapes of a ResNet (stem, 3×3 s1/s2, 1×1 s1/s2) at every H/W parity, plus dilation,
+/// non-square kernels, and more channels and positions than one tile of the kernel
+/// gradient's channels-last copy (32 × 32).
 const GRID: &[Case] = &[
     case((2, 3, 8, 8), 4, (1, 1), 1, 0, 1),
     case((2, 3, 7, 8), 4, (1, 1), 2, 0, 1),
@@ -51,6 +52,8 @@ const GRID: &[Case] = &[
     case((2, 2, 9, 10), 3, (3, 3), 3, 0, 1),
     case((1, 2, 6, 9), 3, (3, 1), 2, 1, 1),
     case((1, 2, 5, 5), 2, (5, 5), 1, 0, 1),
+    case((2, 40, 7, 9), 3, (3, 3), 1, 1, 1),
+    case((1, 37, 9, 5), 2, (1, 1), 1, 0, 1),
 ];
 
 fn random(shape: &[usize], seed: u64, dtype: DType) -> Result<Tensor> {
