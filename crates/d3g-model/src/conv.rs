@@ -625,27 +625,24 @@ fn kernel_grad<T: WithDType>(g: &Geometry, x: &[T], dy: &[T], par: ConvParalleli
     dw
 }
 
-/// `hwc (H·W, C) = chw (C, H·W)ᵀ`, in tiles so that both sides stay in cache; position
-/// blocks in parallel when `parallel`.
+/// `hwc (H·W, C) = chw (C, H·W)ᵀ`, in blocks of 32 positions (a block's `32·C` outputs stay
+/// in cache while every channel writes into them); blocks in parallel when `parallel`.
 fn channels_last<T: WithDType>(chw: &[T], c: usize, hwc: &mut [T], parallel: bool) {
-    const TILE: usize = 32;
+    const BLOCK: usize = 32;
     let hw = chw.len() / c;
     let block = |(bi, out): (usize, &mut [T])| {
-        let p0 = bi * TILE;
-        let len = out.len() / c;
-        for c0 in (0..c).step_by(TILE) {
-            for ci in c0..(c0 + TILE).min(c) {
-                let src = &chw[ci * hw + p0..ci * hw + p0 + len];
-                for (pi, &v) in src.iter().enumerate() {
-                    out[pi * c + ci] = v;
-                }
+        let (p0, len) = (bi * BLOCK, out.len() / c);
+        for ci in 0..c {
+            let src = &chw[ci * hw + p0..ci * hw + p0 + len];
+            for (pi, &v) in src.iter().enumerate() {
+                out[pi * c + ci] = v;
             }
         }
     };
     if parallel {
-        hwc.par_chunks_mut(TILE * c).enumerate().for_each(block);
+        hwc.par_chunks_mut(BLOCK * c).enumerate().for_each(block);
     } else {
-        hwc.chunks_mut(TILE * c).enumerate().for_each(block);
+        hwc.chunks_mut(BLOCK * c).enumerate().for_each(block);
     }
 }
 

@@ -37,8 +37,8 @@ const fn case(
 }
 
 /// Shapes of a ResNet (stem, 3×3 s1/s2, 1×1 s1/s2) at every H/W parity, plus dilation,
-/// non-square kernels, and more channels and positions than one tile of the kernel
-/// gradient's channels-last copy (32 × 32).
+/// non-square kernels, and more than one block of 32 positions (the last one partial) with
+/// many channels in the kernel gradient's channels-last copy.
 const GRID: &[Case] = &[
     case((2, 3, 8, 8), 4, (1, 1), 1, 0, 1),
     case((2, 3, 7, 8), 4, (1, 1), 2, 0, 1),
