@@ -532,11 +532,9 @@ impl BatchNormTrainOp {
         let Some(st) = guard.as_ref() else {
             bail!("batch norm backward before forward")
         };
-        match x.dtype() {
-            DType::F32 => bn_backward::<f32>(x, w, res, grad, st, self.relu, shortcut_grad),
-            DType::F64 => bn_backward::<f64>(x, w, res, grad, st, self.relu, shortcut_grad),
-            d => bail!("batch norm backward: unsupported dtype {d:?}"),
-        }
+        by_dtype!(dtype x.dtype(), "batch norm backward", |T| {
+            bn_backward::<T>(x, w, res, grad, st, self.relu, shortcut_grad)
+        })
     }
 }
 
@@ -764,11 +762,9 @@ impl CustomOp3 for ChannelAffineOp {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        match x.dtype() {
-            DType::F32 => affine_backward::<f32>(x, scale, shift, res, grad, self.relu),
-            DType::F64 => affine_backward::<f64>(x, scale, shift, res, grad, self.relu),
-            d => bail!("channel affine backward: unsupported dtype {d:?}"),
-        }
+        by_dtype!(dtype x.dtype(), "channel affine backward", |T| {
+            affine_backward::<T>(x, scale, shift, res, grad, self.relu)
+        })
     }
 }
 

@@ -25,7 +25,7 @@ use candle_nn::{Init, VarBuilder};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use crate::kernels::{by_dtype, cpu_slice};
+use crate::kernels::{by_dtype, cpu_slice, valid_outputs};
 
 /// Stride, padding and dilation of a convolution (the same in both spatial dimensions).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -222,22 +222,6 @@ impl Geometry {
         self.kh == 1 && self.kw == 1 && self.cfg.stride == 1 && self.cfg.padding == 0
     }
 
-    /// Output columns `ox` whose input column `ox·s + off` lies inside `0..len`.
-    fn valid_range(off: isize, s: usize, len: usize, out: usize) -> (usize, usize) {
-        let s = s as isize;
-        let lo = if off >= 0 { 0 } else { (-off + s - 1) / s };
-        let hi = if off >= len as isize {
-            0
-        } else {
-            (len as isize - 1 - off) / s + 1
-        };
-        let (lo, hi) = (
-            lo.min(out as isize) as usize,
-            hi.clamp(0, out as isize) as usize,
-        );
-        (lo, hi.max(lo))
-    }
-
     /// Every kernel tap of one channel as `(row, dy, dx)`: its row among the channel's
     /// `kh·kw` rows of the column matrix and its dilated offset inside the window.
     fn taps(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
@@ -273,7 +257,7 @@ impl Geometry {
                 continue;
             }
             let off_x = oj as isize - p;
-            let (lo, hi) = Self::valid_range(off_x, s, self.w, self.wo);
+            let (lo, hi) = valid_outputs(off_x, s, self.w, self.wo);
             for oy in 0..self.ho {
                 let line = &mut dst[oy * self.wo..(oy + 1) * self.wo];
                 let iy = (oy * s) as isize + oi as isize - p;
@@ -391,7 +375,7 @@ impl Geometry {
         for (row, oi, oj) in self.taps() {
             let src = &col[row * n..(row + 1) * n];
             let off_x = oj as isize - p;
-            let (lo, hi) = Self::valid_range(off_x, s, self.w, self.wo);
+            let (lo, hi) = valid_outputs(off_x, s, self.w, self.wo);
             if lo == hi {
                 continue;
             }
@@ -785,31 +769,5 @@ impl CustomOp2 for ConvKernelGradOp {
                 Shape::from((c_out, c_in, kh, kw)),
             ))
         })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn valid_range_matches_brute_force() {
-        for s in 1..4 {
-            for len in 1..9 {
-                for out in 1..9 {
-                    for off in -5isize..9 {
-                        let (lo, hi) = Geometry::valid_range(off, s, len, out);
-                        let ok: Vec<usize> = (0..out)
-                            .filter(|&o| {
-                                let i = (o * s) as isize + off;
-                                i >= 0 && i < len as isize
-                            })
-                            .collect();
-                        let got: Vec<usize> = (lo..hi).collect();
-                        assert_eq!(got, ok, "off {off} s {s} len {len} out {out}");
-                    }
-                }
-            }
-        }
     }
 }

@@ -24,9 +24,23 @@ pub(crate) fn cpu_slice<'a, T: WithDType>(
     }
 }
 
-/// Dispatches `$body` on the dtype of a CPU storage, with `$t` the element type (f32 or
-/// f64); other dtypes are an error naming `$op`.
+/// Dispatches `$body` on the dtype of a CPU storage (or, as `by_dtype!(dtype d, ..)`, on a
+/// `DType`: a backward pass's tensors), with `$t` the element type (f32 or f64); other dtypes
+/// are an error naming `$op`.
 macro_rules! by_dtype {
+    (dtype $d:expr, $op:expr, |$t:ident| $body:expr) => {
+        match $d {
+            candle_core::DType::F32 => {
+                type $t = f32;
+                $body
+            }
+            candle_core::DType::F64 => {
+                type $t = f64;
+                $body
+            }
+            other => candle_core::bail!("{}: unsupported dtype {:?}", $op, other),
+        }
+    };
     ($s:expr, $op:expr, |$t:ident| $body:expr) => {
         match $s {
             candle_core::CpuStorage::F32(_) => {
@@ -65,6 +79,24 @@ pub(crate) fn with_slices<T: WithDType, R>(
         slices.push(&cpu.as_slice::<T>()?[start..end]);
     }
     f(&slices)
+}
+
+/// The outputs `o` in `0..out` (as `lo..hi`) whose input position `o·s + off` lies inside
+/// `0..len`: where a tap at offset `off` (kernel offset minus padding) of a window with
+/// stride `s` reads the input rather than the padding.
+pub(crate) fn valid_outputs(off: isize, s: usize, len: usize, out: usize) -> (usize, usize) {
+    let s = s as isize;
+    let lo = if off >= 0 { 0 } else { (-off + s - 1) / s };
+    let hi = if off >= len as isize {
+        0
+    } else {
+        (len as isize - 1 - off) / s + 1
+    };
+    let (lo, hi) = (
+        lo.min(out as isize) as usize,
+        hi.clamp(0, out as isize) as usize,
+    );
+    (lo, hi.max(lo))
 }
 
 /// `gemm` parallelism over the threads of the current rayon pool (the global pool has
@@ -176,3 +208,29 @@ macro_rules! multiversion {
     };
 }
 pub(crate) use multiversion;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn valid_outputs_matches_brute_force() {
+        for s in 1..4 {
+            for len in 1..9 {
+                for out in 1..9 {
+                    for off in -5isize..9 {
+                        let (lo, hi) = valid_outputs(off, s, len, out);
+                        let ok: Vec<usize> = (0..out)
+                            .filter(|&o| {
+                                let i = (o * s) as isize + off;
+                                i >= 0 && i < len as isize
+                            })
+                            .collect();
+                        let got: Vec<usize> = (lo..hi).collect();
+                        assert_eq!(got, ok, "off {off} s {s} len {len} out {out}");
+                    }
+                }
+            }
+        }
+    }
+}

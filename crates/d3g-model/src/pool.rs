@@ -10,7 +10,7 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
-use crate::kernels::{by_dtype, cpu_slice};
+use crate::kernels::{by_dtype, cpu_slice, valid_outputs};
 
 /// Window size, stride and padding of a square max pool.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -81,16 +81,6 @@ fn argmax_plane<T: PoolElem>(
     let (ho, wo) = (cfg.out_len(h), cfg.out_len(w));
     let (s, p) = (cfg.stride, cfg.padding);
     let first = |o: usize| (o * s).saturating_sub(p);
-    // Outputs `lo..hi` whose tap `kx` lies inside the row (column `o·s + kx − p`).
-    let valid = |kx: usize| {
-        let lo = p.saturating_sub(kx).div_ceil(s);
-        let hi = if w + p > kx {
-            ((w + p - kx - 1) / s + 1).min(wo)
-        } else {
-            0
-        };
-        (lo.min(hi), hi)
-    };
     best_v.resize(wo, T::zero());
     for (oy, out_row) in out[..ho * wo].chunks_exact_mut(wo).enumerate() {
         let y0 = first(oy);
@@ -103,7 +93,8 @@ fn argmax_plane<T: PoolElem>(
         for iy in y0..y1 {
             let row = &x[iy * w..(iy + 1) * w];
             for kx in 0..cfg.kernel {
-                let (lo, hi) = valid(kx);
+                // Outputs `lo..hi` whose tap `kx` lies inside the row (column `o·s + kx − p`).
+                let (lo, hi) = valid_outputs(kx as isize - p as isize, s, w, wo);
                 if lo == hi {
                     continue;
                 }

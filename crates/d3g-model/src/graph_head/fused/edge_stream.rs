@@ -27,7 +27,7 @@ use std::ops::Range;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use candle_core::{
-    bail, CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
+    bail, CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor, WithDType,
 };
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -1055,11 +1055,9 @@ impl CustomOp3 for EdgeStreamOp {
         _sums: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        match e.dtype() {
-            DType::F32 => self.bwd_t::<f32>(e, qk, params, grad),
-            DType::F64 => self.bwd_t::<f64>(e, qk, params, grad),
-            dt => bail!("edge_stream: unsupported dtype {dt:?}"),
-        }
+        by_dtype!(dtype e.dtype(), "edge_stream", |T| {
+            self.bwd_t::<T>(e, qk, params, grad)
+        })
     }
 }
 

@@ -1,12 +1,12 @@
 //! Fused `x·Wᵀ + b (+ residual)` (optionally ReLU) as one gemm, with its backward.
 
-use candle_core::backend::BackendStorage as _;
 use candle_core::{
-    bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
+    bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, WithDType,
 };
 use rayon::prelude::*;
 
 use super::{gemm_rm, slice_of, with_slices, ROW_CHUNK};
+use crate::kernels::by_dtype;
 
 /// `y = x·Wᵀ (+ b) (+ residual)`, then ReLU if asked; `x` is `(..., K)`, `w` is `(N, K)`.
 ///
@@ -119,17 +119,10 @@ impl LinearOp {
     ) -> Result<(CpuStorage, Shape)> {
         let (m, _) = l1.shape().dims2()?;
         let (n, _) = l2.shape().dims2()?;
-        let out = match s1.dtype() {
-            DType::F32 => {
-                let r = res.map(|(s, l)| slice_of::<f32>(s, l)).transpose()?;
-                CpuStorage::F32(self.fwd(slice_of(s1, l1)?, slice_of(s2, l2)?, r))
-            }
-            DType::F64 => {
-                let r = res.map(|(s, l)| slice_of::<f64>(s, l)).transpose()?;
-                CpuStorage::F64(self.fwd(slice_of(s1, l1)?, slice_of(s2, l2)?, r))
-            }
-            dt => bail!("linear: unsupported dtype {dt:?}"),
-        };
+        let out = by_dtype!(s1, "linear", |T| {
+            let r = res.map(|(s, l)| slice_of::<T>(s, l)).transpose()?;
+            T::to_cpu_storage_owned(self.fwd(slice_of(s1, l1)?, slice_of(s2, l2)?, r))
+        });
         Ok((out, Shape::from((m, n))))
     }
 
@@ -142,11 +135,7 @@ impl LinearOp {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = g.contiguous()?;
-        match x.dtype() {
-            DType::F32 => self.bwd_t::<f32>(x, wb, y, &g),
-            DType::F64 => self.bwd_t::<f64>(x, wb, y, &g),
-            dt => bail!("linear: unsupported dtype {dt:?}"),
-        }
+        by_dtype!(dtype x.dtype(), "linear", |T| self.bwd_t::<T>(x, wb, y, &g))
     }
 
     fn bwd_t<T: WithDType>(

@@ -1,12 +1,10 @@
 //! Fused last-dimension layer norm whose backward recomputes the row statistics.
 
-use candle_core::backend::BackendStorage as _;
-use candle_core::{
-    bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType, D,
-};
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, WithDType, D};
 use rayon::prelude::*;
 
 use super::{slice_of, with_slices, ROW_CHUNK};
+use crate::kernels::by_dtype;
 
 /// `torch.nn.LayerNorm` over the last dimension (biased variance), fused on the CPU.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
@@ -169,21 +167,14 @@ impl CustomOp3 for LnOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let out = match s1.dtype() {
-            DType::F32 => CpuStorage::F32(ln_rows_fwd::<f32>(
+        let out = by_dtype!(s1, "layer_norm", |T| {
+            T::to_cpu_storage_owned(ln_rows_fwd::<T>(
                 slice_of(s1, l1)?,
                 slice_of(s2, l2)?,
                 slice_of(s3, l3)?,
                 self.eps,
-            )),
-            DType::F64 => CpuStorage::F64(ln_rows_fwd::<f64>(
-                slice_of(s1, l1)?,
-                slice_of(s2, l2)?,
-                slice_of(s3, l3)?,
-                self.eps,
-            )),
-            dt => bail!("layer_norm: unsupported dtype {dt:?}"),
-        };
+            ))
+        });
         Ok((out, l1.shape().clone()))
     }
 
@@ -196,10 +187,6 @@ impl CustomOp3 for LnOp {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = g.contiguous()?;
-        match x.dtype() {
-            DType::F32 => self.bwd_t::<f32>(x, w, b, &g),
-            DType::F64 => self.bwd_t::<f64>(x, w, b, &g),
-            dt => bail!("layer_norm: unsupported dtype {dt:?}"),
-        }
+        by_dtype!(dtype x.dtype(), "layer_norm", |T| self.bwd_t::<T>(x, w, b, &g))
     }
 }

@@ -1,10 +1,10 @@
 //! The unsummed attention score `q_i ⊙ k_j ⊙ p_ij · scale`, without repeated copies of q, k.
 
-use candle_core::backend::BackendStorage as _;
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
 use super::{slice_of, with_slices};
+use crate::kernels::by_dtype;
 
 /// `out[b,i,j,c] = scale · q[b,i,c] · k[b,j,c] · p[b,i,j,c]` for `q, k: (B, N, F)` and
 /// `p: (B, N, N, F)`: the reference's `Q_h[:, :, :, None] * K_h[:, :, None] / √z * proj_e`.
@@ -162,19 +162,13 @@ impl CustomOp3 for PairOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let out = match s1.dtype() {
-            DType::F32 => CpuStorage::F32(self.fwd::<f32>(
+        let out = by_dtype!(s1, "pairwise_score", |T| {
+            T::to_cpu_storage_owned(self.fwd::<T>(
                 slice_of(s1, l1)?,
                 slice_of(s2, l2)?,
                 slice_of(s3, l3)?,
-            )),
-            DType::F64 => CpuStorage::F64(self.fwd::<f64>(
-                slice_of(s1, l1)?,
-                slice_of(s2, l2)?,
-                slice_of(s3, l3)?,
-            )),
-            dt => bail!("pairwise_score: unsupported dtype {dt:?}"),
-        };
+            ))
+        });
         Ok((out, Shape::from((self.b, self.n, self.n, self.f))))
     }
 
@@ -187,10 +181,6 @@ impl CustomOp3 for PairOp {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = g.contiguous()?;
-        match q.dtype() {
-            DType::F32 => self.bwd_t::<f32>(q, k, p, &g),
-            DType::F64 => self.bwd_t::<f64>(q, k, p, &g),
-            dt => bail!("pairwise_score: unsupported dtype {dt:?}"),
-        }
+        by_dtype!(dtype q.dtype(), "pairwise_score", |T| self.bwd_t::<T>(q, k, p, &g))
     }
 }
