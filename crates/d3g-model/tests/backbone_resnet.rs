@@ -1,11 +1,13 @@
 //! Backbones: torchvision key names and parameter counts, output shapes and strides of every
 //! kind, gradient flow and batch-norm modes.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{DType, Device, Result, Shape, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::backbone::{Backbone, BackboneConfig, BackboneKind};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 fn build(kind: BackboneKind, stride16: bool, frozen_bn: bool) -> Result<(VarMap, Backbone)> {
     let map = VarMap::new();
@@ -278,6 +280,18 @@ fn config_round_trips_through_json() {
     assert_eq!(r50.kind, BackboneKind::ResNet50);
 }
 
+/// A value of mean 0 and variance 1 (uniform in ±√3) from `rng`.
+fn unit(rng: &mut ChaCha8Rng) -> f64 {
+    rng.random_range(-3f64.sqrt()..3f64.sqrt())
+}
+
+/// Values of mean 0 and variance 1 of `shape` from `rng`.
+fn seeded_unit(rng: &mut ChaCha8Rng, shape: impl Into<Shape>) -> Result<Tensor> {
+    let shape = shape.into();
+    let v: Vec<f64> = (0..shape.elem_count()).map(|_| unit(rng)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu)
+}
+
 /// Central differences through a whole backbone (f64, train-mode batch norm, odd/even input
 /// sides): the input gradient and a few stem weights.
 fn check_backbone_fd(
@@ -295,9 +309,24 @@ fn check_backbone_fd(
         },
         vb,
     )?;
-    let x0 = Tensor::randn(0f64, 1.0, shape, &Device::Cpu)?;
+    // Seeded weights, input and loss weights: with candle's unseeded `randn` (and its
+    // random initialisation) a ReLU or max-pool kink inside ±eps failed the comparison now
+    // and then. Convolution
+    // weights are redrawn at torchvision's scale (kaiming, fan-out); the batch norms keep
+    // their constant initialisation.
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let vars: BTreeMap<String, candle_core::Var> =
+        map.data().lock().unwrap().clone().into_iter().collect();
+    for var in vars.values().filter(|v| v.rank() >= 2) {
+        let t = var.as_tensor();
+        let fan_out = t.elem_count() / t.dim(1)?;
+        let std = (2.0 / fan_out as f64).sqrt();
+        let v: Vec<f64> = (0..t.elem_count()).map(|_| std * unit(&mut rng)).collect();
+        var.set(&Tensor::from_vec(v, t.shape(), &Device::Cpu)?)?;
+    }
+    let x0 = seeded_unit(&mut rng, shape)?;
     let y0 = bb.forward(&x0, true)?;
-    let r = Tensor::randn(0f64, 1.0, y0.dims(), &Device::Cpu)?;
+    let r = seeded_unit(&mut rng, y0.dims())?;
     let xv = candle_core::Var::from_tensor(&x0)?;
     let grads = (bb.forward(xv.as_tensor(), true)? * &r)?
         .sum_all()?
