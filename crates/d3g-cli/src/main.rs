@@ -51,6 +51,14 @@ fn main() -> ExitCode {
     keep_freed_memory();
     let cli = Cli::parse();
     d3g_cli::logging::init(cli.verbose);
+    // A bad `D3G_ISA` is refused before any work starts.
+    match d3g_model::isa::from_env() {
+        Ok(_) => tracing::info!("CPU kernels: {}", d3g_model::isa::active()),
+        Err(err) => {
+            eprintln!("d3g: error: {err}");
+            return ExitCode::FAILURE;
+        }
+    }
     let result = match cli.command {
         Command::Eval(args) => commands::eval::run(args),
         Command::Data(args) => commands::data::run(args),

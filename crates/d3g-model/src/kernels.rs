@@ -1,6 +1,6 @@
 //! CPU kernels shared by the custom ops (convolution, fused graph-transformer ops): one
-//! strided row-major `gemm` wrapper, the thread setting it runs with, and the AVX-512
-//! second compilation of hot loops.
+//! strided row-major `gemm` wrapper, the thread setting it runs with, and the AVX2 and
+//! AVX-512 compilations of hot loops (chosen by [`crate::isa`]).
 
 use candle_core::{bail, CpuStorage, DType, Layout, Result, Storage, Tensor, WithDType};
 use gemm::Parallelism;
@@ -170,24 +170,12 @@ pub(crate) fn gemm_rm<T: WithDType>(
     }
 }
 
-/// Whether this CPU runs the functions that [`multiversion!`] compiles for AVX-512
-/// (detected once: hot loops ask for every row).
-#[cfg(target_arch = "x86_64")]
-#[inline]
-pub(crate) fn has_avx512() -> bool {
-    static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *DETECTED.get_or_init(|| {
-        std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-            && std::arch::is_x86_feature_detected!("avx512dq")
-            && std::arch::is_x86_feature_detected!("fma")
-    })
-}
-
-/// Defines `fn $name<T: WithDType>(args) -> ret`, which runs `$body` compiled a second time
-/// for AVX-512 when the CPU has it (picked at run time; the default x86-64 target has only
-/// SSE2, so the row loops would otherwise run four lanes wide), else `$body` as compiled.
-/// `$body` should be `#[inline(always)]` so that each version inlines it.
+/// Defines `fn $name<T: WithDType>(args) -> ret`, which runs `$body` compiled for the path
+/// that [`crate::isa::active`] names: AVX-512, AVX2 + FMA, or as compiled (the default
+/// x86-64 target has only SSE2, so the row loops would otherwise run four lanes wide).
+/// `$body` should be `#[inline(always)]` so that each version inlines it. Rust compiles
+/// floating-point code without reassociation or FMA contraction, so the versions agree bit
+/// for bit; they differ in vector width only.
 macro_rules! multiversion {
     ($(#[$meta:meta])* fn $name:ident = $body:ident, ($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty) => {
         $(#[$meta])*
@@ -198,9 +186,16 @@ macro_rules! multiversion {
                 unsafe fn avx512<T: WithDType>($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
-                if $crate::kernels::has_avx512() {
-                    // SAFETY: the CPU has every feature `avx512` is compiled for.
-                    return unsafe { avx512($($arg),*) };
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2<T: WithDType>($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                match $crate::isa::active() {
+                    // SAFETY: `active` names only paths whose features the CPU has.
+                    $crate::isa::Isa::Avx512 => return unsafe { avx512($($arg),*) },
+                    // SAFETY: as above.
+                    $crate::isa::Isa::Avx2 => return unsafe { avx2($($arg),*) },
+                    $crate::isa::Isa::Baseline => {}
                 }
             }
             $body($($arg),*)

@@ -9,6 +9,7 @@
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets.
 //! - [`weights`]: all safetensors I/O and state-dict key checks.
+//! - [`isa`]: which instruction set (baseline, AVX2, AVX-512) the CPU kernels run with.
 
 pub mod attention;
 pub mod backbone;
@@ -19,6 +20,7 @@ pub mod d3g;
 pub mod detr;
 pub mod error;
 pub mod graph_head;
+pub mod isa;
 mod kernels;
 pub mod mlp;
 pub mod ops;

@@ -69,7 +69,7 @@ pub fn max_pool2d(x: &Tensor, cfg: MaxPool2dConfig) -> Result<Tensor> {
 ///
 /// The taps are visited in row-major order, each for a whole output row at once
 /// ([`PoolElem::update_maxima`]): outputs are independent of each other, so that loop runs
-/// 16 outputs per AVX-512 instruction for f32. One output at a time, the unpredictable "is
+/// 16 outputs per AVX-512 instruction for f32 (8 per AVX2 instruction). One output at a time, the unpredictable "is
 /// this tap the new maximum?" branch made the pool ~6 % of a training step.
 fn argmax_plane<T: PoolElem>(
     x: &[T],
@@ -124,10 +124,19 @@ impl PoolElem for f32 {
     fn update_maxima(taps: &[f32], s: usize, base: u32, idx: &mut [u32], best: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         {
-            let fits = |n: usize| best.len() == n && taps.len() > (n - 1) * s;
-            if crate::kernels::has_avx512() && !idx.is_empty() && fits(idx.len()) {
-                // SAFETY: the CPU has AVX-512F and the extents were checked just above.
-                return unsafe { update_maxima_avx512(taps, s, base, idx, best) };
+            use crate::isa::{active, Isa};
+            let n = idx.len();
+            if n > 0 && best.len() == n && taps.len() > (n - 1) * s {
+                match active() {
+                    // SAFETY: `active` names only paths the CPU has, and the extents were
+                    // checked just above.
+                    Isa::Avx512 => {
+                        return unsafe { update_maxima_avx512(taps, s, base, idx, best) }
+                    }
+                    // SAFETY: as above.
+                    Isa::Avx2 => return unsafe { update_maxima_avx2(taps, s, base, idx, best) },
+                    Isa::Baseline => {}
+                }
             }
         }
         update_maxima_scalar(taps, s, base, idx, best)
@@ -197,6 +206,44 @@ unsafe fn update_maxima_avx512(
             take,
             _mm512_mask_mov_epi32(i, take, here),
         );
+    }
+}
+
+/// [`PoolElem::update_maxima`] for f32, 8 outputs at a time (strided taps gathered).
+///
+/// # Safety
+/// The CPU must have AVX2, `idx` must not be empty, `best.len() == idx.len()`, and `taps`
+/// must hold at least `(idx.len() − 1)·s + 1` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn update_maxima_avx2(taps: &[f32], s: usize, base: u32, idx: &mut [u32], best: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let len = idx.len();
+    debug_assert!(best.len() == len && taps.len() > (len - 1) * s);
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let offsets = _mm256_mullo_epi32(lanes, _mm256_set1_epi32(s as i32));
+    for j0 in (0..len).step_by(8) {
+        let n = (len - j0).min(8);
+        // All ones in lanes `l < n`.
+        let m = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
+        // SAFETY (all accesses): lanes beyond `n` are masked off; lane `l < n` reads
+        // `taps[(j0 + l)·s]`, `best[j0 + l]` and `idx[j0 + l]`, all in bounds.
+        let t = taps.as_ptr().add(j0 * s);
+        let v =
+            _mm256_mask_i32gather_ps::<4>(_mm256_setzero_ps(), t, offsets, _mm256_castsi256_ps(m));
+        let b = _mm256_maskload_ps(best.as_ptr().add(j0), m);
+        let larger = _mm256_cmp_ps::<_CMP_GT_OQ>(v, b);
+        let nan_first = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_UNORD_Q>(v, v),
+            _mm256_cmp_ps::<_CMP_ORD_Q>(b, b),
+        );
+        let take = _mm256_castps_si256(_mm256_and_ps(
+            _mm256_or_ps(larger, nan_first),
+            _mm256_castsi256_ps(m),
+        ));
+        let here = _mm256_add_epi32(_mm256_set1_epi32((base as usize + j0 * s) as i32), offsets);
+        _mm256_maskstore_ps(best.as_mut_ptr().add(j0), take, v);
+        _mm256_maskstore_epi32(idx.as_mut_ptr().add(j0) as *mut i32, take, here);
     }
 }
 

@@ -5,6 +5,7 @@ use candle_nn::{VarBuilder, VarMap};
 use d3g_model::batch_norm::{
     channel_affine, without_running_stats, BatchNorm2d, FrozenBatchNorm2d, EPS,
 };
+use d3g_model::isa;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -69,42 +70,45 @@ const SHAPE: [usize; 4] = [3, 4, 3, 5];
 
 #[test]
 fn train_forward_matches_loops_and_updates_running_stats() -> Result<()> {
-    let n = SHAPE.iter().product();
-    let xs = random_vec(n, 1, -2.0, 3.0);
-    let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.0, -0.3, 0.7]);
-    for relu in [false, true] {
-        let (map, bn) = trainable(&w, &b)?;
-        let x = tensor(xs.clone(), &SHAPE)?;
-        let y = bn
-            .forward(&x, true, relu)?
-            .flatten_all()?
-            .to_vec1::<f64>()?;
-        let (want, mean, var) = reference(&xs, (3, 4, 15), &w, &b, relu);
-        assert!(max_diff(&y, &want) < 1e-12, "relu {relu}");
-        // PyTorch: running = 0.9·running + 0.1·batch (unbiased variance for running_var).
-        let m = 45.0;
-        let rm: Vec<f64> = mean.iter().map(|v| 0.1 * v).collect();
-        let rv: Vec<f64> = var.iter().map(|v| 0.9 + 0.1 * v * m / (m - 1.0)).collect();
-        assert!(max_diff(&bn.running_mean().to_vec1::<f64>()?, &rm) < 1e-12);
-        assert!(max_diff(&bn.running_var().to_vec1::<f64>()?, &rv) < 1e-12);
-        // The VarMap holds the same variables, so checkpoints see the update.
-        let data = map.data().lock().unwrap();
-        assert!(max_diff(&data["bn.running_mean"].as_tensor().to_vec1::<f64>()?, &rm) < 1e-12);
-        drop(data);
-        // Eval mode uses the running statistics.
-        let e = bn
-            .forward(&x, false, false)?
-            .flatten_all()?
-            .to_vec1::<f64>()?;
-        let want_e: Vec<f64> = (0..n)
-            .map(|i| {
-                (xs[i] - rm[(i / 15) % 4]) / (rv[(i / 15) % 4] + EPS).sqrt() * w[(i / 15) % 4]
-                    + b[(i / 15) % 4]
-            })
-            .collect();
-        assert!(max_diff(&e, &want_e) < 1e-12);
-    }
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let n = SHAPE.iter().product();
+        let xs = random_vec(n, 1, -2.0, 3.0);
+        let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.0, -0.3, 0.7]);
+        for relu in [false, true] {
+            let (map, bn) = trainable(&w, &b)?;
+            let x = tensor(xs.clone(), &SHAPE)?;
+            let y = bn
+                .forward(&x, true, relu)?
+                .flatten_all()?
+                .to_vec1::<f64>()?;
+            let (want, mean, var) = reference(&xs, (3, 4, 15), &w, &b, relu);
+            assert!(max_diff(&y, &want) < 1e-12, "relu {relu}");
+            // PyTorch: running = 0.9·running + 0.1·batch (unbiased variance for running_var).
+            let m = 45.0;
+            let rm: Vec<f64> = mean.iter().map(|v| 0.1 * v).collect();
+            let rv: Vec<f64> = var.iter().map(|v| 0.9 + 0.1 * v * m / (m - 1.0)).collect();
+            assert!(max_diff(&bn.running_mean().to_vec1::<f64>()?, &rm) < 1e-12);
+            assert!(max_diff(&bn.running_var().to_vec1::<f64>()?, &rv) < 1e-12);
+            // The VarMap holds the same variables, so checkpoints see the update.
+            let data = map.data().lock().unwrap();
+            assert!(max_diff(&data["bn.running_mean"].as_tensor().to_vec1::<f64>()?, &rm) < 1e-12);
+            drop(data);
+            // Eval mode uses the running statistics.
+            let e = bn
+                .forward(&x, false, false)?
+                .flatten_all()?
+                .to_vec1::<f64>()?;
+            let want_e: Vec<f64> = (0..n)
+                .map(|i| {
+                    (xs[i] - rm[(i / 15) % 4]) / (rv[(i / 15) % 4] + EPS).sqrt() * w[(i / 15) % 4]
+                        + b[(i / 15) % 4]
+                })
+                .collect();
+            assert!(max_diff(&e, &want_e) < 1e-12);
+        }
+        Ok(())
+    })
 }
 
 /// Central differences of `L = Σ f(..) ⊙ r` at every entry of `at`, compared with `analytic`.
@@ -133,21 +137,72 @@ fn check_fd(
 
 #[test]
 fn train_gradients_match_finite_differences() -> Result<()> {
-    let n = SHAPE.iter().product();
-    let xs = random_vec(n, 2, -2.0, 2.0);
-    let rs = random_vec(n, 3, -1.0, 1.0);
-    let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.2, -0.3, 0.7]);
-    for relu in [false, true] {
-        let r = tensor(rs.clone(), &SHAPE)?;
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let n = SHAPE.iter().product();
+        let xs = random_vec(n, 2, -2.0, 2.0);
+        let rs = random_vec(n, 3, -1.0, 1.0);
+        let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.2, -0.3, 0.7]);
+        for relu in [false, true] {
+            let r = tensor(rs.clone(), &SHAPE)?;
+            let loss_of = |x: &[f64], w: &[f64], b: &[f64]| -> Result<f64> {
+                let (_, bn) = trainable(w, b)?;
+                (bn.forward(&tensor(x.to_vec(), &SHAPE)?, true, relu)? * &r)?
+                    .sum_all()?
+                    .to_scalar::<f64>()
+            };
+            let (map, bn) = trainable(&w, &b)?;
+            let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
+            let grads = (bn.forward(x.as_tensor(), true, relu)? * &r)?
+                .sum_all()?
+                .backward()?;
+            let data = map.data().lock().unwrap();
+            let g = |t: &Tensor| -> Result<Vec<f64>> {
+                grads
+                    .get(t)
+                    .expect("gradient")
+                    .flatten_all()?
+                    .to_vec1::<f64>()
+            };
+            let (gx, gw, gb) = (
+                g(x.as_tensor())?,
+                g(data["bn.weight"].as_tensor())?,
+                g(data["bn.bias"].as_tensor())?,
+            );
+            assert!(grads.get(data["bn.running_mean"].as_tensor()).is_none());
+            assert!(grads.get(data["bn.running_var"].as_tensor()).is_none());
+            drop(data);
+            check_fd(&xs, &gx, |p| loss_of(p, &w, &b), "dx")?;
+            check_fd(&w, &gw, |p| loss_of(&xs, p, &b), "dweight")?;
+            check_fd(&b, &gb, |p| loss_of(&xs, &w, p), "dbias")?;
+        }
+        Ok(())
+    })
+}
+
+#[test]
+fn eval_mode_gradients_reach_weight_bias_and_input() -> Result<()> {
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let n = SHAPE.iter().product();
+        let xs = random_vec(n, 4, -2.0, 2.0);
+        let r = tensor(random_vec(n, 5, -1.0, 1.0), &SHAPE)?;
+        let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.2, -0.3, 0.7]);
+        let stats = |map: &VarMap| -> Result<()> {
+            set(map, "bn.running_mean", &[0.5, -0.2, 0.0, 1.0])?;
+            set(map, "bn.running_var", &[2.0, 0.5, 1.0, 3.0])
+        };
         let loss_of = |x: &[f64], w: &[f64], b: &[f64]| -> Result<f64> {
-            let (_, bn) = trainable(w, b)?;
-            (bn.forward(&tensor(x.to_vec(), &SHAPE)?, true, relu)? * &r)?
+            let (map, bn) = trainable(w, b)?;
+            stats(&map)?;
+            (bn.forward(&tensor(x.to_vec(), &SHAPE)?, false, true)? * &r)?
                 .sum_all()?
                 .to_scalar::<f64>()
         };
         let (map, bn) = trainable(&w, &b)?;
+        stats(&map)?;
         let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
-        let grads = (bn.forward(x.as_tensor(), true, relu)? * &r)?
+        let grads = (bn.forward(x.as_tensor(), false, true)? * &r)?
             .sum_all()?
             .backward()?;
         let data = map.data().lock().unwrap();
@@ -163,58 +218,13 @@ fn train_gradients_match_finite_differences() -> Result<()> {
             g(data["bn.weight"].as_tensor())?,
             g(data["bn.bias"].as_tensor())?,
         );
-        assert!(grads.get(data["bn.running_mean"].as_tensor()).is_none());
         assert!(grads.get(data["bn.running_var"].as_tensor()).is_none());
         drop(data);
         check_fd(&xs, &gx, |p| loss_of(p, &w, &b), "dx")?;
         check_fd(&w, &gw, |p| loss_of(&xs, p, &b), "dweight")?;
         check_fd(&b, &gb, |p| loss_of(&xs, &w, p), "dbias")?;
-    }
-    Ok(())
-}
-
-#[test]
-fn eval_mode_gradients_reach_weight_bias_and_input() -> Result<()> {
-    let n = SHAPE.iter().product();
-    let xs = random_vec(n, 4, -2.0, 2.0);
-    let r = tensor(random_vec(n, 5, -1.0, 1.0), &SHAPE)?;
-    let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.2, -0.3, 0.7]);
-    let stats = |map: &VarMap| -> Result<()> {
-        set(map, "bn.running_mean", &[0.5, -0.2, 0.0, 1.0])?;
-        set(map, "bn.running_var", &[2.0, 0.5, 1.0, 3.0])
-    };
-    let loss_of = |x: &[f64], w: &[f64], b: &[f64]| -> Result<f64> {
-        let (map, bn) = trainable(w, b)?;
-        stats(&map)?;
-        (bn.forward(&tensor(x.to_vec(), &SHAPE)?, false, true)? * &r)?
-            .sum_all()?
-            .to_scalar::<f64>()
-    };
-    let (map, bn) = trainable(&w, &b)?;
-    stats(&map)?;
-    let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
-    let grads = (bn.forward(x.as_tensor(), false, true)? * &r)?
-        .sum_all()?
-        .backward()?;
-    let data = map.data().lock().unwrap();
-    let g = |t: &Tensor| -> Result<Vec<f64>> {
-        grads
-            .get(t)
-            .expect("gradient")
-            .flatten_all()?
-            .to_vec1::<f64>()
-    };
-    let (gx, gw, gb) = (
-        g(x.as_tensor())?,
-        g(data["bn.weight"].as_tensor())?,
-        g(data["bn.bias"].as_tensor())?,
-    );
-    assert!(grads.get(data["bn.running_var"].as_tensor()).is_none());
-    drop(data);
-    check_fd(&xs, &gx, |p| loss_of(p, &w, &b), "dx")?;
-    check_fd(&w, &gw, |p| loss_of(&xs, p, &b), "dweight")?;
-    check_fd(&b, &gb, |p| loss_of(&xs, &w, p), "dbias")?;
-    Ok(())
+        Ok(())
+    })
 }
 
 #[test]
@@ -272,22 +282,25 @@ fn frozen_batch_norm_is_detr_formula_with_input_gradient_only() -> Result<()> {
 
 #[test]
 fn channel_affine_f32_matches_f64_and_checks_shapes() -> Result<()> {
-    let xs = random_vec(2 * 3 * 4, 6, -1.0, 1.0);
-    let x = tensor(xs, &[2, 3, 2, 2])?;
-    let a = tensor(vec![1.0, -2.0, 0.5], &[3])?;
-    let s = tensor(vec![0.0, 0.1, -0.1], &[3])?;
-    let y64 = channel_affine(&x, &a, &s, true)?
-        .flatten_all()?
-        .to_vec1::<f64>()?;
-    let f = |t: &Tensor| t.to_dtype(DType::F32);
-    let y32 = channel_affine(&f(&x)?, &f(&a)?, &f(&s)?, true)?
-        .to_dtype(DType::F64)?
-        .flatten_all()?
-        .to_vec1::<f64>()?;
-    assert!(max_diff(&y64, &y32) < 1e-6);
-    assert!(y64.iter().all(|&v| v >= 0.0));
-    assert!(channel_affine(&x, &tensor(vec![1.0, 2.0], &[2])?, &s, false).is_err());
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let xs = random_vec(2 * 3 * 4, 6, -1.0, 1.0);
+        let x = tensor(xs, &[2, 3, 2, 2])?;
+        let a = tensor(vec![1.0, -2.0, 0.5], &[3])?;
+        let s = tensor(vec![0.0, 0.1, -0.1], &[3])?;
+        let y64 = channel_affine(&x, &a, &s, true)?
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        let f = |t: &Tensor| t.to_dtype(DType::F32);
+        let y32 = channel_affine(&f(&x)?, &f(&a)?, &f(&s)?, true)?
+            .to_dtype(DType::F64)?
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        assert!(max_diff(&y64, &y32) < 1e-6);
+        assert!(y64.iter().all(|&v| v >= 0.0));
+        assert!(channel_affine(&x, &tensor(vec![1.0, 2.0], &[2])?, &s, false).is_err());
+        Ok(())
+    })
 }
 
 #[test]
@@ -337,65 +350,68 @@ struct Outcome {
 /// differences.
 #[test]
 fn add_relu_is_batch_norm_then_sum_then_relu() -> Result<()> {
-    let n = SHAPE.iter().product();
-    let xs = random_vec(n, 12, -2.0, 2.0);
-    let ss = random_vec(n, 13, -1.5, 1.5);
-    let r = tensor(random_vec(n, 14, -1.0, 1.0), &SHAPE)?;
-    let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.2, -0.3, 0.7]);
-    for train in [true, false] {
-        let run = |fused: bool| -> Result<Outcome> {
-            let (map, bn) = trainable(&w, &b)?;
-            let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
-            let s = Var::from_vec(ss.clone(), &SHAPE[..], &Device::Cpu)?;
-            let y = if fused {
-                bn.forward_add_relu(x.as_tensor(), s.as_tensor(), train)?
-            } else {
-                (bn.forward(x.as_tensor(), train, false)? + s.as_tensor())?.relu()?
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let n = SHAPE.iter().product();
+        let xs = random_vec(n, 12, -2.0, 2.0);
+        let ss = random_vec(n, 13, -1.5, 1.5);
+        let r = tensor(random_vec(n, 14, -1.0, 1.0), &SHAPE)?;
+        let (w, b) = (vec![1.5, -0.5, 1.0, 2.0], vec![0.1, 0.2, -0.3, 0.7]);
+        for train in [true, false] {
+            let run = |fused: bool| -> Result<Outcome> {
+                let (map, bn) = trainable(&w, &b)?;
+                let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
+                let s = Var::from_vec(ss.clone(), &SHAPE[..], &Device::Cpu)?;
+                let y = if fused {
+                    bn.forward_add_relu(x.as_tensor(), s.as_tensor(), train)?
+                } else {
+                    (bn.forward(x.as_tensor(), train, false)? + s.as_tensor())?.relu()?
+                };
+                let grads = (&y * &r)?.sum_all()?.backward()?;
+                let data = map.data().lock().unwrap();
+                let params = [
+                    x.as_tensor(),
+                    s.as_tensor(),
+                    data["bn.weight"].as_tensor(),
+                    data["bn.bias"].as_tensor(),
+                ];
+                let g = params
+                    .iter()
+                    .map(|t| grads.get(t).expect("gradient").flatten_all()?.to_vec1())
+                    .collect::<Result<Vec<Vec<f64>>>>()?;
+                let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f64>();
+                Ok(Outcome {
+                    y: flat(&y)?,
+                    stats: [flat(bn.running_mean())?, flat(bn.running_var())?],
+                    grads: g,
+                })
             };
-            let grads = (&y * &r)?.sum_all()?.backward()?;
-            let data = map.data().lock().unwrap();
-            let params = [
-                x.as_tensor(),
-                s.as_tensor(),
-                data["bn.weight"].as_tensor(),
-                data["bn.bias"].as_tensor(),
-            ];
-            let g = params
-                .iter()
-                .map(|t| grads.get(t).expect("gradient").flatten_all()?.to_vec1())
-                .collect::<Result<Vec<Vec<f64>>>>()?;
-            let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f64>();
-            Ok(Outcome {
-                y: flat(&y)?,
-                stats: [flat(bn.running_mean())?, flat(bn.running_var())?],
-                grads: g,
-            })
-        };
-        let (fused, plain) = (run(true)?, run(false)?);
-        assert!(
-            max_diff(&fused.y, &plain.y) < 1e-12,
-            "train {train}: output"
-        );
-        assert!(fused.y.contains(&0.0), "the ReLU clips something");
-        assert_eq!(fused.stats, plain.stats, "running stats");
-        for (i, (a, p)) in fused.grads.iter().zip(&plain.grads).enumerate() {
-            assert!(max_diff(a, p) < 1e-10, "train {train}: gradient {i}");
+            let (fused, plain) = (run(true)?, run(false)?);
+            assert!(
+                max_diff(&fused.y, &plain.y) < 1e-12,
+                "train {train}: output"
+            );
+            assert!(fused.y.contains(&0.0), "the ReLU clips something");
+            assert_eq!(fused.stats, plain.stats, "running stats");
+            for (i, (a, p)) in fused.grads.iter().zip(&plain.grads).enumerate() {
+                assert!(max_diff(a, p) < 1e-10, "train {train}: gradient {i}");
+            }
+            if train {
+                let loss_of = |x: &[f64], s: &[f64]| -> Result<f64> {
+                    let (_, bn) = trainable(&w, &b)?;
+                    let y = bn.forward_add_relu(
+                        &tensor(x.to_vec(), &SHAPE)?,
+                        &tensor(s.to_vec(), &SHAPE)?,
+                        true,
+                    )?;
+                    (y * &r)?.sum_all()?.to_scalar::<f64>()
+                };
+                check_fd(&xs, &fused.grads[0], |p| loss_of(p, &ss), "dx")?;
+                check_fd(&ss, &fused.grads[1], |p| loss_of(&xs, p), "dshortcut")?;
+            }
         }
-        if train {
-            let loss_of = |x: &[f64], s: &[f64]| -> Result<f64> {
-                let (_, bn) = trainable(&w, &b)?;
-                let y = bn.forward_add_relu(
-                    &tensor(x.to_vec(), &SHAPE)?,
-                    &tensor(s.to_vec(), &SHAPE)?,
-                    true,
-                )?;
-                (y * &r)?.sum_all()?.to_scalar::<f64>()
-            };
-            check_fd(&xs, &fused.grads[0], |p| loss_of(p, &ss), "dx")?;
-            check_fd(&ss, &fused.grads[1], |p| loss_of(&xs, p), "dshortcut")?;
-        }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 #[test]

@@ -2,6 +2,7 @@
 //! and finite differences.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
+use d3g_model::isa;
 use d3g_model::pool::{max_pool2d, MaxPool2dConfig};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -49,98 +50,110 @@ fn reference(
 
 #[test]
 fn stem_pool_matches_brute_force_at_every_parity() -> Result<()> {
-    for (i, &(h, w)) in [(7, 8), (8, 7), (7, 7), (8, 8), (3, 2)].iter().enumerate() {
-        let shape = [2, 3, h, w];
-        let xs = distinct(&shape, i as u64)?;
-        let x = Tensor::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
-        let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?;
-        assert_eq!(y.dims(), [2, 3, h.div_ceil(2), w.div_ceil(2)]);
-        assert_eq!(
-            y.flatten_all()?.to_vec1::<f64>()?,
-            reference(&xs, (6, h, w), 3, 2, 1),
-            "{h}×{w}"
-        );
-        let y32 = max_pool2d(&x.to_dtype(DType::F32)?, MaxPool2dConfig::resnet_stem())?;
-        let want32 = y.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-        assert_eq!(y32.flatten_all()?.to_vec1::<f32>()?, want32);
-    }
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        for (i, &(h, w)) in [(7, 8), (8, 7), (7, 7), (8, 8), (3, 2)].iter().enumerate() {
+            let shape = [2, 3, h, w];
+            let xs = distinct(&shape, i as u64)?;
+            let x = Tensor::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
+            let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?;
+            assert_eq!(y.dims(), [2, 3, h.div_ceil(2), w.div_ceil(2)]);
+            assert_eq!(
+                y.flatten_all()?.to_vec1::<f64>()?,
+                reference(&xs, (6, h, w), 3, 2, 1),
+                "{h}×{w}"
+            );
+            let y32 = max_pool2d(&x.to_dtype(DType::F32)?, MaxPool2dConfig::resnet_stem())?;
+            let want32 = y.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            assert_eq!(y32.flatten_all()?.to_vec1::<f32>()?, want32);
+        }
+        Ok(())
+    })
 }
 
 #[test]
 fn unpadded_pool_matches_candle() -> Result<()> {
-    let xs = distinct(&[1, 2, 6, 7], 9)?;
-    let x = Tensor::from_vec(xs, (1, 2, 6, 7), &Device::Cpu)?;
-    let ours = max_pool2d(
-        &x,
-        MaxPool2dConfig {
-            kernel: 2,
-            stride: 2,
-            padding: 0,
-        },
-    )?;
-    let theirs = x.max_pool2d_with_stride(2, 2)?;
-    assert_eq!(
-        ours.flatten_all()?.to_vec1::<f64>()?,
-        theirs.flatten_all()?.to_vec1::<f64>()?
-    );
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let xs = distinct(&[1, 2, 6, 7], 9)?;
+        let x = Tensor::from_vec(xs, (1, 2, 6, 7), &Device::Cpu)?;
+        let ours = max_pool2d(
+            &x,
+            MaxPool2dConfig {
+                kernel: 2,
+                stride: 2,
+                padding: 0,
+            },
+        )?;
+        let theirs = x.max_pool2d_with_stride(2, 2)?;
+        assert_eq!(
+            ours.flatten_all()?.to_vec1::<f64>()?,
+            theirs.flatten_all()?.to_vec1::<f64>()?
+        );
+        Ok(())
+    })
 }
 
 #[test]
 fn gradient_matches_finite_differences() -> Result<()> {
-    let shape = [1, 2, 7, 8];
-    let xs = distinct(&shape, 3)?;
-    let r: Vec<f64> = (0..2 * 4 * 4)
-        .map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.4)
-        .collect();
-    let rt = Tensor::from_vec(r, (1, 2, 4, 4), &Device::Cpu)?;
-    let loss = |v: &[f64]| -> Result<f64> {
-        let x = Tensor::from_vec(v.to_vec(), &shape[..], &Device::Cpu)?;
-        (max_pool2d(&x, MaxPool2dConfig::resnet_stem())? * &rt)?
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let shape = [1, 2, 7, 8];
+        let xs = distinct(&shape, 3)?;
+        let r: Vec<f64> = (0..2 * 4 * 4)
+            .map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.4)
+            .collect();
+        let rt = Tensor::from_vec(r, (1, 2, 4, 4), &Device::Cpu)?;
+        let loss = |v: &[f64]| -> Result<f64> {
+            let x = Tensor::from_vec(v.to_vec(), &shape[..], &Device::Cpu)?;
+            (max_pool2d(&x, MaxPool2dConfig::resnet_stem())? * &rt)?
+                .sum_all()?
+                .to_scalar::<f64>()
+        };
+        let x = Var::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
+        let g = (max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())? * &rt)?
             .sum_all()?
-            .to_scalar::<f64>()
-    };
-    let x = Var::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
-    let g = (max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())? * &rt)?
-        .sum_all()?
-        .backward()?;
-    let gx = g
-        .get(x.as_tensor())
-        .expect("gradient")
-        .flatten_all()?
-        .to_vec1::<f64>()?;
-    let eps = 1e-4; // values are ≥ 0.37 apart: the argmax never changes
-    for j in 0..xs.len() {
-        let mut p = xs.clone();
-        p[j] += eps;
-        let lp = loss(&p)?;
-        p[j] -= 2.0 * eps;
-        let fd = (lp - loss(&p)?) / (2.0 * eps);
-        assert!((fd - gx[j]).abs() < 1e-9, "dx[{j}]: fd {fd} vs {}", gx[j]);
-    }
-    assert!(gx.iter().filter(|&&v| v != 0.0).count() > 10);
-    Ok(())
+            .backward()?;
+        let gx = g
+            .get(x.as_tensor())
+            .expect("gradient")
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        let eps = 1e-4; // values are ≥ 0.37 apart: the argmax never changes
+        for j in 0..xs.len() {
+            let mut p = xs.clone();
+            p[j] += eps;
+            let lp = loss(&p)?;
+            p[j] -= 2.0 * eps;
+            let fd = (lp - loss(&p)?) / (2.0 * eps);
+            assert!((fd - gx[j]).abs() < 1e-9, "dx[{j}]: fd {fd} vs {}", gx[j]);
+        }
+        assert!(gx.iter().filter(|&&v| v != 0.0).count() > 10);
+        Ok(())
+    })
 }
 
 #[test]
 fn ties_send_the_gradient_to_the_first_maximum() -> Result<()> {
-    // A constant 4×4 image: every window's first (top-left-most) element takes its gradient.
-    let x = Var::from_vec(vec![1.0f64; 16], (1, 1, 4, 4), &Device::Cpu)?;
-    let g = max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())?
-        .sum_all()?
-        .backward()?;
-    let gx = g
-        .get(x.as_tensor())
-        .expect("gradient")
-        .flatten_all()?
-        .to_vec1::<f64>()?;
-    // Windows start at rows/cols −1, 1 (clipped to 0, 1): first maxima at (0,0), (0,1), (1,0), (1,1).
-    let want = [
-        1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-    ];
-    assert_eq!(gx, want);
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        // A constant 4×4 image: every window's first (top-left-most) element takes its gradient.
+        let x = Var::from_vec(vec![1.0f64; 16], (1, 1, 4, 4), &Device::Cpu)?;
+        let g = max_pool2d(x.as_tensor(), MaxPool2dConfig::resnet_stem())?
+            .sum_all()?
+            .backward()?;
+        let gx = g
+            .get(x.as_tensor())
+            .expect("gradient")
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        // Windows start at rows/cols −1, 1 (clipped to 0, 1): first maxima at (0,0), (0,1), (1,0), (1,1).
+        let want = [
+            1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ];
+        assert_eq!(gx, want);
+        Ok(())
+    })
 }
 
 #[test]
@@ -179,15 +192,18 @@ fn bad_configs_are_errors() -> Result<()> {
 
 #[test]
 fn nan_wins_its_window() -> Result<()> {
-    let mut v = vec![0.0f32; 16];
-    v[5] = f32::NAN;
-    let x = Tensor::from_vec(v, (1, 1, 4, 4), &Device::Cpu)?;
-    let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    // (1,1) lies in all four windows (rows/cols −1..1 and 1..3).
-    assert!(y.iter().all(|v| v.is_nan()), "{y:?}");
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let mut v = vec![0.0f32; 16];
+        v[5] = f32::NAN;
+        let x = Tensor::from_vec(v, (1, 1, 4, 4), &Device::Cpu)?;
+        let y = max_pool2d(&x, MaxPool2dConfig::resnet_stem())?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        // (1,1) lies in all four windows (rows/cols −1..1 and 1..3).
+        assert!(y.iter().all(|v| v.is_nan()), "{y:?}");
+        Ok(())
+    })
 }
 
 /// Rows wide enough for the f32 kernel's full 16-output blocks (and a masked tail), with
@@ -195,48 +211,51 @@ fn nan_wins_its_window() -> Result<()> {
 /// which runs the scalar loop.
 #[test]
 fn f32_rows_of_many_outputs_match_the_f64_path() -> Result<()> {
-    let configs = [
-        MaxPool2dConfig::resnet_stem(),
-        MaxPool2dConfig {
-            kernel: 3,
-            stride: 1,
-            padding: 1,
-        },
-        MaxPool2dConfig {
-            kernel: 2,
-            stride: 2,
-            padding: 0,
-        },
-    ];
-    let shape = [2, 2, 37, 71];
-    let n: usize = shape.iter().product();
-    let mut xs: Vec<f64> = (0..n).map(|i| ((i * 7919) % 23) as f64 - 11.0).collect();
-    for i in [5, 400, 2701, 9000] {
-        xs[i] = f64::NAN;
-    }
-    for cfg in configs {
-        let x64 = Var::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
-        let x32 = Var::from_tensor(&x64.as_tensor().to_dtype(DType::F32)?)?;
-        let y64 = max_pool2d(x64.as_tensor(), cfg)?;
-        let y32 = max_pool2d(x32.as_tensor(), cfg)?;
-        let values = |t: &Tensor| t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>();
-        let (v32, v64) = (values(&y32)?, values(&y64)?);
-        let mismatch = v32
-            .iter()
-            .zip(&v64)
-            .position(|(a, b)| !(a == b || (a.is_nan() && b.is_nan())));
-        assert_eq!(mismatch, None, "{cfg:?}: first differing output");
-        let r = Tensor::rand(0.5f32, 1.0, y32.dims(), &Device::Cpu)?;
-        let g32 = (&y32 * &r)?.sum_all()?.backward()?;
-        let g64 = (&y64 * r.to_dtype(DType::F64)?)?.sum_all()?.backward()?;
-        let (g32, g64) = (
-            values(g32.get(x32.as_tensor()).expect("gradient"))?,
-            values(g64.get(x64.as_tensor()).expect("gradient"))?,
-        );
-        // Overlapping windows sum several output gradients into one input: in f32 and f64
-        // the sums round differently; a gradient sent to another tap would be off by ≥ 0.5.
-        let mismatch = g32.iter().zip(&g64).position(|(a, b)| (a - b).abs() > 1e-5);
-        assert_eq!(mismatch, None, "{cfg:?}: first differing input gradient");
-    }
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let configs = [
+            MaxPool2dConfig::resnet_stem(),
+            MaxPool2dConfig {
+                kernel: 3,
+                stride: 1,
+                padding: 1,
+            },
+            MaxPool2dConfig {
+                kernel: 2,
+                stride: 2,
+                padding: 0,
+            },
+        ];
+        let shape = [2, 2, 37, 71];
+        let n: usize = shape.iter().product();
+        let mut xs: Vec<f64> = (0..n).map(|i| ((i * 7919) % 23) as f64 - 11.0).collect();
+        for i in [5, 400, 2701, 9000] {
+            xs[i] = f64::NAN;
+        }
+        for cfg in configs {
+            let x64 = Var::from_vec(xs.clone(), &shape[..], &Device::Cpu)?;
+            let x32 = Var::from_tensor(&x64.as_tensor().to_dtype(DType::F32)?)?;
+            let y64 = max_pool2d(x64.as_tensor(), cfg)?;
+            let y32 = max_pool2d(x32.as_tensor(), cfg)?;
+            let values = |t: &Tensor| t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>();
+            let (v32, v64) = (values(&y32)?, values(&y64)?);
+            let mismatch = v32
+                .iter()
+                .zip(&v64)
+                .position(|(a, b)| !(a == b || (a.is_nan() && b.is_nan())));
+            assert_eq!(mismatch, None, "{cfg:?}: first differing output");
+            let r = Tensor::rand(0.5f32, 1.0, y32.dims(), &Device::Cpu)?;
+            let g32 = (&y32 * &r)?.sum_all()?.backward()?;
+            let g64 = (&y64 * r.to_dtype(DType::F64)?)?.sum_all()?.backward()?;
+            let (g32, g64) = (
+                values(g32.get(x32.as_tensor()).expect("gradient"))?,
+                values(g64.get(x64.as_tensor()).expect("gradient"))?,
+            );
+            // Overlapping windows sum several output gradients into one input: in f32 and f64
+            // the sums round differently; a gradient sent to another tap would be off by ≥ 0.5.
+            let mismatch = g32.iter().zip(&g64).position(|(a, b)| (a - b).abs() > 1e-5);
+            assert_eq!(mismatch, None, "{cfg:?}: first differing input gradient");
+        }
+        Ok(())
+    })
 }

@@ -1,6 +1,7 @@
 //! Backbones: torchvision key names and parameter counts, output shapes and strides of every
 //! kind, gradient flow and batch-norm modes.
 
+use d3g_model::isa;
 use std::collections::{BTreeMap, BTreeSet};
 
 use candle_core::{DType, Device, Result, Shape, Tensor};
@@ -381,12 +382,15 @@ fn check_backbone_fd(
 
 #[test]
 fn whole_backbones_match_finite_differences() -> Result<()> {
-    check_backbone_fd(
-        BackboneKind::Small {
-            channels: vec![3, 4],
-        },
-        "stem.conv.weight",
-        (2, 3, 9, 8),
-    )?;
-    check_backbone_fd(BackboneKind::ResNet18, "conv1.weight", (2, 3, 33, 30))
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        check_backbone_fd(
+            BackboneKind::Small {
+                channels: vec![3, 4],
+            },
+            "stem.conv.weight",
+            (2, 3, 9, 8),
+        )?;
+        check_backbone_fd(BackboneKind::ResNet18, "conv1.weight", (2, 3, 33, 30))
+    })
 }

@@ -4,6 +4,7 @@
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder, VarMap};
 use d3g_model::conv::{conv2d, conv2d_with, Conv2d, Conv2dConfig, ConvParallelism};
+use d3g_model::isa;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -90,18 +91,21 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
 
 #[test]
 fn forward_matches_candle_builtin_f32_and_f64() -> Result<()> {
-    for (i, c) in GRID.iter().enumerate() {
-        for (dtype, tol) in [(DType::F32, 1e-5), (DType::F64, 1e-12)] {
-            let (x, k) = inputs(c, i as u64, dtype)?;
-            let builtin = x.conv2d(&k, c.padding, c.stride, c.dilation, 1)?;
-            for par in [ConvParallelism::Batch, ConvParallelism::Gemm] {
-                let ours = conv2d_with(&x, &k, cfg(c), par)?;
-                let d = max_abs_diff(&ours, &builtin)?;
-                assert!(d < tol, "{c:?} {dtype:?} {par:?}: max diff {d}");
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        for (i, c) in GRID.iter().enumerate() {
+            for (dtype, tol) in [(DType::F32, 1e-5), (DType::F64, 1e-12)] {
+                let (x, k) = inputs(c, i as u64, dtype)?;
+                let builtin = x.conv2d(&k, c.padding, c.stride, c.dilation, 1)?;
+                for par in [ConvParallelism::Batch, ConvParallelism::Gemm] {
+                    let ours = conv2d_with(&x, &k, cfg(c), par)?;
+                    let d = max_abs_diff(&ours, &builtin)?;
+                    assert!(d < tol, "{c:?} {dtype:?} {par:?}: max diff {d}");
+                }
             }
         }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 /// Gradients of `L = Σ conv(x, k) ⊙ r` with respect to x and k.
@@ -122,69 +126,72 @@ fn grads(
 
 #[test]
 fn gradients_match_builtin_where_it_works_and_finite_differences_everywhere() -> Result<()> {
-    let mut compared_with_builtin = 0;
-    for (i, c) in GRID.iter().enumerate() {
-        let (x, k) = inputs(c, 100 + i as u64, DType::F64)?;
-        let y = conv2d(&x, &k, cfg(c))?;
-        let r = random(y.dims(), 200 + i as u64, DType::F64)?;
-        for par in [ConvParallelism::Batch, ConvParallelism::Gemm] {
-            let (gx, gk) = grads(&x, &k, &r, |x, k| conv2d_with(x, k, cfg(c), par))?;
-            // Built-in backward fails for stride > 1 with mixed parity: compare where it runs.
-            if let Ok((bx, bk)) = grads(&x, &k, &r, |x, k| {
-                x.conv2d(k, c.padding, c.stride, c.dilation, 1)
-            }) {
-                assert!(
-                    max_abs_diff(&gx, &bx)? < 1e-11,
-                    "{c:?}: input grad vs builtin"
-                );
-                assert!(
-                    max_abs_diff(&gk, &bk)? < 1e-11,
-                    "{c:?}: kernel grad vs builtin"
-                );
-                compared_with_builtin += 1;
-            }
-            // L is linear in each operand: central differences are exact up to rounding.
-            let loss = |x: &Tensor, k: &Tensor| -> Result<f64> {
-                (conv2d(x, k, cfg(c))? * &r)?.sum_all()?.to_scalar::<f64>()
-            };
-            let eps = 1e-3;
-            let xs = x.flatten_all()?.to_vec1::<f64>()?;
-            let gxs = gx.flatten_all()?.to_vec1::<f64>()?;
-            for j in (0..xs.len()).step_by(xs.len() / 13 + 1) {
-                let mut p = xs.clone();
-                p[j] += eps;
-                let lp = loss(&Tensor::from_vec(p.clone(), x.shape(), &Device::Cpu)?, &k)?;
-                p[j] -= 2.0 * eps;
-                let lm = loss(&Tensor::from_vec(p, x.shape(), &Device::Cpu)?, &k)?;
-                let fd = (lp - lm) / (2.0 * eps);
-                assert!(
-                    (fd - gxs[j]).abs() < 1e-8,
-                    "{c:?} dx[{j}]: fd {fd} vs {}",
-                    gxs[j]
-                );
-            }
-            let ks = k.flatten_all()?.to_vec1::<f64>()?;
-            let gks = gk.flatten_all()?.to_vec1::<f64>()?;
-            for j in (0..ks.len()).step_by(ks.len() / 13 + 1) {
-                let mut p = ks.clone();
-                p[j] += eps;
-                let lp = loss(&x, &Tensor::from_vec(p.clone(), k.shape(), &Device::Cpu)?)?;
-                p[j] -= 2.0 * eps;
-                let lm = loss(&x, &Tensor::from_vec(p, k.shape(), &Device::Cpu)?)?;
-                let fd = (lp - lm) / (2.0 * eps);
-                assert!(
-                    (fd - gks[j]).abs() < 1e-8,
-                    "{c:?} dk[{j}]: fd {fd} vs {}",
-                    gks[j]
-                );
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let mut compared_with_builtin = 0;
+        for (i, c) in GRID.iter().enumerate() {
+            let (x, k) = inputs(c, 100 + i as u64, DType::F64)?;
+            let y = conv2d(&x, &k, cfg(c))?;
+            let r = random(y.dims(), 200 + i as u64, DType::F64)?;
+            for par in [ConvParallelism::Batch, ConvParallelism::Gemm] {
+                let (gx, gk) = grads(&x, &k, &r, |x, k| conv2d_with(x, k, cfg(c), par))?;
+                // Built-in backward fails for stride > 1 with mixed parity: compare where it runs.
+                if let Ok((bx, bk)) = grads(&x, &k, &r, |x, k| {
+                    x.conv2d(k, c.padding, c.stride, c.dilation, 1)
+                }) {
+                    assert!(
+                        max_abs_diff(&gx, &bx)? < 1e-11,
+                        "{c:?}: input grad vs builtin"
+                    );
+                    assert!(
+                        max_abs_diff(&gk, &bk)? < 1e-11,
+                        "{c:?}: kernel grad vs builtin"
+                    );
+                    compared_with_builtin += 1;
+                }
+                // L is linear in each operand: central differences are exact up to rounding.
+                let loss = |x: &Tensor, k: &Tensor| -> Result<f64> {
+                    (conv2d(x, k, cfg(c))? * &r)?.sum_all()?.to_scalar::<f64>()
+                };
+                let eps = 1e-3;
+                let xs = x.flatten_all()?.to_vec1::<f64>()?;
+                let gxs = gx.flatten_all()?.to_vec1::<f64>()?;
+                for j in (0..xs.len()).step_by(xs.len() / 13 + 1) {
+                    let mut p = xs.clone();
+                    p[j] += eps;
+                    let lp = loss(&Tensor::from_vec(p.clone(), x.shape(), &Device::Cpu)?, &k)?;
+                    p[j] -= 2.0 * eps;
+                    let lm = loss(&Tensor::from_vec(p, x.shape(), &Device::Cpu)?, &k)?;
+                    let fd = (lp - lm) / (2.0 * eps);
+                    assert!(
+                        (fd - gxs[j]).abs() < 1e-8,
+                        "{c:?} dx[{j}]: fd {fd} vs {}",
+                        gxs[j]
+                    );
+                }
+                let ks = k.flatten_all()?.to_vec1::<f64>()?;
+                let gks = gk.flatten_all()?.to_vec1::<f64>()?;
+                for j in (0..ks.len()).step_by(ks.len() / 13 + 1) {
+                    let mut p = ks.clone();
+                    p[j] += eps;
+                    let lp = loss(&x, &Tensor::from_vec(p.clone(), k.shape(), &Device::Cpu)?)?;
+                    p[j] -= 2.0 * eps;
+                    let lm = loss(&x, &Tensor::from_vec(p, k.shape(), &Device::Cpu)?)?;
+                    let fd = (lp - lm) / (2.0 * eps);
+                    assert!(
+                        (fd - gks[j]).abs() < 1e-8,
+                        "{c:?} dk[{j}]: fd {fd} vs {}",
+                        gks[j]
+                    );
+                }
             }
         }
-    }
-    assert!(
-        compared_with_builtin >= GRID.len(),
-        "only {compared_with_builtin} builtin comparisons ran"
-    );
-    Ok(())
+        assert!(
+            compared_with_builtin >= GRID.len(),
+            "only {compared_with_builtin} builtin comparisons ran"
+        );
+        Ok(())
+    })
 }
 
 #[test]
@@ -202,17 +209,20 @@ fn builtin_backward_fails_on_mixed_parity_where_ours_works() -> Result<()> {
 
 #[test]
 fn f32_gradients_match_f64() -> Result<()> {
-    let c = case((2, 3, 9, 8), 4, (3, 3), 2, 1, 1);
-    let (x, k) = inputs(&c, 3, DType::F64)?;
-    let r = random(&[2, 4, 5, 4], 4, DType::F64)?;
-    let (gx64, gk64) = grads(&x, &k, &r, |x, k| conv2d(x, k, cfg(&c)))?;
-    let f32s = |t: &Tensor| t.to_dtype(DType::F32);
-    let (gx32, gk32) = grads(&f32s(&x)?, &f32s(&k)?, &f32s(&r)?, |x, k| {
-        conv2d(x, k, cfg(&c))
-    })?;
-    assert!(max_abs_diff(&gx32.to_dtype(DType::F64)?, &gx64)? < 1e-5);
-    assert!(max_abs_diff(&gk32.to_dtype(DType::F64)?, &gk64)? < 1e-5);
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let c = case((2, 3, 9, 8), 4, (3, 3), 2, 1, 1);
+        let (x, k) = inputs(&c, 3, DType::F64)?;
+        let r = random(&[2, 4, 5, 4], 4, DType::F64)?;
+        let (gx64, gk64) = grads(&x, &k, &r, |x, k| conv2d(x, k, cfg(&c)))?;
+        let f32s = |t: &Tensor| t.to_dtype(DType::F32);
+        let (gx32, gk32) = grads(&f32s(&x)?, &f32s(&k)?, &f32s(&r)?, |x, k| {
+            conv2d(x, k, cfg(&c))
+        })?;
+        assert!(max_abs_diff(&gx32.to_dtype(DType::F64)?, &gx64)? < 1e-5);
+        assert!(max_abs_diff(&gk32.to_dtype(DType::F64)?, &gk64)? < 1e-5);
+        Ok(())
+    })
 }
 
 #[test]
@@ -299,15 +309,18 @@ fn bad_shapes_are_errors_not_panics() -> Result<()> {
 
 #[test]
 fn non_contiguous_input_is_handled() -> Result<()> {
-    let x = random(&[1, 3, 6, 5], 9, DType::F32)?.transpose(2, 3)?;
-    assert!(!x.is_contiguous());
-    let k = random(&[2, 3, 3, 3], 10, DType::F32)?;
-    let cfg = Conv2dConfig {
-        stride: 2,
-        padding: 1,
-        dilation: 1,
-    };
-    let want = x.contiguous()?.conv2d(&k, 1, 2, 1, 1)?;
-    assert!(max_abs_diff(&conv2d(&x, &k, cfg)?, &want)? < 1e-5);
-    Ok(())
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let x = random(&[1, 3, 6, 5], 9, DType::F32)?.transpose(2, 3)?;
+        assert!(!x.is_contiguous());
+        let k = random(&[2, 3, 3, 3], 10, DType::F32)?;
+        let cfg = Conv2dConfig {
+            stride: 2,
+            padding: 1,
+            dilation: 1,
+        };
+        let want = x.contiguous()?.conv2d(&k, 1, 2, 1, 1)?;
+        assert!(max_abs_diff(&conv2d(&x, &k, cfg)?, &want)? < 1e-5);
+        Ok(())
+    })
 }

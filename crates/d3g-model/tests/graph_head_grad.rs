@@ -7,6 +7,7 @@
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::graph_head::{EdgeInit, GraphHead, GraphHeadConfig, GraphTransformerLayer};
+use d3g_model::isa;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -100,63 +101,76 @@ fn small_cfg(edge_init: EdgeInit, layers: usize) -> GraphHeadConfig {
 
 #[test]
 fn layer_gradients_match_finite_differences() {
-    let cfg = small_cfg(EdgeInit::Concat, 1);
-    let vm = VarMap::new();
-    let layer =
-        GraphTransformerLayer::new(&cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu))
-            .unwrap();
-    randomise(&vm, 100);
-    let h = Var::from_tensor(&random(&[2, 3, 4], 1, 1.0)).unwrap();
-    let e = Var::from_tensor(&random(&[2, 3, 3, 4], 2, 1.0)).unwrap();
-    let (mh, me) = (random(&[2, 3, 4], 3, 1.0), random(&[2, 3, 3, 4], 4, 1.0));
-    let loss_t = || {
-        let (ho, eo) = layer.forward(&h, &e, false).unwrap();
-        ((ho * &mh).unwrap().sum_all().unwrap() + (eo * &me).unwrap().sum_all().unwrap()).unwrap()
-    };
-    let loss = || loss_t().to_scalar::<f64>().unwrap();
-    let mut vars = named_vars(&vm);
-    assert_eq!(vars.len(), 4 + 2 * 2 + 4 * 2 + 4 * 2);
-    vars.push(("input h".into(), h.clone()));
-    vars.push(("input e".into(), e.clone()));
-    check_gradients(&vars, &loss, &loss_t);
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        let cfg = small_cfg(EdgeInit::Concat, 1);
+        let vm = VarMap::new();
+        let layer = GraphTransformerLayer::new(
+            &cfg,
+            VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu),
+        )
+        .unwrap();
+        randomise(&vm, 100);
+        let h = Var::from_tensor(&random(&[2, 3, 4], 1, 1.0)).unwrap();
+        let e = Var::from_tensor(&random(&[2, 3, 3, 4], 2, 1.0)).unwrap();
+        let (mh, me) = (random(&[2, 3, 4], 3, 1.0), random(&[2, 3, 3, 4], 4, 1.0));
+        let loss_t = || {
+            let (ho, eo) = layer.forward(&h, &e, false).unwrap();
+            ((ho * &mh).unwrap().sum_all().unwrap() + (eo * &me).unwrap().sum_all().unwrap())
+                .unwrap()
+        };
+        let loss = || loss_t().to_scalar::<f64>().unwrap();
+        let mut vars = named_vars(&vm);
+        assert_eq!(vars.len(), 4 + 2 * 2 + 4 * 2 + 4 * 2);
+        vars.push(("input h".into(), h.clone()));
+        vars.push(("input e".into(), e.clone()));
+        check_gradients(&vars, &loss, &loss_t);
+        Ok::<(), std::convert::Infallible>(())
+    })
+    .unwrap()
 }
 
 #[test]
 fn head_gradients_match_finite_differences() {
-    for (mode, seed) in [(EdgeInit::Concat, 200), (EdgeInit::Mul, 300)] {
-        let cfg = small_cfg(mode, 2);
-        let vm = VarMap::new();
-        let head =
-            GraphHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu)).unwrap();
-        randomise(&vm, seed);
-        let hs = Var::from_tensor(&random(&[2, 1, 3, 5], seed + 1, 1.0)).unwrap();
-        let target = random(&[2, 1, 3, 3], seed + 2, 1.0);
-        let loss_t = || {
-            (head.forward(&hs, false).unwrap() * &target)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-        };
-        let loss = || loss_t().to_scalar::<f64>().unwrap();
-        // The last layer's node stream does not reach the logits (as in the reference,
-        // where those parameters get no gradient): V, O_h, norm*_h and FFN_h of layer 1.
-        let dead = |n: &str| {
-            n.starts_with("graph_transformer_layers.1.")
-                && (n.contains("_h") || n.contains("attention.V"))
-        };
-        let (mut vars, unused): (Vec<_>, Vec<_>) =
-            named_vars(&vm).into_iter().partition(|(n, _)| !dead(n));
-        assert_eq!(unused.len(), 1 + 2 + 2 + 2 + 2 + 2);
-        let grads = loss_t().backward().unwrap();
-        for (name, var) in &unused {
-            assert!(
-                grads.get(var).is_none(),
-                "{name} should not reach the logits"
-            );
+    isa::for_each_available(|isa| {
+        eprintln!("kernels: {isa}");
+        for (mode, seed) in [(EdgeInit::Concat, 200), (EdgeInit::Mul, 300)] {
+            let cfg = small_cfg(mode, 2);
+            let vm = VarMap::new();
+            let head = GraphHead::new(&cfg, VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu))
+                .unwrap();
+            randomise(&vm, seed);
+            let hs = Var::from_tensor(&random(&[2, 1, 3, 5], seed + 1, 1.0)).unwrap();
+            let target = random(&[2, 1, 3, 3], seed + 2, 1.0);
+            let loss_t = || {
+                (head.forward(&hs, false).unwrap() * &target)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+            };
+            let loss = || loss_t().to_scalar::<f64>().unwrap();
+            // The last layer's node stream does not reach the logits (as in the reference,
+            // where those parameters get no gradient): V, O_h, norm*_h and FFN_h of layer 1.
+            let dead = |n: &str| {
+                n.starts_with("graph_transformer_layers.1.")
+                    && (n.contains("_h") || n.contains("attention.V"))
+            };
+            let (mut vars, unused): (Vec<_>, Vec<_>) =
+                named_vars(&vm).into_iter().partition(|(n, _)| !dead(n));
+            assert_eq!(unused.len(), 1 + 2 + 2 + 2 + 2 + 2);
+            let grads = loss_t().backward().unwrap();
+            for (name, var) in &unused {
+                assert!(
+                    grads.get(var).is_none(),
+                    "{name} should not reach the logits"
+                );
+            }
+            vars.push(("input hs".into(), hs.clone()));
+            check_gradients(&vars, &loss, &loss_t);
         }
-        vars.push(("input hs".into(), hs.clone()));
-        check_gradients(&vars, &loss, &loss_t);
-    }
+        Ok::<(), std::convert::Infallible>(())
+    })
+    .unwrap()
 }
 
 #[test]
