@@ -18,8 +18,14 @@ fn an_unknown_instruction_set_is_refused() {
     let out = plan_missing_file_with("avx3");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("D3G_ISA=avx3") && err.contains("unknown instruction set"), "{err}");
-    assert!(!err.contains("does-not-exist"), "refused before the command ran: {err}");
+    assert!(
+        err.contains("D3G_ISA=avx3") && err.contains("unknown instruction set"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("does-not-exist"),
+        "refused before the command ran: {err}"
+    );
 }
 
 #[test]
@@ -32,7 +38,10 @@ fn every_path_is_taken_where_the_cpu_has_it_and_refused_where_not() {
             assert!(err.contains("does-not-exist"), "{isa}: {err}");
         } else {
             eprintln!("note: this CPU lacks {isa}; checking that it is refused");
-            assert!(err.contains("cannot run the") && err.contains("lacks"), "{isa}: {err}");
+            assert!(
+                err.contains("cannot run the") && err.contains("lacks"),
+                "{isa}: {err}"
+            );
         }
     }
 }
