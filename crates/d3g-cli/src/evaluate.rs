@@ -66,6 +66,7 @@ pub fn evaluate_model(
             image_size: size as u32,
             augment: false,
             cache: false,
+            depth: false,
         },
     )?;
     let total = opts.limit.map_or(dataset.len(), |l| l.min(dataset.len()));

@@ -38,6 +38,7 @@ fn bench_loader(c: &mut Criterion) {
             image_size: 128,
             augment: true,
             cache: true,
+            depth: false,
         },
     )
     .expect("dataset");
@@ -57,6 +58,7 @@ fn bench_loader(c: &mut Criterion) {
                 image_size: size,
                 augment: true,
                 cache: false,
+                depth: false,
             },
         )
         .expect("dataset");

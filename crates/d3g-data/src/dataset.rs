@@ -1,7 +1,10 @@
 //! The training / evaluation loader: CHW `f32` ImageNet-normalised images resized to a square,
 //! boxes in the resized frame, labels and graph; seeded augmentation (horizontal flip with
 //! mirrored boxes, brightness, contrast and saturation jitter) that is a pure function of
-//! `(index, aug_seed)`. Decoded, resized images are cached in memory.
+//! `(index, aug_seed)`. With `depth` on, each sample also carries the view's depth plane
+//! ([`crate::depth`]: nearest-neighbour resize, normalised to the view's median, masked
+//! where missing), flipped with the image and untouched by the colour jitter. Decoded,
+//! resized images (and depth planes) are cached in memory.
 
 use std::sync::{Arc, OnceLock};
 
@@ -9,6 +12,7 @@ use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::depth::{self, DepthPlane};
 use crate::error::{DataError, Result};
 use crate::graph::{self, Graph};
 use crate::level::Level;
@@ -26,8 +30,10 @@ pub struct LoaderConfig {
     pub image_size: u32,
     /// Apply the random flip and colour jitter.
     pub augment: bool,
-    /// Keep decoded, resized images in memory (3·S² bytes each).
+    /// Keep decoded, resized images in memory (3·S² bytes each; with depth, 5·S² more).
     pub cache: bool,
+    /// Also load each view's depth plane from its `.npz` ([`Sample::depth`]).
+    pub depth: bool,
 }
 
 /// One model-ready sample.
@@ -47,6 +53,26 @@ pub struct Sample {
     pub labels: Vec<u32>,
     /// `graph[i][j] = 1`: object i is blocked by object j.
     pub graph: Graph,
+    /// The depth plane in the same `S × S` frame (and flip) as `image`, when the loader
+    /// reads depth.
+    pub depth: Option<DepthPlane>,
+}
+
+impl Sample {
+    /// The model input in CHW order: the three image planes, then the normalised depth
+    /// plane when the sample has one (`3·S²` or `4·S²` values).
+    pub fn input(&self) -> Vec<f32> {
+        let mut input = self.image.clone();
+        if let Some(d) = &self.depth {
+            input.extend_from_slice(&d.values);
+        }
+        input
+    }
+
+    /// Planes in [`Sample::input`]: 3 (RGB) or 4 (RGB-D).
+    pub fn input_channels(&self) -> usize {
+        3 + usize::from(self.depth.is_some())
+    }
 }
 
 /// Boxes, labels and graph of one record mapped into the model frame.
@@ -63,6 +89,7 @@ pub struct Dataset {
     records: Vec<ManifestRecord>,
     targets: Vec<Target>,
     cache: Vec<OnceLock<Arc<RgbImage>>>,
+    depth_cache: Vec<OnceLock<Arc<DepthPlane>>>,
     config: LoaderConfig,
 }
 
@@ -116,11 +143,13 @@ impl Dataset {
             .map(|r| target_of(r, config.image_size))
             .collect();
         let cache = records.iter().map(|_| OnceLock::new()).collect();
+        let depth_cache = records.iter().map(|_| OnceLock::new()).collect();
         Ok(Dataset {
             root: manifest.root.clone(),
             records,
             targets,
             cache,
+            depth_cache,
             config,
         })
     }
@@ -166,6 +195,23 @@ impl Dataset {
         Ok(img)
     }
 
+    fn depth(&self, index: usize) -> Result<Arc<DepthPlane>> {
+        if let Some(plane) = self.depth_cache[index].get() {
+            return Ok(plane.clone());
+        }
+        let record = &self.records[index];
+        let plane = Arc::new(depth::load_plane(
+            &self.root.join(&record.npz_path),
+            (record.width, record.height),
+            record.crop,
+            self.config.image_size,
+        )?);
+        if self.config.cache {
+            let _ = self.depth_cache[index].set(plane.clone());
+        }
+        Ok(plane)
+    }
+
     /// Sample `index`; with augmentation on, the flip and jitter depend only on
     /// `(index, aug_seed)`, so a resumed run sees the same images.
     pub fn get(&self, index: usize, aug_seed: u64) -> Result<Sample> {
@@ -180,6 +226,10 @@ impl Dataset {
         let target = &self.targets[index];
         let s = self.config.image_size;
         let mut boxes = target.boxes.clone();
+        let mut depth = match self.config.depth {
+            true => Some(DepthPlane::clone(&*self.depth(index)?)),
+            false => None,
+        };
         let image = if self.config.augment {
             let mut rng = ChaCha8Rng::seed_from_u64(
                 aug_seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
@@ -189,6 +239,10 @@ impl Dataset {
             if flip {
                 for b in &mut boxes {
                     *b = [s as f32 - b[2], b[1], s as f32 - b[0], b[3]];
+                }
+                if let Some(d) = &mut depth {
+                    depth::flip_horizontal(&mut d.values, s as usize);
+                    depth::flip_horizontal(&mut d.valid, s as usize);
                 }
             }
             augment(&img, flip, factors)
@@ -203,6 +257,7 @@ impl Dataset {
             boxes,
             labels: target.labels.clone(),
             graph: target.graph.clone(),
+            depth,
         })
     }
 }

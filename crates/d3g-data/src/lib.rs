@@ -5,7 +5,8 @@
 //!   [`split`]);
 //! * the testbed builder and its manifest ([`build`], [`manifest`], [`summary`]);
 //! * a synthetic bin-scene generator in the same layout ([`synth`]);
-//! * the training loader and shared preprocessing ([`dataset`], [`preprocess`]).
+//! * the training loader and shared preprocessing ([`dataset`], [`preprocess`]), depth as
+//!   a fourth input plane ([`depth`]).
 //!
 //! Graph convention everywhere: `graph[i][j] = 1` means object i is blocked by object j
 //! (j lies on i, pick j first), which is MetaGraspNetV2's `order == -1` with no transpose.
@@ -24,6 +25,7 @@
 pub mod build;
 pub mod categories;
 pub mod dataset;
+pub mod depth;
 pub mod error;
 mod fsio;
 pub mod graph;

@@ -16,6 +16,7 @@ fn loader(size: u32, augment: bool) -> LoaderConfig {
         image_size: size,
         augment,
         cache: true,
+        depth: false,
     }
 }
 

@@ -259,6 +259,7 @@ mod tests {
             ],
             labels: vec![1 + seed as u32 % 3, 60],
             graph: vec![vec![0, 1], vec![0, 0]],
+            depth: None,
         }
     }
 

@@ -331,6 +331,7 @@ impl Session {
                 image_size: size as u32,
                 augment: self.cfg.augment,
                 cache: true,
+                depth: false,
             },
         )?;
         let mut log = MetricsLog::open(&self.run.metrics_path())?;
