@@ -66,7 +66,7 @@ pub fn evaluate_model(
             image_size: size as u32,
             augment: false,
             cache: false,
-            depth: false,
+            depth: model.config().input_channels() == 4,
         },
     )?;
     let total = opts.limit.map_or(dataset.len(), |l| l.min(dataset.len()));
@@ -86,12 +86,13 @@ pub fn evaluate_model(
         let samples: Vec<Sample> = (start..end)
             .map(|i| dataset.get(i, 0))
             .collect::<Result<_, _>>()?;
-        let mut pixels = Vec::with_capacity(samples.len() * 3 * size * size);
+        let channels = model.config().input_channels();
+        let mut pixels = Vec::with_capacity(samples.len() * channels * size * size);
         for s in &samples {
-            pixels.extend_from_slice(&s.image);
+            pixels.extend_from_slice(&s.input());
         }
         let t0 = Instant::now();
-        let images = Tensor::from_vec(pixels, (samples.len(), 3, size, size), &Device::Cpu)?;
+        let images = Tensor::from_vec(pixels, (samples.len(), channels, size, size), &Device::Cpu)?;
         let out = model.forward(&images, true, false)?;
         let mut batch_records = Vec::with_capacity(samples.len());
         for (k, sample) in samples.iter().enumerate() {

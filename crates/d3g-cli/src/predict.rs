@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use candle_core::{Device, Tensor};
+use d3g_data::depth::{self, DepthPlane, DepthUnit};
 use d3g_data::preprocess;
 use d3g_model::d3g::{postprocess, D3g};
 use image::RgbImage;
@@ -78,17 +79,35 @@ impl PredictionFile {
     }
 }
 
-/// Runs `model` on one image and keeps objects scoring at least `score_thresh`.
+/// Runs `model` on one image (with its depth plane for an RGB-D model, in the model frame:
+/// [`d3g_data::depth::plane_of`]) and keeps objects scoring at least `score_thresh`.
 pub fn predict_image(
     model: &D3g,
     img: &RgbImage,
+    depth: Option<&DepthPlane>,
     image_name: &str,
     score_thresh: f64,
     edge_thresh: f64,
 ) -> anyhow::Result<PredictionFile> {
     let size = model.config().detr.image_size;
-    let (pixels, _, _) = preprocess::to_model_input(img, size as u32);
-    let input = Tensor::from_vec(pixels, (1, 3, size, size), &Device::Cpu)?;
+    let channels = model.config().input_channels();
+    let (mut pixels, _, _) = preprocess::to_model_input(img, size as u32);
+    match (channels, depth) {
+        (3, None) => {}
+        (4, Some(d)) if d.values.len() == size * size => pixels.extend_from_slice(&d.values),
+        (4, Some(d)) => anyhow::bail!(
+            "{image_name}: the depth plane has {} values, the model takes {size}×{size}",
+            d.values.len()
+        ),
+        (4, None) => anyhow::bail!(
+            "{image_name}: the model takes RGB-D input; give its depth map with --depth"
+        ),
+        (_, Some(_)) => {
+            anyhow::bail!("{image_name}: the model takes RGB input only; leave out --depth")
+        }
+        (c, None) => anyhow::bail!("{image_name}: the model takes {c} input planes"),
+    }
+    let input = Tensor::from_vec(pixels, (1, channels, size, size), &Device::Cpu)?;
     let out = model.forward(&input, true, false)?;
     let (w, h) = img.dimensions();
     let det = postprocess(&out, 0, w as f64, h as f64)?;
@@ -187,6 +206,10 @@ pub struct PredictConfig {
     pub score_thresh: f64,
     /// Minimum edge probability drawn and listed.
     pub edge_thresh: f64,
+    /// One depth map per image, in order, for an RGB-D model (empty for an RGB one).
+    pub depths: Vec<PathBuf>,
+    /// The unit of the depth files (`None`: by extension, [`DepthUnit::default_for`]).
+    pub depth_unit: Option<DepthUnit>,
 }
 
 /// The files written for one image.
@@ -208,12 +231,48 @@ pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
     let (model, _) = checkpoint::load_model(&files)?;
     std::fs::create_dir_all(&cfg.out_dir)
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+    let rgbd = model.config().input_channels() == 4;
+    match (rgbd, cfg.depths.len()) {
+        (false, 0) => {}
+        (false, _) => anyhow::bail!(
+            "{}: the model takes RGB input only; leave out --depth",
+            files.weights.display()
+        ),
+        (true, n) if n != cfg.images.len() => anyhow::bail!(
+            "{}: the model takes RGB-D input: give one --depth per image ({} images, {n} depth maps)",
+            files.weights.display(),
+            cfg.images.len()
+        ),
+        (true, _) => {}
+    }
+    let size = model.config().detr.image_size as u32;
     let mut out = Vec::with_capacity(cfg.images.len());
-    for path in &cfg.images {
+    for (i, path) in cfg.images.iter().enumerate() {
         let img = preprocess::load_rgb(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let depth = match cfg.depths.get(i) {
+            Some(dpath) => {
+                let unit = cfg
+                    .depth_unit
+                    .unwrap_or_else(|| DepthUnit::default_for(dpath));
+                let cm = depth::load_file(dpath, unit)?;
+                let (h, w) = cm.dim();
+                if (w as u32, h as u32) != img.dimensions() {
+                    anyhow::bail!(
+                        "{}: the depth map is {w}×{h}, its image {} is {}×{}",
+                        dpath.display(),
+                        path.display(),
+                        img.width(),
+                        img.height()
+                    );
+                }
+                Some(depth::plane_of(&cm, size))
+            }
+            None => None,
+        };
         let prediction = predict_image(
             &model,
             &img,
+            depth.as_ref(),
             &path.display().to_string(),
             cfg.score_thresh,
             cfg.edge_thresh,

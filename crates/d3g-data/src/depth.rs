@@ -18,6 +18,7 @@
 use std::path::Path;
 
 use ndarray::Array2;
+use ndarray_npy::ReadNpyExt;
 
 use crate::error::{DataError, Result};
 use crate::npz::Npz;
@@ -50,6 +51,10 @@ pub fn load_npz(path: &Path) -> Result<Array2<f32>> {
 /// neighbour; the crop must lie inside the array.
 pub fn resize_nearest(depth: &Array2<f32>, [x0, y0, w, h]: [u32; 4], size: u32) -> Vec<f32> {
     let (size, w, h) = (size as usize, w.max(1) as usize, h.max(1) as usize);
+    if depth.is_empty() {
+        // Nothing measured: all missing.
+        return vec![0.0; size * size];
+    }
     let (x0, y0) = (x0 as usize, y0 as usize);
     let src = |o: usize, n: usize| ((o as f64 + 0.5) * n as f64 / size as f64) as usize;
     let cols: Vec<usize> = (0..size).map(|x| x0 + src(x, w).min(w - 1)).collect();
@@ -113,6 +118,117 @@ pub fn load_plane(
         });
     }
     Ok(normalize(&resize_nearest(&depth, frame, size)))
+}
+
+/// The unit of the values in a depth file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DepthUnit {
+    /// Millimetres (16-bit depth PNGs).
+    Millimetres,
+    /// Centimetres (MetaGraspNetV2's `.npz` views).
+    Centimetres,
+    /// Metres (`.npy` / `.npz` from most robot stacks).
+    Metres,
+}
+
+impl DepthUnit {
+    fn to_cm(self) -> f32 {
+        match self {
+            DepthUnit::Millimetres => 0.1,
+            DepthUnit::Centimetres => 1.0,
+            DepthUnit::Metres => 100.0,
+        }
+    }
+
+    /// The unit a file of this extension is read in unless told otherwise: 16-bit PNG in
+    /// millimetres, `.npy` and `.npz` in metres.
+    pub fn default_for(path: &Path) -> DepthUnit {
+        match extension(path).as_str() {
+            "png" => DepthUnit::Millimetres,
+            _ => DepthUnit::Metres,
+        }
+    }
+}
+
+impl std::str::FromStr for DepthUnit {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "mm" => Ok(DepthUnit::Millimetres),
+            "cm" => Ok(DepthUnit::Centimetres),
+            "m" => Ok(DepthUnit::Metres),
+            other => Err(format!(
+                "unknown depth unit {other:?} (expected mm, cm or m)"
+            )),
+        }
+    }
+}
+
+fn extension(path: &Path) -> String {
+    path.extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+/// Reads a depth map for `d3g predict` and returns it in centimetres (`H × W`): a
+/// single-channel PNG (16-bit or 8-bit), a 2-d `.npy`, or the `depth` array of an `.npz`,
+/// with values in `unit` (0, negative and non-finite values stay missing).
+pub fn load_file(path: &Path, unit: DepthUnit) -> Result<Array2<f32>> {
+    let bad = |problem: String| DataError::Depth {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let raw: Array2<f32> = match extension(path).as_str() {
+        "png" => {
+            let img = image::ImageReader::open(path)
+                .map_err(|e| DataError::io(path, e))?
+                .with_guessed_format()
+                .map_err(|e| DataError::io(path, e))?
+                .decode()
+                .map_err(|source| DataError::Image {
+                    path: path.to_path_buf(),
+                    source,
+                })?;
+            if img.color().channel_count() != 1 {
+                return Err(bad(format!(
+                    "a depth PNG has one channel, this one is {:?}",
+                    img.color()
+                )));
+            }
+            let gray = img.into_luma16();
+            let (w, h) = gray.dimensions();
+            Array2::from_shape_vec(
+                (h as usize, w as usize),
+                gray.pixels().map(|p| f32::from(p.0[0])).collect(),
+            )
+            .map_err(|e| bad(e.to_string()))?
+        }
+        "npy" => {
+            let open = || std::fs::File::open(path).map_err(|e| DataError::io(path, e));
+            match <Array2<f32> as ReadNpyExt>::read_npy(open()?) {
+                Ok(a) => a,
+                Err(_) => <Array2<f64> as ReadNpyExt>::read_npy(open()?)
+                    .map_err(|e| bad(format!("not a 2-d f32 or f64 .npy: {e}")))?
+                    .mapv(|v| v as f32),
+            }
+        }
+        "npz" => load_npz(path)?,
+        other => {
+            return Err(bad(format!(
+                "unknown depth format {other:?} (expected .png, .npy or .npz)"
+            )))
+        }
+    };
+    let scale = unit.to_cm();
+    Ok(raw.mapv(|v| if is_valid(v) { v * scale } else { 0.0 }))
+}
+
+/// The depth plane of a whole depth map (cm, `H × W`, the image's size) resized to the model
+/// input, as the loader makes it for a view without crop.
+pub fn plane_of(depth_cm: &Array2<f32>, size: u32) -> DepthPlane {
+    let (h, w) = depth_cm.dim();
+    normalize(&resize_nearest(depth_cm, [0, 0, w as u32, h as u32], size))
 }
 
 /// Mirrors a row-major `size × size` plane left to right (the loader's flip).

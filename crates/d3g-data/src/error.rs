@@ -89,6 +89,14 @@ pub enum DataError {
         /// What is wrong with it.
         problem: String,
     },
+    /// A depth file that cannot be used (format, values).
+    #[error("{}: {problem}", path.display())]
+    Depth {
+        /// The depth file.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
     /// A configuration value out of range.
     #[error("invalid configuration: {problem}")]
     Config {
@@ -128,6 +136,7 @@ impl DataError {
             DataError::SizeMismatch { .. } => "size_mismatch",
             DataError::Cycle { .. } => "cycle",
             DataError::Manifest { .. } => "bad_manifest",
+            DataError::Depth { .. } => "bad_depth",
             DataError::Config { .. } => "config",
             DataError::Index { .. } => "index",
         }

@@ -6,7 +6,9 @@
 //! * VOC: the score and TP flag of each prediction;
 //! * AP_rel and phrase AP: the score and TP flag of each ranked "rel" candidate (≤ 50 per
 //!   image under `d3g`; every predicted triplet, or `rel_top_k`, under `clean`);
-//! * R@K, OR, OP, IA and the counts: running sums (constant memory).
+//! * R@K, OR, OP, IA and the counts: running sums (constant memory);
+//! * relation quality: the score and GT edge of each ordered pair of predictions matched to
+//!   GT objects, and the ranked candidates of the oracle graph (as for AP_rel).
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -14,7 +16,8 @@ use crate::coco::{self, CocoThresholds};
 use crate::config::{EvalConfig, Protocol};
 use crate::error::MetricsError;
 use crate::record::ImageRecord;
-use crate::relation::{self, MatchMode, Side};
+use crate::relation::{self, Candidate, MatchMode, Side, Triplet};
+use crate::relation_quality::{self, EdgePair};
 use crate::report::{ClassReport, GroupReport, PrPoint, Report};
 use crate::vmrn::{self, VmrnImage, VmrnTotals};
 use crate::voc;
@@ -58,6 +61,11 @@ struct Bucket {
     phr: Vec<Entry>,
     recall_hits: u64,
     vmrn: VmrnTotals,
+    matched_objects: u64,
+    edge_pairs: Vec<EdgePair>,
+    one_way: u64,
+    one_way_correct: u64,
+    oracle_rel: Vec<Entry>,
 }
 
 impl Bucket {
@@ -77,6 +85,11 @@ impl Bucket {
         self.phr.extend(o.phr);
         self.recall_hits += o.recall_hits;
         self.vmrn.merge(&o.vmrn);
+        self.matched_objects += o.matched_objects;
+        self.edge_pairs.extend(o.edge_pairs);
+        self.one_way += o.one_way;
+        self.one_way_correct += o.one_way_correct;
+        self.oracle_rel.extend(o.oracle_rel);
     }
 }
 
@@ -284,14 +297,7 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord, img: u32
 
     let gts = relation::gt_triplets(&gt.graph);
     b.gt_relations += gts.len() as u64;
-    let triplets = relation::pred_triplets(&pred.graph, cfg.edge_thresh, cfg.protocol);
-    let cands = relation::rank_candidates(
-        &triplets,
-        &pred.scores,
-        cfg.protocol,
-        cfg.rel_top_k,
-        cfg.rank_by_edge_prob,
-    );
+    let cands = ranked_candidates(cfg, &pred.graph, &pred.scores);
     let pside = Side {
         boxes: &pred.boxes,
         labels: pred_labels,
@@ -304,22 +310,36 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord, img: u32
         (MatchMode::Relationship, &mut b.rel),
         (MatchMode::Phrase, &mut b.phr),
     ] {
-        let tps = relation::match_candidates(&cands, pside, &gts, gside, mode, cfg.protocol);
-        out.extend(
-            cands
-                .iter()
-                .zip(tps)
-                .enumerate()
-                .map(|(rank, (c, tp))| Entry {
-                    score: c.score,
-                    img,
-                    rank: rank as u32,
-                    tp: u16::from(tp),
-                }),
-        );
+        out.extend(matched_entries(cfg, &cands, pside, &gts, gside, mode, img));
     }
     b.recall_hits +=
         relation::recall_hits(&cands, cfg.recall_k, pside, &gts, gside, cfg.protocol) as u64;
+
+    // Relation quality on the detections that found a GT object.
+    let matches = relation_quality::match_detections(
+        &gt.boxes,
+        gt_labels,
+        &pred.boxes,
+        pred_labels,
+        &pred.scores,
+    );
+    let q = relation_quality::image_pairs(&matches, &gt.graph, &pred.graph);
+    b.matched_objects += q.matched;
+    b.edge_pairs.extend(q.pairs);
+    b.one_way += q.one_way;
+    b.one_way_correct += q.one_way_correct;
+    // The oracle graph goes through the very AP_rel path of the real prediction above.
+    let oracle = relation_quality::oracle_graph(&matches, &gt.graph);
+    let oracle_cands = ranked_candidates(cfg, &oracle, &pred.scores);
+    b.oracle_rel.extend(matched_entries(
+        cfg,
+        &oracle_cands,
+        pside,
+        &gts,
+        gside,
+        MatchMode::Relationship,
+        img,
+    ));
 
     let vimg = VmrnImage {
         gt_boxes: &gt.boxes,
@@ -333,6 +353,44 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord, img: u32
     if let Some(c) = vmrn::image_counts(&vimg, cfg.score_thresh, cfg.edge_thresh, cfg.protocol) {
         b.vmrn.add(&c);
     }
+}
+
+/// One image's AP_rel candidates of a predicted graph: its triplets, ranked and cut as the
+/// protocol says.
+fn ranked_candidates(cfg: &EvalConfig, graph: &[Vec<f64>], scores: &[f64]) -> Vec<Candidate> {
+    let triplets: Vec<(Triplet, f64)> =
+        relation::pred_triplets(graph, cfg.edge_thresh, cfg.protocol);
+    relation::rank_candidates(
+        &triplets,
+        scores,
+        cfg.protocol,
+        cfg.rel_top_k,
+        cfg.rank_by_edge_prob,
+    )
+}
+
+/// The candidates matched against the GT triplets of their image, as pooled entries.
+fn matched_entries(
+    cfg: &EvalConfig,
+    cands: &[Candidate],
+    pside: Side<'_>,
+    gts: &[Triplet],
+    gside: Side<'_>,
+    mode: MatchMode,
+    img: u32,
+) -> Vec<Entry> {
+    let tps = relation::match_candidates(cands, pside, gts, gside, mode, cfg.protocol);
+    cands
+        .iter()
+        .zip(tps)
+        .enumerate()
+        .map(|(rank, (c, tp))| Entry {
+            score: c.score,
+            img,
+            rank: rank as u32,
+            tp: u16::from(tp),
+        })
+        .collect()
 }
 
 fn mean(v: impl IntoIterator<Item = f64>) -> Option<f64> {
@@ -404,6 +462,10 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
         notes.push("no GT relation: AP_rel, phrase AP, R@K and score are undefined".to_string());
     }
     let ap_rel = rel.as_ref().map(|r| r.0);
+    sort_entries(&mut b.oracle_rel);
+    let oracle_ap_rel =
+        relation::relation_ap(b.oracle_rel.iter().map(|e| e.tp == 1), npos, eps).map(|r| r.0);
+    let edges = relation_quality::edge_summary(&b.edge_pairs, cfg.edge_thresh);
     let phrase_ap = phr.as_ref().map(|r| r.0);
     let score = match (ap_rel, phrase_ap, recall) {
         (Some(a), Some(p), Some(r)) => Some(0.4 * a + 0.4 * p + 0.2 * r),
@@ -442,5 +504,16 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
         per_class,
         ap_rel_curve,
         notes,
+        edge_ap: edges.ap,
+        edge_auc: edges.auc,
+        edge_precision: edges.precision,
+        edge_recall: edges.recall,
+        edge_f1: edges.f1,
+        direction_accuracy: (b.one_way > 0).then(|| b.one_way_correct as f64 / b.one_way as f64),
+        oracle_ap_rel,
+        matched_objects: b.matched_objects,
+        matched_pairs: edges.pairs,
+        matched_edges: edges.edges,
+        direction_pairs: b.one_way,
     }
 }

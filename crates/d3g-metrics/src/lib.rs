@@ -1,7 +1,9 @@
 //! Evaluation of visual manipulation relationship reasoning, as in D3G ("A Modern Take on
 //! Visual Relationship Reasoning for Grasp Planning", Rabino & Tommasi 2024): detection
 //! (COCO mAP, PascalVOC mAP@0.5), relationships (AP_rel, phrase AP, R@50) and the VMRN
-//! metrics (OR, OP, IA), per subset and overall.
+//! metrics (OR, OP, IA), per subset and overall; and the relation quality on matched
+//! detections (edge AP / AUC / P / R / F1, direction accuracy, oracle AP_rel, see
+//! [`relation_quality`]), which tells the relation head's errors from the detector's.
 //!
 //! Two protocols ([`Protocol`]): `d3g` reproduces the released reference evaluation number
 //! for number, quirks included; `clean` fixes its defects. docs/metrics.md lists every
@@ -48,6 +50,7 @@ mod evaluator;
 mod jsonl;
 mod record;
 pub mod relation;
+pub mod relation_quality;
 mod report;
 pub mod vmrn;
 pub mod voc;

@@ -2,7 +2,9 @@
 //! Table III), serde-serializable, with a plain-text table ([`Report::to_table`]).
 //!
 //! All values are fractions in [0, 1]; `None` (JSON `null`) marks a metric that is
-//! undefined for the group, with the reason in `notes`.
+//! undefined for the group, with the reason in `notes` (for the relation-quality metrics,
+//! `edge_*`, `direction_accuracy` and `oracle_ap_rel`, the reason is a zero sample count,
+//! reported next to them).
 
 use std::fmt::Write as _;
 
@@ -69,6 +71,50 @@ pub struct GroupReport {
     pub ap_rel_curve: Vec<PrPoint>,
     /// Why a metric is undefined, if one is.
     pub notes: Vec<String>,
+    /// Relation quality on matched detections: average precision (non-interpolated, tied
+    /// scores as one block) of the edge probabilities of every ordered pair of predictions
+    /// matched to GT objects, against the GT edges between those objects. `None` without a
+    /// GT edge among the pairs. See [`crate::relation_quality`].
+    #[serde(default)]
+    pub edge_ap: Option<f64>,
+    /// ROC AUC of the same samples (ties count ½); `None` without a GT edge or without a
+    /// non-edge among the pairs.
+    #[serde(default)]
+    pub edge_auc: Option<f64>,
+    /// Precision of the matched pairs' edges at `edge_thresh` (p > threshold); `None` when
+    /// no edge is predicted among them.
+    #[serde(default)]
+    pub edge_precision: Option<f64>,
+    /// Recall of the GT edges between matched predictions at `edge_thresh`; `None` without
+    /// a GT edge among the pairs.
+    #[serde(default)]
+    pub edge_recall: Option<f64>,
+    /// `2·TP / (2·TP + FP + FN)` of the matched pairs' edges; `None` when 0/0.
+    #[serde(default)]
+    pub edge_f1: Option<f64>,
+    /// Fraction of the one-way GT relations between matched predictions whose direction
+    /// the prediction gets right (`p[a][b] > p[b][a]` when a is blocked by b; ties wrong);
+    /// `None` without such a pair.
+    #[serde(default)]
+    pub direction_accuracy: Option<f64>,
+    /// AP_rel of the protocol with each predicted graph replaced by the GT graph between
+    /// matched predictions (0 for pairs involving an unmatched one): the AP_rel a perfect
+    /// relation head would reach on these detections. `None` without GT relation.
+    #[serde(default)]
+    pub oracle_ap_rel: Option<f64>,
+    /// Number of predictions matched one-to-one to a GT object (same label, IoU > 0.5).
+    #[serde(default)]
+    pub matched_objects: u64,
+    /// Number of ordered pairs of matched predictions (the samples of `edge_*`).
+    #[serde(default)]
+    pub matched_pairs: u64,
+    /// Number of those pairs that are GT edges (the positives of `edge_*`).
+    #[serde(default)]
+    pub matched_edges: u64,
+    /// Number of unordered matched pairs with a one-way GT relation (the samples of
+    /// `direction_accuracy`).
+    #[serde(default)]
+    pub direction_pairs: u64,
 }
 
 /// Detection AP of one class.
@@ -126,7 +172,8 @@ impl Report {
     }
 
     /// A plain-text table: one row per subset and one for all images; values in percent,
-    /// `-` where undefined; then the settings and any notes.
+    /// `-` where undefined; then the settings, the relation-quality table (one row per
+    /// metric, one column per group) and any notes.
     pub fn to_table(&self) -> String {
         let k = self.config.recall_k;
         let header = [
@@ -211,11 +258,82 @@ impl Report {
             self.overall.vmrn_images,
             if self.config.classless { "yes" } else { "no" },
         );
+        out.push('\n');
+        out.push_str(&self.relation_quality_table());
         for g in self.subsets.iter().chain(std::iter::once(&self.overall)) {
             for n in &g.notes {
                 let _ = writeln!(out, "note ({}): {n}", g.name);
             }
         }
+        out
+    }
+
+    /// The relation-quality table of [`Report::to_table`]: one row per metric, one column
+    /// per group (subsets, then overall), then a line saying what the rows are.
+    fn relation_quality_table(&self) -> String {
+        let groups: Vec<&GroupReport> = self
+            .subsets
+            .iter()
+            .chain(std::iter::once(&self.overall))
+            .collect();
+        fn pct(v: Option<f64>) -> String {
+            v.map_or("-".to_string(), |v| format!("{:.2}", 100.0 * v))
+        }
+        type Cell = fn(&GroupReport) -> String;
+        let metrics: [(&str, Cell); 11] = [
+            ("edge AP", |g| pct(g.edge_ap)),
+            ("edge AUC", |g| pct(g.edge_auc)),
+            ("edge P", |g| pct(g.edge_precision)),
+            ("edge R", |g| pct(g.edge_recall)),
+            ("edge F1", |g| pct(g.edge_f1)),
+            ("direction", |g| pct(g.direction_accuracy)),
+            ("oracle AP_rel", |g| pct(g.oracle_ap_rel)),
+            ("matched objects", |g| g.matched_objects.to_string()),
+            ("matched pairs", |g| g.matched_pairs.to_string()),
+            ("matched edges", |g| g.matched_edges.to_string()),
+            ("one-way pairs", |g| g.direction_pairs.to_string()),
+        ];
+        let mut rows: Vec<Vec<String>> = Vec::with_capacity(metrics.len() + 1);
+        rows.push(
+            std::iter::once("relations".to_string())
+                .chain(groups.iter().map(|g| g.name.clone()))
+                .collect(),
+        );
+        for (name, cell) in metrics {
+            rows.push(
+                std::iter::once(name.to_string())
+                    .chain(groups.iter().map(|g| cell(g)))
+                    .collect(),
+            );
+        }
+        let widths: Vec<usize> = (0..=groups.len())
+            .map(|c| rows.iter().map(|r| r[c].len()).max().unwrap_or(0))
+            .collect();
+        let mut out = String::new();
+        for (i, r) in rows.iter().enumerate() {
+            for (c, cell) in r.iter().enumerate() {
+                if c == 0 {
+                    let _ = write!(out, "{cell:<w$}", w = widths[c]);
+                } else {
+                    let _ = write!(out, "  {cell:>w$}", w = widths[c]);
+                }
+            }
+            out.push('\n');
+            if i == 0 {
+                let total: usize = widths.iter().sum::<usize>() + 2 * (widths.len() - 1);
+                out.push_str(&"-".repeat(total));
+                out.push('\n');
+            }
+        }
+        let _ = writeln!(
+            out,
+            "relations: pairs of predictions matched to GT objects (same label, IoU > {}, \
+             one-to-one by score); edge at p > {}\n\
+             oracle AP_rel: AP_rel with the GT graph between them; '-': no sample \
+             (docs/metrics.md)",
+            crate::relation_quality::MATCH_IOU,
+            self.config.edge_thresh,
+        );
         out
     }
 }

@@ -137,6 +137,7 @@ fn bench_backbones(c: &mut Criterion) {
                 kind,
                 stride16,
                 frozen_bn,
+                input_channels: 3,
             },
             vb,
         )

@@ -93,6 +93,7 @@ fn bench_detr(c: &mut Criterion) {
         kind: BackboneKind::ResNet18,
         stride16: true,
         frozen_bn: false,
+        input_channels: 3,
     };
     issue.detr.num_queries = 16;
     issue.detr.query_selection = QuerySelection::Learned;

@@ -16,7 +16,8 @@
 //!   parameters.
 //!
 //! Convolutions initialise as torchvision (`kaiming_normal_`, fan-out, ReLU gain), batch
-//! norms to the identity.
+//! norms to the identity. With `input_channels = 4` (RGB-D) the stem takes depth as a fourth
+//! plane; [`zero_extra_input_planes`] is how training starts it.
 
 use candle_core::{bail, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -53,11 +54,29 @@ pub struct BackboneConfig {
     pub stride16: bool,
     /// DETR's `FrozenBatchNorm2d` instead of trainable batch norm.
     pub frozen_bn: bool,
+    /// Planes of the input image: 3 (RGB) or 4 (RGB-D, depth as the fourth plane, see
+    /// `d3g_data::depth`). Only the stem convolution's weight changes shape
+    /// (`Cout × input_channels × k × k`); absent from older configurations, which are RGB.
+    #[serde(default = "rgb_channels")]
+    pub input_channels: usize,
+}
+
+fn rgb_channels() -> usize {
+    3
 }
 
 impl BackboneConfig {
     /// Checks the configuration before anything is built.
     pub fn validate(&self) -> crate::Result<()> {
+        if !matches!(self.input_channels, 3 | 4) {
+            return Err(ModelError::Config {
+                field: "backbone.input_channels".into(),
+                reason: format!(
+                    "{} (expected 3 for RGB or 4 for RGB-D)",
+                    self.input_channels
+                ),
+            });
+        }
         if let BackboneKind::Small { channels } = &self.kind {
             if channels.is_empty() {
                 return Err(ModelError::Config {
@@ -220,7 +239,33 @@ impl Stem {
     }
 }
 
-/// A backbone: image (B, 3, H, W) → feature map (B, C, H/s, W/s).
+impl BackboneConfig {
+    /// The stem convolution's weight, relative to the backbone's builder: the only
+    /// parameter whose shape depends on `input_channels`.
+    pub fn stem_weight_key(&self) -> &'static str {
+        match self.kind {
+            BackboneKind::Small { .. } => "stem.conv.weight",
+            _ => "conv1.weight",
+        }
+    }
+}
+
+/// Zeroes the input planes past the RGB ones (`weight[:, 3..]`) of a stem convolution's
+/// weight `(Cout, Cin, k, k)`: an RGB-D backbone then starts out computing exactly what its
+/// RGB initialisation computes, and learns how much depth to mix in. In a PyTorch
+/// cross-check on the synthetic data, a Kaiming-initialised depth plane slowed class
+/// learning while a zero start localised better (`notes/detr-convergence-notes.md`).
+pub fn zero_extra_input_planes(weight: &candle_core::Var) -> Result<()> {
+    let (c_out, c_in, kh, kw) = weight.dims4()?;
+    if c_in <= 3 {
+        return Ok(());
+    }
+    let rgb = weight.as_tensor().narrow(1, 0, 3)?;
+    let zeros = Tensor::zeros((c_out, c_in - 3, kh, kw), weight.dtype(), weight.device())?;
+    weight.set(&Tensor::cat(&[&rgb, &zeros], 1)?)
+}
+
+/// A backbone: image (B, `input_channels`, H, W) → feature map (B, C, H/s, W/s).
 #[derive(Clone, Debug)]
 pub struct Backbone {
     stem: Stem,
@@ -242,7 +287,7 @@ impl Backbone {
                 let target = if cfg.stride16 { 16 } else { 8 };
                 let svb = vb.pp("stem");
                 let stem = Stem {
-                    conv: conv(3, channels[0], 3, 2, svb.pp("conv"))?,
+                    conv: conv(cfg.input_channels, channels[0], 3, 2, svb.pp("conv"))?,
                     bn: Norm2d::new(channels[0], frozen, svb.pp("bn"))?,
                     pool: false,
                 };
@@ -277,7 +322,7 @@ impl Backbone {
         let frozen = cfg.frozen_bn;
         let stem = Stem {
             conv: Conv2d::new(
-                3,
+                cfg.input_channels,
                 64,
                 7,
                 Conv2dConfig {
@@ -321,7 +366,7 @@ impl Backbone {
         })
     }
 
-    /// Feature map of `x` (B, 3, H, W): (B, [`out_channels`](Self::out_channels),
+    /// Feature map of `x` (B, `input_channels`, H, W): (B, [`out_channels`](Self::out_channels),
     /// ⌈H/s⌉, ⌈W/s⌉) with s = [`stride`](Self::stride). `train` selects batch statistics
     /// (and running-stat updates) in trainable batch norms.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {

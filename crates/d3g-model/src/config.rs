@@ -111,6 +111,7 @@ impl DetrConfig {
                 kind: BackboneKind::ResNet50,
                 stride16: false,
                 frozen_bn: true,
+                input_channels: 3,
             },
             hidden_dim: 256,
             nheads: 8,
@@ -143,6 +144,7 @@ impl DetrConfig {
                 },
                 stride16: true,
                 frozen_bn: false,
+                input_channels: 3,
             },
             hidden_dim: 128,
             nheads: 8,
@@ -169,6 +171,7 @@ impl DetrConfig {
                 },
                 stride16: false,
                 frozen_bn: false,
+                input_channels: 3,
             },
             hidden_dim: 32,
             nheads: 4,
@@ -262,6 +265,29 @@ impl D3gConfig {
         let detr = DetrConfig::cpu_small();
         let graph = Self::graph_for(&detr, 128, 2, 2);
         Self { detr, graph }
+    }
+
+    /// [`D3gConfig::detr_r50`] with an RGB-D stem (depth as the fourth input plane); every
+    /// other layer, and every parameter name, is the paper's.
+    pub fn detr_r50_rgbd() -> Self {
+        Self::detr_r50().with_input_channels(4)
+    }
+
+    /// The same model with `input_channels` input planes (3: RGB, 4: RGB-D).
+    pub fn with_input_channels(mut self, input_channels: usize) -> Self {
+        self.detr.backbone.input_channels = input_channels;
+        self
+    }
+
+    /// Planes of the model input: 3 (RGB) or 4 (RGB-D).
+    pub fn input_channels(&self) -> usize {
+        self.detr.backbone.input_channels
+    }
+
+    /// Full key of the stem convolution's weight, the one parameter whose shape depends on
+    /// [`input_channels`](Self::input_channels).
+    pub fn stem_weight_key(&self) -> String {
+        format!("backbone.0.body.{}", self.detr.backbone.stem_weight_key())
     }
 
     /// Test-only: [`DetrConfig::tiny`] plus a graph head with F=16, S=2, L=1.

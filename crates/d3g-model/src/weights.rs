@@ -30,6 +30,10 @@ pub struct LoadOptions {
     /// Model keys starting with one of these prefixes may be absent from the file even when
     /// `strict` (e.g. `graph_embed.` when loading a detector checkpoint).
     pub allow_missing_prefixes: Vec<String>,
+    /// Convolution weights `(Cout, Cin, k, k)` that may have fewer input planes in the file
+    /// than in the model (an RGB checkpoint into an RGB-D stem): the file's planes fill the
+    /// first ones, the rest start at zero, and the key is reported as `widened`.
+    pub widen_input_planes: Vec<String>,
 }
 
 impl LoadOptions {
@@ -39,6 +43,7 @@ impl LoadOptions {
             strict: true,
             reinit_prefixes: Vec::new(),
             allow_missing_prefixes: Vec::new(),
+            widen_input_planes: Vec::new(),
         }
     }
 
@@ -52,12 +57,16 @@ impl LoadOptions {
 
     /// Detector weights from a converted COCO DETR checkpoint: strict on the detector,
     /// `graph_embed.*` may be missing, `class_embed.*` is re-initialised when the class
-    /// count differs.
+    /// count differs, and an RGB stem widens into an RGB-D one (depth weights at zero, see
+    /// [`crate::backbone::zero_extra_input_planes`]).
     pub fn detector_from_coco() -> Self {
         Self {
             strict: true,
             reinit_prefixes: vec!["class_embed.".to_string()],
             allow_missing_prefixes: vec!["graph_embed.".to_string()],
+            widen_input_planes: ["conv1.weight", "stem.conv.weight"]
+                .map(|k| format!("backbone.0.body.{k}"))
+                .to_vec(),
         }
     }
 }
@@ -86,6 +95,24 @@ pub struct LoadReport {
     pub shape_mismatches: Vec<ShapeMismatch>,
     /// Keys of different shapes kept at their fresh initialisation by `reinit_prefixes`.
     pub reinitialised: Vec<String>,
+    /// Keys loaded into their first input planes by `widen_input_planes` (the rest zero).
+    pub widened: Vec<String>,
+}
+
+/// `t` (Cout, c, k, k) padded with zero input planes to `dims` (Cout, C > c, k, k), or
+/// `None` when the shapes differ otherwise.
+fn widened(t: &Tensor, dims: &[usize]) -> Result<Option<Tensor>> {
+    let fits = matches!((t.dims(), dims), (&[o, c, h, w], &[o2, c2, h2, w2])
+        if o == o2 && h == h2 && w == w2 && c < c2);
+    if !fits {
+        return Ok(None);
+    }
+    let extra = Tensor::zeros(
+        (dims[0], dims[1] - t.dim(1)?, dims[2], dims[3]),
+        t.dtype(),
+        t.device(),
+    )?;
+    Ok(Some(Tensor::cat(&[t, &extra], 1)?))
 }
 
 fn io_err(path: &Path, source: std::io::Error) -> ModelError {
@@ -162,7 +189,11 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
         match file.get(key) {
             None => report.missing.push(key.clone()),
             Some(t) if t.dims() != var.dims() => {
-                if starts_with_any(key, &opts.reinit_prefixes) {
+                let widen = opts.widen_input_planes.iter().any(|k| k == key);
+                if let Some(wide) = widen.then(|| widened(t, var.dims())).transpose()?.flatten() {
+                    report.widened.push(key.clone());
+                    to_set.push((key.clone(), var.clone(), wide));
+                } else if starts_with_any(key, &opts.reinit_prefixes) {
                     report.reinitialised.push(key.clone());
                 } else {
                     report.shape_mismatches.push(ShapeMismatch {
@@ -172,7 +203,7 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
                     });
                 }
             }
-            Some(t) => to_set.push((key.clone(), var.clone(), t)),
+            Some(t) => to_set.push((key.clone(), var.clone(), t.clone())),
         }
     }
     report.unexpected = file
@@ -184,6 +215,7 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
     report.missing.sort();
     report.unexpected.sort();
     report.reinitialised.sort();
+    report.widened.sort();
     report.shape_mismatches.sort_by(|a, b| a.key.cmp(&b.key));
 
     if opts.strict {

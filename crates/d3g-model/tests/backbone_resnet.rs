@@ -17,6 +17,7 @@ fn build(kind: BackboneKind, stride16: bool, frozen_bn: bool) -> Result<(VarMap,
         kind,
         stride16,
         frozen_bn,
+        input_channels: 3,
     };
     let bb = Backbone::new(&cfg, vb.pp("backbone").pp(0).pp("body"))?;
     Ok((map, bb))
@@ -255,6 +256,7 @@ fn invalid_small_configs_are_config_errors() {
             kind: BackboneKind::Small { channels },
             stride16: true,
             frozen_bn: false,
+            input_channels: 3,
         };
         let err = cfg.validate().expect_err("invalid config");
         assert!(
@@ -269,16 +271,21 @@ fn invalid_small_configs_are_config_errors() {
 
 #[test]
 fn config_round_trips_through_json() {
-    let cfg = BackboneConfig {
-        kind: small(),
-        stride16: false,
-        frozen_bn: false,
-    };
-    let json = serde_json::to_string(&cfg).unwrap();
-    assert_eq!(serde_json::from_str::<BackboneConfig>(&json).unwrap(), cfg);
+    for input_channels in [3, 4] {
+        let cfg = BackboneConfig {
+            kind: small(),
+            stride16: false,
+            frozen_bn: false,
+            input_channels,
+        };
+        let json = serde_json::to_string(&cfg).unwrap();
+        assert_eq!(serde_json::from_str::<BackboneConfig>(&json).unwrap(), cfg);
+    }
+    // Configurations written before `input_channels` existed are RGB.
     let r50: BackboneConfig =
         serde_json::from_str(r#"{"kind":"ResNet50","stride16":false,"frozen_bn":true}"#).unwrap();
     assert_eq!(r50.kind, BackboneKind::ResNet50);
+    assert_eq!(r50.input_channels, 3);
 }
 
 /// A value of mean 0 and variance 1 (uniform in ±√3) from `rng`.
@@ -307,6 +314,7 @@ fn check_backbone_fd(
             kind,
             stride16: true,
             frozen_bn: false,
+            input_channels: 3,
         },
         vb,
     )?;

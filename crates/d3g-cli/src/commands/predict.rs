@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+use d3g_data::depth::DepthUnit;
+
 use crate::predict::{self, PredictConfig};
 
 /// Arguments of `d3g predict`.
@@ -23,6 +25,15 @@ pub struct Args {
     /// Minimum probability of a drawn and listed dependency edge.
     #[arg(long, default_value_t = 0.5)]
     pub edge_thresh: f64,
+    /// Depth map of each image, in the same order (RGB-D models only; required by them): a
+    /// single-channel PNG in millimetres, or a 2-d `.npy` / the `depth` array of an `.npz`
+    /// in metres, of the image's size; 0 or NaN marks a missing value.
+    #[arg(long = "depth", value_name = "FILE")]
+    pub depths: Vec<PathBuf>,
+    /// Unit of the depth files instead of the format's default (mm, cm or m; MetaGraspNetV2's
+    /// own `.npz` views are in cm).
+    #[arg(long, value_parser = clap::value_parser!(DepthUnit))]
+    pub depth_unit: Option<DepthUnit>,
     /// Print the predictions as JSON (one array) instead of a summary.
     #[arg(long)]
     pub json: bool,
@@ -36,6 +47,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out_dir: args.out_dir,
         score_thresh: args.score_thresh,
         edge_thresh: args.edge_thresh,
+        depths: args.depths,
+        depth_unit: args.depth_unit,
     };
     let results = predict::run(&cfg)?;
     if args.json {

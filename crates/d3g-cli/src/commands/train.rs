@@ -16,7 +16,8 @@ pub struct Args {
     /// TOML file with any subset of the training configuration (see config.json of a run).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Model preset: cpu_small (default), tiny (tests), detr_r50 (the paper's model).
+    /// Model preset: cpu_small (default), tiny (tests), detr_r50 (the paper's model); each
+    /// also as <name>_rgbd, with the view's depth as a fourth input plane.
     #[arg(long)]
     pub preset: Option<String>,
     /// Manifest to train on (default: synthetic data generated into $D3G_CACHE).

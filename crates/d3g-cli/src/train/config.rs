@@ -125,6 +125,18 @@ impl TrainConfig {
             workers: 2,
             init_weights: None,
         };
+        if let Some(rgb) = name.strip_suffix("_rgbd") {
+            // The RGB preset with depth as a fourth input plane (the loader then reads it).
+            if rgb.ends_with("_rgbd") {
+                bail!("unknown preset {name:?}");
+            }
+            let cfg = Self::preset(rgb)?;
+            return Ok(Self {
+                preset: name.to_string(),
+                model: cfg.model.with_input_channels(4),
+                ..cfg
+            });
+        }
         Ok(match name {
             "cpu_small" => base,
             "tiny" => Self {
@@ -160,7 +172,10 @@ impl TrainConfig {
                 checkpoint_every: 1000,
                 ..base
             },
-            other => bail!("unknown preset {other:?} (expected cpu_small, tiny or detr_r50)"),
+            other => bail!(
+                "unknown preset {other:?} (expected cpu_small, tiny or detr_r50, each also with \
+                 the suffix _rgbd for RGB-D input)"
+            ),
         })
     }
 

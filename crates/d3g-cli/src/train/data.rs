@@ -68,7 +68,7 @@ pub fn aug_seed(seed: u64, step: u64, slot: usize) -> u64 {
 
 /// A collated batch.
 pub struct Batch {
-    /// Images, (B, 3, S, S).
+    /// Images, (B, C, S, S): C = 3 (RGB) or 4 (RGB-D, [`Sample::input`]).
     pub images: Tensor,
     /// One loss target per image (normalised cx, cy, w, h).
     pub targets: Vec<Target>,
@@ -76,20 +76,22 @@ pub struct Batch {
 
 /// Stacks samples (all of side `size`) into a batch.
 pub fn collate(samples: &[Sample], size: usize, device: &Device) -> anyhow::Result<Batch> {
-    let mut pixels = Vec::with_capacity(samples.len() * 3 * size * size);
+    let channels = samples.first().map_or(3, Sample::input_channels);
+    let mut pixels = Vec::with_capacity(samples.len() * channels * size * size);
     let mut targets = Vec::with_capacity(samples.len());
     for s in samples {
-        if s.image.len() != 3 * size * size {
+        let input = s.input();
+        if s.input_channels() != channels || input.len() != channels * size * size {
             anyhow::bail!(
-                "sample {}: image has {} values, expected 3×{size}×{size}",
+                "sample {}: input has {} values, expected {channels}×{size}×{size}",
                 s.id,
-                s.image.len()
+                input.len()
             );
         }
-        pixels.extend_from_slice(&s.image);
+        pixels.extend_from_slice(&input);
         targets.push(target(s, size, device)?);
     }
-    let images = Tensor::from_vec(pixels, (samples.len(), 3, size, size), device)?;
+    let images = Tensor::from_vec(pixels, (samples.len(), channels, size, size), device)?;
     Ok(Batch { images, targets })
 }
 

@@ -16,6 +16,7 @@ use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
 use d3g_metrics::{EvalConfig, Protocol, Report};
+use d3g_model::backbone::zero_extra_input_planes;
 use d3g_model::d3g::D3g;
 use d3g_model::weights::{load_into, LoadOptions};
 use serde::{Deserialize, Serialize};
@@ -117,6 +118,13 @@ fn load_initial_weights(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
         "initial weights from {}",
         path.display()
     );
+    if !report.widened.is_empty() {
+        eprintln!(
+            "d3g: {}: RGB weights widened to the RGB-D stem (depth weights start at zero): {}",
+            path.display(),
+            report.widened.join(", ")
+        );
+    }
     if !report.reinitialised.is_empty() {
         eprintln!(
             "d3g: {}: re-initialised (shape differs): {}",
@@ -150,6 +158,11 @@ fn build_model(cfg: &TrainConfig) -> anyhow::Result<(D3g, VarMap)> {
     let varmap = VarMap::new();
     let vb = init::seeded_var_builder(&varmap, cfg.seed, &Device::Cpu);
     let model = D3g::new(&cfg.model, vb).map_err(|e| anyhow::anyhow!("building the model: {e}"))?;
+    if cfg.model.input_channels() > 3 {
+        let key = cfg.model.stem_weight_key();
+        let stem = varmap.data().lock().expect("VarMap lock poisoned")[&key].clone();
+        zero_extra_input_planes(&stem).with_context(|| format!("initialising {key}"))?;
+    }
     Ok((model, varmap))
 }
 
@@ -279,9 +292,12 @@ impl Session {
         };
         let eval = evaluate_model(&self.model, &self.manifest, split, &eval_opts)?;
         let (map50, ap_rel) = headline(&eval.report)?;
+        let o = &eval.report.overall;
         log.write(&serde_json::json!({
             "kind": "eval", "split": split.as_str(), "step": self.state.step, "images": eval.records.len(),
             "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
+            "edge_ap": o.edge_ap, "edge_auc": o.edge_auc,
+            "direction_accuracy": o.direction_accuracy, "oracle_ap_rel": o.oracle_ap_rel,
         }))?;
         tracing::info!(
             step = self.state.step,
@@ -331,7 +347,7 @@ impl Session {
                 image_size: size as u32,
                 augment: self.cfg.augment,
                 cache: true,
-                depth: false,
+                depth: self.cfg.model.input_channels() == 4,
             },
         )?;
         let mut log = MetricsLog::open(&self.run.metrics_path())?;
@@ -455,11 +471,46 @@ impl Session {
         write_jsonl(&self.run.predictions_path(), &eval.records)?;
         checkpoint::write_json_atomic(&self.run.report_path(), &eval.report)?;
         let (map50, ap_rel) = headline(&eval.report)?;
+        let o = &eval.report.overall;
         log.write(&serde_json::json!({
             "kind": "test", "step": self.state.step, "images": eval.records.len(),
             "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
+            "edge_ap": o.edge_ap, "edge_auc": o.edge_auc,
+            "direction_accuracy": o.direction_accuracy, "oracle_ap_rel": o.oracle_ap_rel,
             "train_s": self.state.elapsed_s,
         }))?;
         Ok(eval.report)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use d3g_model::config::D3gConfig;
+
+    #[test]
+    fn a_fresh_rgbd_model_starts_with_zero_depth_weights() {
+        for (preset, depth_is_zero) in [("tiny_rgbd", true), ("tiny", false)] {
+            let cfg = TrainConfig::preset(preset).unwrap();
+            let (_, varmap) = build_model(&cfg).unwrap();
+            let key = cfg.model.stem_weight_key();
+            let stem = varmap.data().lock().unwrap()[&key].as_tensor().clone();
+            let planes = stem.dim(1).unwrap();
+            assert_eq!(planes, cfg.model.input_channels(), "{preset}");
+            let rgb = stem.narrow(1, 0, 3).unwrap().abs().unwrap();
+            assert!(rgb.sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+            if planes == 4 {
+                let d = stem.narrow(1, 3, 1).unwrap().abs().unwrap();
+                let sum = d.sum_all().unwrap().to_scalar::<f32>().unwrap();
+                assert_eq!(sum == 0.0, depth_is_zero, "{preset}");
+            }
+        }
+        assert!(TrainConfig::preset("tiny_rgbd_rgbd").is_err());
+        let r50 = TrainConfig::preset("detr_r50_rgbd").unwrap();
+        let json = |m: &D3gConfig| serde_json::to_string(m).unwrap();
+        assert_eq!(json(&r50.model), json(&D3gConfig::detr_r50_rgbd()));
+        let paper = TrainConfig::preset("detr_r50").unwrap().model;
+        assert_eq!(json(&paper), json(&D3gConfig::detr_r50()));
+        assert_eq!(paper.input_channels(), 3);
     }
 }

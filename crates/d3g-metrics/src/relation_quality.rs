@@ -1,0 +1,282 @@
+//! Relation quality independent of detection: how well the predicted graph orders the
+//! objects the detector did find, and the AP_rel a perfect relation head would reach on
+//! these detections.
+//!
+//! AP_rel mixes two failures: a relation is missed when either box is missed or when the
+//! edge is. These metrics separate them.
+//! 1. Each image's predictions are matched one-to-one to its GT objects
+//!    ([`match_detections`]).
+//! 2. Every ordered pair of matched predictions is one sample of the relation head: its
+//!    label is the GT edge between the two matched GT objects, its score the predicted edge
+//!    probability ([`image_pairs`]). Pooled over a group, the samples give edge AP, ROC AUC,
+//!    precision / recall / F1 at the edge threshold ([`edge_summary`]) and the direction
+//!    accuracy of the one-way GT relations ([`ImagePairs`]).
+//! 3. [`oracle_graph`] replaces the predicted graph by the GT graph between matched
+//!    predictions. The evaluator scores it with the protocol's own AP_rel code, which gives
+//!    `oracle_ap_rel`, the ceiling of AP_rel on these detections.
+//!
+//! Graph convention as everywhere in the crate: `graph[i][j]` concerns "i is blocked by j"
+//! (j lies on i).
+
+use crate::boxes::{iou, Box4};
+
+/// A prediction matches a GT object only when their IoU is **above** this (strict).
+pub const MATCH_IOU: f64 = 0.5;
+
+/// The GT object each prediction is matched to, by prediction slot (`None`: unmatched).
+///
+/// Greedy and one-to-one. The predictions are visited by descending score (stable sort, so
+/// tied scores keep slot order). Each one takes the still-unmatched GT object of the same
+/// label with the highest IoU (the lowest GT index on equal IoUs), provided that IoU is
+/// `> 0.5` ([`MATCH_IOU`]). When its best GT object is already taken, it falls back to the
+/// best free one, as in COCO. A duplicate prediction of a taken GT object stays unmatched.
+/// The IoU is the standard one ([`iou`]: `w = x2 − x1`, no +1 pixel, f64), the convention
+/// of the COCO mAP (pycocotools `bbIou`). Every prediction takes part; no score threshold
+/// is applied.
+pub fn match_detections(
+    gt_boxes: &[Box4],
+    gt_labels: &[u32],
+    pred_boxes: &[Box4],
+    pred_labels: &[u32],
+    pred_scores: &[f64],
+) -> Vec<Option<usize>> {
+    let mut order: Vec<usize> = (0..pred_boxes.len()).collect();
+    order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
+    let mut taken = vec![false; gt_boxes.len()];
+    let mut matches = vec![None; pred_boxes.len()];
+    for p in order {
+        let mut best: Option<(usize, f64)> = None;
+        for (g, gbox) in gt_boxes.iter().enumerate() {
+            if taken[g] || gt_labels[g] != pred_labels[p] {
+                continue;
+            }
+            let v = iou(&pred_boxes[p], gbox);
+            if v > MATCH_IOU && best.is_none_or(|(_, b)| v > b) {
+                best = Some((g, v));
+            }
+        }
+        if let Some((g, _)) = best {
+            taken[g] = true;
+            matches[p] = Some(g);
+        }
+    }
+    matches
+}
+
+/// One ordered pair (a, b) of matched predictions: a sample of the relation head.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EdgePair {
+    /// The predicted probability `pred.graph[a][b]` (a is blocked by b).
+    pub score: f64,
+    /// The GT edge `gt.graph[ga][gb] = 1` between the GT objects a and b are matched to.
+    pub edge: bool,
+}
+
+/// What one image contributes to the relation-quality metrics.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ImagePairs {
+    /// Number of matched predictions.
+    pub matched: u64,
+    /// Every ordered pair (a, b), a ≠ b, of matched predictions.
+    pub pairs: Vec<EdgePair>,
+    /// Unordered matched pairs {a, b} whose GT relation is one-way: exactly one of
+    /// `gt[ga][gb]`, `gt[gb][ga]` is 1.
+    pub one_way: u64,
+    /// Those of them the prediction orders the GT way: `pred[a][b] > pred[b][a]` when
+    /// `gt[ga][gb] = 1` (a tie counts as wrong).
+    pub one_way_correct: u64,
+}
+
+/// The relation samples of one image, given the matching of [`match_detections`].
+/// `gt_graph` is the n_gt × n_gt GT graph, `pred_graph` the n_pred × n_pred predicted one.
+pub fn image_pairs(
+    matches: &[Option<usize>],
+    gt_graph: &[Vec<u8>],
+    pred_graph: &[Vec<f64>],
+) -> ImagePairs {
+    let matched: Vec<(usize, usize)> = matches
+        .iter()
+        .enumerate()
+        .filter_map(|(p, g)| g.map(|g| (p, g)))
+        .collect();
+    let mut out = ImagePairs {
+        matched: matched.len() as u64,
+        pairs: Vec::with_capacity(matched.len() * matched.len().saturating_sub(1)),
+        ..ImagePairs::default()
+    };
+    for (i, &(a, ga)) in matched.iter().enumerate() {
+        for &(b, gb) in &matched[i + 1..] {
+            let ab = gt_graph[ga][gb] == 1;
+            let ba = gt_graph[gb][ga] == 1;
+            let (pab, pba) = (pred_graph[a][b], pred_graph[b][a]);
+            out.pairs.push(EdgePair {
+                score: pab,
+                edge: ab,
+            });
+            out.pairs.push(EdgePair {
+                score: pba,
+                edge: ba,
+            });
+            if ab != ba {
+                out.one_way += 1;
+                if (ab && pab > pba) || (ba && pba > pab) {
+                    out.one_way_correct += 1;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The predicted graph a perfect relation head would output on these detections:
+/// `graph[a][b] = 1.0` when a and b are both matched and `gt[ga][gb] = 1`, else 0.0 (every
+/// pair involving an unmatched prediction, and the diagonal). n_pred × n_pred.
+pub fn oracle_graph(matches: &[Option<usize>], gt_graph: &[Vec<u8>]) -> Vec<Vec<f64>> {
+    matches
+        .iter()
+        .map(|ga| {
+            matches
+                .iter()
+                .map(|gb| match (ga, gb) {
+                    (Some(ga), Some(gb)) if ga != gb && gt_graph[*ga][*gb] == 1 => 1.0,
+                    _ => 0.0,
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The pooled relation samples of a group, summarised.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EdgeSummary {
+    /// Number of samples (ordered matched pairs).
+    pub pairs: u64,
+    /// Number of positive samples (GT edges among them).
+    pub edges: u64,
+    /// Non-interpolated average precision of the scores against the GT edges; `None`
+    /// without a positive sample. See [`edge_summary`].
+    pub ap: Option<f64>,
+    /// ROC AUC; `None` without a positive or without a negative sample.
+    pub auc: Option<f64>,
+    /// `TP / (TP + FP)` at the edge threshold; `None` when no edge is predicted.
+    pub precision: Option<f64>,
+    /// `TP / (TP + FN)` at the edge threshold; `None` without a positive sample.
+    pub recall: Option<f64>,
+    /// `2·TP / (2·TP + FP + FN)`; `None` when that is 0/0 (no positive, no predicted edge).
+    pub f1: Option<f64>,
+}
+
+/// Ranking and threshold metrics of the pooled samples.
+///
+/// * Samples are ranked by descending score. Tied scores form one block, taken together:
+///   the precision of every positive in a block is read after the whole block.
+/// * `ap = (1/P) Σ_blocks pos_b · cumTP_b / cumN_b`, where `cumTP_b` and `cumN_b` count the
+///   positives and samples up to and including block b and P is the number of positives.
+///   Without ties this is the area under the step precision–recall curve, the mean over the
+///   positives of the precision at their rank.
+/// * `auc = (#(pos, neg) pairs with s_pos > s_neg + ½ #ties) / (P·N)` (Mann–Whitney).
+/// * A predicted edge is `score > edge_thresh` (strict, as everywhere in the crate). TP: a
+///   positive predicted, FP: a negative predicted, FN: a positive not predicted.
+pub fn edge_summary(pairs: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
+    let positives = pairs.iter().filter(|p| p.edge).count() as u64;
+    let negatives = pairs.len() as u64 - positives;
+    let mut sorted: Vec<EdgePair> = pairs.to_vec();
+    sorted.sort_by(|a, b| b.score.total_cmp(&a.score));
+    // Blocks of equal score, from the highest: AP reads precision after each block; AUC
+    // counts, for each negative of a block, the positives above it (1) and beside it (½).
+    let (mut cum_pos, mut cum_all) = (0u64, 0u64);
+    let mut ap_sum = 0.0f64;
+    let mut auc_twice: u128 = 0;
+    let mut i = 0;
+    while i < sorted.len() {
+        let s = sorted[i].score;
+        let mut j = i;
+        let (mut pos_b, mut neg_b) = (0u64, 0u64);
+        while j < sorted.len() && sorted[j].score == s {
+            if sorted[j].edge {
+                pos_b += 1;
+            } else {
+                neg_b += 1;
+            }
+            j += 1;
+        }
+        auc_twice += u128::from(neg_b) * u128::from(2 * cum_pos + pos_b);
+        cum_pos += pos_b;
+        cum_all += pos_b + neg_b;
+        if pos_b > 0 {
+            ap_sum += pos_b as f64 * (cum_pos as f64 / cum_all as f64);
+        }
+        i = j;
+    }
+    let ap = (positives > 0).then(|| ap_sum / positives as f64);
+    let auc = (positives > 0 && negatives > 0)
+        .then(|| auc_twice as f64 / (2.0 * positives as f64 * negatives as f64));
+    let predicted = |p: &&EdgePair| p.score > edge_thresh;
+    let tp = pairs.iter().filter(|p| p.edge).filter(predicted).count() as u64;
+    let fp = pairs.iter().filter(|p| !p.edge).filter(predicted).count() as u64;
+    let fneg = positives - tp;
+    let ratio = |num: u64, den: u64| (den > 0).then(|| num as f64 / den as f64);
+    EdgeSummary {
+        pairs: pairs.len() as u64,
+        edges: positives,
+        ap,
+        auc,
+        precision: ratio(tp, tp + fp),
+        recall: ratio(tp, positives),
+        f1: ratio(2 * tp, 2 * tp + fp + fneg),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pairs(v: &[(f64, bool)]) -> Vec<EdgePair> {
+        v.iter()
+            .map(|&(score, edge)| EdgePair { score, edge })
+            .collect()
+    }
+
+    #[test]
+    fn ap_and_auc_by_hand() {
+        // P N P N: precisions 1/1 and 2/3; AUC: 0.9 beats both, 0.5 beats 0.2 → 3/4.
+        let s = edge_summary(
+            &pairs(&[(0.9, true), (0.7, false), (0.5, true), (0.2, false)]),
+            0.5,
+        );
+        assert!((s.ap.unwrap() - (1.0 + 2.0 / 3.0) / 2.0).abs() < 1e-15);
+        assert_eq!(s.auc, Some(0.75));
+        // 0.5 is not > 0.5: TP 1 (0.9), FP 1 (0.7), FN 1 (0.5)
+        assert_eq!(
+            (s.precision, s.recall, s.f1),
+            (Some(0.5), Some(0.5), Some(0.5))
+        );
+        // all tied: one block, precision 1/2 for both positives; AUC ½
+        let s = edge_summary(
+            &pairs(&[(0.3, true), (0.3, false), (0.3, true), (0.3, false)]),
+            0.5,
+        );
+        assert_eq!((s.ap, s.auc), (Some(0.5), Some(0.5)));
+        assert_eq!((s.precision, s.recall, s.f1), (None, Some(0.0), Some(0.0)));
+        let s = edge_summary(&[], 0.5);
+        assert_eq!(
+            (s.ap, s.auc, s.precision, s.recall, s.f1),
+            (None, None, None, None, None)
+        );
+    }
+
+    #[test]
+    fn matching_prefers_score_then_iou_and_falls_back() {
+        let gt = [[0.0, 0.0, 100.0, 100.0], [0.0, 0.0, 100.0, 90.0]];
+        // slot 0 (score 0.8) is closest to GT 0 but comes second: GT 0 is taken by slot 1,
+        // so slot 0 falls back to GT 1 (IoU 9000/9600).
+        let preds = [[0.0, 0.0, 100.0, 96.0], [0.0, 0.0, 100.0, 100.0]];
+        let m = match_detections(&gt, &[1, 1], &preds, &[1, 1], &[0.8, 0.9]);
+        assert_eq!(m, vec![Some(1), Some(0)]);
+        // IoU exactly 0.5 does not match; another label does not match
+        let m = match_detections(&gt[..1], &[1], &[[0.0, 0.0, 100.0, 200.0]], &[1], &[0.9]);
+        assert_eq!(m, vec![None]);
+        let m = match_detections(&gt[..1], &[1], &gt[..1], &[2], &[0.9]);
+        assert_eq!(m, vec![None]);
+    }
+}
