@@ -34,6 +34,21 @@ fn err(out: Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// `d3g predict` of `image` with `depth` on the checkpoint `run`, expected to fail: stderr.
+fn predict_err(cache: &Path, run: &Path, depth: &Path, image: &Path) -> String {
+    err(d3g(
+        cache,
+        &[
+            "predict",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--depth",
+            depth.to_str().unwrap(),
+            image.to_str().unwrap(),
+        ],
+    ))
+}
+
 fn train(cache: &Path, run: &Path, preset: &str) {
     ok(d3g(
         cache,
@@ -155,32 +170,12 @@ fn rgbd_model_trains_and_predicts_with_depth() {
     // A depth map of another size.
     let small = tmp.path().join("small.npy");
     ndarray_npy::write_npy(&small, &ndarray::Array2::<f32>::ones((3, 5))).unwrap();
-    let e = err(d3g(
-        &cache,
-        &[
-            "predict",
-            "--checkpoint",
-            run.to_str().unwrap(),
-            "--depth",
-            small.to_str().unwrap(),
-            rgb.to_str().unwrap(),
-        ],
-    ));
+    let e = predict_err(&cache, &run, &small, &rgb);
     assert!(e.contains("small.npy") && e.contains("5×3"), "{e}");
     // An unknown format names the file.
     let txt = tmp.path().join("depth.txt");
     std::fs::write(&txt, "1 2 3").unwrap();
-    let e = err(d3g(
-        &cache,
-        &[
-            "predict",
-            "--checkpoint",
-            run.to_str().unwrap(),
-            "--depth",
-            txt.to_str().unwrap(),
-            rgb.to_str().unwrap(),
-        ],
-    ));
+    let e = predict_err(&cache, &run, &txt, &rgb);
     assert!(
         e.contains("depth.txt") && e.contains("unknown depth format"),
         "{e}"
@@ -189,16 +184,6 @@ fn rgbd_model_trains_and_predicts_with_depth() {
     // An RGB model refuses depth.
     let rgb_run = tmp.path().join("rgb_run");
     train(&cache, &rgb_run, "tiny");
-    let e = err(d3g(
-        &cache,
-        &[
-            "predict",
-            "--checkpoint",
-            rgb_run.to_str().unwrap(),
-            "--depth",
-            npy.to_str().unwrap(),
-            rgb.to_str().unwrap(),
-        ],
-    ));
+    let e = predict_err(&cache, &rgb_run, &npy, &rgb);
     assert!(e.contains("RGB input only"), "{e}");
 }

@@ -128,26 +128,38 @@ fn augmentation_flips_depth_with_the_image_and_never_jitters_it() {
     );
 }
 
-#[test]
-fn missing_depth_is_masked() {
-    let tmp = tempfile::tempdir().unwrap();
-    copy_tree(&fixture("synth/tiny"), tmp.path());
-    let m = build(tmp.path()).manifest;
+/// A copy of the tiny fixture whose first training view's depth is replaced by what `edit`
+/// makes of it: the manifest, that view's `.npz` and the new depth.
+fn with_depth(
+    dir: &std::path::Path,
+    edit: impl FnOnce(Array2<f32>) -> Array2<f32>,
+) -> (Manifest, std::path::PathBuf, Array2<f32>) {
+    copy_tree(&fixture("synth/tiny"), dir);
+    let m = build(dir).manifest;
     let r = m.split(Split::Train).next().unwrap().clone();
     let npz_path = m.root.join(&r.npz_path);
     let mut npz = Npz::open(&npz_path).unwrap();
-    let mut depth = npz.array_f32("depth").unwrap();
     let to_u8 = |a: Array2<i64>| a.mapv(|v| v as u8);
     let instances = to_u8(npz.array_i64("instances_objects").unwrap());
     let semantic = to_u8(npz.array_i64("instances_semantic").unwrap());
-    // The left half of the view unmeasured: zeros in the top rows, NaN below (as MGN-Real).
-    let (h, w) = depth.dim();
-    for y in 0..h {
-        for x in 0..w / 2 {
-            depth[[y, x]] = if y < h / 2 { 0.0 } else { f32::NAN };
-        }
-    }
+    let depth = edit(npz.array_f32("depth").unwrap());
     d3g_data::npz::write_view(&npz_path, depth.view(), instances.view(), semantic.view()).unwrap();
+    (m, npz_path, depth)
+}
+
+#[test]
+fn missing_depth_is_masked() {
+    let tmp = tempfile::tempdir().unwrap();
+    // The left half of the view unmeasured: zeros in the top rows, NaN below (as MGN-Real).
+    let (m, _, depth) = with_depth(tmp.path(), |mut depth| {
+        let (h, w) = depth.dim();
+        for y in 0..h {
+            for x in 0..w / 2 {
+                depth[[y, x]] = if y < h / 2 { 0.0 } else { f32::NAN };
+            }
+        }
+        depth
+    });
     let ds = Dataset::new(&m, Split::Train, loader(16, false, true)).unwrap();
     let plane = ds.get(0, 0).unwrap().depth.unwrap();
     for (i, (&v, &ok)) in plane.values.iter().zip(&plane.valid).enumerate() {
@@ -165,16 +177,7 @@ fn missing_depth_is_masked() {
 #[test]
 fn a_depth_array_of_another_size_names_the_file() {
     let tmp = tempfile::tempdir().unwrap();
-    copy_tree(&fixture("synth/tiny"), tmp.path());
-    let m = build(tmp.path()).manifest;
-    let r = m.split(Split::Train).next().unwrap().clone();
-    let npz_path = m.root.join(&r.npz_path);
-    let mut npz = Npz::open(&npz_path).unwrap();
-    let to_u8 = |a: Array2<i64>| a.mapv(|v| v as u8);
-    let instances = to_u8(npz.array_i64("instances_objects").unwrap());
-    let semantic = to_u8(npz.array_i64("instances_semantic").unwrap());
-    let small = Array2::<f32>::from_elem((3, 5), 100.0);
-    d3g_data::npz::write_view(&npz_path, small.view(), instances.view(), semantic.view()).unwrap();
+    let (m, npz_path, _) = with_depth(tmp.path(), |_| Array2::<f32>::from_elem((3, 5), 100.0));
     let ds = Dataset::new(&m, Split::Train, loader(16, false, true)).unwrap();
     let err = ds.get(0, 0).unwrap_err().to_string();
     assert!(err.contains(&npz_path.display().to_string()), "{err}");
