@@ -78,6 +78,7 @@ fn tiny_model_overfits_two_images() {
     cfg.workers = 1;
     cfg.lr = 2e-3;
     cfg.phase2_detector_lr_mult = 0.5;
+    cfg.phase2_backbone_lr_mult = None;
     cfg.warmup_steps = 20;
     cfg.final_lr_ratio = 0.05;
     cfg.clip_max_norm = 1.0;

@@ -50,6 +50,12 @@ pub struct TrainConfig {
     pub backbone_lr_mult: f64,
     /// Detector LR multiplier in phase 2 (fine-tuning; the graph head gets the full LR).
     pub phase2_detector_lr_mult: f64,
+    /// Backbone LR multiplier in phase 2, relative to the base LR (`None`:
+    /// `phase2_detector_lr_mult × backbone_lr_mult`). The reference D3G code trains phase 2
+    /// with the detector at the base LR and the backbone at 0.1: `phase2_detector_lr_mult =
+    /// 1`, `phase2_backbone_lr_mult = 0.1`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase2_backbone_lr_mult: Option<f64>,
     /// Linear warmup steps at the start of each phase.
     pub warmup_steps: u64,
     /// LR multiplier at the end of each phase's cosine.
@@ -109,7 +115,12 @@ impl TrainConfig {
             batch_size: 8,
             lr: 5e-4,
             backbone_lr_mult: 1.0,
-            phase2_detector_lr_mult: 0.1,
+            // Phase 2 as the reference D3G code trains it: the detector at the base LR, the
+            // backbone at 0.1. Against the detector at 0.1 throughout (same seed, default
+            // run): relation edge AUC 0.718 vs 0.695, direction 0.621 vs 0.596, detection
+            // within run-to-run spread (docs/benchmarks.md, "Default run").
+            phase2_detector_lr_mult: 1.0,
+            phase2_backbone_lr_mult: Some(0.1),
             warmup_steps: 50,
             final_lr_ratio: 0.05,
             weight_decay: 1e-4,
@@ -230,6 +241,10 @@ impl TrainConfig {
             ("lr", self.lr),
             ("backbone_lr_mult", self.backbone_lr_mult),
             ("phase2_detector_lr_mult", self.phase2_detector_lr_mult),
+            (
+                "phase2_backbone_lr_mult",
+                self.phase2_backbone_lr_mult.unwrap_or(0.0),
+            ),
             ("final_lr_ratio", self.final_lr_ratio),
             ("weight_decay", self.weight_decay),
             ("clip_max_norm", self.clip_max_norm),

@@ -1,7 +1,8 @@
 //! The paper's two-phase schedule: phase 1 trains the detector alone (graph head frozen,
 //! relation loss off); phase 2 trains the graph head at the base LR while the detector is
 //! fine-tuned at `phase2_detector_lr_mult` × LR (the backbone additionally × its own
-//! multiplier, as DETR's `lr_backbone`). Each phase runs its own warmup + cosine.
+//! multiplier, as DETR's `lr_backbone`, unless `phase2_backbone_lr_mult` sets it). Each phase
+//! runs its own warmup + cosine.
 
 use d3g_loss::{LossConfig, SetCriterion};
 
@@ -42,7 +43,11 @@ pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
         let groups = ParamGroups {
             groups: vec![
                 ("graph_embed.".into(), 1.0),
-                ("backbone.".into(), det * cfg.backbone_lr_mult),
+                (
+                    "backbone.".into(),
+                    cfg.phase2_backbone_lr_mult
+                        .unwrap_or(det * cfg.backbone_lr_mult),
+                ),
             ],
             default_mult: det,
         };
@@ -86,6 +91,7 @@ mod tests {
         cfg.lr = 1e-3;
         cfg.backbone_lr_mult = 0.5;
         cfg.phase2_detector_lr_mult = 0.1;
+        cfg.phase2_backbone_lr_mult = None;
         assert_eq!(phase_of(&cfg, 9), 1);
         assert_eq!(phase_of(&cfg, 10), 2);
         // Phase 1: graph head frozen, backbone at its multiplier.
@@ -97,5 +103,11 @@ mod tests {
         assert!((lr_of(&cfg, 10, "class_embed.weight") - 1e-4).abs() < 1e-12);
         assert!((lr_of(&cfg, 10, "backbone.0.body.conv1.weight") - 5e-5).abs() < 1e-12);
         assert!(lr_of(&cfg, 19, "graph_embed.x") < lr_of(&cfg, 15, "graph_embed.x"));
+        // The reference's phase 2: detector at the base LR, backbone at 0.1.
+        cfg.phase2_detector_lr_mult = 1.0;
+        cfg.phase2_backbone_lr_mult = Some(0.1);
+        assert!((lr_of(&cfg, 10, "class_embed.weight") - 1e-3).abs() < 1e-12);
+        assert!((lr_of(&cfg, 10, "backbone.0.body.conv1.weight") - 1e-4).abs() < 1e-12);
+        assert!((lr_of(&cfg, 0, "backbone.0.body.conv1.weight") - 5e-4).abs() < 1e-12);
     }
 }
