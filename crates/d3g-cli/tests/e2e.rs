@@ -2,30 +2,14 @@
 //! train (both phases) → test evaluation → predict on a generated image → plan. Asserts that
 //! every file exists, parses and agrees with the others — not accuracy.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use d3g_cli::predict::PredictionFile;
 use d3g_metrics::ImageRecord;
 
-fn d3g(cache: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3g"))
-        .args(args)
-        .env("D3G_CACHE", cache)
-        .env("RAYON_NUM_THREADS", "1")
-        .env("CANDLE_NUM_THREADS", "1")
-        .output()
-        .expect("run d3g")
-}
-
-fn ok(out: Output) -> Output {
-    assert!(
-        out.status.success(),
-        "d3g failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
+use common::{d3g, ok};
 
 fn first_png(dir: &Path) -> PathBuf {
     let mut stack = vec![dir.to_path_buf()];

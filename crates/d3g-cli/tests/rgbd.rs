@@ -4,30 +4,15 @@
 //! (the same prediction either way), refuses an RGB-D model without depth, an RGB model with
 //! depth, and a depth map of another size.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use d3g_cli::predict::PredictionFile;
 use d3g_data::npz::Npz;
 
-fn d3g(cache: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3g"))
-        .args(args)
-        .env("D3G_CACHE", cache)
-        .env("RAYON_NUM_THREADS", "1")
-        .env("CANDLE_NUM_THREADS", "1")
-        .output()
-        .expect("run d3g")
-}
-
-fn ok(out: Output) -> Output {
-    assert!(
-        out.status.success(),
-        "d3g failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
+use common::{d3g, ok};
 
 fn err(out: Output) -> String {
     assert!(!out.status.success(), "d3g should have failed");

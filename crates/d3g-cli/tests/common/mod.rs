@@ -1,0 +1,26 @@
+//! Helpers shared by the tests that run the built binary with a synthetic-data cache.
+#![allow(dead_code)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+/// Runs `d3g args` with `$D3G_CACHE = cache` on one kernel thread.
+pub fn d3g(cache: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d3g"))
+        .args(args)
+        .env("D3G_CACHE", cache)
+        .env("RAYON_NUM_THREADS", "1")
+        .env("CANDLE_NUM_THREADS", "1")
+        .output()
+        .expect("run d3g")
+}
+
+/// `out`, after checking that the command succeeded (else its stderr is the message).
+pub fn ok(out: Output) -> Output {
+    assert!(
+        out.status.success(),
+        "d3g failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
