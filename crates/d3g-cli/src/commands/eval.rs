@@ -38,7 +38,7 @@ pub struct Args {
     #[arg(long, value_name = "PREDS.jsonl")]
     pub predictions: Option<PathBuf>,
     /// Images per forward pass (checkpoint mode).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 16, value_parser = super::batch_size)]
     pub batch_size: usize,
     /// Evaluate only the first N samples of the split (checkpoint mode).
     #[arg(long, value_name = "N")]
@@ -48,7 +48,7 @@ pub struct Args {
     #[arg(long, default_value = "d3g", value_parser = parse_protocol)]
     pub protocol: Protocol,
     /// OR/OP/IA keep the predictions whose score is strictly above this.
-    #[arg(long, default_value_t = 0.5, value_name = "S")]
+    #[arg(long, default_value_t = 0.5, value_name = "S", value_parser = super::score_threshold)]
     pub score_thresh: f64,
     /// Replace every label by 0 before scoring (class-agnostic, as the paper's real test set).
     #[arg(long)]

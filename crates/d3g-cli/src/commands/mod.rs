@@ -5,3 +5,34 @@ pub mod eval;
 pub mod plan;
 pub mod predict;
 pub mod train;
+
+/// A score threshold from the command line: finite, in `[0, 1]` (a NaN or out-of-range
+/// value would silently keep every object or none).
+pub fn score_threshold(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if v.is_finite() && (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{s} is not a score in [0, 1]"))
+    }
+}
+
+/// An edge-probability threshold from the command line: finite, in `(0, 1]`. At 0 or below
+/// every pair would be an edge, and a NaN would make every object look free to a robot.
+pub fn edge_threshold(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if v.is_finite() && v > 0.0 && v <= 1.0 {
+        Ok(v)
+    } else {
+        Err(format!("{s} is not an edge probability in (0, 1]"))
+    }
+}
+
+/// A batch size from the command line: at least 1.
+pub fn batch_size(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("a batch holds at least one image".into()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("{s:?} is not a positive whole number")),
+    }
+}

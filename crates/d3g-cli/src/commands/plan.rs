@@ -17,10 +17,11 @@ pub struct Args {
     #[arg(long)]
     pub target: Option<usize>,
     /// Ignore objects scoring below this (default: the prediction's own threshold).
-    #[arg(long)]
+    #[arg(long, value_parser = super::score_threshold)]
     pub score_thresh: Option<f64>,
-    /// Ignore edges below this probability (default: the prediction's own threshold).
-    #[arg(long)]
+    /// Ignore edges below this probability, in (0, 1] (default: the prediction's own
+    /// threshold).
+    #[arg(long, value_parser = super::edge_threshold)]
     pub edge_thresh: Option<f64>,
     /// Print the plan as JSON.
     #[arg(long)]

@@ -19,11 +19,11 @@ pub struct Args {
     /// Output folder (default: the current folder).
     #[arg(long, default_value = ".")]
     pub out_dir: PathBuf,
-    /// Minimum detection score of a kept object.
-    #[arg(long, default_value_t = 0.5)]
+    /// Minimum detection score of a kept object, in [0, 1].
+    #[arg(long, default_value_t = 0.5, value_parser = super::score_threshold)]
     pub score_thresh: f64,
-    /// Minimum probability of a drawn and listed dependency edge.
-    #[arg(long, default_value_t = 0.5)]
+    /// Minimum probability of a drawn and listed dependency edge, in (0, 1].
+    #[arg(long, default_value_t = 0.5, value_parser = super::edge_threshold)]
     pub edge_thresh: f64,
     /// Depth map of each image, in the same order (RGB-D models only; required by them): a
     /// single-channel PNG in millimetres, or a 2-d `.npy` / the `depth` array of an `.npz`

@@ -36,7 +36,7 @@ pub struct Args {
     #[arg(long)]
     pub phase1_steps: Option<u64>,
     /// Images per step.
-    #[arg(long)]
+    #[arg(long, value_parser = super::batch_size)]
     pub batch_size: Option<usize>,
     /// Base learning rate.
     #[arg(long)]
