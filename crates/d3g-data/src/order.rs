@@ -142,10 +142,12 @@ pub fn parse_json(text: &str, path: &Path) -> Result<Graph> {
 /// Reads an order file, choosing the parser by extension (`.json`, otherwise CSV).
 pub fn read(path: &Path) -> Result<Graph> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    // A UTF-8 byte-order mark (as some Windows tools write) is not part of the data.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
     if path.extension().is_some_and(|e| e == "json") {
-        parse_json(&text, path)
+        parse_json(text, path)
     } else {
-        parse_csv(&text, path)
+        parse_csv(text, path)
     }
 }
 
@@ -179,6 +181,19 @@ mod tests {
 
     fn p() -> &'static Path {
         Path::new("t_order.csv")
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_skipped_in_csv_and_json() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("0_order.csv");
+        std::fs::write(&csv, "\u{feff}00,01\n-1,00\n").unwrap();
+        assert_eq!(read(&csv).unwrap(), vec![vec![0, 0], vec![1, 0]]);
+        let json = dir.path().join("0_order.json");
+        let text =
+            r#"{"1": {"id": 1, "parents": [{"id": 0}]}, "2": {"id": 2, "parents": [{"id": 1}]}}"#;
+        std::fs::write(&json, format!("\u{feff}{text}")).unwrap();
+        assert_eq!(read(&json).unwrap(), vec![vec![0, 0], vec![1, 0]]);
     }
 
     #[test]

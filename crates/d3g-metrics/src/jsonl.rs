@@ -21,6 +21,9 @@ pub fn evaluate_jsonl(path: &Path, cfg: &EvalConfig) -> Result<Report, MetricsEr
     evaluate_reader(BufReader::new(file), path, cfg)
 }
 
+/// The UTF-8 byte-order mark.
+const UTF8_BOM: &[u8] = b"\xEF\xBB\xBF";
+
 /// As [`evaluate_jsonl`] on any buffered reader; `path` only names the source in errors.
 pub fn evaluate_reader(
     mut reader: impl BufRead,
@@ -42,6 +45,10 @@ pub fn evaluate_reader(
             break;
         }
         line_no += 1;
+        // A UTF-8 byte-order mark (as some Windows editors write) opens the first line.
+        if line_no == 1 && buf.starts_with(UTF8_BOM) {
+            buf.drain(..UTF8_BOM.len());
+        }
         if buf.iter().all(u8::is_ascii_whitespace) {
             continue;
         }

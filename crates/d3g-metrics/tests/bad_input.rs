@@ -245,3 +245,24 @@ fn no_gt_relation_or_object_gives_undefined_metrics_not_a_crash() {
     assert_eq!((g.map, g.ap_rel, g.or, g.ia), (None, None, None, None));
     assert_eq!(g.notes.len(), 3, "{:?}", g.notes);
 }
+
+#[test]
+fn a_byte_order_mark_is_not_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = EvalConfig::new(Protocol::D3g);
+    let plain = evaluate_jsonl(&write(dir.path(), "plain.jsonl", GOOD), &cfg).unwrap();
+    let bom = write(dir.path(), "bom.jsonl", &format!("\u{feff}{GOOD}\n"));
+    let with_bom = evaluate_jsonl(&bom, &cfg).unwrap();
+    assert_eq!(
+        serde_json::to_string(&with_bom).unwrap(),
+        serde_json::to_string(&plain).unwrap()
+    );
+    // Only at the start of the file: elsewhere it is bad JSON, named with its line.
+    let late = write(
+        dir.path(),
+        "late.jsonl",
+        &format!("{GOOD}\n\u{feff}{GOOD}\n"),
+    );
+    let msg = evaluate_jsonl(&late, &cfg).unwrap_err().to_string();
+    assert!(msg.contains("late.jsonl line 2"), "{msg}");
+}
