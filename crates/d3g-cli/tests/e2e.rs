@@ -4,31 +4,10 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
-
 use d3g_cli::predict::PredictionFile;
 use d3g_metrics::ImageRecord;
 
-use common::{d3g, ok};
-
-fn first_png(dir: &Path) -> PathBuf {
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let mut entries: Vec<_> = std::fs::read_dir(&d)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        entries.sort();
-        for p in entries {
-            if p.is_dir() {
-                stack.push(p);
-            } else if p.extension().is_some_and(|e| e == "png") {
-                return p;
-            }
-        }
-    }
-    panic!("no png under {}", dir.display());
-}
+use common::{d3g, first_file, ok};
 
 #[test]
 fn synth_train_eval_predict_plan() {
@@ -157,7 +136,7 @@ fn synth_train_eval_predict_plan() {
     assert_eq!(serde_json::to_value(&rescored).unwrap(), report);
 
     // Predict on a generated image with the run folder as checkpoint, keeping every query.
-    let image = first_png(&cache);
+    let image = first_file(&cache, |p| p.extension().is_some_and(|e| e == "png"));
     let pred_dir = tmp.path().join("pred");
     ok(d3g(
         &cache,

@@ -6,13 +6,13 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Output;
 
 use d3g_cli::predict::PredictionFile;
 use d3g_data::npz::Npz;
 
-use common::{d3g, ok};
+use common::{d3g, first_file, ok};
 
 fn err(out: Output) -> String {
     assert!(!out.status.success(), "d3g should have failed");
@@ -55,26 +55,6 @@ fn train(cache: &Path, run: &Path, preset: &str) {
     ));
 }
 
-/// The first synthetic view under `cache`: its RGB image and its `.npz`.
-fn first_view(cache: &Path) -> (PathBuf, PathBuf) {
-    let mut stack = vec![cache.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let mut entries: Vec<_> = std::fs::read_dir(&d)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        entries.sort();
-        for p in entries {
-            if p.is_dir() {
-                stack.push(p);
-            } else if p.file_name().unwrap().to_string_lossy() == "0_rgb.png" {
-                return (p.clone(), p.with_file_name("0.npz"));
-            }
-        }
-    }
-    panic!("no synthetic view under {}", cache.display());
-}
-
 #[test]
 fn rgbd_model_trains_and_predicts_with_depth() {
     let tmp = tempfile::tempdir().unwrap();
@@ -86,7 +66,8 @@ fn rgbd_model_trains_and_predicts_with_depth() {
     assert!(card_text.contains(r#""input_channels":4"#), "{card_text}");
 
     // The depth of a synthetic view (cm), as a robot stack would hand it over.
-    let (rgb, npz) = first_view(&cache);
+    let rgb = first_file(&cache, |p| p.file_name().is_some_and(|n| n == "0_rgb.png"));
+    let npz = rgb.with_file_name("0.npz");
     let depth_cm = Npz::open(&npz).unwrap().array_f32("depth").unwrap();
     let npy = tmp.path().join("depth_m.npy");
     ndarray_npy::write_npy(&npy, &depth_cm.mapv(|d| d / 100.0)).unwrap();

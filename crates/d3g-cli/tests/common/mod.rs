@@ -1,7 +1,7 @@
 //! Helpers shared by the tests that run the built binary with a synthetic-data cache.
 #![allow(dead_code)]
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 /// Runs `d3g args` with `$D3G_CACHE = cache` on one kernel thread.
@@ -23,4 +23,24 @@ pub fn ok(out: Output) -> Output {
         String::from_utf8_lossy(&out.stderr)
     );
     out
+}
+
+/// The first file under `dir` (depth first, names in order) for which `wanted` holds.
+pub fn first_file(dir: &Path, wanted: impl Fn(&Path) -> bool) -> PathBuf {
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let mut entries: Vec<_> = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        entries.sort();
+        for p in entries {
+            if p.is_dir() {
+                stack.push(p);
+            } else if wanted(&p) {
+                return p;
+            }
+        }
+    }
+    panic!("no such file under {}", dir.display());
 }
