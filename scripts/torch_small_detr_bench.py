@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""Times the small D3G model of issue 4's speed goal in PyTorch, for docs/benchmarks.md.
+"""Times the small ResNet-18 D3G model of the CPU speed goal in PyTorch, for docs/benchmarks.md.
 
-The model (as the Rust bench `detr/issue_small/forward_backward/B8_128`): ResNet-18 to
+The model (as the Rust bench `detr/resnet18_small/forward_backward/B8_128`): ResNet-18 to
 layer3 (stride 16, batch norm in training mode), 1x1 input projection 256 -> 128, sine
 positional encoding, post-norm transformer d=128, 8 heads, FFN 512, 2 encoder + 2 decoder
 layers, 16 learned queries, class (98 + 1) and 3-layer box heads on both decoder layers,
@@ -153,4 +153,4 @@ for it in range(12):
     if it >= 2:
         times.append(time.perf_counter() - t0)
 times.sort()
-print(f"issue_small forward_backward B8_128: median {times[len(times) // 2] * 1e3:.0f} ms (min {times[0] * 1e3:.0f})")
+print(f"resnet18_small forward_backward B8_128: median {times[len(times) // 2] * 1e3:.0f} ms (min {times[0] * 1e3:.0f})")

@@ -1,9 +1,9 @@
 //! `--resume` continues bit for bit: N steps in one go and N/2 + resume N/2 end with
 //! identical weights, optimizer moments and data position.
 //!
-//! Issue 5 asks for 2,000 vs 1,000 + 1,000 steps. On the 2-core CI machine the `tiny`
-//! preset runs at ~35 steps/s when idle (slower when shared), so 2 × 2,000 steps would take
-//! two minutes or more; we use 600 vs 300 + 300 (both phases, ~60 epochs of the tiny
+//! A long run (2,000 vs 1,000 + 1,000 steps) would be the obvious check. On the 2-core CI
+//! machine the `tiny` preset runs at ~35 steps/s when idle (slower when shared), so 2 × 2,000
+//! steps would take two minutes or more; we use 600 vs 300 + 300 (both phases, ~60 epochs of the tiny
 //! synthetic train split, the phase switch after the resume point, six checkpoint cycles),
 //! which exercises every piece of state the long run would in well under a minute.
 

@@ -85,20 +85,20 @@ fn bench_detr(c: &mut Criterion) {
     });
     drop((model, model8, backbone));
 
-    // The model of issue 4's speed goal, as `scripts/torch_small_detr_bench.py` builds it in
-    // PyTorch: ResNet-18 to layer3 (stride 16, trainable batch norm), d=128, 8 heads, FFN
+    // The small ResNet-18 D3G of the CPU speed goal, as `scripts/torch_small_detr_bench.py`
+    // builds it in PyTorch: ResNet-18 to layer3 (stride 16, trainable batch norm), d=128, 8 heads, FFN
     // 512, 2+2 layers, 16 learned queries, graph head F=128 S=2 L=2 on both decoder layers.
-    let mut issue = D3gConfig::cpu_small();
-    issue.detr.backbone = BackboneConfig {
+    let mut resnet18 = D3gConfig::cpu_small();
+    resnet18.detr.backbone = BackboneConfig {
         kind: BackboneKind::ResNet18,
         stride16: true,
         frozen_bn: false,
         input_channels: 3,
     };
-    issue.detr.num_queries = 16;
-    issue.detr.query_selection = QuerySelection::Learned;
-    let model = build(&issue);
-    group.bench_function("issue_small/forward_backward/B8_128", |b| {
+    resnet18.detr.num_queries = 16;
+    resnet18.detr.query_selection = QuerySelection::Learned;
+    let model = build(&resnet18);
+    group.bench_function("resnet18_small/forward_backward/B8_128", |b| {
         b.iter(|| {
             let out = model.forward(&x, true, true).unwrap();
             surrogate_loss(&out).unwrap().backward().unwrap()
@@ -115,7 +115,7 @@ fn bench_detr(c: &mut Criterion) {
                 .unwrap()
         })
         .collect();
-    group.bench_function("issue_small/forward_backward_2replicas/B8_128", |b| {
+    group.bench_function("resnet18_small/forward_backward_2replicas/B8_128", |b| {
         b.iter(|| {
             let grads: Vec<_> = std::thread::scope(|sc| {
                 let jobs: Vec<_> = halves

@@ -5,7 +5,7 @@
 //!
 //! Why: on the 2-core machine a `cpu_small` step takes as long with 2 kernel threads as
 //! with 1 (the small matrices of a batch of 8 do not split well), while two single-threaded
-//! replicas run side by side at full speed (`docs/benchmarks.md`, "Default training run").
+//! replicas run side by side at full speed (`docs/benchmarks.md`, "Training step").
 //!
 //! Semantics are those of unsynchronised multi-GPU DETR training: each share's loss is
 //! normalised by its own number of boxes, batch norm uses each share's statistics, and only
