@@ -86,8 +86,9 @@ fn bench_detr(c: &mut Criterion) {
     drop((model, model8, backbone));
 
     // The small ResNet-18 D3G of the CPU speed goal, as `scripts/torch_small_detr_bench.py`
-    // builds it in PyTorch: ResNet-18 to layer3 (stride 16, trainable batch norm), d=128, 8 heads, FFN
-    // 512, 2+2 layers, 16 learned queries, graph head F=128 S=2 L=2 on both decoder layers.
+    // builds it in PyTorch: ResNet-18 to layer3 (stride 16, trainable batch norm), d=128,
+    // 8 heads, FFN 512, 2+2 layers, 16 learned queries, graph head F=128 S=2 L=2 on both
+    // decoder layers.
     let mut resnet18 = D3gConfig::cpu_small();
     resnet18.detr.backbone = BackboneConfig {
         kind: BackboneKind::ResNet18,
