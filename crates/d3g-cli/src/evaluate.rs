@@ -89,7 +89,7 @@ pub fn evaluate_model(
         let channels = model.config().input_channels();
         let mut pixels = Vec::with_capacity(samples.len() * channels * size * size);
         for s in &samples {
-            pixels.extend_from_slice(&s.input());
+            s.extend_input(&mut pixels);
         }
         let t0 = Instant::now();
         let images = Tensor::from_vec(pixels, (samples.len(), channels, size, size), &Device::Cpu)?;

@@ -62,11 +62,17 @@ impl Sample {
     /// The model input in CHW order: the three image planes, then the normalised depth
     /// plane when the sample has one (`3·S²` or `4·S²` values).
     pub fn input(&self) -> Vec<f32> {
-        let mut input = self.image.clone();
-        if let Some(d) = &self.depth {
-            input.extend_from_slice(&d.values);
-        }
+        let mut input = Vec::with_capacity(self.input_channels() * self.image.len() / 3);
+        self.extend_input(&mut input);
         input
+    }
+
+    /// Appends [`Sample::input`] to `out` (a batch being stacked) without an extra copy.
+    pub fn extend_input(&self, out: &mut Vec<f32>) {
+        out.extend_from_slice(&self.image);
+        if let Some(d) = &self.depth {
+            out.extend_from_slice(&d.values);
+        }
     }
 
     /// Planes in [`Sample::input`]: 3 (RGB) or 4 (RGB-D).

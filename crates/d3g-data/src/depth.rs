@@ -190,19 +190,27 @@ pub fn load_file(path: &Path, unit: DepthUnit) -> Result<Array2<f32>> {
                     path: path.to_path_buf(),
                     source,
                 })?;
-            if img.color().channel_count() != 1 {
-                return Err(bad(format!(
-                    "a depth PNG has one channel, this one is {:?}",
-                    img.color()
-                )));
-            }
-            let gray = img.into_luma16();
-            let (w, h) = gray.dimensions();
-            Array2::from_shape_vec(
-                (h as usize, w as usize),
-                gray.pixels().map(|p| f32::from(p.0[0])).collect(),
-            )
-            .map_err(|e| bad(e.to_string()))?
+            // The stored values themselves: `into_luma16` would rescale 8-bit values by 257.
+            let (w, h, values): (u32, u32, Vec<f32>) = match img {
+                image::DynamicImage::ImageLuma16(g) => (
+                    g.width(),
+                    g.height(),
+                    g.pixels().map(|p| f32::from(p.0[0])).collect(),
+                ),
+                image::DynamicImage::ImageLuma8(g) => (
+                    g.width(),
+                    g.height(),
+                    g.pixels().map(|p| f32::from(p.0[0])).collect(),
+                ),
+                other => {
+                    return Err(bad(format!(
+                        "a depth PNG has one 8- or 16-bit channel, this one is {:?}",
+                        other.color()
+                    )))
+                }
+            };
+            Array2::from_shape_vec((h as usize, w as usize), values)
+                .map_err(|e| bad(e.to_string()))?
         }
         "npy" => {
             let open = || std::fs::File::open(path).map_err(|e| DataError::io(path, e));
@@ -278,6 +286,35 @@ mod tests {
                 12.0, 12.0, 13.0, 13.0, 12.0, 12.0, 13.0, 13.0, 22.0, 22.0, 23.0, 23.0, 22.0, 22.0,
                 23.0, 23.0
             ]
+        );
+    }
+
+    #[test]
+    fn png_depth_keeps_its_stored_values_in_8_and_16_bits() {
+        let dir = tempfile::tempdir().unwrap();
+        let p16 = dir.path().join("d16.png");
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(2, 1, vec![1000u16, 0])
+            .unwrap()
+            .save(&p16)
+            .unwrap();
+        let p8 = dir.path().join("d8.png");
+        image::GrayImage::from_raw(2, 1, vec![200u8, 0])
+            .unwrap()
+            .save(&p8)
+            .unwrap();
+        // Millimetres to centimetres; 0 stays missing.
+        let d16 = load_file(&p16, DepthUnit::default_for(&p16)).unwrap();
+        assert_eq!(d16.iter().copied().collect::<Vec<_>>(), vec![100.0, 0.0]);
+        let d8 = load_file(&p8, DepthUnit::Centimetres).unwrap();
+        assert_eq!(d8.iter().copied().collect::<Vec<_>>(), vec![200.0, 0.0]);
+        let rgb = dir.path().join("rgb.png");
+        image::RgbImage::new(2, 1).save(&rgb).unwrap();
+        let err = load_file(&rgb, DepthUnit::Millimetres)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("rgb.png") && err.contains("one 8- or 16-bit channel"),
+            "{err}"
         );
     }
 

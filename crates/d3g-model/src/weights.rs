@@ -189,8 +189,11 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
         match file.get(key) {
             None => report.missing.push(key.clone()),
             Some(t) if t.dims() != var.dims() => {
-                let widen = opts.widen_input_planes.iter().any(|k| k == key);
-                if let Some(wide) = widen.then(|| widened(t, var.dims())).transpose()?.flatten() {
+                let wide = match opts.widen_input_planes.iter().any(|k| k == key) {
+                    true => widened(t, var.dims())?,
+                    false => None,
+                };
+                if let Some(wide) = wide {
                     report.widened.push(key.clone());
                     to_set.push((key.clone(), var.clone(), wide));
                 } else if starts_with_any(key, &opts.reinit_prefixes) {

@@ -80,15 +80,15 @@ pub fn collate(samples: &[Sample], size: usize, device: &Device) -> anyhow::Resu
     let mut pixels = Vec::with_capacity(samples.len() * channels * size * size);
     let mut targets = Vec::with_capacity(samples.len());
     for s in samples {
-        let input = s.input();
-        if s.input_channels() != channels || input.len() != channels * size * size {
+        let before = pixels.len();
+        s.extend_input(&mut pixels);
+        let len = pixels.len() - before;
+        if s.input_channels() != channels || len != channels * size * size {
             anyhow::bail!(
-                "sample {}: input has {} values, expected {channels}×{size}×{size}",
-                s.id,
-                input.len()
+                "sample {}: input has {len} values, expected {channels}×{size}×{size}",
+                s.id
             );
         }
-        pixels.extend_from_slice(&input);
         targets.push(target(s, size, device)?);
     }
     let images = Tensor::from_vec(pixels, (samples.len(), channels, size, size), device)?;
