@@ -56,7 +56,8 @@ impl FromStr for Protocol {
 pub struct EvalConfig {
     /// Which definition of the metrics to apply.
     pub protocol: Protocol,
-    /// OR/OP/IA keep predictions with score **>** this (reference `GRAPH_THRESH`: 0.5).
+    /// OR/OP/IA keep predictions with score **>** this (reference `GRAPH_THRESH`: 0.5). The
+    /// class confusion ([`crate::confusion`]) uses the same predictions.
     pub score_thresh: f64,
     /// Replace every label by 0 before scoring (the paper's real test set).
     pub classless: bool,

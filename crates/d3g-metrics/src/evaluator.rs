@@ -8,12 +8,15 @@
 //!   image under `d3g`; every predicted triplet, or `rel_top_k`, under `clean`);
 //! * R@K, OR, OP, IA and the counts: running sums (constant memory);
 //! * relation quality: the score and GT edge of each ordered pair of predictions matched to
-//!   GT objects, and the ranked candidates of the oracle graph (as for AP_rel).
+//!   GT objects, and the ranked candidates of the oracle graph (as for AP_rel);
+//! * class confusion: one count per (GT label, predicted label) pair seen and one per GT
+//!   label (constant in the number of images).
 
 use std::collections::{BTreeMap, HashMap};
 
 use crate::coco::{self, CocoThresholds};
 use crate::config::{EvalConfig, Protocol};
+use crate::confusion::ConfusionCounts;
 use crate::error::MetricsError;
 use crate::record::ImageRecord;
 use crate::relation::{self, Candidate, MatchMode, Side, Triplet};
@@ -66,6 +69,7 @@ struct Bucket {
     one_way: u64,
     one_way_correct: u64,
     oracle_rel: Vec<Entry>,
+    confusion: ConfusionCounts,
 }
 
 impl Bucket {
@@ -90,6 +94,7 @@ impl Bucket {
         self.one_way += o.one_way;
         self.one_way_correct += o.one_way_correct;
         self.oracle_rel.extend(o.oracle_rel);
+        self.confusion.merge(&o.confusion);
     }
 }
 
@@ -341,6 +346,16 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord, img: u32
         img,
     ));
 
+    // Class confusion: labels ignored by the matching, counted afterwards.
+    b.confusion.add_image(
+        &gt.boxes,
+        gt_labels,
+        &pred.boxes,
+        pred_labels,
+        &pred.scores,
+        cfg.score_thresh,
+    );
+
     let vimg = VmrnImage {
         gt_boxes: &gt.boxes,
         gt_labels,
@@ -515,5 +530,6 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
         matched_pairs: edges.pairs,
         matched_edges: edges.edges,
         direction_pairs: b.one_way,
+        confusion: b.confusion.summary(),
     }
 }

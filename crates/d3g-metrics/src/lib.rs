@@ -3,7 +3,9 @@
 //! (COCO mAP, PascalVOC mAP@0.5), relationships (AP_rel, phrase AP, R@50) and the VMRN
 //! metrics (OR, OP, IA), per subset and overall; and the relation quality on matched
 //! detections (edge AP / AUC / P / R / F1, direction accuracy, oracle AP_rel, see
-//! [`relation_quality`]), which tells the relation head's errors from the detector's.
+//! [`relation_quality`]), which tells the relation head's errors from the detector's; and
+//! the class confusion of localised objects ([`confusion`]), which tells a detector that
+//! names objects wrong from one that misses them.
 //!
 //! Two protocols ([`Protocol`]): `d3g` reproduces the released reference evaluation number
 //! for number, quirks included; `clean` fixes its defects. docs/metrics.md lists every
@@ -45,6 +47,7 @@
 pub mod boxes;
 pub mod coco;
 mod config;
+pub mod confusion;
 mod error;
 mod evaluator;
 mod jsonl;
@@ -56,6 +59,7 @@ pub mod vmrn;
 pub mod voc;
 
 pub use config::{EvalConfig, Protocol};
+pub use confusion::ClassConfusion;
 pub use error::{FieldError, MetricsError};
 pub use evaluator::Evaluator;
 pub use jsonl::{evaluate_jsonl, evaluate_reader};

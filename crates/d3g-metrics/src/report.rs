@@ -3,14 +3,18 @@
 //!
 //! All values are fractions in [0, 1]; `None` (JSON `null`) marks a metric that is
 //! undefined for the group, with the reason in `notes` (for the relation-quality metrics,
-//! `edge_*`, `direction_accuracy` and `oracle_ap_rel`, the reason is a zero sample count,
-//! reported next to them).
+//! `edge_*`, `direction_accuracy` and `oracle_ap_rel`, and for the `accuracy` of the class
+//! confusion, the reason is a zero sample count, reported next to them).
 
 use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
 use crate::config::{EvalConfig, Protocol};
+use crate::confusion::ClassConfusion;
+
+/// How many confusions [`Report::to_table`] lists per group.
+const TOP_CONFUSIONS: usize = 5;
 
 /// The result of one evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -115,6 +119,11 @@ pub struct GroupReport {
     /// `direction_accuracy`).
     #[serde(default)]
     pub direction_pairs: u64,
+    /// Class confusion of the localised objects: predictions with score > `score_thresh`
+    /// matched to GT objects by IoU > 0.5 alone, labels ignored, counted by GT label and
+    /// predicted label. See [`crate::confusion`]. Empty in reports written without it.
+    #[serde(default)]
+    pub confusion: ClassConfusion,
 }
 
 /// Detection AP of one class.
@@ -173,7 +182,8 @@ impl Report {
 
     /// A plain-text table: one row per subset and one for all images; values in percent,
     /// `-` where undefined; then the settings, the relation-quality table (one row per
-    /// metric, one column per group) and any notes.
+    /// metric, one column per group), the class confusion of each group (label accuracy of
+    /// the localised objects and the most frequent confusions) and any notes.
     pub fn to_table(&self) -> String {
         let k = self.config.recall_k;
         let header = [
@@ -260,10 +270,52 @@ impl Report {
         );
         out.push('\n');
         out.push_str(&self.relation_quality_table());
+        out.push('\n');
+        out.push_str(&self.confusion_section());
         for g in self.subsets.iter().chain(std::iter::once(&self.overall)) {
             for n in &g.notes {
                 let _ = writeln!(out, "note ({}): {n}", g.name);
             }
+        }
+        out
+    }
+
+    /// The class-confusion section of [`Report::to_table`]: a header line, then per group
+    /// (subsets, then overall) its label accuracy with the counts, and its most frequent
+    /// confusions. The lines are indented, so that only the main table has a line starting
+    /// with a group name.
+    fn confusion_section(&self) -> String {
+        let mut out = format!(
+            "class confusion: predictions with score > {} matched to GT objects by IoU > {} \
+             alone (labels ignored, one-to-one by score)\n",
+            self.config.score_thresh,
+            crate::relation_quality::MATCH_IOU,
+        );
+        for g in self.subsets.iter().chain(std::iter::once(&self.overall)) {
+            let c = &g.confusion;
+            let accuracy = c
+                .accuracy
+                .map_or("-".to_string(), |v| format!("{:.2} %", 100.0 * v));
+            let _ = writeln!(
+                out,
+                "  {}: label accuracy of localised objects: {accuracy} (matched {}, missed {})",
+                g.name,
+                c.matched,
+                c.missed_total(),
+            );
+            let top = c.top_confusions(TOP_CONFUSIONS);
+            let listed = if top.is_empty() {
+                "none".to_string()
+            } else {
+                top.iter()
+                    .map(|(gt, pred, n)| format!("{gt} as {pred}: {n}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            let _ = writeln!(
+                out,
+                "    top confusions (GT label as predicted label: count): {listed}"
+            );
         }
         out
     }

@@ -25,6 +25,7 @@ fn head_cfg(f: usize, s: usize, layers: usize) -> GraphHeadConfig {
         edge_init: EdgeInit::Concat,
         layer_norm: true,
         dropout: 0.0,
+        pair_features: Default::default(),
     }
 }
 

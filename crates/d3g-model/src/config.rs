@@ -11,7 +11,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::backbone::{BackboneConfig, BackboneKind};
-use crate::graph_head::{EdgeInit, GraphHeadConfig};
+use crate::graph_head::{EdgeInit, GraphHeadConfig, PairFeatures};
 use crate::{ModelError, Result};
 
 /// How the decoder's object queries are formed.
@@ -260,11 +260,21 @@ impl D3gConfig {
     }
 
     /// The default CPU training model: [`DetrConfig::cpu_small`] plus a graph head with
-    /// F=128, S=2, L=2, concat edges.
+    /// F=128, S=2, L=2, concat edges and the box pair features
+    /// ([`PairFeatures::Boxes`]; the paper's head has none).
     pub fn cpu_small() -> Self {
         let detr = DetrConfig::cpu_small();
-        let graph = Self::graph_for(&detr, 128, 2, 2);
+        let mut graph = Self::graph_for(&detr, 128, 2, 2);
+        graph.pair_features = PairFeatures::Boxes;
         Self { detr, graph }
+    }
+
+    /// [`D3gConfig::cpu_small`] with depth as the fourth input plane and depth in the pair
+    /// features too ([`PairFeatures::BoxesDepth`]).
+    pub fn cpu_small_rgbd() -> Self {
+        let mut cfg = Self::cpu_small().with_input_channels(4);
+        cfg.graph.pair_features = PairFeatures::BoxesDepth;
+        cfg
     }
 
     /// [`D3gConfig::detr_r50`] with an RGB-D stem (depth as the fourth input plane); every
@@ -311,6 +321,7 @@ impl D3gConfig {
             edge_init: EdgeInit::Concat,
             layer_norm: true,
             dropout: 0.0,
+            pair_features: PairFeatures::None,
         }
     }
 
@@ -324,6 +335,15 @@ impl D3gConfig {
                 format!(
                     "must equal detr.hidden_dim {} (the head reads decoder outputs), got {}",
                     self.detr.hidden_dim, self.graph.in_dim
+                ),
+            ));
+        }
+        if self.graph.pair_features.uses_depth() && self.input_channels() < 4 {
+            return Err(bad(
+                "graph.pair_features",
+                format!(
+                    "boxes_depth reads the depth plane, but the model has {} input channels (RGB-D has 4)",
+                    self.input_channels()
                 ),
             ));
         }

@@ -15,7 +15,7 @@ use candle_nn::VarBuilder;
 
 use crate::config::D3gConfig;
 use crate::detr::{Detr, DetrOutput};
-use crate::graph_head::{blocked_by_logits, GraphHead};
+use crate::graph_head::{blocked_by_logits, GraphHead, PairInputs};
 use crate::{ops, ModelError, Result};
 
 /// What [`D3g::forward`] returns.
@@ -58,15 +58,37 @@ impl D3g {
         &self.detr
     }
 
-    /// Runs the model on normalized images `(B, 3, S, S)`.
+    /// Runs the model on normalized images `(B, C, S, S)` (C = 3, or 4 with the depth plane
+    /// last).
     pub fn forward(&self, images: &Tensor, with_graph: bool, train: bool) -> Result<D3gOutput> {
         let detr = self.detr.forward(images, train)?;
         let graph_logits = if with_graph {
-            Some(self.graph_embed.forward(&detr.hs, train)?)
+            Some(self.graph_logits(images, &detr, train)?)
         } else {
             None
         };
         Ok(D3gOutput { detr, graph_logits })
+    }
+
+    fn graph_logits(&self, images: &Tensor, detr: &DetrOutput, train: bool) -> Result<Tensor> {
+        let kind = self.config.graph.pair_features;
+        if kind.dim() == 0 {
+            return self.graph_embed.forward(&detr.hs, train);
+        }
+        // Every decoder layer's boxes, first to last, as the head's deep supervision sees them.
+        let mut layers: Vec<&Tensor> = detr.aux_outputs.iter().map(|(_, b)| b).collect();
+        layers.push(&detr.pred_boxes);
+        let boxes = Tensor::stack(&layers, 0)?;
+        let depth = match kind.uses_depth() {
+            true => Some(images.narrow(1, 3, 1)?.squeeze(1)?),
+            false => None,
+        };
+        let pairs = PairInputs {
+            boxes: &boxes,
+            depth: depth.as_ref(),
+        };
+        self.graph_embed
+            .forward_with_pairs(&detr.hs, Some(&pairs), train)
     }
 }
 

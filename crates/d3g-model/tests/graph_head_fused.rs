@@ -146,6 +146,7 @@ fn fused_edge_stream_matches_the_unfused_layer() -> Result<()> {
                 edge_init: EdgeInit::Concat,
                 layer_norm,
                 dropout: 0.0,
+                pair_features: Default::default(),
             };
             let vm = VarMap::new();
             let layer = GraphTransformerLayer::new(

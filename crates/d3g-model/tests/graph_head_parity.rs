@@ -321,6 +321,7 @@ fn cfg(edge_init: EdgeInit, layers: usize) -> GraphHeadConfig {
         edge_init,
         layer_norm: true,
         dropout: 0.0,
+        pair_features: Default::default(),
     }
 }
 

@@ -89,6 +89,7 @@ fn graph_layer_forward_and_gradients_agree_on_every_path() -> Result<()> {
         edge_init: EdgeInit::Concat,
         layer_norm: true,
         dropout: 0.0,
+        pair_features: Default::default(),
     };
     let vm = VarMap::new();
     let layer =

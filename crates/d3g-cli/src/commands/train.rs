@@ -1,4 +1,5 @@
-//! `d3g train`: with no arguments, the default CPU run (synthetic data, `cpu_small`);
+//! `d3g train`: with no arguments, the default CPU run (synthetic data,
+//! [`DEFAULT_PRESET`](crate::train::config::DEFAULT_PRESET));
 //! `--config`, `--preset` and the flags train any preset on any manifest; `--resume`
 //! continues a run bit for bit.
 
@@ -16,8 +17,8 @@ pub struct Args {
     /// TOML file with any subset of the training configuration (see config.json of a run).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Model preset: cpu_small (default), tiny (tests), detr_r50 (the paper's model); each
-    /// also as <name>_rgbd, with the view's depth as a fourth input plane.
+    /// Model preset: cpu_small, tiny (tests), detr_r50 (the paper's model); each also as
+    /// <name>_rgbd, with the view's depth as a fourth input plane [default: cpu_small_rgbd].
     #[arg(long)]
     pub preset: Option<String>,
     /// Manifest to train on (default: synthetic data generated into $D3G_CACHE).
@@ -82,7 +83,11 @@ impl Args {
                     .with_context(|| format!("reading {}", path.display()))?;
                 TrainConfig::from_toml(self.preset.as_deref(), &text, path)?
             }
-            None => TrainConfig::preset(self.preset.as_deref().unwrap_or("cpu_small"))?,
+            None => TrainConfig::preset(
+                self.preset
+                    .as_deref()
+                    .unwrap_or(train::config::DEFAULT_PRESET),
+            )?,
         };
         if let Some(v) = &self.data {
             cfg.data = Some(v.clone());

@@ -9,7 +9,13 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use d3g_loss::LossConfig;
 use d3g_model::config::D3gConfig;
+use d3g_model::graph_head::PairFeatures;
 use serde::{Deserialize, Serialize};
+
+/// The preset of `d3g train` without `--preset`: the CPU model on RGB-D input, depth in the
+/// graph head's pair features too (it measured better than RGB alone on detection and on
+/// relations; docs/benchmarks.md, "Default run").
+pub const DEFAULT_PRESET: &str = "cpu_small_rgbd";
 
 /// Parameters of the synthetic data generated when no manifest is given.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -142,9 +148,20 @@ impl TrainConfig {
                 bail!("unknown preset {name:?}");
             }
             let cfg = Self::preset(rgb)?;
+            let model = match rgb {
+                // The paper's model keeps the paper's head; the CPU presets read depth in
+                // the graph head's pair features as well.
+                "detr_r50" => D3gConfig::detr_r50_rgbd(),
+                "cpu_small" => D3gConfig::cpu_small_rgbd(),
+                _ => {
+                    let mut model = cfg.model.with_input_channels(4);
+                    model.graph.pair_features = PairFeatures::BoxesDepth;
+                    model
+                }
+            };
             return Ok(Self {
                 preset: name.to_string(),
-                model: cfg.model.with_input_channels(4),
+                model,
                 ..cfg
             });
         }
@@ -200,7 +217,7 @@ impl TrainConfig {
             (None, Some(other)) => {
                 bail!("{}: preset must be a string, got {other}", source.display())
             }
-            (None, None) => "cpu_small".to_string(),
+            (None, None) => DEFAULT_PRESET.to_string(),
         };
         let defaults =
             Self::preset(&name).with_context(|| format!("{}: bad preset", source.display()))?;
@@ -294,6 +311,26 @@ mod tests {
         }
         let err = TrainConfig::preset("huge").unwrap_err().to_string();
         assert!(err.contains("huge"), "{err}");
+    }
+
+    #[test]
+    fn rgbd_presets_read_depth_in_the_pair_features_except_the_papers() {
+        let pairs = |name: &str| TrainConfig::preset(name).unwrap().model.graph.pair_features;
+        assert_eq!(pairs("cpu_small"), PairFeatures::Boxes);
+        assert_eq!(pairs("cpu_small_rgbd"), PairFeatures::BoxesDepth);
+        assert_eq!(pairs("tiny"), PairFeatures::None);
+        assert_eq!(pairs("tiny_rgbd"), PairFeatures::BoxesDepth);
+        assert_eq!(pairs("detr_r50"), PairFeatures::None);
+        assert_eq!(pairs("detr_r50_rgbd"), PairFeatures::None);
+        for name in ["cpu_small_rgbd", "tiny_rgbd", "detr_r50_rgbd"] {
+            let cfg = TrainConfig::preset(name).unwrap();
+            assert_eq!(cfg.model.input_channels(), 4, "{name}");
+            cfg.validate().unwrap();
+        }
+        assert_eq!(
+            TrainConfig::preset("detr_r50_rgbd").unwrap().model.graph,
+            D3gConfig::detr_r50().graph
+        );
     }
 
     #[test]

@@ -12,6 +12,11 @@
 //! - `L` [`GraphTransformerLayer`]s (see [`layer`]), LayerNorm, residuals;
 //! - `edge_cls`: DETR's 3-layer MLP F → F/2 → F/2 → 1 on the final edge features.
 //!
+//! - optionally ([`GraphHeadConfig::pair_features`], off in the paper's presets) hand-made
+//!   geometry of each ordered pair of boxes ([`pair_geometry`]) through a 2-layer MLP
+//!   `pair_embed` (P → F → F, output layer zero-initialised so the head starts as the
+//!   paper's) added to the initial edge features.
+//!
 //! The head runs on every decoder layer's output at once (deep supervision): `hs`
 //! `(L, B, N, F0)` → raw logits `(L, B, N, N)` where `logit[i][j]` scores "query i lies on
 //! query j" (reference orientation). [`blocked_by_logits`] is the single place that turns it
@@ -22,15 +27,17 @@
 
 pub mod fused;
 pub mod layer;
+pub mod pair_geometry;
 pub mod parity;
 
 use candle_core::{Module, Tensor};
-use candle_nn::VarBuilder;
+use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 use crate::mlp::{linear_with, Linear};
 pub use layer::{GraphTransformerLayer, MultiHeadAttentionLayer};
+pub use pair_geometry::{PairFeatures, PairInputs};
 
 /// How the initial edge features are built from the two edge projections.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -94,6 +101,10 @@ pub struct GraphHeadConfig {
     pub layer_norm: bool,
     /// Dropout probability inside the layers (training only).
     pub dropout: f32,
+    /// Pair geometry added to the initial edge features ([`pair_geometry`]); `none` (the
+    /// default, and the paper's head) adds no parameter.
+    #[serde(default)]
+    pub pair_features: PairFeatures,
 }
 
 fn config_error(field: &str, reason: String) -> ModelError {
@@ -115,6 +126,7 @@ impl GraphHeadConfig {
             edge_init: EdgeInit::Concat,
             layer_norm: true,
             dropout: 0.0,
+            pair_features: PairFeatures::None,
         }
     }
 
@@ -188,6 +200,7 @@ pub struct GraphHead {
     proj_node_input: Linear,
     graph_transformer_layers: Vec<GraphTransformerLayer>,
     edge_cls: [Linear; 3],
+    pair_embed: Option<[Linear; 2]>,
     cfg: GraphHeadConfig,
 }
 
@@ -202,6 +215,20 @@ impl GraphHead {
             .map(|l| GraphTransformerLayer::new(cfg, vb.pp("graph_transformer_layers").pp(l)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         let cls = vb.pp("edge_cls").pp("layers");
+        let pair_embed = match cfg.pair_features.dim() {
+            0 => None,
+            p => {
+                let vb = vb.pp("pair_embed").pp("layers");
+                let out = vb.pp(1);
+                Some([
+                    linear_with(p, f, true, vb.pp(0))?,
+                    Linear::new(
+                        out.get_with_hints((f, f), "weight", Init::Const(0.0))?,
+                        Some(out.get_with_hints(f, "bias", Init::Const(0.0))?),
+                    ),
+                ])
+            }
+        };
         Ok(Self {
             proj_e1: linear_with(f0, fe, true, vb.pp("proj_e1"))?,
             proj_e2: linear_with(f0, fe, true, vb.pp("proj_e2"))?,
@@ -212,6 +239,7 @@ impl GraphHead {
                 linear_with(f / 2, f / 2, true, cls.pp(1))?,
                 linear_with(f / 2, 1, true, cls.pp(2))?,
             ],
+            pair_embed,
             cfg: cfg.clone(),
         })
     }
@@ -242,7 +270,19 @@ impl GraphHead {
 
     /// `hs: (L, B, N, F0)` (every decoder layer's output) → raw edge logits `(L, B, N, N)`,
     /// reference orientation (`[i][j]`: query i lies on query j). Dropout only when `train`.
+    /// For a head without pair features; see [`GraphHead::forward_with_pairs`].
     pub fn forward(&self, hs: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_with_pairs(hs, None, train)
+    }
+
+    /// [`GraphHead::forward`] with what the pair features are computed from; `pairs` is
+    /// required when the head has pair features and ignored otherwise.
+    pub fn forward_with_pairs(
+        &self,
+        hs: &Tensor,
+        pairs: Option<&PairInputs>,
+        train: bool,
+    ) -> Result<Tensor> {
         let dims = hs.dims();
         let [l, b, n, f0] = *dims else {
             return Err(ModelError::Input {
@@ -265,6 +305,28 @@ impl GraphHead {
         }
         let x = hs.reshape((l * b, n, f0))?;
         let mut e = self.edge_features(&x)?;
+        if let Some([first, second]) = &self.pair_embed {
+            let Some(pairs) = pairs else {
+                return Err(ModelError::Input {
+                    what: "pair features".into(),
+                    reason: format!(
+                        "the head was configured with pair_features = {:?} but got no boxes",
+                        self.cfg.pair_features
+                    ),
+                });
+            };
+            let got = pairs.boxes.dims();
+            if got.len() != 4 || got[..3] != [l, b, n] {
+                return Err(ModelError::Input {
+                    what: "pair boxes".into(),
+                    reason: format!("expected ({l}, {b}, {n}, 4), got shape {got:?}"),
+                });
+            }
+            let g = pair_geometry::pair_features(self.cfg.pair_features, pairs, hs.device())?
+                .to_dtype(e.dtype())?;
+            let g = second.forward(&first.forward_relu(&g)?)?;
+            e = (e + g)?;
+        }
         let mut h = self.proj_node_input.forward(&x)?;
         for layer in &self.graph_transformer_layers {
             (h, e) = layer.forward(&h, &e, train)?;
@@ -371,6 +433,13 @@ mod tests {
         let json = serde_json::to_string(&cfg).unwrap();
         assert!(json.contains("\"edge_init\":\"diff\""), "{json}");
         assert_eq!(serde_json::from_str::<GraphHeadConfig>(&json).unwrap(), cfg);
+        // A config written before pair features existed reads as the paper's head.
+        assert!(json.contains(",\"pair_features\":\"none\""), "{json}");
+        let old = json.replace(",\"pair_features\":\"none\"", "");
+        assert_eq!(serde_json::from_str::<GraphHeadConfig>(&old).unwrap(), cfg);
+        let depth = json.replace("\"none\"", "\"boxes_depth\"");
+        let parsed: GraphHeadConfig = serde_json::from_str(&depth).unwrap();
+        assert_eq!(parsed.pair_features, PairFeatures::BoxesDepth);
         assert_eq!("mul".parse::<EdgeInit>().unwrap(), EdgeInit::Mul);
         assert!("div".parse::<EdgeInit>().is_err());
     }
@@ -426,6 +495,84 @@ mod tests {
         }
         expected.sort();
         assert_eq!(names, expected);
+        Ok(())
+    }
+
+    #[test]
+    fn pair_features_add_only_pair_embed_and_start_as_the_paper_head() -> Result<()> {
+        let dev = Device::Cpu;
+        let plain_cfg = GraphHeadConfig {
+            num_layers: 1,
+            ..GraphHeadConfig::cpu_small(16)
+        };
+        let pair_cfg = GraphHeadConfig {
+            pair_features: PairFeatures::Boxes,
+            ..plain_cfg.clone()
+        };
+        let (plain_vm, pair_vm) = (VarMap::new(), VarMap::new());
+        let plain = GraphHead::new(&plain_cfg, VarBuilder::from_varmap(&plain_vm, DType::F32, &dev))?;
+        let paired = GraphHead::new(&pair_cfg, VarBuilder::from_varmap(&pair_vm, DType::F32, &dev))?;
+        let plain_names: Vec<String> = plain_vm.data().lock().unwrap().keys().cloned().collect();
+        let mut extra: Vec<(String, Vec<usize>)> = pair_vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(k, _)| !plain_names.contains(k))
+            .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+            .collect();
+        extra.sort();
+        let p = pair_geometry::BOX_FEATURES;
+        assert_eq!(
+            extra,
+            vec![
+                ("pair_embed.layers.0.bias".to_string(), vec![128]),
+                ("pair_embed.layers.0.weight".to_string(), vec![128, p]),
+                ("pair_embed.layers.1.bias".to_string(), vec![128]),
+                ("pair_embed.layers.1.weight".to_string(), vec![128, 128]),
+            ]
+        );
+        // Same shared weights: the zero-initialised output layer makes the logits identical.
+        for (k, v) in plain_vm.data().lock().unwrap().iter() {
+            pair_vm.data().lock().unwrap()[k].set(v.as_tensor())?;
+        }
+        let hs = Tensor::randn(0f32, 1.0, (2, 1, 3, 16), &dev)?;
+        let boxes = Tensor::rand(0.2f32, 0.6, (2, 1, 3, 4), &dev)?;
+        let pairs = PairInputs {
+            boxes: &boxes,
+            depth: None,
+        };
+        let a = plain.forward(&hs, false)?;
+        let b = paired.forward_with_pairs(&hs, Some(&pairs), false)?;
+        let diff = (a - &b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert_eq!(diff, 0.0);
+        // Missing or misshapen boxes are errors naming what is wrong.
+        let err = paired.forward(&hs, false).unwrap_err().to_string();
+        assert!(err.contains("pair_features"), "{err}");
+        let short = boxes.narrow(0, 0, 1)?;
+        let err = paired
+            .forward_with_pairs(
+                &hs,
+                Some(&PairInputs {
+                    boxes: &short,
+                    depth: None,
+                }),
+                false,
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("pair boxes"), "{err}");
+        // The features reach the logits once the output layer is trained: a gradient step
+        // on pair_embed changes them.
+        let loss = b.sqr()?.sum_all()?;
+        let grads = loss.backward()?;
+        let w = pair_vm.data().lock().unwrap()["pair_embed.layers.1.weight"].clone();
+        let g = grads.get(w.as_tensor()).expect("pair_embed gets a gradient");
+        assert!(g.abs()?.max_all()?.to_scalar::<f32>()? > 0.0);
+        w.set(&(w.as_tensor() - (g * 10.0)?)?)?;
+        let c = paired.forward_with_pairs(&hs, Some(&pairs), false)?;
+        let moved = (c - &b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(moved > 0.0);
         Ok(())
     }
 

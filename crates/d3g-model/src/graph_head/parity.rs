@@ -115,6 +115,7 @@ pub fn infer_config(
         edge_init,
         layer_norm,
         dropout: 0.0,
+        pair_features: Default::default(),
     };
     cfg.validate()?;
     Ok(cfg)
