@@ -163,12 +163,18 @@ fn unreadable_image_is_named() {
     assert_eq!(dot.matches("->").count(), pred.edges.len());
 }
 
-/// The demo checkpoint of `fixtures/demo/` (f16, converted on load) reproduces the
-/// prediction stored beside it, and `d3g plan` runs on it.
+/// The demo view of `fixtures/demo/`: image, depth (`.npz`, cm) and stored prediction.
+const DEMO_VIEW: &str = "scene3010_0";
+
+/// The demo checkpoint of `fixtures/demo/` (RGB-D, f16, converted on load) reproduces the
+/// prediction stored beside it, that prediction has dependency edges, and `d3g plan` finds a
+/// removal sequence for a blocked object.
 #[test]
 fn demo_checkpoint_reproduces_its_stored_prediction() {
     let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/demo");
-    let stored = d3g_cli::predict::PredictionFile::load(&demo.join("scene561_0.json")).unwrap();
+    let file = |ext: &str| demo.join(format!("{DEMO_VIEW}.{ext}"));
+    let stored = d3g_cli::predict::PredictionFile::load(&file("json")).unwrap();
+    assert!(!stored.edges.is_empty(), "the demo shows dependency edges");
     let dir = tempfile::tempdir().unwrap();
     let thresh = stored.score_thresh.to_string();
     let out = d3g(&[
@@ -179,15 +185,19 @@ fn demo_checkpoint_reproduces_its_stored_prediction() {
         dir.path().to_str().unwrap(),
         "--score-thresh",
         &thresh,
-        demo.join("scene561_0.png").to_str().unwrap(),
+        "--depth",
+        file("npz").to_str().unwrap(),
+        "--depth-unit",
+        "cm",
+        file("png").to_str().unwrap(),
     ]);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let fresh =
-        d3g_cli::predict::PredictionFile::load(&dir.path().join("scene561_0.json")).unwrap();
+    let fresh = d3g_cli::predict::PredictionFile::load(&dir.path().join(format!("{DEMO_VIEW}.json")))
+        .unwrap();
     assert_eq!(fresh.objects.len(), stored.objects.len());
     assert!(
         !fresh.objects.is_empty(),
@@ -210,12 +220,19 @@ fn demo_checkpoint_reproduces_its_stored_prediction() {
             );
         }
     }
+    assert_eq!(fresh.edges.len(), stored.edges.len());
+    for (a, b) in fresh.edges.iter().zip(&stored.edges) {
+        assert_eq!((a.blocked, a.blocker), (b.blocked, b.blocker));
+        assert!((a.prob - b.prob).abs() < 1e-3, "{} vs {}", a.prob, b.prob);
+    }
+    // The blocked object: its removal sequence is its blockers.
+    let target = stored.edges[0].blocked;
     let out = d3g(&[
         "plan",
         "--prediction",
-        demo.join("scene561_0.json").to_str().unwrap(),
+        file("json").to_str().unwrap(),
         "--target",
-        "0",
+        &target.to_string(),
         "--json",
     ]);
     assert!(
@@ -224,5 +241,24 @@ fn demo_checkpoint_reproduces_its_stored_prediction() {
         String::from_utf8_lossy(&out.stderr)
     );
     let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(plan["target"]["target"], 0);
+    assert_eq!(plan["target"]["target"], target);
+    let removals = plan["target"]["removals"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no removal list in {plan}"));
+    assert!(!removals.is_empty(), "{plan}");
+    // Without its depth file the RGB-D demo refuses to run.
+    let out = d3g(&[
+        "predict",
+        "--checkpoint",
+        demo.join("d3g-demo.safetensors").to_str().unwrap(),
+        "--out-dir",
+        dir.path().to_str().unwrap(),
+        file("png").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("depth"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
