@@ -28,18 +28,29 @@ use d3g_model::d3g::D3g;
 use d3g_model::weights::{self, LoadOptions};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
-/// Writes a file through `write(tmp_path)`, fsyncs it, then renames it onto `path`.
+/// Writes a file through `write(tmp_path)`, fsyncs it, then renames it onto `path`. On any
+/// error the temporary file is removed and `path` keeps its old content.
 pub fn write_atomic_with(
     path: &Path,
     write: impl FnOnce(&Path) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     let tmp = tmp_path(path);
-    write(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .with_context(|| format!("syncing {}", tmp.display()))?;
-    fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    let result = write(&tmp)
+        .with_context(|| format!("writing {}", tmp.display()))
+        .and_then(|()| {
+            File::open(&tmp)
+                .and_then(|f| f.sync_all())
+                .with_context(|| format!("syncing {}", tmp.display()))
+        })
+        .and_then(|()| {
+            fs::rename(&tmp, path)
+                .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+        });
+    if result.is_err() {
+        // Whatever `write` left at the temporary path is incomplete: remove it.
+        let _ = fs::remove_file(&tmp);
+    }
+    result?;
     sync_parent(path);
     Ok(())
 }
@@ -66,7 +77,8 @@ pub fn read_json<T: DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
-fn tmp_path(path: &Path) -> PathBuf {
+/// The temporary file that the atomic writes above go through: `path` + `.tmp`.
+pub fn tmp_path(path: &Path) -> PathBuf {
     let mut name = path
         .file_name()
         .map(|n| n.to_os_string())
@@ -80,6 +92,114 @@ fn sync_parent(path: &Path) {
         // Directory fsync makes the rename durable; not every platform allows it.
         let _ = File::open(parent).and_then(|d| d.sync_all());
     }
+}
+
+/// Where `path` lands on the file system: its canonical form where it exists; otherwise its
+/// nearest existing ancestor, canonicalised, with the remaining components appended. Two
+/// spellings of one file (relative, absolute, through `..` or a symbolic link) resolve
+/// alike, also for a file that is yet to be written.
+pub fn resolved_path(path: &Path) -> PathBuf {
+    if let Ok(canonical) = fs::canonicalize(path) {
+        return canonical;
+    }
+    let absolute = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        match std::env::current_dir() {
+            Ok(cwd) => cwd.join(path),
+            Err(_) => return path.to_path_buf(),
+        }
+    };
+    let mut rest = Vec::new();
+    let mut current = absolute.as_path();
+    loop {
+        if let Ok(canonical) = fs::canonicalize(current) {
+            return rest.iter().rev().fold(canonical, |p, name| p.join(name));
+        }
+        match (current.parent(), current.file_name()) {
+            (Some(parent), Some(name)) => {
+                rest.push(name.to_os_string());
+                current = parent;
+            }
+            _ => return absolute,
+        }
+    }
+}
+
+/// A file a command reads or writes, with what it is for error messages (for example
+/// `"--json report"`, `"model card"`).
+#[derive(Debug, Clone)]
+pub struct NamedPath {
+    /// What the file is.
+    pub role: String,
+    /// The path as given.
+    pub path: PathBuf,
+}
+
+/// `path (role)`.
+impl std::fmt::Display for NamedPath {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({})", self.path.display(), self.role)
+    }
+}
+
+impl NamedPath {
+    /// `role` at `path`.
+    pub fn new(role: impl Into<String>, path: impl Into<PathBuf>) -> Self {
+        Self {
+            role: role.into(),
+            path: path.into(),
+        }
+    }
+}
+
+/// Refuses a set of outputs that would destroy an input or each other: an error when two
+/// outputs resolve to the same file, or when an output, or the temporary file it is written
+/// through ([`tmp_path`]), resolves to an input or to another output. The error names both
+/// paths.
+pub fn check_outputs(outputs: &[NamedPath], inputs: &[NamedPath]) -> anyhow::Result<()> {
+    let resolve = |files: &[NamedPath]| -> Vec<PathBuf> {
+        files.iter().map(|f| resolved_path(&f.path)).collect()
+    };
+    let (out_resolved, in_resolved) = (resolve(outputs), resolve(inputs));
+    for (k, out) in outputs.iter().enumerate() {
+        let resolved = &out_resolved[k];
+        if let Some(j) = (0..k).find(|&j| out_resolved[j] == *resolved) {
+            bail!(
+                "{} and {} are the same file, {}: give each output its own path",
+                outputs[j],
+                out,
+                resolved.display()
+            );
+        }
+        if let Some(j) = in_resolved.iter().position(|r| r == resolved) {
+            bail!(
+                "{out} would overwrite {}, both being {}: write the output elsewhere",
+                inputs[j],
+                resolved.display()
+            );
+        }
+        let tmp = tmp_path(&out.path);
+        let tmp_resolved = resolved_path(&tmp);
+        let clash = in_resolved
+            .iter()
+            .position(|r| *r == tmp_resolved)
+            .map(|j| &inputs[j])
+            .or_else(|| {
+                out_resolved
+                    .iter()
+                    .position(|r| *r == tmp_resolved)
+                    .map(|j| &outputs[j])
+            });
+        if let Some(other) = clash {
+            bail!(
+                "{out} is written through the temporary file {}, which would overwrite {other}: \
+                 write the output elsewhere",
+                tmp.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 /// What a model file needs to be rebuilt: the architecture, and where it came from.
@@ -242,14 +362,23 @@ pub fn commit_checkpoint(
     if tmp.exists() {
         fs::remove_dir_all(&tmp).with_context(|| format!("removing stale {}", tmp.display()))?;
     }
-    fs::create_dir_all(&tmp)?;
-    fill(&tmp)?;
-    sync_parent(&tmp.join("x"));
+    fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let target = dir.join(&name);
-    if target.exists() {
-        fs::remove_dir_all(&target).with_context(|| format!("replacing {}", target.display()))?;
-    }
-    fs::rename(&tmp, &target).with_context(|| format!("renaming {} into place", tmp.display()))?;
+    let placed = fill(&tmp)
+        .and_then(|()| {
+            sync_parent(&tmp.join("x"));
+            if target.exists() {
+                fs::remove_dir_all(&target)
+                    .with_context(|| format!("replacing {}", target.display()))?;
+            }
+            fs::rename(&tmp, &target)
+                .with_context(|| format!("renaming {} into place", tmp.display()))
+        })
+        .inspect_err(|_| {
+            // A half-written checkpoint folder is of no use to a resume: remove it.
+            let _ = fs::remove_dir_all(&tmp);
+        });
+    placed?;
     sync_parent(&target);
     write_bytes_atomic(&dir.join("latest"), name.as_bytes())?;
     prune(dir, keep.max(1))?;
@@ -295,6 +424,116 @@ mod tests {
     }
 
     #[test]
+    fn failed_rename_sync_or_write_removes_the_tmp() {
+        let dir = tempfile::tempdir().unwrap();
+        // A non-empty folder cannot be replaced by a file: the rename fails.
+        let p = dir.path().join("report.json");
+        fs::create_dir(&p).unwrap();
+        fs::write(p.join("inside"), b"x").unwrap();
+        let err = format!("{:#}", write_json_atomic(&p, &vec![1]).unwrap_err());
+        assert!(
+            err.contains("renaming") && err.contains("report.json"),
+            "{err}"
+        );
+        assert!(!dir.path().join("report.json.tmp").exists());
+        assert_eq!(fs::read(p.join("inside")).unwrap(), b"x");
+
+        // A writer that fails after creating the temporary file.
+        let q = dir.path().join("a.bin");
+        let err = write_atomic_with(&q, |tmp| {
+            fs::write(tmp, b"half")?;
+            bail!("disk full")
+        });
+        assert!(err.is_err());
+        assert!(!dir.path().join("a.bin.tmp").exists() && !q.exists());
+
+        // A writer that reports success without writing: syncing fails.
+        let err = format!("{:#}", write_atomic_with(&q, |_| Ok(())).unwrap_err());
+        assert!(
+            err.contains("syncing") && err.contains("a.bin.tmp"),
+            "{err}"
+        );
+        assert!(!dir.path().join("a.bin.tmp").exists() && !q.exists());
+    }
+
+    #[test]
+    fn resolved_paths_agree_across_spellings_of_new_files() {
+        let dir = tempfile::tempdir().unwrap();
+        fs::create_dir(dir.path().join("sub")).unwrap();
+        fs::write(dir.path().join("in.json"), b"{}").unwrap();
+        let canonical = fs::canonicalize(dir.path()).unwrap();
+        assert_eq!(
+            resolved_path(&dir.path().join("sub/../in.json")),
+            canonical.join("in.json")
+        );
+        assert_eq!(
+            resolved_path(&dir.path().join("sub/../new/deeper/x.json")),
+            canonical.join("new/deeper/x.json")
+        );
+    }
+
+    #[test]
+    fn outputs_may_not_replace_inputs_or_each_other() {
+        let dir = tempfile::tempdir().unwrap();
+        let input = dir.path().join("in.jsonl");
+        fs::write(&input, b"").unwrap();
+        fs::create_dir(dir.path().join("sub")).unwrap();
+        let inputs = [NamedPath::new("--input file", &input)];
+        let same = dir.path().join("sub/../in.jsonl");
+        let err = check_outputs(&[NamedPath::new("--json report", &same)], &inputs)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("--json report")
+                && err.contains(&same.display().to_string())
+                && err.contains(&input.display().to_string()),
+            "{err}"
+        );
+
+        let a = dir.path().join("a.json");
+        let err = check_outputs(
+            &[NamedPath::new("first", &a), NamedPath::new("second", &a)],
+            &inputs,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("first") && err.contains("second"), "{err}");
+
+        // The temporary file of an output is an input, or another output.
+        let tmp_input = dir.path().join("r.json.tmp");
+        fs::write(&tmp_input, b"keep").unwrap();
+        let err = check_outputs(
+            &[NamedPath::new("report", dir.path().join("r.json"))],
+            &[NamedPath::new("input", &tmp_input)],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("r.json.tmp"), "{err}");
+        let err = check_outputs(
+            &[
+                NamedPath::new("predictions", dir.path().join("p.tmp")),
+                NamedPath::new("report", dir.path().join("p")),
+            ],
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("predictions") && err.contains("p.tmp"),
+            "{err}"
+        );
+
+        check_outputs(
+            &[
+                NamedPath::new("report", dir.path().join("new/r.json")),
+                NamedPath::new("predictions", &a),
+            ],
+            &inputs,
+        )
+        .unwrap();
+    }
+
+    #[test]
     fn checkpoints_commit_point_latest_and_prune() {
         let dir = tempfile::tempdir().unwrap();
         let ck = dir.path().join("checkpoints");
@@ -308,13 +547,19 @@ mod tests {
         assert_eq!(latest, ck.join("step-00000030"));
         assert!(!ck.join("step-00000010").exists());
         assert!(ck.join("step-00000020").exists());
-        // A crash while filling leaves the previous checkpoint as latest.
-        let crashed = commit_checkpoint(&ck, 40, 2, |_| bail!("killed"));
+        // A failure while filling leaves the previous checkpoint as latest, and no
+        // half-written folder.
+        let crashed = commit_checkpoint(&ck, 40, 2, |tmp| {
+            fs::write(tmp.join("model.safetensors"), b"partial")?;
+            bail!("killed")
+        });
         assert!(crashed.is_err());
         assert_eq!(
             latest_checkpoint(&ck).unwrap().unwrap(),
             ck.join("step-00000030")
         );
+        assert!(!ck.join(".tmp-step-00000040").exists());
+        assert!(!ck.join("step-00000040").exists());
     }
 
     #[test]

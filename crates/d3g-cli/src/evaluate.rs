@@ -5,6 +5,7 @@
 //! Boxes are reported in the sample's own pixel frame (the crop the loader applies, or the
 //! full image), both ground truth and prediction, so the JSONL scores with any tool.
 
+use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -16,7 +17,9 @@ use d3g_data::split::Split;
 use d3g_metrics::{EvalConfig, Evaluator, GroundTruth, ImageRecord, Prediction, Report};
 use d3g_model::d3g::{postprocess, D3g};
 
-use crate::checkpoint::write_bytes_atomic;
+use crate::checkpoint::{
+    card_path, resolved_path, tmp_path, write_bytes_atomic, ModelFiles, NamedPath,
+};
 use crate::train::progress;
 
 /// What [`evaluate_model`] needs besides the model.
@@ -183,6 +186,9 @@ pub struct EvalRunConfig {
     pub split: Split,
     /// Where to write the predictions JSONL (`None`: not written).
     pub predictions: Option<PathBuf>,
+    /// Where the caller writes the report JSON (not written here; `None`: nowhere). Checked
+    /// with `predictions` before the model runs: neither may replace an input or the other.
+    pub report: Option<PathBuf>,
     /// Batch size, sample limit, metric settings, progress bar.
     pub options: EvalOptions,
 }
@@ -199,11 +205,58 @@ pub struct EvalRunOutput {
     pub predictions: Option<PathBuf>,
 }
 
-/// Loads a checkpoint and a manifest and evaluates the split.
+/// Refuses outputs (`cfg.predictions`, `cfg.report`) that would replace each other or an
+/// input: the model file, its card, the manifest, or a file of the manifest's samples.
+pub fn check_outputs(
+    cfg: &EvalRunConfig,
+    files: &ModelFiles,
+    manifest: &Manifest,
+) -> anyhow::Result<()> {
+    let mut outputs = Vec::new();
+    if let Some(p) = &cfg.predictions {
+        outputs.push(NamedPath::new("predictions output", p));
+    }
+    if let Some(p) = &cfg.report {
+        outputs.push(NamedPath::new("--json report", p));
+    }
+    let mut inputs = vec![
+        NamedPath::new("--checkpoint weights", &files.weights),
+        NamedPath::new("model card", card_path(&files.weights)),
+        NamedPath::new("--data manifest", &cfg.data),
+    ];
+    // A sample file can only be the same file as an output (or its temporary file) if the
+    // names agree, as given or as resolved; resolving just those keeps this cheap for large
+    // manifests.
+    let names: Vec<OsString> = outputs
+        .iter()
+        .flat_map(|o| [o.path.clone(), tmp_path(&o.path)])
+        .flat_map(|p| [resolved_path(&p), p])
+        .filter_map(|p| p.file_name().map(|n| n.to_os_string()))
+        .collect();
+    for record in &manifest.records {
+        for (role, rel) in [
+            ("sample image", &record.rgb_path),
+            ("sample depth file", &record.npz_path),
+            ("sample order file", &record.order_path),
+        ] {
+            if rel
+                .file_name()
+                .is_some_and(|n| names.iter().any(|m| m == n))
+            {
+                inputs.push(NamedPath::new(role, manifest.resolve(rel)));
+            }
+        }
+    }
+    crate::checkpoint::check_outputs(&outputs, &inputs)
+}
+
+/// Loads a checkpoint and a manifest and evaluates the split. Outputs that would replace an
+/// input are refused before the model runs ([`check_outputs`]).
 pub fn run(cfg: &EvalRunConfig) -> anyhow::Result<EvalRunOutput> {
     let files = crate::checkpoint::resolve_model(&cfg.checkpoint)?;
-    let (model, _) = crate::checkpoint::load_model(&files)?;
     let manifest = Manifest::load(&cfg.data)?;
+    check_outputs(cfg, &files, &manifest)?;
+    let (model, _) = crate::checkpoint::load_model(&files)?;
     let eval = evaluate_model(&model, &manifest, cfg.split, &cfg.options)?;
     if let Some(path) = &cfg.predictions {
         write_jsonl(path, &eval.records)?;

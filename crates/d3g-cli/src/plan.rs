@@ -7,6 +7,12 @@
 //! set is the shortest possible sequence — and it is emitted in a topological order (each
 //! blocker before what it blocks). A predicted graph may be cyclic; each cycle is broken by
 //! dropping its least probable edge, and the dropped edges are reported.
+//!
+//! A prediction file's `edges` and `free` lists are derived data: planning always recomputes
+//! them from `edge_probs`, and [`stored_list_disagreements`] says where the stored lists
+//! contradict it (`d3g plan` prints that as a warning naming the file). Every probability and
+//! score in the file, its thresholds included, must be finite and in [0, 1] (an edge
+//! threshold in (0, 1]); anything else is an error naming the entry.
 
 use std::collections::BTreeSet;
 
@@ -46,6 +52,51 @@ pub enum PlanError {
         /// The value found.
         value: f64,
     },
+    /// An object's score is NaN or outside [0, 1].
+    #[error("objects[{object}].score = {value} is not a score in [0, 1]")]
+    BadScore {
+        /// The object id.
+        object: usize,
+        /// The value found.
+        value: f64,
+    },
+    /// A listed edge's probability is NaN or outside [0, 1].
+    #[error("edges[{index}].prob = {value} is not a probability")]
+    BadEdgeProbability {
+        /// Position in `edges`.
+        index: usize,
+        /// The value found.
+        value: f64,
+    },
+    /// A threshold is NaN or out of its range (scores: [0, 1]; edges: (0, 1], since at 0
+    /// every pair would be an edge).
+    #[error("{name} = {value} is not a threshold in {range}")]
+    BadThreshold {
+        /// `score_thresh` or `edge_thresh`.
+        name: &'static str,
+        /// The value found.
+        value: f64,
+        /// The allowed range, as text.
+        range: &'static str,
+    },
+}
+
+fn check_thresholds(score_thresh: f64, edge_thresh: f64) -> Result<(), PlanError> {
+    if !(score_thresh.is_finite() && (0.0..=1.0).contains(&score_thresh)) {
+        return Err(PlanError::BadThreshold {
+            name: "score_thresh",
+            value: score_thresh,
+            range: "[0, 1]",
+        });
+    }
+    if !(edge_thresh.is_finite() && edge_thresh > 0.0 && edge_thresh <= 1.0) {
+        return Err(PlanError::BadThreshold {
+            name: "edge_thresh",
+            value: edge_thresh,
+            range: "(0, 1]",
+        });
+    }
+    Ok(())
 }
 
 /// An edge "blocked is blocked by blocker" with its probability.
@@ -92,23 +143,95 @@ pub struct PlanConfig {
     pub edge_thresh: f64,
 }
 
-/// Plans on a prediction file (objects indexed as in `pred.objects`).
+/// Plans on a prediction file (objects indexed as in `pred.objects`). The plan comes from
+/// `edge_probs` alone; the file's own thresholds, its scores and the probabilities of its
+/// `edges` list must be valid too.
 pub fn plan_prediction(
     pred: &PredictionFile,
     cfg: &PlanConfig,
     target: Option<usize>,
 ) -> Result<Plan, PlanError> {
+    check_thresholds(pred.score_thresh, pred.edge_thresh)?;
+    if let Some((index, e)) = pred
+        .edges
+        .iter()
+        .enumerate()
+        .find(|(_, e)| !(0.0..=1.0).contains(&e.prob))
+    {
+        return Err(PlanError::BadEdgeProbability {
+            index,
+            value: e.prob,
+        });
+    }
     let scores: Vec<f64> = pred.objects.iter().map(|o| o.score).collect();
     plan(&scores, &pred.edge_probs, cfg, target)
 }
 
+/// Where the `edges` and `free` lists stored in `pred` contradict its `edge_probs` at its
+/// own `edge_thresh` (from which `d3g predict` derives them), one sentence each; empty when
+/// they agree. Both lists are compared as sets.
+pub fn stored_list_disagreements(pred: &PredictionFile) -> Vec<String> {
+    let n = pred.edge_probs.len();
+    let t = pred.edge_thresh;
+    let p = |i: usize, j: usize| pred.edge_probs.get(i).and_then(|r| r.get(j)).copied();
+    let derived: BTreeSet<(usize, usize)> = (0..n)
+        .flat_map(|i| (0..n).map(move |j| (i, j)))
+        .filter(|&(i, j)| i != j && p(i, j).is_some_and(|v| v >= t))
+        .collect();
+    let mut out = Vec::new();
+    let mut stored = BTreeSet::new();
+    for e in &pred.edges {
+        let key = (e.blocked, e.blocker);
+        if !stored.insert(key) {
+            continue;
+        }
+        match p(e.blocked, e.blocker) {
+            Some(v) if !derived.contains(&key) => out.push(format!(
+                "edges lists {} blocked by {}, but edge_probs[{}][{}] = {v} is below edge_thresh {t}",
+                e.blocked, e.blocker, e.blocked, e.blocker
+            )),
+            Some(v) if v != e.prob => out.push(format!(
+                "edges gives {} blocked by {} p = {}, but edge_probs[{}][{}] = {v}",
+                e.blocked, e.blocker, e.prob, e.blocked, e.blocker
+            )),
+            Some(_) => {}
+            None => out.push(format!(
+                "edges lists {} blocked by {}, which edge_probs does not have",
+                e.blocked, e.blocker
+            )),
+        }
+    }
+    for &(i, j) in derived.difference(&stored) {
+        out.push(format!(
+            "edges lacks {i} blocked by {j}, though edge_probs[{i}][{j}] = {} reaches edge_thresh {t}",
+            pred.edge_probs[i][j]
+        ));
+    }
+    let free: BTreeSet<usize> = (0..n)
+        .filter(|&i| !derived.iter().any(|&(b, _)| b == i))
+        .collect();
+    let listed: BTreeSet<usize> = pred.free.iter().copied().collect();
+    for i in listed.difference(&free) {
+        out.push(format!("free lists {i}, which edge_probs says is blocked"));
+    }
+    for i in free.difference(&listed) {
+        out.push(format!(
+            "free lacks {i}, which nothing blocks in edge_probs"
+        ));
+    }
+    out
+}
+
 /// Plans on raw scores and an edge-probability matrix (`prob[i][j]`: i blocked by j).
+/// Thresholds, scores and probabilities must be finite and in range (a NaN threshold would
+/// make every object look free).
 pub fn plan(
     scores: &[f64],
     prob: &[Vec<f64>],
     cfg: &PlanConfig,
     target: Option<usize>,
 ) -> Result<Plan, PlanError> {
+    check_thresholds(cfg.score_thresh, cfg.edge_thresh)?;
     let n = scores.len();
     if prob.len() != n || prob.iter().any(|r| r.len() != n) {
         return Err(PlanError::RaggedGraph {
@@ -116,6 +239,13 @@ pub fn plan(
             cols: prob.iter().map(Vec::len).collect(),
             objects: n,
         });
+    }
+    if let Some((object, &value)) = scores
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !(0.0..=1.0).contains(*v))
+    {
+        return Err(PlanError::BadScore { object, value });
     }
     for (row, r) in prob.iter().enumerate() {
         for (col, &value) in r.iter().enumerate() {
@@ -385,6 +515,122 @@ mod tests {
             err,
             PlanError::BadProbability { row: 0, col: 1, .. }
         ));
+    }
+
+    #[test]
+    fn non_finite_and_out_of_range_numbers_are_errors() {
+        let g = graph(2, &[(0, 1, 0.9)]);
+        for scores in [
+            [0.9, f64::NAN],
+            [0.9, -0.1],
+            [0.9, 1.5],
+            [0.9, f64::INFINITY],
+        ] {
+            let err = plan(&scores, &g, &CFG, None).unwrap_err();
+            assert!(
+                matches!(err, PlanError::BadScore { object: 1, .. }),
+                "{err}"
+            );
+            assert!(err.to_string().starts_with("objects[1].score = "), "{err}");
+        }
+        for value in [f64::INFINITY, f64::NEG_INFINITY, -0.5, 1.01] {
+            let bad = graph(2, &[(1, 0, value)]);
+            let err = plan(&[0.9; 2], &bad, &CFG, None).unwrap_err();
+            assert!(
+                matches!(err, PlanError::BadProbability { row: 1, col: 0, .. }),
+                "{err}"
+            );
+        }
+        for edge_thresh in [f64::NAN, 0.0, -1.0, 1.5, f64::INFINITY] {
+            let cfg = PlanConfig { edge_thresh, ..CFG };
+            let err = plan(&[0.9; 2], &g, &cfg, None).unwrap_err();
+            assert!(err.to_string().starts_with("edge_thresh = "), "{err}");
+        }
+        for score_thresh in [f64::NAN, -0.1, 1.5] {
+            let cfg = PlanConfig {
+                score_thresh,
+                ..CFG
+            };
+            let err = plan(&[0.9; 2], &g, &cfg, None).unwrap_err();
+            assert!(err.to_string().starts_with("score_thresh = "), "{err}");
+        }
+        // The bounds themselves are valid.
+        let cfg = PlanConfig {
+            score_thresh: 0.0,
+            edge_thresh: 1.0,
+        };
+        assert!(plan(&[0.0, 1.0], &graph(2, &[(0, 1, 1.0)]), &cfg, None).is_ok());
+    }
+
+    fn prediction() -> PredictionFile {
+        use crate::predict::{assemble, PredictedObject};
+        let obj = |score| PredictedObject {
+            bbox: [0.0, 0.0, 1.0, 1.0],
+            label: 1,
+            category: "x".into(),
+            score,
+        };
+        // 0 blocked by 1 (0.8), 2 blocked by 1 (0.6); 1 is free.
+        let probs = graph(3, &[(0, 1, 0.8), (0, 2, 0.2), (2, 1, 0.6)]);
+        assemble(
+            "a.png",
+            (4, 4),
+            0.5,
+            0.5,
+            vec![obj(0.9), obj(0.8), obj(0.7)],
+            probs,
+        )
+    }
+
+    #[test]
+    fn stored_lists_are_checked_against_edge_probs() {
+        let good = prediction();
+        assert!(stored_list_disagreements(&good).is_empty());
+        // Order does not matter.
+        let mut shuffled = good.clone();
+        shuffled.edges.reverse();
+        assert!(stored_list_disagreements(&shuffled).is_empty());
+
+        let mut bad = good.clone();
+        bad.edges.remove(0);
+        bad.edges.push(Edge {
+            blocked: 0,
+            blocker: 2,
+            prob: 0.2,
+        });
+        bad.edges[0].prob = 0.99;
+        bad.free = vec![0, 1];
+        let found = stored_list_disagreements(&bad);
+        let want = [
+            "edges gives 2 blocked by 1 p = 0.99, but edge_probs[2][1] = 0.6",
+            "edges lists 0 blocked by 2, but edge_probs[0][2] = 0.2 is below edge_thresh 0.5",
+            "edges lacks 0 blocked by 1, though edge_probs[0][1] = 0.8 reaches edge_thresh 0.5",
+            "free lists 0, which edge_probs says is blocked",
+        ];
+        assert_eq!(found, want);
+        bad.free.clear();
+        assert!(stored_list_disagreements(&bad)
+            .contains(&"free lacks 1, which nothing blocks in edge_probs".to_string()));
+        // The plan itself comes from edge_probs either way.
+        let p_good = plan_prediction(&good, &CFG, Some(0)).unwrap();
+        assert_eq!(plan_prediction(&bad, &CFG, Some(0)).unwrap(), p_good);
+        assert_eq!(p_good.free_now, vec![1]);
+    }
+
+    #[test]
+    fn a_prediction_s_own_thresholds_and_edge_list_must_be_valid() {
+        let mut p = prediction();
+        p.edge_thresh = 0.0;
+        let err = plan_prediction(&p, &CFG, None).unwrap_err().to_string();
+        assert_eq!(err, "edge_thresh = 0 is not a threshold in (0, 1]");
+        let mut p = prediction();
+        p.score_thresh = 2.0;
+        let err = plan_prediction(&p, &CFG, None).unwrap_err().to_string();
+        assert_eq!(err, "score_thresh = 2 is not a threshold in [0, 1]");
+        let mut p = prediction();
+        p.edges[1].prob = f64::NAN;
+        let err = plan_prediction(&p, &CFG, None).unwrap_err().to_string();
+        assert_eq!(err, "edges[1].prob = NaN is not a probability");
     }
 
     #[test]

@@ -15,7 +15,7 @@ use d3g_model::d3g::{postprocess, D3g};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{self, write_bytes_atomic, write_json_atomic};
+use crate::checkpoint::{self, write_bytes_atomic, write_json_atomic, NamedPath};
 use crate::plan::Edge;
 use crate::render;
 
@@ -225,9 +225,75 @@ pub struct PredictedImage {
     pub prediction: PredictionFile,
 }
 
-/// Loads the checkpoint once and predicts every image.
+/// The files written for one image in `out_dir`, named after its file stem:
+/// `(<stem>.json, <stem>.overlay.png, <stem>.dot)`.
+pub fn output_paths(out_dir: &Path, image: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let stem = image
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "image".into());
+    (
+        out_dir.join(format!("{stem}.json")),
+        out_dir.join(format!("{stem}.overlay.png")),
+        out_dir.join(format!("{stem}.dot")),
+    )
+}
+
+/// Refuses a run whose outputs would collide: two images whose outputs are the same files
+/// (outputs are named after the file stem, so `a/x.png` and `b/x.jpg` clash), or an output
+/// that would replace an input (an image, a depth map, the model file or its card).
+pub fn check_outputs(cfg: &PredictConfig, files: &checkpoint::ModelFiles) -> anyhow::Result<()> {
+    let planned: Vec<(PathBuf, PathBuf, PathBuf)> = cfg
+        .images
+        .iter()
+        .map(|image| output_paths(&cfg.out_dir, image))
+        .collect();
+    let keys: Vec<PathBuf> = planned
+        .iter()
+        .map(|(json, _, _)| checkpoint::resolved_path(json))
+        .collect();
+    for (k, key) in keys.iter().enumerate() {
+        if let Some(j) = (0..k).find(|&j| keys[j] == *key) {
+            let (json, overlay, dot) = &planned[k];
+            anyhow::bail!(
+                "images {} and {} would write the same outputs {}, {} and {} (outputs are \
+                 named after the image's file name without its extension); rename one, or \
+                 predict them into different --out-dir folders",
+                cfg.images[j].display(),
+                cfg.images[k].display(),
+                json.display(),
+                overlay.display(),
+                dot.display()
+            );
+        }
+    }
+    let mut outputs = Vec::with_capacity(3 * planned.len());
+    for (image, (json, overlay, dot)) in cfg.images.iter().zip(planned) {
+        let of = |what: &str| format!("{what} of {}", image.display());
+        outputs.push(NamedPath::new(of("prediction JSON"), json));
+        outputs.push(NamedPath::new(of("overlay"), overlay));
+        outputs.push(NamedPath::new(of("DOT graph"), dot));
+    }
+    let mut inputs: Vec<NamedPath> = cfg
+        .images
+        .iter()
+        .map(|p| NamedPath::new("input image", p))
+        .chain(cfg.depths.iter().map(|p| NamedPath::new("depth map", p)))
+        .collect();
+    inputs.push(NamedPath::new("checkpoint weights", &files.weights));
+    inputs.push(NamedPath::new(
+        "model card",
+        checkpoint::card_path(&files.weights),
+    ));
+    checkpoint::check_outputs(&outputs, &inputs)
+}
+
+/// Loads the checkpoint once and predicts every image. A run whose outputs would collide
+/// with each other or with an input is refused before anything is written
+/// ([`check_outputs`]).
 pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
     let files = checkpoint::resolve_model(&cfg.checkpoint)?;
+    check_outputs(cfg, &files)?;
     let (model, _) = checkpoint::load_model(&files)?;
     std::fs::create_dir_all(&cfg.out_dir)
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
@@ -277,13 +343,7 @@ pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
             cfg.score_thresh,
             cfg.edge_thresh,
         )?;
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "image".into());
-        let json = cfg.out_dir.join(format!("{stem}.json"));
-        let overlay = cfg.out_dir.join(format!("{stem}.overlay.png"));
-        let dot = cfg.out_dir.join(format!("{stem}.dot"));
+        let (json, overlay, dot) = output_paths(&cfg.out_dir, path);
         write_json_atomic(&json, &prediction)?;
         let picture = render::overlay(&img, &prediction);
         checkpoint::write_atomic_with(&overlay, |tmp| {

@@ -19,14 +19,24 @@ const PALETTE: [Rgb<u8>; 6] = [
 
 /// Smallest side of an overlay: smaller images are enlarged (pixel-exact, by an integer
 /// factor) so that the 8×8 labels stay readable.
-const MIN_OVERLAY_SIDE: u32 = 512;
+pub const MIN_OVERLAY_SIDE: u32 = 512;
+
+/// Longest side an enlargement may reach: the factor stops at the largest one that keeps
+/// the longest side within it, so that a thin image (1×5000) does not become gigabytes.
+/// An image already longer than this is drawn at its own size, never shrunk.
+pub const MAX_OVERLAY_SIDE: u32 = 4096;
 
 /// Draws the prediction onto a copy of `img` (which must be the original image: boxes are in
-/// its pixel frame). Free objects get a green box and a "free" tag. Images smaller than
-/// 512 px are enlarged by an integer factor first.
+/// its pixel frame). Free objects get a green box and a "free" tag. Images whose shortest
+/// side is under [`MIN_OVERLAY_SIDE`] (512 px) are enlarged by an integer factor first, as
+/// far as the longest side stays within [`MAX_OVERLAY_SIDE`] (4096 px).
 pub fn overlay(img: &RgbImage, pred: &PredictionFile) -> RgbImage {
     let min_side = img.width().min(img.height()).max(1);
-    let zoom = MIN_OVERLAY_SIDE.div_ceil(min_side).max(1);
+    let max_side = img.width().max(img.height()).max(1);
+    let zoom = MIN_OVERLAY_SIDE
+        .div_ceil(min_side)
+        .min(MAX_OVERLAY_SIDE / max_side)
+        .max(1);
     if zoom == 1 {
         return draw_overlay(img.clone(), pred, 1);
     }
@@ -119,11 +129,13 @@ fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
 }
 
 fn draw_rect(img: &mut RgbImage, x1: i64, y1: i64, x2: i64, y2: i64, c: Rgb<u8>) {
-    for x in x1..=x2 {
+    // Only the part inside the image: `put` drops the rest, however far a box reaches.
+    let (w, h) = (i64::from(img.width()), i64::from(img.height()));
+    for x in x1.max(0)..=x2.min(w - 1) {
         put(img, x, y1, c);
         put(img, x, y2, c);
     }
-    for y in y1..=y2 {
+    for y in y1.max(0)..=y2.min(h - 1) {
         put(img, x1, y, c);
         put(img, x2, y, c);
     }
@@ -247,6 +259,35 @@ mod tests {
         assert_eq!(out.dimensions(), (64 * 11, 48 * 11));
         let big = RgbImage::from_pixel(640, 512, Rgb([0, 0, 0]));
         assert_eq!(overlay(&big, &two_stacked()).dimensions(), (640, 512));
+    }
+
+    #[test]
+    fn overlay_enlargement_keeps_the_longest_side_bounded() {
+        let pred = two_stacked();
+        for (w, h, want) in [
+            (1, 5000, (1, 5000)),
+            (5000, 1, (5000, 1)),
+            (1, 1000, (4, 4000)),
+            (100, 10, (4000, 400)),
+            (4096, 2, (4096, 2)),
+            (6000, 4000, (6000, 4000)),
+        ] {
+            let img = RgbImage::from_pixel(w, h, Rgb([0, 0, 0]));
+            let out = overlay(&img, &pred);
+            assert_eq!(out.dimensions(), want, "{w}×{h}");
+            assert!(out.width().max(out.height()) <= MAX_OVERLAY_SIDE.max(w.max(h)));
+        }
+    }
+
+    #[test]
+    fn boxes_far_outside_the_image_draw_only_what_is_inside() {
+        let mut pred = two_stacked();
+        pred.objects[0].bbox = [-1e12, 36.0, 1e12, 46.0];
+        pred.edges.clear();
+        let out = draw_overlay(RgbImage::from_pixel(64, 48, Rgb([0, 0, 0])), &pred, 1);
+        assert_eq!(*out.get_pixel(0, 46), PALETTE[0]);
+        assert_eq!(*out.get_pixel(63, 46), PALETTE[0]);
+        assert_eq!(*out.get_pixel(63, 40), Rgb([0, 0, 0]));
     }
 
     #[test]

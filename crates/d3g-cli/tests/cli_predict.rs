@@ -196,8 +196,9 @@ fn demo_checkpoint_reproduces_its_stored_prediction() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let fresh = d3g_cli::predict::PredictionFile::load(&dir.path().join(format!("{DEMO_VIEW}.json")))
-        .unwrap();
+    let fresh =
+        d3g_cli::predict::PredictionFile::load(&dir.path().join(format!("{DEMO_VIEW}.json")))
+            .unwrap();
     assert_eq!(fresh.objects.len(), stored.objects.len());
     assert!(
         !fresh.objects.is_empty(),

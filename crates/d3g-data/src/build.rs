@@ -2,23 +2,28 @@
 //! viewpoint, and produce the manifest plus a report of every skipped sample and why.
 //!
 //! Sim views are every viewpoint with any file; real views are those with an order file
-//! (view 3 in MGN-Real). Records of an earlier manifest whose files are unchanged (same sizes
-//! and modification times) are reused, so a re-run is idempotent and cheap.
+//! (view 3 in MGN-Real). Scene folders that are not read as a whole (a name that is not
+//! `scene<N>`, a number twice, no labelled view, not listable) are reported beside the views.
+//! Records of an earlier manifest whose files are unchanged (same sizes and modification
+//! times) are reused, so a re-run is idempotent and cheap. [`check_output`] keeps a build from
+//! writing over the dataset's own files, and [`BuildOutput::check_usable`] turns a build
+//! without a single usable sample into an error.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{DataError, Result};
+use crate::error::{chain, DataError, Result};
 use crate::fsio::write_atomic;
 use crate::graph::{self, GraphStats};
 use crate::level::Level;
 use crate::manifest::{Domain, Manifest, ManifestRecord, MANIFEST_VERSION};
 use crate::npz::Npz;
 use crate::order;
+use crate::preprocess;
 use crate::sample;
 use crate::split::{self, Split};
 
@@ -36,12 +41,21 @@ pub struct BuildConfig {
 /// One sample the builder could not use.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Skipped {
-    /// Record id (`sim/scene3/0`) or the folder for a scene that could not be listed.
+    /// Record id (`sim/scene3/0`), or `<domain>/<folder name>` (`sim/sceneabc`) for a scene
+    /// folder that was not read.
     pub id: String,
-    /// Short kind: `missing_file`, `cycle`, `size_mismatch`, `unreadable`, `corrupt_image`, ...
+    /// Short kind: `missing_file`, `cycle`, `size_mismatch`, `unreadable`, `corrupt_image`,
+    /// `bad_scene_folder`, `empty_scene`, ...
     pub kind: String,
-    /// The full error, naming the file.
+    /// The full error with its causes, naming the file.
     pub reason: String,
+}
+
+impl Skipped {
+    /// Whether the entry is a whole scene folder (`sim/sceneabc`) rather than one view.
+    pub fn is_scene_folder(&self) -> bool {
+        self.id.matches('/').count() == 1
+    }
 }
 
 /// What a build produced.
@@ -49,12 +63,165 @@ pub struct Skipped {
 pub struct BuildOutput {
     /// The testbed.
     pub manifest: Manifest,
-    /// Samples left out because of bad input.
+    /// Samples and scene folders left out because of bad input.
     pub skipped: Vec<Skipped>,
     /// Ids of Trivial samples left out of the test sets (not errors).
     pub excluded_trivial: Vec<String>,
     /// Records reused from `BuildConfig::previous`.
     pub reused: usize,
+}
+
+impl BuildOutput {
+    /// An error when the build found no usable sample: it says why (the skip reasons by
+    /// kind, the first few in full, scene folders that were not read, Trivial samples left
+    /// out of the test sets), so that an empty manifest is never taken for a result.
+    pub fn check_usable(&self) -> Result<()> {
+        if !self.manifest.records.is_empty() {
+            return Ok(());
+        }
+        let mut why = Vec::new();
+        let views: Vec<&Skipped> = self
+            .skipped
+            .iter()
+            .filter(|s| !s.is_scene_folder())
+            .collect();
+        let folders: Vec<&Skipped> = self
+            .skipped
+            .iter()
+            .filter(|s| s.is_scene_folder())
+            .collect();
+        if views.is_empty() && self.excluded_trivial.is_empty() {
+            why.push("no labelled view in dataset_sim/ or dataset_real/".to_string());
+        }
+        if !views.is_empty() {
+            let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+            for s in &views {
+                *counts.entry(s.kind.as_str()).or_insert(0) += 1;
+            }
+            let kinds: Vec<String> = counts
+                .into_iter()
+                .map(|(k, n)| format!("{n} {k}"))
+                .collect();
+            let mut text = format!("all {} views skipped ({})", views.len(), kinds.join(", "));
+            for s in views.iter().take(5) {
+                text.push_str(&format!("; {}: {}", s.id, s.reason));
+            }
+            if views.len() > 5 {
+                text.push_str(&format!("; and {} more", views.len() - 5));
+            }
+            why.push(text);
+        }
+        if !folders.is_empty() {
+            let list: Vec<String> = folders
+                .iter()
+                .map(|s| format!("{}: {}", s.id, s.reason))
+                .collect();
+            why.push(format!(
+                "{} scene folders not read ({})",
+                folders.len(),
+                list.join("; ")
+            ));
+        }
+        if !self.excluded_trivial.is_empty() {
+            why.push(format!(
+                "{} Trivial samples left out of the test sets",
+                self.excluded_trivial.len()
+            ));
+        }
+        Err(DataError::NoSamples {
+            root: self.manifest.root.clone(),
+            problem: why.join("; "),
+        })
+    }
+}
+
+/// Whether two paths name the same folder (compared after resolving links and `..`; as
+/// given when either does not exist).
+fn same_folder(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    }
+}
+
+/// The folders that make up the dataset tree under `root`, links resolved: the root, its
+/// `dataset_sim/` and `dataset_real/`, and every folder directly inside those (the scenes).
+fn dataset_folders(root: &Path) -> Vec<PathBuf> {
+    let mut folders: Vec<PathBuf> = std::fs::canonicalize(root).into_iter().collect();
+    for domain in [Domain::Sim, Domain::Real] {
+        let tree = root.join(domain.folder());
+        folders.extend(std::fs::canonicalize(&tree));
+        if let Ok(entries) = std::fs::read_dir(&tree) {
+            folders.extend(
+                entries
+                    .flatten()
+                    .filter_map(|e| std::fs::canonicalize(e.path()).ok())
+                    .filter(|p| p.is_dir()),
+            );
+        }
+    }
+    folders
+}
+
+/// Whether `path` holds a manifest this builder wrote (any format version).
+fn is_manifest_file(path: &Path) -> bool {
+    #[derive(Deserialize)]
+    struct Header {
+        #[allow(dead_code)]
+        version: u32,
+        #[allow(dead_code)]
+        root: PathBuf,
+        #[allow(dead_code)]
+        records: Vec<serde::de::IgnoredAny>,
+    }
+    std::fs::read(path).is_ok_and(|bytes| serde_json::from_slice::<Header>(&bytes).is_ok())
+}
+
+/// Whether `path` holds a skipped-sample report this builder wrote.
+fn is_report_file(path: &Path) -> bool {
+    std::fs::read(path).is_ok_and(|bytes| serde_json::from_slice::<Vec<Skipped>>(&bytes).is_ok())
+}
+
+/// Refuses output paths that would overwrite the dataset itself: an existing `out` that
+/// lies inside the tree under `root` (the root, `dataset_sim/`, `dataset_real/` or a scene
+/// folder, links resolved, so every input file of the build counts) and is not a manifest
+/// this builder wrote, and likewise its report [`report_path`] unless it is a report this
+/// builder wrote. A previous manifest (and report) may be replaced wherever it lies; paths
+/// that do not exist yet are fine.
+pub fn check_output(root: &Path, out: &Path) -> Result<()> {
+    let report = report_path(out);
+    let targets = [
+        (out, "a manifest written by `d3g data build`"),
+        (
+            report.as_path(),
+            "a skipped-sample report written by `d3g data build`",
+        ),
+    ];
+    let mut tree: Option<Vec<PathBuf>> = None;
+    for (k, (path, what)) in targets.into_iter().enumerate() {
+        let Ok(target) = std::fs::canonicalize(path) else {
+            continue;
+        };
+        let ours = match k {
+            0 => is_manifest_file(path),
+            _ => is_report_file(path),
+        };
+        if ours {
+            continue;
+        }
+        let folders = tree.get_or_insert_with(|| dataset_folders(root));
+        if folders.iter().any(|f| target.starts_with(f)) {
+            return Err(DataError::Output {
+                path: path.to_path_buf(),
+                problem: format!(
+                    "it lies inside the dataset under {} and is not {what}; \
+                     choose an output path outside the dataset's files",
+                    root.display()
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 struct ViewTask {
@@ -93,7 +260,27 @@ fn list_dir(dir: &Path) -> Result<Vec<String>> {
     Ok(names)
 }
 
-/// Finds all scenes and their labelled views. Scene folders that cannot be listed are reported.
+/// A skipped entry for a whole scene folder (id `<domain>/<folder name>`).
+fn folder_skip(domain: Domain, name: &str, error: &DataError) -> Skipped {
+    Skipped {
+        id: format!("{}/{name}", domain.as_str()),
+        kind: error.kind().into(),
+        reason: chain(error),
+    }
+}
+
+/// The scene number of a folder name `scene<N>` (decimal digits only).
+fn scene_of(name: &str) -> Option<u32> {
+    let digits = name.strip_prefix("scene")?;
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+/// Finds all scenes and their labelled views. Scene folders that cannot be listed, whose
+/// name is not `scene<N>`, whose number another folder already has, or that hold no labelled
+/// view are reported.
 fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, Vec<u32>)> {
     let mut tasks = Vec::new();
     let mut sim_scenes = Vec::new();
@@ -104,28 +291,49 @@ fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, V
             continue;
         }
         any_tree = true;
-        for name in list_dir(&tree)? {
-            let Some(scene) = name
-                .strip_prefix("scene")
-                .and_then(|n| n.parse::<u32>().ok())
-            else {
+        let names: Vec<String> = list_dir(&tree)?
+            .into_iter()
+            .filter(|name| name.starts_with("scene") && tree.join(name).is_dir())
+            .collect();
+        // Of two folders with one number, the plain spelling (`scene5`, not `scene05`) is read.
+        let plain: HashSet<u32> = names
+            .iter()
+            .filter_map(|name| scene_of(name).filter(|n| *name == format!("scene{n}")))
+            .collect();
+        let mut seen: HashMap<u32, String> = HashMap::new();
+        for name in names {
+            let dir = tree.join(&name);
+            let Some(scene) = scene_of(&name) else {
+                let e = DataError::SceneFolder {
+                    path: dir,
+                    problem: "folder name is not scene<N> with a decimal N; not read".into(),
+                };
+                skipped.push(folder_skip(domain, &name, &e));
                 continue;
             };
-            let dir = tree.join(&name);
-            if !dir.is_dir() {
+            let other = match seen.get(&scene) {
+                Some(first) => Some(first.clone()),
+                None if plain.contains(&scene) && name != format!("scene{scene}") => {
+                    Some(format!("scene{scene}"))
+                }
+                None => None,
+            };
+            if let Some(other) = other {
+                let e = DataError::SceneFolder {
+                    path: dir,
+                    problem: format!("scene number {scene} is also {other}; not read"),
+                };
+                skipped.push(folder_skip(domain, &name, &e));
                 continue;
             }
+            seen.insert(scene, name.clone());
             if domain == Domain::Sim {
                 sim_scenes.push(scene);
             }
             let files = match list_dir(&dir) {
                 Ok(files) => files,
                 Err(e) => {
-                    skipped.push(Skipped {
-                        id: format!("{}/scene{scene}", domain.as_str()),
-                        kind: e.kind().into(),
-                        reason: e.to_string(),
-                    });
+                    skipped.push(folder_skip(domain, &format!("scene{scene}"), &e));
                     continue;
                 }
             };
@@ -146,6 +354,21 @@ fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, V
                 .collect();
             views.sort_unstable();
             views.dedup();
+            if views.is_empty() {
+                let problem = match domain {
+                    Domain::Sim => "no labelled view (no <v>_rgb.png, <v>.npz or <v>_order file)",
+                    Domain::Real => "no labelled view (no <v>_order.csv or <v>_order.json)",
+                };
+                let e = DataError::SceneFolder {
+                    path: dir,
+                    problem: problem.into(),
+                };
+                skipped.push(Skipped {
+                    kind: "empty_scene".into(),
+                    ..folder_skip(domain, &name, &e)
+                });
+                continue;
+            }
             tasks.extend(views.into_iter().map(|view| ViewTask {
                 domain,
                 scene,
@@ -216,17 +439,17 @@ fn read_view(
     {
         return Ok(((*old).clone(), true));
     }
+    // By content: the file name says PNG, the bytes decide.
     let (width, height) = if cfg.verify_images {
-        let img = image::open(&rgb).map_err(|source| DataError::Image {
-            path: rgb.clone(),
-            source,
-        })?;
+        let img = preprocess::image_reader(&rgb)?
+            .decode()
+            .map_err(|source| DataError::Image {
+                path: rgb.clone(),
+                source,
+            })?;
         (img.width(), img.height())
     } else {
-        image::image_dimensions(&rgb).map_err(|source| DataError::Image {
-            path: rgb.clone(),
-            source,
-        })?
+        preprocess::dimensions(&rgb)?
     };
     let graph = order::read(&order_path)?;
     let mut npz = Npz::open(&npz_path)?;
@@ -294,7 +517,7 @@ pub fn build_manifest(
     let previous: HashMap<&str, &ManifestRecord> = cfg
         .previous
         .iter()
-        .filter(|m| m.root == root)
+        .filter(|m| same_folder(&m.root, root))
         .flat_map(|m| m.records.iter().map(|r| (r.id.as_str(), r)))
         .collect();
     let total = tasks.len() as u64;
@@ -329,7 +552,7 @@ pub fn build_manifest(
             Err(e) => skipped.push(Skipped {
                 id,
                 kind: e.kind().into(),
-                reason: e.to_string(),
+                reason: chain(&e),
             }),
         }
     }

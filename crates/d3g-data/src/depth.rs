@@ -18,7 +18,6 @@
 use std::path::Path;
 
 use ndarray::Array2;
-use ndarray_npy::ReadNpyExt;
 
 use crate::error::{DataError, Result};
 use crate::npz::Npz;
@@ -173,23 +172,22 @@ fn extension(path: &Path) -> String {
 
 /// Reads a depth map for `d3g predict` and returns it in centimetres (`H × W`): a
 /// single-channel PNG (16-bit or 8-bit), a 2-d `.npy`, or the `depth` array of an `.npz`,
-/// with values in `unit` (0, negative and non-finite values stay missing).
+/// with values in `unit` (0, negative and non-finite values stay missing). An image is
+/// recognised by its content whatever its extension; other files go by extension.
 pub fn load_file(path: &Path, unit: DepthUnit) -> Result<Array2<f32>> {
     let bad = |problem: String| DataError::Depth {
         path: path.to_path_buf(),
         problem,
     };
+    // An image is recognised by its content (or, failing that, an image extension), so a
+    // depth PNG under another name is still read as one.
+    let reader = crate::preprocess::image_reader(path)?;
     let raw: Array2<f32> = match extension(path).as_str() {
-        "png" => {
-            let img = image::ImageReader::open(path)
-                .map_err(|e| DataError::io(path, e))?
-                .with_guessed_format()
-                .map_err(|e| DataError::io(path, e))?
-                .decode()
-                .map_err(|source| DataError::Image {
-                    path: path.to_path_buf(),
-                    source,
-                })?;
+        _ if reader.format().is_some() => {
+            let img = reader.decode().map_err(|source| DataError::Image {
+                path: path.to_path_buf(),
+                source,
+            })?;
             // The stored values themselves: `into_luma16` would rescale 8-bit values by 257.
             let (w, h, values): (u32, u32, Vec<f32>) = match img {
                 image::DynamicImage::ImageLuma16(g) => (
@@ -204,7 +202,7 @@ pub fn load_file(path: &Path, unit: DepthUnit) -> Result<Array2<f32>> {
                 ),
                 other => {
                     return Err(bad(format!(
-                        "a depth PNG has one 8- or 16-bit channel, this one is {:?}",
+                        "a depth image has one 8- or 16-bit channel, this one is {:?}",
                         other.color()
                     )))
                 }
@@ -212,15 +210,8 @@ pub fn load_file(path: &Path, unit: DepthUnit) -> Result<Array2<f32>> {
             Array2::from_shape_vec((h as usize, w as usize), values)
                 .map_err(|e| bad(e.to_string()))?
         }
-        "npy" => {
-            let open = || std::fs::File::open(path).map_err(|e| DataError::io(path, e));
-            match <Array2<f32> as ReadNpyExt>::read_npy(open()?) {
-                Ok(a) => a,
-                Err(_) => <Array2<f64> as ReadNpyExt>::read_npy(open()?)
-                    .map_err(|e| bad(format!("not a 2-d f32 or f64 .npy: {e}")))?
-                    .mapv(|v| v as f32),
-            }
-        }
+        // Sizes checked against the file before anything is allocated (`npz::read_npy_f32`).
+        "npy" => crate::npz::read_npy_f32(path)?,
         "npz" => load_npz(path)?,
         other => {
             return Err(bad(format!(
@@ -319,9 +310,41 @@ mod tests {
     }
 
     #[test]
+    fn a_depth_png_is_read_by_content_whatever_its_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("depth.npy");
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(2, 1, vec![1000u16, 0])
+            .unwrap()
+            .save_with_format(&p, image::ImageFormat::Png)
+            .unwrap();
+        let d = load_file(&p, DepthUnit::Millimetres).unwrap();
+        assert_eq!(d.iter().copied().collect::<Vec<_>>(), vec![100.0, 0.0]);
+    }
+
+    #[test]
     fn flip_mirrors_each_row() {
         let mut p = vec![1, 2, 3, 4, 5, 6];
         flip_horizontal(&mut p, 3);
         assert_eq!(p, vec![3, 2, 1, 6, 5, 4]);
+    }
+
+    #[test]
+    fn a_forged_npy_header_is_an_error_not_an_allocation() {
+        // A valid v1.0 header claiming 100000 × 100000 f32 values, followed by 16 bytes.
+        let dict = "{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000), }";
+        let mut header = dict.to_string();
+        while !(10 + header.len() + 1).is_multiple_of(64) {
+            header.push(' ');
+        }
+        header.push('\n');
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(header.as_bytes());
+        bytes.extend_from_slice(&[0u8; 16]);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("forged.npy");
+        std::fs::write(&path, bytes).unwrap();
+        let err = load_file(&path, DepthUnit::Metres).unwrap_err().to_string();
+        assert!(err.contains("forged.npy"), "{err}");
     }
 }

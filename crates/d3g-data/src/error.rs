@@ -1,12 +1,17 @@
 //! The one error type of `d3g-data`: every variant names the file (or record) and the problem.
+//!
+//! Variants that wrap a lower-level error (`Io`, `Image`) expose it as their
+//! [`source`](std::error::Error::source) and leave it out of their own message, so a caller
+//! that prints the chain (`anyhow`'s `{:#}`, [`chain`]) shows it once.
 
 use std::path::PathBuf;
 
 /// Everything that can go wrong while reading, building, generating or loading data.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
-    /// A file or folder could not be read or written.
-    #[error("{}: {source}", path.display())]
+    /// A file or folder could not be read or written. The message is the path; the OS error
+    /// is the source.
+    #[error("{}", path.display())]
     Io {
         /// The file or folder.
         path: PathBuf,
@@ -21,8 +26,8 @@ pub enum DataError {
         /// What the file would have held.
         what: &'static str,
     },
-    /// An image could not be decoded or encoded.
-    #[error("{}: image error: {source}", path.display())]
+    /// An image could not be decoded or encoded. The decoder's error is the source.
+    #[error("{}: image error", path.display())]
     Image {
         /// The image file.
         path: PathBuf,
@@ -97,6 +102,30 @@ pub enum DataError {
         /// What is wrong with it.
         problem: String,
     },
+    /// An output path that would overwrite a file this crate must not replace.
+    #[error("{}: refusing to overwrite: {problem}", path.display())]
+    Output {
+        /// The output path.
+        path: PathBuf,
+        /// What the file is and why it is kept.
+        problem: String,
+    },
+    /// A scene folder that the builder cannot use as a whole.
+    #[error("{}: {problem}", path.display())]
+    SceneFolder {
+        /// The folder.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// A build in which no sample was usable.
+    #[error("{}: no usable sample found: {problem}", root.display())]
+    NoSamples {
+        /// The dataset root.
+        root: PathBuf,
+        /// Why: the skip reasons, grouped by kind, with the first few in full.
+        problem: String,
+    },
     /// A configuration value out of range.
     #[error("invalid configuration: {problem}")]
     Config {
@@ -111,6 +140,19 @@ pub enum DataError {
         /// The dataset length.
         len: usize,
     },
+}
+
+/// The message of `error` followed by those of its sources, joined by `": "`: the whole
+/// story in one line, each part once (as `anyhow` prints with `{:#}`).
+pub fn chain(error: &dyn std::error::Error) -> String {
+    let mut out = error.to_string();
+    let mut source = error.source();
+    while let Some(cause) = source {
+        out.push_str(": ");
+        out.push_str(&cause.to_string());
+        source = cause.source();
+    }
+    out
 }
 
 /// Shorthand for results of this crate.
@@ -137,8 +179,27 @@ impl DataError {
             DataError::Cycle { .. } => "cycle",
             DataError::Manifest { .. } => "bad_manifest",
             DataError::Depth { .. } => "bad_depth",
+            DataError::Output { .. } => "refused_output",
+            DataError::SceneFolder { .. } => "bad_scene_folder",
+            DataError::NoSamples { .. } => "no_samples",
             DataError::Config { .. } => "config",
             DataError::Index { .. } => "index",
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_wrapped_os_error_is_told_once() {
+        let missing = std::path::Path::new("no/such/file.npz");
+        let os = std::fs::read(missing).unwrap_err();
+        let os_text = os.to_string();
+        let err = DataError::io(missing, os);
+        assert!(!err.to_string().contains(&os_text), "{err}");
+        let told = chain(&err);
+        assert_eq!(told, format!("no/such/file.npz: {os_text}"));
     }
 }

@@ -107,12 +107,79 @@ impl ManifestRecord {
     }
 }
 
+/// The folder a manifest file lies in (`.` for a bare file name).
+fn folder_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
+/// The root as written into the manifest file at `path`: a relative `root` (relative to the
+/// current directory) becomes relative to the file's folder. A root that does not exist is
+/// written as given.
+fn root_for_file(path: &Path, root: &Path) -> PathBuf {
+    if root.is_absolute() {
+        return root.to_path_buf();
+    }
+    let (Ok(root_abs), Ok(folder_abs)) = (
+        std::fs::canonicalize(root),
+        std::fs::canonicalize(folder_of(path)),
+    ) else {
+        return root.to_path_buf();
+    };
+    relative_path(&folder_abs, &root_abs).unwrap_or(root_abs)
+}
+
+/// The root a manifest file at `path` means: relative roots are relative to its folder,
+/// unless only the current-directory reading exists.
+fn root_from_file(path: &Path, stored: &Path) -> PathBuf {
+    if stored.is_absolute() {
+        return stored.to_path_buf();
+    }
+    let from_folder = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.join(stored),
+        _ => stored.to_path_buf(),
+    };
+    if !from_folder.exists() && stored.exists() {
+        stored.to_path_buf()
+    } else {
+        from_folder
+    }
+}
+
+/// The path from folder `from` to `to` (both absolute and canonical): `..` for each
+/// component of `from` past their common prefix, then the rest of `to`; `.` when they are
+/// the same. `None` when they share no root (different drives).
+fn relative_path(from: &Path, to: &Path) -> Option<PathBuf> {
+    let from: Vec<_> = from.components().collect();
+    let to: Vec<_> = to.components().collect();
+    let common = from.iter().zip(&to).take_while(|(a, b)| a == b).count();
+    if common == 0 {
+        return None;
+    }
+    let mut out = PathBuf::new();
+    for _ in common..from.len() {
+        out.push("..");
+    }
+    for c in &to[common..] {
+        out.push(c);
+    }
+    if out.as_os_str().is_empty() {
+        out.push(".");
+    }
+    Some(out)
+}
+
 /// The whole testbed.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct Manifest {
     /// Format version ([`MANIFEST_VERSION`]).
     pub version: u32,
-    /// Dataset root that record paths are relative to.
+    /// Dataset root that record paths are relative to. In memory it is a path as usable from
+    /// the current directory; in the file a relative root is relative to the manifest file's
+    /// folder, so the manifest works from any directory ([`Manifest::save`],
+    /// [`Manifest::load`]).
     pub root: PathBuf,
     /// Seed of the scene split.
     pub seed: u64,
@@ -121,14 +188,17 @@ pub struct Manifest {
 }
 
 impl Manifest {
-    /// Loads and validates a manifest.
+    /// Loads and validates a manifest. A relative `root` in the file is resolved against the
+    /// manifest file's folder; when that folder does not exist there but the root does
+    /// relative to the current directory (manifests written with the root as given on the
+    /// command line), that one is used.
     pub fn load(path: &Path) -> Result<Manifest> {
         let bad = |problem: String| DataError::Manifest {
             path: path.to_path_buf(),
             problem,
         };
         let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-        let manifest: Manifest =
+        let mut manifest: Manifest =
             serde_json::from_slice(&bytes).map_err(|e| bad(format!("not a d3g manifest: {e}")))?;
         if manifest.version != MANIFEST_VERSION {
             return Err(bad(format!(
@@ -139,12 +209,21 @@ impl Manifest {
         for record in &manifest.records {
             record.validate().map_err(bad)?;
         }
+        manifest.root = root_from_file(path, &manifest.root);
         Ok(manifest)
     }
 
-    /// Saves atomically (compact JSON).
+    /// Saves atomically (compact JSON). A relative root is written relative to the folder of
+    /// `path` (an absolute one as it is), so [`Manifest::load`] finds the data from any
+    /// current directory.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let bytes = serde_json::to_vec(self).map_err(|e| DataError::Manifest {
+        let folder = folder_of(path);
+        std::fs::create_dir_all(folder).map_err(|e| DataError::io(folder, e))?;
+        let stored = Manifest {
+            root: root_for_file(path, &self.root),
+            ..self.clone()
+        };
+        let bytes = serde_json::to_vec(&stored).map_err(|e| DataError::Manifest {
             path: path.to_path_buf(),
             problem: format!("serialize: {e}"),
         })?;
@@ -159,5 +238,45 @@ impl Manifest {
     /// Absolute path of a record's file.
     pub fn resolve(&self, relative: &Path) -> PathBuf {
         self.root.join(relative)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn relative_paths_between_folders() {
+        let rel = |a: &str, b: &str| relative_path(Path::new(a), Path::new(b));
+        assert_eq!(rel("/w/out", "/w/data"), Some(PathBuf::from("../data")));
+        assert_eq!(rel("/w", "/w/data/x"), Some(PathBuf::from("data/x")));
+        assert_eq!(rel("/w/data", "/w/data"), Some(PathBuf::from(".")));
+        assert_eq!(rel("/w/a/b", "/w"), Some(PathBuf::from("../..")));
+    }
+
+    fn empty(root: &Path) -> Manifest {
+        Manifest {
+            version: MANIFEST_VERSION,
+            root: root.to_path_buf(),
+            seed: 0,
+            records: Vec::new(),
+        }
+    }
+
+    fn stored_root(path: &Path) -> serde_json::Value {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+        v["root"].clone()
+    }
+
+    #[test]
+    fn absolute_roots_stay_absolute_and_missing_ones_as_given() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out/m.json");
+        let abs = dir.path().join("data");
+        empty(&abs).save(&path).unwrap();
+        assert_eq!(stored_root(&path), serde_json::json!(abs));
+        assert_eq!(Manifest::load(&path).unwrap().root, abs);
+        empty(Path::new("no/such/root")).save(&path).unwrap();
+        assert_eq!(stored_root(&path), serde_json::json!("no/such/root"));
     }
 }

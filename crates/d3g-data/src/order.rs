@@ -4,6 +4,11 @@
 //! `order[i][j] == -1` means object j+1 lies on object i+1, so `graph = (order == -1)` with no
 //! transpose: `graph[i][j] = 1` means i is blocked by j. Only −1 cells are edges; the +1 cells
 //! of real files are the mirrored side and are checked, then ignored.
+//!
+//! A CSV is in the real format when every cell is written as a two-character integer (`00`,
+//! `01`, `-1`) or when any cell is +1. Such a matrix is antisymmetric, and both sides are
+//! checked: a −1 at (i, j) needs a +1 at (j, i), and a +1 at (i, j) a −1 at (j, i). Sim CSVs
+//! (`%.18e` floats, only 0 and −1) are one-sided.
 
 use std::path::{Path, PathBuf};
 
@@ -20,6 +25,8 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
         problem,
     };
     let mut order: Vec<Vec<i8>> = Vec::new();
+    // Every cell written as MGN-Real writes them (`00`, `01`, `-1`).
+    let mut two_char_integers = true;
     for (index, line) in text.lines().enumerate() {
         let line_no = index + 1;
         if line.trim().is_empty() {
@@ -31,6 +38,7 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
         let mut row = Vec::new();
         for (col, field) in line.split(',').enumerate() {
             let field = field.trim();
+            two_char_integers &= matches!(field, "00" | "01" | "-1");
             let value: f64 = field.parse().map_err(|_| {
                 csv_err(
                     line_no,
@@ -73,8 +81,22 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
             ));
         }
     }
+    let antisymmetric = two_char_integers || order.iter().flatten().any(|&c| c == 1);
     for (i, row) in order.iter().enumerate() {
         for (j, &cell) in row.iter().enumerate() {
+            if antisymmetric && cell == -1 && order[j][i] != 1 {
+                return Err(csv_err(
+                    i + 1,
+                    format!(
+                        "cell ({}, {}) is -1 but its mirror ({}, {}) is not +1 \
+                         (a real-format order matrix is antisymmetric)",
+                        i + 1,
+                        j + 1,
+                        j + 1,
+                        i + 1
+                    ),
+                ));
+            }
             if cell == 1 && order[j][i] != -1 {
                 return Err(csv_err(
                     i + 1,
@@ -231,6 +253,33 @@ mod tests {
         assert!(two.contains("not -1, 0 or 1"), "{two}");
         let unmirrored = parse_csv("00,01\n00,00\n", p()).unwrap_err().to_string();
         assert!(unmirrored.contains("mirror"), "{unmirrored}");
+    }
+
+    #[test]
+    fn real_format_minus_one_cells_need_their_plus_one_mirror() {
+        // Object 2 on object 1 (-1 at (1, 2)) with no +1 at (2, 1).
+        let err = parse_csv("00,-1\n00,00\n", p()).unwrap_err().to_string();
+        assert!(
+            err.contains("t_order.csv: line 1: cell (1, 2) is -1 but its mirror (2, 1) is not +1"),
+            "{err}"
+        );
+        // The +1 side is right, but a second -1 has no mirror (any +1 makes the file real).
+        let err = parse_csv("0,1,0\n-1,0,-1\n0,0,0\n", p())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("line 2: cell (2, 3) is -1 but its mirror (3, 2) is not +1"),
+            "{err}"
+        );
+        // A -1 on the diagonal cannot be mirrored.
+        assert!(parse_csv("-1\n", p()).is_err());
+        // One-sided sim files are unchanged.
+        assert_eq!(
+            parse_csv("0,-1\n-1,0\n", p()).unwrap(),
+            vec![vec![0, 1], vec![1, 0]]
+        );
+        let sim = to_sim_csv(&vec![vec![0, 1], vec![0, 0]]);
+        assert_eq!(parse_csv(&sim, p()).unwrap(), vec![vec![0, 1], vec![0, 0]]);
     }
 
     #[test]

@@ -1,6 +1,11 @@
 //! Image preprocessing shared by training and `d3g predict`: decode, crop, resize, and
 //! ImageNet normalisation into CHW `f32`.
+//!
+//! Images are opened by content, not by extension: a PNG named `.jpg` (or a JPEG named
+//! `_rgb.png`) is read as what it is.
 
+use std::fs::File;
+use std::io::BufReader;
 use std::path::Path;
 
 use image::imageops::{self, FilterType};
@@ -13,13 +18,33 @@ pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (RGB).
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-/// Decodes an image file as 8-bit RGB.
+/// Opens an image file with its format taken from the file's first bytes (the extension
+/// decides only when the content matches no known format).
+pub fn image_reader(path: &Path) -> Result<image::ImageReader<BufReader<File>>> {
+    image::ImageReader::open(path)
+        .and_then(|reader| reader.with_guessed_format())
+        .map_err(|e| DataError::io(path, e))
+}
+
+/// Decodes an image file (format by content) as 8-bit RGB.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).map_err(|source| DataError::Image {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let img = image_reader(path)?
+        .decode()
+        .map_err(|source| DataError::Image {
+            path: path.to_path_buf(),
+            source,
+        })?;
     Ok(img.into_rgb8())
+}
+
+/// Width and height of an image file (format by content), reading only its header.
+pub fn dimensions(path: &Path) -> Result<(u32, u32)> {
+    image_reader(path)?
+        .into_dimensions()
+        .map_err(|source| DataError::Image {
+            path: path.to_path_buf(),
+            source,
+        })
 }
 
 /// Crops `[x0, y0, w, h]` (clamped to the image).
@@ -81,6 +106,24 @@ mod tests {
         assert_eq!(c.dimensions(), (4, 4));
         assert_eq!(c.get_pixel(0, 3).0, [1, 3, 0]);
         assert_eq!(crop(&img, [5, 0, 4, 4]).dimensions(), (1, 4));
+    }
+
+    #[test]
+    fn the_format_comes_from_the_content_not_the_extension() {
+        let dir = tempfile::tempdir().unwrap();
+        let img = RgbImage::from_fn(5, 3, |x, y| image::Rgb([40 * x as u8, 60 * y as u8, 7]));
+        // PNG bytes under a JPEG name: read losslessly as the PNG they are.
+        let png_as_jpg = dir.path().join("photo.jpg");
+        img.save_with_format(&png_as_jpg, image::ImageFormat::Png)
+            .unwrap();
+        assert_eq!(load_rgb(&png_as_jpg).unwrap(), img);
+        assert_eq!(dimensions(&png_as_jpg).unwrap(), (5, 3));
+        // JPEG bytes under a PNG name.
+        let jpg_as_png = dir.path().join("0_rgb.png");
+        img.save_with_format(&jpg_as_png, image::ImageFormat::Jpeg)
+            .unwrap();
+        assert_eq!(load_rgb(&jpg_as_png).unwrap().dimensions(), (5, 3));
+        assert_eq!(dimensions(&jpg_as_png).unwrap(), (5, 3));
     }
 
     #[test]

@@ -44,6 +44,17 @@ pub enum MetricsError {
         /// What is wrong with it.
         problem: String,
     },
+    /// Two lines of a JSONL file share an `image_id`: scoring both would count one image
+    /// twice.
+    #[error("{location}: image {image_id:?}: duplicate `image_id`, first given at {first}")]
+    DuplicateImage {
+        /// `"<file> line <n>"` of the second record.
+        location: String,
+        /// The repeated id.
+        image_id: String,
+        /// `"<file> line <n>"` of the first record with that id.
+        first: String,
+    },
     /// An `EvalConfig` setting is out of range or not allowed with the chosen protocol.
     #[error("invalid evaluation setting `{field}`: {problem}")]
     Config {

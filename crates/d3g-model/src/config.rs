@@ -68,6 +68,13 @@ pub struct DetrConfig {
     pub image_size: usize,
     /// How queries are formed.
     pub query_selection: QuerySelection,
+    /// Encoder memory at twice the feature map's resolution: the backbone output's tokens,
+    /// upsampled ×2 (nearest), plus a 1×1 projection (`input_proj_fine`) of the last
+    /// backbone stage at half the output stride (a one-level FPN without smoothing). Four
+    /// times the tokens for small objects, at the backbone cost of the coarser stride. Off
+    /// in the paper's preset; absent from older configurations.
+    #[serde(default)]
+    pub fine_memory: bool,
 }
 
 /// The whole D3G model: detector plus graph head.
@@ -124,6 +131,7 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 512,
             query_selection: QuerySelection::Learned,
+            fine_memory: false,
         }
     }
 
@@ -157,6 +165,7 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 128,
             query_selection: QuerySelection::TwoStageMemory,
+            fine_memory: false,
         }
     }
 
@@ -184,20 +193,66 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 64,
             query_selection: QuerySelection::TwoStage,
+            fine_memory: false,
         }
     }
 
-    /// Feature-map side `image_size / stride`.
+    /// Side of the encoder's token grid: `image_size / stride`, twice that with
+    /// [`fine_memory`](Self::fine_memory).
     pub fn feature_size(&self) -> usize {
-        self.image_size / backbone_stride(&self.backbone)
+        let coarse = self.image_size / backbone_stride(&self.backbone);
+        if self.fine_memory {
+            2 * coarse
+        } else {
+            coarse
+        }
     }
 
     /// Checks every rule; the first broken one is returned.
+    ///
+    /// Sizes also have upper bounds, far above every preset, so that an absurd number in a
+    /// model card is an error naming its field instead of an allocation that fails:
+    /// `image_size` ≤ 4096, `hidden_dim` ≤ 4096, `dim_feedforward` ≤ 16384, `enc_layers` and
+    /// `dec_layers` ≤ 64, `num_queries` ≤ 1000, `num_classes` ≤ 100000, at most 16 stages of
+    /// at most 4096 channels in the small CNN, at most 16384 encoder tokens (a 128×128 token
+    /// grid) and at most 2³⁰ transformer weights (4 GiB in f32).
     pub fn validate(&self) -> Result<()> {
+        const MAX_IMAGE_SIZE: usize = 4096;
+        const MAX_WIDTH: usize = 4096;
+        const MAX_FEEDFORWARD: usize = 16384;
+        const MAX_LAYERS: usize = 64;
+        const MAX_QUERIES: usize = 1000;
+        const MAX_CLASSES: usize = 100_000;
+        const MAX_STAGES: usize = 16;
+        const MAX_TOKENS: usize = 128 * 128;
+        const MAX_WEIGHTS: u64 = 1 << 30;
+        let at_most = |field: &str, value: usize, max: usize| {
+            if value > max {
+                Err(bad(field, format!("must be at most {max}, got {value}")))
+            } else {
+                Ok(())
+            }
+        };
         self.backbone.validate()?;
+        if let BackboneKind::Small { channels } = &self.backbone.kind {
+            if channels.len() > MAX_STAGES {
+                return Err(bad(
+                    "detr.backbone.kind.Small.channels",
+                    format!("at most {MAX_STAGES} stages, got {}", channels.len()),
+                ));
+            }
+            for (i, &c) in channels.iter().enumerate() {
+                at_most(
+                    &format!("detr.backbone.kind.Small.channels[{i}]"),
+                    c,
+                    MAX_WIDTH,
+                )?;
+            }
+        }
         if self.hidden_dim == 0 || !self.hidden_dim.is_multiple_of(2) {
             return Err(bad("detr.hidden_dim", format!("must be a positive even number (sine encoding uses hidden_dim / 2 per axis), got {}", self.hidden_dim)));
         }
+        at_most("detr.hidden_dim", self.hidden_dim, MAX_WIDTH)?;
         if self.nheads == 0 || !self.hidden_dim.is_multiple_of(self.nheads) {
             return Err(bad(
                 "detr.nheads",
@@ -207,11 +262,32 @@ impl DetrConfig {
                 ),
             ));
         }
+        at_most("detr.enc_layers", self.enc_layers, MAX_LAYERS)?;
         if self.dec_layers == 0 {
             return Err(bad("detr.dec_layers", "must be at least 1"));
         }
+        at_most("detr.dec_layers", self.dec_layers, MAX_LAYERS)?;
         if self.dim_feedforward == 0 {
             return Err(bad("detr.dim_feedforward", "must be positive"));
+        }
+        at_most(
+            "detr.dim_feedforward",
+            self.dim_feedforward,
+            MAX_FEEDFORWARD,
+        )?;
+        // Encoder layers: self-attention (4 d²) and the feed-forward block (2 d·ffn);
+        // decoder layers add cross-attention (4 d²).
+        let (d, ffn) = (self.hidden_dim as u64, self.dim_feedforward as u64);
+        let weights = self.enc_layers as u64 * (4 * d * d + 2 * d * ffn)
+            + self.dec_layers as u64 * (8 * d * d + 2 * d * ffn);
+        if weights > MAX_WEIGHTS {
+            return Err(bad(
+                "detr",
+                format!(
+                    "hidden_dim {d}, dim_feedforward {ffn} and {} + {} layers make {weights} transformer weights, more than {MAX_WEIGHTS}",
+                    self.enc_layers, self.dec_layers
+                ),
+            ));
         }
         if !(0.0..1.0).contains(&self.dropout) {
             return Err(bad(
@@ -222,9 +298,11 @@ impl DetrConfig {
         if self.num_queries == 0 {
             return Err(bad("detr.num_queries", "must be at least 1"));
         }
+        at_most("detr.num_queries", self.num_queries, MAX_QUERIES)?;
         if self.num_classes == 0 {
             return Err(bad("detr.num_classes", "must be at least 1"));
         }
+        at_most("detr.num_classes", self.num_classes, MAX_CLASSES)?;
         let stride = backbone_stride(&self.backbone);
         if self.image_size == 0 || !self.image_size.is_multiple_of(stride) {
             return Err(bad(
@@ -235,7 +313,18 @@ impl DetrConfig {
                 ),
             ));
         }
+        at_most("detr.image_size", self.image_size, MAX_IMAGE_SIZE)?;
         let tokens = self.feature_size() * self.feature_size();
+        if tokens > MAX_TOKENS {
+            return Err(bad(
+                "detr.image_size",
+                format!(
+                    "{} gives a {side}×{side} token grid, {tokens} encoder tokens, more than {MAX_TOKENS} (128×128)",
+                    self.image_size,
+                    side = self.feature_size()
+                ),
+            ));
+        }
         if self.query_selection.is_two_stage() && self.num_queries > tokens {
             return Err(bad(
                 "detr.num_queries",
@@ -326,9 +415,56 @@ impl D3gConfig {
     }
 
     /// Checks the detector, the graph head and that they fit together.
+    ///
+    /// Beyond [`DetrConfig::validate`]'s bounds the graph head has its own, far above every
+    /// preset: `graph.hidden_dim` ≤ 4096, `graph.num_layers` ≤ 64, at most 2³⁰ weights in
+    /// its layers and at most 2³⁰ edge features (`num_queries² · graph.hidden_dim`) per
+    /// image.
     pub fn validate(&self) -> Result<()> {
+        const MAX_WIDTH: usize = 4096;
+        const MAX_LAYERS: usize = 64;
+        const MAX_WEIGHTS: u64 = 1 << 30;
+        const MAX_EDGE_FEATURES: u64 = 1 << 30;
         self.detr.validate()?;
         self.graph.validate()?;
+        if self.graph.hidden_dim > MAX_WIDTH {
+            return Err(bad(
+                "graph.hidden_dim",
+                format!("must be at most {MAX_WIDTH}, got {}", self.graph.hidden_dim),
+            ));
+        }
+        if self.graph.num_layers > MAX_LAYERS {
+            return Err(bad(
+                "graph.num_layers",
+                format!(
+                    "must be at most {MAX_LAYERS}, got {}",
+                    self.graph.num_layers
+                ),
+            ));
+        }
+        // A graph layer: Q, K, V, proj_e, O_h, O_e (F² each) and two feed-forward blocks
+        // (4 F² each).
+        let f = self.graph.hidden_dim as u64;
+        let weights = self.graph.num_layers as u64 * 14 * f * f;
+        if weights > MAX_WEIGHTS {
+            return Err(bad(
+                "graph",
+                format!(
+                    "hidden_dim {f} and {} layers make {weights} graph-layer weights, more than {MAX_WEIGHTS}",
+                    self.graph.num_layers
+                ),
+            ));
+        }
+        let q = self.detr.num_queries as u64;
+        if q * q * f > MAX_EDGE_FEATURES {
+            return Err(bad(
+                "graph.hidden_dim",
+                format!(
+                    "{f} features on each of the {q}×{q} query pairs make {} edge features per image, more than {MAX_EDGE_FEATURES}",
+                    q * q * f
+                ),
+            ));
+        }
         if self.graph.in_dim != self.detr.hidden_dim {
             return Err(bad(
                 "graph.in_dim",

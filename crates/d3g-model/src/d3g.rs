@@ -121,7 +121,24 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
             reason: format!("image {index} is out of range for a batch of {b}"),
         });
     }
-    let probs = ops::softmax(&logits.get(index)?, D::Minus1)?.narrow(1, 0, c1 - 1)?;
+    // Broken weights or a broken input give NaN, which no threshold keeps: an error naming
+    // the output, never an empty answer.
+    let finite = |output: &str, t: &Tensor| -> Result<()> {
+        let values = t.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        match values.iter().filter(|v| !v.is_finite()).count() {
+            0 => Ok(()),
+            count => Err(ModelError::NonFiniteOutput {
+                output: output.to_string(),
+                index,
+                count,
+            }),
+        }
+    };
+    let image_logits = logits.get(index)?;
+    finite("class logits", &image_logits)?;
+    let image_boxes = out.detr.pred_boxes.get(index)?;
+    finite("boxes", &image_boxes)?;
+    let probs = ops::softmax(&image_logits, D::Minus1)?.narrow(1, 0, c1 - 1)?;
     let probs = rows(&probs)?;
     let mut labels = Vec::with_capacity(probs.len());
     let mut scores = Vec::with_capacity(probs.len());
@@ -139,7 +156,7 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
         labels.push(arg as u32);
         scores.push(best);
     }
-    let boxes = rows(&out.detr.pred_boxes.get(index)?)?
+    let boxes = rows(&image_boxes)?
         .into_iter()
         .map(|r| {
             let (cx, cy, w, h) = (r[0], r[1], r[2], r[3]);
@@ -155,6 +172,7 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
         Some(g) => {
             let layers = g.dim(0)?;
             let last = g.get(layers - 1)?.narrow(0, index, 1)?;
+            finite("graph logits", &last)?;
             let p = candle_nn::ops::sigmoid(&blocked_by_logits(&last)?)?.squeeze(0)?;
             let mut m = rows(&p)?;
             for (i, row) in m.iter_mut().enumerate() {

@@ -33,4 +33,19 @@ pub enum ModelError {
     /// A tensor handed to the model has the wrong shape, or an index lies past its batch.
     #[error("invalid input {what}: {reason}")]
     Input { what: String, reason: String },
+    /// A weights file holds NaN or infinite values.
+    #[error("{path}: tensor {key} holds {count} non-finite values (NaN or infinity), the first at flat index {first}")]
+    NonFiniteWeights {
+        path: PathBuf,
+        key: String,
+        count: usize,
+        first: usize,
+    },
+    /// The model produced NaN or infinite outputs (broken weights or input).
+    #[error("the model's {output} hold {count} non-finite values (NaN or infinity) for image {index}: the weights or the input are broken")]
+    NonFiniteOutput {
+        output: String,
+        index: usize,
+        count: usize,
+    },
 }

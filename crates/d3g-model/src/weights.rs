@@ -8,12 +8,15 @@
 //! detector of a COCO DETR-R50 checkpoint: the graph head stays freshly initialised and
 //! `class_embed` (92 COCO outputs vs our `num_classes + 1`) is re-initialised.
 //! Files are read into memory (no `unsafe` mmap); they are at most a few hundred MB.
+//! Every tensor [`load_into`] copies must be finite: a NaN or an infinity is an error naming
+//! the file and the key, before any variable changes, since such a model would answer
+//! nothing (or anything) without a word.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 use candle_nn::VarMap;
 
 use crate::{ModelError, Result};
@@ -138,14 +141,21 @@ pub fn save_tensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<(
         .map(|(k, t)| Ok((k.clone(), t.contiguous()?)))
         .collect::<Result<HashMap<String, Tensor>>>()?;
     let tmp = tmp_path(path);
-    candle_core::safetensors::save(&contiguous, &tmp).map_err(|e| ModelError::Safetensors {
-        path: tmp.clone(),
-        reason: e.to_string(),
-    })?;
-    let f = fs::File::open(&tmp).map_err(|e| io_err(&tmp, e))?;
-    f.sync_all().map_err(|e| io_err(&tmp, e))?;
-    drop(f);
-    fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+    let written = (|| {
+        candle_core::safetensors::save(&contiguous, &tmp).map_err(|e| ModelError::Safetensors {
+            path: tmp.clone(),
+            reason: e.to_string(),
+        })?;
+        let f = fs::File::open(&tmp).map_err(|e| io_err(&tmp, e))?;
+        f.sync_all().map_err(|e| io_err(&tmp, e))?;
+        drop(f);
+        fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+    })();
+    if written.is_err() {
+        // Nothing half-written stays behind; the error says what failed.
+        let _ = fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// Saves every variable of `varmap` under its name, atomically.
@@ -174,12 +184,38 @@ pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     })
 }
 
+/// How many values of `t` are NaN or infinite, and the flat index of the first one
+/// (integer tensors have none).
+fn non_finite(t: &Tensor) -> Result<Option<(usize, usize)>> {
+    fn count<T: Copy>(values: &[T], finite: impl Fn(T) -> bool) -> Option<(usize, usize)> {
+        let first = values.iter().position(|&v| !finite(v))?;
+        let count = values[first..].iter().filter(|&&v| !finite(v)).count();
+        Some((count, first))
+    }
+    let flat = t.flatten_all()?;
+    Ok(match t.dtype() {
+        DType::F32 => count(&flat.to_vec1::<f32>()?, f32::is_finite),
+        DType::F64 => count(&flat.to_vec1::<f64>()?, f64::is_finite),
+        DType::F16 | DType::BF16 => count(
+            &flat.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+            f32::is_finite,
+        ),
+        _ if t.dtype().is_float() => count(
+            &flat.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+            f32::is_finite,
+        ),
+        _ => None,
+    })
+}
+
 fn starts_with_any(key: &str, prefixes: &[String]) -> bool {
     prefixes.iter().any(|p| key.starts_with(p.as_str()))
 }
 
 /// Copies the tensors of `path` into the matching variables of `varmap` and reports the
-/// differences. Values are converted to each variable's dtype and device.
+/// differences. Values are converted to each variable's dtype and device. A tensor to be
+/// copied that holds a NaN or an infinity is an error ([`ModelError::NonFiniteWeights`])
+/// and leaves every variable as it was.
 pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<LoadReport> {
     let file = read_tensors(path)?;
     let data = varmap.data().lock().map_err(|_| poisoned())?;
@@ -250,8 +286,21 @@ pub fn load_into(varmap: &VarMap, path: &Path, opts: &LoadOptions) -> Result<Loa
             });
         }
     }
+    // Checked as the variables will hold them: an f64 beyond f32's range becomes infinite.
+    let mut converted = Vec::with_capacity(to_set.len());
     for (key, var, t) in to_set {
         let t = t.to_dtype(var.dtype())?.to_device(var.device())?;
+        if let Some((count, first)) = non_finite(&t)? {
+            return Err(ModelError::NonFiniteWeights {
+                path: path.to_path_buf(),
+                key,
+                count,
+                first,
+            });
+        }
+        converted.push((key, var, t));
+    }
+    for (key, var, t) in converted {
         var.set(&t)?;
         report.loaded.push(key);
     }

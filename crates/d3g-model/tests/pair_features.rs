@@ -20,7 +20,10 @@ fn paper_presets_have_no_pair_features() {
     for cfg in [D3gConfig::detr_r50(), D3gConfig::detr_r50_rgbd()] {
         assert_eq!(cfg.graph.pair_features, PairFeatures::None);
     }
-    assert_eq!(D3gConfig::cpu_small().graph.pair_features, PairFeatures::Boxes);
+    assert_eq!(
+        D3gConfig::cpu_small().graph.pair_features,
+        PairFeatures::Boxes
+    );
     let rgbd = D3gConfig::cpu_small_rgbd();
     assert_eq!(rgbd.graph.pair_features, PairFeatures::BoxesDepth);
     assert_eq!(rgbd.input_channels(), 4);

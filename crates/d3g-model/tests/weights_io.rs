@@ -245,3 +245,25 @@ fn coco_shaped_detector_checkpoint_loads_with_class_head_reinitialised() -> CRes
     assert_eq!(out.detr.pred_logits.dims(), &[1, 8, 99]);
     Ok(())
 }
+
+/// A save whose rename fails (the target is a non-empty folder) is an error naming the target
+/// and leaves no `.tmp` file behind.
+#[test]
+fn failed_save_leaves_no_tmp_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("model.safetensors");
+    std::fs::create_dir(&target).unwrap();
+    std::fs::write(target.join("keep"), b"x").unwrap();
+    let mut t = BTreeMap::new();
+    t.insert(
+        "w".to_string(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let err = save_tensors(&t, &target).unwrap_err().to_string();
+    assert!(err.contains("model.safetensors"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(left, vec!["model.safetensors".to_string()], "{left:?}");
+}

@@ -4,7 +4,9 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use d3g_data::{build, graph, order, synth, GraphStats, Level, Manifest, Summary, SynthConfig};
+use d3g_data::{
+    build, error, graph, order, synth, GraphStats, Level, Manifest, Summary, SynthConfig,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `d3g data`.
@@ -130,11 +132,12 @@ fn run_build(
     fresh: bool,
     no_verify: bool,
 ) -> anyhow::Result<()> {
+    build::check_output(&root, &out)?;
     let previous = if !fresh && out.is_file() {
         match Manifest::load(&out) {
             Ok(m) => Some(m),
             Err(e) => {
-                eprintln!("d3g: not reusing {}: {e}", out.display());
+                eprintln!("d3g: not reusing {}: {}", out.display(), error::chain(&e));
                 None
             }
         }
@@ -156,8 +159,14 @@ fn run_build(
         bar.set_position(done);
     })?;
     bar.finish_and_clear();
-    output.manifest.save(&out)?;
     let report = build::report_path(&out);
+    if output.manifest.records.is_empty() {
+        // Nothing usable: keep any earlier manifest, leave the report, say why.
+        build::write_report(&report, &output.skipped)?;
+        print_skipped(&output.skipped, &report);
+        output.check_usable()?;
+    }
+    output.manifest.save(&out)?;
     build::write_report(&report, &output.skipped)?;
     eprintln!(
         "wrote {} records to {} ({} reused, {} trivial left out of test sets)",
@@ -166,24 +175,40 @@ fn run_build(
         output.reused,
         output.excluded_trivial.len()
     );
-    if output.skipped.is_empty() {
-        eprintln!("no samples skipped");
-    } else {
-        let kinds: Vec<String> = build::skipped_by_kind(&output.skipped)
-            .into_iter()
-            .map(|(k, n)| format!("{n} {k}"))
-            .collect();
-        eprintln!(
-            "skipped {} samples ({}); see {}",
-            output.skipped.len(),
-            kinds.join(", "),
-            report.display()
-        );
-        for s in output.skipped.iter().take(5) {
-            eprintln!("  {}: {}", s.id, s.reason);
-        }
-    }
+    print_skipped(&output.skipped, &report);
     Ok(())
+}
+
+/// The skip summary on stderr: counts by kind, the scene folders that were not read (the
+/// first 20), and the first few skipped views.
+fn print_skipped(skipped: &[build::Skipped], report: &std::path::Path) {
+    if skipped.is_empty() {
+        eprintln!("no samples skipped");
+        return;
+    }
+    let kinds: Vec<String> = build::skipped_by_kind(skipped)
+        .into_iter()
+        .map(|(k, n)| format!("{n} {k}"))
+        .collect();
+    let folders = skipped.iter().filter(|s| s.is_scene_folder()).count();
+    let what = match folders {
+        0 => format!("{} samples", skipped.len()),
+        n => format!("{} samples and {n} scene folders", skipped.len() - n),
+    };
+    eprintln!(
+        "skipped {what} ({}); see {}",
+        kinds.join(", "),
+        report.display()
+    );
+    for s in skipped.iter().filter(|s| s.is_scene_folder()).take(20) {
+        eprintln!("  scene folder {}: {}", s.id, s.reason);
+    }
+    if folders > 20 {
+        eprintln!("  and {} more scene folders (see the report)", folders - 20);
+    }
+    for s in skipped.iter().filter(|s| !s.is_scene_folder()).take(5) {
+        eprintln!("  {}: {}", s.id, s.reason);
+    }
 }
 
 fn run_graph(path: PathBuf, json: bool) -> anyhow::Result<()> {

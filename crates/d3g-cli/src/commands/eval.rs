@@ -14,6 +14,7 @@ use anyhow::{bail, Result};
 use d3g_data::split::Split;
 use d3g_metrics::{evaluate_jsonl, EvalConfig, Protocol, Report};
 
+use crate::checkpoint::{check_outputs, write_json_atomic, NamedPath};
 use crate::evaluate::{EvalOptions, EvalRunConfig};
 
 /// Arguments of `d3g eval`.
@@ -21,7 +22,11 @@ use crate::evaluate::{EvalOptions, EvalRunConfig};
 pub struct Args {
     /// Predictions in the interchange JSON Lines format (one image per line, optional
     /// "subset"); see docs/metrics.md.
-    #[arg(long, value_name = "PREDS.jsonl", conflicts_with_all = ["checkpoint", "data"])]
+    #[arg(
+        long,
+        value_name = "PREDS.jsonl",
+        conflicts_with_all = ["checkpoint", "data", "split", "predictions", "batch_size", "limit"]
+    )]
     pub input: Option<PathBuf>,
     /// Model to run instead: a weights file (.safetensors with its .json card), a
     /// checkpoint folder or a run folder (its best, else latest, checkpoint).
@@ -34,14 +39,15 @@ pub struct Args {
     #[arg(long, default_value = "test", value_parser = parse_split)]
     pub split: Split,
     /// Where to write the model's predictions (interchange JSONL); default:
-    /// predictions-<split>.jsonl next to the manifest.
+    /// predictions-<split>.jsonl next to the manifest. Refused where it would replace an
+    /// input (the checkpoint, its card, the manifest or a sample file).
     #[arg(long, value_name = "PREDS.jsonl")]
     pub predictions: Option<PathBuf>,
     /// Images per forward pass (checkpoint mode).
     #[arg(long, default_value_t = 16, value_parser = super::batch_size)]
     pub batch_size: usize,
-    /// Evaluate only the first N samples of the split (checkpoint mode).
-    #[arg(long, value_name = "N")]
+    /// Evaluate only the first N samples of the split (checkpoint mode; N ≥ 1).
+    #[arg(long, value_name = "N", value_parser = super::sample_limit)]
     pub limit: Option<usize>,
     /// Metric protocol: "d3g" (the released D3G evaluation, quirks included; numbers
     /// compare with the paper) or "clean" (its defects fixed).
@@ -56,7 +62,8 @@ pub struct Args {
     /// Clean protocol only: rank relation triplets by s_i·s_j·p_ij instead of s_i·s_j.
     #[arg(long)]
     pub rank_by_edge_prob: bool,
-    /// Also write the full report (per class AP, AP_rel PR curve, notes) as JSON.
+    /// Also write the full report (per class AP, AP_rel PR curve, notes) as JSON (refused
+    /// where it would replace an input or the predictions).
     #[arg(long, value_name = "REPORT.json")]
     pub json: Option<PathBuf>,
 }
@@ -73,7 +80,15 @@ fn parse_split(s: &str) -> Result<Split, String> {
 pub fn run(args: Args) -> Result<()> {
     let cfg = eval_config(&args);
     let report = match (&args.input, &args.checkpoint, &args.data) {
-        (Some(input), _, _) => score_file(input, &cfg)?,
+        (Some(input), _, _) => {
+            if let Some(json) = &args.json {
+                check_outputs(
+                    &[NamedPath::new("--json report", json)],
+                    &[NamedPath::new("--input predictions", input)],
+                )?;
+            }
+            score_file(input, &cfg)?
+        }
         (None, Some(checkpoint), Some(data)) => score_checkpoint(&args, checkpoint, data, cfg)?,
         _ => bail!(
             "nothing to evaluate: pass --input PREDS.jsonl (interchange JSON Lines, see \
@@ -120,6 +135,7 @@ pub fn score_checkpoint(
         data: data.to_path_buf(),
         split: args.split,
         predictions: Some(predictions.clone()),
+        report: args.json.clone(),
         options: EvalOptions {
             batch_size: args.batch_size.max(1),
             limit: args.limit,
@@ -135,11 +151,4 @@ pub fn score_checkpoint(
         predictions.display()
     );
     Ok(run.report)
-}
-
-/// Writes `report` as pretty JSON, atomically (temp file + rename).
-fn write_json_atomic(path: &Path, report: &Report) -> Result<()> {
-    let mut text = serde_json::to_string_pretty(report)?;
-    text.push('\n');
-    crate::checkpoint::write_bytes_atomic(path, text.as_bytes())
 }

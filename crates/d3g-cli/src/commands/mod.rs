@@ -36,3 +36,12 @@ pub fn batch_size(s: &str) -> Result<usize, String> {
         Err(_) => Err(format!("{s:?} is not a positive whole number")),
     }
 }
+
+/// A sample limit from the command line: at least 1 (`--limit 0` would score nothing).
+pub fn sample_limit(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("a limit of 0 evaluates no sample; give at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("{s:?} is not a positive whole number")),
+    }
+}

@@ -1,10 +1,13 @@
 //! `d3g plan`: grasp decisions from a prediction JSON of `d3g predict`.
+//!
+//! The plan comes from the file's `edge_probs`; when its stored `edges` / `free` lists
+//! contradict them, a warning naming the file goes to stderr.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::plan::{plan_prediction, render_text, PlanConfig};
+use crate::plan::{plan_prediction, render_text, stored_list_disagreements, PlanConfig};
 use crate::predict::PredictionFile;
 
 /// Arguments of `d3g plan`.
@@ -37,6 +40,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let plan = plan_prediction(&pred, &cfg, args.target)
         .with_context(|| format!("planning on {}", args.prediction.display()))?;
+    let disagreements = stored_list_disagreements(&pred);
+    if !disagreements.is_empty() {
+        const SHOWN: usize = 5;
+        let more = match disagreements.len().saturating_sub(SHOWN) {
+            0 => String::new(),
+            k => format!("; and {k} more"),
+        };
+        eprintln!(
+            "d3g: warning: {}: the stored edges / free lists contradict edge_probs at the file's edge_thresh {}; planning on edge_probs: {}{more}",
+            args.prediction.display(),
+            pred.edge_thresh,
+            disagreements[..disagreements.len().min(SHOWN)].join("; ")
+        );
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&plan)?);
     } else {

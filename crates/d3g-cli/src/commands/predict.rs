@@ -1,5 +1,5 @@
 //! `d3g predict`: run a checkpoint on images; writes per image a JSON, a PNG overlay and a
-//! Graphviz DOT file.
+//! Graphviz DOT file, and prints where each went.
 
 use std::path::PathBuf;
 
@@ -16,7 +16,9 @@ pub struct Args {
     /// PNG or JPEG images of any size.
     #[arg(required = true)]
     pub images: Vec<PathBuf>,
-    /// Output folder (default: the current folder).
+    /// Output folder (default: the current folder). Outputs are named after each image's
+    /// file name without its extension; a run where two images would share outputs, or an
+    /// output would replace an input (image, depth map, checkpoint or card), is refused.
     #[arg(long, default_value = ".")]
     pub out_dir: PathBuf,
     /// Minimum detection score of a kept object, in [0, 1].

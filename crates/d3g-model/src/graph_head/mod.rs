@@ -510,8 +510,14 @@ mod tests {
             ..plain_cfg.clone()
         };
         let (plain_vm, pair_vm) = (VarMap::new(), VarMap::new());
-        let plain = GraphHead::new(&plain_cfg, VarBuilder::from_varmap(&plain_vm, DType::F32, &dev))?;
-        let paired = GraphHead::new(&pair_cfg, VarBuilder::from_varmap(&pair_vm, DType::F32, &dev))?;
+        let plain = GraphHead::new(
+            &plain_cfg,
+            VarBuilder::from_varmap(&plain_vm, DType::F32, &dev),
+        )?;
+        let paired = GraphHead::new(
+            &pair_cfg,
+            VarBuilder::from_varmap(&pair_vm, DType::F32, &dev),
+        )?;
         let plain_names: Vec<String> = plain_vm.data().lock().unwrap().keys().cloned().collect();
         let mut extra: Vec<(String, Vec<usize>)> = pair_vm
             .data()
@@ -567,7 +573,9 @@ mod tests {
         let loss = b.sqr()?.sum_all()?;
         let grads = loss.backward()?;
         let w = pair_vm.data().lock().unwrap()["pair_embed.layers.1.weight"].clone();
-        let g = grads.get(w.as_tensor()).expect("pair_embed gets a gradient");
+        let g = grads
+            .get(w.as_tensor())
+            .expect("pair_embed gets a gradient");
         assert!(g.abs()?.max_all()?.to_scalar::<f32>()? > 0.0);
         w.set(&(w.as_tensor() - (g * 10.0)?)?)?;
         let c = paired.forward_with_pairs(&hs, Some(&pairs), false)?;

@@ -273,9 +273,11 @@ mod tests {
         // Box i: centre (0.3, 0.5), 0.2 × 0.4 → [0.2, 0.3, 0.4, 0.7], area 0.08.
         // Box j: centre (0.4, 0.5), 0.2 × 0.2 → [0.3, 0.4, 0.5, 0.6], area 0.04.
         // Intersection [0.3, 0.4, 0.4, 0.6]: 0.1 × 0.2 = 0.02; union 0.10.
-        let boxes =
-            Tensor::new(&[[[[0.3f32, 0.5, 0.2, 0.4], [0.4, 0.5, 0.2, 0.2]]]], &Device::Cpu)
-                .unwrap();
+        let boxes = Tensor::new(
+            &[[[[0.3f32, 0.5, 0.2, 0.4], [0.4, 0.5, 0.2, 0.2]]]],
+            &Device::Cpu,
+        )
+        .unwrap();
         let f = pair_features(
             PairFeatures::Boxes,
             &PairInputs {
@@ -359,7 +361,10 @@ mod tests {
             assert!(close(a, b), "depth feature {k}: {a} vs {b} ({ij:?})");
         }
         let jk = at(1, 2);
-        assert!(close(jk[0], 1.5) && jk[1..].iter().all(|&v| v == 0.0), "{jk:?}");
+        assert!(
+            close(jk[0], 1.5) && jk[1..].iter().all(|&v| v == 0.0),
+            "{jk:?}"
+        );
     }
 
     #[test]
