@@ -23,8 +23,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
-use crate::boxes::{iou, Box4};
-use crate::relation_quality::MATCH_IOU;
+use crate::boxes::Box4;
 
 /// The GT object each prediction is matched to by IoU alone, by prediction slot (`None`:
 /// unmatched, or not taking part).
@@ -32,40 +31,22 @@ use crate::relation_quality::MATCH_IOU;
 /// Only predictions with score `> score_thresh` take part. Greedy and one-to-one: they are
 /// visited by descending score (stable sort, so tied scores keep slot order), and each one
 /// takes the still-unmatched GT object with the highest IoU (the lowest GT index on equal
-/// IoUs), whatever its label, provided that IoU is `> 0.5` ([`MATCH_IOU`], strict). A
-/// duplicate of a taken GT object falls back to the best free one, or stays unmatched. The
-/// IoU is the standard one ([`iou`]), as in [`crate::relation_quality::match_detections`],
-/// which differs from this function only by requiring equal labels and by having no score
-/// threshold.
+/// IoUs), whatever its label, provided that IoU is `> 0.5`
+/// ([`MATCH_IOU`](crate::relation_quality::MATCH_IOU), strict). A duplicate of a taken GT
+/// object falls back to the best free one, or stays unmatched. The IoU is the standard one
+/// ([`iou`](crate::boxes::iou)). The same matching as
+/// [`crate::relation_quality::match_detections`] except that it ignores labels and applies a
+/// score threshold.
 pub fn match_ignoring_labels(
     gt_boxes: &[Box4],
     pred_boxes: &[Box4],
     pred_scores: &[f64],
     score_thresh: f64,
 ) -> Vec<Option<usize>> {
-    let mut order: Vec<usize> = (0..pred_boxes.len())
+    let order: Vec<usize> = (0..pred_boxes.len())
         .filter(|&p| pred_scores[p] > score_thresh)
         .collect();
-    order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
-    let mut taken = vec![false; gt_boxes.len()];
-    let mut matches = vec![None; pred_boxes.len()];
-    for p in order {
-        let mut best: Option<(usize, f64)> = None;
-        for (g, gbox) in gt_boxes.iter().enumerate() {
-            if taken[g] {
-                continue;
-            }
-            let v = iou(&pred_boxes[p], gbox);
-            if v > MATCH_IOU && best.is_none_or(|(_, b)| v > b) {
-                best = Some((g, v));
-            }
-        }
-        if let Some((g, _)) = best {
-            taken[g] = true;
-            matches[p] = Some(g);
-        }
-    }
-    matches
+    crate::relation_quality::greedy_match(gt_boxes, pred_boxes, pred_scores, order, |_, _| true)
 }
 
 /// The running confusion counts of a group of images (memory grows with the number of

@@ -40,14 +40,30 @@ pub fn match_detections(
     pred_labels: &[u32],
     pred_scores: &[f64],
 ) -> Vec<Option<usize>> {
-    let mut order: Vec<usize> = (0..pred_boxes.len()).collect();
+    let order: Vec<usize> = (0..pred_boxes.len()).collect();
+    greedy_match(gt_boxes, pred_boxes, pred_scores, order, |g, p| {
+        gt_labels[g] == pred_labels[p]
+    })
+}
+
+/// The greedy one-to-one matching that [`match_detections`] and
+/// [`crate::confusion::match_ignoring_labels`] share: the predictions of `order` by
+/// descending score (stable), each taking the free GT object it may take (`allowed(g, p)`)
+/// with the highest IoU `> MATCH_IOU`, the lowest index on ties.
+pub(crate) fn greedy_match(
+    gt_boxes: &[Box4],
+    pred_boxes: &[Box4],
+    pred_scores: &[f64],
+    mut order: Vec<usize>,
+    allowed: impl Fn(usize, usize) -> bool,
+) -> Vec<Option<usize>> {
     order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
     let mut taken = vec![false; gt_boxes.len()];
     let mut matches = vec![None; pred_boxes.len()];
     for p in order {
         let mut best: Option<(usize, f64)> = None;
         for (g, gbox) in gt_boxes.iter().enumerate() {
-            if taken[g] || gt_labels[g] != pred_labels[p] {
+            if taken[g] || !allowed(g, p) {
                 continue;
             }
             let v = iou(&pred_boxes[p], gbox);

@@ -270,8 +270,6 @@ pub fn zero_extra_input_planes(weight: &candle_core::Var) -> Result<()> {
 pub struct Backbone {
     stem: Stem,
     stages: Vec<Vec<Block>>,
-    /// `(output stride, output channels)` of each stage.
-    stage_shapes: Vec<(usize, usize)>,
     out_channels: usize,
     stride: usize,
 }
@@ -295,7 +293,6 @@ impl Backbone {
                 };
                 let (mut stride, mut c_in) = (2, channels[0]);
                 let mut stages = Vec::with_capacity(channels.len());
-                let mut stage_shapes = Vec::with_capacity(channels.len());
                 for (i, &c) in channels.iter().enumerate() {
                     let s = if stride < target { 2 } else { 1 };
                     stride *= s;
@@ -304,13 +301,11 @@ impl Backbone {
                         Block::basic(c_in, c, s, frozen, vb.pp(0))?,
                         Block::basic(c, c, 1, frozen, vb.pp(1))?,
                     ]);
-                    stage_shapes.push((stride, c));
                     c_in = c;
                 }
                 Ok(Self {
                     stem,
                     stages,
-                    stage_shapes,
                     out_channels: c_in,
                     stride,
                 })
@@ -346,7 +341,6 @@ impl Backbone {
         let expansion = if bottleneck { 4 } else { 1 };
         let (mut c_in, mut stride) = (64, 4);
         let mut stages = Vec::with_capacity(n_layers);
-        let mut stage_shapes = Vec::with_capacity(n_layers);
         for (i, &depth) in depths.iter().take(n_layers).enumerate() {
             let width = 64 << i;
             let s = if i == 0 { 1 } else { 2 };
@@ -363,12 +357,10 @@ impl Backbone {
                 c_in = width * expansion;
             }
             stages.push(blocks);
-            stage_shapes.push((stride, c_in));
         }
         Ok(Self {
             stem,
             stages,
-            stage_shapes,
             out_channels: c_in,
             stride,
         })
@@ -378,42 +370,11 @@ impl Backbone {
     /// ⌈H/s⌉, ⌈W/s⌉) with s = [`stride`](Self::stride). `train` selects batch statistics
     /// (and running-stat updates) in trainable batch norms.
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        Ok(self.forward_with_fine(x, train, false)?.0)
-    }
-
-    /// [`forward`](Self::forward), and with `fine` also the output of the last stage at half
-    /// the output stride ([`fine_channels`](Self::fine_channels) channels, twice the
-    /// resolution); `None` without `fine` or when no stage has that stride.
-    pub fn forward_with_fine(
-        &self,
-        x: &Tensor,
-        train: bool,
-        fine: bool,
-    ) -> Result<(Tensor, Option<Tensor>)> {
-        let fine_stage = fine.then(|| self.fine_stage()).flatten();
         let mut y = self.stem.forward(x, train)?;
-        let mut fine_out = None;
-        for (i, stage) in self.stages.iter().enumerate() {
-            for block in stage {
-                y = block.forward(&y, train)?;
-            }
-            if fine_stage == Some(i) {
-                fine_out = Some(y.clone());
-            }
+        for block in self.stages.iter().flatten() {
+            y = block.forward(&y, train)?;
         }
-        Ok((y, fine_out))
-    }
-
-    fn fine_stage(&self) -> Option<usize> {
-        self.stage_shapes
-            .iter()
-            .rposition(|&(s, _)| 2 * s == self.stride)
-    }
-
-    /// Channels of the last stage at half the output stride (what
-    /// [`forward_with_fine`](Self::forward_with_fine) returns), if there is one.
-    pub fn fine_channels(&self) -> Option<usize> {
-        self.fine_stage().map(|i| self.stage_shapes[i].1)
+        Ok(y)
     }
 
     /// Channels of the output feature map.

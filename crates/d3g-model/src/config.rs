@@ -68,13 +68,6 @@ pub struct DetrConfig {
     pub image_size: usize,
     /// How queries are formed.
     pub query_selection: QuerySelection,
-    /// Encoder memory at twice the feature map's resolution: the backbone output's tokens,
-    /// upsampled ×2 (nearest), plus a 1×1 projection (`input_proj_fine`) of the last
-    /// backbone stage at half the output stride (a one-level FPN without smoothing). Four
-    /// times the tokens for small objects, at the backbone cost of the coarser stride. Off
-    /// in the paper's preset; absent from older configurations.
-    #[serde(default)]
-    pub fine_memory: bool,
 }
 
 /// The whole D3G model: detector plus graph head.
@@ -131,7 +124,6 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 512,
             query_selection: QuerySelection::Learned,
-            fine_memory: false,
         }
     }
 
@@ -165,7 +157,6 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 128,
             query_selection: QuerySelection::TwoStageMemory,
-            fine_memory: false,
         }
     }
 
@@ -193,19 +184,12 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 64,
             query_selection: QuerySelection::TwoStage,
-            fine_memory: false,
         }
     }
 
-    /// Side of the encoder's token grid: `image_size / stride`, twice that with
-    /// [`fine_memory`](Self::fine_memory).
+    /// Feature-map side `image_size / stride`.
     pub fn feature_size(&self) -> usize {
-        let coarse = self.image_size / backbone_stride(&self.backbone);
-        if self.fine_memory {
-            2 * coarse
-        } else {
-            coarse
-        }
+        self.image_size / backbone_stride(&self.backbone)
     }
 
     /// Checks every rule; the first broken one is returned.

@@ -7,10 +7,7 @@
 //! Differences: no padding masks (batches are same-size), the 1×1 `input_proj` is computed
 //! as one matmul over the flattened feature map (same parameters), and
 //! [`QuerySelection::TwoStage`] replaces learned queries by encoder proposals with per-layer
-//! box refinement ([`crate::query_selection`]). With `DetrConfig::fine_memory` (not in the
-//! paper) the encoder runs on a grid twice as fine: the projected tokens upsampled ×2 plus
-//! `input_proj_fine` (1×1, same initialisation as `input_proj`) of the last backbone stage
-//! at half the output stride.
+//! box refinement ([`crate::query_selection`]).
 
 use candle_core::{Module, Result as CResult, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -50,8 +47,6 @@ enum Queries {
 pub struct Detr {
     backbone: Backbone,
     input_proj: Linear,
-    /// `DetrConfig::fine_memory`: the 1×1 projection of the finer backbone stage.
-    input_proj_fine: Option<Linear>,
     position: PositionEmbeddingSine,
     transformer: Transformer,
     queries: Queries,
@@ -67,19 +62,26 @@ impl Detr {
         let d = cfg.hidden_dim;
         let backbone = Backbone::new(&cfg.backbone, vb.pp("backbone").pp(0).pp("body"))?;
         let c = backbone.out_channels();
-        let input_proj = projection(d, c, vb.pp("input_proj"))?;
-        let input_proj_fine = match (cfg.fine_memory, backbone.fine_channels()) {
-            (false, _) => None,
-            (true, Some(cf)) => Some(projection(d, cf, vb.pp("input_proj_fine"))?),
-            (true, None) => {
-                return Err(crate::ModelError::Config {
-                    field: "detr.fine_memory".into(),
-                    reason: format!(
-                        "the backbone has no stage at half its output stride {}",
-                        backbone.stride()
-                    ),
-                })
-            }
+        let input_proj = {
+            let vb = vb.pp("input_proj");
+            let bound = 1.0 / (c as f64).sqrt();
+            let w = vb.get_with_hints(
+                (d, c, 1, 1),
+                "weight",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?;
+            let b = vb.get_with_hints(
+                d,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?;
+            Linear::new(w.reshape((d, c))?, Some(b))
         };
         let tcfg = TransformerConfig {
             d_model: d,
@@ -120,7 +122,6 @@ impl Detr {
         Ok(Self {
             backbone,
             input_proj,
-            input_proj_fine,
             position: PositionEmbeddingSine::detr(d),
             transformer,
             queries,
@@ -144,27 +145,9 @@ impl Detr {
 
     /// Runs the detector on normalized images `(B, 3, H, W)`.
     pub fn forward(&self, images: &Tensor, train: bool) -> Result<DetrOutput> {
-        let fine = self.input_proj_fine.is_some();
-        let (feat, fine_feat) = self.backbone.forward_with_fine(images, train, fine)?;
+        let feat = self.backbone.forward(images, train)?;
         let (b, _, h, w) = feat.dims4()?;
         let src = self.project(&feat)?;
-        let (src, h, w) = match (&self.input_proj_fine, fine_feat) {
-            (Some(proj), Some(fine_feat)) => {
-                // Nearest ×2 upsampling of the coarse tokens: (B, h, w, d) → (B, 2h, 2w, d).
-                let d = self.hidden_dim;
-                let up = src
-                    .reshape((b, h, 1, w, 1, d))?
-                    .broadcast_as((b, h, 2, w, 2, d))?
-                    .reshape((b, 4 * h * w, d))?;
-                let (_, cf, hf, wf) = fine_feat.dims4()?;
-                let x = fine_feat
-                    .reshape((b, cf, hf * wf))?
-                    .transpose(1, 2)?
-                    .contiguous()?;
-                ((up + proj.forward(&x)?)?, 2 * h, 2 * w)
-            }
-            _ => (src, h, w),
-        };
         let pos = self
             .position
             .forward(h, w, src.dtype(), src.device())?
@@ -200,27 +183,4 @@ impl Detr {
             hs,
         })
     }
-}
-
-/// DETR's 1×1 `input_proj` convolution `(d, c, 1, 1)` with torch's default initialisation,
-/// kept as a linear layer over the flattened feature map.
-fn projection(d: usize, c: usize, vb: VarBuilder) -> CResult<Linear> {
-    let bound = 1.0 / (c as f64).sqrt();
-    let w = vb.get_with_hints(
-        (d, c, 1, 1),
-        "weight",
-        Init::Uniform {
-            lo: -bound,
-            up: bound,
-        },
-    )?;
-    let b = vb.get_with_hints(
-        d,
-        "bias",
-        Init::Uniform {
-            lo: -bound,
-            up: bound,
-        },
-    )?;
-    Ok(Linear::new(w.reshape((d, c))?, Some(b)))
 }
