@@ -9,7 +9,9 @@
 //! ```
 //! A checkpoint folder is written under a temporary name, every file fsynced, then renamed
 //! into place, and only then does `latest` (itself replaced atomically) point at it, so a
-//! kill at any moment leaves the previous checkpoint intact and `latest` readable.
+//! kill at any moment leaves the previous checkpoint intact and `latest` readable. What a
+//! kill can leave besides (temporary folders and files, a checkpoint folder `latest` does
+//! not name yet, more than `keep` checkpoints) is removed by [`tidy`] when the run resumes.
 
 use std::collections::BTreeMap;
 #[cfg(test)]
@@ -323,11 +325,31 @@ pub fn resolve_model(path: &Path) -> anyhow::Result<ModelFiles> {
     Ok(ModelFiles { weights, card })
 }
 
-/// The newest complete checkpoint folder under `dir` (from `latest`), if any.
+/// The newest complete checkpoint folder under `dir`, if any: the one `latest` names, or,
+/// without `latest` (a run killed between renaming its first checkpoint into place and
+/// writing `latest`, or a pointer deleted by hand), the highest-numbered `step-*` folder
+/// with a `state.json`. A `step-*` folder exists only after its temporary folder was
+/// completely written and renamed, so either is a whole checkpoint.
 pub fn latest_checkpoint(dir: &Path) -> anyhow::Result<Option<PathBuf>> {
     let pointer = dir.join("latest");
     if !pointer.is_file() {
-        return Ok(None);
+        if !dir.is_dir() {
+            return Ok(None);
+        }
+        let mut newest: Option<(u64, PathBuf)> = None;
+        for entry in fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+            let entry = entry.with_context(|| format!("reading {}", dir.display()))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if let Some(step) = step_of(&name) {
+                let path = entry.path();
+                if path.join("state.json").is_file()
+                    && newest.as_ref().is_none_or(|(s, _)| step > *s)
+                {
+                    newest = Some((step, path));
+                }
+            }
+        }
+        return Ok(newest.map(|(_, path)| path));
     }
     let name =
         fs::read_to_string(&pointer).with_context(|| format!("reading {}", pointer.display()))?;
@@ -383,6 +405,57 @@ pub fn commit_checkpoint(
     write_bytes_atomic(&dir.join("latest"), name.as_bytes())?;
     prune(dir, keep.max(1))?;
     Ok(target)
+}
+
+/// Brings the checkpoints folder of a killed run back to what the same run, never killed,
+/// holds: removes what unfinished writes left (`.tmp-*` folders, `*.tmp` files), the
+/// checkpoint folders after the one `latest` names (renamed into place by a run killed
+/// before `latest` moved on; the resumed run writes them again), and all but the newest
+/// `keep` of the rest. Without `latest` the newest complete folder counts as latest
+/// ([`latest_checkpoint`]); with no checkpoint at all the run starts at step 0. Entries of
+/// other names are left alone.
+pub fn tidy(dir: &Path, keep: usize) -> anyhow::Result<()> {
+    if !dir.is_dir() {
+        return Ok(());
+    }
+    let latest = latest_checkpoint(dir)?.and_then(|folder| {
+        folder
+            .file_name()
+            .and_then(|n| step_of(&n.to_string_lossy()))
+    });
+    let remove = |path: &Path| -> anyhow::Result<()> {
+        if path.is_dir() {
+            fs::remove_dir_all(path)
+        } else {
+            fs::remove_file(path)
+        }
+        .with_context(|| format!("removing {}", path.display()))
+    };
+    let mut kept = Vec::new();
+    for entry in fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let entry = entry.with_context(|| format!("reading {}", dir.display()))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(".tmp-") || name.ends_with(".tmp") {
+            remove(&entry.path())?;
+        } else if let Some(step) = step_of(&name) {
+            if latest.is_some_and(|l| step <= l) {
+                kept.push((step, entry.path()));
+            } else {
+                remove(&entry.path())?;
+            }
+        }
+    }
+    kept.sort();
+    let excess = kept.len().saturating_sub(keep.max(1));
+    for (_, path) in &kept[..excess] {
+        remove(path)?;
+    }
+    Ok(())
+}
+
+/// The step of a checkpoint folder's name (`step-00000500` → 500).
+fn step_of(name: &str) -> Option<u64> {
+    name.strip_prefix("step-")?.parse().ok()
 }
 
 fn prune(dir: &Path, keep: usize) -> anyhow::Result<()> {
@@ -560,6 +633,57 @@ mod tests {
         );
         assert!(!ck.join(".tmp-step-00000040").exists());
         assert!(!ck.join("step-00000040").exists());
+    }
+
+    #[test]
+    fn tidy_leaves_what_an_uninterrupted_run_holds() {
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("checkpoints");
+        for step in [10, 20, 30] {
+            commit_checkpoint(&ck, step, 3, |tmp| {
+                write_json_atomic(&tmp.join("state.json"), &step)
+            })
+            .unwrap();
+        }
+        // A kill after step 40 was renamed into place, before `latest` named it; another
+        // in the middle of writing step 50 and of replacing `latest`.
+        fs::create_dir(ck.join("step-00000040")).unwrap();
+        fs::write(ck.join("step-00000040/state.json"), b"40").unwrap();
+        fs::create_dir(ck.join(".tmp-step-00000050")).unwrap();
+        fs::write(ck.join(".tmp-step-00000050/model.safetensors"), b"half").unwrap();
+        fs::write(ck.join("latest.tmp"), b"step-").unwrap();
+        fs::write(ck.join("notes.txt"), b"mine").unwrap();
+        tidy(&ck, 2).unwrap();
+        let mut names: Vec<String> = fs::read_dir(&ck)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(
+            names,
+            ["latest", "notes.txt", "step-00000020", "step-00000030"]
+        );
+        assert_eq!(
+            latest_checkpoint(&ck).unwrap().unwrap(),
+            ck.join("step-00000030")
+        );
+
+        // No `latest`: the newest complete folder counts (a folder without state.json is
+        // not a checkpoint), and nothing complete is removed.
+        fs::remove_file(ck.join("latest")).unwrap();
+        fs::create_dir(ck.join("step-00000099")).unwrap();
+        assert_eq!(
+            latest_checkpoint(&ck).unwrap().unwrap(),
+            ck.join("step-00000030")
+        );
+        fs::remove_dir(ck.join("step-00000099")).unwrap();
+        tidy(&ck, 2).unwrap();
+        assert!(ck.join("step-00000020").exists() && ck.join("step-00000030").exists());
+        assert!(ck.join("notes.txt").exists());
+        tidy(&dir.path().join("absent"), 2).unwrap();
+        assert!(latest_checkpoint(&dir.path().join("absent"))
+            .unwrap()
+            .is_none());
     }
 
     #[test]

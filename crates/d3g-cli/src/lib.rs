@@ -6,7 +6,7 @@ pub mod commands;
 pub mod evaluate;
 pub mod logging;
 pub mod optim;
-pub mod plan;
+pub use d3g_plan as plan;
 pub mod predict;
 pub mod render;
 pub mod schedule;

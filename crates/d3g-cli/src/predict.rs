@@ -13,71 +13,12 @@ use d3g_data::depth::{self, DepthPlane, DepthUnit};
 use d3g_data::preprocess;
 use d3g_model::d3g::{postprocess, D3g};
 use image::RgbImage;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::checkpoint::{self, write_bytes_atomic, write_json_atomic, NamedPath};
-use crate::plan::Edge;
 use crate::render;
 
-/// One detected object.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PredictedObject {
-    /// Pixel `[x1, y1, x2, y2]` in the input image.
-    #[serde(rename = "box")]
-    pub bbox: [f64; 4],
-    /// Category id (MetaGraspNetV2 labels.csv).
-    pub label: u32,
-    /// Category name.
-    pub category: String,
-    /// Detection score.
-    pub score: f64,
-}
-
-/// The JSON `d3g predict` writes per image (and `d3g plan` reads).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PredictionFile {
-    /// The input image path.
-    pub image: String,
-    /// Its width in pixels.
-    pub width: u32,
-    /// Its height in pixels.
-    pub height: u32,
-    /// Objects scoring below this were dropped.
-    pub score_thresh: f64,
-    /// Edges below this are not listed in `edges` (they stay in `edge_probs`).
-    pub edge_thresh: f64,
-    /// Kept objects, by decreasing score; an object's id is its index here.
-    pub objects: Vec<PredictedObject>,
-    /// `edge_probs[i][j]`: probability that object i is blocked by object j (diagonal 0).
-    pub edge_probs: Vec<Vec<f64>>,
-    /// Edges with probability ≥ `edge_thresh`.
-    pub edges: Vec<Edge>,
-    /// Objects with no listed edge in their row: free to pick now.
-    pub free: Vec<usize>,
-}
-
-impl PredictionFile {
-    /// Reads and checks a prediction JSON (the error names the file).
-    pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let pred: Self = checkpoint::read_json(path)?;
-        let n = pred.objects.len();
-        if pred.edge_probs.len() != n || pred.edge_probs.iter().any(|r| r.len() != n) {
-            anyhow::bail!(
-                "{}: edge_probs must be {n}×{n} for {n} objects",
-                path.display()
-            );
-        }
-        if let Some(e) = pred.edges.iter().find(|e| e.blocked >= n || e.blocker >= n) {
-            anyhow::bail!(
-                "{}: edge {} → {} names an object that does not exist",
-                path.display(),
-                e.blocker,
-                e.blocked
-            );
-        }
-        Ok(pred)
-    }
-}
+pub use d3g_plan::{PredictedObject, PredictionFile};
 
 /// Runs `model` on one image (with its depth plane for an RGB-D model, in the model frame:
 /// [`d3g_data::depth::plane_of`]) and keeps objects scoring at least `score_thresh`.
@@ -158,40 +99,7 @@ pub fn predict_image(
     ))
 }
 
-/// Fills `edges` and `free` from the objects and edge probabilities.
-pub fn assemble(
-    image: &str,
-    (width, height): (u32, u32),
-    score_thresh: f64,
-    edge_thresh: f64,
-    objects: Vec<PredictedObject>,
-    edge_probs: Vec<Vec<f64>>,
-) -> PredictionFile {
-    let n = objects.len();
-    let edges: Vec<Edge> = (0..n)
-        .flat_map(|i| (0..n).map(move |j| (i, j)))
-        .filter(|&(i, j)| i != j && edge_probs[i][j] >= edge_thresh)
-        .map(|(i, j)| Edge {
-            blocked: i,
-            blocker: j,
-            prob: edge_probs[i][j],
-        })
-        .collect();
-    let free = (0..n)
-        .filter(|&i| !edges.iter().any(|e| e.blocked == i))
-        .collect();
-    PredictionFile {
-        image: image.to_string(),
-        width,
-        height,
-        score_thresh,
-        edge_thresh,
-        objects,
-        edge_probs,
-        edges,
-        free,
-    }
-}
+pub use d3g_plan::assemble;
 
 /// Settings of `d3g predict`.
 #[derive(Debug, Clone)]
@@ -359,75 +267,4 @@ pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
         });
     }
     Ok(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn obj(score: f64) -> PredictedObject {
-        PredictedObject {
-            bbox: [0.0, 0.0, 1.0, 1.0],
-            label: 1,
-            category: "x".into(),
-            score,
-        }
-    }
-
-    #[test]
-    fn assemble_lists_edges_and_free_objects() {
-        let probs = vec![
-            vec![0.0, 0.8, 0.2],
-            vec![0.1, 0.0, 0.0],
-            vec![0.0, 0.6, 0.0],
-        ];
-        let p = assemble(
-            "a.png",
-            (4, 4),
-            0.5,
-            0.5,
-            vec![obj(0.9), obj(0.8), obj(0.7)],
-            probs,
-        );
-        assert_eq!(
-            p.edges,
-            vec![
-                Edge {
-                    blocked: 0,
-                    blocker: 1,
-                    prob: 0.8
-                },
-                Edge {
-                    blocked: 2,
-                    blocker: 1,
-                    prob: 0.6
-                }
-            ]
-        );
-        assert_eq!(p.free, vec![1]);
-    }
-
-    #[test]
-    fn load_rejects_ragged_graphs_naming_the_file() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut p = assemble(
-            "a.png",
-            (4, 4),
-            0.5,
-            0.5,
-            vec![obj(0.9), obj(0.8)],
-            vec![vec![0.0; 2]; 2],
-        );
-        let good = dir.path().join("good.json");
-        write_json_atomic(&good, &p).unwrap();
-        assert_eq!(PredictionFile::load(&good).unwrap(), p);
-        p.edge_probs.pop();
-        let bad = dir.path().join("bad.json");
-        write_json_atomic(&bad, &p).unwrap();
-        let err = PredictionFile::load(&bad).unwrap_err().to_string();
-        assert!(err.contains("bad.json") && err.contains("2×2"), "{err}");
-        std::fs::write(&bad, "{\"image\": 3").unwrap();
-        let err = format!("{:#}", PredictionFile::load(&bad).unwrap_err());
-        assert!(err.contains("bad.json"), "{err}");
-    }
 }

@@ -27,7 +27,8 @@ pub struct Args {
     /// Run folder (default: runs/<timestamp>).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Continue the run in this folder from its latest checkpoint (other flags ignored).
+    /// Continue the run in this folder from its latest checkpoint, or from step 0 when it
+    /// has none yet (other flags ignored).
     #[arg(long, conflicts_with_all = ["config", "preset", "data", "out", "init_weights"])]
     pub resume: Option<PathBuf>,
     /// Total optimizer steps (both phases).

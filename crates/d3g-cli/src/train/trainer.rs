@@ -36,7 +36,8 @@ use crate::optim::{AdamW, AdamWConfig};
 pub struct TrainOptions {
     /// Run folder for a new run (`None`: `runs/<timestamp>`).
     pub out: Option<PathBuf>,
-    /// Continue the run in this folder from its latest checkpoint.
+    /// Continue the run in this folder from its latest checkpoint (from step 0 when it has
+    /// none yet).
     pub resume: Option<PathBuf>,
     /// Stop (with a checkpoint) once this many steps are done, as if interrupted.
     pub stop_after: Option<u64>,
@@ -138,7 +139,12 @@ fn load_initial_weights(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
 /// Trains as configured (new run) or resumes `opts.resume`.
 pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
     let mut session = match &opts.resume {
-        Some(dir) => Session::resume(dir)?,
+        Some(dir) => {
+            let session = Session::resume(dir)?;
+            // A killed run can leave unfinished writes and more than `keep` checkpoints.
+            checkpoint::tidy(&session.run.checkpoints(), session.cfg.keep_checkpoints)?;
+            session
+        }
         None => {
             let cfg = cfg.context("a new run needs a configuration")?;
             Session::start(cfg, opts.out.clone())?
@@ -172,6 +178,12 @@ impl Session {
         let manifest = load_manifest(&cfg)?;
         let run = RunDir::create(out)?;
         checkpoint::write_json_atomic(&run.config_path(), &cfg)?;
+        Self::fresh(cfg, run, manifest)
+    }
+
+    /// Step 0 of the run of `cfg` in `run`: weights from the seed (or `init_weights`), no
+    /// optimizer moments, the data stream at its start.
+    fn fresh(cfg: TrainConfig, run: RunDir, manifest: Manifest) -> anyhow::Result<Self> {
         let (model, varmap) = build_model(&cfg)?;
         if let Some(path) = &cfg.init_weights {
             load_initial_weights(&varmap, path)?;
@@ -214,14 +226,19 @@ impl Session {
         let cfg: TrainConfig = checkpoint::read_json(&run.config_path())?;
         cfg.validate()
             .with_context(|| format!("{}: invalid configuration", run.config_path().display()))?;
-        let ckpt = checkpoint::latest_checkpoint(&run.checkpoints())?.with_context(|| {
-            format!(
-                "{}: no checkpoint to resume from",
-                run.checkpoints().display()
-            )
-        })?;
-        let state: TrainState = checkpoint::read_json(&ckpt.join("state.json"))?;
+        let latest = match checkpoint::latest_checkpoint(&run.checkpoints())? {
+            Some(ckpt) => {
+                let state: TrainState = checkpoint::read_json(&ckpt.join("state.json"))?;
+                Some((ckpt, state))
+            }
+            None => None,
+        };
         let manifest = load_manifest(&cfg)?;
+        let Some((ckpt, state)) = latest else {
+            // Stopped before its first checkpoint: everything of step 0 derives from
+            // config.json, so the run starts over in its folder.
+            return Self::fresh(cfg, run, manifest);
+        };
         let (model, varmap) = build_model(&cfg)?;
         checkpoint::load_model_into(&varmap, &ckpt.join("model.safetensors"))?;
         let mut optim = AdamW::new(

@@ -1,7 +1,7 @@
 //! Grasp planning on a predicted dependency graph: which objects are free now, and the
 //! shortest removal sequence that frees a target.
 //!
-//! Convention (DEVELOPERS.md): `prob[i][j]` is the probability that object i is **blocked
+//! Convention (the project's, everywhere): `prob[i][j]` is the probability that object i is **blocked
 //! by** object j (j lies on i, pick j first). An object is free when no kept edge leaves its
 //! row. To free a target, every object it is transitively blocked by must go first — that
 //! set is the shortest possible sequence — and it is emitted in a topological order (each
@@ -19,67 +19,8 @@ use std::collections::BTreeSet;
 use pathfinding::prelude::{bfs_loop, bfs_reach, topological_sort};
 use serde::{Deserialize, Serialize};
 
-use crate::predict::PredictionFile;
-
-/// Errors of planning on user-supplied predictions.
-#[derive(Debug, thiserror::Error)]
-pub enum PlanError {
-    /// `--target` names no kept object.
-    #[error("unknown target id {target}: the kept objects are {kept:?}")]
-    UnknownTarget {
-        /// The requested id.
-        target: usize,
-        /// Ids that pass the score threshold.
-        kept: Vec<usize>,
-    },
-    /// The prediction's edge matrix does not match its object list.
-    #[error("edge_probs is {rows}×{cols:?} but there are {objects} objects")]
-    RaggedGraph {
-        /// Rows present.
-        rows: usize,
-        /// Length of each row.
-        cols: Vec<usize>,
-        /// Number of objects.
-        objects: usize,
-    },
-    /// A probability is NaN or outside [0, 1].
-    #[error("edge_probs[{row}][{col}] = {value} is not a probability")]
-    BadProbability {
-        /// Row (blocked object).
-        row: usize,
-        /// Column (blocker).
-        col: usize,
-        /// The value found.
-        value: f64,
-    },
-    /// An object's score is NaN or outside [0, 1].
-    #[error("objects[{object}].score = {value} is not a score in [0, 1]")]
-    BadScore {
-        /// The object id.
-        object: usize,
-        /// The value found.
-        value: f64,
-    },
-    /// A listed edge's probability is NaN or outside [0, 1].
-    #[error("edges[{index}].prob = {value} is not a probability")]
-    BadEdgeProbability {
-        /// Position in `edges`.
-        index: usize,
-        /// The value found.
-        value: f64,
-    },
-    /// A threshold is NaN or out of its range (scores: [0, 1]; edges: (0, 1], since at 0
-    /// every pair would be an edge).
-    #[error("{name} = {value} is not a threshold in {range}")]
-    BadThreshold {
-        /// `score_thresh` or `edge_thresh`.
-        name: &'static str,
-        /// The value found.
-        value: f64,
-        /// The allowed range, as text.
-        range: &'static str,
-    },
-}
+use crate::error::PlanError;
+use crate::prediction::PredictionFile;
 
 fn check_thresholds(score_thresh: f64, edge_thresh: f64) -> Result<(), PlanError> {
     if !(score_thresh.is_finite() && (0.0..=1.0).contains(&score_thresh)) {
@@ -563,7 +504,7 @@ mod tests {
     }
 
     fn prediction() -> PredictionFile {
-        use crate::predict::{assemble, PredictedObject};
+        use crate::prediction::{assemble, PredictedObject};
         let obj = |score| PredictedObject {
             bbox: [0.0, 0.0, 1.0, 1.0],
             label: 1,

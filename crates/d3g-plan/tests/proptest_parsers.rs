@@ -1,0 +1,231 @@
+//! Property tests of the prediction file reader (`PredictionFile::load` / `from_json`) and
+//! of planning on what it accepts: arbitrary bytes, mutated copies of the demo prediction
+//! and files with any value in any field give `Ok` or an error, never a panic; an
+//! assembled file survives write → read unchanged and plans.
+//!
+//! The same reader runs under libFuzzer in `fuzz/` (docs/fuzzing.md).
+
+use std::path::{Path, PathBuf};
+
+use d3g_plan::{
+    assemble, plan_prediction, render_text, stored_list_disagreements, PlanConfig, PredictedObject,
+    PredictionFile,
+};
+use proptest::prelude::*;
+
+fn demo_prediction() -> Vec<u8> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/demo/scene3010_0.json");
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// Writes `bytes` as `prediction.json` in a fresh temporary folder.
+fn write(bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("prediction.json");
+    std::fs::write(&path, bytes).unwrap();
+    (dir, path)
+}
+
+/// Loads the file (from disk and from memory, which must agree), then plans on what
+/// loads, for every object as target too. An error of `load` names the file.
+fn check(bytes: &[u8]) -> Result<(), TestCaseError> {
+    let (_dir, path) = write(bytes);
+    let loaded = PredictionFile::load(&path);
+    if let Ok(text) = std::str::from_utf8(bytes) {
+        prop_assert_eq!(
+            PredictionFile::from_json(text).ok(),
+            loaded.as_ref().ok().cloned()
+        );
+    }
+    let pred = match loaded {
+        Ok(pred) => pred,
+        Err(e) => {
+            let message = e.to_string();
+            prop_assert!(message.contains("prediction.json"), "{}", message);
+            return Ok(());
+        }
+    };
+    let _ = stored_list_disagreements(&pred);
+    let cfg = PlanConfig {
+        score_thresh: pred.score_thresh,
+        edge_thresh: pred.edge_thresh,
+    };
+    let targets = std::iter::once(None).chain((0..pred.objects.len()).map(Some));
+    for target in targets {
+        if let Ok(plan) = plan_prediction(&pred, &cfg, target) {
+            let _ = render_text(&plan, &|i| format!("#{i}"));
+        }
+    }
+    Ok(())
+}
+
+/// Every leaf of a JSON value, as a JSON pointer.
+fn leaves(value: &serde_json::Value, at: String, out: &mut Vec<String>) {
+    match value {
+        serde_json::Value::Object(map) => {
+            for (k, v) in map {
+                leaves(v, format!("{at}/{k}"), out);
+            }
+        }
+        serde_json::Value::Array(items) => {
+            for (i, v) in items.iter().enumerate() {
+                leaves(v, format!("{at}/{i}"), out);
+            }
+        }
+        _ => out.push(at),
+    }
+}
+
+/// One edit of a byte string: overwrite, insert, delete or truncate at a position taken
+/// modulo the current length.
+#[derive(Debug, Clone)]
+enum Edit {
+    Set(usize, u8),
+    Insert(usize, u8),
+    Delete(usize),
+    Truncate(usize),
+}
+
+fn edit() -> impl Strategy<Value = Edit> {
+    let byte = prop_oneof![
+        any::<u8>(),
+        proptest::sample::select(b"{}[],:\"0123456789.-e \n".to_vec()),
+    ];
+    prop_oneof![
+        4 => (any::<usize>(), byte.clone()).prop_map(|(i, b)| Edit::Set(i, b)),
+        2 => (any::<usize>(), byte).prop_map(|(i, b)| Edit::Insert(i, b)),
+        2 => any::<usize>().prop_map(Edit::Delete),
+        1 => any::<usize>().prop_map(Edit::Truncate),
+    ]
+}
+
+fn mutate(mut bytes: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
+    for e in edits {
+        let len = bytes.len();
+        match *e {
+            Edit::Set(i, b) if len > 0 => bytes[i % len] = b,
+            Edit::Insert(i, b) => bytes.insert(i % (len + 1), b),
+            Edit::Delete(i) if len > 0 => {
+                bytes.remove(i % len);
+            }
+            Edit::Truncate(i) => bytes.truncate(i % (len + 1)),
+            _ => {}
+        }
+    }
+    bytes
+}
+
+fn json_value() -> impl Strategy<Value = serde_json::Value> {
+    use serde_json::json;
+    prop_oneof![
+        Just(json!(0)),
+        Just(json!(1)),
+        Just(json!(-1)),
+        Just(json!(7)),
+        Just(json!(u64::MAX)),
+        Just(json!(0.5)),
+        Just(json!(-0.5)),
+        Just(json!(1.5)),
+        Just(json!(1e300)),
+        Just(json!(null)),
+        Just(json!("x")),
+        Just(json!([])),
+        Just(json!([0.9])),
+        Just(json!({})),
+    ]
+}
+
+/// Thousandths: short decimals that read back exactly with or without serde_json's
+/// `float_roundtrip` (which this crate's own build need not enable).
+fn thousandths(range: std::ops::RangeInclusive<u32>) -> impl Strategy<Value = f64> {
+    range.prop_map(|k| f64::from(k) / 1000.0)
+}
+
+fn probability() -> impl Strategy<Value = f64> {
+    prop_oneof![Just(0.0), Just(0.5), Just(1.0), thousandths(0..=1000)]
+}
+
+/// A file as `d3g predict` assembles it: valid thresholds, scores and probabilities.
+fn assembled() -> impl Strategy<Value = PredictionFile> {
+    (0usize..7).prop_flat_map(|n| {
+        (
+            proptest::collection::vec(
+                (
+                    (
+                        0u32..=500_000,
+                        0u32..=500_000,
+                        0u32..=100_000,
+                        0u32..=100_000,
+                    ),
+                    0u32..98,
+                    probability(),
+                ),
+                n,
+            ),
+            proptest::collection::vec(proptest::collection::vec(probability(), n), n),
+            (thousandths(0..=999), thousandths(1..=1000)),
+            (1u32..4096, 1u32..4096),
+        )
+            .prop_map(|(objects, mut probs, (score_thresh, edge_thresh), size)| {
+                for (i, row) in probs.iter_mut().enumerate() {
+                    row[i] = 0.0;
+                }
+                let objects = objects
+                    .into_iter()
+                    .map(|((x, y, w, h), label, score)| PredictedObject {
+                        bbox: [x, y, x + w, y + h].map(|k| f64::from(k) / 1000.0),
+                        label,
+                        category: format!("category {label}"),
+                        score,
+                    })
+                    .collect();
+                assemble("bin.png", size, score_thresh, edge_thresh, objects, probs)
+            })
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    #[test]
+    fn arbitrary_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..256)) {
+        check(&bytes)?;
+    }
+
+    #[test]
+    fn mutated_demo_predictions_never_panic(edits in proptest::collection::vec(edit(), 1..8)) {
+        check(&mutate(demo_prediction(), &edits))?;
+    }
+
+    #[test]
+    fn any_value_in_any_field_never_panics(
+        picks in proptest::collection::vec((any::<usize>(), json_value()), 1..4),
+    ) {
+        let mut pred: serde_json::Value = serde_json::from_slice(&demo_prediction()).unwrap();
+        for (pick, value) in picks {
+            let mut fields = Vec::new();
+            leaves(&pred, String::new(), &mut fields);
+            if fields.is_empty() {
+                break;
+            }
+            let field = &fields[pick % fields.len()];
+            *pred.pointer_mut(field).unwrap() = value;
+        }
+        check(pred.to_string().as_bytes())?;
+    }
+
+    #[test]
+    fn assembled_files_round_trip_and_plan(pred in assembled()) {
+        let text = serde_json::to_string_pretty(&pred).unwrap();
+        prop_assert_eq!(&PredictionFile::from_json(&text).unwrap(), &pred);
+        let (_dir, path) = write(text.as_bytes());
+        prop_assert_eq!(&PredictionFile::load(&path).unwrap(), &pred);
+        prop_assert!(stored_list_disagreements(&pred).is_empty());
+        let cfg = PlanConfig {
+            score_thresh: pred.score_thresh,
+            edge_thresh: pred.edge_thresh,
+        };
+        let plan = plan_prediction(&pred, &cfg, None);
+        prop_assert!(plan.is_ok(), "{:?}", plan.err());
+    }
+}
