@@ -1,13 +1,8 @@
-//! Library side of the `d3g` command: argument structs and the orchestration that the
-//! binary calls. The binary (`main.rs`) only parses and dispatches.
+//! The `d3g` command's own code: argument parsing (one module per subcommand in
+//! [`commands`]), logging set-up and terminal progress. Everything else is in the library
+//! crates: `d3g-data`, `d3g-model`, `d3g-loss`, `d3g-metrics`, `d3g-plan`, `d3g-infer` and
+//! `d3g-train`.
 
-pub mod checkpoint;
 pub mod commands;
-pub mod evaluate;
 pub mod logging;
-pub mod optim;
-pub use d3g_plan as plan;
-pub mod predict;
-pub mod render;
-pub mod schedule;
-pub mod train;
+pub mod progress;

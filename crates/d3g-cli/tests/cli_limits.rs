@@ -10,10 +10,10 @@ use std::process::Output;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use d3g_cli::plan::Edge;
-use d3g_cli::predict::{assemble, PredictedObject, PredictionFile};
 use d3g_model::config::D3gConfig;
 use d3g_model::d3g::D3g;
+use d3g_plan::Edge;
+use d3g_plan::{assemble, PredictedObject, PredictionFile};
 
 fn run(args: &[&str]) -> Output {
     let cache = tempfile::tempdir().unwrap();

@@ -4,8 +4,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use d3g_cli::plan::Edge;
-use d3g_cli::predict::{assemble, PredictedObject, PredictionFile};
+use d3g_plan::Edge;
+use d3g_plan::{assemble, PredictedObject, PredictionFile};
 
 fn d3g(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_d3g"))

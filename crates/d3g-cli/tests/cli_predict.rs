@@ -105,17 +105,22 @@ fn unreadable_image_is_named() {
     let dir = tempfile::tempdir().unwrap();
     // A real (tiny, untrained) model so that the failure is the image's.
     let varmap = candle_nn::VarMap::new();
-    let vb = d3g_cli::train::init::seeded_var_builder(&varmap, 1, &candle_core::Device::Cpu);
+    let vb = d3g_train::init::seeded_var_builder(&varmap, 1, &candle_core::Device::Cpu);
     let cfg = d3g_model::config::D3gConfig::tiny();
     d3g_model::d3g::D3g::new(&cfg, vb).unwrap();
-    let card = d3g_cli::checkpoint::ModelCard {
+    let card = d3g_infer::model_files::ModelCard {
         model: cfg,
         step: 0,
         note: "untrained".into(),
     };
     let ckpt = dir.path().join("m.safetensors");
-    d3g_cli::checkpoint::save_model(&varmap, &ckpt, &card, d3g_cli::checkpoint::Precision::F16)
-        .unwrap();
+    d3g_infer::model_files::save_model(
+        &varmap,
+        &ckpt,
+        &card,
+        d3g_infer::model_files::Precision::F16,
+    )
+    .unwrap();
     let bad = dir.path().join("garbage.png");
     std::fs::write(&bad, b"not a png").unwrap();
     let out = d3g(&[
@@ -143,7 +148,7 @@ fn unreadable_image_is_named() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let pred = d3g_cli::predict::PredictionFile::load(&out_dir.join("img.json")).unwrap();
+    let pred = d3g_plan::PredictionFile::load(&out_dir.join("img.json")).unwrap();
     assert_eq!((pred.width, pred.height), (40, 30));
     assert_eq!(
         pred.objects.len(),
@@ -173,7 +178,7 @@ const DEMO_VIEW: &str = "scene3010_0";
 fn demo_checkpoint_reproduces_its_stored_prediction() {
     let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/demo");
     let file = |ext: &str| demo.join(format!("{DEMO_VIEW}.{ext}"));
-    let stored = d3g_cli::predict::PredictionFile::load(&file("json")).unwrap();
+    let stored = d3g_plan::PredictionFile::load(&file("json")).unwrap();
     assert!(!stored.edges.is_empty(), "the demo shows dependency edges");
     let dir = tempfile::tempdir().unwrap();
     let thresh = stored.score_thresh.to_string();
@@ -197,8 +202,7 @@ fn demo_checkpoint_reproduces_its_stored_prediction() {
         String::from_utf8_lossy(&out.stderr)
     );
     let fresh =
-        d3g_cli::predict::PredictionFile::load(&dir.path().join(format!("{DEMO_VIEW}.json")))
-            .unwrap();
+        d3g_plan::PredictionFile::load(&dir.path().join(format!("{DEMO_VIEW}.json"))).unwrap();
     assert_eq!(fresh.objects.len(), stored.objects.len());
     assert!(
         !fresh.objects.is_empty(),

@@ -4,8 +4,8 @@
 
 mod common;
 
-use d3g_cli::predict::PredictionFile;
 use d3g_metrics::ImageRecord;
+use d3g_plan::PredictionFile;
 
 use common::{d3g, first_file, ok};
 

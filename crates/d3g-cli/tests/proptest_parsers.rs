@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use d3g_cli::checkpoint::resolve_model;
+use d3g_infer::model_files::resolve_model;
 use proptest::prelude::*;
 
 fn demo_card() -> Vec<u8> {

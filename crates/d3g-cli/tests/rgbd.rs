@@ -9,8 +9,8 @@ mod common;
 use std::path::Path;
 use std::process::Output;
 
-use d3g_cli::predict::PredictionFile;
 use d3g_data::npz::Npz;
+use d3g_plan::PredictionFile;
 
 use common::{d3g, first_file, ok};
 

@@ -2,12 +2,15 @@
 //! only; the work is in `d3g_data`.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use d3g_data::{
     build, error, graph, order, synth, GraphStats, Level, Manifest, Summary, SynthConfig,
 };
-use indicatif::{ProgressBar, ProgressStyle};
+use d3g_infer::Progress;
+
+use crate::progress::Terminal;
 
 /// Arguments of `d3g data`.
 #[derive(Debug, clap::Args)]
@@ -144,21 +147,20 @@ fn run_build(
     } else {
         None
     };
-    let bar = ProgressBar::new(0);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} views ({eta})")
-            .expect("static template"),
-    );
+    let progress = Terminal::stderr();
+    let started = AtomicBool::new(false);
     let cfg = build::BuildConfig {
         seed,
         verify_images: !no_verify,
         previous,
     };
     let output = build::build_manifest(&root, &cfg, &|done, total| {
-        bar.set_length(total);
-        bar.set_position(done);
+        if !started.swap(true, Ordering::SeqCst) {
+            progress.start("views", total as u64, 0);
+        }
+        progress.update(done as u64);
     })?;
-    bar.finish_and_clear();
+    progress.finish();
     let report = build::report_path(&out);
     if output.manifest.records.is_empty() {
         // Nothing usable: keep any earlier manifest, leave the report, say why.

@@ -14,8 +14,11 @@ use anyhow::{bail, Result};
 use d3g_data::split::Split;
 use d3g_metrics::{evaluate_jsonl, EvalConfig, Protocol, Report};
 
-use crate::checkpoint::{check_outputs, write_json_atomic, NamedPath};
-use crate::evaluate::{EvalOptions, EvalRunConfig};
+use d3g_infer::evaluate::{self, EvalOptions, EvalRunConfig};
+use d3g_infer::fsio::write_json_atomic;
+use d3g_infer::outputs::{check_outputs, NamedPath};
+
+use crate::progress::Terminal;
 
 /// Arguments of `d3g eval`.
 #[derive(Debug, clap::Args)]
@@ -130,19 +133,21 @@ pub fn score_checkpoint(
     let predictions = args.predictions.clone().unwrap_or_else(|| {
         data.with_file_name(format!("predictions-{}.jsonl", args.split.as_str()))
     });
-    let run = crate::evaluate::run(&EvalRunConfig {
-        checkpoint: checkpoint.to_path_buf(),
-        data: data.to_path_buf(),
-        split: args.split,
-        predictions: Some(predictions.clone()),
-        report: args.json.clone(),
-        options: EvalOptions {
-            batch_size: args.batch_size.max(1),
-            limit: args.limit,
-            metrics,
-            progress: true,
+    let run = evaluate::run(
+        &EvalRunConfig {
+            checkpoint: checkpoint.to_path_buf(),
+            data: data.to_path_buf(),
+            split: args.split,
+            predictions: Some(predictions.clone()),
+            report: args.json.clone(),
+            options: EvalOptions {
+                batch_size: args.batch_size.max(1),
+                limit: args.limit,
+                metrics,
+            },
         },
-    })?;
+        &Terminal::stderr(),
+    )?;
     eprintln!(
         "{} images of split {}: {:.1} ms per image; predictions in {}",
         run.images,

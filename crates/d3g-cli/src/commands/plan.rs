@@ -7,8 +7,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::plan::{plan_prediction, render_text, stored_list_disagreements, PlanConfig};
-use crate::predict::PredictionFile;
+use d3g_plan::{
+    plan_prediction, render_text, stored_list_disagreements, PlanConfig, PredictionFile,
+};
 
 /// Arguments of `d3g plan`.
 #[derive(Debug, clap::Args)]

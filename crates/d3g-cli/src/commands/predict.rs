@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use d3g_data::depth::DepthUnit;
 
-use crate::predict::{self, PredictConfig};
+use d3g_infer::predict::{self, PredictConfig};
 
 /// Arguments of `d3g predict`.
 #[derive(Debug, clap::Args)]

@@ -1,5 +1,5 @@
 //! `d3g train`: with no arguments, the default CPU run (synthetic data,
-//! [`DEFAULT_PRESET`](crate::train::config::DEFAULT_PRESET));
+//! [`DEFAULT_PRESET`](d3g_train::config::DEFAULT_PRESET));
 //! `--config`, `--preset` and the flags train any preset on any manifest; `--resume`
 //! continues a run bit for bit.
 
@@ -9,7 +9,10 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
-use crate::train::{self, TrainConfig, TrainOptions};
+use d3g_infer::fsio::read_json;
+use d3g_train::{self as train, TrainConfig, TrainOptions};
+
+use crate::progress::Terminal;
 
 /// Arguments of `d3g train`.
 #[derive(Debug, clap::Args)]
@@ -152,7 +155,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let threads = match &args.resume {
         Some(dir) => {
-            let saved: TrainConfig = crate::checkpoint::read_json(&dir.join("config.json"))?;
+            let saved: TrainConfig = read_json(&dir.join("config.json"))?;
             args.threads.or(saved.threads)
         }
         None => cfg.as_ref().and_then(|c| c.threads),
@@ -173,7 +176,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out: args.out.clone(),
         resume: args.resume.clone(),
         stop_after: args.stop_after,
-        progress: true,
+        progress: Arc::new(Terminal::stderr()),
         cancel,
         export_demo: args.export_demo.clone(),
     };

@@ -4,7 +4,7 @@
 //! <run>/config.json         the merged TrainConfig
 //! <run>/metrics.jsonl       one JSON object per step ("kind": "step") and per evaluation
 //!                           ("kind": "eval" on validation, "test" at the end)
-//! <run>/checkpoints/…       resumable checkpoints (see crate::checkpoint)
+//! <run>/checkpoints/…       resumable checkpoints (see [`crate::checkpoint`])
 //! <run>/best.safetensors    best validation weights (+ best.json card)
 //! <run>/model.safetensors   final weights (+ model.json card)
 //! <run>/report.json         d3g-metrics report of the final test evaluation
@@ -16,8 +16,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use anyhow::Context;
 use d3g_metrics::Report;
+
+use crate::error::{Result, TrainError};
 
 /// A run folder.
 #[derive(Debug, Clone)]
@@ -28,24 +29,24 @@ pub struct RunDir {
 impl RunDir {
     /// Creates `out`, or `runs/<UTC timestamp>` when `None`. An existing folder must not hold
     /// a run already (use `--resume` for that).
-    pub fn create(out: Option<PathBuf>) -> anyhow::Result<Self> {
+    pub fn create(out: Option<PathBuf>) -> Result<Self> {
         let path = out.unwrap_or_else(|| PathBuf::from("runs").join(timestamp(SystemTime::now())));
         if path.join("config.json").exists() {
-            anyhow::bail!(
-                "{}: already holds a run (use --resume {} to continue it, or another --out)",
-                path.display(),
+            let problem = format!(
+                "already holds a run (use --resume {} to continue it, or another --out)",
                 path.display()
             );
+            return Err(TrainError::run(path, problem));
         }
         std::fs::create_dir_all(&path)
-            .with_context(|| format!("creating run folder {}", path.display()))?;
+            .map_err(|e| TrainError::io("creating run folder", &path, e))?;
         Ok(Self { path })
     }
 
     /// Opens an existing run folder.
-    pub fn open(path: &Path) -> anyhow::Result<Self> {
+    pub fn open(path: &Path) -> Result<Self> {
         if !path.join("config.json").is_file() {
-            anyhow::bail!("{}: not a run folder (no config.json)", path.display());
+            return Err(TrainError::run(path, "not a run folder (no config.json)"));
         }
         Ok(Self {
             path: path.to_path_buf(),
@@ -101,12 +102,12 @@ pub struct MetricsLog {
 
 impl MetricsLog {
     /// Opens (appending) the log at `path`.
-    pub fn open(path: &Path) -> anyhow::Result<Self> {
+    pub fn open(path: &Path) -> Result<Self> {
         let file = OpenOptions::new()
             .create(true)
             .append(true)
             .open(path)
-            .with_context(|| format!("opening {}", path.display()))?;
+            .map_err(|e| TrainError::io("opening", path, e))?;
         Ok(Self {
             file,
             path: path.to_path_buf(),
@@ -114,23 +115,23 @@ impl MetricsLog {
     }
 
     /// Appends one JSON value as a line.
-    pub fn write(&mut self, value: &serde_json::Value) -> anyhow::Result<()> {
-        let mut line = serde_json::to_string(value)?;
+    pub fn write(&mut self, value: &serde_json::Value) -> Result<()> {
+        // A `serde_json::Value` always serialises.
+        let mut line = value.to_string();
         line.push('\n');
         self.file
             .write_all(line.as_bytes())
-            .with_context(|| format!("writing {}", self.path.display()))?;
-        self.file.flush()?;
-        Ok(())
+            .and_then(|()| self.file.flush())
+            .map_err(|e| TrainError::io("writing", &self.path, e))
     }
 }
 
 /// The two headline numbers of a report: overall COCO mAP@50 and AP_rel (0 when undefined).
-pub fn headline(report: &Report) -> anyhow::Result<(f64, f64)> {
-    Ok((
+pub fn headline(report: &Report) -> (f64, f64) {
+    (
         report.overall.map_50.unwrap_or(0.0),
         report.overall.ap_rel.unwrap_or(0.0),
-    ))
+    )
 }
 
 /// `YYYYMMDD-HHMMSS` (UTC) of a time.

@@ -9,7 +9,6 @@ use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::Context;
 use candle_core::{Device, Tensor};
 use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
 use d3g_data::manifest::{Manifest, ManifestRecord};
@@ -17,10 +16,11 @@ use d3g_data::split::Split;
 use d3g_metrics::{EvalConfig, Evaluator, GroundTruth, ImageRecord, Prediction, Report};
 use d3g_model::d3g::{postprocess, D3g};
 
-use crate::checkpoint::{
-    card_path, resolved_path, tmp_path, write_bytes_atomic, ModelFiles, NamedPath,
-};
-use crate::train::progress;
+use crate::error::{InferError, Result};
+use crate::fsio::{tmp_path, write_bytes_atomic};
+use crate::model_files::{card_path, load_model, resolve_model, ModelFiles};
+use crate::outputs::{check_outputs as refuse_clashes, resolved_path, NamedPath};
+use crate::progress::Progress;
 
 /// What [`evaluate_model`] needs besides the model.
 #[derive(Debug, Clone)]
@@ -31,8 +31,6 @@ pub struct EvalOptions {
     pub limit: Option<usize>,
     /// Metric settings.
     pub metrics: EvalConfig,
-    /// Show a progress bar (only drawn on a terminal).
-    pub progress: bool,
 }
 
 /// The result of an evaluation.
@@ -54,13 +52,15 @@ pub fn subset_of(record: &ManifestRecord, split: Split) -> String {
     }
 }
 
-/// Runs `model` (eval mode, with its graph head) over `split` of `manifest`.
+/// Runs `model` (eval mode, with its graph head) over `split` of `manifest`, reporting the
+/// images done to `progress`.
 pub fn evaluate_model(
     model: &D3g,
     manifest: &Manifest,
     split: Split,
     opts: &EvalOptions,
-) -> anyhow::Result<Evaluation> {
+    progress: &dyn Progress,
+) -> Result<Evaluation> {
     let size = model.config().detr.image_size;
     let dataset = Dataset::new(
         manifest,
@@ -74,13 +74,12 @@ pub fn evaluate_model(
     )?;
     let total = opts.limit.map_or(dataset.len(), |l| l.min(dataset.len()));
     if total == 0 {
-        anyhow::bail!(
-            "{}: the {} split is empty",
-            manifest.root.display(),
-            split.as_str()
-        );
+        return Err(InferError::EmptySplit {
+            root: manifest.root.clone(),
+            split: split.as_str(),
+        });
     }
-    let bar = progress::bar(total as u64, "eval", opts.progress);
+    progress.start("eval", total as u64, 0);
     let mut evaluator = Evaluator::new(opts.metrics.clone());
     let mut records = Vec::with_capacity(total);
     let mut infer_secs = 0.0;
@@ -99,9 +98,12 @@ pub fn evaluate_model(
         let out = model.forward(&images, true, false)?;
         let mut batch_records = Vec::with_capacity(samples.len());
         for (k, sample) in samples.iter().enumerate() {
-            let record = dataset
-                .record(start + k)
-                .context("dataset record out of range")?;
+            let record = dataset.record(start + k).ok_or_else(|| {
+                InferError::input(
+                    manifest.root.display().to_string(),
+                    format!("sample {} of the split has no record", start + k),
+                )
+            })?;
             let [x0, y0, w, h] = record.crop.unwrap_or([0, 0, record.width, record.height]);
             let det = postprocess(&out, k, w as f64, h as f64)?;
             let shift = |b: [f64; 4]| {
@@ -149,14 +151,15 @@ pub fn evaluate_model(
         }
         infer_secs += t0.elapsed().as_secs_f64();
         for r in batch_records {
-            evaluator
-                .add(&r)
-                .with_context(|| format!("scoring {}", r.image_id))?;
+            evaluator.add(&r).map_err(|source| InferError::Scoring {
+                image_id: r.image_id.clone(),
+                source,
+            })?;
             records.push(r);
         }
-        bar.set_position(end as u64);
+        progress.update(end as u64);
     }
-    bar.finish_and_clear();
+    progress.finish();
     let report = evaluator.finish()?;
     Ok(Evaluation {
         records,
@@ -166,10 +169,14 @@ pub fn evaluate_model(
 }
 
 /// Writes records as interchange JSONL, atomically.
-pub fn write_jsonl(path: &Path, records: &[ImageRecord]) -> anyhow::Result<()> {
+pub fn write_jsonl(path: &Path, records: &[ImageRecord]) -> Result<()> {
     let mut text = String::new();
     for r in records {
-        text.push_str(&serde_json::to_string(r)?);
+        let line = serde_json::to_string(r).map_err(|source| InferError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        text.push_str(&line);
         text.push('\n');
     }
     write_bytes_atomic(path, text.as_bytes())
@@ -178,7 +185,7 @@ pub fn write_jsonl(path: &Path, records: &[ImageRecord]) -> anyhow::Result<()> {
 /// `d3g eval --checkpoint … --data … --split …`.
 #[derive(Debug, Clone)]
 pub struct EvalRunConfig {
-    /// A model file, checkpoint folder or run folder (see [`crate::checkpoint::resolve_model`]).
+    /// A model file, checkpoint folder or run folder (see [`resolve_model`]).
     pub checkpoint: PathBuf,
     /// The manifest.
     pub data: PathBuf,
@@ -189,7 +196,7 @@ pub struct EvalRunConfig {
     /// Where the caller writes the report JSON (not written here; `None`: nowhere). Checked
     /// with `predictions` before the model runs: neither may replace an input or the other.
     pub report: Option<PathBuf>,
-    /// Batch size, sample limit, metric settings, progress bar.
+    /// Batch size, sample limit, metric settings.
     pub options: EvalOptions,
 }
 
@@ -207,11 +214,7 @@ pub struct EvalRunOutput {
 
 /// Refuses outputs (`cfg.predictions`, `cfg.report`) that would replace each other or an
 /// input: the model file, its card, the manifest, or a file of the manifest's samples.
-pub fn check_outputs(
-    cfg: &EvalRunConfig,
-    files: &ModelFiles,
-    manifest: &Manifest,
-) -> anyhow::Result<()> {
+pub fn check_outputs(cfg: &EvalRunConfig, files: &ModelFiles, manifest: &Manifest) -> Result<()> {
     let mut outputs = Vec::new();
     if let Some(p) = &cfg.predictions {
         outputs.push(NamedPath::new("predictions output", p));
@@ -247,17 +250,17 @@ pub fn check_outputs(
             }
         }
     }
-    crate::checkpoint::check_outputs(&outputs, &inputs)
+    refuse_clashes(&outputs, &inputs)
 }
 
 /// Loads a checkpoint and a manifest and evaluates the split. Outputs that would replace an
 /// input are refused before the model runs ([`check_outputs`]).
-pub fn run(cfg: &EvalRunConfig) -> anyhow::Result<EvalRunOutput> {
-    let files = crate::checkpoint::resolve_model(&cfg.checkpoint)?;
+pub fn run(cfg: &EvalRunConfig, progress: &dyn Progress) -> Result<EvalRunOutput> {
+    let files = resolve_model(&cfg.checkpoint)?;
     let manifest = Manifest::load(&cfg.data)?;
     check_outputs(cfg, &files, &manifest)?;
-    let (model, _) = crate::checkpoint::load_model(&files)?;
-    let eval = evaluate_model(&model, &manifest, cfg.split, &cfg.options)?;
+    let (model, _) = load_model(&files)?;
+    let eval = evaluate_model(&model, &manifest, cfg.split, &cfg.options, progress)?;
     if let Some(path) = &cfg.predictions {
         write_jsonl(path, &eval.records)?;
     }

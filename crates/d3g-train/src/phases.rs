@@ -6,7 +6,8 @@
 
 use d3g_loss::{LossConfig, SetCriterion};
 
-use super::config::TrainConfig;
+use crate::config::TrainConfig;
+use crate::error::Result;
 use crate::optim::ParamGroups;
 use crate::schedule::WarmupCosine;
 
@@ -66,7 +67,7 @@ pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
 }
 
 /// The criterion of a phase: phase 1 has the relation loss switched off.
-pub fn criterion(cfg: &TrainConfig, phase: u8) -> anyhow::Result<SetCriterion> {
+pub fn criterion(cfg: &TrainConfig, phase: u8) -> Result<SetCriterion> {
     let loss = if phase == 1 {
         LossConfig {
             weight_relation: 0.0,

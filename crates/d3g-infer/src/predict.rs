@@ -7,7 +7,6 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use candle_core::{Device, Tensor};
 use d3g_data::depth::{self, DepthPlane, DepthUnit};
 use d3g_data::preprocess;
@@ -15,7 +14,10 @@ use d3g_model::d3g::{postprocess, D3g};
 use image::RgbImage;
 use serde::Serialize;
 
-use crate::checkpoint::{self, write_bytes_atomic, write_json_atomic, NamedPath};
+use crate::error::{InferError, Result};
+use crate::fsio::{write_atomic_with, write_bytes_atomic, write_json_atomic};
+use crate::model_files::{card_path, load_model, resolve_model, ModelFiles};
+use crate::outputs::{check_outputs as refuse_clashes, resolved_path, NamedPath};
 use crate::render;
 
 pub use d3g_plan::{PredictedObject, PredictionFile};
@@ -29,24 +31,40 @@ pub fn predict_image(
     image_name: &str,
     score_thresh: f64,
     edge_thresh: f64,
-) -> anyhow::Result<PredictionFile> {
+) -> Result<PredictionFile> {
     let size = model.config().detr.image_size;
     let channels = model.config().input_channels();
     let (mut pixels, _, _) = preprocess::to_model_input(img, size as u32);
     match (channels, depth) {
         (3, None) => {}
         (4, Some(d)) if d.values.len() == size * size => pixels.extend_from_slice(&d.values),
-        (4, Some(d)) => anyhow::bail!(
-            "{image_name}: the depth plane has {} values, the model takes {size}×{size}",
-            d.values.len()
-        ),
-        (4, None) => anyhow::bail!(
-            "{image_name}: the model takes RGB-D input; give its depth map with --depth"
-        ),
-        (_, Some(_)) => {
-            anyhow::bail!("{image_name}: the model takes RGB input only; leave out --depth")
+        (4, Some(d)) => {
+            return Err(InferError::input(
+                image_name,
+                format!(
+                    "the depth plane has {} values, the model takes {size}×{size}",
+                    d.values.len()
+                ),
+            ))
         }
-        (c, None) => anyhow::bail!("{image_name}: the model takes {c} input planes"),
+        (4, None) => {
+            return Err(InferError::input(
+                image_name,
+                "the model takes RGB-D input; give its depth map with --depth",
+            ))
+        }
+        (_, Some(_)) => {
+            return Err(InferError::input(
+                image_name,
+                "the model takes RGB input only; leave out --depth",
+            ))
+        }
+        (c, None) => {
+            return Err(InferError::input(
+                image_name,
+                format!("the model takes {c} input planes"),
+            ))
+        }
     }
     let input = Tensor::from_vec(pixels, (1, channels, size, size), &Device::Cpu)?;
     let out = model.forward(&input, true, false)?;
@@ -150,7 +168,7 @@ pub fn output_paths(out_dir: &Path, image: &Path) -> (PathBuf, PathBuf, PathBuf)
 /// Refuses a run whose outputs would collide: two images whose outputs are the same files
 /// (outputs are named after the file stem, so `a/x.png` and `b/x.jpg` clash), or an output
 /// that would replace an input (an image, a depth map, the model file or its card).
-pub fn check_outputs(cfg: &PredictConfig, files: &checkpoint::ModelFiles) -> anyhow::Result<()> {
+pub fn check_outputs(cfg: &PredictConfig, files: &ModelFiles) -> Result<()> {
     let planned: Vec<(PathBuf, PathBuf, PathBuf)> = cfg
         .images
         .iter()
@@ -158,12 +176,12 @@ pub fn check_outputs(cfg: &PredictConfig, files: &checkpoint::ModelFiles) -> any
         .collect();
     let keys: Vec<PathBuf> = planned
         .iter()
-        .map(|(json, _, _)| checkpoint::resolved_path(json))
+        .map(|(json, _, _)| resolved_path(json))
         .collect();
     for (k, key) in keys.iter().enumerate() {
         if let Some(j) = (0..k).find(|&j| keys[j] == *key) {
             let (json, overlay, dot) = &planned[k];
-            anyhow::bail!(
+            return Err(InferError::OutputClash(format!(
                 "images {} and {} would write the same outputs {}, {} and {} (outputs are \
                  named after the image's file name without its extension); rename one, or \
                  predict them into different --out-dir folders",
@@ -172,7 +190,7 @@ pub fn check_outputs(cfg: &PredictConfig, files: &checkpoint::ModelFiles) -> any
                 json.display(),
                 overlay.display(),
                 dot.display()
-            );
+            )));
         }
     }
     let mut outputs = Vec::with_capacity(3 * planned.len());
@@ -189,40 +207,44 @@ pub fn check_outputs(cfg: &PredictConfig, files: &checkpoint::ModelFiles) -> any
         .chain(cfg.depths.iter().map(|p| NamedPath::new("depth map", p)))
         .collect();
     inputs.push(NamedPath::new("checkpoint weights", &files.weights));
-    inputs.push(NamedPath::new(
-        "model card",
-        checkpoint::card_path(&files.weights),
-    ));
-    checkpoint::check_outputs(&outputs, &inputs)
+    inputs.push(NamedPath::new("model card", card_path(&files.weights)));
+    refuse_clashes(&outputs, &inputs)
 }
 
 /// Loads the checkpoint once and predicts every image. A run whose outputs would collide
 /// with each other or with an input is refused before anything is written
 /// ([`check_outputs`]).
-pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
-    let files = checkpoint::resolve_model(&cfg.checkpoint)?;
+pub fn run(cfg: &PredictConfig) -> Result<Vec<PredictedImage>> {
+    let files = resolve_model(&cfg.checkpoint)?;
     check_outputs(cfg, &files)?;
-    let (model, _) = checkpoint::load_model(&files)?;
+    let (model, _) = load_model(&files)?;
     std::fs::create_dir_all(&cfg.out_dir)
-        .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+        .map_err(|e| InferError::io("creating", &cfg.out_dir, e))?;
     let rgbd = model.config().input_channels() == 4;
     match (rgbd, cfg.depths.len()) {
         (false, 0) => {}
-        (false, _) => anyhow::bail!(
-            "{}: the model takes RGB input only; leave out --depth",
-            files.weights.display()
-        ),
-        (true, n) if n != cfg.images.len() => anyhow::bail!(
-            "{}: the model takes RGB-D input: give one --depth per image ({} images, {n} depth maps)",
-            files.weights.display(),
-            cfg.images.len()
-        ),
+        (false, _) => {
+            return Err(InferError::input(
+                files.weights.display().to_string(),
+                "the model takes RGB input only; leave out --depth",
+            ))
+        }
+        (true, n) if n != cfg.images.len() => {
+            return Err(InferError::input(
+                files.weights.display().to_string(),
+                format!(
+                    "the model takes RGB-D input: give one --depth per image ({} images, {n} \
+                     depth maps)",
+                    cfg.images.len()
+                ),
+            ))
+        }
         (true, _) => {}
     }
     let size = model.config().detr.image_size as u32;
     let mut out = Vec::with_capacity(cfg.images.len());
     for (i, path) in cfg.images.iter().enumerate() {
-        let img = preprocess::load_rgb(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let img = preprocess::load_rgb(path)?;
         let depth = match cfg.depths.get(i) {
             Some(dpath) => {
                 let unit = cfg
@@ -231,13 +253,15 @@ pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
                 let cm = depth::load_file(dpath, unit)?;
                 let (h, w) = cm.dim();
                 if (w as u32, h as u32) != img.dimensions() {
-                    anyhow::bail!(
-                        "{}: the depth map is {w}×{h}, its image {} is {}×{}",
-                        dpath.display(),
-                        path.display(),
-                        img.width(),
-                        img.height()
-                    );
+                    return Err(InferError::input(
+                        dpath.display().to_string(),
+                        format!(
+                            "the depth map is {w}×{h}, its image {} is {}×{}",
+                            path.display(),
+                            img.width(),
+                            img.height()
+                        ),
+                    ));
                 }
                 Some(depth::plane_of(&cm, size))
             }
@@ -254,9 +278,13 @@ pub fn run(cfg: &PredictConfig) -> anyhow::Result<Vec<PredictedImage>> {
         let (json, overlay, dot) = output_paths(&cfg.out_dir, path);
         write_json_atomic(&json, &prediction)?;
         let picture = render::overlay(&img, &prediction);
-        checkpoint::write_atomic_with(&overlay, |tmp| {
-            picture.save_with_format(tmp, image::ImageFormat::Png)?;
-            Ok(())
+        write_atomic_with(&overlay, |tmp| {
+            picture
+                .save_with_format(tmp, image::ImageFormat::Png)
+                .map_err(|source| InferError::Image {
+                    path: tmp.to_path_buf(),
+                    source,
+                })
         })?;
         write_bytes_atomic(&dot, render::dot(&prediction).as_bytes())?;
         out.push(PredictedImage {

@@ -9,7 +9,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{bail, Context};
 use candle_core::Device;
 use candle_nn::VarMap;
 use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
@@ -21,18 +20,25 @@ use d3g_model::d3g::D3g;
 use d3g_model::weights::{load_into, LoadOptions};
 use serde::{Deserialize, Serialize};
 
-use super::config::TrainConfig;
-use super::data::{aug_seed, DataOrder};
-use super::phases::{criterion, lr_of, phase_of};
-use super::replicas::Replicas;
-use super::run_dir::{headline, MetricsLog, RunDir};
-use super::{init, progress, synth_cache};
-use crate::checkpoint::{self, ModelCard, Precision};
-use crate::evaluate::{evaluate_model, write_jsonl, EvalOptions};
+use d3g_infer::evaluate::{evaluate_model, write_jsonl, EvalOptions};
+use d3g_infer::fsio::{read_json, write_json_atomic};
+use d3g_infer::model_files::{
+    latest_checkpoint, load_model_into, save_model, ModelCard, Precision,
+};
+use d3g_infer::{Progress, Silent};
+
+use crate::checkpoint;
+use crate::config::TrainConfig;
+use crate::data::{aug_seed, DataOrder};
+use crate::error::{Result, TrainError};
 use crate::optim::{AdamW, AdamWConfig};
+use crate::phases::{criterion, lr_of, phase_of};
+use crate::replicas::Replicas;
+use crate::run_dir::{headline, MetricsLog, RunDir};
+use crate::{init, synth_cache};
 
 /// How a training run is started.
-#[derive(Debug, Clone, Default)]
+#[derive(Clone)]
 pub struct TrainOptions {
     /// Run folder for a new run (`None`: `runs/<timestamp>`).
     pub out: Option<PathBuf>,
@@ -41,13 +47,27 @@ pub struct TrainOptions {
     pub resume: Option<PathBuf>,
     /// Stop (with a checkpoint) once this many steps are done, as if interrupted.
     pub stop_after: Option<u64>,
-    /// Draw progress bars (only on a terminal).
-    pub progress: bool,
+    /// Where the run reports its progress, validation and notes.
+    pub progress: Arc<dyn Progress>,
     /// Set (e.g. by Ctrl-C) to save a checkpoint and stop after the current step.
     pub cancel: Arc<AtomicBool>,
     /// When training completes, also write the final weights in f16 here (with a card):
     /// the small demo checkpoint of `fixtures/demo/`.
     pub export_demo: Option<PathBuf>,
+}
+
+impl Default for TrainOptions {
+    /// A new run in `runs/<timestamp>` that reports nothing.
+    fn default() -> Self {
+        Self {
+            out: None,
+            resume: None,
+            stop_after: None,
+            progress: Arc::new(Silent),
+            cancel: Arc::default(),
+            export_demo: None,
+        }
+    }
 }
 
 /// The best validation result so far.
@@ -110,9 +130,8 @@ struct Session {
 
 /// Overwrites the fresh weights in `varmap` with those of `path` (`--init-weights`): a d3g
 /// checkpoint or a converted COCO DETR, as `LoadOptions::detector_from_coco` allows.
-fn load_initial_weights(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
-    let report = load_into(varmap, path, &LoadOptions::detector_from_coco())
-        .with_context(|| format!("initial weights {}", path.display()))?;
+fn load_initial_weights(varmap: &VarMap, path: &Path, progress: &dyn Progress) -> Result<()> {
+    let report = load_into(varmap, path, &LoadOptions::detector_from_coco())?;
     tracing::info!(
         loaded = report.loaded.len(),
         fresh = report.missing.len() + report.reinitialised.len(),
@@ -120,73 +139,80 @@ fn load_initial_weights(varmap: &VarMap, path: &Path) -> anyhow::Result<()> {
         path.display()
     );
     if !report.widened.is_empty() {
-        eprintln!(
-            "d3g: {}: RGB weights widened to the RGB-D stem (depth weights start at zero): {}",
+        progress.note(&format!(
+            "{}: RGB weights widened to the RGB-D stem (depth weights start at zero): {}",
             path.display(),
             report.widened.join(", ")
-        );
+        ));
     }
     if !report.reinitialised.is_empty() {
-        eprintln!(
-            "d3g: {}: re-initialised (shape differs): {}",
+        progress.note(&format!(
+            "{}: re-initialised (shape differs): {}",
             path.display(),
             report.reinitialised.join(", ")
-        );
+        ));
     }
     Ok(())
 }
 
 /// Trains as configured (new run) or resumes `opts.resume`.
-pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
+pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutcome> {
+    let progress = opts.progress.as_ref();
     let mut session = match &opts.resume {
         Some(dir) => {
-            let session = Session::resume(dir)?;
+            let session = Session::resume(dir, progress)?;
             // A killed run can leave unfinished writes and more than `keep` checkpoints.
             checkpoint::tidy(&session.run.checkpoints(), session.cfg.keep_checkpoints)?;
             session
         }
         None => {
-            let cfg = cfg.context("a new run needs a configuration")?;
-            Session::start(cfg, opts.out.clone())?
+            let cfg = cfg
+                .ok_or_else(|| TrainError::Config("a new run needs a configuration".to_string()))?;
+            Session::start(cfg, opts.out.clone(), progress)?
         }
     };
     session.run_loop(opts)
 }
 
-fn load_manifest(cfg: &TrainConfig) -> anyhow::Result<Manifest> {
+fn load_manifest(cfg: &TrainConfig, progress: &dyn Progress) -> Result<Manifest> {
     match &cfg.data {
         Some(path) => Ok(Manifest::load(path)?),
-        None => Ok(synth_cache::ensure(&synth_cache::cache_root(), &cfg.synth)?.1),
+        None => Ok(synth_cache::ensure(&synth_cache::cache_root(), &cfg.synth, progress)?.1),
     }
 }
 
-fn build_model(cfg: &TrainConfig) -> anyhow::Result<(D3g, VarMap)> {
+fn build_model(cfg: &TrainConfig) -> Result<(D3g, VarMap)> {
     let varmap = VarMap::new();
     let vb = init::seeded_var_builder(&varmap, cfg.seed, &Device::Cpu);
-    let model = D3g::new(&cfg.model, vb).map_err(|e| anyhow::anyhow!("building the model: {e}"))?;
+    let model = D3g::new(&cfg.model, vb)?;
     if cfg.model.input_channels() > 3 {
         let key = cfg.model.stem_weight_key();
         let stem = varmap.data().lock().expect("VarMap lock poisoned")[&key].clone();
-        zero_extra_input_planes(&stem).with_context(|| format!("initialising {key}"))?;
+        zero_extra_input_planes(&stem)?;
     }
     Ok((model, varmap))
 }
 
 impl Session {
-    fn start(cfg: TrainConfig, out: Option<PathBuf>) -> anyhow::Result<Self> {
+    fn start(cfg: TrainConfig, out: Option<PathBuf>, progress: &dyn Progress) -> Result<Self> {
         cfg.validate()?;
-        let manifest = load_manifest(&cfg)?;
+        let manifest = load_manifest(&cfg, progress)?;
         let run = RunDir::create(out)?;
-        checkpoint::write_json_atomic(&run.config_path(), &cfg)?;
-        Self::fresh(cfg, run, manifest)
+        write_json_atomic(&run.config_path(), &cfg)?;
+        Self::fresh(cfg, run, manifest, progress)
     }
 
     /// Step 0 of the run of `cfg` in `run`: weights from the seed (or `init_weights`), no
     /// optimizer moments, the data stream at its start.
-    fn fresh(cfg: TrainConfig, run: RunDir, manifest: Manifest) -> anyhow::Result<Self> {
+    fn fresh(
+        cfg: TrainConfig,
+        run: RunDir,
+        manifest: Manifest,
+        progress: &dyn Progress,
+    ) -> Result<Self> {
         let (model, varmap) = build_model(&cfg)?;
         if let Some(path) = &cfg.init_weights {
-            load_initial_weights(&varmap, path)?;
+            load_initial_weights(&varmap, path, progress)?;
         }
         let optim = AdamW::new(
             &varmap,
@@ -197,10 +223,10 @@ impl Session {
         );
         let train_len = manifest.split(Split::Train).count();
         if train_len == 0 {
-            bail!(
-                "{}: the manifest has no training samples",
-                manifest.root.display()
-            );
+            return Err(TrainError::run(
+                &manifest.root,
+                "the manifest has no training samples",
+            ));
         }
         let state = TrainState {
             step: 0,
@@ -221,26 +247,26 @@ impl Session {
         })
     }
 
-    fn resume(dir: &Path) -> anyhow::Result<Self> {
+    fn resume(dir: &Path, progress: &dyn Progress) -> Result<Self> {
         let run = RunDir::open(dir)?;
-        let cfg: TrainConfig = checkpoint::read_json(&run.config_path())?;
+        let cfg: TrainConfig = read_json(&run.config_path())?;
         cfg.validate()
-            .with_context(|| format!("{}: invalid configuration", run.config_path().display()))?;
-        let latest = match checkpoint::latest_checkpoint(&run.checkpoints())? {
+            .map_err(|e| e.in_file(run.config_path(), "invalid configuration"))?;
+        let latest = match latest_checkpoint(&run.checkpoints())? {
             Some(ckpt) => {
-                let state: TrainState = checkpoint::read_json(&ckpt.join("state.json"))?;
+                let state: TrainState = read_json(&ckpt.join("state.json"))?;
                 Some((ckpt, state))
             }
             None => None,
         };
-        let manifest = load_manifest(&cfg)?;
+        let manifest = load_manifest(&cfg, progress)?;
         let Some((ckpt, state)) = latest else {
             // Stopped before its first checkpoint: everything of step 0 derives from
             // config.json, so the run starts over in its folder.
-            return Self::fresh(cfg, run, manifest);
+            return Self::fresh(cfg, run, manifest, progress);
         };
         let (model, varmap) = build_model(&cfg)?;
-        checkpoint::load_model_into(&varmap, &ckpt.join("model.safetensors"))?;
+        load_model_into(&varmap, &ckpt.join("model.safetensors"))?;
         let mut optim = AdamW::new(
             &varmap,
             AdamWConfig {
@@ -250,10 +276,10 @@ impl Session {
         );
         optim.load_state(&ckpt.join("optim.safetensors"), &state.optim_steps)?;
         if state.data.perm.len() != manifest.split(Split::Train).count() {
-            bail!(
-                "{}: the training split changed size since the checkpoint",
-                ckpt.display()
-            );
+            return Err(TrainError::run(
+                &ckpt,
+                "the training split changed size since the checkpoint",
+            ));
         }
         Ok(Self {
             cfg,
@@ -274,7 +300,7 @@ impl Session {
         }
     }
 
-    fn save_checkpoint(&mut self) -> anyhow::Result<PathBuf> {
+    fn save_checkpoint(&mut self) -> Result<PathBuf> {
         self.state.optim_steps = self.optim.step_counts();
         let card = self.card("training checkpoint");
         let (varmap, optim, state) = (&self.varmap, &self.optim, &self.state);
@@ -283,19 +309,19 @@ impl Session {
             state.step,
             self.cfg.keep_checkpoints,
             |tmp| {
-                checkpoint::save_model(
+                save_model(
                     varmap,
                     &tmp.join("model.safetensors"),
                     &card,
                     Precision::F32,
                 )?;
                 optim.save_moments(&tmp.join("optim.safetensors"))?;
-                checkpoint::write_json_atomic(&tmp.join("state.json"), state)
+                Ok(write_json_atomic(&tmp.join("state.json"), state)?)
             },
         )
     }
 
-    fn validate(&mut self, log: &mut MetricsLog, opts: &TrainOptions) -> anyhow::Result<()> {
+    fn validate(&mut self, log: &mut MetricsLog, progress: &dyn Progress) -> Result<()> {
         let split = if self.manifest.split(Split::Val).next().is_some() {
             Split::Val
         } else {
@@ -305,10 +331,9 @@ impl Session {
             batch_size: self.cfg.eval_batch_size,
             limit: self.cfg.val_limit,
             metrics: EvalConfig::new(Protocol::D3g),
-            progress: opts.progress,
         };
-        let eval = evaluate_model(&self.model, &self.manifest, split, &eval_opts)?;
-        let (map50, ap_rel) = headline(&eval.report)?;
+        let eval = evaluate_model(&self.model, &self.manifest, split, &eval_opts, progress)?;
+        let (map50, ap_rel) = headline(&eval.report);
         let o = &eval.report.overall;
         log.write(&serde_json::json!({
             "kind": "eval", "split": split.as_str(), "step": self.state.step, "images": eval.records.len(),
@@ -337,25 +362,22 @@ impl Session {
             let card = self.card(&format!(
                 "best validation (mAP@50 {map50:.3}, AP_rel {ap_rel:.3})"
             ));
-            checkpoint::save_model(&self.varmap, &self.run.best_path(), &card, Precision::F32)?;
+            save_model(&self.varmap, &self.run.best_path(), &card, Precision::F32)?;
         }
         Ok(())
     }
 
-    fn load_batch(&mut self, train: &Dataset) -> anyhow::Result<Vec<Sample>> {
+    fn load_batch(&mut self, train: &Dataset) -> Result<Vec<Sample>> {
         let indices = self.state.data.next_batch(self.cfg.batch_size);
         indices
             .iter()
             .enumerate()
-            .map(|(slot, &i)| {
-                train
-                    .get(i, aug_seed(self.cfg.seed, self.state.step, slot))
-                    .map_err(|e| anyhow::anyhow!("{e}"))
-            })
+            .map(|(slot, &i)| Ok(train.get(i, aug_seed(self.cfg.seed, self.state.step, slot))?))
             .collect()
     }
 
-    fn run_loop(&mut self, opts: &TrainOptions) -> anyhow::Result<TrainOutcome> {
+    fn run_loop(&mut self, opts: &TrainOptions) -> Result<TrainOutcome> {
+        let progress = opts.progress.as_ref();
         let size = self.cfg.model.detr.image_size;
         let train = Dataset::new(
             &self.manifest,
@@ -368,8 +390,7 @@ impl Session {
             },
         )?;
         let mut log = MetricsLog::open(&self.run.metrics_path())?;
-        let bar = progress::bar(self.cfg.steps, "train", opts.progress);
-        bar.set_position(self.state.step);
+        progress.start("train", self.cfg.steps, self.state.step);
         let criteria = [criterion(&self.cfg, 1)?, criterion(&self.cfg, 2)?];
         let replicas = Replicas::new(self.cfg.workers)?;
         let started = Instant::now();
@@ -390,7 +411,10 @@ impl Session {
                     phase == 2,
                     self.optim.params(),
                 )
-                .with_context(|| format!("step {}", step + 1))?;
+                .map_err(|e| TrainError::Step {
+                    step: step + 1,
+                    source: Box::new(e),
+                })?;
             let total = step_grads.total;
             let cfg = &self.cfg;
             let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
@@ -409,13 +433,13 @@ impl Session {
                 "loss": total, "terms": terms, "grad_norm": stats.grad_norm,
                 "it_per_s": 1.0 / dt.max(1e-9), "elapsed_s": elapsed_before + started.elapsed().as_secs_f64(),
             }))?;
-            bar.set_position(self.state.step);
+            progress.update(self.state.step);
             if window.0.elapsed().as_secs_f64() > 2.0 || self.state.step == self.cfg.steps {
                 let ce = step_grads.term("loss_ce").unwrap_or(f32::NAN);
                 let l1 = step_grads.term("loss_bbox").unwrap_or(f32::NAN);
                 let gi = step_grads.term("loss_giou").unwrap_or(f32::NAN);
                 let gr = step_grads.term("loss_graph").unwrap_or(0.0);
-                bar.set_message(format!(
+                progress.status(&format!(
                     "p{phase} loss {total:.3} ce {ce:.3} l1 {l1:.3} giou {gi:.3} graph {gr:.3}"
                 ));
                 window = (Instant::now(), self.state.step);
@@ -426,7 +450,11 @@ impl Session {
                 || (self.cfg.eval_every > 0 && self.state.step.is_multiple_of(self.cfg.eval_every))
                 || self.state.step == self.cfg.phase1_steps;
             if eval_now {
-                self.validate(&mut log, opts)?;
+                progress.finish();
+                self.validate(&mut log, progress)?;
+                if !done {
+                    progress.start("train", self.cfg.steps, self.state.step);
+                }
             }
             let stop = opts.cancel.load(Ordering::SeqCst)
                 || opts.stop_after.is_some_and(|s| self.state.step >= s);
@@ -442,7 +470,7 @@ impl Session {
                 tracing::info!(step = self.state.step, "checkpoint {}", dir.display());
             }
             if stop && !done {
-                bar.finish_and_clear();
+                progress.finish();
                 return Ok(TrainOutcome {
                     run_dir: self.run.path().to_path_buf(),
                     steps: self.state.step,
@@ -451,7 +479,7 @@ impl Session {
                 });
             }
         }
-        bar.finish_and_clear();
+        progress.finish();
         let report = self.finish(&mut log, opts)?;
         Ok(TrainOutcome {
             run_dir: self.run.path().to_path_buf(),
@@ -462,9 +490,9 @@ impl Session {
     }
 
     /// Final model, test evaluation, `report.json` and `predictions.jsonl`.
-    fn finish(&mut self, log: &mut MetricsLog, opts: &TrainOptions) -> anyhow::Result<Report> {
+    fn finish(&mut self, log: &mut MetricsLog, opts: &TrainOptions) -> Result<Report> {
         let card = self.card(&format!("final weights after {} steps", self.state.step));
-        checkpoint::save_model(&self.varmap, &self.run.model_path(), &card, Precision::F32)?;
+        save_model(&self.varmap, &self.run.model_path(), &card, Precision::F32)?;
         if let Some(path) = &opts.export_demo {
             let note = format!(
                 "f16 copy of the final weights of `d3g train` run {} after {} steps (preset {})",
@@ -474,20 +502,25 @@ impl Session {
             );
             if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
                 std::fs::create_dir_all(parent)
-                    .with_context(|| format!("creating {}", parent.display()))?;
+                    .map_err(|e| TrainError::io("creating", parent, e))?;
             }
-            checkpoint::save_model(&self.varmap, path, &self.card(&note), Precision::F16)?;
+            save_model(&self.varmap, path, &self.card(&note), Precision::F16)?;
         }
         let eval_opts = EvalOptions {
             batch_size: self.cfg.eval_batch_size,
             limit: None,
             metrics: EvalConfig::new(Protocol::D3g),
-            progress: opts.progress,
         };
-        let eval = evaluate_model(&self.model, &self.manifest, Split::Test, &eval_opts)?;
+        let eval = evaluate_model(
+            &self.model,
+            &self.manifest,
+            Split::Test,
+            &eval_opts,
+            opts.progress.as_ref(),
+        )?;
         write_jsonl(&self.run.predictions_path(), &eval.records)?;
-        checkpoint::write_json_atomic(&self.run.report_path(), &eval.report)?;
-        let (map50, ap_rel) = headline(&eval.report)?;
+        write_json_atomic(&self.run.report_path(), &eval.report)?;
+        let (map50, ap_rel) = headline(&eval.report);
         let o = &eval.report.overall;
         log.write(&serde_json::json!({
             "kind": "test", "step": self.state.step, "images": eval.records.len(),

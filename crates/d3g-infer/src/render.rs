@@ -4,7 +4,7 @@
 use font8x8::UnicodeFonts;
 use image::{Rgb, RgbImage};
 
-use crate::predict::PredictionFile;
+use d3g_plan::PredictionFile;
 
 const FREE: Rgb<u8> = Rgb([40, 200, 60]);
 const ARROW: Rgb<u8> = Rgb([255, 230, 0]);
@@ -222,8 +222,8 @@ fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, fg: Rgb
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::plan::Edge;
-    use crate::predict::PredictedObject;
+    use d3g_plan::Edge;
+    use d3g_plan::PredictedObject;
 
     fn two_stacked() -> PredictionFile {
         let obj = |bbox, label: u32| PredictedObject {

@@ -6,11 +6,19 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
 use d3g_loss::LossConfig;
 use d3g_model::config::D3gConfig;
 use d3g_model::graph_head::PairFeatures;
 use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// Returns a [`TrainError::Config`] with a formatted message.
+macro_rules! invalid {
+    ($($arg:tt)*) => {
+        return Err(TrainError::Config(format!($($arg)*)))
+    };
+}
 
 /// The preset of `d3g train` without `--preset`: the CPU model on RGB-D input, depth in the
 /// graph head's pair features too (it measured better than RGB alone on detection and on
@@ -101,7 +109,7 @@ pub struct TrainConfig {
 
 impl TrainConfig {
     /// Defaults for a preset name.
-    pub fn preset(name: &str) -> anyhow::Result<Self> {
+    pub fn preset(name: &str) -> Result<Self> {
         let base = Self {
             preset: name.to_string(),
             model: D3gConfig::cpu_small(),
@@ -145,7 +153,7 @@ impl TrainConfig {
         if let Some(rgb) = name.strip_suffix("_rgbd") {
             // The RGB preset with depth as a fourth input plane (the loader then reads it).
             if rgb.ends_with("_rgbd") {
-                bail!("unknown preset {name:?}");
+                invalid!("unknown preset {name:?}");
             }
             let cfg = Self::preset(rgb)?;
             let model = match rgb {
@@ -200,7 +208,7 @@ impl TrainConfig {
                 checkpoint_every: 1000,
                 ..base
             },
-            other => bail!(
+            other => invalid!(
                 "unknown preset {other:?} (expected cpu_small, tiny or detr_r50, each also with \
                  the suffix _rgbd for RGB-D input)"
             ),
@@ -208,51 +216,56 @@ impl TrainConfig {
     }
 
     /// The preset's defaults overlaid with a TOML document (any subset of the fields).
-    pub fn from_toml(preset: Option<&str>, toml_text: &str, source: &Path) -> anyhow::Result<Self> {
-        let user: toml::Table = toml::from_str(toml_text)
-            .with_context(|| format!("{}: not valid TOML", source.display()))?;
+    pub fn from_toml(preset: Option<&str>, toml_text: &str, source: &Path) -> Result<Self> {
+        let user: toml::Table = toml::from_str(toml_text).map_err(|e| TrainError::Toml {
+            path: source.to_path_buf(),
+            source: e,
+        })?;
         let name = match (preset, user.get("preset")) {
             (Some(p), _) => p.to_string(),
             (None, Some(toml::Value::String(p))) => p.clone(),
             (None, Some(other)) => {
-                bail!("{}: preset must be a string, got {other}", source.display())
+                invalid!("{}: preset must be a string, got {other}", source.display())
             }
             (None, None) => DEFAULT_PRESET.to_string(),
         };
-        let defaults =
-            Self::preset(&name).with_context(|| format!("{}: bad preset", source.display()))?;
-        let mut merged = toml::Table::try_from(&defaults)?;
+        let defaults = Self::preset(&name).map_err(|e| e.in_file(source, "bad preset"))?;
+        let mut merged = toml::Table::try_from(&defaults)
+            .map_err(|e| TrainError::Config(format!("serialising the preset {name}: {e}")))?;
         merge(&mut merged, user);
         merged.insert("preset".into(), toml::Value::String(name));
-        let cfg: Self = toml::Value::Table(merged).try_into().with_context(|| {
-            format!(
-                "{}: does not describe a training configuration",
-                source.display()
-            )
-        })?;
+        let cfg: Self = toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| {
+                TrainError::Toml {
+                    path: source.to_path_buf(),
+                    source: e,
+                }
+                .in_file(source, "does not describe a training configuration")
+            })?;
         Ok(cfg)
     }
 
     /// Checks the combination of settings.
-    pub fn validate(&self) -> anyhow::Result<()> {
-        self.model
-            .validate()
-            .map_err(|e| anyhow::anyhow!("model: {e}"))?;
-        self.loss
-            .validate()
-            .map_err(|e| anyhow::anyhow!("loss: {e}"))?;
+    pub fn validate(&self) -> Result<()> {
+        if let Err(e) = self.model.validate() {
+            invalid!("model: {e}");
+        }
+        if let Err(e) = self.loss.validate() {
+            invalid!("loss: {e}");
+        }
         if self.steps == 0 {
-            bail!("steps must be at least 1");
+            invalid!("steps must be at least 1");
         }
         if self.phase1_steps > self.steps {
-            bail!(
+            invalid!(
                 "phase1_steps ({}) exceeds steps ({})",
                 self.phase1_steps,
                 self.steps
             );
         }
         if self.batch_size == 0 || self.eval_batch_size == 0 {
-            bail!("batch_size and eval_batch_size must be at least 1");
+            invalid!("batch_size and eval_batch_size must be at least 1");
         }
         for (name, v) in [
             ("lr", self.lr),
@@ -267,23 +280,23 @@ impl TrainConfig {
             ("clip_max_norm", self.clip_max_norm),
         ] {
             if !v.is_finite() || v < 0.0 {
-                bail!("{name} must be finite and non-negative, got {v}");
+                invalid!("{name} must be finite and non-negative, got {v}");
             }
         }
         if self.lr == 0.0 {
-            bail!("lr must be positive");
+            invalid!("lr must be positive");
         }
         if self.workers == 0 {
-            bail!("workers must be at least 1");
+            invalid!("workers must be at least 1");
         }
         if self.threads == Some(0) {
-            bail!("threads must be at least 1");
+            invalid!("threads must be at least 1");
         }
         Ok(())
     }
 }
 
-/// Runs saved before `workers` existed computed each step in one share.
+/// A `config.json` without `workers` computes each step in one share.
 fn one_worker() -> usize {
     1
 }

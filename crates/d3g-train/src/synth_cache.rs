@@ -5,12 +5,14 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use d3g_data::build::{build_manifest, BuildConfig};
 use d3g_data::manifest::Manifest;
 use d3g_data::synth::{self, SynthConfig};
 
-use super::config::SynthParams;
+use d3g_infer::Progress;
+
+use crate::config::SynthParams;
+use crate::error::{Result, TrainError};
 
 /// The cache root: `$D3G_CACHE`, else `$HOME/.cache/d3g`, else `./.d3g-cache`.
 pub fn cache_root() -> PathBuf {
@@ -31,8 +33,13 @@ pub fn synth_dir(root: &Path, p: &SynthParams) -> PathBuf {
     ))
 }
 
-/// The manifest of the synthetic testbed, generating and building it when absent.
-pub fn ensure(root: &Path, p: &SynthParams) -> anyhow::Result<(PathBuf, Manifest)> {
+/// The manifest of the synthetic testbed, generating and building it when absent (and
+/// telling `progress` so, as it takes minutes).
+pub fn ensure(
+    root: &Path,
+    p: &SynthParams,
+    progress: &dyn Progress,
+) -> Result<(PathBuf, Manifest)> {
     let dir = synth_dir(root, p);
     let manifest_path = dir.join("manifest.json");
     if manifest_path.is_file() {
@@ -41,22 +48,21 @@ pub fn ensure(root: &Path, p: &SynthParams) -> anyhow::Result<(PathBuf, Manifest
     }
     let tmp = dir.with_extension("tmp");
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)
-            .with_context(|| format!("removing stale {}", tmp.display()))?;
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io("removing stale", &tmp, e))?;
     }
-    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io("creating", &tmp, e))?;
     tracing::info!(
         "generating {} synthetic scenes × {} views into {}",
         p.scenes,
         p.views,
         dir.display()
     );
-    eprintln!(
-        "d3g: generating synthetic data ({} scenes × {} views) into {}",
+    progress.note(&format!(
+        "generating synthetic data ({} scenes × {} views) into {}",
         p.scenes,
         p.views,
         dir.display()
-    );
+    ));
     synth::generate(
         &tmp,
         &SynthConfig {
@@ -82,7 +88,7 @@ pub fn ensure(root: &Path, p: &SynthParams) -> anyhow::Result<(PathBuf, Manifest
         );
     }
     std::fs::rename(&tmp, &dir)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))?;
+        .map_err(|e| TrainError::io(format!("renaming {} to", tmp.display()), &dir, e))?;
     let mut manifest = built.manifest;
     manifest.root = dir.clone();
     manifest.save(&manifest_path)?;

@@ -14,7 +14,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::init::stream_seed;
+use crate::error::{Result, TrainError};
+use crate::init::stream_seed;
 
 /// Position in the data stream.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,7 +76,7 @@ pub struct Batch {
 }
 
 /// Stacks samples (all of side `size`) into a batch.
-pub fn collate(samples: &[Sample], size: usize, device: &Device) -> anyhow::Result<Batch> {
+pub fn collate(samples: &[Sample], size: usize, device: &Device) -> Result<Batch> {
     let channels = samples.first().map_or(3, Sample::input_channels);
     let mut pixels = Vec::with_capacity(samples.len() * channels * size * size);
     let mut targets = Vec::with_capacity(samples.len());
@@ -84,10 +85,10 @@ pub fn collate(samples: &[Sample], size: usize, device: &Device) -> anyhow::Resu
         s.extend_input(&mut pixels);
         let len = pixels.len() - before;
         if s.input_channels() != channels || len != channels * size * size {
-            anyhow::bail!(
+            return Err(TrainError::Batch(format!(
                 "sample {}: input has {len} values, expected {channels}×{size}×{size}",
                 s.id
-            );
+            )));
         }
         targets.push(target(s, size, device)?);
     }
@@ -95,9 +96,13 @@ pub fn collate(samples: &[Sample], size: usize, device: &Device) -> anyhow::Resu
     Ok(Batch { images, targets })
 }
 
-fn target(s: &Sample, size: usize, device: &Device) -> anyhow::Result<Target> {
-    Target::from_pixel_xyxy(&s.boxes, (size, size), &s.labels, &s.graph, device)
-        .map_err(|e| anyhow::anyhow!("sample {}: {e}", s.id))
+fn target(s: &Sample, size: usize, device: &Device) -> Result<Target> {
+    Target::from_pixel_xyxy(&s.boxes, (size, size), &s.labels, &s.graph, device).map_err(|source| {
+        TrainError::Sample {
+            id: s.id.clone(),
+            source,
+        }
+    })
 }
 
 #[cfg(test)]

@@ -9,11 +9,12 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use anyhow::{bail, Context};
 use candle_core::{backprop::GradStore, DType, Device, Storage, Tensor, Var};
 use candle_nn::VarMap;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
 
 /// Hyper-parameters of AdamW (PyTorch names and defaults, DETR's weight decay).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -93,7 +94,7 @@ struct Coeffs {
 /// On the CPU in f32 this is one pass over the four buffers ([`update_f32`]) instead of a
 /// dozen tensor ops (each a pass and an allocation: ~13 % of a training step, run while
 /// the replicas' threads wait); elsewhere the same maths in tensor ops. Both round alike.
-fn update(param: &Tensor, grad: &Tensor, m: &Moments, k: &Coeffs) -> anyhow::Result<[Tensor; 3]> {
+fn update(param: &Tensor, grad: &Tensor, m: &Moments, k: &Coeffs) -> Result<[Tensor; 3]> {
     let tensors = [param, grad, &m.exp_avg, &m.exp_avg_sq];
     if !tensors.iter().all(|t| t.dtype() == DType::F32) {
         return update_ops(param, grad, m, k);
@@ -119,12 +120,7 @@ fn update(param: &Tensor, grad: &Tensor, m: &Moments, k: &Coeffs) -> anyhow::Res
 }
 
 /// The update in tensor ops (any device and dtype).
-fn update_ops(
-    param: &Tensor,
-    grad: &Tensor,
-    m: &Moments,
-    k: &Coeffs,
-) -> anyhow::Result<[Tensor; 3]> {
+fn update_ops(param: &Tensor, grad: &Tensor, m: &Moments, k: &Coeffs) -> Result<[Tensor; 3]> {
     let grad = if k.clip != 1.0 {
         grad.affine(k.clip, 0.0)?
     } else {
@@ -231,7 +227,7 @@ impl AdamW {
     }
 
     /// Global L2 norm of the gradients present in `grads` for our parameters.
-    pub fn grad_norm(&self, grads: &GradStore) -> anyhow::Result<f64> {
+    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut sum = 0f64;
         for (_, var) in &self.params {
             if let Some(g) = grads.get(var.as_tensor()) {
@@ -255,10 +251,13 @@ impl AdamW {
         grads: &GradStore,
         lr_of: impl Fn(&str) -> f64,
         max_norm: Option<f64>,
-    ) -> anyhow::Result<StepStats> {
+    ) -> Result<StepStats> {
         let grad_norm = self.grad_norm(grads)?;
         if !grad_norm.is_finite() {
-            bail!("gradient norm is {grad_norm}: the loss diverged (try a lower --lr)");
+            return Err(TrainError::Diverged {
+                what: "gradient norm",
+                value: grad_norm,
+            });
         }
         let clip = match max_norm {
             Some(max) if max > 0.0 && grad_norm > max => max / (grad_norm + 1e-6),
@@ -300,7 +299,7 @@ impl AdamW {
             };
             jobs.push((name, var, grad, moments, step, coeffs));
         }
-        let results: Vec<anyhow::Result<[Tensor; 3]>> = jobs
+        let results: Vec<Result<[Tensor; 3]>> = jobs
             .par_iter()
             .map(|(_, var, grad, m, _, k)| update(var.as_tensor(), grad, m, k))
             .collect();
@@ -330,45 +329,46 @@ impl AdamW {
 
     /// Writes the moment tensors to `path` (safetensors, atomically): keys
     /// `<param>.exp_avg` and `<param>.exp_avg_sq`.
-    pub fn save_moments(&self, path: &Path) -> anyhow::Result<()> {
+    pub fn save_moments(&self, path: &Path) -> Result<()> {
         let mut tensors: HashMap<String, Tensor> = HashMap::new();
         for (name, m) in &self.state {
             tensors.insert(format!("{name}.exp_avg"), m.exp_avg.clone());
             tensors.insert(format!("{name}.exp_avg_sq"), m.exp_avg_sq.clone());
         }
-        crate::checkpoint::write_atomic_with(path, |tmp| {
-            candle_core::safetensors::save(&tensors, tmp)?;
-            Ok(())
+        d3g_infer::fsio::write_atomic_with(path, |tmp| {
+            Ok(candle_core::safetensors::save(&tensors, tmp)?)
         })
     }
 
     /// Restores the state written by [`AdamW::save_moments`] and [`AdamW::step_counts`].
     /// Every parameter with a step count must have both moments with its shape.
-    pub fn load_state(&mut self, path: &Path, steps: &BTreeMap<String, u64>) -> anyhow::Result<()> {
+    pub fn load_state(&mut self, path: &Path, steps: &BTreeMap<String, u64>) -> Result<()> {
+        let problem = |text: String| TrainError::OptimizerState {
+            path: path.to_path_buf(),
+            problem: text,
+        };
         let mut tensors = candle_core::safetensors::load(path, &Device::Cpu)
-            .with_context(|| format!("reading optimizer state {}", path.display()))?;
+            .map_err(|e| problem(format!("not a readable optimizer state: {e}")))?;
         let shapes: HashMap<&str, &Var> =
             self.params.iter().map(|(n, v)| (n.as_str(), v)).collect();
         let mut state = BTreeMap::new();
         for (name, &step) in steps {
             let Some(var) = shapes.get(name.as_str()) else {
-                bail!(
-                    "{}: optimizer state for unknown parameter {name}",
-                    path.display()
-                );
+                return Err(problem(format!(
+                    "optimizer state for unknown parameter {name}"
+                )));
             };
-            let mut take = |suffix: &str| -> anyhow::Result<Tensor> {
+            let mut take = |suffix: &str| -> Result<Tensor> {
                 let key = format!("{name}.{suffix}");
                 let t = tensors
                     .remove(&key)
-                    .with_context(|| format!("{}: missing tensor {key}", path.display()))?;
+                    .ok_or_else(|| problem(format!("missing tensor {key}")))?;
                 if t.shape() != var.shape() {
-                    bail!(
-                        "{}: {key} has shape {:?}, parameter has {:?}",
-                        path.display(),
+                    return Err(problem(format!(
+                        "{key} has shape {:?}, parameter has {:?}",
                         t.dims(),
                         var.dims()
-                    );
+                    )));
                 }
                 Ok(t.to_device(var.device())?)
             };

@@ -14,7 +14,6 @@
 //! deterministic for a given worker count: each replica computes alone, and the shares are
 //! combined in a fixed order.
 
-use anyhow::{bail, Context};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Var};
 use d3g_data::dataset::Sample;
@@ -23,7 +22,8 @@ use d3g_model::batch_norm::without_running_stats;
 use d3g_model::d3g::D3g;
 use d3g_model::graph_head::blocked_by_logits;
 
-use super::data::collate;
+use crate::data::collate;
+use crate::error::{Result, TrainError};
 
 /// Loss and gradients of one optimizer step.
 pub struct StepGradients {
@@ -51,7 +51,7 @@ impl Replicas {
     /// `workers` replicas (at least 1); the matrix-kernel threads (candle's count:
     /// `RAYON_NUM_THREADS`, else the physical cores) are divided among them, at least one
     /// each.
-    pub fn new(workers: usize) -> anyhow::Result<Self> {
+    pub fn new(workers: usize) -> Result<Self> {
         let workers = workers.max(1);
         if workers == 1 {
             return Ok(Self { pools: Vec::new() });
@@ -63,9 +63,9 @@ impl Replicas {
                     .num_threads(per_worker)
                     .thread_name(move |t| format!("d3g-replica{i}-{t}"))
                     .build()
-                    .context("starting a replica thread pool")
+                    .map_err(TrainError::ThreadPool)
             })
-            .collect::<anyhow::Result<_>>()?;
+            .collect::<Result<_>>()?;
         Ok(Self { pools })
     }
 
@@ -84,12 +84,12 @@ impl Replicas {
         size: usize,
         with_graph: bool,
         params: &[(String, Var)],
-    ) -> anyhow::Result<StepGradients> {
+    ) -> Result<StepGradients> {
         let shares = split(samples, self.workers());
         if shares.len() <= 1 {
             return share_gradients(model, criterion, samples, size, with_graph);
         }
-        let results: Vec<anyhow::Result<StepGradients>> = std::thread::scope(|scope| {
+        let results: Vec<Result<StepGradients>> = std::thread::scope(|scope| {
             let handles: Vec<_> = shares
                 .iter()
                 .zip(&self.pools)
@@ -111,13 +111,13 @@ impl Replicas {
                 .into_iter()
                 .map(|h| {
                     h.join()
-                        .unwrap_or_else(|_| Err(anyhow::anyhow!("a training replica panicked")))
+                        .unwrap_or_else(|_| Err(TrainError::ReplicaPanicked))
                 })
                 .collect()
         });
         let n = samples.len() as f64;
         let weights: Vec<f64> = shares.iter().map(|s| s.len() as f64 / n).collect();
-        let results = results.into_iter().collect::<anyhow::Result<Vec<_>>>()?;
+        let results = results.into_iter().collect::<Result<Vec<_>>>()?;
         combine(results, &weights, params)
     }
 }
@@ -141,7 +141,7 @@ fn combine(
     results: Vec<StepGradients>,
     weights: &[f64],
     params: &[(String, Var)],
-) -> anyhow::Result<StepGradients> {
+) -> Result<StepGradients> {
     let total = results
         .iter()
         .zip(weights)
@@ -186,14 +186,14 @@ fn share_gradients(
     samples: &[Sample],
     size: usize,
     with_graph: bool,
-) -> anyhow::Result<StepGradients> {
+) -> Result<StepGradients> {
     let batch = collate(samples, size, &Device::Cpu)?;
     let out = model.forward(&batch.images, with_graph, true)?;
     let detr = &out.detr;
     let graphs = match &out.graph_logits {
         Some(g) => (0..g.dim(0)?)
             .map(|l| blocked_by_logits(&g.get(l)?))
-            .collect::<Result<Vec<_>, _>>()?,
+            .collect::<std::result::Result<Vec<_>, d3g_model::ModelError>>()?,
         None => Vec::new(),
     };
     let mut layers: Vec<LayerPrediction> = detr
@@ -224,7 +224,10 @@ fn share_gradients(
     let loss = criterion.loss(&layers, enc, &batch.targets)?;
     let total = loss.total.to_scalar::<f32>()?;
     if !total.is_finite() {
-        bail!("loss is {total}: training diverged (try a lower --lr)");
+        return Err(TrainError::Diverged {
+            what: "loss",
+            value: f64::from(total),
+        });
     }
     let grads = loss.total.backward()?;
     Ok(StepGradients {
@@ -237,9 +240,9 @@ fn share_gradients(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::train::config::TrainConfig;
-    use crate::train::init::seeded_var_builder;
-    use crate::train::phases::criterion;
+    use crate::config::TrainConfig;
+    use crate::init::seeded_var_builder;
+    use crate::phases::criterion;
     use candle_nn::VarMap;
     use d3g_data::level::Level;
 
@@ -282,7 +285,7 @@ mod tests {
 
     /// Two replicas give the share-size weighted mean of what each share gives alone.
     #[test]
-    fn replica_gradients_are_the_weighted_mean_of_the_shares() -> anyhow::Result<()> {
+    fn replica_gradients_are_the_weighted_mean_of_the_shares() -> Result<()> {
         let cfg = TrainConfig::preset("tiny")?;
         let size = cfg.model.detr.image_size;
         let varmap = VarMap::new();
