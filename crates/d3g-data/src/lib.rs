@@ -3,7 +3,8 @@
 //! * reading MGN-Sim and MGN-Real views ([`order`], [`npz`], [`sample`]);
 //! * dependency-graph statistics, Table I levels and the scene split ([`graph`], [`level`],
 //!   [`split`]);
-//! * the testbed builder and its manifest ([`build`], [`manifest`], [`summary`]);
+//! * the testbed builder and its manifest, one JSON document (`manifest.json`) with a record
+//!   per labelled view ([`build`], [`manifest`], [`summary`]);
 //! * a synthetic bin-scene generator in the same layout ([`synth`]);
 //! * the training loader and shared preprocessing ([`dataset`], [`preprocess`]), depth as
 //!   a fourth input plane ([`depth`]).
@@ -21,6 +22,8 @@
 //! assert_eq!((stats.depth, stats.width, stats.edges), (3, 3, 2));
 //! assert_eq!(Level::classify(&stats), Level::Easy);
 //! ```
+
+#![deny(missing_docs)]
 
 pub mod build;
 pub mod categories;
