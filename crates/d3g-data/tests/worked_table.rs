@@ -1,5 +1,6 @@
-//! The "Worked graph statistics" tables of FORMAT.md, row by row, from the sample order files
-//! copied into `fixtures/metagraspnet/` (CSV views, real views, and the JSON-only views).
+//! The tables of `fixtures/metagraspnet/WORKED_STATISTICS.md`, row by row, from the sample
+//! order files copied into `fixtures/metagraspnet/` (CSV views, real views, and the JSON-only
+//! views).
 
 use std::path::PathBuf;
 

@@ -122,7 +122,7 @@ impl TrainConfig {
                 seed: 1,
             },
             // Sized to the 15-minute budget on 2 cores (docs/benchmarks.md, "Default
-            // training run"): with two replicas ~0.11–0.21 s per phase-1 step and ~0.18–0.30 s
+            // run" and "Training step"): with two replicas ~0.11–0.21 s per phase-1 step and ~0.18–0.30 s
             // per phase-2 step depending on the machine, 10–15 minutes in all.
             steps: 4200,
             phase1_steps: 3600,
