@@ -3,6 +3,8 @@
 //! crates: `d3g-data`, `d3g-model`, `d3g-loss`, `d3g-metrics`, `d3g-plan`, `d3g-infer` and
 //! `d3g-train`.
 
+#![deny(missing_docs)]
+
 pub mod commands;
 pub mod logging;
 pub mod progress;
