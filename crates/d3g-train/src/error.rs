@@ -90,9 +90,9 @@ pub enum TrainError {
     /// A replica's thread pool could not be started.
     #[error("starting a replica thread pool")]
     ThreadPool(#[source] rayon::ThreadPoolBuildError),
-    /// Running the model (model files, evaluation).
+    /// Running the model (model files, evaluation); boxed, as it is large.
     #[error(transparent)]
-    Infer(#[from] d3g_infer::InferError),
+    Infer(Box<d3g_infer::InferError>),
     /// A model error (building, weights files).
     #[error(transparent)]
     Model(#[from] d3g_model::ModelError),
@@ -108,6 +108,12 @@ pub enum TrainError {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+}
+
+impl From<d3g_infer::InferError> for TrainError {
+    fn from(e: d3g_infer::InferError) -> Self {
+        Self::Infer(Box::new(e))
+    }
 }
 
 impl TrainError {

@@ -156,9 +156,9 @@ fn run_build(
     };
     let output = build::build_manifest(&root, &cfg, &|done, total| {
         if !started.swap(true, Ordering::SeqCst) {
-            progress.start("views", total as u64, 0);
+            progress.start("views", total, 0);
         }
-        progress.update(done as u64);
+        progress.update(done);
     })?;
     progress.finish();
     let report = build::report_path(&out);
