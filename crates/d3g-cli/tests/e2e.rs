@@ -37,6 +37,19 @@ fn synth_train_eval_predict_plan() {
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["steps"], steps);
     assert_eq!(summary["interrupted"], false);
+    // stderr is not a terminal here: progress comes as log lines with position, rate and ETA,
+    // the last of the training job at its end.
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let progress: Vec<&str> = stderr
+        .lines()
+        .filter(|l| l.starts_with("d3g: train "))
+        .collect();
+    assert!(
+        progress.iter().any(|l| l.contains(&format!("{steps}/{steps} (100 %)"))),
+        "{stderr}"
+    );
+    assert!(progress.iter().all(|l| l.contains("it/s ETA")), "{stderr}");
+    assert!(stderr.lines().any(|l| l.starts_with("d3g: eval ")), "{stderr}");
 
     // Run folder: config, metrics log, checkpoints, best and final weights, report, predictions.
     for f in [
