@@ -24,6 +24,7 @@ mod edge_stream;
 mod linear;
 mod norm;
 mod pairwise;
+mod rows;
 
 pub use edge_stream::{edge_stream, EdgeStreamWeights};
 pub use linear::{linear, linear_plain};

@@ -3,7 +3,7 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, WithDType, D};
 use rayon::prelude::*;
 
-use super::{slice_of, with_slices, ROW_CHUNK};
+use super::{rows, slice_of, with_slices, ROW_CHUNK};
 use crate::kernels::by_dtype;
 
 /// `torch.nn.LayerNorm` over the last dimension (biased variance), fused on the CPU.
@@ -30,30 +30,26 @@ struct LnOp {
     eps: f64,
 }
 
-/// Mean and reciprocal standard deviation of one row, accumulated in f64.
-fn row_stats<T: WithDType>(row: &[T], eps: f64) -> (f64, f64) {
-    let f = row.len() as f64;
-    let mean = row.iter().map(|v| v.to_f64()).sum::<f64>() / f;
-    let var = row.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / f;
-    (mean, 1.0 / (var + eps).sqrt())
-}
-
 /// Row-wise layer norm of `x` (rows of `w.len()` values).
 fn ln_rows_fwd<T: WithDType>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
     let f = w.len();
     let mut y = vec![T::zero(); x.len()];
     y.par_chunks_mut(f * ROW_CHUNK)
         .zip(x.par_chunks(f * ROW_CHUNK))
-        .for_each(|(yc, xc)| {
-            for (yr, xr) in yc.chunks_mut(f).zip(xc.chunks(f)) {
-                let (mean, rstd) = row_stats(xr, eps);
-                let (mean, rstd) = (T::from_f64(mean), T::from_f64(rstd));
-                for c in 0..f {
-                    yr[c] = (xr[c] - mean) * rstd * w[c] + b[c];
-                }
-            }
-        });
+        .for_each(|(yc, xc)| fwd_chunk(xc, w, b, eps, yc));
     y
+}
+
+crate::kernels::multiversion!(
+    /// Layer norm of the rows of `x` into `y`.
+    fn fwd_chunk = fwd_chunk_body, (x: &[T], w: &[T], b: &[T], eps: f64, y: &mut [T]) -> ());
+
+#[inline(always)]
+fn fwd_chunk_body<T: WithDType>(x: &[T], w: &[T], b: &[T], eps: f64, y: &mut [T]) {
+    let f = w.len();
+    for (xr, yr) in x.chunks_exact(f).zip(y.chunks_exact_mut(f)) {
+        rows::ln_row(xr, w, b, eps, yr);
+    }
 }
 
 /// Row-wise layer-norm backward: `(dx, dw, db)` from the saved input `x` and the output
@@ -76,58 +72,53 @@ fn ln_rows_bwd<T: WithDType>(
     } else {
         (0..m.div_ceil(ROW_CHUNK)).map(|_| None).collect()
     };
+    let zeros = || (vec![T::zero(); f], vec![T::zero(); f]);
     let (dw, db) = dx_chunks
         .into_par_iter()
         .zip(xs.par_chunks(chunk).zip(gs.par_chunks(chunk)))
         .map(|(dxc, (xc, gc))| {
-            let mut dw = vec![T::zero(); if want_wb { f } else { 0 }];
-            let mut db = dw.clone();
-            let mut xhat = vec![T::zero(); f];
-            let mut dxc = dxc;
-            for (r, (xr, gr)) in xc.chunks(f).zip(gc.chunks(f)).enumerate() {
-                let (mean, rstd) = row_stats(xr, eps);
-                let (mean_t, rstd_t) = (T::from_f64(mean), T::from_f64(rstd));
-                let (mut a, mut bsum) = (0f64, 0f64);
-                for c in 0..f {
-                    xhat[c] = (xr[c] - mean_t) * rstd_t;
-                    let gw = (gr[c] * ws[c]).to_f64();
-                    a += gw;
-                    bsum += gw * xhat[c].to_f64();
-                }
-                let (a, bsum) = (T::from_f64(a / f as f64), T::from_f64(bsum / f as f64));
-                if let Some(d) = dxc.as_deref_mut() {
-                    let dr = &mut d[r * f..(r + 1) * f];
-                    for c in 0..f {
-                        dr[c] = rstd_t * (gr[c] * ws[c] - a - xhat[c] * bsum);
-                    }
-                }
-                if want_wb {
-                    for c in 0..f {
-                        dw[c] += gr[c] * xhat[c];
-                        db[c] += gr[c];
-                    }
-                }
-            }
+            let (mut dw, mut db) = zeros();
+            bwd_chunk(xc, ws, gc, eps, dxc, (&mut dw, &mut db));
             (dw, db)
         })
-        .reduce(
-            || {
-                (
-                    vec![T::zero(); if want_wb { f } else { 0 }],
-                    vec![T::zero(); if want_wb { f } else { 0 }],
-                )
-            },
-            |(mut dw, mut db), (dw2, db2)| {
-                dw.iter_mut().zip(&dw2).for_each(|(a, b)| *a += *b);
-                db.iter_mut().zip(&db2).for_each(|(a, b)| *a += *b);
-                (dw, db)
-            },
-        );
+        .reduce(zeros, |(mut dw, mut db), (dw2, db2)| {
+            dw.iter_mut().zip(&dw2).for_each(|(a, b)| *a += *b);
+            db.iter_mut().zip(&db2).for_each(|(a, b)| *a += *b);
+            (dw, db)
+        });
     (
         want_x.then_some(dx),
         want_wb.then_some(dw),
         want_wb.then_some(db),
     )
+}
+
+crate::kernels::multiversion!(
+    /// Layer-norm backward of the rows of `x` with output gradient `g`: the input gradient
+    /// into `dx` when given (else into scratch), the weight and bias gradients added to `dwb`.
+    fn bwd_chunk = bwd_chunk_body,
+    (x: &[T], w: &[T], g: &[T], eps: f64, dx: Option<&mut [T]>, dwb: (&mut [T], &mut [T])) -> ());
+
+#[inline(always)]
+fn bwd_chunk_body<T: WithDType>(
+    x: &[T],
+    w: &[T],
+    g: &[T],
+    eps: f64,
+    mut dx: Option<&mut [T]>,
+    (dw, db): (&mut [T], &mut [T]),
+) {
+    let f = w.len();
+    let mut xh = vec![T::zero(); f];
+    let mut scratch = vec![T::zero(); if dx.is_some() { 0 } else { f }];
+    for (r, (xr, gr)) in x.chunks_exact(f).zip(g.chunks_exact(f)).enumerate() {
+        let stats = rows::row_stats(xr, eps);
+        let dxr = match dx.as_deref_mut() {
+            Some(d) => &mut d[r * f..(r + 1) * f],
+            None => &mut scratch[..],
+        };
+        rows::ln_row_bwd(xr, stats, w, gr, &mut xh, dxr, dw, db);
+    }
 }
 
 impl LnOp {
