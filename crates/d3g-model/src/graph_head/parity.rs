@@ -6,9 +6,9 @@
 //! `edge_logits` `(L, B, N, N)` computed in eval mode, in the dtype of `hs` (f64 stays f64,
 //! anything else runs in f32). Dimensions, layer count, LayerNorm use and the `concat` edge
 //! mode are inferred from the weights; `sum`, `diff` and `mul` have identical shapes, so
-//! those need `edge_init`.
+//! those need `edge_init`. Files are read and written through [`crate::weights`].
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -16,6 +16,7 @@ use candle_nn::{VarBuilder, VarMap};
 
 use super::{EdgeInit, GraphHead, GraphHeadConfig};
 use crate::error::{ModelError, Result};
+use crate::weights::{read_tensors, save_tensors};
 
 /// State-dict prefix of the head.
 pub const PREFIX: &str = "graph_embed";
@@ -42,19 +43,6 @@ pub struct ParityReport {
     pub config: GraphHeadConfig,
     /// Shape of `edge_logits`.
     pub output_shape: Vec<usize>,
-}
-
-fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
-    if let Err(source) = std::fs::metadata(path) {
-        return Err(ModelError::Io {
-            path: path.to_path_buf(),
-            source,
-        });
-    }
-    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| ModelError::Safetensors {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })
 }
 
 fn state_dict_error(path: &Path, details: String) -> ModelError {
@@ -170,7 +158,7 @@ pub fn check_keys(
 
 /// Loads the weights and `hs`, runs the head in eval mode and writes `edge_logits`.
 pub fn run(args: &ParityArgs) -> Result<ParityReport> {
-    let all = load(&args.weights)?;
+    let all = read_tensors(&args.weights)?;
     let prefix = format!("{PREFIX}.");
     let weights: HashMap<String, Tensor> = all
         .into_iter()
@@ -185,7 +173,7 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
     let cfg = infer_config(&weights, args.heads, args.edge_init, &args.weights)?;
     check_keys(&weights, &cfg, &args.weights)?;
 
-    let inputs = load(&args.inputs)?;
+    let inputs = read_tensors(&args.inputs)?;
     let bad_input = |reason: String| ModelError::Safetensors {
         path: args.inputs.clone(),
         reason,
@@ -235,7 +223,8 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
     let head = GraphHead::new(&cfg, VarBuilder::from_tensors(weights, dtype, &Device::Cpu))?;
     let logits = head.forward(&hs, false)?;
     let output_shape = logits.dims().to_vec();
-    write_atomic(&args.out, &logits)?;
+    let out = BTreeMap::from([("edge_logits".to_string(), logits)]);
+    save_tensors(&out, &args.out)?;
     Ok(ParityReport {
         config: cfg,
         output_shape,
@@ -245,23 +234,4 @@ pub fn run(args: &ParityArgs) -> Result<ParityReport> {
 fn all_finite(t: &Tensor) -> Result<bool> {
     let v = t.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
     Ok(v.iter().all(|x| x.is_finite()))
-}
-
-fn write_atomic(path: &Path, logits: &Tensor) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let io = |source| ModelError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let map = HashMap::from([("edge_logits".to_string(), logits.clone())]);
-    candle_core::safetensors::save(&map, &tmp).map_err(|e| ModelError::Safetensors {
-        path: tmp.clone(),
-        reason: e.to_string(),
-    })?;
-    std::fs::File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
 }
