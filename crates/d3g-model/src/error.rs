@@ -16,36 +16,65 @@ pub enum ModelError {
     Candle(#[from] candle_core::Error),
     /// A configuration value breaks a rule.
     #[error("invalid config: {field}: {reason}")]
-    Config { field: String, reason: String },
+    Config {
+        /// The offending field, as a path into the config (`graph.hidden_dim`).
+        field: String,
+        /// The rule it breaks, with the value found.
+        reason: String,
+    },
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
+        /// What the operating system reported.
         #[source]
         source: std::io::Error,
     },
     /// A safetensors file is malformed or truncated.
     #[error("{path}: not a readable safetensors file: {reason}")]
-    Safetensors { path: PathBuf, reason: String },
+    Safetensors {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it (the parser's message, or a missing or mis-shaped tensor).
+        reason: String,
+    },
     /// A checkpoint does not match the model's parameters.
     #[error("{path}: checkpoint does not match the model:{details}")]
-    StateDict { path: PathBuf, details: String },
+    StateDict {
+        /// The checkpoint.
+        path: PathBuf,
+        /// Every difference found, each on its own line and naming the key.
+        details: String,
+    },
     /// A tensor handed to the model has the wrong shape, or an index lies past its batch.
     #[error("invalid input {what}: {reason}")]
-    Input { what: String, reason: String },
+    Input {
+        /// The input (`hs`, `pair boxes`, `postprocess index`).
+        what: String,
+        /// What is wrong with it, with the shape or value found.
+        reason: String,
+    },
     /// A weights file holds NaN or infinite values.
     #[error("{path}: tensor {key} holds {count} non-finite values (NaN or infinity), the first at flat index {first}")]
     NonFiniteWeights {
+        /// The weights file.
         path: PathBuf,
+        /// The state-dict key of the tensor.
         key: String,
+        /// How many of its values are NaN or infinite.
         count: usize,
+        /// Flat (row-major) index of the first one.
         first: usize,
     },
     /// The model produced NaN or infinite outputs (broken weights or input).
     #[error("the model's {output} hold {count} non-finite values (NaN or infinity) for image {index}: the weights or the input are broken")]
     NonFiniteOutput {
+        /// Which output (`class logits`, `boxes`, `graph logits`).
         output: String,
+        /// The image's index in the batch.
         index: usize,
+        /// How many of its values are NaN or infinite.
         count: usize,
     },
 }

@@ -1,9 +1,9 @@
 //! Which instruction set d3g's own CPU kernels run with.
 //!
-//! Every hot loop of the custom CPU ops (the fused edge stream, batch norm sums, im2col, the
-//! max pool's row update) exists in three compilations: the portable x86-64 baseline
-//! (SSE2; the only one off x86-64), AVX2 + FMA (x86-64-v3: AMD Zen, Intel since Haswell)
-//! and AVX-512 (F, VL, DQ). The best one this CPU has is used unless the environment
+//! Every hot loop of the custom CPU ops (the fused edge stream and layer norm, batch norm
+//! sums, im2col, the max pool's row update) exists in three compilations: the portable
+//! x86-64 baseline (SSE2; the only one off x86-64), AVX2 + FMA (x86-64-v3: AMD Zen, Intel
+//! since Haswell) and AVX-512 (F, VL, DQ). The best one this CPU has is used unless the environment
 //! variable `D3G_ISA` (`baseline`, `avx2` or `avx512`) or [`set_override`] chooses another.
 //!
 //! The versions compute the same thing: the Rust loops are compiled without reassociation

@@ -3,13 +3,70 @@
 //! Module map (mirrors facebookresearch/detr, one concept per file):
 //! - [`ops`]: differentiable softmax / layer norm (candle 0.11's fused kernels drop gradients).
 //! - [`error`]: the crate's error type.
-//! - [`conv`], [`batch_norm`], [`backbone`]: the convolutional backbone (fast CPU conv).
+//! - [`conv`], [`batch_norm`], [`pool`], [`backbone`]: the convolutional backbone (fast CPU
+//!   convolution, batch norm and max pool).
 //! - [`position_encoding`], [`attention`], [`transformer`], [`mlp`], [`detr`]: the detector;
 //!   [`query_selection`]: two-stage queries with box refinement (CPU preset only).
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets.
 //! - [`weights`]: all safetensors I/O and state-dict key checks.
 //! - [`isa`]: which instruction set (baseline, AVX2, AVX-512) the CPU kernels run with.
+//!
+//! # Invariants
+//!
+//! - **Boxes are normalized `(cx, cy, w, h)` inside the model**, in `[0, 1]` of the input
+//!   image ([`detr::DetrOutput::pred_boxes`], the pair geometry of the graph head);
+//!   [`d3g::postprocess`] turns them into pixel `[x1, y1, x2, y2]` for callers.
+//! - **Graph logits keep the reference orientation**: `logit[.., i, j]` scores "query i lies
+//!   on query j", as `DenseGraphTransformerHead` of paolotron/D3G
+//!   ([`d3g::D3gOutput::graph_logits`]). [`graph_head::blocked_by_logits`] is the one place
+//!   that transposes them into this project's `blocked_by[i][j]` ("i is blocked by j").
+//! - **Parameter names are the PyTorch state-dict keys** of facebookresearch/detr and
+//!   paolotron/D3G (`backbone.0.body.layer1.0.conv1.weight`,
+//!   `transformer.decoder.layers.0.multihead_attn.in_proj_weight`, `graph_embed.*`), so
+//!   converted checkpoints load without a rename table. Parts the reference lacks (the small
+//!   CNN backbone, two-stage query selection, pair features) are named in the same style.
+//! - **Only [`weights`] does file I/O**: every safetensors read and every (atomic) write of
+//!   the crate, [`graph_head::parity`]'s included, goes through it.
+//! - **The custom CPU ops fall back off the CPU.** Fused linear, pairwise score, layer norm,
+//!   edge stream, convolution, batch norm and max pool run their kernels on CPU f32 / f64
+//!   tensors; on other devices the same maths runs as candle ops. The one gap is max pooling
+//!   with padding (the ResNet stem's), which exists on the CPU only. On the CPU, other dtypes
+//!   fall back too, except in convolution and max pool, which reject them.
+//! - **Kernel paths agree**: the baseline, AVX2 and AVX-512 compilations of a loop give the
+//!   same bits ([`isa`]); only the `gemm` crate's micro-kernels round differently by CPU.
+//!
+//! # Example
+//!
+//! The smallest model ([`config::D3gConfig::tiny`]), freshly initialised, on one black
+//! image:
+//!
+//! ```
+//! use candle_core::{DType, Device, Tensor};
+//! use candle_nn::{VarBuilder, VarMap};
+//! use d3g_model::config::D3gConfig;
+//! use d3g_model::d3g::D3g;
+//! use d3g_model::graph_head::blocked_by_logits;
+//!
+//! # fn main() -> d3g_model::Result<()> {
+//! let cfg = D3gConfig::tiny();
+//! let varmap = VarMap::new();
+//! let model = D3g::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+//!
+//! let (side, queries) = (cfg.detr.image_size, cfg.detr.num_queries);
+//! let images = Tensor::zeros((1, cfg.input_channels(), side, side), DType::F32, &Device::Cpu)?;
+//! let out = model.forward(&images, true, false)?;
+//!
+//! assert_eq!(out.detr.pred_logits.dims(), [1, queries, cfg.detr.num_classes + 1]);
+//! assert_eq!(out.detr.pred_boxes.dims(), [1, queries, 4]);
+//! let graph = out.graph_logits.expect("the graph head ran");
+//! assert_eq!(graph.dims(), [cfg.detr.dec_layers, 1, queries, queries]);
+//! assert_eq!(blocked_by_logits(&graph)?.dims(), graph.dims());
+//! # Ok(())
+//! # }
+//! ```
+
+#![deny(missing_docs)]
 
 pub mod attention;
 pub mod backbone;

@@ -16,6 +16,9 @@
 //!   in one op, row chunk by row chunk, so that none of its big intermediates goes
 //!   through candle's gradient store. The layer uses it whenever dropout is inactive.
 //!
+//! [`layer_norm`] and the two norms inside [`edge_stream`] share one set of row kernels
+//! (the `rows` submodule).
+//!
 //! On other devices (and dtypes other than f32 / f64) `linear`, `pairwise_score` and
 //! `layer_norm` fall back to plain candle ops (same maths, autograd derived), and the layer
 //! does not call `edge_stream`, so the model still runs with the `cuda` feature.

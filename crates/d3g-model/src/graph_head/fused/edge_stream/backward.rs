@@ -1,7 +1,7 @@
-//! The backward worker of the edge stream: each thread walks its rows chunk by chunk in
-//! reverse order of the forward's steps, recomputing `e1` from the saved `u` and the
-//! norm statistics, and sums its parameter and `[dq | dk]` gradients for one reduction at
-//! the end.
+//! The backward worker of the edge stream: each thread takes its rows chunk by chunk and
+//! runs the forward's steps in reverse, recomputing `e1` from the saved `u` and the norm
+//! statistics; its parameter and `[dq | dk]` gradients are summed over the threads at the
+//! end.
 
 use std::mem::MaybeUninit;
 use std::ops::Range;
