@@ -45,11 +45,16 @@ fn synth_train_eval_predict_plan() {
         .filter(|l| l.starts_with("d3g: train "))
         .collect();
     assert!(
-        progress.iter().any(|l| l.contains(&format!("{steps}/{steps} (100 %)"))),
+        progress
+            .iter()
+            .any(|l| l.contains(&format!("{steps}/{steps} (100 %)"))),
         "{stderr}"
     );
     assert!(progress.iter().all(|l| l.contains("it/s ETA")), "{stderr}");
-    assert!(stderr.lines().any(|l| l.starts_with("d3g: eval ")), "{stderr}");
+    assert!(
+        stderr.lines().any(|l| l.starts_with("d3g: eval ")),
+        "{stderr}"
+    );
 
     // Run folder: config, metrics log, checkpoints, best and final weights, report, predictions.
     for f in [

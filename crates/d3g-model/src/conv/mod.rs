@@ -16,7 +16,7 @@
 //! Gradients are only computed for the operands that take part in autograd (the image fed to
 //! the stem gets none). Work is spread over rayon either inside each gemm, im2col and
 //! col2im running channel-parallel ([`ConvParallelism::Gemm`], the default: faster on the
-//! heavy layers on this project's 2-core machine, see `docs/benchmarks.md`) or across the
+//! heavy layers on 2 cores, see `docs/benchmarks.md`) or across the
 //! images of the batch ([`ConvParallelism::Batch`]). On other devices
 //! the layer falls back to candle's built-in `conv2d`. Only `groups = 1` is supported.
 //!
