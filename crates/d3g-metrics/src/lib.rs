@@ -46,6 +46,7 @@
 
 pub mod boxes;
 pub mod coco;
+pub mod coco_format;
 mod config;
 pub mod confusion;
 mod error;

@@ -2,20 +2,25 @@
 //! AP, R@50, OR, OP, IA), per subset and overall, under the `d3g` or `clean` protocol.
 //!
 //! Mode `--input PREDS.jsonl` scores a file in the interchange format (docs/metrics.md).
+//! Mode `--coco-gt --coco-dt --relations` scores COCO ground truth and results with a
+//! relation file beside them ("COCO formats" in docs/metrics.md); with either of these
+//! two modes, `--export-coco DIR` also writes the scored records as those three files.
 //! Mode `--checkpoint CKPT --data MANIFEST [--split test]` runs a model over a manifest
 //! split first (batched), writes its predictions as interchange JSONL with each sample's
 //! level as `subset`, and scores them (the paper's Table III layout), plus ms per image.
 //! Each mode is one function returning a `Report`; `run` prints and saves it.
 
-use std::io::Write;
+use std::fs::File;
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use d3g_data::split::Split;
-use d3g_metrics::{evaluate_jsonl, EvalConfig, Protocol, Report};
+use d3g_metrics::coco_format::{self, CocoExport, ANNOTATIONS_FILE, RELATIONS_FILE, RESULTS_FILE};
+use d3g_metrics::{evaluate_jsonl, EvalConfig, Evaluator, ImageRecord, Protocol, Report};
 
 use d3g_infer::evaluate::{self, EvalOptions, EvalRunConfig};
-use d3g_infer::fsio::write_json_atomic;
+use d3g_infer::fsio::{write_bytes_atomic, write_json_atomic};
 use d3g_infer::outputs::{check_outputs, NamedPath};
 
 use crate::progress::Terminal;
@@ -28,9 +33,33 @@ pub struct Args {
     #[arg(
         long,
         value_name = "PREDS.jsonl",
-        conflicts_with_all = ["checkpoint", "data", "split", "predictions", "batch_size", "limit"]
+        conflicts_with_all = [
+            "checkpoint", "data", "split", "predictions", "batch_size", "limit", "coco_gt"
+        ]
     )]
     pub input: Option<PathBuf>,
+    /// COCO ground truth to score instead (`images`, `annotations`, `categories`), with
+    /// --coco-dt and --relations; see "COCO formats" in docs/metrics.md.
+    #[arg(
+        long,
+        value_name = "ANNOTATIONS.json",
+        requires_all = ["coco_dt", "relations"],
+        conflicts_with_all = ["checkpoint", "data", "split", "predictions", "batch_size", "limit"]
+    )]
+    pub coco_gt: Option<PathBuf>,
+    /// COCO results file of the detections to score (a JSON array of {image_id,
+    /// category_id, bbox, score}); an image's detections are taken in file order.
+    #[arg(long, value_name = "RESULTS.json", requires_all = ["coco_gt", "relations"])]
+    pub coco_dt: Option<PathBuf>,
+    /// Relation file beside --coco-gt and --coco-dt: per image, the GT graph over its
+    /// annotation ids and the predicted edge probabilities over its detections.
+    #[arg(long, value_name = "RELATIONS.json", requires_all = ["coco_gt", "coco_dt"])]
+    pub relations: Option<PathBuf>,
+    /// Also write the scored records as DIR/annotations.json (COCO ground truth),
+    /// DIR/results.json (COCO results) and DIR/relations.json (with --input or the COCO
+    /// inputs; refused where a file would replace an input).
+    #[arg(long, value_name = "DIR", conflicts_with = "checkpoint")]
+    pub export_coco: Option<PathBuf>,
     /// Model to run instead: a weights file (.safetensors with its .json card), a
     /// checkpoint folder or a run folder (its best, else latest, checkpoint).
     #[arg(long, value_name = "CKPT", requires = "data")]
@@ -82,20 +111,41 @@ fn parse_split(s: &str) -> Result<Split, String> {
 /// Runs `d3g eval`.
 pub fn run(args: Args) -> Result<()> {
     let cfg = eval_config(&args);
-    let report = match (&args.input, &args.checkpoint, &args.data) {
-        (Some(input), _, _) => {
-            if let Some(json) = &args.json {
-                check_outputs(
-                    &[NamedPath::new("--json report", json)],
-                    &[NamedPath::new("--input predictions", input)],
-                )?;
-            }
-            score_file(input, &cfg)?
+    let coco_inputs = match (&args.coco_gt, &args.coco_dt, &args.relations) {
+        (Some(gt), Some(dt), Some(rel)) => Some([gt, dt, rel]),
+        _ => None,
+    };
+    let (report, export) = match (&args.input, coco_inputs, &args.checkpoint, &args.data) {
+        (Some(input), _, _, _) => {
+            check_file_outputs(&args, &[NamedPath::new("--input predictions", input)])?;
+            let report = score_file(input, &cfg)?;
+            let export = match args.export_coco {
+                Some(_) => Some(export_jsonl(input)?),
+                None => None,
+            };
+            (report, export)
         }
-        (None, Some(checkpoint), Some(data)) => score_checkpoint(&args, checkpoint, data, cfg)?,
+        (None, Some([gt, dt, rel]), _, _) => {
+            let inputs = [
+                NamedPath::new("--coco-gt ground truth", gt),
+                NamedPath::new("--coco-dt results", dt),
+                NamedPath::new("--relations relations", rel),
+            ];
+            check_file_outputs(&args, &inputs)?;
+            let (report, records) = score_coco(gt, dt, rel, &cfg)?;
+            let export = args
+                .export_coco
+                .as_ref()
+                .map(|_| coco_format::to_coco(&records));
+            (report, export)
+        }
+        (None, None, Some(checkpoint), Some(data)) => {
+            (score_checkpoint(&args, checkpoint, data, cfg)?, None)
+        }
         _ => bail!(
             "nothing to evaluate: pass --input PREDS.jsonl (interchange JSON Lines, see \
-             docs/metrics.md) or --checkpoint CKPT --data MANIFEST"
+             docs/metrics.md), --coco-gt ANNOTATIONS.json --coco-dt RESULTS.json --relations \
+             RELATIONS.json, or --checkpoint CKPT --data MANIFEST"
         ),
     };
     let mut out = std::io::stdout().lock();
@@ -105,7 +155,35 @@ pub fn run(args: Args) -> Result<()> {
         write_json_atomic(path, &report)?;
         eprintln!("wrote {}", path.display());
     }
+    if let (Some(dir), Some(export)) = (&args.export_coco, &export) {
+        write_coco(dir, export)?;
+        eprintln!(
+            "wrote {ANNOTATIONS_FILE}, {RESULTS_FILE} and {RELATIONS_FILE} in {}",
+            dir.display()
+        );
+    }
     Ok(())
+}
+
+/// The files `--export-coco DIR` writes: DIR/annotations.json, DIR/results.json and
+/// DIR/relations.json.
+pub fn coco_export_paths(dir: &Path) -> [PathBuf; 3] {
+    [ANNOTATIONS_FILE, RESULTS_FILE, RELATIONS_FILE].map(|name| dir.join(name))
+}
+
+/// Refuses a `--json` report or an `--export-coco` file that would replace one of `inputs`
+/// or another output, before anything is read.
+fn check_file_outputs(args: &Args, inputs: &[NamedPath]) -> Result<()> {
+    let mut outputs = Vec::new();
+    if let Some(json) = &args.json {
+        outputs.push(NamedPath::new("--json report", json));
+    }
+    if let Some(dir) = &args.export_coco {
+        for path in coco_export_paths(dir) {
+            outputs.push(NamedPath::new("--export-coco file", path));
+        }
+    }
+    Ok(check_outputs(&outputs, inputs)?)
 }
 
 /// The metric settings the arguments ask for (validated when scoring starts).
@@ -120,6 +198,57 @@ pub fn eval_config(args: &Args) -> EvalConfig {
 /// Mode `--input`: scores an interchange JSONL file (errors name the file, line and field).
 pub fn score_file(input: &Path, cfg: &EvalConfig) -> Result<Report> {
     Ok(evaluate_jsonl(input, cfg)?)
+}
+
+/// Mode `--coco-gt/--coco-dt/--relations`: reads the three files into records (errors name
+/// the file and the entry) and scores them; the records are kept for `--export-coco`.
+pub fn score_coco(
+    gt: &Path,
+    dt: &Path,
+    relations: &Path,
+    cfg: &EvalConfig,
+) -> Result<(Report, Vec<ImageRecord>)> {
+    let records = coco_format::read_coco(gt, dt, relations)?;
+    let mut evaluator = Evaluator::new(cfg.clone());
+    for record in &records {
+        evaluator.add(record)?;
+    }
+    Ok((evaluator.finish()?, records))
+}
+
+/// The COCO files of an interchange JSONL file that [`score_file`] has read (and so
+/// checked) already.
+fn export_jsonl(input: &Path) -> Result<CocoExport> {
+    let file = File::open(input).with_context(|| format!("cannot read {}", input.display()))?;
+    let mut export = CocoExport::default();
+    for (k, line) in BufReader::new(file).lines().enumerate() {
+        let line = line.with_context(|| format!("cannot read {}", input.display()))?;
+        let line = line.strip_prefix('\u{feff}').unwrap_or(&line);
+        if line.trim().is_empty() {
+            continue;
+        }
+        let record: ImageRecord = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}", input.display(), k + 1))?;
+        export.push(&record);
+    }
+    Ok(export)
+}
+
+/// Writes the three files of `export` into `dir` (created if missing), each as one line of
+/// compact JSON through a temporary file renamed into place.
+fn write_coco(dir: &Path, export: &CocoExport) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let [annotations, results, relations] = coco_export_paths(dir);
+    for (path, json) in [
+        (annotations, serde_json::to_vec(&export.annotations)?),
+        (results, serde_json::to_vec(&export.results)?),
+        (relations, serde_json::to_vec(&export.relations)?),
+    ] {
+        let mut bytes = json;
+        bytes.push(b'\n');
+        write_bytes_atomic(&path, &bytes)?;
+    }
+    Ok(())
 }
 
 /// Mode `--checkpoint/--data`: runs the model over the split, writes the predictions JSONL
