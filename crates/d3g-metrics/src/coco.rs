@@ -297,12 +297,25 @@ fn match_dets(gt: &[Box4], dets: &[(Box4, f64)], iou_thrs: &[f64]) -> Vec<Matche
 
 /// 101-point interpolated AP of one (threshold, category), as pycocotools `accumulate`:
 /// `tp` holds the TP flag of every pooled detection in ranked order, `npig` the number of
-/// GT. Returns `None` when `npig == 0` (pycocotools' −1).
+/// GT. Returns `None` when `npig == 0` (pycocotools' −1). The mean of
+/// [`interpolated_precision`].
 pub fn interpolated_ap(
     tp: impl IntoIterator<Item = bool>,
     npig: usize,
     rec_thrs: &[f64],
 ) -> Option<f64> {
+    interpolated_precision(tp, npig, rec_thrs).map(|p| mean_precision(&p))
+}
+
+/// The interpolated precision of one (threshold, category) at each recall threshold:
+/// pycocotools' `precision[t, :, k, 0, -1]`, the precision envelope read at the first
+/// index whose recall reaches the threshold, 0 where recall never reaches it. Arguments as
+/// [`interpolated_ap`]; `None` when `npig == 0` (pycocotools' −1 row).
+pub fn interpolated_precision(
+    tp: impl IntoIterator<Item = bool>,
+    npig: usize,
+    rec_thrs: &[f64],
+) -> Option<Vec<f64>> {
     if npig == 0 {
         return None;
     }
@@ -323,14 +336,39 @@ pub fn interpolated_ap(
             pr[i - 1] = pr[i];
         }
     }
-    let sum: f64 = rec_thrs
+    Some(
+        rec_thrs
+            .iter()
+            .map(|&r| {
+                let i = rc.partition_point(|&x| x < r);
+                pr.get(i).copied().unwrap_or(0.0)
+            })
+            .collect(),
+    )
+}
+
+/// The AP of one row of [`interpolated_precision`]: its mean (summed in order).
+pub fn mean_precision(precision: &[f64]) -> f64 {
+    precision.iter().sum::<f64>() / precision.len() as f64
+}
+
+/// The mean over categories of their [`interpolated_precision`] rows at one threshold,
+/// threshold by threshold: the points `(rec_thrs[k], mean_c precision[c][k])` of the
+/// dataset's interpolated precision–recall curve, whose mean precision is the mean AP over
+/// the categories (up to rounding). Rows of categories without GT are left out before the
+/// call; no rows give an empty curve.
+pub fn mean_curve(rows: &[&[f64]], rec_thrs: &[f64]) -> Vec<(f64, f64)> {
+    if rows.is_empty() {
+        return Vec::new();
+    }
+    rec_thrs
         .iter()
-        .map(|&r| {
-            let i = rc.partition_point(|&x| x < r);
-            pr.get(i).copied().unwrap_or(0.0)
+        .enumerate()
+        .map(|(k, &r)| {
+            let sum: f64 = rows.iter().map(|row| row[k]).sum();
+            (r, sum / rows.len() as f64)
         })
-        .sum();
-    Some(sum / rec_thrs.len() as f64)
+        .collect()
 }
 
 #[cfg(test)]
@@ -368,6 +406,26 @@ mod tests {
         assert_eq!(interpolated_ap([false], 1, &rec), Some(0.0));
         assert_eq!(interpolated_ap([], 1, &rec), Some(0.0));
         assert_eq!(interpolated_ap([true], 0, &rec), None);
+    }
+
+    #[test]
+    fn interpolated_precision_by_hand() {
+        let rec = numpy_linspace(0.0, 1.0, 101);
+        // TP, FP, TP, FP with 2 GT: precision 1 up to recall 0.5, then 2/3 (the envelope of
+        // 2/3 and 1/2) up to recall 1.
+        let p = interpolated_precision([true, false, true, false], 2, &rec).unwrap();
+        assert_eq!(p.len(), 101);
+        assert!(p[..51].iter().all(|&v| v == 1.0 / (1.0 + f64::EPSILON)));
+        assert!(p[51..].iter().all(|&v| v == 2.0 / (3.0 + f64::EPSILON)));
+        let ap = interpolated_ap([true, false, true, false], 2, &rec).unwrap();
+        assert_eq!(ap, mean_precision(&p));
+        // Recall that stops at 0.5: 0 above it.
+        let p = interpolated_precision([true, false], 2, &rec).unwrap();
+        assert!(p[51..].iter().all(|&v| v == 0.0));
+        assert_eq!(interpolated_precision([true], 0, &rec), None);
+        let curve = mean_curve(&[&[1.0, 0.5], &[0.0, 0.5]], &[0.0, 1.0]);
+        assert_eq!(curve, vec![(0.0, 0.5), (1.0, 0.5)]);
+        assert!(mean_curve(&[], &rec).is_empty());
     }
 
     #[test]

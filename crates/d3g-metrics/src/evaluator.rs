@@ -422,11 +422,13 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
     let mut notes = Vec::new();
     let mut per_class: BTreeMap<u32, ClassReport> = BTreeMap::new();
     let mut coco_rows = Vec::new();
+    // Per class with GT, its interpolated precision at IoU 0.5 (the row map_50 averages).
+    let mut precision_50: Vec<Vec<f64>> = Vec::new();
     for (&label, acc) in b.coco.iter_mut() {
         sort_entries(&mut acc.entries);
-        let aps: Option<Vec<f64>> = (0..thr.iou.len())
+        let precision: Option<Vec<Vec<f64>>> = (0..thr.iou.len())
             .map(|t| {
-                coco::interpolated_ap(
+                coco::interpolated_precision(
                     acc.entries.iter().map(|e| e.tp >> t & 1 == 1),
                     acc.npos,
                     &thr.rec,
@@ -438,13 +440,20 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
             .or_insert_with(|| ClassReport::empty(label));
         c.gt_objects = acc.npos as u64;
         c.predictions = acc.entries.len() as u64;
-        if let Some(aps) = aps {
+        if let Some(mut precision) = precision {
+            let aps: Vec<f64> = precision.iter().map(|p| coco::mean_precision(p)).collect();
             c.map = mean(aps.iter().copied());
             c.map_50 = Some(aps[0]);
             c.map_75 = Some(aps[5]);
             coco_rows.push(aps);
+            precision_50.push(precision.swap_remove(0));
         }
     }
+    let rows: Vec<&[f64]> = precision_50.iter().map(Vec::as_slice).collect();
+    let map_50_curve: Vec<PrPoint> = coco::mean_curve(&rows, &thr.rec)
+        .into_iter()
+        .map(|(recall, precision)| PrPoint { recall, precision })
+        .collect();
     for (&label, acc) in b.voc.iter_mut() {
         if acc.npos == 0 {
             continue;
@@ -518,6 +527,7 @@ fn group_report(name: &str, b: &mut Bucket, cfg: &EvalConfig, thr: &CocoThreshol
         vmrn_images: b.vmrn.images,
         per_class,
         ap_rel_curve,
+        map_50_curve,
         notes,
         edge_ap: edges.ap,
         edge_auc: edges.auc,

@@ -73,6 +73,12 @@ pub struct GroupReport {
     pub per_class: Vec<ClassReport>,
     /// The AP_rel precision–recall points, one per ranked candidate (not interpolated).
     pub ap_rel_curve: Vec<PrPoint>,
+    /// The COCO precision–recall curve at IoU 0.5: one point per recall threshold (101),
+    /// the interpolated precision there averaged over the classes with GT (pycocotools
+    /// `precision[0, :, k, 0, -1]` averaged over k, −1 rows left out). Its mean precision is
+    /// `map_50` up to rounding. Empty without GT object (and in reports written without it).
+    #[serde(default)]
+    pub map_50_curve: Vec<PrPoint>,
     /// Why a metric is undefined, if one is.
     pub notes: Vec<String>,
     /// Relation quality on matched detections: average precision (non-interpolated, tied
@@ -165,9 +171,10 @@ impl ClassReport {
 /// One point of a precision–recall curve.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PrPoint {
-    /// Recall after this candidate.
+    /// Recall after this candidate (AP_rel), or the recall threshold (mAP@50).
     pub recall: f64,
-    /// Precision after this candidate.
+    /// Precision after this candidate (AP_rel), or the interpolated precision at the
+    /// threshold (mAP@50).
     pub precision: f64,
 }
 

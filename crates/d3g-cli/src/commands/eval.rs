@@ -69,6 +69,11 @@ pub struct Args {
     /// where it would replace an input or the predictions).
     #[arg(long, value_name = "REPORT.json")]
     pub json: Option<PathBuf>,
+    /// Also draw the report into DIR (created if missing), as PNG and SVG: the AP_rel and
+    /// mAP@50 precision–recall curves of each group and the per-class AP (docs/metrics.md,
+    /// "Plots").
+    #[arg(long, value_name = "DIR")]
+    pub plots: Option<PathBuf>,
 }
 
 fn parse_protocol(s: &str) -> Result<Protocol, String> {
@@ -104,6 +109,10 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(path) = &args.json {
         write_json_atomic(path, &report)?;
         eprintln!("wrote {}", path.display());
+    }
+    if let Some(dir) = &args.plots {
+        let written = d3g_plots::write_eval_plots(&report, dir)?;
+        eprintln!("wrote {} plots in {}", written.len(), dir.display());
     }
     Ok(())
 }

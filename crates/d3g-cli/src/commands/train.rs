@@ -1,9 +1,10 @@
 //! `d3g train`: with no arguments, the default CPU run (synthetic data,
 //! [`DEFAULT_PRESET`](d3g_train::config::DEFAULT_PRESET));
 //! `--config`, `--preset` and the flags train any preset on any manifest; `--resume`
-//! continues a run bit for bit.
+//! continues a run bit for bit. When it stops, finished or interrupted, the run's curves go
+//! to `<run>/curves.png`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
@@ -181,6 +182,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         export_demo: args.export_demo.clone(),
     };
     let outcome = train::train(cfg, &opts)?;
+    write_curves(&outcome.run_dir);
     let dir = outcome.run_dir.display();
     if args.json {
         let summary = serde_json::json!({
@@ -198,4 +200,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("run folder: {dir}");
     }
     Ok(())
+}
+
+/// Draws `<run>/curves.png` from what the run's metrics log holds, finished or interrupted;
+/// a failure is a warning, not a failed run.
+fn write_curves(run_dir: &Path) {
+    let png = run_dir.join("curves.png");
+    let drawn = train::run_dir::RunDir::open(run_dir)
+        .map_err(anyhow::Error::from)
+        .and_then(|run| Ok(d3g_plots::write_training_curves(&run.metrics_path(), &png)?));
+    match drawn {
+        Ok(()) => tracing::info!("training curves in {}", png.display()),
+        Err(e) => eprintln!("d3g: warning: training curves not drawn: {e:#}"),
+    }
 }

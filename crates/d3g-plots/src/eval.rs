@@ -1,0 +1,407 @@
+//! The pictures of one evaluation report ([`write_eval_plots`]): the AP_rel and mAP@50
+//! precision–recall curves of every group, and the per-class AP of the overall group.
+
+use std::path::{Path, PathBuf};
+
+use d3g_metrics::{ClassReport, GroupReport, PrPoint, Report};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::error::Result;
+use crate::render::{
+    centred, group_colour, msg, nice_ticks, pct, text, tick_label, write_png, write_svg, Drawn,
+    Figure, Ticked, AXIS, LEGEND, MUTED, NOTE, TEXT, TICK, TITLE,
+};
+
+/// File stem of the AP_rel precision–recall chart.
+pub const AP_REL_PR: &str = "pr_ap_rel";
+/// File stem of the mAP@50 precision–recall chart.
+pub const MAP50_PR: &str = "pr_map50";
+/// File stem of the per-class AP chart.
+pub const PER_CLASS_AP: &str = "per_class_ap";
+
+/// Writes the pictures of `report` into `dir` (created if missing), each as PNG and SVG,
+/// and returns the paths written, in this order:
+///
+/// * `pr_ap_rel.{png,svg}`: the AP_rel precision–recall curve of every group ("overall"
+///   in near-black, under each subset's), one line per group: the all-point
+///   interpolated envelope of the ranked candidates' points, whose area is AP_rel. The
+///   legend gives each group's AP_rel.
+/// * `pr_map50.{png,svg}`: the COCO mAP@50 precision–recall curve of every group (the 101
+///   interpolated points of [`GroupReport::map_50_curve`], averaged over classes), whose
+///   mean is mAP@50.
+/// * `per_class_ap.{png,svg}`: bars of each class's COCO AP@50 and AP@[.50:.95] in the
+///   overall group, by ascending label, with its GT box count under the label.
+///
+/// A group without curve (no GT relation, no GT object, or a report written without the
+/// curves) draws no line; its legend entry says why. When no group has one, the chart is
+/// still written, with that reason across the plot; likewise a report without classes.
+pub fn write_eval_plots(report: &Report, dir: &Path) -> Result<Vec<PathBuf>> {
+    // "overall" first: drawn under the subsets, so that a subset on the same points shows.
+    let groups: Vec<&GroupReport> = std::iter::once(&report.overall)
+        .chain(report.subsets.iter())
+        .collect();
+    let styles = group_styles(&groups);
+    let protocol = report.protocol.as_str();
+    let ap_rel = PrChart {
+        title: format!("AP_rel precision–recall (protocol {protocol})"),
+        lines: groups
+            .iter()
+            .zip(&styles)
+            .map(|(g, s)| ap_rel_line(g, *s))
+            .collect(),
+        empty_note: "no GT relation in any group: AP_rel is undefined",
+    };
+    let map50 = PrChart {
+        title: format!("mAP@50 precision–recall, COCO 101-point (protocol {protocol})"),
+        lines: groups
+            .iter()
+            .zip(&styles)
+            .map(|(g, s)| map50_line(g, *s))
+            .collect(),
+        empty_note: "no GT object in any group: mAP@50 is undefined",
+    };
+    let classes = ClassChart {
+        title: format!("Per-class detection AP, all images (protocol {protocol})"),
+        classes: report.overall.per_class.clone(),
+    };
+    let mut written = Vec::with_capacity(6);
+    let mut both = |stem: &str, fig: &dyn Fn(&Path, bool) -> Result<()>| -> Result<()> {
+        for (ext, svg) in [("png", false), ("svg", true)] {
+            let path = dir.join(format!("{stem}.{ext}"));
+            fig(&path, svg)?;
+            written.push(path);
+        }
+        Ok(())
+    };
+    both(AP_REL_PR, &|p, svg| emit(&ap_rel, p, svg))?;
+    both(MAP50_PR, &|p, svg| emit(&map50, p, svg))?;
+    both(PER_CLASS_AP, &|p, svg| emit(&classes, p, svg))?;
+    Ok(written)
+}
+
+fn emit(fig: &impl Figure, path: &Path, svg: bool) -> Result<()> {
+    if svg {
+        write_svg(fig, path)
+    } else {
+        write_png(fig, path)
+    }
+}
+
+/// One group's line of a precision–recall chart.
+struct PrLine {
+    label: String,
+    colour: RGBColor,
+    width: u32,
+    points: Vec<(f64, f64)>,
+}
+
+/// The colour and line width of each group, in `groups` order: subsets outside the
+/// difficulty levels take the spare colours in their order.
+fn group_styles(groups: &[&GroupReport]) -> Vec<(RGBColor, u32)> {
+    let mut others = 0;
+    groups
+        .iter()
+        .map(|g| {
+            let known = ["overall", "easy", "medium", "hard", "real"]
+                .iter()
+                .any(|k| g.name.eq_ignore_ascii_case(k));
+            let colour = group_colour(&g.name, others);
+            if !known {
+                others += 1;
+            }
+            (colour, if g.name == "overall" { 3 } else { 2 })
+        })
+        .collect()
+}
+
+fn ap_rel_line(g: &GroupReport, (colour, width): (RGBColor, u32)) -> PrLine {
+    let label = match g.ap_rel {
+        Some(v) if !g.ap_rel_curve.is_empty() => format!(
+            "{}: AP_rel {} ({} GT relations)",
+            g.name,
+            pct(v),
+            g.gt_relations
+        ),
+        Some(v) => format!("{}: AP_rel {} (no curve in the report)", g.name, pct(v)),
+        None => format!("{}: no GT relation, no curve", g.name),
+    };
+    PrLine {
+        label,
+        colour,
+        width,
+        points: envelope_steps(&g.ap_rel_curve),
+    }
+}
+
+fn map50_line(g: &GroupReport, (colour, width): (RGBColor, u32)) -> PrLine {
+    let label = match g.map_50 {
+        Some(v) if !g.map_50_curve.is_empty() => format!(
+            "{}: mAP@50 {} ({} GT objects)",
+            g.name,
+            pct(v),
+            g.gt_objects
+        ),
+        Some(v) => format!("{}: mAP@50 {} (no curve in the report)", g.name, pct(v)),
+        None => format!("{}: no GT object, no curve", g.name),
+    };
+    PrLine {
+        label,
+        colour,
+        width,
+        points: g
+            .map_50_curve
+            .iter()
+            .map(|p| (p.recall, p.precision))
+            .collect(),
+    }
+}
+
+/// The all-point interpolated envelope of ranked (recall, precision) points as a step line:
+/// precision at recall r is the best precision at any recall ≥ r, so that the area under
+/// the line up to the last recall is the all-point AP.
+fn envelope_steps(points: &[PrPoint]) -> Vec<(f64, f64)> {
+    let mut env: Vec<f64> = points.iter().map(|p| p.precision).collect();
+    for i in (0..env.len().saturating_sub(1)).rev() {
+        env[i] = env[i].max(env[i + 1]);
+    }
+    let mut out = Vec::with_capacity(2 * points.len());
+    let mut prev_recall = 0.0;
+    for (p, e) in points.iter().zip(env) {
+        if p.recall > prev_recall || out.is_empty() {
+            out.push((prev_recall, e));
+            out.push((p.recall, e));
+            prev_recall = p.recall;
+        }
+    }
+    out
+}
+
+/// A precision–recall chart with one line per group.
+struct PrChart {
+    title: String,
+    lines: Vec<PrLine>,
+    empty_note: &'static str,
+}
+
+impl Figure for PrChart {
+    fn size(&self) -> (u32, u32) {
+        (1000, 760)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Drawn {
+        let ticks = nice_ticks(0.0, 1.0, 5);
+        let mut chart = ChartBuilder::on(root)
+            .caption(&self.title, text(TITLE))
+            .margin(20)
+            .x_label_area_size(60)
+            .y_label_area_size(75)
+            .build_cartesian_2d(
+                Ticked::new(0f64..1.0, ticks.clone()),
+                Ticked::new(0f64..1.02, ticks),
+            )
+            .map_err(msg)?;
+        chart
+            .configure_mesh()
+            .x_desc("recall")
+            .y_desc("precision")
+            .axis_desc_style(text(AXIS))
+            .label_style(text(TICK))
+            .x_label_formatter(&|v| tick_label(*v))
+            .y_label_formatter(&|v| tick_label(*v))
+            .light_line_style(WHITE)
+            .bold_line_style(RGBColor(225, 225, 225))
+            .axis_style(TEXT)
+            .draw()
+            .map_err(msg)?;
+        for line in &self.lines {
+            let style = line.colour.stroke_width(line.width);
+            let legend = line.colour.stroke_width(3);
+            chart
+                .draw_series(LineSeries::new(line.points.iter().copied(), style))
+                .map_err(msg)?
+                .label(&line.label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], legend));
+        }
+        if self.lines.iter().all(|l| l.points.is_empty()) {
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    self.empty_note,
+                    (0.5, 0.5),
+                    centred(NOTE).color(&MUTED),
+                )))
+                .map_err(msg)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerLeft)
+            .margin(12)
+            .label_font(text(LEGEND))
+            .background_style(WHITE.mix(0.9))
+            .border_style(RGBColor(190, 190, 190))
+            .draw()
+            .map_err(msg)?;
+        Ok(())
+    }
+}
+
+/// Bars of the per-class AP of one group.
+struct ClassChart {
+    title: String,
+    classes: Vec<ClassReport>,
+}
+
+/// Colours of the two bars of a class.
+const AP50_COLOUR: RGBColor = RGBColor(31, 119, 180);
+const AP_COLOUR: RGBColor = RGBColor(255, 127, 14);
+
+impl Figure for ClassChart {
+    fn size(&self) -> (u32, u32) {
+        let n = self.classes.len() as u32;
+        ((160 + 34 * n).clamp(1000, 4000), 700)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Drawn {
+        let n = self.classes.len();
+        // Label every class while they fit (about 30 px each), else every k-th.
+        let (w, _) = self.size();
+        let every = (n * 30).div_ceil(w as usize - 160).max(1);
+        let keys: Vec<f64> = (0..n).step_by(every).map(|i| i as f64).collect();
+        let labels: Vec<String> = self.classes.iter().map(|c| c.label.to_string()).collect();
+        let yticks = nice_ticks(0.0, 1.0, 5);
+        let mut chart = ChartBuilder::on(root)
+            .caption(&self.title, text(TITLE))
+            .margin(20)
+            .x_label_area_size(80)
+            .y_label_area_size(75)
+            .build_cartesian_2d(
+                Ticked::new(-0.5f64..(n.max(1) as f64 - 0.5), keys),
+                Ticked::new(0f64..1.2, yticks),
+            )
+            .map_err(msg)?;
+        let label_of = |v: &f64| {
+            let i = v.round();
+            if i >= 0.0 && (i as usize) < labels.len() {
+                labels[i as usize].clone()
+            } else {
+                String::new()
+            }
+        };
+        chart
+            .configure_mesh()
+            .x_desc("class label (and its GT boxes)")
+            .y_desc("AP")
+            .axis_desc_style(text(AXIS))
+            .label_style(text(TICK))
+            .x_label_formatter(&label_of)
+            .y_label_formatter(&|v| tick_label(*v))
+            .disable_x_mesh()
+            .light_line_style(WHITE)
+            .bold_line_style(RGBColor(225, 225, 225))
+            .axis_style(TEXT)
+            .draw()
+            .map_err(msg)?;
+        if n == 0 {
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    "no class: no GT object and no detection",
+                    (0.0, 0.5),
+                    centred(NOTE).color(&MUTED),
+                )))
+                .map_err(msg)?;
+            return Ok(());
+        }
+        let half = 0.38;
+        for (series, colour, name, offset) in [
+            (0, AP50_COLOUR, "AP@50", -half),
+            (1, AP_COLOUR, "AP@[.50:.95]", 0.0),
+        ] {
+            let bars = self.classes.iter().enumerate().filter_map(|(i, c)| {
+                let v = if series == 0 { c.map_50 } else { c.map }?;
+                let x0 = i as f64 + offset;
+                Some(Rectangle::new(
+                    [(x0 + 0.02, 0.0), (x0 + half - 0.02, v)],
+                    colour.filled(),
+                ))
+            });
+            chart
+                .draw_series(bars)
+                .map_err(msg)?
+                .label(name)
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 7), (x + 18, y + 7)], colour.filled())
+                });
+        }
+        // The values over the bars, while they fit.
+        if n <= 24 {
+            let values = self.classes.iter().enumerate().flat_map(|(i, c)| {
+                [(c.map_50, -half / 2.0), (c.map, half / 2.0)]
+                    .into_iter()
+                    .filter_map(move |(v, dx)| {
+                        let v = v?;
+                        Some(Text::new(
+                            format!("{v:.2}"),
+                            (i as f64 + dx, v + 0.035),
+                            centred(TICK - 3),
+                        ))
+                    })
+            });
+            chart.draw_series(values).map_err(msg)?;
+        }
+        // Classes with detections but no GT have no AP.
+        let no_gt = self
+            .classes
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.map_50.is_none())
+            .map(|(i, _)| Text::new("no GT", (i as f64, 0.04), centred(TICK - 2).color(&MUTED)));
+        chart.draw_series(no_gt).map_err(msg)?;
+        // GT box counts under the class labels, where the labels are.
+        let counts: Vec<(f64, u64)> = self
+            .classes
+            .iter()
+            .enumerate()
+            .step_by(every)
+            .map(|(i, c)| (i as f64, c.gt_objects))
+            .collect();
+        for (x, count) in counts {
+            let (px, py) = chart.backend_coord(&(x, 0.0));
+            root.draw(&Text::new(
+                format!("{count} GT"),
+                (px, py + 34),
+                centred(TICK - 2).color(&MUTED),
+            ))
+            .map_err(msg)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .margin(12)
+            .label_font(text(LEGEND))
+            .background_style(WHITE.mix(0.9))
+            .border_style(RGBColor(190, 190, 190))
+            .draw()
+            .map_err(msg)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn envelope_is_the_best_precision_at_or_after_each_recall() {
+        let p = |recall, precision| PrPoint { recall, precision };
+        // TP, FP, TP of 2 GT: (0.5, 1), (0.5, 0.5), (1, 2/3).
+        let steps = envelope_steps(&[p(0.5, 1.0), p(0.5, 0.5), p(1.0, 2.0 / 3.0)]);
+        assert_eq!(
+            steps,
+            vec![(0.0, 1.0), (0.5, 1.0), (0.5, 2.0 / 3.0), (1.0, 2.0 / 3.0)]
+        );
+        // The area under the steps is the all-point AP.
+        let area: f64 = steps.chunks(2).map(|s| (s[1].0 - s[0].0) * s[0].1).sum();
+        assert!((area - (0.5 + 0.5 * 2.0 / 3.0)).abs() < 1e-12);
+        assert!(envelope_steps(&[]).is_empty());
+    }
+}
