@@ -98,6 +98,11 @@ pub struct Args {
     /// where it would replace an input or the predictions).
     #[arg(long, value_name = "REPORT.json")]
     pub json: Option<PathBuf>,
+    /// Also draw the report into DIR (created if missing), as PNG and SVG: the AP_rel and
+    /// mAP@50 precision–recall curves of each group and the per-class AP (docs/metrics.md,
+    /// "Plots").
+    #[arg(long, value_name = "DIR")]
+    pub plots: Option<PathBuf>,
 }
 
 fn parse_protocol(s: &str) -> Result<Protocol, String> {
@@ -161,6 +166,10 @@ pub fn run(args: Args) -> Result<()> {
             "wrote {ANNOTATIONS_FILE}, {RESULTS_FILE} and {RELATIONS_FILE} in {}",
             dir.display()
         );
+    }
+    if let Some(dir) = &args.plots {
+        let written = d3g_plots::write_eval_plots(&report, dir)?;
+        eprintln!("wrote {} plots in {}", written.len(), dir.display());
     }
     Ok(())
 }
