@@ -9,6 +9,7 @@
 //! <run>/model.safetensors   final weights (+ model.json card)
 //! <run>/report.json         d3g-metrics report of the final test evaluation
 //! <run>/predictions.jsonl   the test predictions (interchange JSONL)
+//! <run>/curves.png          loss and validation curves (written by the `d3g` binary)
 //! ```
 
 use std::fs::{File, OpenOptions};
