@@ -3,14 +3,15 @@
 //! candle 0.11 cannot backpropagate a 3×3 stride-2 max-pool, and has no padded max-pool at
 //! all. [`max_pool2d`] is a `CustomOp1`: padding counts as −∞ (as `torch.nn.MaxPool2d`), and
 //! the gradient of each output goes to the first maximum of its window in row-major order
-//! (PyTorch's tie rule). On other devices, only the unpadded case falls back to candle.
+//! (PyTorch's tie rule). On other devices (and for dtypes the kernel lacks), [`max_pool2d`]
+//! runs [`max_pool2d_candle`], the same pool written with candle ops.
 
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType,
 };
 use rayon::prelude::*;
 
-use crate::kernels::{by_dtype, cpu_slice, valid_outputs};
+use crate::kernels::{by_dtype, cpu_slice, runs_fused, valid_outputs};
 
 /// Window size, stride and padding of a square max pool.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -56,13 +57,52 @@ impl MaxPool2dConfig {
 pub fn max_pool2d(x: &Tensor, cfg: MaxPool2dConfig) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     cfg.check(h, w)?;
-    if !x.device().is_cpu() {
-        if cfg.padding != 0 {
-            bail!("max pool with padding is only implemented on the CPU");
-        }
-        return x.max_pool2d_with_stride(cfg.kernel, cfg.stride);
+    if !runs_fused(x) {
+        return max_pool2d_candle(x, cfg);
     }
     x.contiguous()?.apply_op1(MaxPoolOp { cfg })
+}
+
+/// [`max_pool2d`] from candle ops, for devices without the CPU kernel: −∞ padding, the
+/// k² taps of every window stacked on a last axis, `argmax` (the first maximum, in row-major
+/// tap order) and `gather`, so the gradient takes the same route as the kernel's. A window
+/// holding a NaN outputs NaN, as the kernel does, but sends no gradient back (the kernel sends
+/// it to the first NaN). Memory: k² copies of the output.
+pub fn max_pool2d_candle(x: &Tensor, cfg: MaxPool2dConfig) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    cfg.check(h, w)?;
+    let (k, s, p) = (cfg.kernel, cfg.stride, cfg.padding);
+    let (ho, wo) = (cfg.out_len(h), cfg.out_len(w));
+    // Rows and columns to `s·(out − 1) + k` at least, and to `k − 1 + s·out`, so each tap's
+    // strided subsample is a `narrow` + `reshape` (the extra ones are never taken).
+    let (ht, wt) = ((h + 2 * p).max(k - 1 + s * ho), (w + 2 * p).max(k - 1 + s * wo));
+    let fill = |rows: usize, cols: usize| {
+        Tensor::full(f32::NEG_INFINITY, (b, c, rows, cols), x.device())?.to_dtype(x.dtype())
+    };
+    let cat = |parts: Vec<Tensor>, dim: usize| {
+        let parts: Vec<Tensor> = parts.into_iter().filter(|t| t.dims()[dim] != 0).collect();
+        Tensor::cat(&parts, dim)
+    };
+    let xp = cat(vec![fill(h, p)?, x.clone(), fill(h, wt - w - p)?], 3)?;
+    let xp = cat(vec![fill(p, wt)?, xp, fill(ht - h - p, wt)?], 2)?;
+    let mut taps = Vec::with_capacity(k * k);
+    for ky in 0..k {
+        let rows = xp
+            .narrow(2, ky, s * ho)?
+            .reshape((b, c, ho, s, wt))?
+            .narrow(3, 0, 1)?
+            .squeeze(3)?;
+        for kx in 0..k {
+            let tap = rows.narrow(3, kx, s * wo)?.reshape((b, c, ho, wo, s))?;
+            taps.push(tap.narrow(4, 0, 1)?);
+        }
+    }
+    let taps = Tensor::cat(&taps, 4)?;
+    let first_max = taps.detach().argmax_keepdim(4)?;
+    let y = taps.gather(&first_max, 4)?.squeeze(4)?;
+    let has_nan = taps.ne(&taps)?.max_keepdim(4)?.squeeze(4)?;
+    let nan = Tensor::full(f32::NAN, (b, c, ho, wo), x.device())?.to_dtype(x.dtype())?;
+    has_nan.where_cond(&nan, &y)
 }
 
 /// For every output of one plane, the flat index of its window's first maximum.

@@ -3,8 +3,9 @@
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use d3g_model::isa;
-use d3g_model::pool::{max_pool2d, MaxPool2dConfig};
+use d3g_model::pool::{max_pool2d, max_pool2d_candle, MaxPool2dConfig};
 use rand::seq::SliceRandom;
+use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -258,4 +259,61 @@ fn f32_rows_of_many_outputs_match_the_f64_path() -> Result<()> {
         }
         Ok(())
     })
+}
+
+/// The candle-op pool (what other devices run) equals the CPU kernel, values and gradients, on
+/// random inputs with and without ties, at both parities and several window shapes.
+#[test]
+fn candle_op_pool_matches_the_cpu_kernel() -> Result<()> {
+    let cfg = |kernel, stride, padding| MaxPool2dConfig {
+        kernel,
+        stride,
+        padding,
+    };
+    let configs = [
+        MaxPool2dConfig::resnet_stem(),
+        cfg(3, 1, 1),
+        cfg(2, 2, 0),
+        cfg(5, 2, 2),
+        cfg(3, 3, 1),
+    ];
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    for (i, cfg) in configs.into_iter().enumerate() {
+        for &(h, w) in &[(9, 10), (10, 9), (5, 5)] {
+            let shape = [2, 3, h, w];
+            let n: usize = shape.iter().product();
+            let random: Vec<f64> = (0..n).map(|_| rng.random_range(-3.0..3.0)).collect();
+            let ties: Vec<f64> = random.iter().map(|v| v.round()).collect();
+            for xs in [random, ties] {
+                let x = Var::from_vec(xs, &shape[..], &Device::Cpu)?;
+                let (y, y_candle) = (
+                    max_pool2d(x.as_tensor(), cfg)?,
+                    max_pool2d_candle(x.as_tensor(), cfg)?,
+                );
+                let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f64>();
+                assert_eq!(values(&y)?, values(&y_candle)?, "{cfg:?} {h}×{w}");
+                let r = Tensor::rand(0.5f64, 1.0, y.dims(), &Device::Cpu)?;
+                let grad = |y: &Tensor| -> Result<Vec<f64>> {
+                    let g = (y * &r)?.sum_all()?.backward()?;
+                    values(g.get(x.as_tensor()).expect("gradient"))
+                };
+                let (g, g_candle) = (grad(&y)?, grad(&y_candle)?);
+                let off = g.iter().zip(&g_candle).position(|(a, b)| (a - b).abs() > 1e-12);
+                assert_eq!(off, None, "config {i} {h}×{w}: first differing input gradient");
+            }
+        }
+    }
+    // f32, and a NaN poisons its windows as in the kernel.
+    let mut v = vec![0.5f32; 36];
+    v[14] = f32::NAN;
+    let x = Tensor::from_vec(v, (1, 1, 6, 6), &Device::Cpu)?;
+    let stem = MaxPool2dConfig::resnet_stem();
+    let nan_mask = |t: Tensor| -> Result<Vec<bool>> {
+        Ok(t.flatten_all()?.to_vec1::<f32>()?.iter().map(|v| v.is_nan()).collect())
+    };
+    assert_eq!(
+        nan_mask(max_pool2d(&x, stem)?)?,
+        nan_mask(max_pool2d_candle(&x, stem)?)?
+    );
+    Ok(())
 }
