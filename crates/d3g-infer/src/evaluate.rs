@@ -18,7 +18,7 @@ use d3g_model::d3g::{postprocess, D3g};
 
 use crate::error::{InferError, Result};
 use crate::fsio::{tmp_path, write_bytes_atomic};
-use crate::model_files::{card_path, load_model, resolve_model, ModelFiles};
+use crate::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
 use crate::outputs::{check_outputs as refuse_clashes, resolved_path, NamedPath};
 use crate::progress::Progress;
 
@@ -94,7 +94,11 @@ pub fn evaluate_model(
             s.extend_input(&mut pixels);
         }
         let t0 = Instant::now();
-        let images = Tensor::from_vec(pixels, (samples.len(), channels, size, size), &Device::Cpu)?;
+        let images = Tensor::from_vec(
+            pixels,
+            (samples.len(), channels, size, size),
+            model.device(),
+        )?;
         let out = model.forward(&images, true, false)?;
         let mut batch_records = Vec::with_capacity(samples.len());
         for (k, sample) in samples.iter().enumerate() {
@@ -198,6 +202,8 @@ pub struct EvalRunConfig {
     pub report: Option<PathBuf>,
     /// Batch size, sample limit, metric settings.
     pub options: EvalOptions,
+    /// Where the model runs.
+    pub device: Device,
 }
 
 /// What [`run`] produced.
@@ -259,7 +265,7 @@ pub fn run(cfg: &EvalRunConfig, progress: &dyn Progress) -> Result<EvalRunOutput
     let files = resolve_model(&cfg.checkpoint)?;
     let manifest = Manifest::load(&cfg.data)?;
     check_outputs(cfg, &files, &manifest)?;
-    let (model, _) = load_model(&files)?;
+    let (model, _) = load_model_on(&files, &cfg.device)?;
     let eval = evaluate_model(&model, &manifest, cfg.split, &cfg.options, progress)?;
     if let Some(path) = &cfg.predictions {
         write_jsonl(path, &eval.records)?;

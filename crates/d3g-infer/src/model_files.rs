@@ -95,10 +95,15 @@ pub struct ModelFiles {
 
 /// Builds the model of `files.card` and loads its weights (eval-ready, on the CPU).
 pub fn load_model(files: &ModelFiles) -> Result<(D3g, VarMap)> {
+    load_model_on(files, &Device::Cpu)
+}
+
+/// [`load_model`] onto `device`.
+pub fn load_model_on(files: &ModelFiles, device: &Device) -> Result<(D3g, VarMap)> {
     let varmap = VarMap::new();
     // Every variable is overwritten by the strict load below, so their initial values
     // do not matter.
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
     let model = D3g::new(&files.card.model, vb).map_err(|source| InferError::Card {
         path: card_path(&files.weights),
         what: "cannot build the model",

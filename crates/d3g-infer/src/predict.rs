@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use crate::error::{InferError, Result};
 use crate::fsio::{write_atomic_with, write_bytes_atomic, write_json_atomic};
-use crate::model_files::{card_path, load_model, resolve_model, ModelFiles};
+use crate::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
 use crate::outputs::{check_outputs as refuse_clashes, resolved_path, NamedPath};
 use crate::render;
 
@@ -66,7 +66,7 @@ pub fn predict_image(
             ))
         }
     }
-    let input = Tensor::from_vec(pixels, (1, channels, size, size), &Device::Cpu)?;
+    let input = Tensor::from_vec(pixels, (1, channels, size, size), model.device())?;
     let out = model.forward(&input, true, false)?;
     let (w, h) = img.dimensions();
     let det = postprocess(&out, 0, w as f64, h as f64)?;
@@ -136,6 +136,8 @@ pub struct PredictConfig {
     pub depths: Vec<PathBuf>,
     /// The unit of the depth files (`None`: by extension, [`DepthUnit::default_for`]).
     pub depth_unit: Option<DepthUnit>,
+    /// Where the model runs.
+    pub device: Device,
 }
 
 /// The files written for one image.
@@ -217,7 +219,7 @@ pub fn check_outputs(cfg: &PredictConfig, files: &ModelFiles) -> Result<()> {
 pub fn run(cfg: &PredictConfig) -> Result<Vec<PredictedImage>> {
     let files = resolve_model(&cfg.checkpoint)?;
     check_outputs(cfg, &files)?;
-    let (model, _) = load_model(&files)?;
+    let (model, _) = load_model_on(&files, &cfg.device)?;
     std::fs::create_dir_all(&cfg.out_dir)
         .map_err(|e| InferError::io("creating", &cfg.out_dir, e))?;
     let rgbd = model.config().input_channels() == 4;

@@ -10,7 +10,7 @@
 //! probability over real classes (as D3G's `inference`), and `blocked_by[i][j]` =
 //! sigmoid of [`crate::graph_head::blocked_by_logits`] with the diagonal zeroed.
 
-use candle_core::{DType, Tensor, D};
+use candle_core::{DType, Device, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::config::D3gConfig;
@@ -33,6 +33,7 @@ pub struct D3gOutput {
 pub struct D3g {
     detr: Detr,
     graph_embed: GraphHead,
+    device: Device,
     config: D3gConfig,
 }
 
@@ -44,6 +45,7 @@ impl D3g {
         Ok(Self {
             detr: Detr::new(&cfg.detr, vb.clone())?,
             graph_embed: GraphHead::new(&cfg.graph, vb.pp("graph_embed"))?,
+            device: vb.device().clone(),
             config: cfg.clone(),
         })
     }
@@ -51,6 +53,11 @@ impl D3g {
     /// The configuration the model was built from.
     pub fn config(&self) -> &D3gConfig {
         &self.config
+    }
+
+    /// The device the parameters live on (inputs go there).
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     /// The detector alone.

@@ -75,7 +75,10 @@ pub fn max_pool2d_candle(x: &Tensor, cfg: MaxPool2dConfig) -> Result<Tensor> {
     let (ho, wo) = (cfg.out_len(h), cfg.out_len(w));
     // Rows and columns to `s·(out − 1) + k` at least, and to `k − 1 + s·out`, so each tap's
     // strided subsample is a `narrow` + `reshape` (the extra ones are never taken).
-    let (ht, wt) = ((h + 2 * p).max(k - 1 + s * ho), (w + 2 * p).max(k - 1 + s * wo));
+    let (ht, wt) = (
+        (h + 2 * p).max(k - 1 + s * ho),
+        (w + 2 * p).max(k - 1 + s * wo),
+    );
     let fill = |rows: usize, cols: usize| {
         Tensor::full(f32::NEG_INFINITY, (b, c, rows, cols), x.device())?.to_dtype(x.dtype())
     };

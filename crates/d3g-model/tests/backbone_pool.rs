@@ -298,8 +298,14 @@ fn candle_op_pool_matches_the_cpu_kernel() -> Result<()> {
                     values(g.get(x.as_tensor()).expect("gradient"))
                 };
                 let (g, g_candle) = (grad(&y)?, grad(&y_candle)?);
-                let off = g.iter().zip(&g_candle).position(|(a, b)| (a - b).abs() > 1e-12);
-                assert_eq!(off, None, "config {i} {h}×{w}: first differing input gradient");
+                let off = g
+                    .iter()
+                    .zip(&g_candle)
+                    .position(|(a, b)| (a - b).abs() > 1e-12);
+                assert_eq!(
+                    off, None,
+                    "config {i} {h}×{w}: first differing input gradient"
+                );
             }
         }
     }
@@ -309,7 +315,11 @@ fn candle_op_pool_matches_the_cpu_kernel() -> Result<()> {
     let x = Tensor::from_vec(v, (1, 1, 6, 6), &Device::Cpu)?;
     let stem = MaxPool2dConfig::resnet_stem();
     let nan_mask = |t: Tensor| -> Result<Vec<bool>> {
-        Ok(t.flatten_all()?.to_vec1::<f32>()?.iter().map(|v| v.is_nan()).collect())
+        Ok(t.flatten_all()?
+            .to_vec1::<f32>()?
+            .iter()
+            .map(|v| v.is_nan())
+            .collect())
     };
     assert_eq!(
         nan_mask(max_pool2d(&x, stem)?)?,

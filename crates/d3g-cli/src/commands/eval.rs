@@ -28,7 +28,7 @@ pub struct Args {
     #[arg(
         long,
         value_name = "PREDS.jsonl",
-        conflicts_with_all = ["checkpoint", "data", "split", "predictions", "batch_size", "limit"]
+        conflicts_with_all = ["checkpoint", "data", "split", "predictions", "batch_size", "limit", "device"]
     )]
     pub input: Option<PathBuf>,
     /// Model to run instead: a weights file (.safetensors with its .json card), a
@@ -52,6 +52,9 @@ pub struct Args {
     /// Evaluate only the first N samples of the split (checkpoint mode; N ≥ 1).
     #[arg(long, value_name = "N", value_parser = super::sample_limit)]
     pub limit: Option<usize>,
+    /// Where the model runs (checkpoint mode): cpu, or cuda:N on a CUDA build.
+    #[arg(long, default_value = "cpu", value_parser = super::device)]
+    pub device: super::DeviceArg,
     /// Metric protocol: "d3g" (the released D3G evaluation, quirks included; numbers
     /// compare with the paper) or "clean" (its defects fixed).
     #[arg(long, default_value = "d3g", value_parser = parse_protocol)]
@@ -145,6 +148,7 @@ pub fn score_checkpoint(
                 limit: args.limit,
                 metrics,
             },
+            device: args.device.open()?,
         },
         &Terminal::stderr(),
     )?;

@@ -6,6 +6,43 @@ pub mod plan;
 pub mod predict;
 pub mod train;
 
+/// Where a model runs (`--device`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceArg {
+    /// The CPU kernels.
+    Cpu,
+    /// CUDA device N (candle ops; needs a build with `--features cuda`).
+    Cuda(usize),
+}
+
+impl DeviceArg {
+    /// Opens the device.
+    pub fn open(self) -> anyhow::Result<candle_core::Device> {
+        match self {
+            Self::Cpu => Ok(candle_core::Device::Cpu),
+            Self::Cuda(n) => candle_core::Device::new_cuda(n)
+                .map_err(|e| anyhow::anyhow!("cannot open CUDA device {n}: {e}")),
+        }
+    }
+}
+
+/// `--device`: `cpu`, `cuda` or `cuda:N`; CUDA is refused by a build without it.
+pub fn device(s: &str) -> Result<DeviceArg, String> {
+    let cuda = match s {
+        "cpu" => return Ok(DeviceArg::Cpu),
+        "cuda" => 0,
+        _ => match s.strip_prefix("cuda:").map(str::parse) {
+            Some(Ok(n)) => n,
+            _ => return Err(format!("{s:?} is not a device (cpu, cuda or cuda:N)")),
+        },
+    };
+    if cfg!(feature = "cuda") {
+        Ok(DeviceArg::Cuda(cuda))
+    } else {
+        Err("this d3g was built without CUDA; see scripts/build-cuda.sh".into())
+    }
+}
+
 /// A score threshold from the command line: finite, in `[0, 1]` (a NaN or out-of-range
 /// value would silently keep every object or none).
 pub fn score_threshold(s: &str) -> Result<f64, String> {

@@ -36,6 +36,9 @@ pub struct Args {
     /// own `.npz` views are in cm).
     #[arg(long, value_parser = clap::value_parser!(DepthUnit))]
     pub depth_unit: Option<DepthUnit>,
+    /// Where the model runs: cpu, or cuda:N on a CUDA build.
+    #[arg(long, default_value = "cpu", value_parser = super::device)]
+    pub device: super::DeviceArg,
     /// Print the predictions as JSON (one array) instead of a summary.
     #[arg(long)]
     pub json: bool,
@@ -51,6 +54,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         edge_thresh: args.edge_thresh,
         depths: args.depths,
         depth_unit: args.depth_unit,
+        device: args.device.open()?,
     };
     let results = predict::run(&cfg)?;
     if args.json {

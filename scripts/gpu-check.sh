@@ -1,0 +1,90 @@
+#!/usr/bin/env bash
+# GPU check of a CUDA build — NOT YET RUN ON A GPU: written and built on a CPU-only machine;
+# expect to fix small things on its first run.
+#
+# Runs from the folder scripts/build-cuda.sh fills (dist/cuda/: bin/d3g, tests/, this
+# script, lib/ when bundled); needs no Rust and no network, only the NVIDIA driver (and the
+# CUDA 13 libraries: a toolkit install, or lib/ from D3G_CUDA_BUNDLE_LIBS=1). About 5
+# minutes on an H100:
+#   1. the CUDA test binaries' GPU-vs-CPU checks (padded max pool, the small model's outputs
+#      and every gradient; the candle-op paths against the CPU kernels),
+#   2. detr_r50 + graph head at 512²: inference at batch 1 and 8, a training step
+#      (forward + backward) at batch 8,
+#   3. with python3 + torch: the same-shape PyTorch DETR-R50 (ResNet-50 + 6+6 transformer,
+#      100 queries, no graph head) for comparison,
+# then prints a table. Usage: ./gpu-check.sh  (CUDA_VISIBLE_DEVICES picks the GPU).
+set -uo pipefail
+
+here=$(cd "$(dirname "$0")" && pwd)
+export LD_LIBRARY_PATH=$here/lib:/usr/local/cuda/lib64:/usr/local/cuda/targets/x86_64-linux/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
+log=$(mktemp -d)/gpu-check
+mkdir -p "$log"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
+missing=$(ldd "$here/bin/d3g" | grep 'not found') && {
+    echo "libraries not found (install CUDA 13 or rebuild with D3G_CUDA_BUNDLE_LIBS=1):"
+    echo "$missing"
+    exit 1
+}
+
+status=0
+gpu_test=$(ls "$here"/tests/d3g-model-gpu 2>/dev/null)
+if [ -n "$gpu_test" ]; then
+    echo "== GPU vs CPU checks and timings ($gpu_test)"
+    timeout 400 "$gpu_test" --ignored --nocapture --test-threads 1 2>&1 | tee "$log/model.txt"
+    [ "${PIPESTATUS[0]}" = 0 ] || status=1
+else
+    echo "tests/d3g-model-gpu missing" && status=1
+fi
+echo "== d3g --device cuda:0 (argument check)"
+"$here/bin/d3g" predict --device cuda:0 --checkpoint /nonexistent x.png 2>&1 | tail -1
+
+if python3 -c 'import torch, torchvision; assert torch.cuda.is_available()' 2>/dev/null; then
+    echo "== PyTorch DETR-R50 (same shapes, no graph head)"
+    timeout 240 python3 - <<'EOF' 2>&1 | tee "$log/torch.txt"
+import time, torch, torch.nn as nn, torchvision
+dev = torch.device("cuda")
+class Detr(nn.Module):
+    def __init__(s):
+        super().__init__()
+        r = torchvision.models.resnet50()
+        s.body = nn.Sequential(*list(r.children())[:-2])
+        s.proj = nn.Conv2d(2048, 256, 1)
+        s.tr = nn.Transformer(256, 8, 6, 6, 2048, 0.1)
+        s.query = nn.Parameter(torch.randn(100, 256))
+        s.cls = nn.Linear(256, 92)
+        s.box = nn.Sequential(nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 4))
+    def forward(s, x):
+        f = s.proj(s.body(x)).flatten(2).permute(2, 0, 1)
+        q = s.query.unsqueeze(1).repeat(1, x.shape[0], 1)
+        h = s.tr(f, q)
+        return s.cls(h), s.box(h).sigmoid()
+m = Detr().to(dev)
+def timed(f, n):
+    for _ in range(2): f()
+    torch.cuda.synchronize(); ms = []
+    for _ in range(n):
+        t = time.perf_counter(); f(); torch.cuda.synchronize(); ms.append((time.perf_counter() - t) * 1e3)
+    return sorted(ms)[n // 2]
+m.eval()
+for b in (1, 8):
+    x = torch.randn(b, 3, 512, 512, device=dev)
+    with torch.no_grad():
+        print(f"TIMING torch_detr_r50_forward_B{b}_512 {timed(lambda: m(x), 10):.1f}")
+m.train(); x = torch.randn(8, 3, 512, 512, device=dev)
+def step():
+    l, b = m(x); (l.square().mean() + b.mean()).backward()
+print(f"TIMING torch_detr_r50_train_step_B8_512 {timed(step, 5):.1f}")
+EOF
+else
+    echo "== no python3 with torch + torchvision + CUDA: PyTorch comparison skipped"
+fi
+
+echo
+echo "| what | ms |"
+echo "|---|---|"
+cat "$log"/*.txt 2>/dev/null | awk '/^TIMING /{printf "| %s | %s |\n", $2, $3}'
+echo
+grep -h '^CHECK ' "$log"/*.txt 2>/dev/null
+grep -h '^test .*\(ok\|FAILED\)$' "$log"/*.txt 2>/dev/null
+echo "logs in $log"
+exit $status
