@@ -34,7 +34,8 @@ pub struct Args {
         long,
         value_name = "PREDS.jsonl",
         conflicts_with_all = [
-            "checkpoint", "data", "split", "predictions", "batch_size", "limit", "coco_gt"
+            "checkpoint", "data", "split", "predictions", "batch_size", "limit", "coco_gt",
+            "device"
         ]
     )]
     pub input: Option<PathBuf>,
@@ -44,7 +45,9 @@ pub struct Args {
         long,
         value_name = "ANNOTATIONS.json",
         requires_all = ["coco_dt", "relations"],
-        conflicts_with_all = ["checkpoint", "data", "split", "predictions", "batch_size", "limit"]
+        conflicts_with_all = [
+            "checkpoint", "data", "split", "predictions", "batch_size", "limit", "device"
+        ]
     )]
     pub coco_gt: Option<PathBuf>,
     /// COCO results file of the detections to score (a JSON array of {image_id,
@@ -81,6 +84,9 @@ pub struct Args {
     /// Evaluate only the first N samples of the split (checkpoint mode; N ≥ 1).
     #[arg(long, value_name = "N", value_parser = super::sample_limit)]
     pub limit: Option<usize>,
+    /// Where the model runs (checkpoint mode): cpu, or cuda:N on a CUDA build.
+    #[arg(long, default_value = "cpu", value_parser = super::device)]
+    pub device: super::DeviceArg,
     /// Metric protocol: "d3g" (the released D3G evaluation, quirks included; numbers
     /// compare with the paper) or "clean" (its defects fixed).
     #[arg(long, default_value = "d3g", value_parser = parse_protocol)]
@@ -283,6 +289,7 @@ pub fn score_checkpoint(
                 limit: args.limit,
                 metrics,
             },
+            device: args.device.open()?,
         },
         &Terminal::stderr(),
     )?;
