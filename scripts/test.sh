@@ -17,7 +17,11 @@ cargo test --release --workspace "$@"
 if [ ! -x .venv/bin/maturin ] || ! .venv/bin/python -c "import pytest, numpy" >/dev/null 2>&1; then
     .venv/bin/pip install --quiet --disable-pip-version-check "maturin==1.16.0" "pytest==9.2.0" "numpy<3"
 fi
-cargo build --release --quiet -p d3g-cli --bin d3g
+# `cargo test` above builds target/release/d3g for the CLI tests; a run narrowed by
+# arguments may not have (a separate build always would, with other features, for minutes).
+if [ $# -gt 0 ] || [ ! -x target/release/d3g ]; then
+    cargo build --release --quiet -p d3g-cli --bin d3g
+fi
 wheels=target/wheels/d3g-metrics
 sources=$(find Cargo.toml Cargo.lock crates/d3g-metrics/Cargo.toml crates/d3g-metrics/src \
     crates/d3g-metrics-py/Cargo.toml crates/d3g-metrics-py/pyproject.toml \

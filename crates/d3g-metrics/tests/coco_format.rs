@@ -4,6 +4,7 @@
 //! our export and finds our COCO mAP.
 
 mod common;
+mod reference_python;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -718,33 +719,6 @@ fn a_missing_file_is_named() {
     assert!(err.to_string().contains("missing.json"), "{err}");
 }
 
-/// `$D3G_PYTHON`, else `<workspace>/.venv/bin/python`, if it imports pycocotools (as in
-/// tests/pycocotools.rs: a failure under `$CI`, a skip otherwise).
-fn python() -> Option<PathBuf> {
-    let py = std::env::var_os("D3G_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace().join(".venv/bin/python"));
-    let ok = Command::new(&py)
-        .args(["-c", "import pycocotools, numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if ok {
-        return Some(py);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "CI is set but {} cannot import pycocotools (run scripts/test.sh)",
-            py.display()
-        );
-    }
-    eprintln!(
-        "SKIPPED pycocotools reading of the COCO export: {} cannot import pycocotools; run \
-         scripts/test.sh or set D3G_PYTHON to an interpreter that has it",
-        py.display()
-    );
-    None
-}
-
 /// pycocotools' COCO(annotations) + loadRes(results) + COCOeval("bbox"): map, map_50,
 /// map_75 (`stats[0..3]`, -1 where undefined).
 const PYCOCOTOOLS_READ: &str = r#"
@@ -760,7 +734,9 @@ print(json.dumps([float(s) for s in ev.stats[:3]]))
 
 #[test]
 fn pycocotools_reads_the_export_and_finds_our_map() {
-    let Some(py) = python() else { return };
+    let Some(py) = reference_python::python("pycocotools reading of the COCO export") else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let synthetic = to_coco(&common::fixture_records());
     for (name, export) in [("synthetic", synthetic), ("hand", to_coco(&hand_records()))] {

@@ -6,6 +6,8 @@
 //! (scripts/test.sh makes it). Without pycocotools that check fails when `$CI` is set and
 //! is skipped otherwise, as in pycocotools.rs.
 
+mod reference_python;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -154,31 +156,6 @@ fn reports_without_the_curve_still_load() {
     assert_eq!(back.to_table(), report.to_table());
 }
 
-fn python() -> Option<PathBuf> {
-    let py = std::env::var_os("D3G_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace().join(".venv/bin/python"));
-    let ok = Command::new(&py)
-        .args(["-c", "import pycocotools, numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if ok {
-        return Some(py);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "CI is set but {} cannot import pycocotools (run scripts/test.sh)",
-            py.display()
-        );
-    }
-    eprintln!(
-        "SKIPPED mAP@50 curve cross-check: {} cannot import pycocotools; run scripts/test.sh \
-         or set D3G_PYTHON to an interpreter that has it",
-        py.display()
-    );
-    None
-}
-
 /// Prints, per group (each subset, then "overall"), pycocotools' `precision[0, :, :, 0, 2]`
 /// averaged over the classes with GT (−1 columns left out), as a JSON object on its last
 /// line. The inputs are fed as pycocotools_check.py feeds them.
@@ -253,7 +230,9 @@ fn reference_curves(py: &Path, mode: &str) -> serde_json::Value {
 
 #[test]
 fn curve_equals_pycocotools() {
-    let Some(py) = python() else { return };
+    let Some(py) = reference_python::python("pycocotools check of the mAP@50 curve") else {
+        return;
+    };
     for (protocol, mode) in [
         (Protocol::D3g, "torchmetrics"),
         (Protocol::Clean, "pycocotools"),

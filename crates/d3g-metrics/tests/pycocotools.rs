@@ -8,6 +8,7 @@
 //! it). Without pycocotools the test fails when `$CI` is set and is skipped otherwise.
 
 mod common;
+mod reference_python;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -17,31 +18,6 @@ use rand::Rng;
 
 fn workspace() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn python() -> Option<PathBuf> {
-    let py = std::env::var_os("D3G_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace().join(".venv/bin/python"));
-    let ok = Command::new(&py)
-        .args(["-c", "import pycocotools, numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if ok {
-        return Some(py);
-    }
-    if std::env::var_os("CI").is_some() {
-        panic!(
-            "CI is set but {} cannot import pycocotools (run scripts/test.sh)",
-            py.display()
-        );
-    }
-    eprintln!(
-        "SKIPPED pycocotools cross-check: {} cannot import pycocotools; run scripts/test.sh \
-         or set D3G_PYTHON to an interpreter that has it",
-        py.display()
-    );
-    None
 }
 
 /// Random COCO cases with the edge cases listed above.
@@ -161,7 +137,9 @@ fn close(ours: Option<f64>, theirs: &serde_json::Value, what: &str) {
 
 #[test]
 fn coco_map_equals_pycocotools() {
-    let Some(py) = python() else { return };
+    let Some(py) = reference_python::python("pycocotools cross-check") else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     for seed in 0..6 {
         let records = cases(seed);
