@@ -4,6 +4,7 @@
 //!
 //! The same reader runs under libFuzzer in `fuzz/` (docs/fuzzing.md).
 
+use d3g_testkit::{edit_favouring, mutate, JSON_BYTES};
 use std::path::Path;
 
 use d3g_metrics::{evaluate_reader, EvalConfig, GroundTruth, ImageRecord, Prediction, Protocol};
@@ -30,46 +31,6 @@ fn evaluate_both(bytes: &[u8]) -> Vec<bool> {
         .into_iter()
         .map(|p| evaluate_reader(bytes, Path::new("fuzz.jsonl"), &EvalConfig::new(p)).is_ok())
         .collect()
-}
-
-/// One edit of a byte string: overwrite, insert, delete or truncate at a position taken
-/// modulo the current length.
-#[derive(Debug, Clone)]
-enum Edit {
-    Set(usize, u8),
-    Insert(usize, u8),
-    Delete(usize),
-    Truncate(usize),
-}
-
-fn edit() -> impl Strategy<Value = Edit> {
-    // JSON's own punctuation and digits are more likely to reach past the tokenizer.
-    let byte = prop_oneof![
-        any::<u8>(),
-        proptest::sample::select(b"{}[],:\"0123456789.-eE \n".to_vec()),
-    ];
-    prop_oneof![
-        4 => (any::<usize>(), byte.clone()).prop_map(|(i, b)| Edit::Set(i, b)),
-        2 => (any::<usize>(), byte).prop_map(|(i, b)| Edit::Insert(i, b)),
-        2 => any::<usize>().prop_map(Edit::Delete),
-        1 => any::<usize>().prop_map(Edit::Truncate),
-    ]
-}
-
-fn mutate(mut bytes: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
-    for e in edits {
-        let len = bytes.len();
-        match *e {
-            Edit::Set(i, b) if len > 0 => bytes[i % len] = b,
-            Edit::Insert(i, b) => bytes.insert(i % (len + 1), b),
-            Edit::Delete(i) if len > 0 => {
-                bytes.remove(i % len);
-            }
-            Edit::Truncate(i) => bytes.truncate(i % (len + 1)),
-            _ => {}
-        }
-    }
-    bytes
 }
 
 /// A finite coordinate that keeps a few decimals (and sometimes an exact integer).
@@ -144,7 +105,7 @@ proptest! {
     }
 
     #[test]
-    fn mutated_fixtures_never_panic(which in any::<usize>(), edits in proptest::collection::vec(edit(), 1..8)) {
+    fn mutated_fixtures_never_panic(which in any::<usize>(), edits in proptest::collection::vec(edit_favouring(JSON_BYTES), 1..8)) {
         let bytes = mutate(fixture(FIXTURES[which % FIXTURES.len()]), &edits);
         evaluate_both(&bytes);
     }

@@ -4,6 +4,7 @@
 //!
 //! The same reader runs under libFuzzer in `fuzz/` (docs/fuzzing.md).
 
+use d3g_testkit::{edit, mutate};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -86,41 +87,6 @@ fn float_dtype() -> impl Strategy<Value = DType> {
         Just(DType::F16),
         Just(DType::BF16)
     ]
-}
-
-/// One edit of a byte string: overwrite, insert, delete or truncate at a position taken
-/// modulo the current length.
-#[derive(Debug, Clone)]
-enum Edit {
-    Set(usize, u8),
-    Insert(usize, u8),
-    Delete(usize),
-    Truncate(usize),
-}
-
-fn edit() -> impl Strategy<Value = Edit> {
-    prop_oneof![
-        4 => (any::<usize>(), any::<u8>()).prop_map(|(i, b)| Edit::Set(i, b)),
-        2 => (any::<usize>(), any::<u8>()).prop_map(|(i, b)| Edit::Insert(i, b)),
-        2 => any::<usize>().prop_map(Edit::Delete),
-        1 => any::<usize>().prop_map(Edit::Truncate),
-    ]
-}
-
-fn mutate(mut bytes: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
-    for e in edits {
-        let len = bytes.len();
-        match *e {
-            Edit::Set(i, b) if len > 0 => bytes[i % len] = b,
-            Edit::Insert(i, b) => bytes.insert(i % (len + 1), b),
-            Edit::Delete(i) if len > 0 => {
-                bytes.remove(i % len);
-            }
-            Edit::Truncate(i) => bytes.truncate(i % (len + 1)),
-            _ => {}
-        }
-    }
-    bytes
 }
 
 proptest! {

@@ -5,6 +5,7 @@
 //!
 //! The same reader runs under libFuzzer in `fuzz/` (docs/fuzzing.md).
 
+use d3g_testkit::{edit_favouring, json_leaves, mutate, JSON_BYTES};
 use std::path::{Path, PathBuf};
 
 use d3g_plan::{
@@ -57,62 +58,6 @@ fn check(bytes: &[u8]) -> Result<(), TestCaseError> {
         }
     }
     Ok(())
-}
-
-/// Every leaf of a JSON value, as a JSON pointer.
-fn leaves(value: &serde_json::Value, at: String, out: &mut Vec<String>) {
-    match value {
-        serde_json::Value::Object(map) => {
-            for (k, v) in map {
-                leaves(v, format!("{at}/{k}"), out);
-            }
-        }
-        serde_json::Value::Array(items) => {
-            for (i, v) in items.iter().enumerate() {
-                leaves(v, format!("{at}/{i}"), out);
-            }
-        }
-        _ => out.push(at),
-    }
-}
-
-/// One edit of a byte string: overwrite, insert, delete or truncate at a position taken
-/// modulo the current length.
-#[derive(Debug, Clone)]
-enum Edit {
-    Set(usize, u8),
-    Insert(usize, u8),
-    Delete(usize),
-    Truncate(usize),
-}
-
-fn edit() -> impl Strategy<Value = Edit> {
-    let byte = prop_oneof![
-        any::<u8>(),
-        proptest::sample::select(b"{}[],:\"0123456789.-e \n".to_vec()),
-    ];
-    prop_oneof![
-        4 => (any::<usize>(), byte.clone()).prop_map(|(i, b)| Edit::Set(i, b)),
-        2 => (any::<usize>(), byte).prop_map(|(i, b)| Edit::Insert(i, b)),
-        2 => any::<usize>().prop_map(Edit::Delete),
-        1 => any::<usize>().prop_map(Edit::Truncate),
-    ]
-}
-
-fn mutate(mut bytes: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
-    for e in edits {
-        let len = bytes.len();
-        match *e {
-            Edit::Set(i, b) if len > 0 => bytes[i % len] = b,
-            Edit::Insert(i, b) => bytes.insert(i % (len + 1), b),
-            Edit::Delete(i) if len > 0 => {
-                bytes.remove(i % len);
-            }
-            Edit::Truncate(i) => bytes.truncate(i % (len + 1)),
-            _ => {}
-        }
-    }
-    bytes
 }
 
 fn json_value() -> impl Strategy<Value = serde_json::Value> {
@@ -193,7 +138,7 @@ proptest! {
     }
 
     #[test]
-    fn mutated_demo_predictions_never_panic(edits in proptest::collection::vec(edit(), 1..8)) {
+    fn mutated_demo_predictions_never_panic(edits in proptest::collection::vec(edit_favouring(JSON_BYTES), 1..8)) {
         check(&mutate(demo_prediction(), &edits))?;
     }
 
@@ -204,7 +149,7 @@ proptest! {
         let mut pred: serde_json::Value = serde_json::from_slice(&demo_prediction()).unwrap();
         for (pick, value) in picks {
             let mut fields = Vec::new();
-            leaves(&pred, String::new(), &mut fields);
+            json_leaves(&pred, String::new(), &mut fields);
             if fields.is_empty() {
                 break;
             }

@@ -1,0 +1,77 @@
+//! Helpers of the property tests that mutate user files (a dev-dependency only): random
+//! byte edits of a valid file, and the JSON leaves a test replaces one at a time.
+
+#![deny(missing_docs)]
+
+use proptest::prelude::*;
+
+/// One edit of a byte string: overwrite, insert, delete or truncate at a position taken
+/// modulo the current length.
+#[derive(Debug, Clone)]
+pub enum Edit {
+    /// Overwrite the byte at the position.
+    Set(usize, u8),
+    /// Insert a byte before the position.
+    Insert(usize, u8),
+    /// Delete the byte at the position.
+    Delete(usize),
+    /// Cut the bytes from the position on.
+    Truncate(usize),
+}
+
+/// JSON's punctuation, digits and whitespace: the bytes to favour when editing JSON.
+pub const JSON_BYTES: &[u8] = b"{}[],:\"0123456789.-eE \n";
+
+/// Edits with any byte.
+pub fn edit() -> impl Strategy<Value = Edit> {
+    edits_of(any::<u8>().boxed())
+}
+
+/// Edits whose bytes are drawn half the time from `favoured` (a format's own punctuation
+/// and digits reach past its tokenizer more often than random bytes).
+pub fn edit_favouring(favoured: &'static [u8]) -> impl Strategy<Value = Edit> {
+    edits_of(prop_oneof![any::<u8>(), proptest::sample::select(favoured.to_vec())].boxed())
+}
+
+fn edits_of(byte: BoxedStrategy<u8>) -> impl Strategy<Value = Edit> {
+    prop_oneof![
+        4 => (any::<usize>(), byte.clone()).prop_map(|(i, b)| Edit::Set(i, b)),
+        2 => (any::<usize>(), byte).prop_map(|(i, b)| Edit::Insert(i, b)),
+        2 => any::<usize>().prop_map(Edit::Delete),
+        1 => any::<usize>().prop_map(Edit::Truncate),
+    ]
+}
+
+/// `bytes` after `edits`, in order.
+pub fn mutate(mut bytes: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
+    for e in edits {
+        let len = bytes.len();
+        match *e {
+            Edit::Set(i, b) if len > 0 => bytes[i % len] = b,
+            Edit::Insert(i, b) => bytes.insert(i % (len + 1), b),
+            Edit::Delete(i) if len > 0 => {
+                bytes.remove(i % len);
+            }
+            Edit::Truncate(i) => bytes.truncate(i % (len + 1)),
+            _ => {}
+        }
+    }
+    bytes
+}
+
+/// Every leaf of a JSON value, as a JSON pointer below `at`, appended to `out`.
+pub fn json_leaves(value: &serde_json::Value, at: String, out: &mut Vec<String>) {
+    match value {
+        serde_json::Value::Object(map) => {
+            for (k, v) in map {
+                json_leaves(v, format!("{at}/{k}"), out);
+            }
+        }
+        serde_json::Value::Array(items) => {
+            for (i, v) in items.iter().enumerate() {
+                json_leaves(v, format!("{at}/{i}"), out);
+            }
+        }
+        _ => out.push(at),
+    }
+}
