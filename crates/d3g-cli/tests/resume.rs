@@ -131,6 +131,51 @@ fn resumed_run_matches_uninterrupted_run_bit_for_bit() {
     );
 }
 
+/// Two CPU workers with their own weights (`--devices cpu,cpu`, the stand-in for two GPUs)
+/// train exactly as the shared-weight replicas of the same two shares, and a run stopped on
+/// two devices resumes on one: the device count changes nothing in the run's files.
+#[test]
+fn two_device_run_equals_the_shared_weight_run_and_resumes_on_one_device() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let (shared, devices) = (tmp.path().join("shared"), tmp.path().join("devices"));
+    let common = [
+        "--preset",
+        "tiny",
+        "--steps",
+        "60",
+        "--phase1-steps",
+        "40",
+        "--eval-every",
+        "0",
+        "--checkpoint-every",
+        "20",
+        "--workers",
+        "2",
+    ];
+    let run = |dir: &Path, extra: &[&str]| {
+        let dir = dir.display().to_string();
+        let mut args: Vec<&str> = common.to_vec();
+        args.extend(["--out", dir.as_str()]);
+        args.extend(extra);
+        train(&cache, &args);
+    };
+    run(&shared, &[]);
+    run(&devices, &["--devices", "cpu,cpu", "--stop-after", "50"]);
+    train(
+        &cache,
+        &["--resume", devices.to_str().unwrap(), "--devices", "cpu"],
+    );
+    assert_identical(
+        &shared.join("model.safetensors"),
+        &devices.join("model.safetensors"),
+    );
+    assert_eq!(
+        std::fs::read(shared.join("report.json")).unwrap(),
+        std::fs::read(devices.join("report.json")).unwrap()
+    );
+}
+
 /// Ctrl-C (SIGINT) saves a checkpoint and exits cleanly; the run then resumes from it.
 #[cfg(unix)]
 #[test]

@@ -87,6 +87,23 @@ pub enum TrainError {
     /// A replica thread panicked (a bug; the message went to stderr).
     #[error("a training replica panicked")]
     ReplicaPanicked,
+    /// Another data-parallel worker stopped (its own error is reported by it), so this
+    /// one cannot finish the step.
+    #[error("another data-parallel worker stopped")]
+    WorkerStopped,
+    /// A data-parallel worker on a device failed.
+    #[error("worker {rank} ({device})")]
+    Worker {
+        /// The worker's rank.
+        rank: usize,
+        /// Its device, as given (`cpu`, `cuda:1`).
+        device: String,
+        /// What failed.
+        source: Box<TrainError>,
+    },
+    /// A collective operation (NCCL) failed.
+    #[error("all-reduce: {0}")]
+    Collective(String),
     /// A replica's thread pool could not be started.
     #[error("starting a replica thread pool")]
     ThreadPool(#[source] rayon::ThreadPoolBuildError),

@@ -4,6 +4,8 @@
 //! Each variable draws from its own stream, seeded by (run seed, parameter name), so the
 //! initial weights depend only on the seed and the architecture — two runs with the same
 //! seed start bit-identical, which the resume test relies on.
+//!
+//! [`build_model`] and [`adamw`] make a run's fresh model and optimizer on any device.
 
 use candle_core::{DType, Device, Shape, Tensor, Var};
 use candle_nn::init::{FanInOut, NormalOrUniform};
@@ -11,6 +13,13 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+use d3g_model::backbone::zero_extra_input_planes;
+use d3g_model::d3g::D3g;
+
+use crate::config::TrainConfig;
+use crate::error::Result;
+use crate::optim::{AdamW, AdamWConfig};
 
 /// FNV-1a of a name, mixed with the seed: the per-variable stream id.
 pub fn stream_seed(seed: u64, name: &str) -> u64 {
@@ -129,6 +138,32 @@ pub fn seeded_var_builder(varmap: &VarMap, seed: u64, device: &Device) -> VarBui
         }),
         DType::F32,
         device.clone(),
+    )
+}
+
+/// The model of `cfg` on `device` with its seeded initial weights; the depth planes of an
+/// RGB-D stem start at zero, so the model starts as its RGB twin.
+pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<(D3g, VarMap)> {
+    let varmap = VarMap::new();
+    let vb = seeded_var_builder(&varmap, cfg.seed, device);
+    let model = D3g::new(&cfg.model, vb)?;
+    if cfg.model.input_channels() > 3 {
+        let key = cfg.model.stem_weight_key();
+        let stem = varmap.data().lock().expect("VarMap lock poisoned")[&key].clone();
+        zero_extra_input_planes(&stem)?;
+    }
+    Ok((model, varmap))
+}
+
+/// The run's AdamW over the trainable variables of `varmap` (DETR's settings, the run's
+/// weight decay), without moments.
+pub fn adamw(cfg: &TrainConfig, varmap: &VarMap) -> AdamW {
+    AdamW::new(
+        varmap,
+        AdamWConfig {
+            weight_decay: cfg.weight_decay,
+            ..AdamWConfig::detr()
+        },
     )
 }
 

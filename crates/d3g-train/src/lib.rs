@@ -8,7 +8,11 @@
 //! - [`phases`] and [`schedule`]: which phase a step is in, and each parameter group's
 //!   learning rate (warmup + cosine per phase).
 //! - [`optim`]: AdamW as `torch.optim.AdamW`, with a state that a checkpoint holds.
-//! - [`replicas`]: data-parallel gradients of one step on several threads.
+//! - [`replicas`]: data-parallel gradients of one step on several threads over one set of
+//!   weights (the CPU).
+//! - [`data_parallel`]: one worker per device (`cuda:0,cuda:1,…`), each with its own
+//!   weights, kept equal by an all-reduce of the gradients ([`collective`]: in-process or
+//!   NCCL).
 //! - [`data`] (the seeded data stream and collation), [`init`] (seeded weights),
 //!   [`synth_cache`] (the default synthetic data), [`run_dir`] (the run folder and its
 //!   metrics log), [`checkpoint`] (resumable checkpoints), [`error`].
@@ -45,8 +49,10 @@
 #![deny(missing_docs)]
 
 pub mod checkpoint;
+pub mod collective;
 pub mod config;
 pub mod data;
+pub mod data_parallel;
 pub mod error;
 pub mod init;
 pub mod optim;

@@ -196,6 +196,11 @@ pub struct StepStats {
     pub updated: usize,
 }
 
+/// An optimizer state on the host (see [`AdamW::host_state`]): per parameter, the first
+/// and second moments and the step count.
+#[derive(Debug, Clone)]
+pub struct HostState(BTreeMap<String, (Tensor, Tensor, u64)>);
+
 /// AdamW over a fixed, name-sorted list of parameters.
 pub struct AdamW {
     cfg: AdamWConfig,
@@ -325,6 +330,42 @@ impl AdamW {
             .iter()
             .map(|(k, m)| (k.clone(), m.step))
             .collect()
+    }
+
+    /// The moments and step counts, copied to the host: what a data-parallel worker on
+    /// another device starts from.
+    pub fn host_state(&self) -> Result<HostState> {
+        let mut out = BTreeMap::new();
+        for (name, m) in &self.state {
+            let host = |t: &Tensor| t.to_device(&Device::Cpu);
+            out.insert(
+                name.clone(),
+                (host(&m.exp_avg)?, host(&m.exp_avg_sq)?, m.step),
+            );
+        }
+        Ok(HostState(out))
+    }
+
+    /// Replaces the state with `state` (from [`AdamW::host_state`] of an optimizer over
+    /// the same parameters), on the parameters' devices.
+    pub fn set_host_state(&mut self, state: &HostState) -> Result<()> {
+        let vars: HashMap<&str, &Var> = self.params.iter().map(|(n, v)| (n.as_str(), v)).collect();
+        let mut out = BTreeMap::new();
+        for (name, (exp_avg, exp_avg_sq, step)) in &state.0 {
+            let var = vars.get(name.as_str()).ok_or_else(|| {
+                TrainError::Batch(format!("optimizer state for unknown parameter {name}"))
+            })?;
+            out.insert(
+                name.clone(),
+                Moments {
+                    exp_avg: exp_avg.to_device(var.device())?,
+                    exp_avg_sq: exp_avg_sq.to_device(var.device())?,
+                    step: *step,
+                },
+            );
+        }
+        self.state = out;
+        Ok(())
     }
 
     /// Writes the moment tensors to `path` (safetensors, atomically): keys

@@ -15,7 +15,7 @@
 //! combined in a fixed order.
 
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Var};
+use candle_core::Var;
 use d3g_data::dataset::Sample;
 use d3g_loss::{LayerPrediction, SetCriterion};
 use d3g_model::batch_norm::without_running_stats;
@@ -25,17 +25,24 @@ use d3g_model::graph_head::blocked_by_logits;
 use crate::data::collate;
 use crate::error::{Result, TrainError};
 
-/// Loss and gradients of one optimizer step.
-pub struct StepGradients {
+/// The loss of one optimizer step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepLoss {
     /// Weighted total loss (share-size weighted mean).
     pub total: f32,
     /// Every unweighted loss term (share-size weighted mean).
     pub terms: Vec<(String, f32)>,
+}
+
+/// Loss and gradients of one optimizer step.
+pub struct StepGradients {
+    /// The loss.
+    pub loss: StepLoss,
     /// Averaged gradients of the parameters.
     pub grads: GradStore,
 }
 
-impl StepGradients {
+impl StepLoss {
     /// The value of the term `name`, if it was computed (as `LossOutput::term`).
     pub fn term(&self, name: &str) -> Option<f32> {
         self.terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v)
@@ -123,7 +130,7 @@ impl Replicas {
 }
 
 /// `samples` in `workers` contiguous shares of nearly equal size (none empty).
-fn split(samples: &[Sample], workers: usize) -> Vec<&[Sample]> {
+pub(crate) fn split(samples: &[Sample], workers: usize) -> Vec<&[Sample]> {
     let w = workers.min(samples.len()).max(1);
     let (base, extra) = (samples.len() / w, samples.len() % w);
     let mut out = Vec::with_capacity(w);
@@ -136,26 +143,44 @@ fn split(samples: &[Sample], workers: usize) -> Vec<&[Sample]> {
     out
 }
 
+/// Share-size weighted mean of the shares' total losses and loss terms (in share order),
+/// each given as `(total, terms)`.
+pub(crate) fn combine_losses(
+    shares: &[(f32, Vec<(String, f32)>)],
+    weights: &[f64],
+) -> (f32, Vec<(String, f32)>) {
+    let total = shares
+        .iter()
+        .zip(weights)
+        .map(|((t, _), &w)| f64::from(*t) * w)
+        .sum::<f64>() as f32;
+    let mut terms: Vec<(String, f32)> = Vec::new();
+    let Some((_, first)) = shares.first() else {
+        return (total, terms);
+    };
+    for (name, _) in first {
+        let mut v = 0f64;
+        for ((_, share_terms), &w) in shares.iter().zip(weights) {
+            // A term missing from a share (it has no objects of that kind) counts as 0.
+            let term = share_terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v);
+            v += f64::from(term.unwrap_or(0.0)) * w;
+        }
+        terms.push((name.clone(), v as f32));
+    }
+    (total, terms)
+}
+
 /// Share-size weighted mean of the replicas' losses, terms and gradients.
 fn combine(
     results: Vec<StepGradients>,
     weights: &[f64],
     params: &[(String, Var)],
 ) -> Result<StepGradients> {
-    let total = results
+    let losses: Vec<_> = results
         .iter()
-        .zip(weights)
-        .map(|(r, &w)| f64::from(r.total) * w)
-        .sum::<f64>() as f32;
-    let mut terms: Vec<(String, f32)> = Vec::new();
-    for (name, _) in &results[0].terms {
-        let mut v = 0f64;
-        for (r, &w) in results.iter().zip(weights) {
-            // A term missing from a share (it has no objects of that kind) counts as 0.
-            v += f64::from(r.term(name).unwrap_or(0.0)) * w;
-        }
-        terms.push((name.clone(), v as f32));
-    }
+        .map(|r| (r.loss.total, r.loss.terms.clone()))
+        .collect();
+    let (total, terms) = combine_losses(&losses, weights);
     let mut grads = GradStore::default();
     for (_, var) in params {
         let mut sum = None;
@@ -173,21 +198,20 @@ fn combine(
         }
     }
     Ok(StepGradients {
-        total,
-        terms,
+        loss: StepLoss { total, terms },
         grads,
     })
 }
 
-/// Forward, loss and backward of one share on the current thread.
-fn share_gradients(
+/// Forward, loss and backward of one share on the current thread, on the model's device.
+pub(crate) fn share_gradients(
     model: &D3g,
     criterion: &SetCriterion,
     samples: &[Sample],
     size: usize,
     with_graph: bool,
 ) -> Result<StepGradients> {
-    let batch = collate(samples, size, &Device::Cpu)?;
+    let batch = collate(samples, size, model.device())?;
     let out = model.forward(&batch.images, with_graph, true)?;
     let detr = &out.detr;
     let graphs = match &out.graph_logits {
@@ -231,8 +255,10 @@ fn share_gradients(
     }
     let grads = loss.total.backward()?;
     Ok(StepGradients {
-        total,
-        terms: loss.terms,
+        loss: StepLoss {
+            total,
+            terms: loss.terms,
+        },
         grads,
     })
 }
@@ -243,6 +269,7 @@ mod tests {
     use crate::config::TrainConfig;
     use crate::init::seeded_var_builder;
     use crate::phases::criterion;
+    use candle_core::Device;
     use candle_nn::VarMap;
     use d3g_data::level::Level;
 
@@ -301,8 +328,8 @@ mod tests {
         let second = share_gradients(&model, &crit, &samples[2..], size, true)?;
         let (w0, w1) = (2.0 / 3.0, 1.0 / 3.0);
 
-        let want = f64::from(first.total) * w0 + f64::from(second.total) * w1;
-        assert!((f64::from(both.total) - want).abs() < 1e-4 * want.abs().max(1.0));
+        let want = f64::from(first.loss.total) * w0 + f64::from(second.loss.total) * w1;
+        assert!((f64::from(both.loss.total) - want).abs() < 1e-4 * want.abs().max(1.0));
         let mut compared = 0;
         for (name, var) in &params {
             let (Some(a), Some(b)) = (

@@ -15,7 +15,6 @@ use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
 use d3g_metrics::{EvalConfig, Protocol, Report};
-use d3g_model::backbone::zero_extra_input_planes;
 use d3g_model::d3g::D3g;
 use d3g_model::weights::{load_into, LoadOptions};
 use serde::{Deserialize, Serialize};
@@ -30,10 +29,11 @@ use d3g_infer::{Progress, Silent};
 use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::data::{aug_seed, DataOrder};
+use crate::data_parallel::DataParallel;
 use crate::error::{Result, TrainError};
-use crate::optim::{AdamW, AdamWConfig};
+use crate::optim::{AdamW, StepStats};
 use crate::phases::{criterion, lr_of, phase_of};
-use crate::replicas::Replicas;
+use crate::replicas::{Replicas, StepLoss};
 use crate::run_dir::{headline, MetricsLog, RunDir};
 use crate::{init, synth_cache};
 
@@ -54,6 +54,17 @@ pub struct TrainOptions {
     /// When training completes, also write the final weights in f16 here (with a card):
     /// the small demo checkpoint of `fixtures/demo/`.
     pub export_demo: Option<PathBuf>,
+    /// Where the steps run: empty or `[cpu]` is the CPU with the configuration's
+    /// shared-weight [`Replicas`]; anything else is one [`DataParallel`] worker per device
+    /// (the first validates and checkpoints). The run's results do not depend on it.
+    pub devices: Vec<Device>,
+}
+
+impl TrainOptions {
+    /// The device that holds the run's model (validation, checkpoints).
+    pub fn primary_device(&self) -> &Device {
+        self.devices.first().unwrap_or(&Device::Cpu)
+    }
 }
 
 impl Default for TrainOptions {
@@ -66,6 +77,7 @@ impl Default for TrainOptions {
             progress: Arc::new(Silent),
             cancel: Arc::default(),
             export_demo: None,
+            devices: Vec::new(),
         }
     }
 }
@@ -118,6 +130,14 @@ pub struct TrainOutcome {
     pub report: Option<Report>,
 }
 
+/// Where a run's steps are computed.
+enum Engine {
+    /// Threads over the one model's weights (the CPU).
+    Threads(Replicas),
+    /// One worker per device, each with its own weights.
+    Devices(DataParallel),
+}
+
 struct Session {
     cfg: TrainConfig,
     run: RunDir,
@@ -160,7 +180,7 @@ pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutco
     let progress = opts.progress.as_ref();
     let mut session = match &opts.resume {
         Some(dir) => {
-            let session = Session::resume(dir, progress)?;
+            let session = Session::resume(dir, opts.primary_device(), progress)?;
             // A killed run can leave unfinished writes and more than `keep` checkpoints.
             checkpoint::tidy(&session.run.checkpoints(), session.cfg.keep_checkpoints)?;
             session
@@ -168,7 +188,7 @@ pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutco
         None => {
             let cfg = cfg
                 .ok_or_else(|| TrainError::Config("a new run needs a configuration".to_string()))?;
-            Session::start(cfg, opts.out.clone(), progress)?
+            Session::start(cfg, opts.out.clone(), opts.primary_device(), progress)?
         }
     };
     session.run_loop(opts)
@@ -181,25 +201,18 @@ fn load_manifest(cfg: &TrainConfig, progress: &dyn Progress) -> Result<Manifest>
     }
 }
 
-fn build_model(cfg: &TrainConfig) -> Result<(D3g, VarMap)> {
-    let varmap = VarMap::new();
-    let vb = init::seeded_var_builder(&varmap, cfg.seed, &Device::Cpu);
-    let model = D3g::new(&cfg.model, vb)?;
-    if cfg.model.input_channels() > 3 {
-        let key = cfg.model.stem_weight_key();
-        let stem = varmap.data().lock().expect("VarMap lock poisoned")[&key].clone();
-        zero_extra_input_planes(&stem)?;
-    }
-    Ok((model, varmap))
-}
-
 impl Session {
-    fn start(cfg: TrainConfig, out: Option<PathBuf>, progress: &dyn Progress) -> Result<Self> {
+    fn start(
+        cfg: TrainConfig,
+        out: Option<PathBuf>,
+        device: &Device,
+        progress: &dyn Progress,
+    ) -> Result<Self> {
         cfg.validate()?;
         let manifest = load_manifest(&cfg, progress)?;
         let run = RunDir::create(out)?;
         write_json_atomic(&run.config_path(), &cfg)?;
-        Self::fresh(cfg, run, manifest, progress)
+        Self::fresh(cfg, run, manifest, device, progress)
     }
 
     /// Step 0 of the run of `cfg` in `run`: weights from the seed (or `init_weights`), no
@@ -208,19 +221,14 @@ impl Session {
         cfg: TrainConfig,
         run: RunDir,
         manifest: Manifest,
+        device: &Device,
         progress: &dyn Progress,
     ) -> Result<Self> {
-        let (model, varmap) = build_model(&cfg)?;
+        let (model, varmap) = init::build_model(&cfg, device)?;
         if let Some(path) = &cfg.init_weights {
             load_initial_weights(&varmap, path, progress)?;
         }
-        let optim = AdamW::new(
-            &varmap,
-            AdamWConfig {
-                weight_decay: cfg.weight_decay,
-                ..AdamWConfig::detr()
-            },
-        );
+        let optim = init::adamw(&cfg, &varmap);
         let train_len = manifest.split(Split::Train).count();
         if train_len == 0 {
             return Err(TrainError::run(
@@ -247,7 +255,7 @@ impl Session {
         })
     }
 
-    fn resume(dir: &Path, progress: &dyn Progress) -> Result<Self> {
+    fn resume(dir: &Path, device: &Device, progress: &dyn Progress) -> Result<Self> {
         let run = RunDir::open(dir)?;
         let cfg: TrainConfig = read_json(&run.config_path())?;
         cfg.validate()
@@ -263,17 +271,11 @@ impl Session {
         let Some((ckpt, state)) = latest else {
             // Stopped before its first checkpoint: everything of step 0 derives from
             // config.json, so the run starts over in its folder.
-            return Self::fresh(cfg, run, manifest, progress);
+            return Self::fresh(cfg, run, manifest, device, progress);
         };
-        let (model, varmap) = build_model(&cfg)?;
+        let (model, varmap) = init::build_model(&cfg, device)?;
         load_model_into(&varmap, &ckpt.join("model.safetensors"))?;
-        let mut optim = AdamW::new(
-            &varmap,
-            AdamWConfig {
-                weight_decay: cfg.weight_decay,
-                ..AdamWConfig::detr()
-            },
-        );
+        let mut optim = init::adamw(&cfg, &varmap);
         optim.load_state(&ckpt.join("optim.safetensors"), &state.optim_steps)?;
         if state.data.perm.len() != manifest.split(Split::Train).count() {
             return Err(TrainError::run(
@@ -392,7 +394,16 @@ impl Session {
         let mut log = MetricsLog::open(&self.run.metrics_path())?;
         progress.start("train", self.cfg.steps, self.state.step);
         let criteria = [criterion(&self.cfg, 1)?, criterion(&self.cfg, 2)?];
-        let replicas = Replicas::new(self.cfg.workers)?;
+        let mut engine = match opts.devices.as_slice() {
+            [] => Engine::Threads(Replicas::new(self.cfg.workers)?),
+            [d] if d.is_cpu() => Engine::Threads(Replicas::new(self.cfg.workers)?),
+            devices => Engine::Devices(DataParallel::new(
+                &self.cfg,
+                devices,
+                &self.varmap,
+                &self.optim,
+            )?),
+        };
         let started = Instant::now();
         let elapsed_before = self.state.elapsed_s;
         let mut window = (Instant::now(), self.state.step);
@@ -402,29 +413,24 @@ impl Session {
             self.state.phase = phase;
             let t0 = Instant::now();
             let samples = self.load_batch(&train)?;
-            let step_grads = replicas
-                .gradients(
-                    &self.model,
+            let (loss, stats) = self
+                .train_step(
+                    &mut engine,
                     &criteria[phase as usize - 1],
                     &samples,
-                    size,
-                    phase == 2,
-                    self.optim.params(),
+                    step,
+                    phase,
                 )
                 .map_err(|e| TrainError::Step {
                     step: step + 1,
                     source: Box::new(e),
                 })?;
-            let total = step_grads.total;
+            let total = loss.total;
             let cfg = &self.cfg;
-            let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
-            let stats = self
-                .optim
-                .step(&step_grads.grads, |name| lr_of(cfg, step, name), clip)?;
             self.state.step += 1;
             let dt = t0.elapsed().as_secs_f64();
             let mut terms = serde_json::Map::new();
-            for (name, value) in &step_grads.terms {
+            for (name, value) in &loss.terms {
                 terms.insert(name.clone(), serde_json::json!(value));
             }
             log.write(&serde_json::json!({
@@ -435,10 +441,10 @@ impl Session {
             }))?;
             progress.update(self.state.step);
             if window.0.elapsed().as_secs_f64() > 2.0 || self.state.step == self.cfg.steps {
-                let ce = step_grads.term("loss_ce").unwrap_or(f32::NAN);
-                let l1 = step_grads.term("loss_bbox").unwrap_or(f32::NAN);
-                let gi = step_grads.term("loss_giou").unwrap_or(f32::NAN);
-                let gr = step_grads.term("loss_graph").unwrap_or(0.0);
+                let ce = loss.term("loss_ce").unwrap_or(f32::NAN);
+                let l1 = loss.term("loss_bbox").unwrap_or(f32::NAN);
+                let gi = loss.term("loss_giou").unwrap_or(f32::NAN);
+                let gr = loss.term("loss_graph").unwrap_or(0.0);
                 progress.status(&format!(
                     "p{phase} loss {total:.3} ce {ce:.3} l1 {l1:.3} giou {gi:.3} graph {gr:.3}"
                 ));
@@ -487,6 +493,44 @@ impl Session {
             interrupted: false,
             report: Some(report),
         })
+    }
+
+    /// One optimizer step on `samples`.
+    fn train_step(
+        &mut self,
+        engine: &mut Engine,
+        criterion: &d3g_loss::SetCriterion,
+        samples: &[Sample],
+        step: u64,
+        phase: u8,
+    ) -> Result<(StepLoss, StepStats)> {
+        match engine {
+            Engine::Threads(replicas) => {
+                let size = self.cfg.model.detr.image_size;
+                let g = replicas.gradients(
+                    &self.model,
+                    criterion,
+                    samples,
+                    size,
+                    phase == 2,
+                    self.optim.params(),
+                )?;
+                let cfg = &self.cfg;
+                let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
+                let stats = self
+                    .optim
+                    .step(&g.grads, |name| lr_of(cfg, step, name), clip)?;
+                Ok((g.loss, stats))
+            }
+            Engine::Devices(dp) => dp.step(
+                &self.model,
+                &mut self.optim,
+                criterion,
+                samples,
+                step,
+                phase,
+            ),
+        }
     }
 
     /// Final model, test evaluation, `report.json` and `predictions.jsonl`.
@@ -542,7 +586,7 @@ mod tests {
     fn a_fresh_rgbd_model_starts_with_zero_depth_weights() {
         for (preset, depth_is_zero) in [("tiny_rgbd", true), ("tiny", false)] {
             let cfg = TrainConfig::preset(preset).unwrap();
-            let (_, varmap) = build_model(&cfg).unwrap();
+            let (_, varmap) = init::build_model(&cfg, &Device::Cpu).unwrap();
             let key = cfg.model.stem_weight_key();
             let stem = varmap.data().lock().unwrap()[&key].as_tensor().clone();
             let planes = stem.dim(1).unwrap();

@@ -60,9 +60,16 @@ pub struct Args {
     /// elementwise ops stay at 1).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Data-parallel replicas per step (the batch is split among them; default 2).
+    /// Data-parallel shares per step (the batch is split among them; default 2, and at
+    /// least one per device of --devices).
     #[arg(long)]
     pub workers: Option<usize>,
+    /// Where to train: `cpu` (default), `cuda:N`, or a comma-separated list, one
+    /// data-parallel worker per device with its own weights, all-reducing the gradients
+    /// (NCCL between GPUs). `cpu,cpu` runs the multi-device path on the CPU. The device
+    /// count does not change the results; the shares (--workers) define them.
+    #[arg(long, alias = "device", value_delimiter = ',', value_parser = super::device)]
+    pub devices: Vec<super::DeviceArg>,
     /// Start from these weights instead of a fresh initialisation: a d3g checkpoint or a
     /// converted COCO DETR (safetensors; `graph_embed.*` may be absent and stays fresh,
     /// `class_embed.*` is re-initialised when the class count differs).
@@ -117,8 +124,9 @@ impl Args {
         if self.threads.is_some() {
             cfg.threads = self.threads;
         }
-        if let Some(v) = self.workers {
-            cfg.workers = v;
+        match self.workers {
+            Some(v) => cfg.workers = v,
+            None => cfg.workers = cfg.workers.max(self.devices.len()),
         }
         if let Some(v) = &self.init_weights {
             cfg.init_weights = Some(v.clone());
@@ -180,6 +188,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         progress: Arc::new(Terminal::stderr()),
         cancel,
         export_demo: args.export_demo.clone(),
+        devices: args
+            .devices
+            .iter()
+            .map(|d| d.open())
+            .collect::<anyhow::Result<_>>()?,
     };
     let outcome = train::train(cfg, &opts)?;
     write_curves(&outcome.run_dir);
