@@ -3,6 +3,7 @@
 #
 #   scripts/build-cuda.sh            # release binary + CUDA test binaries → dist/cuda/
 #   D3G_CUDA_BUNDLE_LIBS=1 scripts/build-cuda.sh   # also copy the CUDA runtime libraries
+#   D3G_CUDA_FEATURES=nccl scripts/build-cuda.sh   # with NCCL for multi-GPU training
 #
 # What it does:
 #   1. A venv (.venv-cuda) with the CUDA 13.0 toolkit pieces from PyPI: nvcc, crt, nvvm
@@ -58,8 +59,11 @@ export LIBRARY_PATH=$stubs${LIBRARY_PATH:+:$LIBRARY_PATH}
 nvcc --version | tail -2
 
 cd "$root"
-cargo build --release -p d3g-cli --features cuda
-tests=$(cargo test --release --workspace --features d3g-cli/cuda --no-run --message-format=json |
+# D3G_CUDA_FEATURES=nccl adds NCCL's all-reduce for `d3g train --devices cuda:0,cuda:1,…`.
+features=${D3G_CUDA_FEATURES:-cuda}
+cargo build --release -p d3g-cli --features "$features"
+tests=$(cargo test --release --workspace --features "$(sed 's/[^,]*/d3g-cli\/&/g' <<<"$features")" \
+    --no-run --message-format=json |
     "$venv/bin/python" -c '
 import json, os, sys
 for line in sys.stdin:

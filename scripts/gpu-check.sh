@@ -12,6 +12,8 @@
 #      (forward + backward) at batch 8,
 #   3. with python3 + torch: the same-shape PyTorch DETR-R50 (ResNet-50 + 6+6 transformer,
 #      100 queries, no graph head) for comparison,
+#   4. the multi-device training checks (one GPU against the CPU, two GPUs against one, the
+#      NCCL all-reduce) and a 300-step tiny training run on cuda:0 that must lower its loss,
 # then prints a table. Usage: ./gpu-check.sh  (CUDA_VISIBLE_DEVICES picks the GPU).
 set -uo pipefail
 
@@ -34,6 +36,15 @@ if [ -n "$gpu_test" ]; then
     [ "${PIPESTATUS[0]}" = 0 ] || status=1
 else
     echo "tests/d3g-model-gpu missing" && status=1
+fi
+train_test=$(ls "$here"/tests/d3g-train-d3g_train 2>/dev/null)
+if [ -n "$train_test" ]; then
+    echo "== multi-device training: one GPU vs the CPU, two GPUs vs one, NCCL ($train_test)"
+    timeout 120 "$train_test" --ignored --nocapture --test-threads 1 data_parallel::tests::gpu 2>&1 |
+        tee "$log/train.txt"
+    [ "${PIPESTATUS[0]}" = 0 ] || status=1
+else
+    echo "tests/d3g-train-d3g_train missing" && status=1
 fi
 echo "== d3g --device cuda:0 (argument check)"
 "$here/bin/d3g" predict --device cuda:0 --checkpoint /nonexistent x.png 2>&1 | tail -1
@@ -77,6 +88,23 @@ print(f"TIMING torch_detr_r50_train_step_B8_512 {timed(step, 5):.1f}")
 EOF
 else
     echo "== no python3 with torch + torchvision + CUDA: PyTorch comparison skipped"
+fi
+
+echo "== a short training run on cuda:0 (tiny preset, synthetic data)"
+D3G_CACHE=$log/cache timeout 240 "$here/bin/d3g" train --devices cuda:0 --preset tiny \
+    --steps 300 --eval-every 0 --out "$log/run" >"$log/run.log" 2>&1 || status=1
+if [ -f "$log/run/metrics.jsonl" ] && command -v python3 >/dev/null; then
+    python3 - "$log/run/metrics.jsonl" <<'EOF' | tee "$log/train-run.txt"
+import json, sys
+steps = [r for r in map(json.loads, open(sys.argv[1])) if r.get("kind") == "step"]
+first = sum(r["loss"] for r in steps[:30]) / 30
+last = sum(r["loss"] for r in steps[-30:]) / 30
+print(f"CHECK tiny training on cuda:0: mean loss of the first 30 steps {first:.3f}, last 30 {last:.3f}:",
+      "lowered" if last < first else "NOT LOWERED")
+print(f"TIMING tiny_train_step_cuda {1000 * steps[-1]['elapsed_s'] / len(steps):.1f}")
+EOF
+else
+    echo "training run failed: see $log/run.log" && tail -5 "$log/run.log" && status=1
 fi
 
 echo

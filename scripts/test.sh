@@ -11,17 +11,18 @@ if ! .venv/bin/python -c "import pycocotools" >/dev/null 2>&1; then
 fi
 export D3G_PYTHON="$PWD/.venv/bin/python"
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-2}" CANDLE_NUM_THREADS="${CANDLE_NUM_THREADS:-1}"
-cargo test --release --workspace "$@"
+# The Python bindings are tested by pytest below, not by cargo (their build needs maturin's
+# settings; leaving them out also keeps PyO3's features out of the other crates' build).
+cargo test --release --workspace --exclude d3g-metrics-py "$@"
 
 # Python bindings. The wheel is rebuilt and reinstalled only when its sources changed.
 if [ ! -x .venv/bin/maturin ] || ! .venv/bin/python -c "import pytest, numpy" >/dev/null 2>&1; then
     .venv/bin/pip install --quiet --disable-pip-version-check "maturin==1.16.0" "pytest==9.2.0" "numpy<3"
 fi
-# `cargo test` above builds target/release/d3g for the CLI tests; a run narrowed by
-# arguments may not have (a separate build always would, with other features, for minutes).
-if [ $# -gt 0 ] || [ ! -x target/release/d3g ]; then
-    cargo build --release --quiet -p d3g-cli --bin d3g
-fi
+# The pytest suite compares with target/release/d3g. `cargo test` above built it, unless
+# narrowed by arguments; this is then a no-op (d3g-cli enables the features the test build
+# does, so both builds share every dependency).
+cargo build --release --quiet -p d3g-cli --bin d3g
 wheels=target/wheels/d3g-metrics
 sources=$(find Cargo.toml Cargo.lock crates/d3g-metrics/Cargo.toml crates/d3g-metrics/src \
     crates/d3g-metrics-py/Cargo.toml crates/d3g-metrics-py/pyproject.toml \

@@ -21,6 +21,7 @@
 #![deny(missing_docs)]
 
 mod convert;
+mod parse_hooks;
 
 use std::collections::HashMap;
 use std::io::ErrorKind;
@@ -337,6 +338,8 @@ impl Evaluator {
 mod d3g_metrics_py {
     #[pymodule_export]
     use super::{evaluate, evaluate_jsonl, Evaluator};
+    #[pymodule_export]
+    use crate::parse_hooks::{_parse_json, _parse_object};
 
     /// Adds `__version__`, the crate version.
     #[pymodule_init]

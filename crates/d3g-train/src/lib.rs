@@ -12,8 +12,9 @@
 //!   weights (the CPU).
 //! - [`data_parallel`]: one worker per device (`cuda:0,cuda:1,…`), each with its own
 //!   weights, kept equal by an all-reduce of the gradients ([`collective`]: in-process or
-//!   NCCL).
-//! - [`data`] (the seeded data stream and collation), [`init`] (seeded weights),
+//!   NCCL); [`engine`] picks one of the two for a run.
+//! - [`data`] (the seeded data stream and collation), [`prefetch`] (the next batch loaded
+//!   while a step computes), [`init`] (seeded weights),
 //!   [`synth_cache`] (the default synthetic data), [`run_dir`] (the run folder and its
 //!   metrics log), [`checkpoint`] (resumable checkpoints), [`error`].
 //!
@@ -53,10 +54,12 @@ pub mod collective;
 pub mod config;
 pub mod data;
 pub mod data_parallel;
+pub mod engine;
 pub mod error;
 pub mod init;
 pub mod optim;
 pub mod phases;
+pub mod prefetch;
 pub mod replicas;
 pub mod run_dir;
 pub mod schedule;

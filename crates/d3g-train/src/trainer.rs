@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use candle_core::Device;
 use candle_nn::VarMap;
-use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
+use d3g_data::dataset::{Dataset, LoaderConfig};
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
 use d3g_metrics::{EvalConfig, Protocol, Report};
@@ -28,12 +28,12 @@ use d3g_infer::{Progress, Silent};
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
-use crate::data::{aug_seed, DataOrder};
-use crate::data_parallel::DataParallel;
+use crate::data::DataOrder;
+use crate::engine::Engine;
 use crate::error::{Result, TrainError};
-use crate::optim::{AdamW, StepStats};
+use crate::optim::AdamW;
 use crate::phases::{criterion, lr_of, phase_of};
-use crate::replicas::{Replicas, StepLoss};
+use crate::prefetch::Prefetcher;
 use crate::run_dir::{headline, MetricsLog, RunDir};
 use crate::{init, synth_cache};
 
@@ -54,9 +54,9 @@ pub struct TrainOptions {
     /// When training completes, also write the final weights in f16 here (with a card):
     /// the small demo checkpoint of `fixtures/demo/`.
     pub export_demo: Option<PathBuf>,
-    /// Where the steps run: empty or `[cpu]` is the CPU with the configuration's
-    /// shared-weight [`Replicas`]; anything else is one [`DataParallel`] worker per device
-    /// (the first validates and checkpoints). The run's results do not depend on it.
+    /// Where the steps run (see [`Engine`]): empty or `[cpu]` is the CPU with the
+    /// shared-weight replicas; anything else is one worker per device (the first validates
+    /// and checkpoints). The run's results do not depend on it.
     pub devices: Vec<Device>,
 }
 
@@ -128,14 +128,6 @@ pub struct TrainOutcome {
     pub interrupted: bool,
     /// The final test report (when training completed).
     pub report: Option<Report>,
-}
-
-/// Where a run's steps are computed.
-enum Engine {
-    /// Threads over the one model's weights (the CPU).
-    Threads(Replicas),
-    /// One worker per device, each with its own weights.
-    Devices(DataParallel),
 }
 
 struct Session {
@@ -369,19 +361,10 @@ impl Session {
         Ok(())
     }
 
-    fn load_batch(&mut self, train: &Dataset) -> Result<Vec<Sample>> {
-        let indices = self.state.data.next_batch(self.cfg.batch_size);
-        indices
-            .iter()
-            .enumerate()
-            .map(|(slot, &i)| Ok(train.get(i, aug_seed(self.cfg.seed, self.state.step, slot))?))
-            .collect()
-    }
-
     fn run_loop(&mut self, opts: &TrainOptions) -> Result<TrainOutcome> {
         let progress = opts.progress.as_ref();
         let size = self.cfg.model.detr.image_size;
-        let train = Dataset::new(
+        let train = Arc::new(Dataset::new(
             &self.manifest,
             Split::Train,
             LoaderConfig {
@@ -390,20 +373,12 @@ impl Session {
                 cache: true,
                 depth: self.cfg.model.input_channels() == 4,
             },
-        )?;
+        )?);
         let mut log = MetricsLog::open(&self.run.metrics_path())?;
         progress.start("train", self.cfg.steps, self.state.step);
         let criteria = [criterion(&self.cfg, 1)?, criterion(&self.cfg, 2)?];
-        let mut engine = match opts.devices.as_slice() {
-            [] => Engine::Threads(Replicas::new(self.cfg.workers)?),
-            [d] if d.is_cpu() => Engine::Threads(Replicas::new(self.cfg.workers)?),
-            devices => Engine::Devices(DataParallel::new(
-                &self.cfg,
-                devices,
-                &self.varmap,
-                &self.optim,
-            )?),
-        };
+        let mut prefetch = Prefetcher::new(train, self.cfg.seed)?;
+        let mut engine = Engine::new(&self.cfg, &opts.devices, &self.varmap, &self.optim)?;
         let started = Instant::now();
         let elapsed_before = self.state.elapsed_s;
         let mut window = (Instant::now(), self.state.step);
@@ -412,11 +387,20 @@ impl Session {
             let phase = phase_of(&self.cfg, step);
             self.state.phase = phase;
             let t0 = Instant::now();
-            let samples = self.load_batch(&train)?;
-            let (loss, stats) = self
-                .train_step(
-                    &mut engine,
-                    &criteria[phase as usize - 1],
+            let indices = self.state.data.next_batch(self.cfg.batch_size);
+            let samples = prefetch.get(&indices, step)?;
+            if step + 1 < self.cfg.steps {
+                // The stream is pure: a copy of it gives the next step's indices.
+                let mut ahead = self.state.data.clone();
+                prefetch.request(ahead.next_batch(self.cfg.batch_size), step + 1);
+            }
+            let criterion = &criteria[phase as usize - 1];
+            let (loss, stats) = engine
+                .step(
+                    &self.cfg,
+                    &self.model,
+                    &mut self.optim,
+                    criterion,
                     &samples,
                     step,
                     phase,
@@ -493,44 +477,6 @@ impl Session {
             interrupted: false,
             report: Some(report),
         })
-    }
-
-    /// One optimizer step on `samples`.
-    fn train_step(
-        &mut self,
-        engine: &mut Engine,
-        criterion: &d3g_loss::SetCriterion,
-        samples: &[Sample],
-        step: u64,
-        phase: u8,
-    ) -> Result<(StepLoss, StepStats)> {
-        match engine {
-            Engine::Threads(replicas) => {
-                let size = self.cfg.model.detr.image_size;
-                let g = replicas.gradients(
-                    &self.model,
-                    criterion,
-                    samples,
-                    size,
-                    phase == 2,
-                    self.optim.params(),
-                )?;
-                let cfg = &self.cfg;
-                let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
-                let stats = self
-                    .optim
-                    .step(&g.grads, |name| lr_of(cfg, step, name), clip)?;
-                Ok((g.loss, stats))
-            }
-            Engine::Devices(dp) => dp.step(
-                &self.model,
-                &mut self.optim,
-                criterion,
-                samples,
-                step,
-                phase,
-            ),
-        }
     }
 
     /// Final model, test evaluation, `report.json` and `predictions.jsonl`.

@@ -3,9 +3,23 @@
 //! seed (ChaCha8).
 #![allow(dead_code)]
 
+use std::path::PathBuf;
+
+use d3g_metrics::coco_format::{ANNOTATIONS_FILE, RELATIONS_FILE, RESULTS_FILE};
 use d3g_metrics::{GroundTruth, ImageRecord, Prediction};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+/// The workspace root.
+pub fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// fixtures/metrics/coco: annotations.json, results.json, relations.json.
+pub fn coco_fixture() -> [PathBuf; 3] {
+    let dir = workspace().join("fixtures/metrics/coco");
+    [ANNOTATIONS_FILE, RESULTS_FILE, RELATIONS_FILE].map(|name| dir.join(name))
+}
 
 /// A seeded generator.
 pub fn rng(seed: u64) -> ChaCha8Rng {
