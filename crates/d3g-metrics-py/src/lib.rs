@@ -23,7 +23,6 @@
 mod convert;
 mod parse_hooks;
 
-use std::collections::HashMap;
 use std::io::ErrorKind;
 use std::path::PathBuf;
 
@@ -82,18 +81,15 @@ fn report_json(report: &Report) -> PyResult<String> {
     serde_json::to_string(report).map_err(|e| PyValueError::new_err(e.to_string()))
 }
 
-/// The Rust evaluator plus what the JSONL reader adds: a repeated `image_id` is refused.
+/// The Rust evaluator, with parser errors located at the record they come from.
 struct Scorer {
     evaluator: RustEvaluator,
-    /// Record number of each `image_id` added.
-    first: HashMap<String, usize>,
 }
 
 impl Scorer {
     fn new(cfg: EvalConfig) -> Self {
         Self {
             evaluator: RustEvaluator::new(cfg),
-            first: HashMap::new(),
         }
     }
 
@@ -112,25 +108,11 @@ impl Scorer {
         })
     }
 
-    /// Checks and scores one record; a refused record leaves the evaluator as it was.
+    /// Checks and scores one record; a refused record (invalid, or an `image_id` given
+    /// before) leaves the evaluator as it was.
     fn add(&mut self, py: Python<'_>, record: &ImageRecord) -> PyResult<()> {
-        if let Some(&first) = self.first.get(&record.image_id) {
-            // The JSONL reader reports an invalid record as invalid before it checks the id;
-            // `add` refuses an invalid record without scoring it.
-            if record.validate().is_err() {
-                return self.evaluator.add(record).map_err(py_err);
-            }
-            return Err(py_err(MetricsError::DuplicateImage {
-                location: self.location(),
-                image_id: record.image_id.clone(),
-                first: format!("record {first}"),
-            }));
-        }
-        let number = self.evaluator.len() + 1;
         let evaluator = &mut self.evaluator;
-        py.detach(|| evaluator.add(record)).map_err(py_err)?;
-        self.first.insert(record.image_id.clone(), number);
-        Ok(())
+        py.detach(|| evaluator.add(record)).map_err(py_err)
     }
 
     /// The report as JSON text.

@@ -109,6 +109,8 @@ pub struct Evaluator {
     subset_index: HashMap<String, usize>,
     /// `buckets[0]`: records without subset; `buckets[i + 1]`: `subsets[i]`.
     buckets: Vec<Bucket>,
+    /// Where each `image_id` added so far was given (`record 3`, `preds.jsonl line 7`).
+    first_seen: HashMap<String, String>,
 }
 
 impl Evaluator {
@@ -130,6 +132,7 @@ impl Evaluator {
             subsets: Vec::new(),
             subset_index: HashMap::new(),
             buckets: vec![Bucket::default()],
+            first_seen: HashMap::new(),
         }
     }
 
@@ -149,7 +152,8 @@ impl Evaluator {
     }
 
     /// Validates and scores one image. Errors name the record (`record <n>`, counting from
-    /// 1) and the field.
+    /// 1) and the field; an `image_id` added before is refused
+    /// ([`MetricsError::DuplicateImage`]). A refused record changes nothing.
     pub fn add(&mut self, record: &ImageRecord) -> Result<(), MetricsError> {
         let n = self.images as usize + 1;
         self.add_at(record, &|| format!("record {n}"))
@@ -168,6 +172,15 @@ impl Evaluator {
             field: e.field,
             problem: e.problem,
         })?;
+        // Scoring one image twice would count its objects and relations twice.
+        if let Some(first) = self.first_seen.get(&record.image_id) {
+            return Err(MetricsError::DuplicateImage {
+                location: location(),
+                image_id: record.image_id.clone(),
+                first: first.clone(),
+            });
+        }
+        self.first_seen.insert(record.image_id.clone(), location());
         let bucket = match &record.subset {
             None => 0,
             Some(name) => match self.subset_index.get(name) {

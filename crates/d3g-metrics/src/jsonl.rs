@@ -3,7 +3,6 @@
 //! second line with an `image_id` already seen is an error naming both lines (only the ids
 //! and their line numbers are kept).
 
-use std::collections::HashMap;
 use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -36,7 +35,6 @@ pub fn evaluate_reader(
     let mut evaluator = Evaluator::new(cfg.clone());
     let mut buf = Vec::new();
     let mut line_no = 0usize;
-    let mut first_line: HashMap<String, usize> = HashMap::new();
     loop {
         buf.clear();
         let n = reader
@@ -62,14 +60,6 @@ pub fn evaluate_reader(
             message: json_message(&e),
         })?;
         evaluator.add_at(&record, &location)?;
-        if let Some(&first) = first_line.get(&record.image_id) {
-            return Err(MetricsError::DuplicateImage {
-                location: location(),
-                image_id: record.image_id,
-                first: format!("{} line {first}", path.display()),
-            });
-        }
-        first_line.insert(record.image_id, line_no);
     }
     if evaluator.is_empty() {
         return Err(MetricsError::EmptyFile {

@@ -1,7 +1,8 @@
 //! One image, one line: a repeated `image_id` in a JSONL file is an error naming the id and
-//! both line numbers.
+//! both line numbers; `Evaluator::add` refuses it too, naming both records, and scores on as
+//! if it had not been given.
 
-use d3g_metrics::{evaluate_jsonl, EvalConfig, MetricsError, Protocol};
+use d3g_metrics::{evaluate_jsonl, EvalConfig, Evaluator, ImageRecord, MetricsError, Protocol};
 
 const GOOD: &str = r#"{"image_id":"a","gt":{"boxes":[[0,0,10,10],[20,0,30,10]],"labels":[1,2],"graph":[[0,1],[0,0]]},"pred":{"boxes":[[0,0,10,10]],"labels":[1],"scores":[0.9],"graph":[[0.0]]}}"#;
 
@@ -52,4 +53,22 @@ fn distinct_ids_score_and_a_bad_repeat_reports_its_field_first() {
     std::fs::write(&path, format!("{GOOD}\n{bad}\n")).unwrap();
     let err = evaluate_jsonl(&path, &EvalConfig::new(Protocol::D3g)).unwrap_err();
     assert!(matches!(err, MetricsError::InvalidRecord { .. }), "{err}");
+}
+
+#[test]
+fn the_evaluator_refuses_an_image_id_it_has_scored() {
+    let record = |id: &str| -> ImageRecord { serde_json::from_str(&with_id(id)).unwrap() };
+    let mut ev = Evaluator::new(EvalConfig::new(Protocol::D3g));
+    ev.add(&record("x")).unwrap();
+    ev.add(&record("y")).unwrap();
+    let err = ev.add(&record("x")).unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        "record 3: image \"x\": duplicate `image_id`, first given at record 1"
+    );
+    assert_eq!(ev.len(), 2, "the refused record is not counted");
+    let mut twice = Evaluator::new(EvalConfig::new(Protocol::D3g));
+    twice.add(&record("x")).unwrap();
+    twice.add(&record("y")).unwrap();
+    assert_eq!(ev.finish().unwrap(), twice.finish().unwrap());
 }

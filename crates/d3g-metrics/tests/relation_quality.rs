@@ -187,6 +187,7 @@ fn tied_scores() {
 /// All three get edge probability 1 to and from every slot.
 fn with_unmatched() -> ImageRecord {
     let mut r = main_case();
+    r.image_id = "main+unmatched".into();
     let extra_boxes = [gt_box(2), gt_box(0), [200.0, 0.0, 300.0, 200.0]];
     let extra_labels = [3, 9, 2];
     let extra_scores = [0.6, 0.95, 0.99];
