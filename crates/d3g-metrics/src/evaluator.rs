@@ -151,9 +151,9 @@ impl Evaluator {
         self.images == 0
     }
 
-    /// Validates and scores one image. Errors name the record (`record <n>`, counting from
-    /// 1) and the field; an `image_id` added before is refused
-    /// ([`MetricsError::DuplicateImage`]). A refused record changes nothing.
+    /// Validates and scores one image. Errors name the record (`record <n>`, the first
+    /// being `record 1`) and the field. An `image_id` added before is refused with
+    /// [`MetricsError::DuplicateImage`]; a refused record changes nothing.
     pub fn add(&mut self, record: &ImageRecord) -> Result<(), MetricsError> {
         let n = self.images as usize + 1;
         self.add_at(record, &|| format!("record {n}"))

@@ -19,8 +19,9 @@ use crate::replicas::{Replicas, StepLoss};
 pub enum Engine {
     /// Threads over the one model's weights (the CPU).
     Threads(Replicas),
-    /// One worker per device, each with its own weights.
-    Devices(DataParallel),
+    /// One worker per device, each with its own weights (boxed: it is large, and made once
+    /// per run).
+    Devices(Box<DataParallel>),
 }
 
 impl Engine {
@@ -36,7 +37,7 @@ impl Engine {
         Ok(match devices {
             [] => Self::Threads(Replicas::new(cfg.workers)?),
             [d] if d.is_cpu() => Self::Threads(Replicas::new(cfg.workers)?),
-            devices => Self::Devices(DataParallel::new(cfg, devices, varmap, optim)?),
+            devices => Self::Devices(Box::new(DataParallel::new(cfg, devices, varmap, optim)?)),
         })
     }
 

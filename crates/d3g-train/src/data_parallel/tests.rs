@@ -146,8 +146,7 @@ fn a_failing_worker_fails_the_step_without_hanging() {
     let before = trainable(values(&varmap));
     let err = dp
         .step(&model, &mut optim, &crit, &batches[0], 0, 1)
-        .err()
-        .expect("the bad share fails the step");
+        .expect_err("the bad share fails the step");
     assert!(
         matches!(err, TrainError::Worker { rank: 1, .. }),
         "the failing rank is named: {err}"
