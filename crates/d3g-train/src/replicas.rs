@@ -264,7 +264,7 @@ pub(crate) fn share_gradients(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::config::TrainConfig;
     use crate::init::seeded_var_builder;
@@ -273,7 +273,8 @@ mod tests {
     use candle_nn::VarMap;
     use d3g_data::level::Level;
 
-    fn sample(seed: u64, size: usize) -> Sample {
+    /// A synthetic two-object sample of side `size`, different for every `seed`.
+    pub(crate) fn sample(seed: u64, size: usize) -> Sample {
         let image = (0..3 * size * size)
             .map(|i| (((i as u64 * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0) - 1.0)
             .collect();

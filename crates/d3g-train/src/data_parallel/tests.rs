@@ -1,26 +1,6 @@
 use super::*;
+use crate::replicas::tests::sample;
 use crate::replicas::Replicas;
-use d3g_data::level::Level;
-
-fn sample(seed: u64, size: usize) -> Sample {
-    let image = (0..3 * size * size)
-        .map(|i| (((i as u64 * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0) - 1.0)
-        .collect();
-    let s = size as f32;
-    Sample {
-        id: format!("s{seed}"),
-        level: Level::Easy,
-        image,
-        size: (size as u32, size as u32),
-        boxes: vec![
-            [0.1 * s, 0.2 * s, 0.5 * s, 0.6 * s],
-            [0.3 * s + seed as f32, 0.1 * s, 0.9 * s, 0.7 * s],
-        ],
-        labels: vec![1 + seed as u32 % 3, 60],
-        graph: vec![vec![0, 1], vec![0, 0]],
-        depth: None,
-    }
-}
 
 fn values(varmap: &VarMap) -> Vec<(String, Vec<u32>)> {
     host_copy(varmap)
