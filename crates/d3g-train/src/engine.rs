@@ -49,7 +49,7 @@ impl Engine {
         model: &D3g,
         optim: &mut AdamW,
         criterion: &SetCriterion,
-        samples: &[Sample],
+        samples: Vec<Sample>,
         step: u64,
         phase: u8,
     ) -> Result<(StepLoss, StepStats)> {
@@ -57,7 +57,7 @@ impl Engine {
             Self::Threads(replicas) => {
                 let size = cfg.model.detr.image_size;
                 let params = optim.params();
-                let g = replicas.gradients(model, criterion, samples, size, phase == 2, params)?;
+                let g = replicas.gradients(model, criterion, &samples, size, phase == 2, params)?;
                 let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
                 let stats = optim.step(&g.grads, |name| lr_of(cfg, step, name), clip)?;
                 Ok((g.loss, stats))

@@ -401,7 +401,7 @@ impl Session {
                     &self.model,
                     &mut self.optim,
                     criterion,
-                    &samples,
+                    samples,
                     step,
                     phase,
                 )

@@ -188,10 +188,10 @@ impl DataParallel {
         let comm0 = comm0
             .open(&devices[0], 0, world)
             .map_err(|e| worker_error(0, &names[0], e))?;
-        for w in &workers {
+        for (i, w) in workers.iter().enumerate() {
             match w.results.recv() {
                 Ok(Ok(_)) => {}
-                Ok(Err(e)) => return Err(worker_error(workers_rank(&workers, w), &w.device, e)),
+                Ok(Err(e)) => return Err(worker_error(i + 1, &w.device, e)),
                 Err(_) => return Err(TrainError::ReplicaPanicked),
             }
         }
@@ -209,7 +209,7 @@ impl DataParallel {
         self.devices.len()
     }
 
-    /// One optimizer step on `samples` (step `step`, 0-based, of phase `phase`): rank 0's
+    /// One optimizer step on the batch `samples` (step `step`, 0-based, of phase `phase`): rank 0's
     /// part on `model` / `optim`, the other ranks' on theirs. Returns the batch's loss
     /// (share-weighted, as [`Replicas`](crate::replicas::Replicas)) and rank 0's step
     /// statistics.
@@ -218,24 +218,29 @@ impl DataParallel {
         model: &D3g,
         optim: &mut AdamW,
         criterion: &SetCriterion,
-        samples: &[Sample],
+        samples: Vec<Sample>,
         step: u64,
         phase: u8,
     ) -> Result<(StepLoss, StepStats)> {
-        let shares = split(samples, self.cfg.workers);
         let n = samples.len() as f64;
-        let shares: Vec<Share> = shares
+        let mut lens: Vec<usize> = split(&samples, self.cfg.workers)
             .iter()
-            .enumerate()
-            .map(|(i, s)| Share {
-                samples: s.to_vec(),
-                weight: s.len() as f64 / n,
-                first: i == 0,
-            })
+            .map(|s| s.len())
             .collect();
+        // The shares own their samples: cut from the back of the batch, then put in order.
+        let mut rest = samples;
+        let mut shares: Vec<Share> = Vec::with_capacity(lens.len());
+        while let Some(len) = lens.pop() {
+            let samples = rest.split_off(rest.len() - len);
+            shares.push(Share {
+                weight: len as f64 / n,
+                first: lens.is_empty(),
+                samples,
+            });
+        }
+        shares.reverse();
         let weights: Vec<f64> = shares.iter().map(|s| s.weight).collect();
-        let dealt = deal(shares, self.world_size());
-        let mut dealt = dealt.into_iter();
+        let mut dealt = deal(shares, self.world_size()).into_iter();
         let own = dealt.next().unwrap_or_default();
         let mut sent = vec![false; self.workers.len()];
         for ((worker, shares), sent) in self.workers.iter().zip(dealt).zip(&mut sent) {
@@ -256,9 +261,10 @@ impl DataParallel {
             Some(pool) => pool.install(run),
             None => run(),
         };
-        // Collect every worker's answer before returning, so none is left mid-step.
+        // Every worker's answer is collected before returning, so none is left mid-step. The
+        // error reported is the first that is not "another worker stopped".
         let mut losses = Vec::new();
-        let mut first_error = None;
+        let mut first_error: Option<(TrainError, bool)> = None;
         let mut note = |rank: usize, device: &str, e: TrainError| {
             let stopped = matches!(e, TrainError::WorkerStopped);
             if first_error
@@ -268,40 +274,36 @@ impl DataParallel {
                 first_error = Some((worker_error(rank, device, e), stopped));
             }
         };
-        match mine {
+        let stats = match mine {
             Ok((l, stats)) => {
                 losses.extend(l);
-                for (i, (worker, sent)) in self.workers.iter().zip(&sent).enumerate() {
-                    let answer = if *sent {
-                        worker
-                            .results
-                            .recv()
-                            .unwrap_or(Err(TrainError::ReplicaPanicked))
-                    } else {
-                        Err(TrainError::ReplicaPanicked)
-                    };
-                    match answer {
-                        Ok(l) => losses.extend(l),
-                        Err(e) => note(i + 1, &worker.device, e),
-                    }
-                }
-                if let Some((e, _)) = first_error {
-                    return Err(e);
-                }
-                let (total, terms) = combine_losses(&losses, &weights);
-                Ok((StepLoss { total, terms }, stats))
+                Some(stats)
             }
             Err(e) => {
                 note(0, &self.devices[0], e);
-                for (i, (worker, sent)) in self.workers.iter().zip(&sent).enumerate() {
-                    if *sent {
-                        if let Ok(Err(e)) = worker.results.recv() {
-                            note(i + 1, &worker.device, e);
-                        }
-                    }
-                }
-                Err(first_error.expect("noted above").0)
+                None
             }
+        };
+        for (i, (worker, sent)) in self.workers.iter().zip(&sent).enumerate() {
+            let answer = match sent {
+                true => worker
+                    .results
+                    .recv()
+                    .unwrap_or(Err(TrainError::ReplicaPanicked)),
+                false => Err(TrainError::ReplicaPanicked),
+            };
+            match answer {
+                Ok(l) => losses.extend(l),
+                Err(e) => note(i + 1, &worker.device, e),
+            }
+        }
+        match (first_error, stats) {
+            (Some((e, _)), _) => Err(e),
+            (None, Some(stats)) => {
+                let (total, terms) = combine_losses(&losses, &weights);
+                Ok((StepLoss { total, terms }, stats))
+            }
+            (None, None) => unreachable!("rank 0's error was noted"),
         }
     }
 }
@@ -317,10 +319,6 @@ impl Drop for DataParallel {
             }
         }
     }
-}
-
-fn workers_rank(workers: &[Worker], w: &Worker) -> usize {
-    1 + workers.iter().position(|x| std::ptr::eq(x, w)).unwrap_or(0)
 }
 
 fn worker_error(rank: usize, device: &str, e: TrainError) -> TrainError {

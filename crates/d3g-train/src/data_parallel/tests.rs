@@ -48,7 +48,7 @@ fn with_devices(
     for (step, (batch, phase)) in batches.iter().zip([1u8, 1, 2]).enumerate() {
         let crit = criterion(cfg, phase).unwrap();
         let (loss, _) = dp
-            .step(&model, &mut optim, &crit, batch, step as u64, phase)
+            .step(&model, &mut optim, &crit, batch.clone(), step as u64, phase)
             .unwrap();
         totals.push(loss.total);
     }
@@ -125,7 +125,7 @@ fn a_failing_worker_fails_the_step_without_hanging() {
     };
     let before = trainable(values(&varmap));
     let err = dp
-        .step(&model, &mut optim, &crit, &batches[0], 0, 1)
+        .step(&model, &mut optim, &crit, batches[0].clone(), 0, 1)
         .expect_err("the bad share fails the step");
     assert!(
         matches!(err, TrainError::Worker { rank: 1, .. }),
