@@ -26,7 +26,7 @@ use candle_core::{DType, Tensor};
 
 use crate::config::LossConfig;
 use crate::error::{LossError, Result};
-use crate::losses::{loss_boxes, loss_graph, loss_labels};
+use crate::losses::{loss_boxes, loss_graph, loss_labels, loss_labels_assigned};
 use crate::matcher::{dims3, HostPredictions, HungarianMatcher};
 use crate::target::{HostTarget, Target};
 
@@ -167,6 +167,86 @@ impl SetCriterion {
             total,
             terms,
             indices: final_indices,
+        })
+    }
+
+    /// DN-DETR's denoising loss: `layers` are the denoising queries' predictions at every
+    /// decoder layer, first to last, and `assignment[b]` the `(query, target)` pair of every
+    /// real denoising query of image `b` (no matching: each query reconstructs the object it
+    /// was noised from). Per layer: cross-entropy over the assigned queries (mean), L1 and
+    /// `1 − GIoU` divided by the number of pairs, weighted as the matching terms.
+    /// Terms: `loss_ce_dn`, `loss_bbox_dn`, `loss_giou_dn` for the final layer and
+    /// `…_dn_{i}` for decoder layer `i` before it. `indices` of the result is `assignment`.
+    pub fn denoising_loss(
+        &self,
+        layers: &[LayerPrediction],
+        assignment: &[Vec<(usize, usize)>],
+        targets: &[Target],
+    ) -> Result<LossOutput> {
+        let Some(last) = layers.len().checked_sub(1) else {
+            return Err(LossError::NoLayers);
+        };
+        let host: Vec<HostTarget> = targets
+            .iter()
+            .enumerate()
+            .map(|(i, t)| HostTarget::new(t, i, self.num_classes))
+            .collect::<Result<_>>()?;
+        if assignment.len() != host.len() {
+            return Err(LossError::Batch {
+                what: "denoising assignment",
+                got: assignment.len(),
+                expected: host.len(),
+            });
+        }
+        for (image, pairs) in assignment.iter().enumerate() {
+            if let Some(&(_, t)) = pairs.iter().find(|&&(_, t)| t >= host[image].labels.len()) {
+                return Err(LossError::Batch {
+                    what: "denoising target index",
+                    got: t,
+                    expected: host[image].labels.len(),
+                });
+            }
+        }
+        let pairs = (assignment.iter().map(Vec::len).sum::<usize>()).max(1) as f64;
+        let mut total: Option<Tensor> = None;
+        let mut terms = Vec::new();
+        for (i, pred) in layers.iter().enumerate() {
+            let name = if i == last {
+                "dn final layer".to_string()
+            } else {
+                format!("dn layer {i}")
+            };
+            self.check_layer(&name, pred, targets.len())?;
+            let q = pred.logits.dim(1)?;
+            if let Some(&(query, _)) = assignment.iter().flatten().find(|&&(query, _)| query >= q) {
+                return Err(LossError::Batch {
+                    what: "denoising query index",
+                    got: query,
+                    expected: q,
+                });
+            }
+            let suffix = if i == last {
+                "_dn".to_string()
+            } else {
+                format!("_dn_{i}")
+            };
+            let ce = loss_labels_assigned(pred.logits, assignment, &host)?;
+            let (l1, giou) = loss_boxes(pred.boxes, assignment, &host, pairs)?;
+            let layer_total = ((ce.affine(f64::from(self.cfg.weight_ce), 0.0)?
+                + l1.affine(f64::from(self.cfg.weight_bbox), 0.0)?)?
+                + giou.affine(f64::from(self.cfg.weight_giou), 0.0)?)?;
+            terms.push((format!("loss_ce{suffix}"), scalar(&ce)?));
+            terms.push((format!("loss_bbox{suffix}"), scalar(&l1)?));
+            terms.push((format!("loss_giou{suffix}"), scalar(&giou)?));
+            total = Some(match total {
+                Some(t) => (t + layer_total)?,
+                None => layer_total,
+            });
+        }
+        Ok(LossOutput {
+            total: total.ok_or(LossError::NoLayers)?,
+            terms,
+            indices: assignment.to_vec(),
         })
     }
 

@@ -113,4 +113,23 @@ pub enum LossError {
         /// What is wrong.
         reason: String,
     },
+    /// A fixed (denoising) assignment does not fit the batch: a count or an index is out
+    /// of range.
+    #[error("{what}: got {got}, expected {}", expected_text(what, *expected))]
+    Batch {
+        /// What was checked (`denoising assignment`, `denoising query index`, …).
+        what: &'static str,
+        /// The value given.
+        got: usize,
+        /// The count it must equal (an assignment's images) or stay below (an index).
+        expected: usize,
+    },
+}
+
+fn expected_text(what: &str, expected: usize) -> String {
+    if what.ends_with("index") {
+        format!("below {expected}")
+    } else {
+        expected.to_string()
+    }
 }

@@ -1,6 +1,7 @@
 //! The individual loss terms of one prediction layer, given its matching.
 //!
-//! - [`loss_labels`] mirrors DETR `SetCriterion.loss_labels` (`loss_ce`).
+//! - [`loss_labels`] mirrors DETR `SetCriterion.loss_labels` (`loss_ce`);
+//!   [`loss_labels_assigned`] is its form over assigned queries only (DN-DETR's denoising).
 //! - [`loss_boxes`] mirrors DETR `SetCriterion.loss_boxes` (`loss_bbox`, `loss_giou`).
 //! - [`loss_graph`] mirrors paolotron/D3G `GraphSetCriterion.loss_graph`
 //!   (`bce_densegraph_loss`), the relation loss through the selection matrix.
@@ -49,6 +50,38 @@ pub fn loss_labels(
         .squeeze(1)?;
     let w = Tensor::from_vec(weights, b * q, dev)?.to_dtype(logits.dtype())?;
     Ok(((picked * w)?.sum_all()?.neg()? / denom)?)
+}
+
+/// Cross-entropy of the assigned queries alone, `logits` `(B, Q, C+1)`: the mean of
+/// `−log p(label)` over every `(query, target)` pair of `indices`; queries without a pair
+/// take no part (the denoising loss, whose unassigned rows are padding). 0 without pairs.
+pub fn loss_labels_assigned(
+    logits: &Tensor,
+    indices: &[Vec<(usize, usize)>],
+    targets: &[HostTarget],
+) -> Result<Tensor> {
+    let (b, q, c1) = logits.dims3()?;
+    let mut rows = Vec::new();
+    let mut classes = Vec::new();
+    for (image, pairs) in indices.iter().enumerate() {
+        for &(query, target) in pairs {
+            rows.push((image * q + query) as u32);
+            classes.push(targets[image].labels[target]);
+        }
+    }
+    let dev = logits.device();
+    if rows.is_empty() {
+        return Ok(Tensor::zeros((), logits.dtype(), dev)?);
+    }
+    let m = rows.len();
+    let picked_rows = logits
+        .reshape((b * q, c1))?
+        .index_select(&Tensor::from_vec(rows, m, dev)?, 0)?;
+    let logp = log_softmax_last_dim(&picked_rows)?;
+    let picked = logp
+        .gather(&Tensor::from_vec(classes, (m, 1), dev)?, 1)?
+        .squeeze(1)?;
+    Ok((picked.sum_all()?.neg()? / m as f64)?)
 }
 
 /// L1 and `1 − GIoU` on matched boxes, each summed and divided by `num_boxes`;

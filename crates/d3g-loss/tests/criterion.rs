@@ -493,3 +493,69 @@ fn pixel_targets_are_normalized_like_prepare_targets() {
     let want = [0.2, 0.2, 0.2, 0.2];
     assert!((0..4).all(|k| (v[k] - want[k]).abs() < 1e-6), "{v:?}");
 }
+
+#[test]
+fn hand_computed_denoising_loss() {
+    // One image, 3 denoising queries of which query 2 is padding; 1 class (+ no-object).
+    // Targets: class 0 at (0.6, 0.5, 0.2, 0.4) and (0.3, 0.3, 0.2, 0.2).
+    // Query 0 → target 0: logits [2, 0], box (0.5, 0.5, 0.2, 0.2).
+    // Query 1 → target 1: logits [0, 1], box exactly target 1.
+    // Query 2 (padding): anything; it must not count.
+    let logits = t32(&[2.0, 0.0, 0.0, 1.0, -50.0, 50.0], &[1, 3, 2]);
+    let boxes = t32(
+        &[0.5, 0.5, 0.2, 0.2, 0.3, 0.3, 0.2, 0.2, 0.9, 0.9, 0.1, 0.1],
+        &[1, 3, 4],
+    );
+    let target = Target::from_cxcywh(
+        &[[0.6, 0.5, 0.2, 0.4], [0.3, 0.3, 0.2, 0.2]],
+        &[0, 0],
+        &[vec![0, 0], vec![0, 0]],
+        &Device::Cpu,
+    )
+    .unwrap();
+    let crit = SetCriterion::new(1, LossConfig::d3g()).unwrap();
+    let layer = LayerPrediction {
+        logits: &logits,
+        boxes: &boxes,
+        blocked_by_logits: None,
+    };
+    let assignment = vec![vec![(0, 0), (1, 1)]];
+    let out = crit
+        .denoising_loss(&[layer, layer], &assignment, &[target.clone()])
+        .unwrap();
+    // CE over the two assigned queries only: (ln(1 + e⁻²) + ln(1 + e)) / 2.
+    let e = std::f64::consts::E;
+    let ce = ((1.0 + e.powi(-2)).ln() + (1.0 + e).ln()) / 2.0;
+    close(out.term("loss_ce_dn").unwrap(), ce, 1e-6, "loss_ce_dn");
+    close(out.term("loss_ce_dn_0").unwrap(), ce, 1e-6, "loss_ce_dn_0");
+    // L1 0.3 (query 0) + 0 (query 1), over 2 pairs; GIoU 1/30 and 1.
+    close(
+        out.term("loss_bbox_dn").unwrap(),
+        0.15,
+        1e-6,
+        "loss_bbox_dn",
+    );
+    let giou = ((1.0 - 1.0 / 30.0) + 0.0) / 2.0;
+    close(
+        out.term("loss_giou_dn").unwrap(),
+        giou,
+        1e-6,
+        "loss_giou_dn",
+    );
+    let layer_total = ce + 5.0 * 0.15 + 2.0 * giou;
+    close(
+        out.total.to_scalar::<f32>().unwrap(),
+        2.0 * layer_total,
+        1e-5,
+        "total",
+    );
+    assert_eq!(out.indices, assignment);
+
+    // An assignment that does not fit the batch is an error, never a panic.
+    let bad_target = crit.denoising_loss(&[layer], &[vec![(0, 2)]], &[target.clone()]);
+    assert!(matches!(bad_target, Err(LossError::Batch { .. })));
+    let bad_query = crit.denoising_loss(&[layer], &[vec![(3, 0)]], &[target.clone()]);
+    assert!(matches!(bad_query, Err(LossError::Batch { .. })));
+    let bad_batch = crit.denoising_loss(&[layer], &[], &[target]);
+    assert!(matches!(bad_batch, Err(LossError::Batch { .. })));
+}

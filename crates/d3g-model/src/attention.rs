@@ -63,6 +63,20 @@ impl MultiheadAttention {
         value: &Tensor,
         train: bool,
     ) -> Result<Tensor> {
+        self.forward_masked(query, key, value, None, train)
+    }
+
+    /// [`MultiheadAttention::forward`] with an additive `mask` on the attention scores,
+    /// broadcast from `(B or 1, 1 or h, Lq, Lk)` (torch's float `attn_mask`): a large
+    /// negative value hides a key from a query.
+    pub fn forward_masked(
+        &self,
+        query: &Tensor,
+        key: &Tensor,
+        value: &Tensor,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let (b, lq, d) = query.dims3()?;
         let lk = key.dim(1)?;
         let heads = |x: Tensor, l: usize| -> Result<Tensor> {
@@ -74,7 +88,10 @@ impl MultiheadAttention {
         let q = heads((self.q_proj.forward(query)? * scale)?, lq)?;
         let k = heads(self.k_proj.forward(key)?, lk)?;
         let v = heads(self.v_proj.forward(value)?, lk)?;
-        let scores = q.matmul(&k.t()?.contiguous()?)?;
+        let mut scores = q.matmul(&k.t()?.contiguous()?)?;
+        if let Some(mask) = mask {
+            scores = scores.broadcast_add(&mask.to_dtype(scores.dtype())?)?;
+        }
         let mut attn = ops::softmax(&scores, D::Minus1)?;
         if train && self.dropout > 0.0 {
             attn = candle_nn::ops::dropout(&attn, self.dropout)?;

@@ -68,6 +68,35 @@ pub struct DetrConfig {
     pub image_size: usize,
     /// How queries are formed.
     pub query_selection: QuerySelection,
+    /// Denoising queries in training (DN-DETR; two-stage selection only). `None`, the
+    /// default of every preset: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub denoising: Option<DenoisingConfig>,
+}
+
+/// DN-DETR's denoising training: every step also decodes `groups` noised copies of the
+/// ground-truth boxes and labels, each copy reconstructing its own objects
+/// ([`crate::denoising`]). Training only; inference never sees them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DenoisingConfig {
+    /// Noised copies of the ground truth per image.
+    pub groups: usize,
+    /// Probability that a copy's label is replaced by a uniformly drawn class (DN-DETR: 0.2).
+    pub label_noise: f64,
+    /// Box noise λ (DN-DETR: 0.4): the centre moves by up to `λ·w/2`, `λ·h/2` and each side
+    /// is scaled by a factor in `[1 − λ, 1 + λ]`.
+    pub box_noise: f64,
+}
+
+impl DenoisingConfig {
+    /// DN-DETR's settings (label noise 0.2, box noise 0.4) with `groups` copies.
+    pub fn dn_detr(groups: usize) -> Self {
+        Self {
+            groups,
+            label_noise: 0.2,
+            box_noise: 0.4,
+        }
+    }
 }
 
 /// The whole D3G model: detector plus graph head.
@@ -124,6 +153,7 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 512,
             query_selection: QuerySelection::Learned,
+            denoising: None,
         }
     }
 
@@ -157,6 +187,7 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 128,
             query_selection: QuerySelection::TwoStageMemory,
+            denoising: None,
         }
     }
 
@@ -184,6 +215,7 @@ impl DetrConfig {
             pre_norm: false,
             image_size: 64,
             query_selection: QuerySelection::TwoStage,
+            denoising: None,
         }
     }
 
@@ -199,7 +231,7 @@ impl DetrConfig {
     /// `image_size` ≤ 4096, `hidden_dim` ≤ 4096, `dim_feedforward` ≤ 16384, `enc_layers` and
     /// `dec_layers` ≤ 64, `num_queries` ≤ 1000, `num_classes` ≤ 100000, at most 16 stages of
     /// at most 4096 channels in the small CNN, at most 16384 encoder tokens (a 128×128 token
-    /// grid) and at most 2³⁰ transformer weights (4 GiB in f32).
+    /// grid), at most 2³⁰ transformer weights (4 GiB in f32) and at most 100 denoising groups.
     pub fn validate(&self) -> Result<()> {
         const MAX_IMAGE_SIZE: usize = 4096;
         const MAX_WIDTH: usize = 4096;
@@ -210,6 +242,7 @@ impl DetrConfig {
         const MAX_STAGES: usize = 16;
         const MAX_TOKENS: usize = 128 * 128;
         const MAX_WEIGHTS: u64 = 1 << 30;
+        const MAX_DENOISING_GROUPS: usize = 100;
         let at_most = |field: &str, value: usize, max: usize| {
             if value > max {
                 Err(bad(field, format!("must be at most {max}, got {value}")))
@@ -308,6 +341,30 @@ impl DetrConfig {
                     side = self.feature_size()
                 ),
             ));
+        }
+        if let Some(dn) = &self.denoising {
+            if !self.query_selection.is_two_stage() {
+                return Err(bad(
+                    "detr.denoising",
+                    "denoising queries need two-stage query selection (their boxes are refined like the proposals)",
+                ));
+            }
+            if dn.groups == 0 {
+                return Err(bad("detr.denoising.groups", "must be at least 1"));
+            }
+            at_most("detr.denoising.groups", dn.groups, MAX_DENOISING_GROUPS)?;
+            if !(0.0..=1.0).contains(&dn.label_noise) {
+                return Err(bad(
+                    "detr.denoising.label_noise",
+                    format!("must be a probability in [0, 1], got {}", dn.label_noise),
+                ));
+            }
+            if !(0.0..=1.0).contains(&dn.box_noise) {
+                return Err(bad(
+                    "detr.denoising.box_noise",
+                    format!("must be in [0, 1], got {}", dn.box_noise),
+                ));
+            }
         }
         if self.query_selection.is_two_stage() && self.num_queries > tokens {
             return Err(bad(

@@ -14,6 +14,7 @@ use candle_core::{DType, Device, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::config::D3gConfig;
+use crate::denoising::DenoisingQueries;
 use crate::detr::{Detr, DetrOutput};
 use crate::graph_head::{blocked_by_logits, GraphHead, PairInputs};
 use crate::{ops, ModelError, Result};
@@ -71,6 +72,24 @@ impl D3g {
         let detr = self.detr.forward(images, train)?;
         let graph_logits = if with_graph {
             Some(self.graph_logits(images, &detr, train)?)
+        } else {
+            None
+        };
+        Ok(D3gOutput { detr, graph_logits })
+    }
+
+    /// [`D3g::forward`] in training with DN-DETR's `denoising` queries decoded beside the
+    /// matching ones ([`Detr::forward_denoising`]); the graph head sees the matching
+    /// queries only.
+    pub fn forward_denoising(
+        &self,
+        images: &Tensor,
+        with_graph: bool,
+        denoising: &DenoisingQueries,
+    ) -> Result<D3gOutput> {
+        let detr = self.detr.forward_denoising(images, denoising)?;
+        let graph_logits = if with_graph {
+            Some(self.graph_logits(images, &detr, true)?)
         } else {
             None
         };

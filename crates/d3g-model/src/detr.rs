@@ -14,11 +14,12 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::backbone::Backbone;
 use crate::config::{DetrConfig, QuerySelection};
+use crate::denoising::DenoisingQueries;
 use crate::mlp::{linear, Linear, Mlp};
 use crate::position_encoding::PositionEmbeddingSine;
-use crate::query_selection::TwoStageQueries;
+use crate::query_selection::{DenoisingInputs, TwoStageQueries};
 use crate::transformer::{Transformer, TransformerConfig};
-use crate::Result;
+use crate::{ModelError, Result};
 
 /// What the detector returns (shapes for batch `B`, `Q` queries, `C` classes, `L` decoder layers).
 #[derive(Debug, Clone)]
@@ -34,6 +35,9 @@ pub struct DetrOutput {
     pub enc_outputs: Option<(Tensor, Tensor)>,
     /// Normed decoder outputs of every layer `(L, B, Q, d)` (the graph head's input).
     pub hs: Tensor,
+    /// `(logits (B, N, C + 1), boxes (B, N, 4))` of the denoising queries at every decoder
+    /// layer, first to last; empty unless run by [`Detr::forward_denoising`].
+    pub denoising: Vec<(Tensor, Tensor)>,
 }
 
 #[derive(Debug, Clone)]
@@ -52,6 +56,9 @@ pub struct Detr {
     queries: Queries,
     class_embed: Linear,
     bbox_embed: Mlp,
+    /// Content embedding of the denoising queries' labels, `(C, d)`; only with
+    /// `denoising` configured.
+    label_enc: Option<candle_nn::Embedding>,
     hidden_dim: usize,
 }
 
@@ -119,9 +126,23 @@ impl Detr {
                 )?)
             }
         };
+        let label_enc = match cfg.denoising {
+            Some(_) => {
+                let init = Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                };
+                let w = vb
+                    .pp("label_enc")
+                    .get_with_hints((cfg.num_classes, d), "weight", init)?;
+                Some(candle_nn::Embedding::new(w, d))
+            }
+            None => None,
+        };
         Ok(Self {
             backbone,
             input_proj,
+            label_enc,
             position: PositionEmbeddingSine::detr(d),
             transformer,
             queries,
@@ -145,6 +166,40 @@ impl Detr {
 
     /// Runs the detector on normalized images `(B, 3, H, W)`.
     pub fn forward(&self, images: &Tensor, train: bool) -> Result<DetrOutput> {
+        self.run(images, None, train)
+    }
+
+    /// A training forward pass that also decodes `denoising` queries
+    /// ([`crate::denoising`]); the matching queries' outputs are those of
+    /// [`Detr::forward`], and the denoising ones come in [`DetrOutput::denoising`].
+    /// The model must have been built with `denoising` in its configuration.
+    pub fn forward_denoising(
+        &self,
+        images: &Tensor,
+        denoising: &DenoisingQueries,
+    ) -> Result<DetrOutput> {
+        let Some(label_enc) = &self.label_enc else {
+            return Err(ModelError::Input {
+                what: "denoising queries".into(),
+                reason: "the model has no label embedding: its configuration has no `denoising`"
+                    .into(),
+            });
+        };
+        let content = label_enc.forward(&denoising.labels)?;
+        let inputs = DenoisingInputs {
+            content: &content,
+            reference: &denoising.boxes,
+            attn_mask: &denoising.attn_mask,
+        };
+        self.run(images, Some(inputs), true)
+    }
+
+    fn run(
+        &self,
+        images: &Tensor,
+        denoising: Option<DenoisingInputs>,
+        train: bool,
+    ) -> Result<DetrOutput> {
         let feat = self.backbone.forward(images, train)?;
         let (b, _, h, w) = feat.dims4()?;
         let src = self.project(&feat)?;
@@ -156,19 +211,35 @@ impl Detr {
             .contiguous()?;
         let memory = self.transformer.encoder.forward(&src, Some(&pos), train)?;
         let decoder = &self.transformer.decoder;
-        let (hs, boxes, enc_outputs) = match &self.queries {
+        let (hs, boxes, enc_outputs, dn) = match &self.queries {
+            Queries::Learned { .. } if denoising.is_some() => {
+                return Err(ModelError::Input {
+                    what: "denoising queries".into(),
+                    reason: "they need two-stage query selection".into(),
+                });
+            }
             Queries::Learned { query_embed } => {
                 let (q, d) = query_embed.dims2()?;
                 let tgt = Tensor::zeros((b, q, d), src.dtype(), src.device())?;
                 let query_pos = query_embed.unsqueeze(0)?;
                 let hs = decoder.forward(&tgt, &memory, Some(&pos), Some(&query_pos), train)?;
                 let boxes = candle_nn::ops::sigmoid(&self.bbox_embed.forward(&hs)?)?;
-                (hs, boxes, None)
+                (hs, boxes, None, None)
             }
             Queries::TwoStage(two) => {
-                let out = two.forward(&memory, &pos, (h, w), decoder, &self.bbox_embed, train)?;
-                (out.hs, out.boxes, Some(out.enc_outputs))
+                let bbox = &self.bbox_embed;
+                let out = two.forward(&memory, &pos, (h, w), decoder, bbox, denoising, train)?;
+                (out.hs, out.boxes, Some(out.enc_outputs), out.denoising)
             }
+        };
+        let denoising = match dn {
+            Some((dn_hs, dn_boxes)) => {
+                let dn_logits = self.class_embed.forward(&dn_hs)?;
+                (0..dn_hs.dim(0)?)
+                    .map(|i| Ok((dn_logits.get(i)?, dn_boxes.get(i)?)))
+                    .collect::<CResult<Vec<_>>>()?
+            }
+            None => Vec::new(),
         };
         let logits = self.class_embed.forward(&hs)?;
         let layers = hs.dim(0)?;
@@ -181,6 +252,7 @@ impl Detr {
             aux_outputs,
             enc_outputs,
             hs,
+            denoising,
         })
     }
 }

@@ -6,7 +6,8 @@
 //! - [`conv`], [`batch_norm`], [`pool`], [`backbone`]: the convolutional backbone (fast CPU
 //!   convolution, batch norm and max pool).
 //! - [`position_encoding`], [`attention`], [`transformer`], [`mlp`], [`detr`]: the detector;
-//!   [`query_selection`]: two-stage queries with box refinement (CPU preset only).
+//!   [`query_selection`]: two-stage queries with box refinement (CPU preset only);
+//!   [`denoising`]: DN-DETR's noised ground-truth queries for training.
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets.
 //! - [`weights`]: all safetensors I/O and state-dict key checks.
@@ -74,6 +75,7 @@ pub mod batch_norm;
 pub mod config;
 pub mod conv;
 pub mod d3g;
+pub mod denoising;
 pub mod detr;
 pub mod error;
 pub mod graph_head;

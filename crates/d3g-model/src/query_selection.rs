@@ -51,6 +51,20 @@ pub struct TwoStageOutput {
     pub boxes: Tensor,
     /// Selected proposals: logits `(B, Q, C + 1)` and boxes `(B, Q, 4)`.
     pub enc_outputs: (Tensor, Tensor),
+    /// The denoising queries' normed outputs `(L, B, N, d)` and refined boxes
+    /// `(L, B, N, 4)`, when [`TwoStageQueries::forward`] was given some.
+    pub denoising: Option<(Tensor, Tensor)>,
+}
+
+/// Denoising queries to decode beside the matching ones ([`crate::denoising`]).
+#[derive(Debug, Clone, Copy)]
+pub struct DenoisingInputs<'a> {
+    /// Content queries `(B, N, d)`: the label embeddings of the noised labels.
+    pub content: &'a Tensor,
+    /// Reference boxes `(B, N, 4)`: the noised boxes.
+    pub reference: &'a Tensor,
+    /// Self-attention mask `(B, 1, N + Q, N + Q)` over `[denoising | matching]`.
+    pub attn_mask: &'a Tensor,
 }
 
 /// The two-stage proposal head and query generator.
@@ -155,6 +169,8 @@ impl TwoStageQueries {
 
     /// Proposals, selection and refined decoding over `memory (B, h*w, d)` with image
     /// positions `pos (1, h*w, d)`; `bbox_embed` is the detector's shared box head.
+    /// `denoising` queries, if any, are decoded in front of the matching queries under
+    /// their attention mask and returned apart.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -163,6 +179,7 @@ impl TwoStageQueries {
         (h, w): (usize, usize),
         decoder: &TransformerDecoder,
         bbox_embed: &Mlp,
+        denoising: Option<DenoisingInputs>,
         train: bool,
     ) -> Result<TwoStageOutput> {
         let (b, l, _) = memory.dims3()?;
@@ -203,12 +220,20 @@ impl TwoStageQueries {
                 .contiguous()?,
             None => select(&out_mem)?.detach(),
         };
+        let mut attn_mask = None;
+        let mut dn_len = 0;
+        if let Some(dn) = denoising {
+            dn_len = dn.reference.dim(1)?;
+            x = Tensor::cat(&[dn.content, &x], 1)?;
+            reference = Tensor::cat(&[&dn.reference.to_dtype(reference.dtype())?, &reference], 1)?;
+            attn_mask = Some(dn.attn_mask);
+        }
         let mut hs = Vec::with_capacity(decoder.layers.len());
         let mut boxes = Vec::with_capacity(decoder.layers.len());
         for layer in &decoder.layers {
             let sine = box_sine_embed(&reference, self.hidden_dim / 2, 10000.0)?;
             let query_pos = self.ref_point_head.forward(&sine)?;
-            x = layer.forward(&x, memory, Some(pos), Some(&query_pos), train)?;
+            x = layer.forward_masked(&x, memory, Some(pos), Some(&query_pos), attn_mask, train)?;
             let normed = decoder.norm.forward(&x)?;
             let delta = bbox_embed.forward(&normed)?;
             let refined = candle_nn::ops::sigmoid(&(delta + inverse_sigmoid(&reference)?)?)?;
@@ -216,10 +241,22 @@ impl TwoStageQueries {
             hs.push(normed);
             boxes.push(refined);
         }
+        let (hs, boxes) = (Tensor::stack(&hs, 0)?, Tensor::stack(&boxes, 0)?);
+        if denoising.is_none() {
+            return Ok(TwoStageOutput {
+                hs,
+                boxes,
+                enc_outputs: (enc_logits, enc_boxes),
+                denoising: None,
+            });
+        }
+        // Queries are laid out [denoising | matching] along dim 2 of (L, B, N + Q, ·).
+        let part = |t: &Tensor, start: usize, len: usize| t.narrow(2, start, len);
         Ok(TwoStageOutput {
-            hs: Tensor::stack(&hs, 0)?,
-            boxes: Tensor::stack(&boxes, 0)?,
+            hs: part(&hs, dn_len, q)?,
+            boxes: part(&boxes, dn_len, q)?,
             enc_outputs: (enc_logits, enc_boxes),
+            denoising: Some((part(&hs, 0, dn_len)?, part(&boxes, 0, dn_len)?)),
         })
     }
 }

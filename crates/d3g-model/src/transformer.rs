@@ -167,12 +167,28 @@ impl TransformerDecoderLayer {
         query_pos: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
+        self.forward_masked(tgt, memory, pos, query_pos, None, train)
+    }
+
+    /// [`TransformerDecoderLayer::forward`] with an additive mask on the queries'
+    /// self-attention (`(B or 1, 1, Q, Q)`, see [`MultiheadAttention::forward_masked`]).
+    pub fn forward_masked(
+        &self,
+        tgt: &Tensor,
+        memory: &Tensor,
+        pos: Option<&Tensor>,
+        query_pos: Option<&Tensor>,
+        self_attn_mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let p = self.dropout;
+        let m = self_attn_mask;
         let mem_k = with_pos(memory, pos)?;
         if self.pre_norm {
             let t = self.norm1.forward(tgt)?;
             let qk = with_pos(&t, query_pos)?;
-            let tgt = (tgt + dropout(&self.self_attn.forward(&qk, &qk, &t, train)?, p, train)?)?;
+            let a = self.self_attn.forward_masked(&qk, &qk, &t, m, train)?;
+            let tgt = (tgt + dropout(&a, p, train)?)?;
             let t = self.norm2.forward(&tgt)?;
             let a =
                 self.multihead_attn
@@ -182,7 +198,7 @@ impl TransformerDecoderLayer {
             &tgt + dropout(&self.ffn.forward(&t, train)?, p, train)?
         } else {
             let qk = with_pos(tgt, query_pos)?;
-            let a = self.self_attn.forward(&qk, &qk, tgt, train)?;
+            let a = self.self_attn.forward_masked(&qk, &qk, tgt, m, train)?;
             let tgt = self.norm1.forward(&(tgt + dropout(&a, p, train)?)?)?;
             let a =
                 self.multihead_attn

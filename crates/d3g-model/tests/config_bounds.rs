@@ -4,7 +4,7 @@
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::backbone::BackboneKind;
-use d3g_model::config::{D3gConfig, QuerySelection};
+use d3g_model::config::{D3gConfig, DenoisingConfig, QuerySelection};
 use d3g_model::d3g::D3g;
 use d3g_model::ModelError;
 
@@ -47,6 +47,39 @@ fn every_size_has_an_upper_bound_naming_its_field() {
         (|c| c.detr.dec_layers = 1000, "detr.dec_layers"),
         (|c| c.detr.num_queries = 1001, "detr.num_queries"),
         (|c| c.detr.num_classes = 100_001, "detr.num_classes"),
+        (
+            |c| c.detr.denoising = Some(DenoisingConfig::dn_detr(101)),
+            "detr.denoising.groups",
+        ),
+        (
+            |c| c.detr.denoising = Some(DenoisingConfig::dn_detr(0)),
+            "detr.denoising.groups",
+        ),
+        (
+            |c| {
+                c.detr.denoising = Some(DenoisingConfig {
+                    label_noise: f64::NAN,
+                    ..DenoisingConfig::dn_detr(1)
+                })
+            },
+            "detr.denoising.label_noise",
+        ),
+        (
+            |c| {
+                c.detr.denoising = Some(DenoisingConfig {
+                    box_noise: 1.5,
+                    ..DenoisingConfig::dn_detr(1)
+                })
+            },
+            "detr.denoising.box_noise",
+        ),
+        (
+            |c| {
+                c.detr.query_selection = QuerySelection::Learned;
+                c.detr.denoising = Some(DenoisingConfig::dn_detr(1));
+            },
+            "detr.denoising",
+        ),
         (
             |c| {
                 c.detr.backbone.kind = BackboneKind::Small {

@@ -274,6 +274,7 @@ fn postprocess_matches_hand_computed_values() -> CResult<()> {
             aux_outputs: vec![],
             enc_outputs: None,
             hs,
+            denoising: Vec::new(),
         },
         graph_logits: Some(graph),
     };
@@ -296,5 +297,75 @@ fn postprocess_matches_hand_computed_values() -> CResult<()> {
     assert!((det.blocked_by[1][0] - sig(2.0)).abs() < 1e-6);
     assert!((det.blocked_by[0][1] - sig(-1.0)).abs() < 1e-6);
     assert!(postprocess(&out, 1, 200.0, 100.0).is_err());
+    Ok(())
+}
+
+/// Denoising queries: the matching queries' outputs are those of a plain training forward
+/// pass (the attention mask hides the denoising queries from them), and the denoising
+/// outputs train the label embedding.
+#[test]
+fn denoising_queries_leave_the_matching_outputs_unchanged() -> CResult<()> {
+    use d3g_model::config::DenoisingConfig;
+    use d3g_model::denoising::{DenoisingQueries, DenoisingTarget};
+    let mut cfg = D3gConfig::tiny();
+    cfg.detr.denoising = Some(DenoisingConfig::dn_detr(2));
+    let (vm, model) = build(&cfg);
+    assert!(vm.data().lock().unwrap().contains_key("label_enc.weight"));
+    let boxes = [
+        [0.3f32, 0.3, 0.2, 0.2],
+        [0.6, 0.7, 0.3, 0.2],
+        [0.5, 0.5, 0.4, 0.4],
+    ];
+    let targets = [
+        DenoisingTarget {
+            labels: &[3, 60],
+            boxes: &boxes[..2],
+            seed: 1,
+        },
+        DenoisingTarget {
+            labels: &[7],
+            boxes: &boxes[2..],
+            seed: 2,
+        },
+    ];
+    let dn = DenoisingQueries::new(
+        cfg.detr.denoising.as_ref().unwrap(),
+        &targets,
+        cfg.detr.num_classes,
+        cfg.detr.num_queries,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let x = images(2, 64);
+    let plain = model.forward(&x, true, true).unwrap();
+    let with_dn = model.forward_denoising(&x, true, &dn).unwrap();
+    let max_diff =
+        |a: &Tensor, b: &Tensor| -> CResult<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+    assert!(max_diff(&plain.detr.pred_logits, &with_dn.detr.pred_logits)? < 1e-5);
+    assert!(max_diff(&plain.detr.pred_boxes, &with_dn.detr.pred_boxes)? < 1e-5);
+    assert!(max_diff(&plain.detr.hs, &with_dn.detr.hs)? < 1e-5);
+    let (g0, g1) = (
+        plain.graph_logits.as_ref().unwrap(),
+        with_dn.graph_logits.as_ref().unwrap(),
+    );
+    assert!(max_diff(g0, g1)? < 1e-5);
+    assert!(plain.detr.denoising.is_empty());
+    assert_eq!(with_dn.detr.denoising.len(), cfg.detr.dec_layers);
+    for (logits, boxes) in &with_dn.detr.denoising {
+        assert_eq!(logits.dims(), [2, 4, cfg.detr.num_classes + 1]);
+        assert_eq!(boxes.dims(), [2, 4, 4]);
+    }
+    let (logits, boxes) = &with_dn.detr.denoising[cfg.detr.dec_layers - 1];
+    let loss = (logits.sqr()?.mean_all()? + boxes.mean_all()?)?;
+    let grads = loss.backward()?;
+    let data = vm.data().lock().unwrap();
+    let label_enc = data["label_enc.weight"].as_tensor();
+    let g = grads.get(label_enc).expect("label_enc gets a gradient");
+    assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+
+    // A model built without `denoising` has no label embedding to make them from.
+    let (_, no_dn) = build(&D3gConfig::tiny());
+    let err = no_dn.forward_denoising(&x, true, &dn).unwrap_err();
+    assert!(err.to_string().contains("denoising"), "{err}");
     Ok(())
 }

@@ -230,7 +230,7 @@ fn two_stage_query_selection_gradients_match_finite_differences() -> Result<()> 
     ] {
         assert!(keys.contains(&k), "{k} missing from {keys:?}");
     }
-    let run = || two.forward(memory.as_tensor(), &pos, (2, 3), &dec, &bbox, false);
+    let run = || two.forward(memory.as_tensor(), &pos, (2, 3), &dec, &bbox, None, false);
     let proposal: Vec<(String, Var)> = all
         .iter()
         .filter(|(k, _)| k.starts_with("transformer.enc_"))
@@ -267,7 +267,7 @@ fn two_stage_references_are_detached_between_layers() -> Result<()> {
     let two = TwoStageQueries::new(8, 3, 5, vb.pp("transformer"))?;
     let memory = Tensor::randn(0f64, 1.0, (1, 6, 8), &Device::Cpu)?;
     let pos = Tensor::randn(0f64, 1.0, (1, 6, 8), &Device::Cpu)?;
-    let out = two.forward(&memory, &pos, (2, 3), &dec, &bbox, false)?;
+    let out = two.forward(&memory, &pos, (2, 3), &dec, &bbox, None, false)?;
     let enc_boxes = out.enc_outputs.1;
     let grads = out.boxes.get(1)?.sum_all()?.backward()?;
     // the proposal head reaches layer 1 only through detached references

@@ -112,6 +112,7 @@ fn outputs(logits: f32, boxes: f32, graph: f32) -> CResult<D3gOutput> {
             aux_outputs: vec![],
             enc_outputs: None,
             hs: Tensor::zeros((1, 1, 2, 4), DType::F32, &dev)?,
+            denoising: Vec::new(),
         },
         graph_logits: Some(raw),
     })

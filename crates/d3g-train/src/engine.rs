@@ -13,7 +13,7 @@ use crate::data_parallel::DataParallel;
 use crate::error::Result;
 use crate::optim::{AdamW, StepStats};
 use crate::phases::lr_of;
-use crate::replicas::{Replicas, StepLoss};
+use crate::replicas::{Replicas, ShareSpec, StepLoss};
 
 /// The step engine of a run.
 pub enum Engine {
@@ -55,9 +55,9 @@ impl Engine {
     ) -> Result<(StepLoss, StepStats)> {
         match self {
             Self::Threads(replicas) => {
-                let size = cfg.model.detr.image_size;
+                let spec = ShareSpec::new(cfg, step, phase);
                 let params = optim.params();
-                let g = replicas.gradients(model, criterion, &samples, size, phase == 2, params)?;
+                let g = replicas.gradients(model, criterion, &samples, spec, params)?;
                 let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
                 let stats = optim.step(&g.grads, |name| lr_of(cfg, step, name), clip)?;
                 Ok((g.loss, stats))

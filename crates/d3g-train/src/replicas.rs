@@ -22,7 +22,7 @@ use d3g_model::batch_norm::without_running_stats;
 use d3g_model::d3g::D3g;
 use d3g_model::graph_head::blocked_by_logits;
 
-use crate::data::collate;
+use crate::data::{collate, denoising_queries};
 use crate::error::{Result, TrainError};
 
 /// The loss of one optimizer step.
@@ -46,6 +46,29 @@ impl StepLoss {
     /// The value of the term `name`, if it was computed (as `LossOutput::term`).
     pub fn term(&self, name: &str) -> Option<f32> {
         self.terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v)
+    }
+}
+
+/// What every share of one step is computed with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShareSpec {
+    /// Side of the (square) input images.
+    pub size: usize,
+    /// Whether the graph head runs (phase 2).
+    pub with_graph: bool,
+    /// Seed of the step's denoising noise (each image's noise is drawn from this and its
+    /// id, [`crate::data::denoising_queries`]); unused without `model.detr.denoising`.
+    pub noise_seed: u64,
+}
+
+impl ShareSpec {
+    /// The spec of 0-based `step`, in `phase`, of a run with `cfg`.
+    pub fn new(cfg: &crate::config::TrainConfig, step: u64, phase: u8) -> Self {
+        Self {
+            size: cfg.model.detr.image_size,
+            with_graph: phase == 2,
+            noise_seed: crate::data::noise_seed(cfg.seed, step),
+        }
     }
 }
 
@@ -81,20 +104,19 @@ impl Replicas {
         self.pools.len().max(1)
     }
 
-    /// Loss and averaged gradients of `samples` (all of side `size`) for the parameters
-    /// `params`; the graph head runs when `with_graph`.
+    /// Loss and averaged gradients of `samples` (all of side `spec.size`) for the
+    /// parameters `params`.
     pub fn gradients(
         &self,
         model: &D3g,
         criterion: &SetCriterion,
         samples: &[Sample],
-        size: usize,
-        with_graph: bool,
+        spec: ShareSpec,
         params: &[(String, Var)],
     ) -> Result<StepGradients> {
         let shares = split(samples, self.workers());
         if shares.len() <= 1 {
-            return share_gradients(model, criterion, samples, size, with_graph);
+            return share_gradients(model, criterion, samples, spec);
         }
         let results: Vec<Result<StepGradients>> = std::thread::scope(|scope| {
             let handles: Vec<_> = shares
@@ -104,7 +126,7 @@ impl Replicas {
                 .map(|(i, (share, pool))| {
                     scope.spawn(move || {
                         pool.install(|| {
-                            let run = || share_gradients(model, criterion, share, size, with_graph);
+                            let run = || share_gradients(model, criterion, share, spec);
                             if i == 0 {
                                 run()
                             } else {
@@ -208,11 +230,24 @@ pub(crate) fn share_gradients(
     model: &D3g,
     criterion: &SetCriterion,
     samples: &[Sample],
-    size: usize,
-    with_graph: bool,
+    spec: ShareSpec,
 ) -> Result<StepGradients> {
-    let batch = collate(samples, size, model.device())?;
-    let out = model.forward(&batch.images, with_graph, true)?;
+    let batch = collate(samples, spec.size, model.device())?;
+    let detr_cfg = &model.config().detr;
+    let denoising = match &detr_cfg.denoising {
+        Some(dn) => Some(denoising_queries(
+            dn,
+            samples,
+            spec,
+            (detr_cfg.num_classes, detr_cfg.num_queries),
+            model.device(),
+        )?),
+        None => None,
+    };
+    let out = match &denoising {
+        Some(dn) => model.forward_denoising(&batch.images, spec.with_graph, dn)?,
+        None => model.forward(&batch.images, spec.with_graph, true)?,
+    };
     let detr = &out.detr;
     let graphs = match &out.graph_logits {
         Some(g) => (0..g.dim(0)?)
@@ -245,7 +280,23 @@ pub(crate) fn share_gradients(
             boxes,
             blocked_by_logits: None,
         });
-    let loss = criterion.loss(&layers, enc, &batch.targets)?;
+    let mut loss = criterion.loss(&layers, enc, &batch.targets)?;
+    if let Some(dn) = &denoising {
+        let dn_layers: Vec<LayerPrediction> = detr
+            .denoising
+            .iter()
+            .map(|(logits, boxes)| LayerPrediction {
+                logits,
+                boxes,
+                blocked_by_logits: None,
+            })
+            .collect();
+        if !dn.is_empty() {
+            let dn_loss = criterion.denoising_loss(&dn_layers, &dn.assignment(), &batch.targets)?;
+            loss.total = (loss.total + dn_loss.total)?;
+            loss.terms.extend(dn_loss.terms);
+        }
+    }
     let total = loss.total.to_scalar::<f32>()?;
     if !total.is_finite() {
         return Err(TrainError::Diverged {
@@ -311,24 +362,41 @@ pub(crate) mod tests {
         assert_eq!(split(&samples, 1).len(), 1);
     }
 
-    /// Two replicas give the share-size weighted mean of what each share gives alone.
+    /// Two replicas give the share-size weighted mean of what each share gives alone, with
+    /// denoising queries too.
     #[test]
     fn replica_gradients_are_the_weighted_mean_of_the_shares() -> Result<()> {
-        let cfg = TrainConfig::preset("tiny")?;
+        let plain = TrainConfig::preset("tiny")?;
+        let mut denoising = plain.clone();
+        denoising.model.detr.denoising = Some(d3g_model::config::DenoisingConfig::dn_detr(2));
+        for cfg in [plain, denoising] {
+            weighted_mean_of_shares(&cfg)?;
+        }
+        Ok(())
+    }
+
+    fn weighted_mean_of_shares(cfg: &TrainConfig) -> Result<()> {
         let size = cfg.model.detr.image_size;
         let varmap = VarMap::new();
         let model = D3g::new(&cfg.model, seeded_var_builder(&varmap, 3, &Device::Cpu))?;
         let params = crate::optim::AdamW::new(&varmap, crate::optim::AdamWConfig::detr())
             .params()
             .to_vec();
-        let crit = criterion(&cfg, 2)?;
+        let crit = criterion(cfg, 2)?;
         let samples: Vec<Sample> = (0..3).map(|i| sample(i, size)).collect();
 
-        let both = Replicas::new(2)?.gradients(&model, &crit, &samples, size, true, &params)?;
-        let first = share_gradients(&model, &crit, &samples[..2], size, true)?;
-        let second = share_gradients(&model, &crit, &samples[2..], size, true)?;
+        let spec = ShareSpec {
+            size,
+            with_graph: true,
+            noise_seed: 0,
+        };
+        let both = Replicas::new(2)?.gradients(&model, &crit, &samples, spec, &params)?;
+        let first = share_gradients(&model, &crit, &samples[..2], spec)?;
+        let second = share_gradients(&model, &crit, &samples[2..], spec)?;
         let (w0, w1) = (2.0 / 3.0, 1.0 / 3.0);
 
+        let dn_terms = both.loss.term("loss_ce_dn").is_some();
+        assert_eq!(dn_terms, cfg.model.detr.denoising.is_some());
         let want = f64::from(first.loss.total) * w0 + f64::from(second.loss.total) * w1;
         assert!((f64::from(both.loss.total) - want).abs() < 1e-4 * want.abs().max(1.0));
         let mut compared = 0;

@@ -35,7 +35,7 @@ use crate::error::{Result, TrainError};
 use crate::init::{adamw, build_model};
 use crate::optim::{AdamW, StepStats};
 use crate::phases::{criterion, lr_of};
-use crate::replicas::{combine_losses, share_gradients, split, StepLoss};
+use crate::replicas::{combine_losses, share_gradients, split, ShareSpec, StepLoss};
 
 /// One share of a step's batch as a worker receives it.
 #[derive(Clone)]
@@ -417,13 +417,12 @@ fn rank_step(
     step: u64,
     phase: u8,
 ) -> Result<(Vec<ShareLoss>, StepStats)> {
-    let size = cfg.model.detr.image_size;
-    let with_graph = phase == 2;
+    let spec = ShareSpec::new(cfg, step, phase);
     let local = (|| {
         let mut losses = Vec::with_capacity(shares.len());
         let mut sum: Vec<Option<Tensor>> = vec![None; optim.params().len()];
         for share in shares {
-            let run = || share_gradients(model, criterion, &share.samples, size, with_graph);
+            let run = || share_gradients(model, criterion, &share.samples, spec);
             let g = if share.first {
                 run()?
             } else {

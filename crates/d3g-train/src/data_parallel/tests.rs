@@ -1,6 +1,6 @@
 use super::*;
 use crate::replicas::tests::sample;
-use crate::replicas::Replicas;
+use crate::replicas::{Replicas, ShareSpec};
 
 fn values(varmap: &VarMap) -> Vec<(String, Vec<u32>)> {
     host_copy(varmap)
@@ -18,13 +18,18 @@ fn with_replicas(cfg: &TrainConfig, batches: &[Vec<Sample>]) -> (Vec<f32>, VarMa
     let (model, varmap) = build_model(cfg, &Device::Cpu).unwrap();
     let mut optim = adamw(cfg, &varmap);
     let replicas = Replicas::new(cfg.workers).unwrap();
-    let size = cfg.model.detr.image_size;
     let mut totals = Vec::new();
     for (step, (batch, phase)) in batches.iter().zip([1u8, 1, 2]).enumerate() {
         let crit = criterion(cfg, phase).unwrap();
         let params = optim.params().to_vec();
         let g = replicas
-            .gradients(&model, &crit, batch, size, phase == 2, &params)
+            .gradients(
+                &model,
+                &crit,
+                batch,
+                ShareSpec::new(cfg, step as u64, phase),
+                &params,
+            )
             .unwrap();
         let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
         optim
