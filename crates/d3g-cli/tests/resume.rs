@@ -176,6 +176,90 @@ fn two_device_run_equals_the_shared_weight_run_and_resumes_on_one_device() {
     );
 }
 
+/// f16 mixed precision with denoising queries: the run trains (every step logs its loss
+/// scale and the denoising terms), differs from the f32 run, and a run stopped halfway
+/// resumes bit for bit, loss scale included. bf16 on the CPU is refused by name.
+#[test]
+fn f16_run_with_denoising_queries_resumes_bit_for_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let config = tmp.path().join("f16.toml");
+    let toml = "preset = \"tiny\"\nsteps = 40\nphase1_steps = 30\neval_every = 0\n\
+                checkpoint_every = 10\ndtype = \"f16\"\n\
+                [model.detr.denoising]\ngroups = 2\nlabel_noise = 0.2\nbox_noise = 0.4\n";
+    std::fs::write(&config, toml).unwrap();
+    let (whole, halves) = (tmp.path().join("whole"), tmp.path().join("halves"));
+    let run = |dir: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        train(&cache, &args);
+    };
+    run(&whole, &[]);
+    run(&halves, &["--stop-after", "20"]);
+    train(&cache, &["--resume", halves.to_str().unwrap()]);
+    assert_identical(
+        &whole.join("model.safetensors"),
+        &halves.join("model.safetensors"),
+    );
+    let log = std::fs::read_to_string(whole.join("metrics.jsonl")).unwrap();
+    let steps: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|v: &serde_json::Value| v["kind"] == "step")
+        .collect();
+    assert_eq!(steps.len(), 40);
+    for s in &steps {
+        assert!(s["loss_scale"].as_f64().unwrap() >= 1.0, "{s}");
+        assert!(
+            s["terms"]["loss_ce_dn"].as_f64().unwrap().is_finite(),
+            "{s}"
+        );
+    }
+    let updated = steps.iter().filter(|s| s["skipped"] == false).count();
+    assert!(updated > 30, "only {updated} of 40 steps were taken");
+
+    let f32_dir = tmp.path().join("f32");
+    train(
+        &cache,
+        &[
+            "--config",
+            config.to_str().unwrap(),
+            "--dtype",
+            "f32",
+            "--out",
+            f32_dir.to_str().unwrap(),
+        ],
+    );
+    let (a, b) = (
+        tensors(&whole.join("model.safetensors")),
+        tensors(&f32_dir.join("model.safetensors")),
+    );
+    let w = "class_embed.weight";
+    let diff = (&a[w] - &b[w]).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(
+        diff.to_scalar::<f32>().unwrap() > 0.0,
+        "f16 trained exactly as f32"
+    );
+
+    let out = Command::new(env!("CARGO_BIN_EXE_d3g"))
+        .args([
+            "train", "--preset", "tiny", "--dtype", "bf16", "--steps", "2",
+        ])
+        .arg("--out")
+        .arg(tmp.path().join("bf16"))
+        .env("D3G_CACHE", &cache)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bf16 needs a GPU"), "{err}");
+}
+
 /// Ctrl-C (SIGINT) saves a checkpoint and exits cleanly; the run then resumes from it.
 #[cfg(unix)]
 #[test]

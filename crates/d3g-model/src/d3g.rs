@@ -29,6 +29,37 @@ pub struct D3gOutput {
     pub graph_logits: Option<Tensor>,
 }
 
+impl D3gOutput {
+    /// Every output cast to `dtype` (differentiably): the loss of a half-precision compute
+    /// copy is taken in f32.
+    pub fn to_dtype(&self, dtype: DType) -> Result<Self> {
+        let cast = |t: &Tensor| t.to_dtype(dtype);
+        let pair = |(a, b): &(Tensor, Tensor)| -> candle_core::Result<(Tensor, Tensor)> {
+            Ok((cast(a)?, cast(b)?))
+        };
+        let d = &self.detr;
+        Ok(Self {
+            detr: DetrOutput {
+                pred_logits: cast(&d.pred_logits)?,
+                pred_boxes: cast(&d.pred_boxes)?,
+                aux_outputs: d
+                    .aux_outputs
+                    .iter()
+                    .map(pair)
+                    .collect::<candle_core::Result<_>>()?,
+                enc_outputs: d.enc_outputs.as_ref().map(pair).transpose()?,
+                hs: cast(&d.hs)?,
+                denoising: d
+                    .denoising
+                    .iter()
+                    .map(pair)
+                    .collect::<candle_core::Result<_>>()?,
+            },
+            graph_logits: self.graph_logits.as_ref().map(cast).transpose()?,
+        })
+    }
+}
+
 /// DETR + dense graph transformer.
 #[derive(Debug, Clone)]
 pub struct D3g {

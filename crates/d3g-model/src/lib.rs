@@ -11,6 +11,7 @@
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets.
 //! - [`weights`]: all safetensors I/O and state-dict key checks.
+//! - [`precision`]: mixed precision, a bf16 / f16 compute copy over f32 master weights.
 //! - [`isa`]: which instruction set (baseline, AVX2, AVX-512) the CPU kernels run with.
 //!
 //! # Invariants
@@ -85,6 +86,7 @@ pub mod mlp;
 pub mod ops;
 pub mod pool;
 pub mod position_encoding;
+pub mod precision;
 pub mod query_selection;
 pub mod transformer;
 pub mod weights;

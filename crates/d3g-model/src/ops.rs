@@ -8,23 +8,30 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-/// Softmax over `dim`, differentiable: `exp(x - max) / sum(exp(x - max))`.
+/// Softmax over `dim`, differentiable: `exp(x - max) / sum(exp(x - max))` (in f32 for
+/// half-precision inputs, cast back).
 pub fn softmax(x: &Tensor, dim: D) -> Result<Tensor> {
-    let max = x.max_keepdim(dim)?.detach();
-    let e = x.broadcast_sub(&max)?.exp()?;
-    let s = e.sum_keepdim(dim)?;
-    e.broadcast_div(&s)
+    crate::precision::in_f32(x, |x| {
+        let max = x.max_keepdim(dim)?.detach();
+        let e = x.broadcast_sub(&max)?.exp()?;
+        let s = e.sum_keepdim(dim)?;
+        e.broadcast_div(&s)
+    })
 }
 
 /// Layer normalisation over the last dimension, differentiable.
 ///
-/// `y = (x - mean) / sqrt(var + eps) * weight + bias`, with the biased variance as PyTorch.
+/// `y = (x - mean) / sqrt(var + eps) * weight + bias`, with the biased variance as PyTorch
+/// (in f32 for half-precision inputs, cast back).
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centered = x.broadcast_sub(&mean)?;
-    let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
-    let normed = centered.broadcast_div(&(var + eps)?.sqrt()?)?;
-    normed.broadcast_mul(weight)?.broadcast_add(bias)
+    crate::precision::in_f32(x, |x| {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centered = x.broadcast_sub(&mean)?;
+        let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centered.broadcast_div(&(var + eps)?.sqrt()?)?;
+        let (weight, bias) = (weight.to_dtype(x.dtype())?, bias.to_dtype(x.dtype())?);
+        normed.broadcast_mul(&weight)?.broadcast_add(&bias)
+    })
 }
 
 /// `torch.nn.LayerNorm` with parameters `weight` and `bias`, differentiable.

@@ -12,6 +12,7 @@ use d3g_model::graph_head::PairFeatures;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::precision::ComputeDtype;
 
 /// Returns a [`TrainError::Config`] with a formatted message.
 macro_rules! invalid {
@@ -105,6 +106,10 @@ pub struct TrainConfig {
     /// class count differs).
     #[serde(default)]
     pub init_weights: Option<PathBuf>,
+    /// The dtype of the forward and backward passes (`precision`): f32 (default), bf16
+    /// (GPUs) or f16 with dynamic loss scaling; weights and optimizer state stay f32.
+    #[serde(default)]
+    pub dtype: ComputeDtype,
 }
 
 impl TrainConfig {
@@ -149,6 +154,7 @@ impl TrainConfig {
             threads: None,
             workers: 2,
             init_weights: None,
+            dtype: ComputeDtype::F32,
         };
         if let Some(rgb) = name.strip_suffix("_rgbd") {
             // The RGB preset with depth as a fourth input plane (the loader then reads it).

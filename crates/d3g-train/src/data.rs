@@ -195,6 +195,8 @@ mod tests {
             size: 32,
             with_graph: false,
             noise_seed: noise_seed(7, step),
+            dtype: candle_core::DType::F32,
+            loss_scale: 1.0,
         };
         let boxes_of = |samples: &[Sample], step: u64, image: usize| -> Vec<Vec<f32>> {
             let dn = denoising_queries(&cfg, samples, spec(step), (98, 5), &Device::Cpu).unwrap();

@@ -13,6 +13,7 @@ use crate::data_parallel::DataParallel;
 use crate::error::Result;
 use crate::optim::{AdamW, StepStats};
 use crate::phases::lr_of;
+use crate::precision::{compute_model, unscale};
 use crate::replicas::{Replicas, ShareSpec, StepLoss};
 
 /// The step engine of a run.
@@ -34,6 +35,12 @@ impl Engine {
         varmap: &VarMap,
         optim: &AdamW,
     ) -> Result<Self> {
+        for device in devices {
+            cfg.dtype.check_device(device)?;
+        }
+        if devices.is_empty() {
+            cfg.dtype.check_device(&Device::Cpu)?;
+        }
         Ok(match devices {
             [] => Self::Threads(Replicas::new(cfg.workers)?),
             [d] if d.is_cpu() => Self::Threads(Replicas::new(cfg.workers)?),
@@ -41,28 +48,42 @@ impl Engine {
         })
     }
 
-    /// One optimizer step (0-based `step`, of `phase`) of `model` / `optim` on `samples`.
+    /// One optimizer step (0-based `step`, of `phase`) of `model` (its master weights
+    /// `varmap`) / `optim` on `samples`, the loss scaled by `loss_scale` (f16; 1 otherwise).
+    /// A step whose scaled gradients overflow is skipped ([`StepStats::skipped`]).
     #[allow(clippy::too_many_arguments)]
     pub fn step(
         &mut self,
         cfg: &TrainConfig,
-        model: &D3g,
+        (model, varmap): (&D3g, &VarMap),
         optim: &mut AdamW,
         criterion: &SetCriterion,
         samples: Vec<Sample>,
-        step: u64,
-        phase: u8,
+        (step, phase): (u64, u8),
+        loss_scale: f64,
     ) -> Result<(StepLoss, StepStats)> {
         match self {
             Self::Threads(replicas) => {
-                let spec = ShareSpec::new(cfg, step, phase);
+                let spec = ShareSpec::new(cfg, step, phase, loss_scale);
+                let compute = compute_model(cfg.dtype, model, varmap)?;
+                let model = compute.as_ref().unwrap_or(model);
                 let params = optim.params();
-                let g = replicas.gradients(model, criterion, &samples, spec, params)?;
+                let mut g = replicas.gradients(model, criterion, &samples, spec, params)?;
+                if cfg.dtype.scales_loss() && !unscale(&mut g.grads, params, loss_scale)? {
+                    return Ok((g.loss, StepStats::skipped()));
+                }
                 let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
                 let stats = optim.step(&g.grads, |name| lr_of(cfg, step, name), clip)?;
                 Ok((g.loss, stats))
             }
-            Self::Devices(dp) => dp.step(model, optim, criterion, samples, step, phase),
+            Self::Devices(dp) => dp.step(
+                (model, varmap),
+                optim,
+                criterion,
+                samples,
+                (step, phase),
+                loss_scale,
+            ),
         }
     }
 }

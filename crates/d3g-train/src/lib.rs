@@ -59,6 +59,7 @@ pub mod error;
 pub mod init;
 pub mod optim;
 pub mod phases;
+pub mod precision;
 pub mod prefetch;
 pub mod replicas;
 pub mod run_dir;

@@ -15,7 +15,7 @@
 //! combined in a fixed order.
 
 use candle_core::backprop::GradStore;
-use candle_core::Var;
+use candle_core::{DType, Var};
 use d3g_data::dataset::Sample;
 use d3g_loss::{LayerPrediction, SetCriterion};
 use d3g_model::batch_norm::without_running_stats;
@@ -50,7 +50,7 @@ impl StepLoss {
 }
 
 /// What every share of one step is computed with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ShareSpec {
     /// Side of the (square) input images.
     pub size: usize,
@@ -59,15 +59,22 @@ pub struct ShareSpec {
     /// Seed of the step's denoising noise (each image's noise is drawn from this and its
     /// id, [`crate::data::denoising_queries`]); unused without `model.detr.denoising`.
     pub noise_seed: u64,
+    /// The dtype the model computes in (its compute copy's, `crate::precision`).
+    pub dtype: DType,
+    /// Factor of the loss before the backward pass (f16 loss scaling; 1 otherwise). The
+    /// gradients come back scaled; the reported loss does not.
+    pub loss_scale: f64,
 }
 
 impl ShareSpec {
-    /// The spec of 0-based `step`, in `phase`, of a run with `cfg`.
-    pub fn new(cfg: &crate::config::TrainConfig, step: u64, phase: u8) -> Self {
+    /// The spec of 0-based `step`, in `phase`, of a run with `cfg`, at `loss_scale`.
+    pub fn new(cfg: &crate::config::TrainConfig, step: u64, phase: u8, loss_scale: f64) -> Self {
         Self {
             size: cfg.model.detr.image_size,
             with_graph: phase == 2,
             noise_seed: crate::data::noise_seed(cfg.seed, step),
+            dtype: cfg.dtype.dtype(),
+            loss_scale,
         }
     }
 }
@@ -233,6 +240,7 @@ pub(crate) fn share_gradients(
     spec: ShareSpec,
 ) -> Result<StepGradients> {
     let batch = collate(samples, spec.size, model.device())?;
+    let images = batch.images.to_dtype(spec.dtype)?;
     let detr_cfg = &model.config().detr;
     let denoising = match &detr_cfg.denoising {
         Some(dn) => Some(denoising_queries(
@@ -245,9 +253,11 @@ pub(crate) fn share_gradients(
         None => None,
     };
     let out = match &denoising {
-        Some(dn) => model.forward_denoising(&batch.images, spec.with_graph, dn)?,
-        None => model.forward(&batch.images, spec.with_graph, true)?,
+        Some(dn) => model.forward_denoising(&images, spec.with_graph, dn)?,
+        None => model.forward(&images, spec.with_graph, true)?,
     };
+    // The loss is taken in f32 whatever the model computes in.
+    let out = out.to_dtype(DType::F32)?;
     let detr = &out.detr;
     let graphs = match &out.graph_logits {
         Some(g) => (0..g.dim(0)?)
@@ -304,7 +314,11 @@ pub(crate) fn share_gradients(
             value: f64::from(total),
         });
     }
-    let grads = loss.total.backward()?;
+    let grads = if spec.loss_scale == 1.0 {
+        loss.total.backward()?
+    } else {
+        loss.total.affine(spec.loss_scale, 0.0)?.backward()?
+    };
     Ok(StepGradients {
         loss: StepLoss {
             total,
@@ -389,6 +403,8 @@ pub(crate) mod tests {
             size,
             with_graph: true,
             noise_seed: 0,
+            dtype: DType::F32,
+            loss_scale: 1.0,
         };
         let both = Replicas::new(2)?.gradients(&model, &crit, &samples, spec, &params)?;
         let first = share_gradients(&model, &crit, &samples[..2], spec)?;

@@ -33,6 +33,7 @@ use crate::engine::Engine;
 use crate::error::{Result, TrainError};
 use crate::optim::AdamW;
 use crate::phases::{criterion, lr_of, phase_of};
+use crate::precision::LossScaler;
 use crate::prefetch::Prefetcher;
 use crate::run_dir::{headline, MetricsLog, RunDir};
 use crate::{init, synth_cache};
@@ -115,6 +116,9 @@ pub struct TrainState {
     pub best: Option<BestScore>,
     /// Training wall time so far, in seconds.
     pub elapsed_s: f64,
+    /// The dynamic loss scale of an f16 run (`precision`); `None` in other dtypes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_scale: Option<LossScaler>,
 }
 
 /// What a run produced.
@@ -235,6 +239,7 @@ impl Session {
             optim_steps: BTreeMap::new(),
             best: None,
             elapsed_s: 0.0,
+            loss_scale: cfg.dtype.scales_loss().then(LossScaler::default),
         };
         Ok(Self {
             cfg,
@@ -395,20 +400,31 @@ impl Session {
                 prefetch.request(ahead.next_batch(self.cfg.batch_size), step + 1);
             }
             let criterion = &criteria[phase as usize - 1];
+            let loss_scale = self.state.loss_scale.map_or(1.0, |s| s.scale);
             let (loss, stats) = engine
                 .step(
                     &self.cfg,
-                    &self.model,
+                    (&self.model, &self.varmap),
                     &mut self.optim,
                     criterion,
                     samples,
-                    step,
-                    phase,
+                    (step, phase),
+                    loss_scale,
                 )
                 .map_err(|e| TrainError::Step {
                     step: step + 1,
                     source: Box::new(e),
                 })?;
+            if let Some(scaler) = &mut self.state.loss_scale {
+                scaler.update(stats.skipped);
+                if stats.skipped {
+                    tracing::info!(
+                        step = step + 1,
+                        scale = scaler.scale,
+                        "f16 gradients overflowed: step skipped, loss scale halved"
+                    );
+                }
+            }
             let total = loss.total;
             let cfg = &self.cfg;
             self.state.step += 1;
@@ -417,12 +433,17 @@ impl Session {
             for (name, value) in &loss.terms {
                 terms.insert(name.clone(), serde_json::json!(value));
             }
-            log.write(&serde_json::json!({
+            let mut line = serde_json::json!({
                 "kind": "step", "step": self.state.step, "phase": phase,
                 "lr": lr_of(cfg, step, "transformer."), "lr_graph": lr_of(cfg, step, "graph_embed."),
                 "loss": total, "terms": terms, "grad_norm": stats.grad_norm,
                 "it_per_s": 1.0 / dt.max(1e-9), "elapsed_s": elapsed_before + started.elapsed().as_secs_f64(),
-            }))?;
+            });
+            if self.state.loss_scale.is_some() {
+                line["loss_scale"] = serde_json::json!(loss_scale);
+                line["skipped"] = serde_json::json!(stats.skipped);
+            }
+            log.write(&line)?;
             progress.update(self.state.step);
             if window.0.elapsed().as_secs_f64() > 2.0 || self.state.step == self.cfg.steps {
                 let ce = loss.term("loss_ce").unwrap_or(f32::NAN);

@@ -11,6 +11,7 @@ use std::sync::Arc;
 use anyhow::Context;
 
 use d3g_infer::fsio::read_json;
+use d3g_train::precision::ComputeDtype;
 use d3g_train::{self as train, TrainConfig, TrainOptions};
 
 use crate::progress::Terminal;
@@ -70,6 +71,10 @@ pub struct Args {
     /// count does not change the results; the shares (--workers) define them.
     #[arg(long, alias = "device", value_delimiter = ',', value_parser = super::device)]
     pub devices: Vec<super::DeviceArg>,
+    /// The dtype of the forward and backward passes: f32 (default), bf16 (GPUs only) or
+    /// f16 (with dynamic loss scaling). Weights and optimizer state stay f32.
+    #[arg(long, value_enum)]
+    pub dtype: Option<DtypeArg>,
     /// Start from these weights instead of a fresh initialisation: a d3g checkpoint or a
     /// converted COCO DETR (safetensors; `graph_embed.*` may be absent and stays fresh,
     /// `class_embed.*` is re-initialised when the class count differs).
@@ -85,6 +90,17 @@ pub struct Args {
     /// Print the final summary as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// `--dtype` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DtypeArg {
+    /// f32 throughout.
+    F32,
+    /// bfloat16 compute (GPUs).
+    Bf16,
+    /// float16 compute with loss scaling.
+    F16,
 }
 
 impl Args {
@@ -130,6 +146,13 @@ impl Args {
         }
         if let Some(v) = &self.init_weights {
             cfg.init_weights = Some(v.clone());
+        }
+        if let Some(v) = self.dtype {
+            cfg.dtype = match v {
+                DtypeArg::F32 => ComputeDtype::F32,
+                DtypeArg::Bf16 => ComputeDtype::Bf16,
+                DtypeArg::F16 => ComputeDtype::F16,
+            };
         }
         cfg.validate()?;
         Ok(cfg)

@@ -141,6 +141,23 @@ impl BatchNorm2d {
         train: bool,
         relu: bool,
     ) -> Result<Tensor> {
+        if crate::precision::is_half(x.dtype()) {
+            // Half precision (a compute copy): statistics and normalisation in f32.
+            let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+            let shortcut = shortcut.map(f32).transpose()?;
+            let x32 = f32(x)?;
+            let y = self.forward_with(&x32, shortcut.as_ref(), train, relu)?;
+            return y.to_dtype(x.dtype());
+        }
+        if self.weight.dtype() != x.dtype() {
+            let cast = Self {
+                weight: self.weight.to_dtype(x.dtype())?,
+                bias: self.bias.to_dtype(x.dtype())?,
+                running_mean: self.running_mean.clone(),
+                running_var: self.running_var.clone(),
+            };
+            return cast.forward_with(x, shortcut, train, relu);
+        }
         if !train {
             let scale = (&self.weight / (self.running_var.as_tensor().detach() + EPS)?.sqrt()?)?;
             let shift = (&self.bias - (self.running_mean.as_tensor().detach() * &scale)?)?;

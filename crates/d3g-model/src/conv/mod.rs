@@ -151,7 +151,10 @@ pub fn conv2d_with(
     par: ConvParallelism,
 ) -> Result<Tensor> {
     Geometry::new(x.dims(), kernel.dims(), cfg)?;
-    if !x.device().is_cpu() {
+    // Off the CPU, and in half precision (a compute copy, `crate::precision`), candle's
+    // own convolution runs.
+    let half = x.dtype() == kernel.dtype() && crate::precision::is_half(x.dtype());
+    if !x.device().is_cpu() || half {
         return x.conv2d(kernel, cfg.padding, cfg.stride, cfg.dilation, 1);
     }
     if x.dtype() != kernel.dtype() || !matches!(x.dtype(), DType::F32 | DType::F64) {

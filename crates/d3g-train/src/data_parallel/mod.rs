@@ -35,6 +35,7 @@ use crate::error::{Result, TrainError};
 use crate::init::{adamw, build_model};
 use crate::optim::{AdamW, StepStats};
 use crate::phases::{criterion, lr_of};
+use crate::precision::{compute_model, unscale};
 use crate::replicas::{combine_losses, share_gradients, split, ShareSpec, StepLoss};
 
 /// One share of a step's batch as a worker receives it.
@@ -53,6 +54,7 @@ type ShareLoss = (f32, Vec<(String, f32)>);
 struct Job {
     step: u64,
     phase: u8,
+    loss_scale: f64,
     shares: Vec<Share>,
 }
 
@@ -142,7 +144,7 @@ impl DataParallel {
                             let mut optim = adamw(&cfg, &varmap);
                             optim.set_host_state(&state)?;
                             let criteria = [criterion(&cfg, 1)?, criterion(&cfg, 2)?];
-                            Ok((comm, model, optim, criteria))
+                            Ok((comm, (model, varmap), optim, criteria))
                         });
                         let (mut comm, model, mut optim, criteria) = match ready {
                             Ok(r) => r,
@@ -157,14 +159,14 @@ impl DataParallel {
                         while let Ok(job) = job_rx.recv() {
                             let shares: Vec<_> = job.shares.iter().collect();
                             let out = rank_step(
-                                &model,
+                                (&model.0, &model.1),
                                 &mut optim,
                                 &criteria[job.phase as usize - 1],
                                 comm.as_mut(),
                                 &shares,
                                 &cfg,
-                                job.step,
-                                job.phase,
+                                (job.step, job.phase),
+                                job.loss_scale,
                             )
                             .map(|(losses, _)| losses);
                             if res_tx.send(out).is_err() {
@@ -215,12 +217,12 @@ impl DataParallel {
     /// statistics.
     pub fn step(
         &mut self,
-        model: &D3g,
+        model: (&D3g, &VarMap),
         optim: &mut AdamW,
         criterion: &SetCriterion,
         samples: Vec<Sample>,
-        step: u64,
-        phase: u8,
+        (step, phase): (u64, u8),
+        loss_scale: f64,
     ) -> Result<(StepLoss, StepStats)> {
         let n = samples.len() as f64;
         let mut lens: Vec<usize> = split(&samples, self.cfg.workers)
@@ -249,6 +251,7 @@ impl DataParallel {
                     .send(Job {
                         step,
                         phase,
+                        loss_scale,
                         shares,
                     })
                     .is_ok();
@@ -256,7 +259,12 @@ impl DataParallel {
         }
         let own_refs: Vec<&Share> = own.iter().collect();
         let (cfg, comm0) = (&self.cfg, self.comm0.as_mut());
-        let mut run = || rank_step(model, optim, criterion, comm0, &own_refs, cfg, step, phase);
+        let mut run = || {
+            let at = (step, phase);
+            rank_step(
+                model, optim, criterion, comm0, &own_refs, cfg, at, loss_scale,
+            )
+        };
         let mine = match &self.pool0 {
             Some(pool) => pool.install(run),
             None => run(),
@@ -408,16 +416,18 @@ fn set_from_host(varmap: &VarMap, weights: &[(String, Tensor)]) -> Result<()> {
 /// and the AdamW step on the summed gradients. Returns each share's loss.
 #[allow(clippy::too_many_arguments)]
 fn rank_step(
-    model: &D3g,
+    (model, varmap): (&D3g, &VarMap),
     optim: &mut AdamW,
     criterion: &SetCriterion,
     comm: &mut dyn AllReduce,
     shares: &[&Share],
     cfg: &TrainConfig,
-    step: u64,
-    phase: u8,
+    (step, phase): (u64, u8),
+    loss_scale: f64,
 ) -> Result<(Vec<ShareLoss>, StepStats)> {
-    let spec = ShareSpec::new(cfg, step, phase);
+    let spec = ShareSpec::new(cfg, step, phase, loss_scale);
+    let compute = compute_model(cfg.dtype, model, varmap)?;
+    let model = compute.as_ref().unwrap_or(model);
     let local = (|| {
         let mut losses = Vec::with_capacity(shares.len());
         let mut sum: Vec<Option<Tensor>> = vec![None; optim.params().len()];
@@ -482,6 +492,10 @@ fn rank_step(
             grads.insert(var.as_tensor(), g.to_dtype(var.dtype())?);
         }
         offset += n;
+    }
+    // Every rank sees the same sums, so every rank skips the same steps.
+    if cfg.dtype.scales_loss() && !unscale(&mut grads, optim.params(), loss_scale)? {
+        return Ok((losses, StepStats::skipped()));
     }
     let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
     let stats = optim.step(&grads, |name| lr_of(cfg, step, name), clip)?;

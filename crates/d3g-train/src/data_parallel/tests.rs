@@ -27,7 +27,7 @@ fn with_replicas(cfg: &TrainConfig, batches: &[Vec<Sample>]) -> (Vec<f32>, VarMa
                 &model,
                 &crit,
                 batch,
-                ShareSpec::new(cfg, step as u64, phase),
+                ShareSpec::new(cfg, step as u64, phase, 1.0),
                 &params,
             )
             .unwrap();
@@ -53,7 +53,14 @@ fn with_devices(
     for (step, (batch, phase)) in batches.iter().zip([1u8, 1, 2]).enumerate() {
         let crit = criterion(cfg, phase).unwrap();
         let (loss, _) = dp
-            .step(&model, &mut optim, &crit, batch.clone(), step as u64, phase)
+            .step(
+                (&model, &varmap),
+                &mut optim,
+                &crit,
+                batch.clone(),
+                (step as u64, phase),
+                1.0,
+            )
             .unwrap();
         totals.push(loss.total);
     }
@@ -130,7 +137,14 @@ fn a_failing_worker_fails_the_step_without_hanging() {
     };
     let before = trainable(values(&varmap));
     let err = dp
-        .step(&model, &mut optim, &crit, batches[0].clone(), 0, 1)
+        .step(
+            (&model, &varmap),
+            &mut optim,
+            &crit,
+            batches[0].clone(),
+            (0, 1),
+            1.0,
+        )
         .expect_err("the bad share fails the step");
     assert!(
         matches!(err, TrainError::Worker { rank: 1, .. }),

@@ -194,6 +194,19 @@ pub struct StepStats {
     pub grad_norm: f64,
     /// Number of parameters that were updated.
     pub updated: usize,
+    /// The step was skipped: its (loss-scaled f16) gradients overflowed.
+    pub skipped: bool,
+}
+
+impl StepStats {
+    /// The statistics of a skipped step.
+    pub fn skipped() -> Self {
+        Self {
+            grad_norm: f64::INFINITY,
+            updated: 0,
+            skipped: true,
+        }
+    }
 }
 
 /// An optimizer state on the host (see [`AdamW::host_state`]): per parameter, the first
@@ -321,7 +334,11 @@ impl AdamW {
                 },
             );
         }
-        Ok(StepStats { grad_norm, updated })
+        Ok(StepStats {
+            grad_norm,
+            updated,
+            skipped: false,
+        })
     }
 
     /// Per-parameter step counts (for the checkpoint JSON).

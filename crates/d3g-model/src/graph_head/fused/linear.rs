@@ -55,7 +55,9 @@ pub fn linear_plain(
     residual: Option<&Tensor>,
     relu: bool,
 ) -> Result<Tensor> {
-    let mut y = x.broadcast_matmul(&w.t()?)?;
+    // A permuted `x` (the edge stream's) has batch strides that neither candle's CPU
+    // matmul nor cuBLAS takes.
+    let mut y = x.contiguous()?.broadcast_matmul(&w.t()?)?;
     if let Some(b) = b {
         y = y.broadcast_add(b)?;
     }
