@@ -521,7 +521,7 @@ fn hand_computed_denoising_loss() {
     };
     let assignment = vec![vec![(0, 0), (1, 1)]];
     let out = crit
-        .denoising_loss(&[layer, layer], &assignment, &[target.clone()])
+        .denoising_loss(&[layer, layer], &assignment, std::slice::from_ref(&target))
         .unwrap();
     // CE over the two assigned queries only: (ln(1 + e⁻²) + ln(1 + e)) / 2.
     let e = std::f64::consts::E;
@@ -552,9 +552,9 @@ fn hand_computed_denoising_loss() {
     assert_eq!(out.indices, assignment);
 
     // An assignment that does not fit the batch is an error, never a panic.
-    let bad_target = crit.denoising_loss(&[layer], &[vec![(0, 2)]], &[target.clone()]);
+    let bad_target = crit.denoising_loss(&[layer], &[vec![(0, 2)]], std::slice::from_ref(&target));
     assert!(matches!(bad_target, Err(LossError::Batch { .. })));
-    let bad_query = crit.denoising_loss(&[layer], &[vec![(3, 0)]], &[target.clone()]);
+    let bad_query = crit.denoising_loss(&[layer], &[vec![(3, 0)]], std::slice::from_ref(&target));
     assert!(matches!(bad_query, Err(LossError::Batch { .. })));
     let bad_batch = crit.denoising_loss(&[layer], &[], &[target]);
     assert!(matches!(bad_batch, Err(LossError::Batch { .. })));

@@ -206,7 +206,10 @@ mod tests {
         let together = boxes_of(&[a.clone(), b.clone()], 3, 1);
         let alone = boxes_of(&[b], 3, 0);
         assert_eq!(together, alone, "same noise whatever the rest of the batch");
-        assert_ne!(boxes_of(&[a.clone()], 3, 0), boxes_of(&[a], 4, 0));
+        assert_ne!(
+            boxes_of(std::slice::from_ref(&a), 3, 0),
+            boxes_of(&[a], 4, 0)
+        );
         // Two objects in 2 groups; the noised boxes stay near the sample's first box, whose
         // normalized centre is (0.3, 0.4) and size 0.4 × 0.4.
         assert_eq!(together.len(), 4);
