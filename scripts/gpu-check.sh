@@ -13,7 +13,8 @@
 #   3. with python3 + torch: the same-shape PyTorch DETR-R50 (ResNet-50 + 6+6 transformer,
 #      100 queries, no graph head) for comparison,
 #   4. the multi-device training checks (one GPU against the CPU, two GPUs against one, the
-#      NCCL all-reduce) and a 300-step tiny training run on cuda:0 that must lower its loss,
+#      NCCL all-reduce) and 300-step tiny training runs on cuda:0 in f32, bf16 and f16
+#      (mixed precision, `--dtype`) that must lower their loss,
 # then prints a table. Usage: ./gpu-check.sh  (CUDA_VISIBLE_DEVICES picks the GPU).
 set -uo pipefail
 
@@ -90,22 +91,27 @@ else
     echo "== no python3 with torch + torchvision + CUDA: PyTorch comparison skipped"
 fi
 
-echo "== a short training run on cuda:0 (tiny preset, synthetic data)"
-D3G_CACHE=$log/cache timeout 240 "$here/bin/d3g" train --devices cuda:0 --preset tiny \
-    --steps 300 --eval-every 0 --out "$log/run" >"$log/run.log" 2>&1 || status=1
-if [ -f "$log/run/metrics.jsonl" ] && command -v python3 >/dev/null; then
-    python3 - "$log/run/metrics.jsonl" <<'EOF' | tee "$log/train-run.txt"
+for dtype in f32 bf16 f16; do
+    echo "== a short training run on cuda:0 in $dtype (tiny preset, synthetic data)"
+    run=$log/run-$dtype
+    D3G_CACHE=$log/cache timeout 240 "$here/bin/d3g" train --devices cuda:0 --preset tiny \
+        --dtype "$dtype" --steps 300 --eval-every 0 --out "$run" >"$run.log" 2>&1 || status=1
+    if [ -f "$run/metrics.jsonl" ] && command -v python3 >/dev/null; then
+        python3 - "$run/metrics.jsonl" "$dtype" <<'EOF' | tee "$log/train-run-$dtype.txt"
 import json, sys
 steps = [r for r in map(json.loads, open(sys.argv[1])) if r.get("kind") == "step"]
 first = sum(r["loss"] for r in steps[:30]) / 30
 last = sum(r["loss"] for r in steps[-30:]) / 30
-print(f"CHECK tiny training on cuda:0: mean loss of the first 30 steps {first:.3f}, last 30 {last:.3f}:",
-      "lowered" if last < first else "NOT LOWERED")
-print(f"TIMING tiny_train_step_cuda {1000 * steps[-1]['elapsed_s'] / len(steps):.1f}")
+dtype = sys.argv[2]
+skipped = sum(1 for r in steps if r.get("skipped"))
+print(f"CHECK tiny training on cuda:0 in {dtype}: mean loss of the first 30 steps {first:.3f}, last 30 {last:.3f}:",
+      "lowered" if last < first else "NOT LOWERED", f"({skipped} steps skipped by loss scaling)")
+print(f"TIMING tiny_train_step_cuda_{dtype} {1000 * steps[-1]['elapsed_s'] / len(steps):.1f}")
 EOF
-else
-    echo "training run failed: see $log/run.log" && tail -5 "$log/run.log" && status=1
-fi
+    else
+        echo "training run in $dtype failed: see $run.log" && tail -5 "$run.log" && status=1
+    fi
+done
 
 echo
 echo "| what | ms |"
