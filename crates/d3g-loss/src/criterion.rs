@@ -42,6 +42,17 @@ pub struct LayerPrediction<'a> {
     pub blocked_by_logits: Option<&'a Tensor>,
 }
 
+impl<'a> LayerPrediction<'a> {
+    /// A layer of class logits and boxes without relation logits.
+    pub fn nodes(logits: &'a Tensor, boxes: &'a Tensor) -> Self {
+        Self {
+            logits,
+            boxes,
+            blocked_by_logits: None,
+        }
+    }
+}
+
 /// Result of [`SetCriterion::loss`].
 #[derive(Debug, Clone)]
 pub struct LossOutput {
@@ -109,11 +120,7 @@ impl SetCriterion {
         let Some(last) = layers.len().checked_sub(1) else {
             return Err(LossError::NoLayers);
         };
-        let host: Vec<HostTarget> = targets
-            .iter()
-            .enumerate()
-            .map(|(i, t)| HostTarget::new(t, i, self.num_classes))
-            .collect::<Result<_>>()?;
+        let host = self.host_targets(targets)?;
         let num_boxes = (host.iter().map(|t| t.labels.len()).sum::<usize>()).max(1) as f64;
 
         let mut named: Vec<(String, String, LayerPrediction)> =
@@ -134,9 +141,7 @@ impl SetCriterion {
             let indices = self.matcher.match_host(layer_name, &host_pred, &host)?;
             let ce = loss_labels(pred.logits, &indices, &host, self.cfg.eos_coef)?;
             let (l1, giou) = loss_boxes(pred.boxes, &indices, &host, num_boxes)?;
-            let mut layer_total = ((ce.affine(f64::from(self.cfg.weight_ce), 0.0)?
-                + l1.affine(f64::from(self.cfg.weight_bbox), 0.0)?)?
-                + giou.affine(f64::from(self.cfg.weight_giou), 0.0)?)?;
+            let mut layer_total = self.node_total(&ce, &l1, &giou)?;
             terms.push((format!("loss_ce{suffix}"), scalar(&ce)?));
             terms.push((format!("loss_bbox{suffix}"), scalar(&l1)?));
             terms.push((format!("loss_giou{suffix}"), scalar(&giou)?));
@@ -186,11 +191,7 @@ impl SetCriterion {
         let Some(last) = layers.len().checked_sub(1) else {
             return Err(LossError::NoLayers);
         };
-        let host: Vec<HostTarget> = targets
-            .iter()
-            .enumerate()
-            .map(|(i, t)| HostTarget::new(t, i, self.num_classes))
-            .collect::<Result<_>>()?;
+        let host = self.host_targets(targets)?;
         if assignment.len() != host.len() {
             return Err(LossError::Batch {
                 what: "denoising assignment",
@@ -232,9 +233,7 @@ impl SetCriterion {
             };
             let ce = loss_labels_assigned(pred.logits, assignment, &host)?;
             let (l1, giou) = loss_boxes(pred.boxes, assignment, &host, pairs)?;
-            let layer_total = ((ce.affine(f64::from(self.cfg.weight_ce), 0.0)?
-                + l1.affine(f64::from(self.cfg.weight_bbox), 0.0)?)?
-                + giou.affine(f64::from(self.cfg.weight_giou), 0.0)?)?;
+            let layer_total = self.node_total(&ce, &l1, &giou)?;
             terms.push((format!("loss_ce{suffix}"), scalar(&ce)?));
             terms.push((format!("loss_bbox{suffix}"), scalar(&l1)?));
             terms.push((format!("loss_giou{suffix}"), scalar(&giou)?));
@@ -248,6 +247,22 @@ impl SetCriterion {
             terms,
             indices: assignment.to_vec(),
         })
+    }
+
+    /// The validated host copies of `targets`.
+    fn host_targets(&self, targets: &[Target]) -> Result<Vec<HostTarget>> {
+        targets
+            .iter()
+            .enumerate()
+            .map(|(i, t)| HostTarget::new(t, i, self.num_classes))
+            .collect()
+    }
+
+    /// `weight_ce·ce + weight_bbox·l1 + weight_giou·giou`, a layer's node terms weighted.
+    fn node_total(&self, ce: &Tensor, l1: &Tensor, giou: &Tensor) -> Result<Tensor> {
+        Ok(((ce.affine(f64::from(self.cfg.weight_ce), 0.0)?
+            + l1.affine(f64::from(self.cfg.weight_bbox), 0.0)?)?
+            + giou.affine(f64::from(self.cfg.weight_giou), 0.0)?)?)
     }
 
     /// Shape checks of one layer against the batch.

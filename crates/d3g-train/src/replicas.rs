@@ -15,7 +15,7 @@
 //! combined in a fixed order.
 
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Var};
+use candle_core::{DType, Tensor, Var};
 use d3g_data::dataset::Sample;
 use d3g_loss::{LayerPrediction, SetCriterion};
 use d3g_model::batch_norm::without_running_stats;
@@ -232,6 +232,11 @@ fn combine(
     })
 }
 
+/// A decoder layer's `(logits, boxes)` as the criterion takes it.
+fn nodes((logits, boxes): &(Tensor, Tensor)) -> LayerPrediction<'_> {
+    LayerPrediction::nodes(logits, boxes)
+}
+
 /// Forward, loss and backward of one share on the current thread, on the model's device.
 pub(crate) fn share_gradients(
     model: &D3g,
@@ -265,42 +270,15 @@ pub(crate) fn share_gradients(
             .collect::<std::result::Result<Vec<_>, d3g_model::ModelError>>()?,
         None => Vec::new(),
     };
-    let mut layers: Vec<LayerPrediction> = detr
-        .aux_outputs
-        .iter()
-        .map(|(logits, boxes)| LayerPrediction {
-            logits,
-            boxes,
-            blocked_by_logits: None,
-        })
-        .collect();
-    layers.push(LayerPrediction {
-        logits: &detr.pred_logits,
-        boxes: &detr.pred_boxes,
-        blocked_by_logits: None,
-    });
+    let mut layers: Vec<LayerPrediction> = detr.aux_outputs.iter().map(nodes).collect();
+    layers.push(LayerPrediction::nodes(&detr.pred_logits, &detr.pred_boxes));
     for (layer, graph) in layers.iter_mut().zip(&graphs) {
         layer.blocked_by_logits = Some(graph);
     }
-    let enc = detr
-        .enc_outputs
-        .as_ref()
-        .map(|(logits, boxes)| LayerPrediction {
-            logits,
-            boxes,
-            blocked_by_logits: None,
-        });
+    let enc = detr.enc_outputs.as_ref().map(nodes);
     let mut loss = criterion.loss(&layers, enc, &batch.targets)?;
     if let Some(dn) = &denoising {
-        let dn_layers: Vec<LayerPrediction> = detr
-            .denoising
-            .iter()
-            .map(|(logits, boxes)| LayerPrediction {
-                logits,
-                boxes,
-                blocked_by_logits: None,
-            })
-            .collect();
+        let dn_layers: Vec<LayerPrediction> = detr.denoising.iter().map(nodes).collect();
         if !dn.is_empty() {
             let dn_loss = criterion.denoising_loss(&dn_layers, &dn.assignment(), &batch.targets)?;
             loss.total = (loss.total + dn_loss.total)?;
