@@ -267,3 +267,21 @@ fn failed_save_leaves_no_tmp_file() {
         .collect();
     assert_eq!(left, vec!["model.safetensors".to_string()], "{left:?}");
 }
+
+/// A model with denoising queries starts from a checkpoint without them: its label
+/// embedding stays fresh, everything else loads.
+#[test]
+fn denoising_model_loads_a_detector_without_a_label_embedding() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = D3gConfig::tiny();
+    let (vm_plain, _p) = build(&plain);
+    let p = dir.path().join("plain.safetensors");
+    save_tensors(&tensors(&vm_plain), &p).unwrap();
+    let mut dn = plain.clone();
+    dn.detr.denoising = Some(d3g_model::config::DenoisingConfig::dn_detr(2));
+    let (vm, _m) = build(&dn);
+    expect_state_dict_error(&vm, &p, &["label_enc.weight"]);
+    let r = load_into(&vm, &p, &LoadOptions::detector_from_coco()).unwrap();
+    assert_eq!(r.missing, vec!["label_enc.weight".to_string()]);
+    assert!(r.unexpected.is_empty() && r.shape_mismatches.is_empty());
+}

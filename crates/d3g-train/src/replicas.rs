@@ -257,6 +257,8 @@ pub(crate) fn share_gradients(
         )?),
         None => None,
     };
+    // A share without objects has nothing to denoise.
+    let denoising = denoising.filter(|dn| !dn.is_empty());
     let out = match &denoising {
         Some(dn) => model.forward_denoising(&images, spec.with_graph, dn)?,
         None => model.forward(&images, spec.with_graph, true)?,
@@ -279,11 +281,9 @@ pub(crate) fn share_gradients(
     let mut loss = criterion.loss(&layers, enc, &batch.targets)?;
     if let Some(dn) = &denoising {
         let dn_layers: Vec<LayerPrediction> = detr.denoising.iter().map(nodes).collect();
-        if !dn.is_empty() {
-            let dn_loss = criterion.denoising_loss(&dn_layers, &dn.assignment(), &batch.targets)?;
-            loss.total = (loss.total + dn_loss.total)?;
-            loss.terms.extend(dn_loss.terms);
-        }
+        let dn_loss = criterion.denoising_loss(&dn_layers, &dn.assignment(), &batch.targets)?;
+        loss.total = (loss.total + dn_loss.total)?;
+        loss.terms.extend(dn_loss.terms);
     }
     let total = loss.total.to_scalar::<f32>()?;
     if !total.is_finite() {
