@@ -34,6 +34,11 @@ wheels=(
     'nvidia-cuda-runtime==13.0.96' 'nvidia-cuda-nvrtc==13.0.88'
     'nvidia-cuda-cccl==13.0.85' 'nvidia-curand==10.4.0.35' 'nvidia-cublas==13.0.2.14'
 )
+# D3G_CUDA_FEATURES=nccl adds NCCL's all-reduce for `d3g train --devices cuda:0,cuda:1,…`;
+# cudarc links libnccl, so the build takes it from PyTorch's NCCL wheel for CUDA 13.
+features=${D3G_CUDA_FEATURES:-cuda}
+nccl=0
+[[ ",$features," == *,nccl,* ]] && nccl=1 && wheels+=('nvidia-nccl-cu13==2.28.9')
 [ -x "$venv/bin/pip" ] || python3 -m venv "$venv"
 "$venv/bin/pip" install -q "${wheels[@]}"
 cu=$("$venv/bin/python" -c 'import os, nvidia; print(os.path.join(nvidia.__path__[0], "cu13"))')
@@ -43,6 +48,9 @@ mkdir -p "$stubs"
 for so in cudart.so.13 cublas.so.13 cublasLt.so.13 curand.so.10 nvrtc.so.13; do
     ln -sf "../lib$so" "$stubs/lib${so%.so.*}.so"
 done
+if [ "$nccl" = 1 ]; then
+    ln -sf "$cu/../nccl/lib/libnccl.so.2" "$stubs/libnccl.so"
+fi
 if [ ! -e "$stubs/libcuda.so" ]; then
     sys=$(ls -d "${CARGO_HOME:-$HOME/.cargo}"/registry/src/*/cudarc-0.19.*/src/driver/sys | tail -1) || {
         echo "cudarc sources missing: run 'cargo fetch' first" >&2
@@ -59,8 +67,6 @@ export LIBRARY_PATH=$stubs${LIBRARY_PATH:+:$LIBRARY_PATH}
 nvcc --version | tail -2
 
 cd "$root"
-# D3G_CUDA_FEATURES=nccl adds NCCL's all-reduce for `d3g train --devices cuda:0,cuda:1,…`.
-features=${D3G_CUDA_FEATURES:-cuda}
 cargo build --release -p d3g-cli --features "$features"
 tests=$(cargo test --release --workspace --features "$(sed 's/[^,]*/d3g-cli\/&/g' <<<"$features")" \
     --no-run --message-format=json |
@@ -83,6 +89,7 @@ if [ "${D3G_CUDA_BUNDLE_LIBS:-0}" = 1 ]; then
     mkdir -p "$dist/lib"
     cp -L "$cu"/lib/{libcudart.so.13,libcublas.so.13,libcublasLt.so.13,libcurand.so.10} "$dist/lib/"
     cp -L "$cu"/lib/{libnvrtc.so.13,libnvrtc-builtins.so.13.0} "$dist/lib/"
+    [ "$nccl" = 1 ] && cp -L "$cu/../nccl/lib/libnccl.so.2" "$dist/lib/"
 fi
 echo "CUDA build in $dist:"
 ls "$dist" "$dist/bin" "$dist/tests"
