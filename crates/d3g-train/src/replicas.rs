@@ -286,7 +286,9 @@ pub(crate) fn share_gradients(
         loss.terms.extend(dn_loss.terms);
     }
     let total = loss.total.to_scalar::<f32>()?;
-    if !total.is_finite() {
+    // With loss scaling, a non-finite loss (an f16 overflow in the forward pass) gives
+    // non-finite gradients, and the step is skipped (`crate::precision::unscale`).
+    if !total.is_finite() && spec.loss_scale == 1.0 {
         return Err(TrainError::Diverged {
             what: "loss",
             value: f64::from(total),

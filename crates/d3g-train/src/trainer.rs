@@ -416,6 +416,15 @@ impl Session {
                     source: Box::new(e),
                 })?;
             if let Some(scaler) = &mut self.state.loss_scale {
+                if stats.skipped && scaler.scale <= 1.0 {
+                    return Err(TrainError::Step {
+                        step: step + 1,
+                        source: Box::new(TrainError::Diverged {
+                            what: "an f16 step at loss scale 1",
+                            value: f64::from(loss.total),
+                        }),
+                    });
+                }
                 scaler.update(stats.skipped);
                 if stats.skipped {
                     tracing::info!(
