@@ -5,9 +5,10 @@
 //! (`d3g_model::precision::compute_copy`); its gradients land on the f32 masters, where
 //! AdamW works. f16 has too few exponent bits for small gradients, so its loss is scaled
 //! before the backward pass and the gradients unscaled after it, with PyTorch `GradScaler`'s
-//! dynamic rule: a step whose gradients overflow is skipped and halves the scale; every
-//! [`GROWTH_INTERVAL`] good steps in a row double it. The scaler's state is part of the
-//! checkpoint, so a resumed run scales as the uninterrupted one.
+//! dynamic rule: a step whose gradients overflow (or whose loss does) is skipped and halves
+//! the scale; every [`GROWTH_INTERVAL`] good steps in a row double it. An overflow at scale
+//! 1 is no longer a matter of scale: the run stops as diverged. The scaler's state is part
+//! of the checkpoint, so a resumed run scales as the uninterrupted one.
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Var};
