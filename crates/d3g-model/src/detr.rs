@@ -212,12 +212,6 @@ impl Detr {
         let memory = self.transformer.encoder.forward(&src, Some(&pos), train)?;
         let decoder = &self.transformer.decoder;
         let (hs, boxes, enc_outputs, dn) = match &self.queries {
-            Queries::Learned { .. } if denoising.is_some() => {
-                return Err(ModelError::Input {
-                    what: "denoising queries".into(),
-                    reason: "they need two-stage query selection".into(),
-                });
-            }
             Queries::Learned { query_embed } => {
                 let (q, d) = query_embed.dims2()?;
                 let tgt = Tensor::zeros((b, q, d), src.dtype(), src.device())?;
@@ -233,19 +227,13 @@ impl Detr {
             }
         };
         let denoising = match dn {
-            Some((dn_hs, dn_boxes)) => {
-                let dn_logits = self.class_embed.forward(&dn_hs)?;
-                (0..dn_hs.dim(0)?)
-                    .map(|i| Ok((dn_logits.get(i)?, dn_boxes.get(i)?)))
-                    .collect::<CResult<Vec<_>>>()?
-            }
+            Some((dn_hs, dn_boxes)) => per_layer(&self.class_embed.forward(&dn_hs)?, &dn_boxes)?,
             None => Vec::new(),
         };
         let logits = self.class_embed.forward(&hs)?;
         let layers = hs.dim(0)?;
-        let aux_outputs = (0..layers - 1)
-            .map(|i| Ok((logits.get(i)?, boxes.get(i)?)))
-            .collect::<CResult<Vec<_>>>()?;
+        let mut aux_outputs = per_layer(&logits, &boxes)?;
+        aux_outputs.truncate(layers - 1);
         Ok(DetrOutput {
             pred_logits: logits.get(layers - 1)?,
             pred_boxes: boxes.get(layers - 1)?,
@@ -255,4 +243,11 @@ impl Detr {
             denoising,
         })
     }
+}
+
+/// `(logits, boxes)` of every decoder layer from the stacked `(L, B, Q, ·)` tensors.
+fn per_layer(logits: &Tensor, boxes: &Tensor) -> CResult<Vec<(Tensor, Tensor)>> {
+    (0..logits.dim(0)?)
+        .map(|i| Ok((logits.get(i)?, boxes.get(i)?)))
+        .collect()
 }

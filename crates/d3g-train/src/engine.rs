@@ -2,6 +2,7 @@
 //! ([`Replicas`]), or one worker per device, each with its own weights ([`DataParallel`]).
 //! Both take the same step for the same configuration (see `data_parallel`).
 
+use candle_core::backprop::GradStore;
 use candle_core::Device;
 use candle_nn::VarMap;
 use d3g_data::dataset::Sample;
@@ -35,11 +36,14 @@ impl Engine {
         varmap: &VarMap,
         optim: &AdamW,
     ) -> Result<Self> {
-        for device in devices {
+        let cpu = [Device::Cpu];
+        let used = if devices.is_empty() {
+            &cpu[..]
+        } else {
+            devices
+        };
+        for device in used {
             cfg.dtype.check_device(device)?;
-        }
-        if devices.is_empty() {
-            cfg.dtype.check_device(&Device::Cpu)?;
         }
         Ok(match devices {
             [] => Self::Threads(Replicas::new(cfg.workers)?),
@@ -69,11 +73,7 @@ impl Engine {
                 let model = compute.as_ref().unwrap_or(model);
                 let params = optim.params();
                 let mut g = replicas.gradients(model, criterion, &samples, spec, params)?;
-                if cfg.dtype.scales_loss() && !unscale(&mut g.grads, params, loss_scale)? {
-                    return Ok((g.loss, StepStats::skipped()));
-                }
-                let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
-                let stats = optim.step(&g.grads, |name| lr_of(cfg, step, name), clip)?;
+                let stats = optimizer_step(cfg, optim, &mut g.grads, step, loss_scale)?;
                 Ok((g.loss, stats))
             }
             Self::Devices(dp) => dp.step(
@@ -86,4 +86,20 @@ impl Engine {
             ),
         }
     }
+}
+
+/// The AdamW step of 0-based `step` on the summed `grads`: unscaled first when the loss
+/// was scaled (f16), and skipped when they overflowed; clipped by `cfg.clip_max_norm`.
+pub(crate) fn optimizer_step(
+    cfg: &TrainConfig,
+    optim: &mut AdamW,
+    grads: &mut GradStore,
+    step: u64,
+    loss_scale: f64,
+) -> Result<StepStats> {
+    if cfg.dtype.scales_loss() && !unscale(grads, optim.params(), loss_scale)? {
+        return Ok(StepStats::skipped());
+    }
+    let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
+    optim.step(grads, |name| lr_of(cfg, step, name), clip)
 }

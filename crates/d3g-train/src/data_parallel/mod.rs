@@ -31,11 +31,12 @@ use d3g_model::d3g::D3g;
 
 use crate::collective::{AllReduce, ThreadGroup};
 use crate::config::TrainConfig;
+use crate::engine::optimizer_step;
 use crate::error::{Result, TrainError};
 use crate::init::{adamw, build_model};
 use crate::optim::{AdamW, StepStats};
-use crate::phases::{criterion, lr_of};
-use crate::precision::{compute_model, unscale};
+use crate::phases::criterion;
+use crate::precision::compute_model;
 use crate::replicas::{combine_losses, share_gradients, split, ShareSpec, StepLoss};
 
 /// One share of a step's batch as a worker receives it.
@@ -494,11 +495,7 @@ fn rank_step(
         offset += n;
     }
     // Every rank sees the same sums, so every rank skips the same steps.
-    if cfg.dtype.scales_loss() && !unscale(&mut grads, optim.params(), loss_scale)? {
-        return Ok((losses, StepStats::skipped()));
-    }
-    let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
-    let stats = optim.step(&grads, |name| lr_of(cfg, step, name), clip)?;
+    let stats = optimizer_step(cfg, optim, &mut grads, step, loss_scale)?;
     Ok((losses, stats))
 }
 

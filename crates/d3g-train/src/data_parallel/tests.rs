@@ -1,4 +1,5 @@
 use super::*;
+use crate::phases::lr_of;
 use crate::replicas::tests::sample;
 use crate::replicas::{Replicas, ShareSpec};
 
