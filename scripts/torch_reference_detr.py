@@ -19,7 +19,12 @@ steps it prints s/step as the mean since the start and the median of the last 15
 Environment: TH (torch threads, 1), MEM (1: content queries from the memory, as `two_stage_memory`;
 0: learned), LR (5e-4), COS (1: cosine; 0: constant after warmup), STRIDE (16 or 8),
 O2M (0; k > 0 adds a one-to-many loss on every encoder token with each target repeated
-k times). Prints class error and proposal CE every 150 steps. Not used by the tests;
+k times), O2M_ONLY (1: with O2M, leave out the selected proposals' loss, as
+`[loss.encoder] tokens = "all", repeats = k`; 0: keep both), STOP (stop after this many steps of the
+STEPS-long schedule, as `d3g train --stop-after`), EVAL_AT (comma-separated steps at which
+the predictions are also written, to OUT with `.step<N>` before its extension), SEED (0:
+weights, data order and augmentation). Prints
+class error and proposal CE every 150 steps. Not used by the tests;
 needs torch, scipy, numpy and pillow. What it found is in docs/benchmarks.md.
 """
 import json, math, sys, time, random, os
@@ -29,11 +34,14 @@ from PIL import Image
 from scipy.optimize import linear_sum_assignment
 
 torch.set_num_threads(int(os.environ.get("TH", "1")))
-torch.manual_seed(0); random.seed(0); np.random.seed(0)
+SEED = int(os.environ.get("SEED", "0"))
+torch.manual_seed(SEED); random.seed(SEED); np.random.seed(SEED)
 D = sys.argv[1]; STEPS = int(sys.argv[2]); OUT = sys.argv[3]
 MEMORY_CONTENT = os.environ.get("MEM", "1") == "1"
-O2M = int(os.environ.get("O2M", "0"))
+O2M = int(os.environ.get("O2M", "0")); O2M_ONLY = os.environ.get("O2M_ONLY", "0") == "1"
 LR = float(os.environ.get("LR", "5e-4")); COS = os.environ.get("COS", "1") == "1"
+STOP = int(os.environ.get("STOP", str(STEPS)))
+EVAL_AT = {int(s) for s in os.environ.get("EVAL_AT", "").split(",") if s}
 m = json.load(open(D + "/manifest.json"))
 train = [r for r in m["records"] if r["split"] == "train"]
 val = [r for r in m["records"] if r["split"] == "val"][:200]
@@ -163,6 +171,16 @@ def losses(logits, boxes, tg, nb, C):
     err = 100 - (ml.argmax(-1) == tl).float().mean().item() * 100
     return ce + 5 * l1 + 2 * gi, err, ce.item()
 
+def write_predictions(path):
+    model.eval()
+    with open(path, "w") as f, torch.no_grad():
+        for r in val:
+            x, t = sample(r, False); outs, _, _ = model(x[None]); lg, bx = outs[-1]
+            p = lg[0].softmax(-1)[:, :C]; sc, lab = p.max(-1); S = r["width"]
+            bb = (xyxy(bx[0]) * S).tolist()
+            f.write(json.dumps({"image_id": r["id"], "subset": r["level"], "gt": {"boxes": r["boxes"], "labels": r["labels"], "graph": r["graph"]},
+                                "pred": {"boxes": bb, "labels": lab.tolist(), "scores": sc.tolist(), "graph": [[0.0] * len(bb) for _ in bb]}}) + "\n")
+    model.train()
 model = Model(); C = 98
 opt = torch.optim.AdamW(model.parameters(), lr=LR, weight_decay=1e-4)
 def lr_at(s):
@@ -170,7 +188,7 @@ def lr_at(s):
     if not COS: return 1.0
     p = (s - 50) / max(1, STEPS - 50); return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p))
 perm = []; t0 = time.time(); log = []; step_s = []
-for step in range(STEPS):
+for step in range(STOP):
     ts = time.perf_counter()
     if len(perm) < 8: perm += random.sample(range(len(train)), len(train))
     bi = [perm.pop() for _ in range(8)]; xs, tg = zip(*[sample(train[i], True) for i in bi])
@@ -179,21 +197,17 @@ for step in range(STEPS):
     model.train(); outs, (el, eb), (dl, db) = model(x)
     tot = 0
     for lg, bx in outs: l, err, ce = losses(lg, bx, tg, nb, C); tot = tot + l
-    le, _, cee = losses(el, eb, tg, nb, C); tot = tot + le
+    le, _, cee = losses(el, eb, tg, nb, C)
+    if not (O2M > 0 and O2M_ONLY): tot = tot + le
     if O2M > 0:
         rep = [{"labels": t["labels"].repeat(O2M), "boxes": t["boxes"].repeat(O2M, 1)} for t in tg]
         ld, _, _ = losses(dl, db, rep, nb * O2M, C); tot = tot + ld
     opt.zero_grad(); tot.backward(); torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1); opt.step()
     log.append((err, cee)); step_s.append(time.perf_counter() - ts)
+    if step + 1 in EVAL_AT:
+        base, ext = os.path.splitext(OUT); write_predictions(f"{base}.step{step + 1}{ext}")
     if (step + 1) % 150 == 0:
         a = np.array(log[-150:]); med = float(np.median(step_s[-150:]))
         print(f"step {step+1} cls_err {a[:,0].mean():.2f} ce_enc {a[:,1].mean():.2f} s/step {(time.time()-t0)/(step+1):.2f} (median of the last 150: {med:.4f})", flush=True)
-model.eval()
-with open(OUT, "w") as f, torch.no_grad():
-    for r in val:
-        x, t = sample(r, False); outs, _, _ = model(x[None]); lg, bx = outs[-1]
-        p = lg[0].softmax(-1)[:, :C]; sc, lab = p.max(-1); S = r["width"]
-        bb = (xyxy(bx[0]) * S).tolist()
-        f.write(json.dumps({"image_id": r["id"], "subset": r["level"], "gt": {"boxes": r["boxes"], "labels": r["labels"], "graph": r["graph"]},
-                            "pred": {"boxes": bb, "labels": lab.tolist(), "scores": sc.tolist(), "graph": [[0.0] * len(bb) for _ in bb]}}) + "\n")
+write_predictions(OUT)
 print("done", time.time() - t0)

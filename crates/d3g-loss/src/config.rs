@@ -48,6 +48,87 @@ impl MatcherConfig {
     }
 }
 
+/// Which encoder tokens' two-stage proposals the encoder terms (`loss_*_enc`) supervise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderTokens {
+    /// The `num_queries` proposals selected as decoder queries (DINO's `interm_outputs`).
+    /// The other tokens get no supervision, so which tokens score high is learned only
+    /// from the ones already chosen: on a 16 × 16 grid the queries cover one token in
+    /// thirteen and the selection does not learn within the CPU budget
+    /// (docs/experiments/2026-12-24-token-grid.md).
+    #[default]
+    Selected,
+    /// Every encoder token's proposal (Deformable DETR's two-stage loss). Every token that
+    /// no target is matched to is pushed to no-object, so the top-k selection is trained
+    /// directly.
+    All,
+}
+
+/// The encoder terms' supervision: which tokens, and how many copies of each target they
+/// are matched against.
+///
+/// TOML: `[loss.encoder]` with `tokens = "selected"` (the default) or `"all"`, and
+/// `repeats`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderLoss {
+    /// Which tokens' proposals are matched.
+    #[serde(default)]
+    pub tokens: EncoderTokens,
+    /// Copies of each target in the matching: 1 is one-to-one; more (with
+    /// [`EncoderTokens::All`] only) a one-to-many assignment that gives each object
+    /// `repeats` positive tokens (the reference script's `O2M`).
+    #[serde(default = "one_copy")]
+    pub repeats: usize,
+}
+
+impl Default for EncoderLoss {
+    fn default() -> Self {
+        Self::SELECTED
+    }
+}
+
+impl EncoderLoss {
+    /// The largest `repeats` accepted.
+    pub const MAX_REPEATS: usize = 16;
+
+    /// The selected proposals, one-to-one (the reference two-stage loss).
+    pub const SELECTED: Self = Self {
+        tokens: EncoderTokens::Selected,
+        repeats: 1,
+    };
+
+    /// Every token's proposal against `repeats` copies of each target.
+    pub fn all(repeats: usize) -> Self {
+        Self {
+            tokens: EncoderTokens::All,
+            repeats,
+        }
+    }
+
+    /// Checks `repeats` (1 to [`EncoderLoss::MAX_REPEATS`], and 1 for the selected
+    /// proposals, which are fewer than the queries).
+    pub fn validate(&self) -> Result<()> {
+        let r = self.repeats;
+        if r == 0 || r > Self::MAX_REPEATS {
+            return Err(LossError::Config {
+                field: "encoder.repeats",
+                value: r as f32,
+                reason: "must be between 1 and 16",
+            });
+        }
+        if r > 1 && self.tokens == EncoderTokens::Selected {
+            return Err(LossError::Config {
+                field: "encoder.repeats",
+                value: r as f32,
+                reason: "above 1 needs encoder.tokens = \"all\"",
+            });
+        }
+        Ok(())
+    }
+}
+
 /// The matcher plus the weight of every loss term.
 ///
 /// `total = Σ_layers (weight_ce·ce + weight_bbox·l1 + weight_giou·giou)
@@ -66,6 +147,14 @@ pub struct LossConfig {
     pub weight_giou: f32,
     /// Weight of the relation loss (D3G `GRAPH_WEIGHT`).
     pub weight_relation: f32,
+    /// Weight of the edge (`G[j][k] = 1`) terms in the relation BCE (BCE-with-logits'
+    /// `pos_weight`; 1 in the reference). Edges are about one pair in eight, so the
+    /// reference loss under-predicts them at the protocol's fixed threshold of 0.5.
+    #[serde(default = "unit_weight")]
+    pub relation_pos_weight: f32,
+    /// Which two-stage proposals the encoder terms supervise (ignored without them).
+    #[serde(default)]
+    pub encoder: EncoderLoss,
 }
 
 impl LossConfig {
@@ -79,6 +168,8 @@ impl LossConfig {
             weight_bbox: 5.0,
             weight_giou: 2.0,
             weight_relation: 1.0,
+            relation_pos_weight: 1.0,
+            encoder: EncoderLoss::SELECTED,
         }
     }
 
@@ -97,8 +188,25 @@ impl LossConfig {
         check_weight("weight_ce", self.weight_ce)?;
         check_weight("weight_bbox", self.weight_bbox)?;
         check_weight("weight_giou", self.weight_giou)?;
-        check_weight("weight_relation", self.weight_relation)
+        check_weight("weight_relation", self.weight_relation)?;
+        check_weight("relation_pos_weight", self.relation_pos_weight)?;
+        if self.relation_pos_weight == 0.0 || self.relation_pos_weight > 100.0 {
+            return Err(LossError::Config {
+                field: "relation_pos_weight",
+                value: self.relation_pos_weight,
+                reason: "must be above 0 and at most 100",
+            });
+        }
+        self.encoder.validate()
     }
+}
+
+fn one_copy() -> usize {
+    1
+}
+
+fn unit_weight() -> f32 {
+    1.0
 }
 
 fn check_weight(field: &'static str, value: f32) -> Result<()> {

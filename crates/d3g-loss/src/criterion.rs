@@ -26,7 +26,7 @@ use candle_core::{DType, Tensor};
 
 use crate::config::LossConfig;
 use crate::error::{LossError, Result};
-use crate::losses::{loss_boxes, loss_graph, loss_labels, loss_labels_assigned};
+use crate::losses::{loss_boxes, loss_graph_weighted, loss_labels, loss_labels_assigned};
 use crate::matcher::{dims3, HostPredictions, HungarianMatcher};
 use crate::target::{HostTarget, Target};
 
@@ -131,22 +131,34 @@ impl SetCriterion {
         if let Some(enc) = enc {
             named.push(("enc proposals".into(), "_enc".into(), enc));
         }
+        // The encoder's targets under a one-to-many assignment: each object listed
+        // `repeats` times (copy c of object j is c·P + j).
+        let repeats = self.cfg.encoder.repeats;
+        let repeated: Vec<HostTarget> = match repeats {
+            1 => Vec::new(),
+            r => host.iter().map(|t| t.repeated(r)).collect(),
+        };
 
         let mut total: Option<Tensor> = None;
         let mut terms = Vec::new();
         let mut final_indices = Vec::new();
         for (k, (layer_name, suffix, pred)) in named.iter().enumerate() {
             self.check_layer(layer_name, pred, targets.len())?;
+            let (host, num_boxes) = match suffix.as_str() {
+                "_enc" if repeats > 1 => (&repeated, num_boxes * repeats as f64),
+                _ => (&host, num_boxes),
+            };
             let host_pred = HostPredictions::new(pred.logits, pred.boxes)?;
-            let indices = self.matcher.match_host(layer_name, &host_pred, &host)?;
-            let ce = loss_labels(pred.logits, &indices, &host, self.cfg.eos_coef)?;
-            let (l1, giou) = loss_boxes(pred.boxes, &indices, &host, num_boxes)?;
+            let indices = self.matcher.match_host(layer_name, &host_pred, host)?;
+            let ce = loss_labels(pred.logits, &indices, host, self.cfg.eos_coef)?;
+            let (l1, giou) = loss_boxes(pred.boxes, &indices, host, num_boxes)?;
             let mut layer_total = self.node_total(&ce, &l1, &giou)?;
             terms.push((format!("loss_ce{suffix}"), scalar(&ce)?));
             terms.push((format!("loss_bbox{suffix}"), scalar(&l1)?));
             terms.push((format!("loss_giou{suffix}"), scalar(&giou)?));
             if let Some(graph_logits) = pred.blocked_by_logits {
-                let graph = loss_graph(graph_logits, &indices, targets)?;
+                let pos_weight = f64::from(self.cfg.relation_pos_weight);
+                let graph = loss_graph_weighted(graph_logits, &indices, targets, pos_weight)?;
                 terms.push((format!("loss_graph{suffix}"), scalar(&graph)?));
                 layer_total =
                     (layer_total + graph.affine(f64::from(self.cfg.weight_relation), 0.0)?)?;
@@ -158,11 +170,11 @@ impl SetCriterion {
             if k == 0 {
                 terms.push((
                     "class_error".into(),
-                    class_error(&host_pred, &indices, &host),
+                    class_error(&host_pred, &indices, host),
                 ));
                 terms.push((
                     "cardinality_error".into(),
-                    cardinality_error(&host_pred, &host),
+                    cardinality_error(&host_pred, host),
                 ));
                 final_indices = indices;
             }

@@ -61,7 +61,7 @@ pub mod matcher;
 pub mod ops;
 pub mod target;
 
-pub use config::{LossConfig, MatcherConfig};
+pub use config::{EncoderLoss, EncoderTokens, LossConfig, MatcherConfig};
 pub use criterion::{LayerPrediction, LossOutput, SetCriterion};
 pub use error::{LossError, Result};
 pub use matcher::{linear_sum_assignment, HungarianMatcher};

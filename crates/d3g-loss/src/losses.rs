@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::box_ops::{box_cxcywh_to_xyxy, generalized_box_iou_paired};
 use crate::error::Result;
-use crate::ops::{binary_cross_entropy_with_logits, log_softmax_last_dim};
+use crate::ops::{binary_cross_entropy_with_logits_weighted, log_softmax_last_dim};
 use crate::target::{HostTarget, Target};
 
 /// Cross-entropy over `num_classes + 1` classes, `logits` `(B, Q, C+1)`.
@@ -139,6 +139,18 @@ pub fn loss_graph(
     indices: &[Vec<(usize, usize)>],
     targets: &[Target],
 ) -> Result<Tensor> {
+    loss_graph_weighted(blocked_by_logits, indices, targets, 1.0)
+}
+
+/// [`loss_graph`] with every edge's (`G[j][k] = 1`) term weighted by `pos_weight`
+/// (BCE-with-logits' `pos_weight`): above 1 it trades precision for recall at a fixed
+/// threshold. `pos_weight = 1` is the reference loss.
+pub fn loss_graph_weighted(
+    blocked_by_logits: &Tensor,
+    indices: &[Vec<(usize, usize)>],
+    targets: &[Target],
+    pos_weight: f64,
+) -> Result<Tensor> {
     let (b, q, _) = blocked_by_logits.dims3()?;
     let (dtype, dev) = (blocked_by_logits.dtype(), blocked_by_logits.device());
     let mut total = Tensor::zeros((), dtype, dev)?;
@@ -151,7 +163,7 @@ pub fn loss_graph(
         let e = blocked_by_logits.get(image)?;
         let g_hat = tt.matmul(&e)?.matmul(&t)?;
         let y = targets[image].graph.to_device(dev)?.to_dtype(dtype)?;
-        let bce = binary_cross_entropy_with_logits(&g_hat, &y)?;
+        let bce = binary_cross_entropy_with_logits_weighted(&g_hat, &y, pos_weight)?;
         total = (total + (bce.mean_all()? * p as f64)?)?;
     }
     Ok((total / b.max(1) as f64)?)

@@ -24,6 +24,23 @@ pub fn binary_cross_entropy_with_logits(x: &Tensor, y: &Tensor) -> Result<Tensor
     (x.maximum(0.0)? - (x * y)?)? + softplus_neg_abs
 }
 
+/// [`binary_cross_entropy_with_logits`] with the positive term weighted by `pos_weight`
+/// (PyTorch's `pos_weight`): `−[w·y·log σ(x) + (1 − y)·log σ(−x)]`, computed as
+/// `(1 − y)·x + (1 + (w − 1)·y)·(log(1 + exp(−|x|)) + max(−x, 0))`. `w = 1` is the plain
+/// loss.
+pub fn binary_cross_entropy_with_logits_weighted(
+    x: &Tensor,
+    y: &Tensor,
+    pos_weight: f64,
+) -> Result<Tensor> {
+    if pos_weight == 1.0 {
+        return binary_cross_entropy_with_logits(x, y);
+    }
+    let softplus_neg = ((x.abs()?.neg()?.exp()? + 1.0)?.log()? + x.neg()?.maximum(0.0)?)?;
+    let log_weight = y.affine(pos_weight - 1.0, 1.0)?;
+    (y.affine(-1.0, 1.0)? * x)? + (log_weight * softplus_neg)?
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -36,6 +53,35 @@ mod tests {
         let v = log_softmax_last_dim(&x)?.to_vec2::<f64>()?;
         assert!((v[0][0] - 0.25f64.ln()).abs() < 1e-12 && (v[0][1] - 0.75f64.ln()).abs() < 1e-12);
         assert!(v[1][0].abs() < 1e-12 && (v[1][1] + 1000.0).abs() < 1e-9);
+        Ok(())
+    }
+
+    #[test]
+    fn weighted_bce_matches_definition_and_is_stable() -> Result<()> {
+        let dev = Device::Cpu;
+        let xs = [-3.0f64, -0.5, 0.0, 0.7, 4.0];
+        let ys = [0.0f64, 1.0, 1.0, 0.0, 0.3];
+        let x = Tensor::from_slice(&xs, 5, &dev)?;
+        let y = Tensor::from_slice(&ys, 5, &dev)?;
+        for w in [1.0, 2.5, 0.4] {
+            let got = binary_cross_entropy_with_logits_weighted(&x, &y, w)?.to_vec1::<f64>()?;
+            for k in 0..5 {
+                let s = 1.0 / (1.0 + (-xs[k]).exp());
+                let want = -(w * ys[k] * s.ln() + (1.0 - ys[k]) * (1.0 - s).ln());
+                assert!(
+                    (got[k] - want).abs() < 1e-12,
+                    "w {w}, {k}: {} vs {want}",
+                    got[k]
+                );
+            }
+        }
+        let big = Tensor::from_slice(&[800.0f32, -800.0], 2, &dev)?;
+        let ys = Tensor::from_slice(&[0.0f32, 1.0], 2, &dev)?;
+        let v = binary_cross_entropy_with_logits_weighted(&big, &ys, 3.0)?.to_vec1::<f32>()?;
+        assert!(
+            (v[0] - 800.0).abs() < 1e-3 && (v[1] - 2400.0).abs() < 1e-2,
+            "{v:?}"
+        );
         Ok(())
     }
 

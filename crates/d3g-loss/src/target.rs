@@ -97,6 +97,15 @@ pub struct HostTarget {
 }
 
 impl HostTarget {
+    /// The objects listed `copies` times over (object `j` of copy `c` is `c·P + j`): the
+    /// targets of a one-to-many matching.
+    pub fn repeated(&self, copies: usize) -> Self {
+        Self {
+            boxes: self.boxes.repeat(copies),
+            labels: self.labels.repeat(copies),
+        }
+    }
+
     /// Checks shapes, labels, boxes and graph values of `target` (image `image` of the batch).
     pub fn new(target: &Target, image: usize, num_classes: usize) -> Result<Self> {
         let p = target.labels.len();

@@ -90,15 +90,35 @@ fn hand_computed_relation_loss() {
         boxes: &boxes,
         blocked_by_logits: Some(&e),
     };
-    let out = crit.loss(&[layer], None, &[target]).unwrap();
+    let out = crit
+        .loss(&[layer], None, std::slice::from_ref(&target))
+        .unwrap();
     assert_eq!(out.indices, vec![vec![(0, 1), (2, 0)]]);
     let ln2 = 2f64.ln();
-    let sum = ln2 + ((1.0 + 2f64.exp()).ln() - 2.0) + (1.0 + (-1f64).exp()).ln() + ln2;
+    let edge = (1.0 + 2f64.exp()).ln() - 2.0;
+    let sum = ln2 + edge + (1.0 + (-1f64).exp()).ln() + ln2;
     close(
         out.term("loss_graph").unwrap(),
         sum / 4.0 * 2.0,
         1e-6,
         "loss_graph",
+    );
+    // With `relation_pos_weight` w the one edge's term, −log σ(2) = ln(1 + e²) − 2, counts
+    // w times; the three non-edges are unchanged.
+    let weighted = SetCriterion::new(
+        1,
+        LossConfig {
+            relation_pos_weight: 3.0,
+            ..LossConfig::d3g()
+        },
+    )
+    .unwrap();
+    let out = weighted.loss(&[layer], None, &[target]).unwrap();
+    close(
+        out.term("loss_graph").unwrap(),
+        (sum + 2.0 * edge) / 4.0 * 2.0,
+        1e-6,
+        "loss_graph with pos_weight 3",
     );
 }
 
@@ -558,4 +578,133 @@ fn hand_computed_denoising_loss() {
     assert!(matches!(bad_query, Err(LossError::Batch { .. })));
     let bad_batch = crit.denoising_loss(&[layer], &[], &[target]);
     assert!(matches!(bad_batch, Err(LossError::Batch { .. })));
+}
+
+#[test]
+fn encoder_loss_over_all_tokens_reaches_every_token() {
+    use candle_core::Var;
+    use d3g_loss::EncoderLoss;
+    // One image, 6 tokens, 2 classes (+ no-object), 2 objects. Tokens 0–2 propose object
+    // A's box exactly, tokens 3–5 object B's; every logit is 0 (softmax 1/3 each).
+    let a = [0.3f32, 0.3, 0.2, 0.2];
+    let b = [0.7f32, 0.6, 0.3, 0.2];
+    let mut boxes = Vec::new();
+    for k in 0..6 {
+        boxes.extend_from_slice(if k < 3 { &a } else { &b });
+    }
+    let dev = Device::Cpu;
+    let target = Target::from_cxcywh(
+        &[[0.3, 0.3, 0.2, 0.2], [0.7, 0.6, 0.3, 0.2]],
+        &[0, 1],
+        &[vec![0, 0], vec![0, 0]],
+        &dev,
+    )
+    .unwrap();
+    let targets = [target];
+    // A decoder layer that predicts both objects exactly: its terms are the same in
+    // every case, and it stays matched one-to-one.
+    let decoder_logits = t32(&[0.0; 6], &[1, 2, 3]);
+    let decoder_boxes = t32(&[a, b].concat(), &[1, 2, 4]);
+    let decoder = LayerPrediction::nodes(&decoder_logits, &decoder_boxes);
+    let criterion = |encoder| {
+        let cfg = LossConfig {
+            encoder,
+            ..LossConfig::d3g()
+        };
+        SetCriterion::new(2, cfg).unwrap()
+    };
+    let row_grads = |encoder| {
+        let logits = Var::zeros((1, 6, 3), DType::F32, &dev).unwrap();
+        let boxes = Tensor::from_slice(&boxes, (1, 6, 4), &dev).unwrap();
+        let enc = LayerPrediction::nodes(logits.as_tensor(), &boxes);
+        let out = criterion(encoder)
+            .loss(&[decoder], Some(enc), &targets)
+            .unwrap();
+        assert_eq!(out.indices, vec![vec![(0, 0), (1, 1)]], "the decoder layer");
+        let grads = out.total.backward().unwrap();
+        let g = grads
+            .get(logits.as_tensor())
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
+        (out, g[0].clone())
+    };
+    let class_grads_are = |g: &[Vec<f32>], want: &dyn Fn(usize, usize) -> f64, what: &str| {
+        for (k, row) in g.iter().enumerate() {
+            for (c, &v) in row.iter().enumerate() {
+                close(v, want(k, c), 1e-6, &format!("{what}: token {k} class {c}"));
+            }
+        }
+    };
+    let onehot = |c: usize, label: usize| f64::from(u8::from(c == label));
+
+    // One-to-one (the selected proposals' loss, and `all(1)` over every
+    // token): the two matched tokens learn their class, the four others no-object with
+    // weight 0.1; CE denominator 2 + 4·0.1 = 2.4, so every token gets a gradient:
+    // d CE / d logit = w·(softmax − onehot) / 2.4.
+    for encoder in [EncoderLoss::SELECTED, EncoderLoss::all(1)] {
+        let (out, g) = row_grads(encoder);
+        close(out.term("loss_bbox_enc").unwrap(), 0.0, 1e-6, "exact boxes");
+        close(
+            out.term("loss_ce_enc").unwrap(),
+            3f64.ln(),
+            1e-6,
+            "uniform logits",
+        );
+        let matched: Vec<usize> = (0..6).filter(|&k| g[k][2] > 0.0).collect();
+        assert_eq!(matched.len(), 2, "two tokens take a real class: {g:?}");
+        assert!(
+            matched[0] < 3 && matched[1] >= 3,
+            "one per object: {matched:?}"
+        );
+        let want = |k: usize, c: usize| match matched.iter().position(|&m| m == k) {
+            Some(object) => (1.0 / 3.0 - onehot(c, object)) / 2.4,
+            None => 0.1 * (1.0 / 3.0 - onehot(c, 2)) / 2.4,
+        };
+        class_grads_are(&g, &want, &format!("{encoder:?}"));
+    }
+
+    // One-to-many with three copies of each object: all six tokens are positives, each
+    // on a copy of its own object, so boxes and GIoU are exact; num_boxes is 2·3.
+    let (out, g) = row_grads(EncoderLoss::all(3));
+    close(
+        out.term("loss_bbox_enc").unwrap(),
+        0.0,
+        1e-6,
+        "loss_bbox_enc",
+    );
+    close(
+        out.term("loss_giou_enc").unwrap(),
+        0.0,
+        1e-6,
+        "loss_giou_enc",
+    );
+    let want = |k: usize, c: usize| (1.0 / 3.0 - onehot(c, usize::from(k >= 3))) / 6.0;
+    class_grads_are(&g, &want, "one-to-many");
+    // More copies than tokens: every token is matched, to a copy of its own object.
+    let (_, g) = row_grads(EncoderLoss::all(4));
+    // (A token pushed to no-object has a negative gradient on its no-object logit.)
+    let own_class = |k: usize| usize::from(k >= 3);
+    assert!(
+        (0..6).all(|k| g[k][2] > 0.0 && g[k][own_class(k)] < 0.0),
+        "every token learns its own object's class: {g:?}"
+    );
+
+    // Out-of-range repeats are refused, naming the field.
+    let selected_many = EncoderLoss {
+        repeats: 2,
+        ..EncoderLoss::SELECTED
+    };
+    for encoder in [
+        EncoderLoss::all(0),
+        EncoderLoss::all(EncoderLoss::MAX_REPEATS + 1),
+        selected_many,
+    ] {
+        let cfg = LossConfig {
+            encoder,
+            ..LossConfig::d3g()
+        };
+        let err = SetCriterion::new(2, cfg).unwrap_err().to_string();
+        assert!(err.contains("encoder.repeats"), "{err}");
+    }
 }

@@ -20,6 +20,8 @@ fn only(ce: f32, bbox: f32, giou: f32, relation: f32) -> SetCriterion {
         weight_bbox: bbox,
         weight_giou: giou,
         weight_relation: relation,
+        relation_pos_weight: 1.0,
+        encoder: d3g_loss::EncoderLoss::SELECTED,
     };
     SetCriterion::new(C, cfg).unwrap()
 }

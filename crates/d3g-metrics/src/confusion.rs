@@ -13,7 +13,9 @@
 //! 2. Pooled over a group ([`ConfusionCounts`]): `counts[gt][pred]`, the matched pairs by GT
 //!    label and predicted label, and `missed[gt]`, the GT objects no prediction matched.
 //! 3. [`ClassConfusion`] is what the report holds: the matrix, the misses, the label
-//!    accuracy of the matched objects, and [`ClassConfusion::top_confusions`].
+//!    accuracy of the matched objects, [`ClassConfusion::top_confusions`], and the recall by
+//!    object size ([`SizeRecall`]: the same matching, by the GT box's `√(w·h)` in pixels,
+//!    [`SIZE_EDGES_PX`]).
 //!
 //! Predictions that match no GT object (false positives, duplicates) appear nowhere but in
 //! the labels. Labels are those the protocol scores: with `classless` they are all 0, and
@@ -49,6 +51,45 @@ pub fn match_ignoring_labels(
     crate::relation_quality::greedy_match(gt_boxes, pred_boxes, pred_scores, order, |_, _| true)
 }
 
+/// Edges of the object-size bins of [`SizeRecall`], in pixels of `√(w·h)` of the GT box
+/// (the image frame of the records): below 16, 16–24, 24–32, 32–48, 48 and above. At the
+/// CPU preset's 128² input with 16-pixel encoder tokens, the first bin holds the objects
+/// of one token or less.
+pub const SIZE_EDGES_PX: [f64; 4] = [16.0, 24.0, 32.0, 48.0];
+
+/// The bin of a GT box of side `√(w·h)` = `size` ([`SIZE_EDGES_PX`]).
+fn size_bin(size: f64) -> usize {
+    SIZE_EDGES_PX.iter().take_while(|&&e| size >= e).count()
+}
+
+/// Recall of one object-size bin: how many GT objects of that size a confident prediction
+/// was matched to (any label), and with the GT label.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SizeRecall {
+    /// Smallest `√(w·h)` of the bin, in pixels (inclusive).
+    pub min_px: f64,
+    /// Bound above, exclusive; `None` for the last bin.
+    pub max_px: Option<f64>,
+    /// GT objects in the bin.
+    pub gt: u64,
+    /// Of those, matched to a prediction (score > `score_thresh`, IoU > 0.5, any label).
+    pub found: u64,
+    /// Of those, matched to a prediction with the GT label.
+    pub found_right_label: u64,
+}
+
+impl SizeRecall {
+    /// `found / gt`; `None` for an empty bin.
+    pub fn recall(&self) -> Option<f64> {
+        (self.gt > 0).then(|| self.found as f64 / self.gt as f64)
+    }
+
+    /// `found_right_label / gt`; `None` for an empty bin.
+    pub fn recall_right_label(&self) -> Option<f64> {
+        (self.gt > 0).then(|| self.found_right_label as f64 / self.gt as f64)
+    }
+}
+
 /// The running confusion counts of a group of images (memory grows with the number of
 /// distinct labels, not with the images).
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
@@ -59,6 +100,8 @@ pub struct ConfusionCounts {
     missed: BTreeMap<u32, u64>,
     /// Every GT label, and the label of every prediction taking part.
     labels: BTreeSet<u32>,
+    /// Per size bin ([`SIZE_EDGES_PX`]): GT objects, found, found with their label.
+    by_size: [[u64; 3]; SIZE_EDGES_PX.len() + 1],
 }
 
 impl ConfusionCounts {
@@ -75,13 +118,14 @@ impl ConfusionCounts {
         score_thresh: f64,
     ) {
         let matches = match_ignoring_labels(gt_boxes, pred_boxes, pred_scores, score_thresh);
-        let mut found = vec![false; gt_boxes.len()];
+        // The label of the prediction each GT object was matched to.
+        let mut found: Vec<Option<u32>> = vec![None; gt_boxes.len()];
         for (p, m) in matches.iter().enumerate() {
             if pred_scores[p] > score_thresh {
                 self.labels.insert(pred_labels[p]);
             }
             if let Some(g) = *m {
-                found[g] = true;
+                found[g] = Some(pred_labels[p]);
                 *self
                     .pairs
                     .entry((gt_labels[g], pred_labels[p]))
@@ -90,9 +134,15 @@ impl ConfusionCounts {
         }
         for (g, &label) in gt_labels.iter().enumerate() {
             self.labels.insert(label);
-            if !found[g] {
+            if found[g].is_none() {
                 *self.missed.entry(label).or_default() += 1;
             }
+            let b = gt_boxes[g];
+            let size = ((b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0)).sqrt();
+            let bin = &mut self.by_size[size_bin(size)];
+            bin[0] += 1;
+            bin[1] += u64::from(found[g].is_some());
+            bin[2] += u64::from(found[g] == Some(label));
         }
     }
 
@@ -105,6 +155,11 @@ impl ConfusionCounts {
             *self.missed.entry(k).or_default() += n;
         }
         self.labels.extend(&other.labels);
+        for (mine, theirs) in self.by_size.iter_mut().zip(&other.by_size) {
+            for (a, b) in mine.iter_mut().zip(theirs) {
+                *a += b;
+            }
+        }
     }
 
     /// The matrix and its summary.
@@ -124,6 +179,18 @@ impl ConfusionCounts {
             .iter()
             .map(|l| self.missed.get(l).copied().unwrap_or(0))
             .collect();
+        let recall_by_size = self
+            .by_size
+            .iter()
+            .enumerate()
+            .map(|(i, &[gt, found, found_right_label])| SizeRecall {
+                min_px: if i == 0 { 0.0 } else { SIZE_EDGES_PX[i - 1] },
+                max_px: SIZE_EDGES_PX.get(i).copied(),
+                gt,
+                found,
+                found_right_label,
+            })
+            .collect();
         ClassConfusion {
             labels,
             counts,
@@ -131,6 +198,7 @@ impl ConfusionCounts {
             matched,
             correct,
             accuracy: (matched > 0).then(|| correct as f64 / matched as f64),
+            recall_by_size,
         }
     }
 }
@@ -153,6 +221,10 @@ pub struct ClassConfusion {
     /// `correct / matched`, the label accuracy of the localised objects; `None` when
     /// nothing is matched.
     pub accuracy: Option<f64>,
+    /// The GT objects by size bin ([`SIZE_EDGES_PX`], smallest first), and how many of each
+    /// were found. Empty in reports written without it.
+    #[serde(default)]
+    pub recall_by_size: Vec<SizeRecall>,
 }
 
 impl ClassConfusion {
@@ -211,8 +283,65 @@ mod tests {
     #[test]
     fn empty_counts_summarise_to_an_empty_matrix() {
         let c = ConfusionCounts::default().summary();
-        assert_eq!(c, ClassConfusion::default());
+        assert_eq!(c.labels, Vec::<u32>::new());
         assert_eq!(c.accuracy, None);
         assert!(c.top_confusions(5).is_empty());
+        assert_eq!(c.recall_by_size.len(), SIZE_EDGES_PX.len() + 1);
+        assert!(c
+            .recall_by_size
+            .iter()
+            .all(|b| b.gt == 0 && b.recall().is_none()));
+    }
+
+    #[test]
+    fn recall_by_size_bins_the_gt_boxes_by_the_root_of_their_area() {
+        // GT sides √(w·h): 10 (bin 0), 16 (bin 1: edges are inclusive below), 20 (bin 1),
+        // 40 (bin 3), 60 (bin 4). Found: the 10 with the wrong label, the 20 with its own,
+        // the 60 with its own; the 16 and the 40 are missed.
+        let gt = [
+            [0.0, 0.0, 10.0, 10.0],
+            [100.0, 0.0, 116.0, 16.0],
+            [0.0, 100.0, 40.0, 110.0],
+            [200.0, 200.0, 240.0, 240.0],
+            [300.0, 300.0, 360.0, 360.0],
+        ];
+        let labels = [1, 2, 3, 4, 5];
+        let preds = [
+            [0.0, 0.0, 10.0, 10.0],
+            [0.0, 100.0, 40.0, 110.0],
+            [300.0, 300.0, 360.0, 360.0],
+            [200.0, 200.0, 240.0, 240.0],
+        ];
+        let mut counts = ConfusionCounts::default();
+        // The last prediction (on the 40) is below the score threshold.
+        counts.add_image(
+            &gt,
+            &labels,
+            &preds,
+            &[9, 3, 5, 4],
+            &[0.9, 0.8, 0.7, 0.5],
+            0.5,
+        );
+        let mut other = ConfusionCounts::default();
+        other.add_image(&gt[..1], &labels[..1], &preds[..1], &[1], &[0.9], 0.5);
+        counts.merge(&other);
+        let bins = counts.summary().recall_by_size;
+        let got: Vec<(f64, Option<f64>, u64, u64, u64)> = bins
+            .iter()
+            .map(|b| (b.min_px, b.max_px, b.gt, b.found, b.found_right_label))
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                (0.0, Some(16.0), 2, 2, 1),
+                (16.0, Some(24.0), 2, 1, 1),
+                (24.0, Some(32.0), 0, 0, 0),
+                (32.0, Some(48.0), 1, 0, 0),
+                (48.0, None, 1, 1, 1),
+            ]
+        );
+        assert_eq!(bins[0].recall(), Some(1.0));
+        assert_eq!(bins[0].recall_right_label(), Some(0.5));
+        assert_eq!(bins[2].recall(), None);
     }
 }

@@ -323,6 +323,29 @@ impl Report {
                 out,
                 "    top confusions (GT label as predicted label: count): {listed}"
             );
+            if c.recall_by_size.iter().any(|b| b.gt > 0) {
+                let bins = c
+                    .recall_by_size
+                    .iter()
+                    .filter(|b| b.gt > 0)
+                    .map(|b| {
+                        let range = match b.max_px {
+                            Some(max) if b.min_px == 0.0 => format!("<{max}"),
+                            Some(max) => format!("{}-{max}", b.min_px),
+                            None => format!(">={}", b.min_px),
+                        };
+                        let found = b
+                            .recall()
+                            .map_or("-".to_string(), |v| format!("{:.0} %", 100.0 * v));
+                        format!("{range}: {found} of {}", b.gt)
+                    })
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                let _ = writeln!(
+                    out,
+                    "    found (any label) by GT size, sqrt(w*h) in px: {bins}"
+                );
+            }
         }
         out
     }

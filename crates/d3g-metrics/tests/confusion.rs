@@ -212,6 +212,7 @@ fn ties_in_top_confusions_go_by_labels() {
         matched: 16,
         correct: 5,
         accuracy: Some(5.0 / 16.0),
+        recall_by_size: Vec::new(),
     };
     assert_eq!(
         c.top_confusions(10),
@@ -229,10 +230,13 @@ fn table_has_a_confusion_section() {
          alone (labels ignored, one-to-one by score)",
         "  easy: label accuracy of localised objects: 50.00 % (matched 2, missed 1)",
         "    top confusions (GT label as predicted label: count): 2 as 3: 1",
+        "    found (any label) by GT size, sqrt(w*h) in px: >=48: 67 % of 3",
         "  hard: label accuracy of localised objects: 33.33 % (matched 3, missed 0)",
         "    top confusions (GT label as predicted label: count): 2 as 3: 1, 4 as 5: 1",
+        "    found (any label) by GT size, sqrt(w*h) in px: >=48: 100 % of 3",
         "  overall: label accuracy of localised objects: 40.00 % (matched 5, missed 1)",
         "    top confusions (GT label as predicted label: count): 2 as 3: 2, 4 as 5: 1",
+        "    found (any label) by GT size, sqrt(w*h) in px: >=48: 83 % of 6",
         "",
     ]
     .join("\n");

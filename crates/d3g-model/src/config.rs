@@ -72,6 +72,12 @@ pub struct DetrConfig {
     /// default of every preset: none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub denoising: Option<DenoisingConfig>,
+    /// Two-stage selection only: a proposal whose box overlaps an already selected one at
+    /// IoU above this is passed over (class-agnostic non-maximum suppression in score
+    /// order), so that the queries start on different objects; the passed-over ones fill
+    /// the queries left when too few remain. `None`: plain top-k.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub query_nms_iou: Option<f64>,
 }
 
 /// DN-DETR's denoising training: every step also decodes `groups` noised copies of the
@@ -154,18 +160,21 @@ impl DetrConfig {
             image_size: 512,
             query_selection: QuerySelection::Learned,
             denoising: None,
+            query_nms_iou: None,
         }
     }
 
     /// The default CPU training detector: the small 32/48/96/160 CNN at stride 16 (8×8
-    /// tokens), d=128, 8 heads, 2+2 layers, FFN 512, 20 two-stage queries, 98 classes, no
-    /// dropout (deterministic training), 128² input.
+    /// tokens), d=128, 8 heads, 2+2 layers, FFN 512, 20 two-stage queries selected with
+    /// class-agnostic NMS at IoU 0.5, 98 classes, no dropout (deterministic training), 128²
+    /// input.
     ///
-    /// Stride 16 rather than 8: the convergence notes find stride 8 better per iteration
-    /// (COCO mAP .41 vs .24 at 2,000 iterations) at 1.5× the PyTorch cost, but here a stride-8
-    /// training step measured 2.3–2.8× a stride-16 one (`docs/benchmarks.md`, Detector), so in a
-    /// fixed CPU budget stride 16 runs 2.3–2.8× more iterations, which the notes' table favours
-    /// (mAP@50 .48 after 1,000 stride-8 iterations vs .65–.72 after 2,000–3,000 stride-16 ones).
+    /// Stride 16 rather than 8: a 16 × 16 grid learns faster per step once the encoder loss
+    /// supervises every token, but its step costs 2.8× an 8 × 8 one on the CPU, and at equal
+    /// wall time the 8 × 8 grid is ahead (docs/experiments/2026-12-24-token-grid.md). The
+    /// selection NMS keeps the queries on different objects: without it a third of the
+    /// confident predictions duplicated another, and one seed in three did not learn
+    /// within the budget (docs/benchmarks.md, "Default run").
     pub fn cpu_small() -> Self {
         Self {
             backbone: BackboneConfig {
@@ -188,6 +197,7 @@ impl DetrConfig {
             image_size: 128,
             query_selection: QuerySelection::TwoStageMemory,
             denoising: None,
+            query_nms_iou: Some(0.5),
         }
     }
 
@@ -216,6 +226,7 @@ impl DetrConfig {
             image_size: 64,
             query_selection: QuerySelection::TwoStage,
             denoising: None,
+            query_nms_iou: None,
         }
     }
 
@@ -363,6 +374,20 @@ impl DetrConfig {
                 return Err(bad(
                     "detr.denoising.box_noise",
                     format!("must be in [0, 1], got {}", dn.box_noise),
+                ));
+            }
+        }
+        if let Some(iou) = self.query_nms_iou {
+            if !self.query_selection.is_two_stage() {
+                return Err(bad(
+                    "detr.query_nms_iou",
+                    "needs two-stage query selection (it filters the encoder's proposals)",
+                ));
+            }
+            if !(iou > 0.0 && iou <= 1.0) {
+                return Err(bad(
+                    "detr.query_nms_iou",
+                    format!("must be in (0, 1], got {iou}"),
                 ));
             }
         }

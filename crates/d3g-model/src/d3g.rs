@@ -48,6 +48,7 @@ impl D3gOutput {
                     .map(pair)
                     .collect::<candle_core::Result<_>>()?,
                 enc_outputs: d.enc_outputs.as_ref().map(pair).transpose()?,
+                enc_proposals: d.enc_proposals.as_ref().map(pair).transpose()?,
                 hs: cast(&d.hs)?,
                 denoising: d
                     .denoising

@@ -33,6 +33,9 @@ pub struct DetrOutput {
     /// Two-stage encoder proposals `(logits (B, Q, C + 1), boxes (B, Q, 4))`; `None` with
     /// learned queries.
     pub enc_outputs: Option<(Tensor, Tensor)>,
+    /// Two-stage proposals of every encoder token `(logits (B, h*w, C + 1), boxes (B, h*w,
+    /// 4))`, of which `enc_outputs` are the selected rows; `None` with learned queries.
+    pub enc_proposals: Option<(Tensor, Tensor)>,
     /// Normed decoder outputs of every layer `(L, B, Q, d)` (the graph head's input).
     pub hs: Tensor,
     /// `(logits (B, N, C + 1), boxes (B, N, 4))` of the denoising queries at every decoder
@@ -111,20 +114,19 @@ impl Detr {
                     },
                 )?,
             },
-            QuerySelection::TwoStage => Queries::TwoStage(TwoStageQueries::new(
-                d,
-                cfg.num_queries,
-                cfg.num_classes,
-                vb.pp("transformer"),
-            )?),
-            QuerySelection::TwoStageMemory => {
-                Queries::TwoStage(TwoStageQueries::with_memory_content(
+            QuerySelection::TwoStage => Queries::TwoStage(
+                TwoStageQueries::new(d, cfg.num_queries, cfg.num_classes, vb.pp("transformer"))?
+                    .with_nms(cfg.query_nms_iou),
+            ),
+            QuerySelection::TwoStageMemory => Queries::TwoStage(
+                TwoStageQueries::with_memory_content(
                     d,
                     cfg.num_queries,
                     cfg.num_classes,
                     vb.pp("transformer"),
-                )?)
-            }
+                )?
+                .with_nms(cfg.query_nms_iou),
+            ),
         };
         let label_enc = match cfg.denoising {
             Some(_) => {
@@ -211,19 +213,20 @@ impl Detr {
             .contiguous()?;
         let memory = self.transformer.encoder.forward(&src, Some(&pos), train)?;
         let decoder = &self.transformer.decoder;
-        let (hs, boxes, enc_outputs, dn) = match &self.queries {
+        let (hs, boxes, enc_outputs, enc_proposals, dn) = match &self.queries {
             Queries::Learned { query_embed } => {
                 let (q, d) = query_embed.dims2()?;
                 let tgt = Tensor::zeros((b, q, d), src.dtype(), src.device())?;
                 let query_pos = query_embed.unsqueeze(0)?;
                 let hs = decoder.forward(&tgt, &memory, Some(&pos), Some(&query_pos), train)?;
                 let boxes = candle_nn::ops::sigmoid(&self.bbox_embed.forward(&hs)?)?;
-                (hs, boxes, None, None)
+                (hs, boxes, None, None, None)
             }
             Queries::TwoStage(two) => {
                 let bbox = &self.bbox_embed;
                 let out = two.forward(&memory, &pos, (h, w), decoder, bbox, denoising, train)?;
-                (out.hs, out.boxes, Some(out.enc_outputs), out.denoising)
+                let (selected, every) = (Some(out.enc_outputs), Some(out.proposals));
+                (out.hs, out.boxes, selected, every, out.denoising)
             }
         };
         let denoising = match dn {
@@ -239,6 +242,7 @@ impl Detr {
             pred_boxes: boxes.get(layers - 1)?,
             aux_outputs,
             enc_outputs,
+            enc_proposals,
             hs,
             denoising,
         })

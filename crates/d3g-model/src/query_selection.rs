@@ -51,6 +51,9 @@ pub struct TwoStageOutput {
     pub boxes: Tensor,
     /// Selected proposals: logits `(B, Q, C + 1)` and boxes `(B, Q, 4)`.
     pub enc_outputs: (Tensor, Tensor),
+    /// Every token's proposal: logits `(B, h*w, C + 1)` and boxes `(B, h*w, 4)` (the
+    /// selected ones are rows of these).
+    pub proposals: (Tensor, Tensor),
     /// The denoising queries' normed outputs `(L, B, N, d)` and refined boxes
     /// `(L, B, N, 4)`, when [`TwoStageQueries::forward`] was given some.
     pub denoising: Option<(Tensor, Tensor)>,
@@ -80,9 +83,20 @@ pub struct TwoStageQueries {
     hidden_dim: usize,
     num_queries: usize,
     num_classes: usize,
+    /// IoU above which a proposal overlapping a selected one is passed over.
+    nms_iou: Option<f64>,
 }
 
 impl TwoStageQueries {
+    /// The same selection with class-agnostic non-maximum suppression at `iou`
+    /// ([`crate::config::DetrConfig::query_nms_iou`]); `None`: plain top-k.
+    pub fn with_nms(self, iou: Option<f64>) -> Self {
+        Self {
+            nms_iou: iou,
+            ..self
+        }
+    }
+
     /// Loads the extra parameters under `vb` = `transformer` (learned content queries).
     pub fn new(
         hidden_dim: usize,
@@ -134,6 +148,7 @@ impl TwoStageQueries {
             hidden_dim,
             num_queries,
             num_classes,
+            nms_iou: None,
         })
     }
 
@@ -152,6 +167,47 @@ impl TwoStageQueries {
             }
         }
         Tensor::from_vec(v, (1, h * w, 4), dev)?.to_dtype(dtype)
+    }
+
+    /// Indices of the `k` highest scores of each row, ties broken by the lower index; with
+    /// `nms = Some((boxes, iou))` (`boxes[b][t]`: token `t`'s cxcywh proposal), greedy in that
+    /// order, a token whose box overlaps a kept one at IoU > `iou` is passed over, and the
+    /// passed-over ones, in the same order, fill the rows that keep fewer than `k`.
+    fn select(
+        scores: &[Vec<f32>],
+        k: usize,
+        nms: Option<(&[Vec<Vec<f32>>], f64)>,
+    ) -> Vec<Vec<u32>> {
+        let Some((boxes, iou)) = nms else {
+            return Self::top_k(scores, k);
+        };
+        let order = Self::top_k(scores, scores.first().map_or(0, Vec::len));
+        order
+            .into_iter()
+            .zip(boxes)
+            .map(|(row, boxes)| {
+                let xyxy = |t: u32| {
+                    let b = &boxes[t as usize];
+                    let (cx, cy, w, h) = (b[0] as f64, b[1] as f64, b[2] as f64, b[3] as f64);
+                    [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0]
+                };
+                let (mut kept, mut passed): (Vec<u32>, Vec<u32>) = (Vec::new(), Vec::new());
+                for t in row {
+                    if kept.len() == k {
+                        break;
+                    }
+                    let b = xyxy(t);
+                    if kept.iter().any(|&s| box_iou(&b, &xyxy(s)) > iou) {
+                        passed.push(t);
+                    } else {
+                        kept.push(t);
+                    }
+                }
+                let missing = k - kept.len();
+                kept.extend(passed.into_iter().take(missing));
+                kept
+            })
+            .collect()
     }
 
     /// Indices of the `k` highest scores of each row, ties broken by the lower index.
@@ -197,7 +253,13 @@ impl TwoStageQueries {
         let probs = ops::softmax(&enc_logits.detach(), D::Minus1)?;
         let scores = probs.narrow(2, 0, self.num_classes)?.max(D::Minus1)?;
         let scores = scores.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        let flat: Vec<u32> = Self::top_k(&scores, q)
+        let all_boxes = candle_nn::ops::sigmoid(&enc_unact)?;
+        let host_boxes = match self.nms_iou {
+            Some(_) => Some(all_boxes.detach().to_dtype(DType::F32)?.to_vec3::<f32>()?),
+            None => None,
+        };
+        let nms = host_boxes.as_deref().zip(self.nms_iou);
+        let flat: Vec<u32> = Self::select(&scores, q, nms)
             .into_iter()
             .enumerate()
             .flat_map(|(bi, row)| row.into_iter().map(move |i| bi as u32 * l as u32 + i))
@@ -209,8 +271,9 @@ impl TwoStageQueries {
                 .index_select(&flat, 0)?
                 .reshape((b, q, c))
         };
+        let proposals = (enc_logits.clone(), all_boxes.clone());
         let enc_logits = select(&enc_logits)?;
-        let enc_boxes = candle_nn::ops::sigmoid(&select(&enc_unact)?)?;
+        let enc_boxes = select(&all_boxes)?;
 
         let mut reference = enc_boxes.detach();
         let mut x = match &self.tgt_embed {
@@ -247,6 +310,7 @@ impl TwoStageQueries {
                 hs,
                 boxes,
                 enc_outputs: (enc_logits, enc_boxes),
+                proposals,
                 denoising: None,
             });
         }
@@ -256,8 +320,23 @@ impl TwoStageQueries {
             hs: part(&hs, dn_len, q)?,
             boxes: part(&boxes, dn_len, q)?,
             enc_outputs: (enc_logits, enc_boxes),
+            proposals,
             denoising: Some((part(&hs, 0, dn_len)?, part(&boxes, 0, dn_len)?)),
         })
+    }
+}
+
+/// IoU of two xyxy boxes (0 when either is empty).
+fn box_iou(a: &[f64; 4], b: &[f64; 4]) -> f64 {
+    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let inter = w * h;
+    let area = |x: &[f64; 4]| (x[2] - x[0]).max(0.0) * (x[3] - x[1]).max(0.0);
+    let union = area(a) + area(b) - inter;
+    if union > 0.0 {
+        inter / union
+    } else {
+        0.0
     }
 }
 
@@ -272,6 +351,33 @@ mod tests {
             TwoStageQueries::top_k(&s, 3),
             vec![vec![1, 3, 2], vec![2, 3, 0]]
         );
+    }
+
+    #[test]
+    fn selection_nms_passes_over_overlapping_proposals_and_refills() {
+        // Tokens by score: 1 (0.9), 3 (0.8), 2 (0.5), 0 (0.1). Token 3's box is token 1's
+        // shifted a little (IoU 0.6), token 2's is far away, token 0's overlaps token 2's.
+        let scores = vec![vec![0.1, 0.9, 0.5, 0.8]];
+        let boxes = vec![vec![
+            vec![0.8, 0.8, 0.2, 0.2],
+            vec![0.3, 0.3, 0.2, 0.2],
+            vec![0.75, 0.8, 0.2, 0.2],
+            vec![0.3, 0.35, 0.2, 0.2],
+        ]];
+        // IoU(1, 3) = 0.15·0.2 / (2·0.04 − 0.03) = 0.6; IoU(2, 0) = 0.6 too.
+        let nms = |iou| TwoStageQueries::select(&scores, 2, Some((&boxes, iou)));
+        assert_eq!(nms(0.5), vec![vec![1, 2]], "3 is passed over for 2");
+        assert_eq!(
+            nms(0.7),
+            vec![vec![1, 3]],
+            "below the threshold nothing is passed over"
+        );
+        // Three queries out of two separated pairs: 1, 2, then the best passed-over (3).
+        assert_eq!(
+            TwoStageQueries::select(&scores, 3, Some((&boxes, 0.5))),
+            vec![vec![1, 2, 3]]
+        );
+        assert_eq!(TwoStageQueries::select(&scores, 2, None), vec![vec![1, 3]]);
     }
 
     #[test]

@@ -162,6 +162,28 @@ fn two_stage_forward_shapes() -> CResult<()> {
     let (el, eb) = out.detr.enc_outputs.as_ref().expect("two-stage proposals");
     assert_eq!(el.dims(), &[2, 8, 99]);
     assert_eq!(eb.dims(), &[2, 8, 4]);
+    // Every token's proposal (64² input at stride 8: 8 × 8 tokens); the selected ones are
+    // rows of it, found by their logits.
+    let (al, ab) = out
+        .detr
+        .enc_proposals
+        .as_ref()
+        .expect("every token's proposal");
+    assert_eq!(al.dims(), &[2, 64, 99]);
+    assert_eq!(ab.dims(), &[2, 64, 4]);
+    for image in 0..2 {
+        let all_l = al.get(image)?.to_vec2::<f32>()?;
+        let all_b = ab.get(image)?.to_vec2::<f32>()?;
+        let sel_l = el.get(image)?.to_vec2::<f32>()?;
+        let sel_b = eb.get(image)?.to_vec2::<f32>()?;
+        for (row_l, row_b) in sel_l.iter().zip(&sel_b) {
+            let token = all_l
+                .iter()
+                .position(|r| r == row_l)
+                .expect("a selected proposal is a token's proposal");
+            assert_eq!(&all_b[token], row_b);
+        }
+    }
     let no_graph = model.forward(&images(1, 64), false, false).unwrap();
     assert!(no_graph.graph_logits.is_none());
     Ok(())
@@ -178,6 +200,7 @@ fn learned_query_forward_shapes_and_eval_is_deterministic() -> CResult<()> {
     let a = model.forward(&x, true, false).unwrap();
     check_shapes(&a, &cfg, 2)?;
     assert!(a.detr.enc_outputs.is_none());
+    assert!(a.detr.enc_proposals.is_none());
     let b = model.forward(&x, true, false).unwrap();
     let diff = (a.detr.pred_logits - b.detr.pred_logits)?
         .abs()?
@@ -273,6 +296,7 @@ fn postprocess_matches_hand_computed_values() -> CResult<()> {
             pred_boxes: boxes,
             aux_outputs: vec![],
             enc_outputs: None,
+            enc_proposals: None,
             hs,
             denoising: Vec::new(),
         },

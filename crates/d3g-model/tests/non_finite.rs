@@ -111,6 +111,7 @@ fn outputs(logits: f32, boxes: f32, graph: f32) -> CResult<D3gOutput> {
             pred_boxes: boxes,
             aux_outputs: vec![],
             enc_outputs: None,
+            enc_proposals: None,
             hs: Tensor::zeros((1, 1, 2, 4), DType::F32, &dev)?,
             denoising: Vec::new(),
         },

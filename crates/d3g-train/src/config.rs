@@ -180,7 +180,15 @@ impl TrainConfig {
             });
         }
         Ok(match name {
-            "cpu_small" => base,
+            // Every encoder token's proposal supervised against two copies of each target:
+            // it trains the query selection itself (docs/experiments/2026-12-24-token-grid.md).
+            "cpu_small" => Self {
+                loss: LossConfig {
+                    encoder: d3g_loss::EncoderLoss::all(2),
+                    ..base.loss
+                },
+                ..base
+            },
             "tiny" => Self {
                 model: D3gConfig::tiny(),
                 synth: SynthParams {
@@ -362,6 +370,36 @@ mod tests {
         assert_eq!(cfg.model.detr.hidden_dim, D3gConfig::tiny().detr.hidden_dim);
         assert_eq!(cfg.loss.weight_relation, 2.5);
         assert_eq!(cfg.loss.weight_bbox, 5.0);
+    }
+
+    #[test]
+    fn toml_sets_the_encoder_loss_and_refuses_unknown_keys() {
+        use d3g_loss::{EncoderLoss, EncoderTokens};
+        let text = "preset = \"tiny\"\n[loss.encoder]\ntokens = \"all\"\nrepeats = 4\n";
+        let cfg = TrainConfig::from_toml(None, text, Path::new("e.toml")).unwrap();
+        assert_eq!(cfg.loss.encoder, EncoderLoss::all(4));
+        cfg.validate().unwrap();
+        // Overriding one key keeps the other.
+        let text = "preset = \"tiny\"\n[loss.encoder]\ntokens = \"all\"\n";
+        let cfg = TrainConfig::from_toml(None, text, Path::new("e.toml")).unwrap();
+        assert_eq!(cfg.loss.encoder.tokens, EncoderTokens::All);
+        assert_eq!(cfg.loss.encoder.repeats, 1);
+        let text = "[loss.encoder]\ntokens = \"all\"\nrepeat = 4\n";
+        let err = TrainConfig::from_toml(None, text, Path::new("typo.toml")).unwrap_err();
+        let mut msg = err.to_string();
+        let mut source = std::error::Error::source(&err);
+        while let Some(e) = source {
+            msg = format!("{msg}: {e}");
+            source = e.source();
+        }
+        assert!(
+            msg.contains("typo.toml") && msg.contains("`repeat`"),
+            "{msg}"
+        );
+        let text = "[loss.encoder]\ntokens = \"selected\"\nrepeats = 4\n";
+        let cfg = TrainConfig::from_toml(None, text, Path::new("e.toml")).unwrap();
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("encoder.repeats"), "{err}");
     }
 
     #[test]

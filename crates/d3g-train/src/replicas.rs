@@ -17,7 +17,7 @@
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var};
 use d3g_data::dataset::Sample;
-use d3g_loss::{LayerPrediction, SetCriterion};
+use d3g_loss::{EncoderTokens, LayerPrediction, SetCriterion};
 use d3g_model::batch_norm::without_running_stats;
 use d3g_model::d3g::D3g;
 use d3g_model::graph_head::blocked_by_logits;
@@ -277,7 +277,12 @@ pub(crate) fn share_gradients(
     for (layer, graph) in layers.iter_mut().zip(&graphs) {
         layer.blocked_by_logits = Some(graph);
     }
-    let enc = detr.enc_outputs.as_ref().map(nodes);
+    // The encoder terms supervise the selected proposals, or every token's.
+    let enc = match criterion.config().encoder.tokens {
+        EncoderTokens::Selected => detr.enc_outputs.as_ref(),
+        EncoderTokens::All => detr.enc_proposals.as_ref(),
+    };
+    let enc = enc.map(nodes);
     let mut loss = criterion.loss(&layers, enc, &batch.targets)?;
     if let Some(dn) = &denoising {
         let dn_layers: Vec<LayerPrediction> = detr.denoising.iter().map(nodes).collect();
@@ -354,6 +359,59 @@ pub(crate) mod tests {
         );
         assert_eq!(split(&samples, 8).len(), 5, "no empty shares");
         assert_eq!(split(&samples, 1).len(), 1);
+    }
+
+    /// With `loss.encoder.tokens = "all"` the encoder terms are those of every token's
+    /// proposal (against the repeated targets), not of the selected ones.
+    #[test]
+    fn the_encoder_loss_takes_the_configured_proposals() -> Result<()> {
+        use d3g_loss::{EncoderLoss, LossConfig};
+        let mut cfg = TrainConfig::preset("tiny")?;
+        cfg.loss.encoder = EncoderLoss::all(3);
+        let size = cfg.model.detr.image_size;
+        let varmap = VarMap::new();
+        let model = D3g::new(&cfg.model, seeded_var_builder(&varmap, 3, &Device::Cpu))?;
+        let samples: Vec<Sample> = (0..2).map(|i| sample(i, size)).collect();
+        let spec = ShareSpec {
+            size,
+            with_graph: false,
+            noise_seed: 0,
+            dtype: DType::F32,
+            loss_scale: 1.0,
+        };
+        let step = share_gradients(&model, &criterion(&cfg, 1)?, &samples, spec)?;
+        // The same forward pass, scored by hand on each set of proposals.
+        let out = model.forward(
+            &collate(&samples, size, model.device())?.images,
+            false,
+            true,
+        )?;
+        let batch = collate(&samples, size, model.device())?;
+        let layers = [LayerPrediction::nodes(
+            &out.detr.pred_logits,
+            &out.detr.pred_boxes,
+        )];
+        let enc_term = |loss: LossConfig, proposals: &(Tensor, Tensor)| -> Result<f32> {
+            let crit = SetCriterion::new(cfg.model.detr.num_classes, loss)?;
+            let out = crit.loss(&layers, Some(nodes(proposals)), &batch.targets)?;
+            Ok(out.term("loss_bbox_enc").expect("encoder term"))
+        };
+        let plain = LossConfig {
+            weight_relation: 0.0,
+            ..cfg.loss
+        };
+        let every = enc_term(plain, out.detr.enc_proposals.as_ref().unwrap())?;
+        let selected = enc_term(plain, out.detr.enc_outputs.as_ref().unwrap())?;
+        let got = step.loss.term("loss_bbox_enc").unwrap();
+        assert!(
+            (got - every).abs() < 1e-5,
+            "{got} against every token's {every}"
+        );
+        assert!(
+            (got - selected).abs() > 1e-4,
+            "{got} is the selected ones' {selected}"
+        );
+        Ok(())
     }
 
     /// Two replicas give the share-size weighted mean of what each share gives alone, with

@@ -187,6 +187,40 @@ fn update_f32(
     (p_new, ea_new, eas_new)
 }
 
+/// The sum of the squares of a tensor's values, in f64: one pass over a contiguous f32
+/// CPU tensor, tensor ops otherwise (other devices and dtypes).
+fn squares_of(t: &Tensor) -> Result<f64> {
+    if t.dtype() == DType::F32 {
+        let (storage, layout) = t.storage_and_layout();
+        if let (Storage::Cpu(cpu), Some((a, b))) = (&*storage, layout.contiguous_offsets()) {
+            return Ok(sum_of_squares(&cpu.as_slice::<f32>()?[a..b]));
+        }
+    }
+    let t = t.to_dtype(DType::F64)?;
+    Ok(t.sqr()?.sum_all()?.to_scalar::<f64>()?)
+}
+
+/// `Σ xᵢ²` in f64, over eight interleaved partial sums added in a fixed order at the end:
+/// vectorisable without reassociating anything, so every instruction set gives the same
+/// bits.
+pub(crate) fn sum_of_squares(x: &[f32]) -> f64 {
+    const LANES: usize = 8;
+    let mut lanes = [0f64; LANES];
+    let chunks = x.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        for (acc, &v) in lanes.iter_mut().zip(chunk) {
+            let v = f64::from(v);
+            *acc += v * v;
+        }
+    }
+    for (acc, &v) in lanes.iter_mut().zip(tail) {
+        let v = f64::from(v);
+        *acc += v * v;
+    }
+    lanes.iter().sum()
+}
+
 /// What one optimizer step did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepStats {
@@ -244,17 +278,14 @@ impl AdamW {
         &self.params
     }
 
-    /// Global L2 norm of the gradients present in `grads` for our parameters.
+    /// Global L2 norm of the gradients present in `grads` for our parameters: each
+    /// gradient's sum of squares in f64 ([`sum_of_squares`] on the CPU, tensor ops
+    /// elsewhere), added in parameter order.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut sum = 0f64;
         for (_, var) in &self.params {
             if let Some(g) = grads.get(var.as_tensor()) {
-                let sq = g
-                    .to_dtype(DType::F32)?
-                    .sqr()?
-                    .sum_all()?
-                    .to_scalar::<f32>()?;
-                sum += sq as f64;
+                sum += squares_of(g)?;
             }
         }
         Ok(sum.sqrt())

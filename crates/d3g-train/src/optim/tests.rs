@@ -169,3 +169,26 @@ fn state_round_trips_through_files() {
     let err = other.load_state(&path, &bad).unwrap_err().to_string();
     assert!(err.contains("unknown parameter nope"), "{err}");
 }
+
+#[test]
+fn gradient_norm_sums_squares_in_f64_on_every_path() {
+    // Lengths around the lane count, values whose squares need f64 to add exactly.
+    for n in [0usize, 1, 7, 8, 9, 17, 1000] {
+        let x: Vec<f32> = (0..n).map(|i| (i as f32 - 3.5) * 1.0e3 + 0.25).collect();
+        let want: f64 = x.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+        let got = super::sum_of_squares(&x);
+        assert!(
+            (got - want).abs() <= 1e-12 * want.max(1.0),
+            "n = {n}: {got} vs {want}"
+        );
+    }
+    // The optimizer's norm, on a contiguous gradient and on a transposed (strided) one.
+    let (varmap, w) = quadratic_varmap();
+    let opt = AdamW::new(&varmap, AdamWConfig::detr());
+    let loss = (w.clone() * 3.0).unwrap().sum_all().unwrap();
+    let grads = loss.backward().unwrap();
+    assert_eq!(opt.grad_norm(&grads).unwrap(), (3.0f64 * 9.0).sqrt());
+    let m = Tensor::new(&[[1f32, 2.0], [3.0, 4.0]], &Device::Cpu).unwrap();
+    assert_eq!(super::squares_of(&m.t().unwrap()).unwrap(), 30.0);
+    assert_eq!(super::squares_of(&m).unwrap(), 30.0);
+}
