@@ -182,9 +182,14 @@ impl TrainConfig {
         Ok(match name {
             // Every encoder token's proposal supervised against two copies of each target:
             // it trains the query selection itself (docs/experiments/2026-12-24-token-grid.md).
+            // Relation positives weighted 2: at the protocol's 0.5 the edge recall on
+            // matched pairs rises from 64 % to 80 % at an unchanged AP_rel (validation,
+            // docs/experiments/2026-12-24-relation-operating-point.md); a missed "lies on"
+            // makes a robot pick a blocked object, an extra one costs a pick.
             "cpu_small" => Self {
                 loss: LossConfig {
                     encoder: d3g_loss::EncoderLoss::all(2),
+                    relation_pos_weight: 2.0,
                     ..base.loss
                 },
                 ..base
@@ -358,6 +363,23 @@ mod tests {
             TrainConfig::preset("detr_r50_rgbd").unwrap().model.graph,
             D3gConfig::detr_r50().graph
         );
+    }
+
+    #[test]
+    fn cpu_presets_train_every_token_and_weight_relations_the_papers_do_not() {
+        use d3g_loss::EncoderLoss;
+        for name in ["cpu_small", "cpu_small_rgbd"] {
+            let cfg = TrainConfig::preset(name).unwrap();
+            assert_eq!(cfg.loss.encoder, EncoderLoss::all(2), "{name}");
+            assert_eq!(cfg.loss.relation_pos_weight, 2.0, "{name}");
+            assert_eq!(cfg.model.detr.query_nms_iou, Some(0.5), "{name}");
+        }
+        for name in ["detr_r50", "detr_r50_rgbd", "tiny"] {
+            let cfg = TrainConfig::preset(name).unwrap();
+            assert_eq!(cfg.loss.encoder, EncoderLoss::SELECTED, "{name}");
+            assert_eq!(cfg.loss.relation_pos_weight, 1.0, "{name}");
+            assert_eq!(cfg.model.detr.query_nms_iou, None, "{name}");
+        }
     }
 
     #[test]
