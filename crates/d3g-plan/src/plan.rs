@@ -5,8 +5,35 @@
 //! by** object j (j lies on i, pick j first). An object is free when no kept edge leaves its
 //! row. To free a target, every object it is transitively blocked by must go first — that
 //! set is the shortest possible sequence — and it is emitted in a topological order (each
-//! blocker before what it blocks). A predicted graph may be cyclic; each cycle is broken by
-//! dropping its least probable edge, and the dropped edges are reported.
+//! blocker before what it blocks; among the objects ready at a step, the smallest id first).
+//!
+//! # Cycle breaking
+//!
+//! A predicted graph may be cyclic (a lies on b and b lies on a), and a pick order needs an
+//! acyclic one, so some edges are dropped and reported. The rule is greedy: the edges are
+//! ranked from strongest to weakest — higher probability first; among equal probabilities
+//! the larger (blocked, blocker) pair first, so the smallest pair counts as the weakest —
+//! and taken in that order; each is kept unless it would close a cycle with the edges kept
+//! before it, in which case it is dropped. Therefore
+//! - the kept edges are acyclic, and an acyclic graph loses nothing;
+//! - every dropped edge is the weakest edge of a cycle whose other edges are all kept, so
+//!   the dropped set is minimal: restoring any one dropped edge makes a cycle again (and
+//!   of the two edges between objects lying on each other, exactly one stays);
+//! - a single simple cycle loses exactly its weakest edge.
+//!
+//! It is a heuristic: the dropped set is not necessarily a minimum feedback arc set, of
+//! either size or total probability (finding one is NP-hard). Dropped edges are reported
+//! in the order the rule meets them, strongest first.
+//!
+//! Cost: edges between strongly connected components lie on no cycle and are kept without
+//! a look (Tarjan's algorithm, O(V + E)). Inside a component of k objects and m edges,
+//! "would this edge close a cycle" is answered, whichever bound is smaller, either by a
+//! depth-first search of the kept edges (O(k + m) per edge, O(m (k + m)) in all) or from
+//! a transitive closure kept in bitsets (O(1) per edge; each update adds pairs to the
+//! closure, which has at most k² of them, so O(m + k³ / 64) word operations and k² / 4
+//! bytes in all); ranking costs O(m log m). 1,000 objects that all block each other (one
+//! component of 999,000 edges) are planned in well under a tenth of a second
+//! (`benches/plan.rs`).
 //!
 //! A prediction file's `edges` and `free` lists are derived data: planning always recomputes
 //! them from `edge_probs`, and [`stored_list_disagreements`] says where the stored lists
@@ -14,9 +41,10 @@
 //! score in the file, its thresholds included, must be finite and in [0, 1] (an edge
 //! threshold in (0, 1]); anything else is an error naming the entry.
 
-use std::collections::BTreeSet;
+use std::cmp::Reverse;
+use std::collections::{BTreeSet, BinaryHeap};
 
-use pathfinding::prelude::{bfs_loop, bfs_reach, topological_sort};
+use pathfinding::prelude::bfs_reach;
 use serde::{Deserialize, Serialize};
 
 use crate::error::PlanError;
@@ -69,7 +97,8 @@ pub struct Plan {
     pub edges: Vec<Edge>,
     /// Objects with nothing on them: pick any of these now.
     pub free_now: Vec<usize>,
-    /// Edges dropped to break cycles, in the order they were dropped.
+    /// Edges dropped to break cycles, in the order they were dropped: strongest first
+    /// (see the module docs).
     pub dropped_edges: Vec<Edge>,
     /// The removal sequence for `--target`, when asked.
     pub target: Option<TargetPlan>,
@@ -197,14 +226,14 @@ pub fn plan(
     }
     let objects: Vec<usize> = (0..n).filter(|&i| scores[i] >= cfg.score_thresh).collect();
     let kept: BTreeSet<usize> = objects.iter().copied().collect();
-    // blocked_by[i] = set of blockers j of i.
-    let mut blocked_by: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); n];
+    // blocked_by[i] = the blockers j of i, ascending.
+    let mut blocked_by: Vec<Vec<usize>> = vec![Vec::new(); n];
     for &i in &objects {
-        for &j in &objects {
-            if i != j && prob[i][j] >= cfg.edge_thresh {
-                blocked_by[i].insert(j);
-            }
-        }
+        blocked_by[i] = objects
+            .iter()
+            .copied()
+            .filter(|&j| i != j && prob[i][j] >= cfg.edge_thresh)
+            .collect();
     }
     let dropped_edges = break_cycles(&objects, &mut blocked_by, prob);
     let edges = objects
@@ -243,62 +272,326 @@ pub fn plan(
     })
 }
 
-/// Drops the least probable edge of a cycle until the graph is acyclic.
-fn break_cycles(
-    objects: &[usize],
-    blocked_by: &mut [BTreeSet<usize>],
-    prob: &[Vec<f64>],
-) -> Vec<Edge> {
-    let mut dropped = Vec::new();
-    loop {
-        // Successors in "pick before" order: blocker -> blocked. Any orientation finds the
-        // same cycles; we walk blocked -> blocker.
-        let cycle_node = match topological_sort(objects, |&i| {
-            blocked_by[i].iter().copied().collect::<Vec<_>>()
-        }) {
-            Ok(_) => return dropped,
-            Err(node) => node,
-        };
-        let cycle = bfs_loop(&cycle_node, |&i| {
-            blocked_by[i].iter().copied().collect::<Vec<_>>()
+/// Sort key of the edge "i blocked by j": ascending keys rank strongest first (higher
+/// probability, then the larger pair). Edge probabilities are at least the edge threshold,
+/// so positive and finite, and their bit patterns order like their values.
+type RankKey = (Reverse<u64>, Reverse<usize>, Reverse<usize>);
+
+fn rank_key(prob: &[Vec<f64>], i: usize, j: usize) -> RankKey {
+    debug_assert!(prob[i][j] > 0.0 && prob[i][j].is_finite());
+    (Reverse(prob[i][j].to_bits()), Reverse(i), Reverse(j))
+}
+
+/// Drops edges until `blocked_by` is acyclic, by the greedy rule of the module docs, one
+/// strongly connected component at a time; returns the dropped edges, strongest first.
+fn break_cycles(objects: &[usize], blocked_by: &mut [Vec<usize>], prob: &[Vec<f64>]) -> Vec<Edge> {
+    let (component, count) = strong_components(objects, blocked_by);
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); count];
+    for &i in objects {
+        members[component[i]].push(i);
+    }
+    let mut local = vec![usize::MAX; blocked_by.len()];
+    let mut dropped: Vec<RankKey> = Vec::new();
+    for nodes in members.iter().filter(|m| m.len() > 1) {
+        let c = component[nodes[0]];
+        for (l, &i) in nodes.iter().enumerate() {
+            local[i] = l;
+        }
+        let mut edges: Vec<RankKey> = Vec::new();
+        for &i in nodes {
+            let inside = blocked_by[i].iter().filter(|&&j| component[j] == c);
+            edges.extend(inside.map(|&j| rank_key(prob, i, j)));
+        }
+        edges.sort_unstable();
+        let ranked: Vec<(usize, usize)> = edges
+            .iter()
+            .map(|&(_, Reverse(i), Reverse(j))| (local[i], local[j]))
+            .collect();
+        let kept = keep_acyclic(nodes.len(), &ranked);
+        // The dropped pairs, as a bitset over (local blocked, local blocker).
+        let k = nodes.len();
+        let mut gone = vec![0u64; k * k.div_ceil(64)];
+        for ((key, &(li, lj)), _) in edges
+            .iter()
+            .zip(&ranked)
+            .zip(&kept)
+            .filter(|(_, keep)| !**keep)
+        {
+            let bit = li * k + lj;
+            gone[bit / 64] |= 1 << (bit % 64);
+            dropped.push(*key);
+        }
+        for &i in nodes {
+            let li = local[i] * k;
+            blocked_by[i].retain(|&j| {
+                component[j] != c || {
+                    let bit = li + local[j];
+                    gone[bit / 64] >> (bit % 64) & 1 == 0
+                }
+            });
+        }
+    }
+    // Each component's are in order already; this merges them.
+    dropped.sort_unstable();
+    dropped
+        .into_iter()
+        .map(|(_, Reverse(blocked), Reverse(blocker))| Edge {
+            blocked,
+            blocker,
+            prob: prob[blocked][blocker],
         })
-        .expect("topological_sort returns a node on a cycle");
-        let weakest = cycle
-            .windows(2)
-            .map(|w| Edge {
-                blocked: w[0],
-                blocker: w[1],
-                prob: prob[w[0]][w[1]],
-            })
-            .min_by(|a, b| {
-                a.prob
-                    .total_cmp(&b.prob)
-                    .then((a.blocked, a.blocker).cmp(&(b.blocked, b.blocker)))
-            })
-            .expect("a cycle has at least one edge");
-        blocked_by[weakest.blocked].remove(&weakest.blocker);
-        dropped.push(weakest);
+        .collect()
+}
+
+/// Tarjan's strongly connected components of the graph `objects` → `blocked_by`
+/// (iterative, O(V + E)): the component of each node (`usize::MAX` for ids not in
+/// `objects`) and the number of components.
+fn strong_components(objects: &[usize], blocked_by: &[Vec<usize>]) -> (Vec<usize>, usize) {
+    const NONE: usize = usize::MAX;
+    let n = blocked_by.len();
+    let mut index = vec![NONE; n];
+    let mut low = vec![0; n];
+    let mut on_stack = vec![false; n];
+    let mut component = vec![NONE; n];
+    let mut stack = Vec::new();
+    // (node, position of its next successor to visit)
+    let mut calls: Vec<(usize, usize)> = Vec::new();
+    let mut next_index = 0;
+    let mut count = 0;
+    for &root in objects {
+        if index[root] != NONE {
+            continue;
+        }
+        index[root] = next_index;
+        low[root] = next_index;
+        next_index += 1;
+        stack.push(root);
+        on_stack[root] = true;
+        calls.push((root, 0));
+        while let Some(&(v, pos)) = calls.last() {
+            if let Some(&w) = blocked_by[v].get(pos) {
+                if let Some(top) = calls.last_mut() {
+                    top.1 += 1;
+                }
+                if index[w] == NONE {
+                    index[w] = next_index;
+                    low[w] = next_index;
+                    next_index += 1;
+                    stack.push(w);
+                    on_stack[w] = true;
+                    calls.push((w, 0));
+                } else if on_stack[w] {
+                    low[v] = low[v].min(index[w]);
+                }
+                continue;
+            }
+            calls.pop();
+            if let Some(&(parent, _)) = calls.last() {
+                low[parent] = low[parent].min(low[v]);
+            }
+            if low[v] == index[v] {
+                while let Some(w) = stack.pop() {
+                    on_stack[w] = false;
+                    component[w] = count;
+                    if w == v {
+                        break;
+                    }
+                }
+                count += 1;
+            }
+        }
+    }
+    (component, count)
+}
+
+/// "Does `from` reach `to`" on a growing set of kept edges.
+trait Reachability {
+    fn reaches(&mut self, from: usize, to: usize) -> bool;
+    /// Adds the edge `from` → `to` (which closes no cycle).
+    fn add(&mut self, from: usize, to: usize);
+}
+
+/// The greedy rule on `k` nodes, edges `(blocked, blocker)` strongest first: whether each
+/// is kept. Picks the reachability structure with the smaller cost bound (module docs).
+fn keep_acyclic(k: usize, ranked: &[(usize, usize)]) -> Vec<bool> {
+    let (k128, m) = (k as u128, ranked.len() as u128);
+    if m * (k128 + m) <= m + k128 * k128 * k128 / 64 {
+        greedy(Search::new(k), ranked)
+    } else {
+        greedy(Closure::new(k), ranked)
     }
 }
 
-/// Every object `target` is transitively blocked by, blockers first; ties broken by the
-/// smallest id (Kahn's algorithm), so the output is deterministic.
-fn removal_sequence(target: usize, blocked_by: &[BTreeSet<usize>]) -> Vec<usize> {
-    let needed: BTreeSet<usize> = bfs_reach(target, |&i| {
-        blocked_by[i].iter().copied().collect::<Vec<_>>()
-    })
-    .filter(|&i| i != target)
-    .collect();
-    let mut remaining: BTreeSet<usize> = needed.clone();
-    let mut order = Vec::with_capacity(needed.len());
-    while !remaining.is_empty() {
-        let next = *remaining
-            .iter()
-            .find(|&&i| blocked_by[i].iter().all(|j| !remaining.contains(j)))
-            .expect("the graph is acyclic after break_cycles");
-        remaining.remove(&next);
-        order.push(next);
+fn greedy(mut kept: impl Reachability, ranked: &[(usize, usize)]) -> Vec<bool> {
+    ranked
+        .iter()
+        .map(|&(i, j)| {
+            let keep = !kept.reaches(j, i);
+            if keep {
+                kept.add(i, j);
+            }
+            keep
+        })
+        .collect()
+}
+
+/// Kept edges as adjacency lists, queried by depth-first search.
+struct Search {
+    succ: Vec<Vec<usize>>,
+    seen: Vec<u32>,
+    round: u32,
+    stack: Vec<usize>,
+}
+
+impl Search {
+    fn new(k: usize) -> Self {
+        Self {
+            succ: vec![Vec::new(); k],
+            seen: vec![0; k],
+            round: 0,
+            stack: Vec::new(),
+        }
     }
+}
+
+impl Reachability for Search {
+    fn reaches(&mut self, from: usize, to: usize) -> bool {
+        if self.round == u32::MAX {
+            self.seen.fill(0);
+            self.round = 0;
+        }
+        self.round += 1;
+        self.stack.clear();
+        self.stack.push(from);
+        self.seen[from] = self.round;
+        while let Some(i) = self.stack.pop() {
+            if i == to {
+                return true;
+            }
+            for &j in &self.succ[i] {
+                if self.seen[j] != self.round {
+                    self.seen[j] = self.round;
+                    self.stack.push(j);
+                }
+            }
+        }
+        false
+    }
+
+    fn add(&mut self, from: usize, to: usize) {
+        self.succ[from].push(to);
+    }
+}
+
+/// The transitive closure of the kept edges as bitsets: row x of `desc` holds what x
+/// reaches, row x of `anc` what reaches x (x itself excluded).
+struct Closure {
+    words: usize,
+    desc: Vec<u64>,
+    anc: Vec<u64>,
+    /// Scratch rows of [`Closure::add`].
+    sources: Vec<u64>,
+    targets: Vec<u64>,
+    gain_desc: Vec<u64>,
+    gain_anc: Vec<u64>,
+}
+
+impl Closure {
+    fn new(k: usize) -> Self {
+        let words = k.div_ceil(64);
+        Self {
+            words,
+            desc: vec![0; k * words],
+            anc: vec![0; k * words],
+            sources: vec![0; words],
+            targets: vec![0; words],
+            gain_desc: vec![0; words],
+            gain_anc: vec![0; words],
+        }
+    }
+}
+
+/// ORs `add` into every row of `rows` (of `add.len()` words) named by a set bit of `which`.
+fn or_rows(rows: &mut [u64], which: &[u64], add: &[u64]) {
+    let words = add.len();
+    for (w, &bits) in which.iter().enumerate() {
+        let mut bits = bits;
+        while bits != 0 {
+            let x = w * 64 + bits.trailing_zeros() as usize;
+            bits &= bits - 1;
+            for (r, a) in rows[x * words..(x + 1) * words].iter_mut().zip(add) {
+                *r |= a;
+            }
+        }
+    }
+}
+
+impl Reachability for Closure {
+    fn reaches(&mut self, from: usize, to: usize) -> bool {
+        self.desc[from * self.words + to / 64] >> (to % 64) & 1 == 1
+    }
+
+    /// The new pairs are (x, y) for x in sources = anc(from) ∪ {from} and y in
+    /// targets = desc(to) ∪ {to}. An x that already reaches `to` already reaches all of
+    /// targets, and a y already reached from `from` is already reached from all of
+    /// sources, so only the other rows change — and each of them gains a pair.
+    fn add(&mut self, from: usize, to: usize) {
+        if self.reaches(from, to) {
+            return;
+        }
+        let w = self.words;
+        let (from_row, to_row) = (from * w..(from + 1) * w, to * w..(to + 1) * w);
+        self.sources.copy_from_slice(&self.anc[from_row.clone()]);
+        self.sources[from / 64] |= 1 << (from % 64);
+        self.targets.copy_from_slice(&self.desc[to_row.clone()]);
+        self.targets[to / 64] |= 1 << (to % 64);
+        for k in 0..w {
+            self.gain_desc[k] = self.sources[k] & !self.anc[to_row.start + k];
+            self.gain_anc[k] = self.targets[k] & !self.desc[from_row.start + k];
+        }
+        or_rows(&mut self.desc, &self.gain_desc, &self.targets);
+        or_rows(&mut self.anc, &self.gain_anc, &self.sources);
+    }
+}
+
+/// Every object `target` is transitively blocked by, blockers first; among the objects
+/// ready at a step the smallest id first (Kahn's algorithm with a min-heap, O(E log V)),
+/// so the output is deterministic. `blocked_by` must be acyclic.
+fn removal_sequence(target: usize, blocked_by: &[Vec<usize>]) -> Vec<usize> {
+    let needed: Vec<usize> = bfs_reach(target, |&i| blocked_by[i].iter().copied())
+        .filter(|&i| i != target)
+        .collect();
+    // pending[i]: blockers of i not removed yet (all of them are needed too);
+    // blocks[j]: the needed objects j blocks.
+    let mut pending = vec![0usize; blocked_by.len()];
+    let mut blocks: Vec<Vec<usize>> = vec![Vec::new(); blocked_by.len()];
+    for &i in &needed {
+        pending[i] = blocked_by[i].len();
+        for &j in &blocked_by[i] {
+            blocks[j].push(i);
+        }
+    }
+    let mut ready: BinaryHeap<Reverse<usize>> = needed
+        .iter()
+        .copied()
+        .filter(|&i| pending[i] == 0)
+        .map(Reverse)
+        .collect();
+    let mut order = Vec::with_capacity(needed.len());
+    while let Some(Reverse(j)) = ready.pop() {
+        order.push(j);
+        for &i in &blocks[j] {
+            pending[i] -= 1;
+            if pending[i] == 0 {
+                ready.push(Reverse(i));
+            }
+        }
+    }
+    debug_assert_eq!(
+        order.len(),
+        needed.len(),
+        "the graph is acyclic after break_cycles"
+    );
     order
 }
 
@@ -572,6 +865,25 @@ mod tests {
         p.edges[1].prob = f64::NAN;
         let err = plan_prediction(&p, &CFG, None).unwrap_err().to_string();
         assert_eq!(err, "edges[1].prob = NaN is not a probability");
+    }
+
+    proptest::proptest! {
+        /// Depth-first search and the bitset closure are two ways to answer the same
+        /// question, so the greedy rule keeps the same edges with either (one to three
+        /// words per row, duplicate edges included).
+        #[test]
+        fn search_and_closure_keep_the_same_edges(
+            k in 1usize..=140,
+            raw in proptest::collection::vec((0usize..140, 0usize..140), 0..800),
+        ) {
+            let ranked: Vec<(usize, usize)> = raw
+                .into_iter()
+                .map(|(i, j)| (i % k, j % k))
+                .filter(|(i, j)| i != j)
+                .collect();
+            let by_search = greedy(Search::new(k), &ranked);
+            proptest::prop_assert_eq!(by_search, greedy(Closure::new(k), &ranked));
+        }
     }
 
     #[test]
