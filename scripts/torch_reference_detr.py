@@ -25,7 +25,8 @@ STEPS-long schedule, as `d3g train --stop-after`), EVAL_AT (comma-separated step
 the predictions are also written, to OUT with `.step<N>` before its extension), SEED (0:
 weights, data order and augmentation). Prints
 class error and proposal CE every 150 steps. Not used by the tests;
-needs torch, scipy, numpy and pillow. What it found is in docs/benchmarks.md.
+needs torch, scipy, numpy and pillow. What it found is in docs/experiments/
+(2026-12-12-rgb-run-convergence-and-head.md, 2026-12-24-token-grid.md).
 """
 import json, math, sys, time, random, os
 import numpy as np

@@ -169,7 +169,7 @@ fn unreadable_image_is_named() {
 }
 
 /// The demo view of `fixtures/demo/`: image, depth (`.npz`, cm) and stored prediction.
-const DEMO_VIEW: &str = "scene3010_0";
+const DEMO_VIEW: &str = "scene1976_0";
 
 /// The demo checkpoint of `fixtures/demo/` (RGB-D, f16, converted on load) reproduces the
 /// prediction stored beside it, that prediction has dependency edges, and `d3g plan` finds a

@@ -174,7 +174,7 @@ impl DetrConfig {
     /// wall time the 8 × 8 grid is ahead (docs/experiments/2026-12-24-token-grid.md). The
     /// selection NMS keeps the queries on different objects: without it a third of the
     /// confident predictions duplicated another, and one seed in three did not learn
-    /// within the budget (docs/benchmarks.md, "Default run").
+    /// within the budget (docs/experiments/2026-12-24-token-grid.md, "At full length").
     pub fn cpu_small() -> Self {
         Self {
             backbone: BackboneConfig {

@@ -619,10 +619,11 @@ pub fn render_text(plan: &Plan, names: &dyn Fn(usize) -> String) -> String {
             ));
         } else {
             out.push_str(&format!(
-                "to free target {}: remove {} ({} picks), then pick it\n",
+                "to free target {}: remove {} ({} pick{}), then pick it\n",
                 names(t.target),
                 list(&t.removals),
-                t.removals.len()
+                t.removals.len(),
+                if t.removals.len() == 1 { "" } else { "s" }
             ));
         }
     }
@@ -700,6 +701,24 @@ mod tests {
         assert_eq!(p.free_now, vec![2]);
         assert_eq!(p.target.unwrap().removals, vec![2, 1]);
         assert_eq!(p.edges.len(), 2);
+    }
+
+    #[test]
+    fn the_summary_counts_removals_in_words() {
+        let name = |i: usize| format!("#{i}");
+        let one = plan(&[0.9; 2], &graph(2, &[(0, 1, 0.9)]), &CFG, Some(0)).unwrap();
+        assert!(
+            render_text(&one, &name).contains("remove #1 (1 pick), then pick it"),
+            "{}",
+            render_text(&one, &name)
+        );
+        let g = graph(3, &[(0, 1, 0.9), (1, 2, 0.8)]);
+        let two = plan(&[0.9; 3], &g, &CFG, Some(0)).unwrap();
+        assert!(
+            render_text(&two, &name).contains("(2 picks), then pick it"),
+            "{}",
+            render_text(&two, &name)
+        );
     }
 
     #[test]

@@ -23,7 +23,7 @@ macro_rules! invalid {
 
 /// The preset of `d3g train` without `--preset`: the CPU model on RGB-D input, depth in the
 /// graph head's pair features too (it measured better than RGB alone on detection and on
-/// relations; docs/benchmarks.md, "Default run").
+/// relations; docs/experiments/2026-12-17-default-runs-and-pair-geometry.md).
 pub const DEFAULT_PRESET: &str = "cpu_small_rgbd";
 
 /// Parameters of the synthetic data generated when no manifest is given.
@@ -126,9 +126,9 @@ impl TrainConfig {
                 size: 128,
                 seed: 1,
             },
-            // Sized to the 15-minute budget on 2 cores (docs/benchmarks.md, "Default
-            // run" and "Training step"): with two replicas ~0.11–0.21 s per phase-1 step and ~0.18–0.30 s
-            // per phase-2 step depending on the machine, 10–15 minutes in all.
+            // Sized to the 15-minute budget on 2 cores (docs/benchmarks.md, "Default run"):
+            // with two replicas about 0.05 s per phase-1 step and 0.09 s per phase-2 step on
+            // a Zen 5 EPYC (AVX-512), 3.6 times that on a Zen 3 one (AVX2).
             steps: 4200,
             phase1_steps: 3600,
             batch_size: 8,
@@ -137,7 +137,8 @@ impl TrainConfig {
             // Phase 2 as the reference D3G code trains it: the detector at the base LR, the
             // backbone at 0.1. Against the detector at 0.1 throughout (same seed, default
             // run): relation edge AUC 0.718 vs 0.695, direction 0.621 vs 0.596, detection
-            // within run-to-run spread (docs/benchmarks.md, "Default run").
+            // within run-to-run spread
+            // (docs/experiments/2026-12-17-default-runs-and-pair-geometry.md).
             phase2_detector_lr_mult: 1.0,
             phase2_backbone_lr_mult: Some(0.1),
             warmup_steps: 50,
