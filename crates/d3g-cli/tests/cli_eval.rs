@@ -50,7 +50,11 @@ fn prints_table_and_writes_json() {
     let report: Report = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let want = evaluate_jsonl(&input, &EvalConfig::new(Protocol::D3g)).unwrap();
     assert_eq!(report, want);
-    assert!(!dir.path().join("report.json.tmp").exists());
+    assert!(!std::fs::read_dir(dir.path()).unwrap().any(|e| e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .ends_with(".tmp")));
 }
 
 #[test]

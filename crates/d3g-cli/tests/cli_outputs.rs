@@ -108,14 +108,14 @@ fn eval_json_may_not_replace_its_input() {
         assert!(out.stdout.is_empty(), "refused before scoring");
         assert_eq!(std::fs::read(&input).unwrap(), before);
     }
-    // The report's temporary file would be the input.
+    // An input at a name like a temporary file's: reports are written through a fresh
+    // temporary name, so it is neither refused nor touched.
     let tmp_input = dir.path().join("r.json.tmp");
     std::fs::copy(&input, &tmp_input).unwrap();
     let json = dir.path().join("r.json");
-    let out = run(&["eval", "--input", s(&tmp_input), "--json", s(&json)]);
-    refused(&out, &["r.json.tmp"]);
+    ok(run(&["eval", "--input", s(&tmp_input), "--json", s(&json)]));
     assert_eq!(std::fs::read(&tmp_input).unwrap(), before);
-    assert!(!json.exists());
+    assert!(json.is_file());
 }
 
 #[test]
@@ -225,7 +225,6 @@ fn failed_report_write_leaves_no_temporary_file() {
     let input = fixtures().join("metrics/ex1.jsonl");
     let out = run(&["eval", "--input", s(&input), "--json", s(&json)]);
     refused(&out, &["report.json"]);
-    assert!(!dir.path().join("report.json.tmp").exists());
     let names: Vec<_> = std::fs::read_dir(dir.path())
         .unwrap()
         .map(|e| e.unwrap().file_name())
@@ -321,8 +320,13 @@ fn predict_next_to_its_inputs_writes_and_names_its_outputs() {
         let path = dir.path().join("views").join(name);
         assert!(path.is_file(), "{name} missing");
         assert!(stdout.contains(s(&path)), "{stdout}");
-        assert!(!dir.path().join(format!("views/{name}.tmp")).exists());
     }
+    let left: Vec<_> = std::fs::read_dir(dir.path().join("views"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
     assert_eq!(std::fs::read(&card).unwrap(), card_bytes);
 }
 
@@ -361,7 +365,8 @@ fn eval_checkpoint_mode_next_to_its_inputs_writes_predictions_and_report() {
     );
     assert!(json.is_file());
     assert_eq!(std::fs::read(&card).unwrap(), card_bytes);
-    for tmp in ["predictions-train.jsonl.tmp", "report.json.tmp"] {
-        assert!(!dir.path().join(tmp).exists(), "{tmp} left behind");
+    for entry in std::fs::read_dir(dir.path()).unwrap() {
+        let name = entry.unwrap().file_name().to_string_lossy().into_owned();
+        assert!(!name.ends_with(".tmp"), "{name} left behind");
     }
 }

@@ -93,5 +93,9 @@ fn train_leaves_curves_png() {
         interrupted,
         "curves redrawn"
     );
-    assert!(!run.join("curves.png.tmp").exists());
+    assert!(!std::fs::read_dir(&run).unwrap().any(|e| e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .ends_with(".tmp")));
 }

@@ -132,6 +132,12 @@ pub enum DataError {
         /// Which value and why.
         problem: String,
     },
+    /// A file could not be written (`d3g_fsio`); the message names it.
+    #[error(transparent)]
+    Write(#[from] d3g_fsio::WriteError),
+    /// Outputs that would replace an input or each other; the message names both.
+    #[error(transparent)]
+    OutputClash(#[from] d3g_fsio::OutputClash),
     /// A dataset index past the end.
     #[error("sample index {index} out of range for a dataset of {len} samples")]
     Index {
@@ -184,6 +190,8 @@ impl DataError {
             DataError::NoSamples { .. } => "no_samples",
             DataError::Config { .. } => "config",
             DataError::Index { .. } => "index",
+            DataError::Write(_) => "unwritable",
+            DataError::OutputClash(_) => "refused_output",
         }
     }
 }

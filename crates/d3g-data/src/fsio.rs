@@ -1,43 +1,31 @@
-//! Atomic file writes: write `path.tmp`, fsync, rename over `path`. On any error the
-//! temporary file is removed, so a failed write leaves the old file and nothing else.
+//! The crate's file writes, through `d3g_fsio`: a file is replaced through a fresh
+//! temporary file beside it (never an existing name), fsynced and renamed into place; on
+//! any error the temporary file is removed, so a failed write leaves the old file and
+//! nothing else.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use crate::error::{DataError, Result};
+use crate::error::Result;
 
-/// Writes `bytes` to `path` atomically: readers see the old file or the whole new one.
+/// Writes `bytes` to `path` atomically (creating its folder): readers see the old file or
+/// the whole new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut tmp: PathBuf = path.as_os_str().to_owned().into();
-    tmp.as_mut_os_string().push(".tmp");
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
-    }
-    let mut file = std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
-    let written = file
-        .write_all(bytes)
-        .and_then(|()| file.sync_all())
-        .map_err(|e| DataError::io(&tmp, e));
-    drop(file);
-    let result = written.and_then(|()| {
-        std::fs::rename(&tmp, path).map_err(|e| DataError::Io {
-            path: path.to_path_buf(),
-            source: std::io::Error::new(
-                e.kind(),
-                format!("cannot rename {} into place: {e}", tmp.display()),
-            ),
-        })
-    });
-    if result.is_err() {
-        // The temporary file is ours; a failed write must not leave it behind.
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+    d3g_fsio::create_parent(path)?;
+    Ok(d3g_fsio::write_atomic(path, bytes)?)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
+    }
 
     #[test]
     fn replaces_whole_file_and_leaves_no_tmp() {
@@ -46,7 +34,7 @@ mod tests {
         write_atomic(&p, b"first version").unwrap();
         write_atomic(&p, b"2nd").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"2nd");
-        assert!(!dir.path().join("sub/m.json.tmp").exists());
+        assert_eq!(names(&dir.path().join("sub")), ["m.json"]);
     }
 
     #[test]
@@ -58,7 +46,24 @@ mod tests {
         std::fs::write(p.join("keep"), b"x").unwrap();
         let err = write_atomic(&p, b"data").unwrap_err().to_string();
         assert!(err.contains("m.json"), "{err}");
-        assert!(!dir.path().join("m.json.tmp").exists());
+        assert_eq!(names(dir.path()), ["m.json"]);
         assert_eq!(std::fs::read(p.join("keep")).unwrap(), b"x");
+    }
+
+    /// A hard link placed where a temporary file used to be written (`<name>.tmp`) is not
+    /// written through: the file it links to keeps its content.
+    #[cfg(unix)]
+    #[test]
+    fn a_link_at_the_old_temporary_name_is_not_written_through() {
+        let dir = tempfile::tempdir().unwrap();
+        let kept = dir.path().join("kept.json");
+        std::fs::write(&kept, b"the user's file").unwrap();
+        std::fs::hard_link(&kept, dir.path().join("m.json.tmp")).unwrap();
+        write_atomic(&dir.path().join("m.json"), b"manifest").unwrap();
+        assert_eq!(std::fs::read(&kept).unwrap(), b"the user's file");
+        assert_eq!(
+            std::fs::read(dir.path().join("m.json")).unwrap(),
+            b"manifest"
+        );
     }
 }

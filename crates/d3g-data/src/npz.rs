@@ -340,13 +340,24 @@ fn read_checked(
 }
 
 /// Writes `depth` (f32), `instances_objects` and `instances_semantic` (u8) as a compressed
-/// npz (deflate level 1, which NumPy's `np.load` reads like any other).
+/// npz (deflate level 1, which NumPy's `np.load` reads like any other), replacing `path`
+/// atomically ([`crate::fsio::write_atomic`]).
 pub fn write_view(
     path: &Path,
     depth: ArrayView2<f32>,
     instances: ArrayView2<u8>,
     semantic: ArrayView2<u8>,
 ) -> Result<()> {
+    crate::fsio::write_atomic(path, &view_bytes(path, depth, instances, semantic)?)
+}
+
+/// The bytes [`write_view`] writes; `path` only names the file in errors.
+pub(crate) fn view_bytes(
+    path: &Path,
+    depth: ArrayView2<f32>,
+    instances: ArrayView2<u8>,
+    semantic: ArrayView2<u8>,
+) -> Result<Vec<u8>> {
     let npz_err = |e: ndarray_npy::WriteNpzError| DataError::Npz {
         path: path.to_path_buf(),
         problem: format!("write: {e}"),
@@ -362,8 +373,7 @@ pub fn write_view(
     writer
         .add_array("instances_semantic", &semantic)
         .map_err(npz_err)?;
-    let bytes = writer.finish().map_err(npz_err)?.into_inner();
-    std::fs::write(path, bytes).map_err(|e| DataError::io(path, e))
+    Ok(writer.finish().map_err(npz_err)?.into_inner())
 }
 
 #[cfg(test)]

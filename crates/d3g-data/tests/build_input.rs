@@ -60,6 +60,35 @@ fn an_output_path_on_the_datasets_own_files_is_refused() {
     );
 }
 
+/// An output outside the tree by its path that is a hard link to one of the tree's files
+/// is that file: refused, naming both.
+#[cfg(unix)]
+#[test]
+fn an_output_hard_linked_to_a_dataset_file_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("data");
+    tiny(&root);
+    let order = root.join("dataset_sim/scene1/0_order.csv");
+    let out = dir.path().join("d3gd.json");
+    std::fs::hard_link(&order, &out).unwrap();
+    let err = check_output(&root, &out).unwrap_err().to_string();
+    assert!(
+        err.contains("manifest output")
+            && err.contains("dataset file")
+            && err.contains("0_order.csv"),
+        "{err}"
+    );
+    // The manifest and its report are one file.
+    let m = dir.path().join("m.json");
+    std::fs::write(&m, "{}").unwrap();
+    std::fs::hard_link(&m, report_path(&m)).unwrap();
+    let err = check_output(&root, &m).unwrap_err().to_string();
+    assert!(
+        err.contains("manifest output") && err.contains("skipped-sample report"),
+        "{err}"
+    );
+}
+
 #[cfg(unix)]
 #[test]
 fn a_scene_folder_reached_through_a_link_is_part_of_the_dataset() {

@@ -5,7 +5,7 @@ mod common;
 
 use std::collections::BTreeMap;
 
-use d3g_data::synth::{generate, SceneLayout, SynthConfig};
+use d3g_data::synth::{generate, generate_into, Existing, SceneLayout, SynthConfig};
 use d3g_data::{GraphStats, Level};
 
 #[test]
@@ -167,4 +167,75 @@ fn bad_config_is_rejected() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("size 8 is outside"), "{err}");
+}
+
+/// The files under `dir`, relative, sorted.
+fn tree_files(dir: &std::path::Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().to_string_lossy().into_owned());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// A second generation into a root that holds scenes is refused before anything is
+/// written; with `Existing::Replace` the result is exactly a fresh tree, nothing of the old
+/// one left; and a tree the generator did not write is refused even then.
+#[test]
+fn an_existing_tree_is_refused_or_replaced_whole_never_mixed() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = |scenes, seed| SynthConfig {
+        scenes,
+        views: 2,
+        size: 32,
+        seed,
+    };
+    generate(dir.path(), &cfg(3, 1)).unwrap();
+    let first = tree_files(dir.path());
+    let rgb = dir.path().join("dataset_sim/scene0/0_rgb.png");
+    let before = std::fs::read(&rgb).unwrap();
+    let err = generate(dir.path(), &cfg(2, 2)).unwrap_err().to_string();
+    assert!(
+        err.contains("dataset_sim") && err.contains("--force"),
+        "{err}"
+    );
+    assert_eq!(tree_files(dir.path()), first);
+    assert_eq!(std::fs::read(&rgb).unwrap(), before);
+
+    generate_into(dir.path(), &cfg(2, 2), Existing::Replace).unwrap();
+    let fresh = tempfile::tempdir().unwrap();
+    generate(fresh.path(), &cfg(2, 2)).unwrap();
+    assert_eq!(tree_files(dir.path()), tree_files(fresh.path()));
+    assert!(!dir.path().join("dataset_sim/scene2").exists());
+    assert_eq!(
+        std::fs::read(&rgb).unwrap(),
+        std::fs::read(fresh.path().join("dataset_sim/scene0/0_rgb.png")).unwrap()
+    );
+
+    // A real tree (no marker) stays, with or without Replace.
+    let real = tempfile::tempdir().unwrap();
+    let scene = real.path().join("dataset_sim/scene0");
+    std::fs::create_dir_all(&scene).unwrap();
+    std::fs::write(scene.join("0_order.csv"), "00\n").unwrap();
+    for existing in [Existing::Refuse, Existing::Replace] {
+        let err = generate_into(real.path(), &cfg(1, 0), existing)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("did not write"), "{err}");
+        assert_eq!(tree_files(real.path()), ["dataset_sim/scene0/0_order.csv"]);
+    }
+    // An empty dataset_sim/ is fresh.
+    let empty = tempfile::tempdir().unwrap();
+    std::fs::create_dir(empty.path().join("dataset_sim")).unwrap();
+    generate(empty.path(), &cfg(1, 0)).unwrap();
+    assert!(empty.path().join("dataset_sim/scene0/1_rgb.png").is_file());
 }

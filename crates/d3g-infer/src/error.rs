@@ -66,6 +66,10 @@ pub enum InferError {
     /// Outputs that would replace an input or each other (the message names both).
     #[error("{0}")]
     OutputClash(String),
+    /// An output that is the same file as an input or another output (`d3g_fsio`'s guard;
+    /// the message names both files and their roles).
+    #[error(transparent)]
+    Clash(#[from] d3g_fsio::OutputClash),
     /// A split with no sample to evaluate.
     #[error("{}: the {split} split is empty", root.display())]
     EmptySplit {
@@ -125,3 +129,14 @@ impl InferError {
 
 /// `Result` with [`InferError`].
 pub type Result<T, E = InferError> = std::result::Result<T, E>;
+
+/// A failed write of `d3g_fsio`, as the [`InferError::Io`] it is.
+impl From<d3g_fsio::WriteError> for InferError {
+    fn from(e: d3g_fsio::WriteError) -> Self {
+        InferError::Io {
+            action: e.action,
+            path: e.path,
+            source: e.source,
+        }
+    }
+}

@@ -5,7 +5,6 @@
 //! Boxes are reported in the sample's own pixel frame (the crop the loader applies, or the
 //! full image), both ground truth and prediction, so the JSONL scores with any tool.
 
-use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -17,9 +16,9 @@ use d3g_metrics::{EvalConfig, Evaluator, GroundTruth, ImageRecord, Prediction, R
 use d3g_model::d3g::{postprocess, D3g};
 
 use crate::error::{InferError, Result};
-use crate::fsio::{tmp_path, write_bytes_atomic};
+use crate::fsio::write_bytes_atomic;
 use crate::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
-use crate::outputs::{check_outputs as refuse_clashes, resolved_path, NamedPath};
+use crate::outputs::{check_outputs as refuse_clashes, sample_inputs, NamedPath};
 use crate::progress::Progress;
 
 /// What [`evaluate_model`] needs besides the model.
@@ -200,6 +199,9 @@ pub struct EvalRunConfig {
     /// Where the caller writes the report JSON (not written here; `None`: nowhere). Checked
     /// with `predictions` before the model runs: neither may replace an input or the other.
     pub report: Option<PathBuf>,
+    /// Further files the caller writes afterwards (the `--plots` pictures): checked with
+    /// `predictions` and `report`.
+    pub other_outputs: Vec<NamedPath>,
     /// Batch size, sample limit, metric settings.
     pub options: EvalOptions,
     /// Where the model runs.
@@ -218,8 +220,8 @@ pub struct EvalRunOutput {
     pub predictions: Option<PathBuf>,
 }
 
-/// Refuses outputs (`cfg.predictions`, `cfg.report`) that would replace each other or an
-/// input: the model file, its card, the manifest, or a file of the manifest's samples.
+/// Refuses outputs (`cfg.predictions`, `cfg.report`, `cfg.other_outputs`) that would
+/// replace each other or an input: the model file, its card, the manifest, or a file of the manifest's samples.
 pub fn check_outputs(cfg: &EvalRunConfig, files: &ModelFiles, manifest: &Manifest) -> Result<()> {
     let mut outputs = Vec::new();
     if let Some(p) = &cfg.predictions {
@@ -228,35 +230,14 @@ pub fn check_outputs(cfg: &EvalRunConfig, files: &ModelFiles, manifest: &Manifes
     if let Some(p) = &cfg.report {
         outputs.push(NamedPath::new("--json report", p));
     }
+    outputs.extend(cfg.other_outputs.iter().cloned());
     let mut inputs = vec![
         NamedPath::new("--checkpoint weights", &files.weights),
         NamedPath::new("model card", card_path(&files.weights)),
         NamedPath::new("--data manifest", &cfg.data),
     ];
-    // A sample file can only be the same file as an output (or its temporary file) if the
-    // names agree, as given or as resolved; resolving just those keeps this cheap for large
-    // manifests.
-    let names: Vec<OsString> = outputs
-        .iter()
-        .flat_map(|o| [o.path.clone(), tmp_path(&o.path)])
-        .flat_map(|p| [resolved_path(&p), p])
-        .filter_map(|p| p.file_name().map(|n| n.to_os_string()))
-        .collect();
-    for record in &manifest.records {
-        for (role, rel) in [
-            ("sample image", &record.rgb_path),
-            ("sample depth file", &record.npz_path),
-            ("sample order file", &record.order_path),
-        ] {
-            if rel
-                .file_name()
-                .is_some_and(|n| names.iter().any(|m| m == n))
-            {
-                inputs.push(NamedPath::new(role, manifest.resolve(rel)));
-            }
-        }
-    }
-    refuse_clashes(&outputs, &inputs)
+    inputs.extend(sample_inputs(manifest, &outputs));
+    Ok(refuse_clashes(&outputs, &inputs)?)
 }
 
 /// Loads a checkpoint and a manifest and evaluates the split. Outputs that would replace an

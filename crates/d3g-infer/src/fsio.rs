@@ -1,60 +1,41 @@
-//! Atomic file writes (temporary file, fsync, rename) and JSON reads that name the file:
-//! the one write helper of `d3g-infer` and `d3g-train`. A reader sees the old file or the
-//! whole new one, and a failed write leaves no temporary file behind.
+//! Atomic file writes and JSON reads that name the file: the write helpers of `d3g-infer`
+//! and `d3g-train`, over `d3g_fsio`. A file is replaced through a fresh temporary file
+//! beside it (never an existing name, so a link placed at any name is replaced, not written
+//! through), fsynced and renamed into place; a reader sees the old file or the whole new
+//! one, and a failed write leaves no temporary file behind.
 
 use std::fs::{self, File};
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{de::DeserializeOwned, Serialize};
 
 use crate::error::{InferError, Result};
 
-/// The temporary file that the atomic writes go through: `path` + `.tmp`.
-pub fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
-    name.push(".tmp");
-    path.with_file_name(name)
-}
+pub use d3g_fsio::sync_parent;
 
-/// Writes a file through `write(tmp_path)`, fsyncs it, then renames it onto `path`. On any
-/// error the temporary file is removed and `path` keeps its old content. `write` may fail
-/// with any error that an [`InferError`] converts into.
+/// Writes a file atomically through `write(file)` on a fresh temporary file
+/// ([`d3g_fsio::write_atomic_with`]). On any error the temporary file is removed and `path`
+/// keeps its old content. `write` may fail with any error that an [`InferError`] converts
+/// into.
 pub fn write_atomic_with<E: From<InferError>>(
     path: &Path,
-    write: impl FnOnce(&Path) -> Result<(), E>,
+    write: impl FnOnce(&mut File) -> Result<(), E>,
 ) -> Result<(), E> {
-    let tmp = tmp_path(path);
-    let result = write(&tmp).and_then(|()| {
-        File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(|e| E::from(InferError::io("syncing", &tmp, e)))?;
-        fs::rename(&tmp, path).map_err(|e| {
-            E::from(InferError::io(
-                format!("renaming {} to", tmp.display()),
-                path,
-                e,
-            ))
-        })
-    });
-    if result.is_err() {
-        // Whatever `write` left at the temporary path is incomplete: remove it.
-        let _ = fs::remove_file(&tmp);
+    struct Failed<E>(E);
+    impl<E: From<InferError>> From<d3g_fsio::WriteError> for Failed<E> {
+        fn from(e: d3g_fsio::WriteError) -> Self {
+            Failed(E::from(InferError::from(e)))
+        }
     }
-    result?;
-    sync_parent(path);
-    Ok(())
+    d3g_fsio::write_atomic_with(path, |file| write(file).map_err(Failed)).map_err(|f| f.0)
 }
 
 /// Writes `bytes` to `path` atomically.
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_atomic_with(path, |tmp| {
-        File::create(tmp)
-            .and_then(|mut f| f.write_all(bytes))
-            .map_err(|e| InferError::io("writing", tmp, e))
+    write_atomic_with(path, |file| {
+        file.write_all(bytes)
+            .map_err(|e| InferError::io("writing", path, e))
     })
 }
 
@@ -77,20 +58,21 @@ pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
     })
 }
 
-/// Fsyncs the folder holding `path`, which makes a rename into it durable. Not every
-/// platform allows opening a folder, so a failure is ignored.
-pub fn sync_parent(path: &Path) {
-    if let Some(parent) = path.parent() {
-        let _ = File::open(parent).and_then(|d| d.sync_all());
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn disk_full() -> InferError {
         InferError::io("writing", "disk", std::io::Error::other("disk full"))
+    }
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut names: Vec<String> = fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
     }
 
     #[test]
@@ -100,7 +82,7 @@ mod tests {
         write_json_atomic(&p, &vec![1, 2]).unwrap();
         write_json_atomic(&p, &vec![3]).unwrap();
         assert_eq!(read_json::<Vec<i32>>(&p).unwrap(), vec![3]);
-        assert!(!dir.path().join("a.json.tmp").exists());
+        assert_eq!(names(dir.path()), ["a.json"]);
     }
 
     #[test]
@@ -111,10 +93,11 @@ mod tests {
         let err = write_atomic_with(&p, |_| Err(disk_full()));
         assert!(err.is_err());
         assert_eq!(fs::read(&p).unwrap(), b"good");
+        assert_eq!(names(dir.path()), ["a.txt"]);
     }
 
     #[test]
-    fn failed_rename_sync_or_write_removes_the_tmp() {
+    fn failed_rename_or_write_removes_the_tmp() {
         let dir = tempfile::tempdir().unwrap();
         // A non-empty folder cannot be replaced by a file: the rename fails.
         let p = dir.path().join("report.json");
@@ -125,27 +108,35 @@ mod tests {
             err.contains("renaming") && err.contains("report.json"),
             "{err}"
         );
-        assert!(!dir.path().join("report.json.tmp").exists());
+        assert_eq!(names(dir.path()), ["report.json"]);
         assert_eq!(fs::read(p.join("inside")).unwrap(), b"x");
 
-        // A writer that fails after creating the temporary file.
+        // A writer that fails after writing part of the file.
         let q = dir.path().join("a.bin");
-        let err = write_atomic_with(&q, |tmp| {
-            fs::write(tmp, b"half").unwrap();
+        let err = write_atomic_with(&q, |f| {
+            f.write_all(b"half").unwrap();
             Err(disk_full())
         });
         assert!(err.is_err());
-        assert!(!dir.path().join("a.bin.tmp").exists() && !q.exists());
+        assert!(!q.exists());
+        assert_eq!(names(dir.path()), ["report.json"]);
+    }
 
-        // A writer that reports success without writing: syncing fails.
-        let err = write_atomic_with(&q, |_| Ok::<(), InferError>(()))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("syncing") && err.contains("a.bin.tmp"),
-            "{err}"
+    /// A hard link where the temporary file used to be written (`<name>.tmp`), pointing at
+    /// a model card, is not written through: the card keeps its bytes.
+    #[cfg(unix)]
+    #[test]
+    fn a_link_at_the_old_temporary_name_is_not_written_through() {
+        let dir = tempfile::tempdir().unwrap();
+        let card = dir.path().join("m.json");
+        fs::write(&card, b"{\"card\": 1}").unwrap();
+        fs::hard_link(&card, dir.path().join("report.json.tmp")).unwrap();
+        write_json_atomic(&dir.path().join("report.json"), &vec![1]).unwrap();
+        assert_eq!(fs::read(&card).unwrap(), b"{\"card\": 1}");
+        assert_eq!(
+            read_json::<Vec<i32>>(&dir.path().join("report.json")).unwrap(),
+            vec![1]
         );
-        assert!(!dir.path().join("a.bin.tmp").exists() && !q.exists());
     }
 
     #[test]

@@ -15,7 +15,7 @@ use image::RgbImage;
 use serde::Serialize;
 
 use crate::error::{InferError, Result};
-use crate::fsio::{write_atomic_with, write_bytes_atomic, write_json_atomic};
+use crate::fsio::{write_bytes_atomic, write_json_atomic};
 use crate::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
 use crate::outputs::{check_outputs as refuse_clashes, resolved_path, NamedPath};
 use crate::render;
@@ -210,7 +210,7 @@ pub fn check_outputs(cfg: &PredictConfig, files: &ModelFiles) -> Result<()> {
         .collect();
     inputs.push(NamedPath::new("checkpoint weights", &files.weights));
     inputs.push(NamedPath::new("model card", card_path(&files.weights)));
-    refuse_clashes(&outputs, &inputs)
+    Ok(refuse_clashes(&outputs, &inputs)?)
 }
 
 /// Loads the checkpoint once and predicts every image. A run whose outputs would collide
@@ -280,14 +280,14 @@ pub fn run(cfg: &PredictConfig) -> Result<Vec<PredictedImage>> {
         let (json, overlay, dot) = output_paths(&cfg.out_dir, path);
         write_json_atomic(&json, &prediction)?;
         let picture = render::overlay(&img, &prediction);
-        write_atomic_with(&overlay, |tmp| {
-            picture
-                .save_with_format(tmp, image::ImageFormat::Png)
-                .map_err(|source| InferError::Image {
-                    path: tmp.to_path_buf(),
-                    source,
-                })
-        })?;
+        let mut png = std::io::Cursor::new(Vec::new());
+        picture
+            .write_to(&mut png, image::ImageFormat::Png)
+            .map_err(|source| InferError::Image {
+                path: overlay.clone(),
+                source,
+            })?;
+        write_bytes_atomic(&overlay, png.get_ref())?;
         write_bytes_atomic(&dot, render::dot(&prediction).as_bytes())?;
         out.push(PredictedImage {
             json,

@@ -26,11 +26,36 @@ pub fn evaluate_jsonl(path: &Path, cfg: &EvalConfig) -> Result<Report, MetricsEr
 /// The UTF-8 byte-order mark.
 const UTF8_BOM: &[u8] = b"\xEF\xBB\xBF";
 
+/// As [`evaluate_jsonl`], also handing every record, once scored, to `each`: what a
+/// caller needs to do more with the records (export them) without reading the file twice,
+/// which a pipe or FIFO would not allow.
+pub fn evaluate_jsonl_with(
+    path: &Path,
+    cfg: &EvalConfig,
+    each: impl FnMut(&ImageRecord),
+) -> Result<Report, MetricsError> {
+    let file = File::open(path).map_err(|cause| MetricsError::Io {
+        path: path.to_path_buf(),
+        cause,
+    })?;
+    evaluate_reader_with(BufReader::new(file), path, cfg, each)
+}
+
 /// As [`evaluate_jsonl`] on any buffered reader; `path` only names the source in errors.
 pub fn evaluate_reader(
+    reader: impl BufRead,
+    path: &Path,
+    cfg: &EvalConfig,
+) -> Result<Report, MetricsError> {
+    evaluate_reader_with(reader, path, cfg, |_| {})
+}
+
+/// As [`evaluate_jsonl_with`] on any buffered reader.
+pub fn evaluate_reader_with(
     mut reader: impl BufRead,
     path: &Path,
     cfg: &EvalConfig,
+    mut each: impl FnMut(&ImageRecord),
 ) -> Result<Report, MetricsError> {
     let mut evaluator = Evaluator::new(cfg.clone());
     let mut buf = Vec::new();
@@ -60,6 +85,7 @@ pub fn evaluate_reader(
             message: json_message(&e),
         })?;
         evaluator.add_at(&record, &location)?;
+        each(&record);
     }
     if evaluator.is_empty() {
         return Err(MetricsError::EmptyFile {

@@ -63,6 +63,6 @@ pub use config::{EvalConfig, Protocol};
 pub use confusion::ClassConfusion;
 pub use error::{FieldError, MetricsError};
 pub use evaluator::Evaluator;
-pub use jsonl::{evaluate_jsonl, evaluate_reader};
+pub use jsonl::{evaluate_jsonl, evaluate_jsonl_with, evaluate_reader, evaluate_reader_with};
 pub use record::{GroundTruth, ImageRecord, Prediction};
 pub use report::{ClassReport, GroupReport, PrPoint, Report};

@@ -31,6 +31,9 @@ pub enum ModelError {
         #[source]
         source: std::io::Error,
     },
+    /// A file could not be written (`d3g_fsio`); the message names it.
+    #[error(transparent)]
+    Write(#[from] d3g_fsio::WriteError),
     /// A safetensors file is malformed or truncated.
     #[error("{path}: not a readable safetensors file: {reason}")]
     Safetensors {

@@ -14,7 +14,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Tensor};
 use candle_nn::VarMap;
@@ -125,37 +125,19 @@ fn io_err(path: &Path, source: std::io::Error) -> ModelError {
     }
 }
 
-fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
-    name.push(".tmp");
-    path.with_file_name(name)
-}
-
-/// Writes named tensors as safetensors atomically (`path.tmp`, fsync, rename).
+/// Writes named tensors as safetensors, replacing `path` atomically through a fresh
+/// temporary file (`d3g_fsio::write_atomic`): a reader sees the old file or the whole new
+/// one, and a link at `path` is replaced, never written through.
 pub fn save_tensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<()> {
     let contiguous = tensors
         .iter()
         .map(|(k, t)| Ok((k.clone(), t.contiguous()?)))
         .collect::<Result<HashMap<String, Tensor>>>()?;
-    let tmp = tmp_path(path);
-    let written = (|| {
-        candle_core::safetensors::save(&contiguous, &tmp).map_err(|e| ModelError::Safetensors {
-            path: tmp.clone(),
-            reason: e.to_string(),
-        })?;
-        let f = fs::File::open(&tmp).map_err(|e| io_err(&tmp, e))?;
-        f.sync_all().map_err(|e| io_err(&tmp, e))?;
-        drop(f);
-        fs::rename(&tmp, path).map_err(|e| io_err(path, e))
-    })();
-    if written.is_err() {
-        // Nothing half-written stays behind; the error says what failed.
-        let _ = fs::remove_file(&tmp);
-    }
-    written
+    let bytes = safetensors::serialize(&contiguous, None).map_err(|e| ModelError::Safetensors {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    Ok(d3g_fsio::write_atomic(path, &bytes)?)
 }
 
 /// Saves every variable of `varmap` under its name, atomically.

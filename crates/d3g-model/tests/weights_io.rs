@@ -57,7 +57,11 @@ fn round_trip_gives_identical_outputs() -> CResult<()> {
     let x = Tensor::randn(0f32, 1.0, (2, 3, 64, 64), &Device::Cpu)?;
     let before = outputs(&m1, &x);
     save(&vm1, &path).unwrap();
-    assert!(!dir.path().join("model.safetensors.tmp").exists());
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["model.safetensors"]);
 
     let (vm2, m2) = build(&cfg);
     let fresh = outputs(&m2, &x);
@@ -266,6 +270,26 @@ fn failed_save_leaves_no_tmp_file() {
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     assert_eq!(left, vec!["model.safetensors".to_string()], "{left:?}");
+}
+
+/// A hard link placed where the temporary file used to be (`<name>.tmp`), pointing at the
+/// model's card, is not written through: the card keeps its bytes.
+#[cfg(unix)]
+#[test]
+fn a_link_at_the_old_temporary_name_is_not_written_through() {
+    let dir = tempfile::tempdir().unwrap();
+    let card = dir.path().join("model.json");
+    std::fs::write(&card, b"{\"card\": true}").unwrap();
+    std::fs::hard_link(&card, dir.path().join("model.safetensors.tmp")).unwrap();
+    let mut t = BTreeMap::new();
+    t.insert(
+        "w".to_string(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let target = dir.path().join("model.safetensors");
+    save_tensors(&t, &target).unwrap();
+    assert_eq!(std::fs::read(&card).unwrap(), b"{\"card\": true}");
+    assert_eq!(read_tensors(&target).unwrap()["w"].dims(), &[3]);
 }
 
 /// A model with denoising queries starts from a checkpoint without them: its label

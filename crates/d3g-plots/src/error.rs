@@ -17,6 +17,9 @@ pub enum PlotError {
         #[source]
         source: std::io::Error,
     },
+    /// A picture could not be written (`d3g_fsio`); the message names it.
+    #[error(transparent)]
+    Write(#[from] d3g_fsio::WriteError),
     /// A line of a metrics log is not what the trainer writes.
     #[error("{} line {line}: {problem}", path.display())]
     Parse {

@@ -20,6 +20,15 @@ pub const MAP50_PR: &str = "pr_map50";
 /// File stem of the per-class AP chart.
 pub const PER_CLASS_AP: &str = "per_class_ap";
 
+/// The files [`write_eval_plots`] writes into `dir`, in its order: each chart's stem as
+/// `.png` and `.svg`. A caller checks them against its inputs before writing.
+pub fn eval_plot_paths(dir: &Path) -> Vec<PathBuf> {
+    [AP_REL_PR, MAP50_PR, PER_CLASS_AP]
+        .iter()
+        .flat_map(|stem| ["png", "svg"].map(|ext| dir.join(format!("{stem}.{ext}"))))
+        .collect()
+}
+
 /// Writes the pictures of `report` into `dir` (created if missing), each as PNG and SVG,
 /// and returns the paths written, in this order:
 ///

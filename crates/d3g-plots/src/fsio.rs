@@ -1,46 +1,30 @@
-//! The one write helper of the crate: temporary file, fsync, rename. A reader sees the old
-//! picture or the whole new one, and a failed write leaves no temporary file behind.
+//! The one write helper of the crate, through `d3g_fsio`: a fresh temporary file beside the
+//! picture (never an existing name), fsync, rename. A reader sees the old picture or the
+//! whole new one, and a failed write leaves no temporary file behind.
 
-use std::fs::{self, File};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use crate::error::{PlotError, Result};
-
-/// The temporary file a write goes through: `path` + `.tmp`.
-fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
-    name.push(".tmp");
-    path.with_file_name(name)
-}
+use crate::error::Result;
 
 /// Writes `bytes` to `path` atomically; creates the parent folder if it is missing.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        fs::create_dir_all(parent).map_err(|e| PlotError::io("creating", parent, e))?;
-    }
-    let tmp = tmp_path(path);
-    let result = File::create(&tmp)
-        .and_then(|mut f| {
-            f.write_all(bytes)?;
-            f.sync_all()
-        })
-        .map_err(|e| PlotError::io("writing", &tmp, e))
-        .and_then(|()| {
-            fs::rename(&tmp, path).map_err(|e| PlotError::io("renaming a picture onto", path, e))
-        });
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result
+    d3g_fsio::create_parent(path)?;
+    Ok(d3g_fsio::write_atomic(path, bytes)?)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fs;
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut names: Vec<String> = fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
+    }
 
     #[test]
     fn replaces_the_file_and_leaves_no_temporary() {
@@ -49,11 +33,7 @@ mod tests {
         write_atomic(&path, b"one").unwrap();
         write_atomic(&path, b"two").unwrap();
         assert_eq!(fs::read(&path).unwrap(), b"two");
-        let names: Vec<_> = fs::read_dir(path.parent().unwrap())
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
-        assert_eq!(names, ["a.png"]);
+        assert_eq!(names(path.parent().unwrap()), ["a.png"]);
     }
 
     #[test]
@@ -64,6 +44,19 @@ mod tests {
         fs::create_dir_all(path.join("inner")).unwrap();
         let err = write_atomic(&path, b"x").unwrap_err().to_string();
         assert!(err.contains("taken"), "{err}");
-        assert!(!dir.path().join("taken.tmp").exists());
+        assert_eq!(names(dir.path()), ["taken"]);
+    }
+
+    /// A hard link where the temporary file used to be (`<name>.tmp`) is not written
+    /// through.
+    #[cfg(unix)]
+    #[test]
+    fn a_link_at_the_old_temporary_name_is_not_written_through() {
+        let dir = tempfile::tempdir().unwrap();
+        let kept = dir.path().join("kept.svg");
+        fs::write(&kept, b"<svg>mine</svg>").unwrap();
+        fs::hard_link(&kept, dir.path().join("pr_map50.svg.tmp")).unwrap();
+        write_atomic(&dir.path().join("pr_map50.svg"), b"<svg/>").unwrap();
+        assert_eq!(fs::read(&kept).unwrap(), b"<svg>mine</svg>");
     }
 }

@@ -11,7 +11,8 @@
 //! pictures are the same on every machine and need no system font. Every file is written
 //! atomically (temporary file, then rename). Errors ([`PlotError`]) name the file.
 //!
-//! Invariant: no dependency on candle or on any d3g crate other than d3g-metrics.
+//! Invariant: no dependency on candle or on any d3g crate other than d3g-metrics and
+//! d3g-fsio (std only).
 //!
 //! # Example
 //!
@@ -22,7 +23,7 @@
 //! let report = evaluate_jsonl(fixture.as_ref(), &EvalConfig::new(Protocol::D3g))?;
 //! let dir = tempfile::tempdir()?;
 //! let written = d3g_plots::write_eval_plots(&report, dir.path())?;
-//! assert_eq!(written.len(), 6);
+//! assert_eq!(written, d3g_plots::eval_plot_paths(dir.path()));
 //! assert!(dir.path().join("pr_map50.png").is_file());
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
@@ -36,5 +37,5 @@ mod text;
 mod training;
 
 pub use error::{PlotError, Result};
-pub use eval::{write_eval_plots, AP_REL_PR, MAP50_PR, PER_CLASS_AP};
+pub use eval::{eval_plot_paths, write_eval_plots, AP_REL_PR, MAP50_PR, PER_CLASS_AP};
 pub use training::{write_training_curves, TrainingLog};

@@ -2,7 +2,7 @@
 //! `checkpoints/step-N/{model.safetensors, model.json, optim.safetensors, state.json}`
 //! (layout: [`d3g_infer::model_files`]).
 //!
-//! A checkpoint folder is written under a temporary name, every file fsynced, then renamed
+//! A checkpoint folder is written under a fresh temporary name, every file fsynced, then renamed
 //! into place, and only then does `latest` (itself replaced atomically) point at it, so a
 //! kill at any moment leaves the previous checkpoint intact and `latest` readable. What a
 //! kill can leave besides (temporary folders and files, a checkpoint folder `latest` does
@@ -27,11 +27,10 @@ pub fn commit_checkpoint(
 ) -> Result<PathBuf> {
     fs::create_dir_all(dir).map_err(|e| TrainError::io("creating", dir, e))?;
     let name = checkpoint_name(step);
-    let tmp = dir.join(format!(".tmp-{name}"));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(|e| TrainError::io("removing stale", &tmp, e))?;
-    }
-    fs::create_dir_all(&tmp).map_err(|e| TrainError::io("creating", &tmp, e))?;
+    // A fresh folder `.tmp-step-N.<random>.tmp`: never one that exists (or a link placed
+    // there), so nothing is written into a folder that is not the run's.
+    let tmp = d3g_fsio::create_temp_dir(dir, &format!("tmp-{name}"))
+        .map_err(d3g_infer::InferError::from)?;
     let target = dir.join(&name);
     let placed = fill(&tmp)
         .and_then(|()| {
@@ -150,7 +149,11 @@ mod tests {
             latest_checkpoint(&ck).unwrap().unwrap(),
             ck.join("step-00000030")
         );
-        assert!(!ck.join(".tmp-step-00000040").exists());
+        assert!(!fs::read_dir(&ck).unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with(".tmp-")));
         assert!(!ck.join("step-00000040").exists());
     }
 

@@ -58,6 +58,7 @@ pub mod engine;
 pub mod error;
 pub mod init;
 pub mod optim;
+pub mod outputs;
 pub mod phases;
 pub mod precision;
 pub mod prefetch;

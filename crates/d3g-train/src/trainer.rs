@@ -24,6 +24,7 @@ use d3g_infer::fsio::{read_json, write_json_atomic};
 use d3g_infer::model_files::{
     latest_checkpoint, load_model_into, save_model, ModelCard, Precision,
 };
+use d3g_infer::outputs::NamedPath;
 use d3g_infer::{Progress, Silent};
 
 use crate::checkpoint;
@@ -52,9 +53,13 @@ pub struct TrainOptions {
     pub progress: Arc<dyn Progress>,
     /// Set (e.g. by Ctrl-C) to save a checkpoint and stop after the current step.
     pub cancel: Arc<AtomicBool>,
-    /// When training completes, also write the final weights in f16 here (with a card):
-    /// the small demo checkpoint of `fixtures/demo/`.
+    /// When training completes, also write the final weights in f16 as `NAME.safetensors`
+    /// with their card `NAME.json` ([`crate::outputs::export_demo_paths`]): the small demo
+    /// checkpoint of `fixtures/demo/`.
     pub export_demo: Option<PathBuf>,
+    /// Files besides those the configuration names that the run's outputs may not replace
+    /// (the `--config` file it was read from); see [`crate::outputs::check_outputs`].
+    pub inputs: Vec<NamedPath>,
     /// Where the steps run (see [`Engine`]): empty or `[cpu]` is the CPU with the
     /// shared-weight replicas; anything else is one worker per device (the first validates
     /// and checkpoints). The run's results do not depend on it.
@@ -78,6 +83,7 @@ impl Default for TrainOptions {
             progress: Arc::new(Silent),
             cancel: Arc::default(),
             export_demo: None,
+            inputs: Vec::new(),
             devices: Vec::new(),
         }
     }
@@ -171,8 +177,11 @@ fn load_initial_weights(varmap: &VarMap, path: &Path, progress: &dyn Progress) -
     Ok(())
 }
 
-/// Trains as configured (new run) or resumes `opts.resume`.
+/// Trains as configured (new run) or resumes `opts.resume`. A run whose outputs would
+/// replace an input or each other is refused before anything is read or written
+/// ([`crate::outputs::check_outputs`]).
 pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutcome> {
+    crate::outputs::check_outputs(cfg.as_ref(), opts)?;
     let progress = opts.progress.as_ref();
     let mut session = match &opts.resume {
         Some(dir) => {
@@ -520,11 +529,12 @@ impl Session {
                 self.state.step,
                 self.cfg.preset
             );
-            if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            let (weights, _card) = crate::outputs::export_demo_paths(path)?;
+            if let Some(parent) = weights.parent().filter(|p| !p.as_os_str().is_empty()) {
                 std::fs::create_dir_all(parent)
                     .map_err(|e| TrainError::io("creating", parent, e))?;
             }
-            save_model(&self.varmap, path, &self.card(&note), Precision::F16)?;
+            save_model(&self.varmap, &weights, &self.card(&note), Precision::F16)?;
         }
         let eval_opts = EvalOptions {
             batch_size: self.cfg.eval_batch_size,

@@ -72,6 +72,12 @@ enum Command {
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Replace the scenes of an earlier `d3g data synth` in <out>/dataset_sim/ (without
+        /// it, a dataset_sim/ that holds anything is refused). The new tree is generated
+        /// beside the old one and swapped in whole, never mixed with it; a tree that
+        /// `data synth` did not write (a real MetaGraspNetV2 one) is refused even so.
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -102,6 +108,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             views,
             size,
             seed,
+            force,
         } => {
             let cfg = SynthConfig {
                 scenes,
@@ -109,7 +116,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 size,
                 seed,
             };
-            let summary = synth::generate(&out, &cfg)
+            let existing = if force {
+                synth::Existing::Replace
+            } else {
+                synth::Existing::Refuse
+            };
+            let summary = synth::generate_into(&out, &cfg, existing)
                 .with_context(|| format!("generating into {}", out.display()))?;
             let pct = |k: usize| 100.0 * summary.levels[k] as f64 / summary.views.max(1) as f64;
             eprintln!(

@@ -10,14 +10,15 @@
 //! level as `subset`, and scores them (the paper's Table III layout), plus ms per image.
 //! Each mode is one function returning a `Report`; `run` prints and saves it.
 
-use std::fs::File;
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use d3g_data::split::Split;
 use d3g_metrics::coco_format::{self, CocoExport, ANNOTATIONS_FILE, RELATIONS_FILE, RESULTS_FILE};
-use d3g_metrics::{evaluate_jsonl, EvalConfig, Evaluator, ImageRecord, Protocol, Report};
+use d3g_metrics::{
+    evaluate_jsonl, evaluate_jsonl_with, EvalConfig, Evaluator, ImageRecord, Protocol, Report,
+};
 
 use d3g_infer::evaluate::{self, EvalOptions, EvalRunConfig};
 use d3g_infer::fsio::{write_bytes_atomic, write_json_atomic};
@@ -106,7 +107,7 @@ pub struct Args {
     pub json: Option<PathBuf>,
     /// Also draw the report into DIR (created if missing), as PNG and SVG: the AP_rel and
     /// mAP@50 precision–recall curves of each group and the per-class AP (docs/metrics.md,
-    /// "Plots").
+    /// "Plots"); refused where a picture would replace an input or another output.
     #[arg(long, value_name = "DIR")]
     pub plots: Option<PathBuf>,
 }
@@ -129,11 +130,14 @@ pub fn run(args: Args) -> Result<()> {
     let (report, export) = match (&args.input, coco_inputs, &args.checkpoint, &args.data) {
         (Some(input), _, _, _) => {
             check_file_outputs(&args, &[NamedPath::new("--input predictions", input)])?;
-            let report = score_file(input, &cfg)?;
-            let export = match args.export_coco {
-                Some(_) => Some(export_jsonl(input)?),
-                None => None,
-            };
+            // One pass over the input, which may be a pipe: the export is built from the
+            // very records that are scored.
+            let mut export = args.export_coco.as_ref().map(|_| CocoExport::default());
+            let report = evaluate_jsonl_with(input, &cfg, |record| {
+                if let Some(export) = &mut export {
+                    export.push(record);
+                }
+            })?;
             (report, export)
         }
         (None, Some([gt, dt, rel]), _, _) => {
@@ -186,8 +190,17 @@ pub fn coco_export_paths(dir: &Path) -> [PathBuf; 3] {
     [ANNOTATIONS_FILE, RESULTS_FILE, RELATIONS_FILE].map(|name| dir.join(name))
 }
 
-/// Refuses a `--json` report or an `--export-coco` file that would replace one of `inputs`
-/// or another output, before anything is read.
+/// The pictures `--plots DIR` writes, as outputs to check.
+fn plot_outputs(args: &Args) -> Vec<NamedPath> {
+    args.plots
+        .iter()
+        .flat_map(|dir| d3g_plots::eval_plot_paths(dir))
+        .map(|path| NamedPath::new("--plots picture", path))
+        .collect()
+}
+
+/// Refuses a `--json` report, an `--export-coco` file or a `--plots` picture that would
+/// replace one of `inputs` or another output, before anything is read.
 fn check_file_outputs(args: &Args, inputs: &[NamedPath]) -> Result<()> {
     let mut outputs = Vec::new();
     if let Some(json) = &args.json {
@@ -198,6 +211,7 @@ fn check_file_outputs(args: &Args, inputs: &[NamedPath]) -> Result<()> {
             outputs.push(NamedPath::new("--export-coco file", path));
         }
     }
+    outputs.extend(plot_outputs(args));
     Ok(check_outputs(&outputs, inputs)?)
 }
 
@@ -229,24 +243,6 @@ pub fn score_coco(
         evaluator.add(record)?;
     }
     Ok((evaluator.finish()?, records))
-}
-
-/// The COCO files of an interchange JSONL file that [`score_file`] has read (and so
-/// checked) already.
-fn export_jsonl(input: &Path) -> Result<CocoExport> {
-    let file = File::open(input).with_context(|| format!("cannot read {}", input.display()))?;
-    let mut export = CocoExport::default();
-    for (k, line) in BufReader::new(file).lines().enumerate() {
-        let line = line.with_context(|| format!("cannot read {}", input.display()))?;
-        let line = line.strip_prefix('\u{feff}').unwrap_or(&line);
-        if line.trim().is_empty() {
-            continue;
-        }
-        let record: ImageRecord = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}", input.display(), k + 1))?;
-        export.push(&record);
-    }
-    Ok(export)
 }
 
 /// Writes the three files of `export` into `dir` (created if missing), each as one line of
@@ -284,6 +280,7 @@ pub fn score_checkpoint(
             split: args.split,
             predictions: Some(predictions.clone()),
             report: args.json.clone(),
+            other_outputs: plot_outputs(args),
             options: EvalOptions {
                 batch_size: args.batch_size.max(1),
                 limit: args.limit,

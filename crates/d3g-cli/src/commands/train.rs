@@ -11,6 +11,7 @@ use std::sync::Arc;
 use anyhow::Context;
 
 use d3g_infer::fsio::read_json;
+use d3g_infer::outputs::NamedPath;
 use d3g_train::precision::ComputeDtype;
 use d3g_train::{self as train, TrainConfig, TrainOptions};
 
@@ -83,8 +84,9 @@ pub struct Args {
     /// Stop with a checkpoint after this many steps, as if interrupted (resume later).
     #[arg(long)]
     pub stop_after: Option<u64>,
-    /// When training completes, also write the final weights in f16 to this file (plus its
-    /// .json card): how fixtures/demo/ is made. With --resume on a finished run, exports it.
+    /// When training completes, also write the final weights in f16 to NAME.safetensors and
+    /// their card to NAME.json (NAME may end in .safetensors; a name ending in .json is
+    /// refused): how fixtures/demo/ is made. With --resume on a finished run, exports it.
     #[arg(long)]
     pub export_demo: Option<PathBuf>,
     /// Print the final summary as JSON.
@@ -211,6 +213,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         progress: Arc::new(Terminal::stderr()),
         cancel,
         export_demo: args.export_demo.clone(),
+        inputs: args
+            .config
+            .iter()
+            .map(|path| NamedPath::new("--config file", path))
+            .collect(),
         devices: args
             .devices
             .iter()

@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use d3g_fsio::{FileKey, NamedPath, OutputClash};
 use serde::Deserialize;
 
 use super::{report_path, Skipped};
@@ -51,7 +52,8 @@ fn is_report_file(path: &Path) -> bool {
 /// folder, links resolved, so every input file of the build counts) and is not a manifest
 /// this builder wrote, and likewise its report [`report_path`] unless it is a report this
 /// builder wrote. A previous manifest (and report) may be replaced wherever it lies; paths
-/// that do not exist yet are fine.
+/// that do not exist yet are fine. An existing output that is a hard link to a file of the
+/// tree is refused too, and so are a manifest and report that are one file.
 pub fn check_output(root: &Path, out: &Path) -> Result<()> {
     let report = report_path(out);
     let targets = [
@@ -84,6 +86,34 @@ pub fn check_output(root: &Path, out: &Path) -> Result<()> {
                 ),
             });
         }
+        // Outside the tree by its path, but perhaps a hard link to one of its files.
+        let key = FileKey::of(path);
+        for folder in folders.iter() {
+            let Ok(entries) = std::fs::read_dir(folder) else {
+                continue;
+            };
+            for entry in entries.flatten() {
+                if entry.file_type().is_ok_and(|t| t.is_file())
+                    && FileKey::of(&entry.path()).same(&key)
+                {
+                    return Err(DataError::OutputClash(OutputClash::ReplacesInput {
+                        output: Box::new(NamedPath::new(ROLES[k], path)),
+                        input: Box::new(NamedPath::new("dataset file", entry.path())),
+                        file: key.resolved().to_path_buf(),
+                    }));
+                }
+            }
+        }
     }
+    d3g_fsio::check_outputs(
+        &[
+            NamedPath::new(ROLES[0], out),
+            NamedPath::new(ROLES[1], &report),
+        ],
+        &[],
+    )?;
     Ok(())
 }
+
+/// The roles of the manifest and of its report in error messages.
+const ROLES: [&str; 2] = ["manifest output", "skipped-sample report"];

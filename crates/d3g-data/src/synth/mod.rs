@@ -340,8 +340,21 @@ impl SceneLayout {
     }
 }
 
-/// Writes `<v>_rgb.png`, `<v>.npz` and `<v>_order.csv` of one view into `dir`.
+/// Writes `<v>_rgb.png`, `<v>.npz` and `<v>_order.csv` of one view into `dir`, each
+/// replacing an existing file atomically.
 pub fn write_view(dir: &Path, view: u32, v: &SynthView) -> Result<()> {
+    write_view_with(dir, view, v, &|path, bytes| {
+        crate::fsio::write_atomic(path, bytes)
+    })
+}
+
+/// [`write_view`] through `put(path, bytes)`.
+fn write_view_with(
+    dir: &Path,
+    view: u32,
+    v: &SynthView,
+    put: &dyn Fn(&Path, &[u8]) -> Result<()>,
+) -> Result<()> {
     use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     let rgb_path = dir.join(format!("{view}_rgb.png"));
     let mut png = Vec::new();
@@ -355,27 +368,153 @@ pub fn write_view(dir: &Path, view: u32, v: &SynthView) -> Result<()> {
             path: rgb_path.clone(),
             source,
         })?;
-    std::fs::write(&rgb_path, png).map_err(|e| DataError::io(&rgb_path, e))?;
-    crate::npz::write_view(
-        &dir.join(format!("{view}.npz")),
-        v.depth.view(),
-        v.instances.view(),
-        v.semantic.view(),
+    put(&rgb_path, &png)?;
+    let npz_path = dir.join(format!("{view}.npz"));
+    put(
+        &npz_path,
+        &crate::npz::view_bytes(
+            &npz_path,
+            v.depth.view(),
+            v.instances.view(),
+            v.semantic.view(),
+        )?,
     )?;
     let csv_path = dir.join(format!("{view}_order.csv"));
-    std::fs::write(&csv_path, order::to_sim_csv(&v.graph)).map_err(|e| DataError::io(&csv_path, e))
+    put(&csv_path, order::to_sim_csv(&v.graph).as_bytes())
 }
 
-/// Generates `<out_root>/dataset_sim/scene<N>/…` for every scene and view (scenes in parallel).
+/// The file inside a generated `dataset_sim/` that marks it as written by [`generate`]: only
+/// such a tree may be replaced ([`Existing::Replace`]). The builder reads `scene<N>` folders
+/// only, so it does not see it.
+pub const MARKER: &str = ".d3g-synth.json";
+
+/// What [`generate_into`] does with a `dataset_sim/` that already holds entries. New scenes
+/// are never written among old ones: a tree either is fresh or is replaced whole.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Existing {
+    /// Refuse to generate (the default, and `d3g data synth` without `--force`).
+    Refuse,
+    /// Replace a tree that [`generate`] wrote (it holds [`MARKER`]): the new tree is
+    /// generated beside it and swapped in, and the old one removed. A tree without the
+    /// marker (a real MetaGraspNetV2 tree, say) is still refused.
+    Replace,
+}
+
+/// Generates `<out_root>/dataset_sim/scene<N>/…` for every scene and view (scenes in
+/// parallel). Refuses a `dataset_sim/` that holds anything already ([`Existing::Refuse`]).
 pub fn generate(out_root: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
+    generate_into(out_root, cfg, Existing::Refuse)
+}
+
+/// Whether `tree` is missing or an empty folder (`Ok(true)`), holds entries (`Ok(false)`),
+/// or is something else (an error).
+fn is_fresh(tree: &Path) -> Result<bool> {
+    match std::fs::symlink_metadata(tree) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(true),
+        Err(e) => Err(DataError::io(tree, e)),
+        Ok(_) if !tree.is_dir() => Err(DataError::Output {
+            path: tree.to_path_buf(),
+            problem: "it exists and is not a folder; choose another --out".into(),
+        }),
+        Ok(_) => {
+            let mut entries = std::fs::read_dir(tree).map_err(|e| DataError::io(tree, e))?;
+            Ok(entries.next().is_none())
+        }
+    }
+}
+
+/// Checks what [`generate_into`] may do with the `dataset_sim/` of `out_root` before any
+/// scene is rendered: `Ok(true)` when it holds entries that are to be replaced.
+pub fn check_tree(out_root: &Path, existing: Existing) -> Result<bool> {
+    let tree = out_root.join("dataset_sim");
+    if is_fresh(&tree)? {
+        return Ok(false);
+    }
+    let ours = tree.join(MARKER).is_file();
+    let problem = match (existing, ours) {
+        (Existing::Replace, true) => return Ok(true),
+        (Existing::Refuse, true) => "it holds the scenes of an earlier `d3g data synth`, which \
+            new scenes would mix with; pass --force to replace them, or choose another --out"
+            .to_string(),
+        (_, false) => format!(
+            "it holds files that `d3g data synth` did not write (no {MARKER}), such as a real \
+             MetaGraspNetV2 tree; new scenes are never mixed with them and --force does not \
+             delete them: choose another --out, or move them away"
+        ),
+    };
+    Err(DataError::Output {
+        path: tree,
+        problem,
+    })
+}
+
+/// Generates `<out_root>/dataset_sim/scene<N>/…` for every scene and view (scenes in
+/// parallel), into a fresh temporary folder beside it that is renamed into place when
+/// complete (a failed generation removes it and leaves `out_root` as it was). What happens
+/// to a `dataset_sim/` that holds entries already is `existing`'s choice ([`check_tree`]);
+/// the old and the new scenes are never mixed.
+pub fn generate_into(
+    out_root: &Path,
+    cfg: &SynthConfig,
+    existing: Existing,
+) -> Result<SynthSummary> {
     cfg.validate()?;
     let tree = out_root.join("dataset_sim");
-    std::fs::create_dir_all(&tree).map_err(|e| DataError::io(&tree, e))?;
+    let replace = check_tree(out_root, existing)?;
+    std::fs::create_dir_all(out_root).map_err(|e| DataError::io(out_root, e))?;
+    let tmp = d3g_fsio::create_temp_dir(out_root, "dataset_sim")?;
+    let summary = generate_scenes(&tmp, cfg).and_then(|summary| {
+        let marker = format!(
+            "{{\"generator\": \"d3g data synth\", \"scenes\": {}, \"views\": {}, \"size\": {}, \"seed\": {}}}\n",
+            cfg.scenes, cfg.views, cfg.size, cfg.seed
+        );
+        d3g_fsio::write_new(&tmp.join(MARKER), marker.as_bytes())?;
+        swap_in(&tmp, &tree, replace)?;
+        Ok(summary)
+    });
+    if summary.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    summary
+}
+
+/// Renames the complete tree `tmp` to `tree`: `tree` is missing or empty, or (`replace`) a
+/// tree to replace, which is renamed aside first and removed once the new one is in place.
+fn swap_in(tmp: &Path, tree: &Path, replace: bool) -> Result<()> {
+    let rename = |from: &Path, to: &Path| {
+        std::fs::rename(from, to).map_err(|e| {
+            DataError::from(d3g_fsio::WriteError::new(
+                format!("renaming {} to", from.display()),
+                to,
+                e,
+            ))
+        })
+    };
+    if !replace {
+        if tree.is_dir() {
+            // Empty (checked before generating): make room for the rename.
+            std::fs::remove_dir(tree).map_err(|e| DataError::io(tree, e))?;
+        }
+        return rename(tmp, tree);
+    }
+    let old = d3g_fsio::temp_name(tree);
+    rename(tree, &old)?;
+    if let Err(e) = rename(tmp, tree) {
+        let _ = std::fs::rename(&old, tree);
+        return Err(e);
+    }
+    d3g_fsio::sync_parent(tree);
+    std::fs::remove_dir_all(&old).map_err(|e| DataError::io(&old, e))
+}
+
+/// Writes every scene into `tree`, a fresh folder: each file is created new.
+fn generate_scenes(tree: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
+    let put = |path: &Path, bytes: &[u8]| -> Result<()> { Ok(d3g_fsio::write_new(path, bytes)?) };
     let per_scene: Vec<SynthSummary> = (0..cfg.scenes)
         .into_par_iter()
         .map(|scene| {
             let dir = tree.join(format!("scene{scene}"));
-            std::fs::create_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
+            std::fs::create_dir(&dir).map_err(|e| DataError::io(&dir, e))?;
             let layout = SceneLayout::new(cfg.seed, scene, cfg.size);
             let mut s = SynthSummary {
                 scenes: 1,
@@ -383,7 +522,7 @@ pub fn generate(out_root: &Path, cfg: &SynthConfig) -> Result<SynthSummary> {
             };
             for view in 0..cfg.views {
                 let v = layout.view(view);
-                write_view(&dir, view, &v)?;
+                write_view_with(&dir, view, &v, &put)?;
                 let stats = GraphStats::compute(&v.graph);
                 s.views += 1;
                 s.objects += stats.objects;

@@ -419,14 +419,12 @@ impl AdamW {
     /// Writes the moment tensors to `path` (safetensors, atomically): keys
     /// `<param>.exp_avg` and `<param>.exp_avg_sq`.
     pub fn save_moments(&self, path: &Path) -> Result<()> {
-        let mut tensors: HashMap<String, Tensor> = HashMap::new();
+        let mut tensors: BTreeMap<String, Tensor> = BTreeMap::new();
         for (name, m) in &self.state {
             tensors.insert(format!("{name}.exp_avg"), m.exp_avg.clone());
             tensors.insert(format!("{name}.exp_avg_sq"), m.exp_avg_sq.clone());
         }
-        d3g_infer::fsio::write_atomic_with(path, |tmp| {
-            Ok(candle_core::safetensors::save(&tensors, tmp)?)
-        })
+        Ok(d3g_model::weights::save_tensors(&tensors, path)?)
     }
 
     /// Restores the state written by [`AdamW::save_moments`] and [`AdamW::step_counts`].

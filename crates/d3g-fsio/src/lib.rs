@@ -1,0 +1,28 @@
+//! The file writes of every d3g crate that writes files, in one place (docs/outputs.md):
+//!
+//! - [`write_atomic`] / [`write_atomic_with`]: a file is replaced through a temporary file
+//!   that is created fresh (`create_new`) under an unpredictable name beside it
+//!   (`.<name>.<random>.tmp`), written, fsynced and renamed over the target. A reader sees
+//!   the old file or the whole new one; a failed write removes the temporary file; and as
+//!   no existing name is ever opened for writing, a link placed at any name (the target's,
+//!   a guessed temporary name) is replaced, never written through.
+//! - [`write_new`] and [`create_temp_dir`]: files and folders that must not exist yet (the
+//!   inside of a fresh folder), with the same refusal to open an existing name.
+//! - [`check_outputs`]: the guard a command runs before it writes anything. Every output is
+//!   compared with every input and every other output as files (device and inode on unix,
+//!   links resolved; canonical paths elsewhere and for files yet to be written), and a
+//!   clash is an [`OutputClash`] naming both paths and their roles.
+//!
+//! Invariant: std and thiserror only, so any crate may depend on it.
+#![deny(missing_docs)]
+
+mod atomic;
+mod guard;
+
+pub use atomic::{
+    create_parent, create_temp_dir, sync_parent, temp_name, write_atomic, write_atomic_with,
+    write_new, WriteError,
+};
+pub use guard::{
+    check_outputs, is_hard_linked, resolved_path, same_file, FileKey, NamedPath, OutputClash,
+};

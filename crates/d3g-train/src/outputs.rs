@@ -1,0 +1,195 @@
+//! What a training run writes, checked against what it reads before it starts
+//! ([`check_outputs`]; the rule is `d3g_fsio`'s, docs/outputs.md), and the two files of
+//! `--export-demo NAME` ([`export_demo_paths`]).
+
+use std::path::{Path, PathBuf};
+
+use d3g_infer::fsio::read_json;
+use d3g_infer::model_files::{card_path, latest_checkpoint};
+use d3g_infer::outputs::NamedPath;
+
+use crate::config::TrainConfig;
+use crate::error::{Result, TrainError};
+use crate::run_dir::RunDir;
+use crate::trainer::TrainOptions;
+
+/// The weights and the card `--export-demo NAME` writes: `NAME.safetensors` and `NAME.json`
+/// (a `.safetensors` extension of `NAME` is taken off first, so `demo` and
+/// `demo.safetensors` both give `demo.safetensors` and `demo.json`). A name ending in
+/// `.json`, which names the card rather than the weights, and a name without a file name
+/// (`out/`, `..`) are refused.
+pub fn export_demo_paths(name: &Path) -> Result<(PathBuf, PathBuf)> {
+    let refuse = |problem: &str| Err(TrainError::run(name, format!("--export-demo: {problem}")));
+    if name.file_name().is_none() || name.as_os_str().to_string_lossy().ends_with('/') {
+        return refuse("give a file name NAME, for NAME.safetensors and NAME.json");
+    }
+    let extension = name
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    let stem = match extension.as_deref() {
+        Some("safetensors") => name.with_extension(""),
+        Some("json") => {
+            return refuse(
+                "the export is NAME.safetensors (the weights) and NAME.json (their card); a \
+                 name ending in .json names the card, so weights and card would be one file: \
+                 give the name without it (demo, or demo.safetensors)",
+            )
+        }
+        _ => name.to_path_buf(),
+    };
+    let with = |ext: &str| {
+        let mut path = stem.clone().into_os_string();
+        path.push(ext);
+        PathBuf::from(path)
+    };
+    let weights = with(".safetensors");
+    debug_assert_eq!(card_path(&weights), with(".json"));
+    Ok((weights.clone(), card_path(&weights)))
+}
+
+/// The files of a run folder that a run writes, with their roles.
+fn run_outputs(run: &Path, new_run: bool) -> Vec<NamedPath> {
+    let mut files = vec![
+        ("run metrics log", "metrics.jsonl"),
+        ("run's best weights", "best.safetensors"),
+        ("run's best weights card", "best.json"),
+        ("run's final weights", "model.safetensors"),
+        ("run's final weights card", "model.json"),
+        ("run's test report", "report.json"),
+        ("run's test predictions", "predictions.jsonl"),
+        ("run's training curves", "curves.png"),
+        ("run's latest-checkpoint pointer", "checkpoints/latest"),
+    ];
+    if new_run {
+        files.push(("run configuration", "config.json"));
+    }
+    files
+        .into_iter()
+        .map(|(role, name)| NamedPath::new(role, run.join(name)))
+        .collect()
+}
+
+/// Refuses a run whose outputs would replace one of its inputs or each other, before it
+/// reads or writes anything else. Outputs: the files of the run folder (`opts.out`, or the
+/// folder of `opts.resume`) and the two files of `opts.export_demo`. Inputs: the manifest
+/// (`data`) and the initial weights (`init_weights`, with the card beside them) of the
+/// configuration (`cfg`, or the resumed run's `config.json`), the resumed run's
+/// configuration and latest checkpoint, and `opts.inputs` (the `--config` file).
+pub fn check_outputs(cfg: Option<&TrainConfig>, opts: &TrainOptions) -> Result<()> {
+    let mut outputs = Vec::new();
+    let mut inputs = opts.inputs.clone();
+    let saved: Option<TrainConfig>;
+    let cfg = match &opts.resume {
+        Some(dir) => {
+            outputs.extend(run_outputs(dir, false));
+            let run = RunDir::open(dir)?;
+            inputs.push(NamedPath::new(
+                "--resume run configuration",
+                run.config_path(),
+            ));
+            if let Ok(Some(latest)) = latest_checkpoint(&run.checkpoints()) {
+                for name in [
+                    "model.safetensors",
+                    "model.json",
+                    "optim.safetensors",
+                    "state.json",
+                ] {
+                    inputs.push(NamedPath::new("resumed checkpoint", latest.join(name)));
+                }
+            }
+            saved = read_json(&run.config_path()).ok();
+            saved.as_ref()
+        }
+        None => {
+            if let Some(out) = &opts.out {
+                outputs.extend(run_outputs(out, true));
+            }
+            cfg
+        }
+    };
+    if let Some(name) = &opts.export_demo {
+        let (weights, card) = export_demo_paths(name)?;
+        outputs.push(NamedPath::new("--export-demo weights", weights));
+        outputs.push(NamedPath::new("--export-demo card", card));
+    }
+    if let Some(cfg) = cfg {
+        if let Some(data) = &cfg.data {
+            inputs.push(NamedPath::new("--data manifest", data));
+        }
+        if let Some(init) = &cfg.init_weights {
+            inputs.push(NamedPath::new("--init-weights weights", init));
+            inputs.push(NamedPath::new("card of --init-weights", card_path(init)));
+        }
+    }
+    Ok(
+        d3g_infer::outputs::check_outputs(&outputs, &inputs)
+            .map_err(d3g_infer::InferError::from)?,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn export_names_give_weights_and_card_side_by_side() {
+        for (name, weights, card) in [
+            ("demo", "demo.safetensors", "demo.json"),
+            (
+                "out/demo.safetensors",
+                "out/demo.safetensors",
+                "out/demo.json",
+            ),
+            ("d.v2", "d.v2.safetensors", "d.v2.json"),
+            ("D.SafeTensors", "D.safetensors", "D.json"),
+        ] {
+            let (w, c) = export_demo_paths(Path::new(name)).unwrap();
+            assert_eq!(
+                (w.as_path(), c.as_path()),
+                (Path::new(weights), Path::new(card))
+            );
+        }
+        for name in ["demo.json", "out/demo.JSON", "out/", ".."] {
+            let err = export_demo_paths(Path::new(name)).unwrap_err().to_string();
+            assert!(err.contains("--export-demo"), "{err}");
+        }
+        let err = export_demo_paths(Path::new("demo.json"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("one file") && err.contains("demo.json"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn an_export_onto_the_initial_weights_or_the_run_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let init = dir.path().join("init.safetensors");
+        std::fs::write(&init, b"weights").unwrap();
+        let mut cfg = TrainConfig::preset("tiny").unwrap();
+        cfg.init_weights = Some(init.clone());
+        let opts = |export: &str, out: &str| TrainOptions {
+            export_demo: Some(dir.path().join(export)),
+            out: Some(dir.path().join(out)),
+            ..TrainOptions::default()
+        };
+        for export in ["init", "init.safetensors"] {
+            let err = check_outputs(Some(&cfg), &opts(export, "run"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("--export-demo weights") && err.contains("--init-weights"),
+                "{err}"
+            );
+        }
+        let err = check_outputs(Some(&cfg), &opts("run/model", "run"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("run's final weights") && err.contains("--export-demo weights"),
+            "{err}"
+        );
+        check_outputs(Some(&cfg), &opts("demo", "run")).unwrap();
+    }
+}
