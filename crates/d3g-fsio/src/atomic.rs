@@ -59,6 +59,16 @@ pub fn temp_name(path: &Path) -> PathBuf {
     path.with_file_name(format!(".{name}.{}.tmp", random_suffix()))
 }
 
+/// The file name whose [`temp_name`] `name` is (cut to 64 characters as there), when
+/// `name` has that form (`.<name>.<16 hex digits>.tmp`): what a write killed before its
+/// rename leaves, for a command that tidies up after one.
+pub fn temp_target(name: &str) -> Option<&str> {
+    let inner = name.strip_prefix('.')?.strip_suffix(".tmp")?;
+    let (target, suffix) = inner.rsplit_once('.')?;
+    let random = suffix.len() == 16 && suffix.bytes().all(|b| b.is_ascii_hexdigit());
+    (random && !target.is_empty()).then_some(target)
+}
+
 /// Creates the folder that will hold `path`, when `path` names one.
 pub fn create_parent(path: &Path) -> Result<(), WriteError> {
     match path.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -198,6 +208,16 @@ mod tests {
         );
         let long = temp_name(Path::new(&"x".repeat(250)));
         assert!(long.as_os_str().len() < 100);
+        assert_eq!(temp_target(&name), Some("report.json"));
+        for other in [
+            "report.json",
+            ".report.json.tmp",
+            ".report.json.0123456789abcdeg.tmp",
+            "..0123456789abcdef.tmp",
+            "report.json.0123456789abcdef.tmp",
+        ] {
+            assert_eq!(temp_target(other), None, "{other}");
+        }
     }
 
     #[test]

@@ -8,6 +8,9 @@
 //!   a guessed temporary name) is replaced, never written through.
 //! - [`write_new`] and [`create_temp_dir`]: files and folders that must not exist yet (the
 //!   inside of a fresh folder), with the same refusal to open an existing name.
+//! - [`open_append`]: the one write that opens an existing name, a log a command extends
+//!   (a run's `metrics.jsonl`); it opens only a plain file with no other name, never a
+//!   symbolic link or a file with other hard links ([`check_append`] refuses those early).
 //! - [`check_outputs`]: the guard a command runs before it writes anything. Every output is
 //!   compared with every input and every other output as files (device and inode on unix,
 //!   links resolved; canonical paths elsewhere and for files yet to be written), and a
@@ -16,12 +19,14 @@
 //! Invariant: std and thiserror only, so any crate may depend on it.
 #![deny(missing_docs)]
 
+mod append;
 mod atomic;
 mod guard;
 
+pub use append::{check_append, open_append};
 pub use atomic::{
-    create_parent, create_temp_dir, sync_parent, temp_name, write_atomic, write_atomic_with,
-    write_new, WriteError,
+    create_parent, create_temp_dir, sync_parent, temp_name, temp_target, write_atomic,
+    write_atomic_with, write_new, WriteError,
 };
 pub use guard::{
     check_outputs, is_hard_linked, resolved_path, same_file, FileKey, NamedPath, OutputClash,

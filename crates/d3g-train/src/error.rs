@@ -133,6 +133,17 @@ impl From<d3g_infer::InferError> for TrainError {
     }
 }
 
+/// A failed or refused write of `d3g_fsio`, with its action, file and OS error as they are.
+impl From<d3g_fsio::WriteError> for TrainError {
+    fn from(e: d3g_fsio::WriteError) -> Self {
+        Self::Io {
+            action: e.action,
+            path: e.path,
+            source: e.source,
+        }
+    }
+}
+
 impl TrainError {
     /// An I/O error of `path` while doing `action`.
     pub fn io(action: impl Into<String>, path: impl Into<PathBuf>, source: std::io::Error) -> Self {

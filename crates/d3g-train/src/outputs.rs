@@ -74,7 +74,9 @@ fn run_outputs(run: &Path, new_run: bool) -> Vec<NamedPath> {
 /// folder of `opts.resume`) and the two files of `opts.export_demo`. Inputs: the manifest
 /// (`data`) and the initial weights (`init_weights`, with the card beside them) of the
 /// configuration (`cfg`, or the resumed run's `config.json`), the resumed run's
-/// configuration and latest checkpoint, and `opts.inputs` (the `--config` file).
+/// configuration and latest checkpoint, and `opts.inputs` (the `--config` file). A link at
+/// the run's `metrics.jsonl`, the one file a run appends to, is refused as well
+/// ([`d3g_fsio::check_append`]).
 pub fn check_outputs(cfg: Option<&TrainConfig>, opts: &TrainOptions) -> Result<()> {
     let mut outputs = Vec::new();
     let mut inputs = opts.inputs.clone();
@@ -107,6 +109,12 @@ pub fn check_outputs(cfg: Option<&TrainConfig>, opts: &TrainOptions) -> Result<(
             cfg
         }
     };
+    // The metrics log is the one file of the run that is appended to where it exists: a
+    // link placed at its name is refused now, before anything is written (and again,
+    // race-free, when it is opened).
+    if let Some(run) = opts.resume.as_ref().or(opts.out.as_ref()) {
+        d3g_fsio::check_append(&run.join("metrics.jsonl"))?;
+    }
     if let Some(name) = &opts.export_demo {
         let (weights, card) = export_demo_paths(name)?;
         outputs.push(NamedPath::new("--export-demo weights", weights));

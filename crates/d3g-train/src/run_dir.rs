@@ -12,7 +12,7 @@
 //! <run>/curves.png          loss and validation curves (written by the `d3g` binary)
 //! ```
 
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
@@ -21,6 +21,22 @@ use d3g_metrics::Report;
 
 use crate::error::{Result, TrainError};
 
+/// The files of the run folder that are written whole (atomically, through a temporary
+/// file beside them).
+pub const RUN_FILES: [&str; 8] = [
+    "config.json",
+    "best.safetensors",
+    "best.json",
+    "model.safetensors",
+    "model.json",
+    "report.json",
+    "predictions.jsonl",
+    "curves.png",
+];
+
+/// How many names `runs/<timestamp>[-N]` a new run without `--out` tries.
+const MAX_DEFAULT_NAMES: u32 = 100;
+
 /// A run folder.
 #[derive(Debug, Clone)]
 pub struct RunDir {
@@ -28,10 +44,10 @@ pub struct RunDir {
 }
 
 impl RunDir {
-    /// Creates `out`, or `runs/<UTC timestamp>` when `None`. An existing folder must not hold
-    /// a run already (use `--resume` for that).
-    pub fn create(out: Option<PathBuf>) -> Result<Self> {
-        let path = out.unwrap_or_else(|| PathBuf::from("runs").join(timestamp(SystemTime::now())));
+    /// Creates `out` for a new run. An existing folder must not hold a run already (use
+    /// `--resume` for that).
+    pub fn create(out: PathBuf) -> Result<Self> {
+        let path = out;
         if path.join("config.json").exists() {
             let problem = format!(
                 "already holds a run (use --resume {} to continue it, or another --out)",
@@ -42,6 +58,62 @@ impl RunDir {
         std::fs::create_dir_all(&path)
             .map_err(|e| TrainError::io("creating run folder", &path, e))?;
         Ok(Self { path })
+    }
+
+    /// Creates the folder of a new run given no `--out`: `<parent>/<UTC timestamp of now>`,
+    /// with `-2`, `-3`, … appended while that name is taken, as a new folder (`create_dir`:
+    /// a folder, file or link already at the name is never reused, also when another run
+    /// takes it at the same moment). `check` vets each name before its folder is created
+    /// (the outputs of the run there against its inputs, as for `--out`); its error is
+    /// returned with nothing created.
+    pub fn create_default(
+        parent: &Path,
+        now: SystemTime,
+        mut check: impl FnMut(&Path) -> Result<()>,
+    ) -> Result<Self> {
+        let stamp = timestamp(now);
+        for n in 1..=MAX_DEFAULT_NAMES {
+            let path = match n {
+                1 => parent.join(&stamp),
+                n => parent.join(format!("{stamp}-{n}")),
+            };
+            if std::fs::symlink_metadata(&path).is_ok() {
+                continue;
+            }
+            check(&path)?;
+            std::fs::create_dir_all(parent)
+                .map_err(|e| TrainError::io("creating the runs folder", parent, e))?;
+            match std::fs::create_dir(&path) {
+                Ok(()) => return Ok(Self { path }),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(TrainError::io("creating run folder", &path, e)),
+            }
+        }
+        Err(TrainError::run(
+            parent.join(&stamp),
+            format!(
+                "this name and {} more with -N appended are taken: choose a run folder with --out",
+                MAX_DEFAULT_NAMES - 1
+            ),
+        ))
+    }
+
+    /// Removes what writes of a killed run left in the folder: the temporary files of its
+    /// own files ([`d3g_fsio::temp_target`] one of [`RUN_FILES`]), which a kill before
+    /// their rename leaves and the resumed run writes anew. Other entries are left alone.
+    pub fn tidy(&self) -> Result<()> {
+        let dir = &self.path;
+        for entry in std::fs::read_dir(dir).map_err(|e| TrainError::io("reading", dir, e))? {
+            let entry = entry.map_err(|e| TrainError::io("reading", dir, e))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let ours = d3g_fsio::temp_target(&name).is_some_and(|t| RUN_FILES.contains(&t));
+            let file = entry.file_type().is_ok_and(|t| !t.is_dir());
+            if ours && file {
+                let path = entry.path();
+                std::fs::remove_file(&path).map_err(|e| TrainError::io("removing", &path, e))?;
+            }
+        }
+        Ok(())
     }
 
     /// Opens an existing run folder.
@@ -95,20 +167,21 @@ impl RunDir {
     }
 }
 
-/// Append-only JSONL log; every line is flushed, so a killed run keeps what it logged.
+/// Append-only JSONL log; every line is flushed, so a killed run keeps what it logged. It
+/// is the one file of a run that is opened where it exists (to go on with it on
+/// `--resume`), so it is opened only as a plain file with no other name
+/// ([`d3g_fsio::open_append`]): a symbolic link or a hard link placed at its name is
+/// refused, never appended through into the file it is.
 pub struct MetricsLog {
     file: File,
     path: PathBuf,
 }
 
 impl MetricsLog {
-    /// Opens (appending) the log at `path`.
+    /// Opens (appending) the log at `path`, creating it when missing; a link at `path` is
+    /// refused ([`d3g_fsio::open_append`]).
     pub fn open(path: &Path) -> Result<Self> {
-        let file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(|e| TrainError::io("opening", path, e))?;
+        let file = d3g_fsio::open_append(path)?;
         Ok(Self {
             file,
             path: path.to_path_buf(),
@@ -178,9 +251,9 @@ mod tests {
     #[test]
     fn existing_run_is_refused_and_opened() {
         let dir = tempfile::tempdir().unwrap();
-        let run = RunDir::create(Some(dir.path().join("r"))).unwrap();
+        let run = RunDir::create(dir.path().join("r")).unwrap();
         std::fs::write(run.config_path(), "{}").unwrap();
-        let err = RunDir::create(Some(dir.path().join("r")))
+        let err = RunDir::create(dir.path().join("r"))
             .unwrap_err()
             .to_string();
         assert!(err.contains("--resume"), "{err}");
@@ -189,5 +262,81 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("not a run folder"));
+    }
+
+    /// A new run without `--out` gets a folder of its own, created new: a name that is
+    /// taken (a folder, even one without a run, a file, a dangling link) is skipped, and a
+    /// refusal of `check` leaves nothing created.
+    #[test]
+    fn default_run_folders_are_created_new_and_checked_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let runs = dir.path().join("runs");
+        let now = UNIX_EPOCH + Duration::from_secs(1_709_210_096);
+        let refused = RunDir::create_default(&runs, now, |path| {
+            Err(TrainError::run(path, "refused by the check"))
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(
+            refused.contains("refused by the check") && refused.contains("20240229-123456"),
+            "{refused}"
+        );
+        assert!(!runs.exists());
+
+        std::fs::create_dir_all(runs.join("20240229-123456")).unwrap();
+        std::fs::write(runs.join("20240229-123456-2"), b"a file").unwrap();
+        #[cfg(unix)]
+        std::os::unix::fs::symlink(dir.path().join("nowhere"), runs.join("20240229-123456-3"))
+            .unwrap();
+        #[cfg(not(unix))]
+        std::fs::create_dir(runs.join("20240229-123456-3")).unwrap();
+        let mut checked = Vec::new();
+        let run = RunDir::create_default(&runs, now, |path| {
+            checked.push(path.to_path_buf());
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(run.path(), runs.join("20240229-123456-4"));
+        assert_eq!(checked, [run.path().to_path_buf()]);
+        assert!(run.path().is_dir() && std::fs::read_dir(run.path()).unwrap().next().is_none());
+        assert!(std::fs::read_dir(runs.join("20240229-123456"))
+            .unwrap()
+            .next()
+            .is_none());
+        assert!(!dir.path().join("nowhere").exists());
+        let next = RunDir::create_default(&runs, now, |_| Ok(())).unwrap();
+        assert_eq!(next.path(), runs.join("20240229-123456-5"));
+    }
+
+    /// A resumed run removes the temporary files a killed write of its own files left,
+    /// and nothing else.
+    #[test]
+    fn tidy_removes_only_unfinished_writes_of_the_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::create(dir.path().join("r")).unwrap();
+        let left = [
+            ".best.safetensors.0123456789abcdef.tmp",
+            ".curves.png.fedcba9876543210.tmp",
+        ];
+        let kept = [
+            "config.json",
+            "metrics.jsonl",
+            ".notes.txt.0123456789abcdef.tmp",
+            "best.safetensors.tmp",
+        ];
+        for name in left.iter().chain(&kept) {
+            std::fs::write(run.path().join(name), b"x").unwrap();
+        }
+        std::fs::create_dir(run.path().join(".model.json.0123456789abcdef.tmp")).unwrap();
+        run.tidy().unwrap();
+        let mut names: Vec<String> = std::fs::read_dir(run.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        let mut want: Vec<String> = kept.iter().map(|s| s.to_string()).collect();
+        want.push(".model.json.0123456789abcdef.tmp".to_string());
+        want.sort();
+        assert_eq!(names, want);
     }
 }

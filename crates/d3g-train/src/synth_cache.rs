@@ -1,7 +1,9 @@
 //! The default training data: the synthetic D3GD testbed, generated once into a cache
 //! folder (`$D3G_CACHE`, else `~/.cache/d3g`) under `synth-v1/<parameters>/`, with its
-//! manifest. Generation goes to a temporary folder that is renamed when complete, so an
-//! interrupted generation is redone rather than half-used.
+//! manifest. Generation goes to a fresh temporary folder of its own (random name, created
+//! new) that is renamed into place when complete, so an interrupted generation is redone
+//! rather than half-used, and generations of one testbed at the same time do not mix
+//! ([`ensure`]).
 
 use std::path::{Path, PathBuf};
 
@@ -35,6 +37,13 @@ pub fn synth_dir(root: &Path, p: &SynthParams) -> PathBuf {
 
 /// The manifest of the synthetic testbed, generating and building it when absent (and
 /// telling `progress` so, as it takes minutes).
+///
+/// The testbed is generated, with its manifest, into a fresh folder
+/// `synth-v1/.<parameters>.<random>.tmp` ([`d3g_fsio::create_temp_dir`]: created new, so a
+/// folder or link placed at any name is never written into) and renamed into place whole.
+/// Generations of one testbed at the same time (two runs starting together) do not
+/// disturb each other: the first rename wins, and the others remove their copy and use the
+/// winner's, the same scenes. A failed generation removes its folder.
 pub fn ensure(
     root: &Path,
     p: &SynthParams,
@@ -46,11 +55,13 @@ pub fn ensure(
         let manifest = Manifest::load(&manifest_path)?;
         return Ok((manifest_path, manifest));
     }
-    let tmp = dir.with_extension("tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io("removing stale", &tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io("creating", &tmp, e))?;
+    let parent = dir.parent().unwrap_or(root);
+    std::fs::create_dir_all(parent).map_err(|e| TrainError::io("creating", parent, e))?;
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = d3g_fsio::create_temp_dir(parent, &name)?;
     tracing::info!(
         "generating {} synthetic scenes × {} views into {}",
         p.scenes,
@@ -63,8 +74,44 @@ pub fn ensure(
         p.views,
         dir.display()
     ));
+    let generated = generate(&tmp, p);
+    if generated.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    generated?;
+    match std::fs::rename(&tmp, &dir) {
+        Ok(()) => d3g_fsio::sync_parent(&dir),
+        Err(e) => {
+            // Ours or not, this copy is not used now: remove it.
+            let _ = std::fs::remove_dir_all(&tmp);
+            if !manifest_path.is_file() {
+                // No complete testbed won the race: something else is at `dir`.
+                return Err(TrainError::io(
+                    format!(
+                        "renaming the generated testbed {} to (remove what is there to \
+                         generate it anew)",
+                        tmp.display()
+                    ),
+                    &dir,
+                    e,
+                ));
+            }
+            tracing::info!(
+                "{} was generated meanwhile by another process: using it",
+                dir.display()
+            );
+        }
+    }
+    let manifest = Manifest::load(&manifest_path)?;
+    Ok((manifest_path, manifest))
+}
+
+/// Generates the testbed of `p` into the fresh folder `tmp`, with its manifest
+/// `tmp/manifest.json`, whose root is the manifest's own folder: the testbed may be
+/// renamed as a whole.
+fn generate(tmp: &Path, p: &SynthParams) -> Result<()> {
     synth::generate(
-        &tmp,
+        tmp,
         &SynthConfig {
             scenes: p.scenes,
             views: p.views,
@@ -73,7 +120,7 @@ pub fn ensure(
         },
     )?;
     let built = build_manifest(
-        &tmp,
+        tmp,
         &BuildConfig {
             seed: p.seed,
             verify_images: false,
@@ -87,10 +134,125 @@ pub fn ensure(
             built.skipped.len()
         );
     }
-    std::fs::rename(&tmp, &dir)
-        .map_err(|e| TrainError::io(format!("renaming {} to", tmp.display()), &dir, e))?;
-    let mut manifest = built.manifest;
-    manifest.root = dir.clone();
-    manifest.save(&manifest_path)?;
-    Ok((manifest_path, manifest))
+    let manifest = Manifest {
+        root: PathBuf::from("."),
+        ..built.manifest
+    };
+    let path = tmp.join("manifest.json");
+    let bytes = serde_json::to_vec(&manifest)
+        .map_err(|e| TrainError::run(&path, format!("serialising the synthetic manifest: {e}")))?;
+    d3g_fsio::write_new(&path, &bytes)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use d3g_infer::Silent;
+
+    fn params() -> SynthParams {
+        SynthParams {
+            scenes: 3,
+            views: 1,
+            size: 32,
+            seed: 7,
+        }
+    }
+
+    /// `m` without the file fingerprints (file sizes and times, which differ between two
+    /// generations of the same scenes).
+    fn scenes(m: &Manifest) -> Manifest {
+        let mut m = m.clone();
+        for record in &mut m.records {
+            record.fingerprint = 0;
+        }
+        m
+    }
+
+    /// The names in `dir`, sorted.
+    fn names(dir: &Path) -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
+    }
+
+    /// What was at the fixed work folder name `<dir>.tmp` that generation used: a dangling
+    /// link is not followed (nothing is created where it points), another process's folder
+    /// there is left alone, and the testbed is generated all the same and then reused.
+    #[cfg(unix)]
+    #[test]
+    fn things_at_the_old_work_folder_name_are_left_alone() {
+        let root = tempfile::tempdir().unwrap();
+        let p = params();
+        let dir = synth_dir(root.path(), &p);
+        let parent = dir.parent().unwrap();
+        std::fs::create_dir_all(parent).unwrap();
+        let target = root.path().join("elsewhere");
+        let link = dir.with_extension("tmp");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        let (path, manifest) = ensure(root.path(), &p, &Silent).unwrap();
+        assert_eq!(path, dir.join("manifest.json"));
+        assert_eq!(manifest.records.len(), 3);
+        assert!(!target.exists(), "written through the link");
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+
+        // A folder at the old name, such as another generation's work, is not removed.
+        std::fs::remove_file(&link).unwrap();
+        std::fs::create_dir(&link).unwrap();
+        std::fs::write(link.join("theirs"), b"half a testbed").unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        let (_, again) = ensure(root.path(), &p, &Silent).unwrap();
+        assert_eq!(scenes(&again), scenes(&manifest));
+        assert_eq!(
+            std::fs::read(link.join("theirs")).unwrap(),
+            b"half a testbed"
+        );
+        let name = dir.file_name().unwrap().to_string_lossy().into_owned();
+        assert_eq!(names(parent), [name.clone(), format!("{name}.tmp")]);
+
+        // A complete testbed is reused as it is.
+        let before = std::fs::read(dir.join("manifest.json")).unwrap();
+        let (_, reused) = ensure(root.path(), &p, &Silent).unwrap();
+        assert_eq!(reused, again);
+        assert_eq!(std::fs::read(dir.join("manifest.json")).unwrap(), before);
+    }
+
+    /// Two generations of one testbed at once both succeed with the same manifest, and
+    /// leave one complete testbed and no work folder.
+    #[test]
+    fn concurrent_generations_of_one_testbed_agree() {
+        let root = tempfile::tempdir().unwrap();
+        let p = params();
+        let barrier = std::sync::Barrier::new(2);
+        let results: Vec<Result<(PathBuf, Manifest)>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..2)
+                .map(|_| {
+                    scope.spawn(|| {
+                        barrier.wait();
+                        ensure(root.path(), &p, &Silent)
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let results: Vec<(PathBuf, Manifest)> = results
+            .into_iter()
+            .map(|r| r.unwrap_or_else(|e| panic!("{e}")))
+            .collect();
+        assert_eq!(results[0], results[1]);
+        let dir = synth_dir(root.path(), &p);
+        let loaded = Manifest::load(&dir.join("manifest.json")).unwrap();
+        assert_eq!(loaded, results[0].1);
+        for record in &loaded.records {
+            assert!(loaded.root.join(&record.rgb_path).is_file());
+        }
+        let name = dir.file_name().unwrap().to_string_lossy().into_owned();
+        assert_eq!(names(dir.parent().unwrap()), [name]);
+    }
 }

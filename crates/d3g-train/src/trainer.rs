@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Instant, SystemTime};
 
 use candle_core::Device;
 use candle_nn::VarMap;
@@ -42,7 +42,9 @@ use crate::{init, synth_cache};
 /// How a training run is started.
 #[derive(Clone)]
 pub struct TrainOptions {
-    /// Run folder for a new run (`None`: `runs/<timestamp>`).
+    /// Run folder for a new run (`None`: `runs/<UTC timestamp>`, with `-2`, `-3`, …
+    /// appended while taken: always a folder created new, checked like a given one; see
+    /// [`RunDir::create_default`]).
     pub out: Option<PathBuf>,
     /// Continue the run in this folder from its latest checkpoint (from step 0 when it has
     /// none yet).
@@ -74,7 +76,7 @@ impl TrainOptions {
 }
 
 impl Default for TrainOptions {
-    /// A new run in `runs/<timestamp>` that reports nothing.
+    /// A new run in a new folder `runs/<UTC timestamp>` that reports nothing.
     fn default() -> Self {
         Self {
             out: None,
@@ -181,19 +183,50 @@ fn load_initial_weights(varmap: &VarMap, path: &Path, progress: &dyn Progress) -
 /// replace an input or each other is refused before anything is read or written
 /// ([`crate::outputs::check_outputs`]).
 pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutcome> {
-    crate::outputs::check_outputs(cfg.as_ref(), opts)?;
+    if opts.resume.is_some() || opts.out.is_some() {
+        crate::outputs::check_outputs(cfg.as_ref(), opts)?;
+        return train_checked(cfg, opts);
+    }
+    // A new run without `--out`: its default folder is checked as `--out` would be, and
+    // created new (never a folder that exists).
+    let with_out = |path: &Path| TrainOptions {
+        out: Some(path.to_path_buf()),
+        ..opts.clone()
+    };
+    let run = RunDir::create_default(Path::new(DEFAULT_RUNS), SystemTime::now(), |path| {
+        crate::outputs::check_outputs(cfg.as_ref(), &with_out(path))
+    })?;
+    let trained = train_checked(cfg, &with_out(run.path()));
+    if trained.is_err() {
+        // A run that failed before it wrote anything leaves no empty folder behind
+        // (`remove_dir` removes only an empty one).
+        let _ = std::fs::remove_dir(run.path());
+    }
+    trained
+}
+
+/// The folder that holds the run folders of runs given no `--out`.
+pub const DEFAULT_RUNS: &str = "runs";
+
+/// [`train`], its outputs checked.
+fn train_checked(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutcome> {
     let progress = opts.progress.as_ref();
     let mut session = match &opts.resume {
         Some(dir) => {
             let session = Session::resume(dir, opts.primary_device(), progress)?;
             // A killed run can leave unfinished writes and more than `keep` checkpoints.
             checkpoint::tidy(&session.run.checkpoints(), session.cfg.keep_checkpoints)?;
+            session.run.tidy()?;
             session
         }
         None => {
             let cfg = cfg
                 .ok_or_else(|| TrainError::Config("a new run needs a configuration".to_string()))?;
-            Session::start(cfg, opts.out.clone(), opts.primary_device(), progress)?
+            let out = opts
+                .out
+                .clone()
+                .ok_or_else(|| TrainError::Config("a new run needs a run folder".to_string()))?;
+            Session::start(cfg, out, opts.primary_device(), progress)?
         }
     };
     session.run_loop(opts)
@@ -209,7 +242,7 @@ fn load_manifest(cfg: &TrainConfig, progress: &dyn Progress) -> Result<Manifest>
 impl Session {
     fn start(
         cfg: TrainConfig,
-        out: Option<PathBuf>,
+        out: PathBuf,
         device: &Device,
         progress: &dyn Progress,
     ) -> Result<Self> {

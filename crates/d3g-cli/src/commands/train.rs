@@ -30,7 +30,8 @@ pub struct Args {
     /// Manifest to train on (default: synthetic data generated into $D3G_CACHE).
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Run folder (default: runs/<timestamp>).
+    /// Run folder (default: a new folder runs/<UTC timestamp>, with -2, -3, … appended
+    /// while that name is taken).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this folder from its latest checkpoint, or from step 0 when it
