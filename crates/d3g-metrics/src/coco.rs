@@ -231,43 +231,54 @@ pub fn evaluate_image(
         }
     };
     let score = |s: f64| if f32_inputs { s as f32 as f64 } else { s };
-    let mut labels: Vec<u32> = gt_labels.iter().chain(det_labels).copied().collect();
-    labels.sort_unstable();
-    labels.dedup();
-    labels
-        .into_iter()
-        .map(|label| {
-            let gt: Vec<Box4> = gt_boxes
-                .iter()
-                .zip(gt_labels)
-                .filter(|(_, l)| **l == label)
-                .map(|(b, _)| xywh(b))
-                .collect();
-            let mut dets: Vec<(Box4, f64)> = det_boxes
-                .iter()
-                .zip(det_labels)
-                .zip(det_scores)
-                .filter(|((_, l), _)| **l == label)
-                .map(|((b, _), s)| (xywh(b), score(*s)))
-                .collect();
-            // np.argsort(-score, kind="mergesort"): stable, descending.
-            dets.sort_by(|a, b| b.1.total_cmp(&a.1));
-            dets.truncate(MAX_DETS);
-            CategoryEval {
-                label,
-                npig: gt.len(),
-                dets: match_dets(&gt, &dets, iou_thrs),
-            }
-        })
-        .collect()
+    // Indices by label (ascending within a label), walked label by label.
+    let by_label = |labels: &[u32]| {
+        let mut idx: Vec<u32> = (0..labels.len() as u32).collect();
+        idx.sort_by_key(|&i| labels[i as usize]);
+        idx
+    };
+    let (gt_idx, det_idx) = (by_label(gt_labels), by_label(det_labels));
+    let (mut gi, mut di) = (0, 0);
+    let mut out = Vec::new();
+    let mut gt: Vec<Box4> = Vec::new();
+    let mut dets: Vec<(Box4, f64)> = Vec::new();
+    loop {
+        let next_gt = gt_idx.get(gi).map(|&g| gt_labels[g as usize]);
+        let next_det = det_idx.get(di).map(|&d| det_labels[d as usize]);
+        let Some(label) = next_gt.into_iter().chain(next_det).min() else {
+            break;
+        };
+        gt.clear();
+        while let Some(&g) = gt_idx.get(gi).filter(|&&g| gt_labels[g as usize] == label) {
+            gt.push(xywh(&gt_boxes[g as usize]));
+            gi += 1;
+        }
+        dets.clear();
+        while let Some(&d) = det_idx
+            .get(di)
+            .filter(|&&d| det_labels[d as usize] == label)
+        {
+            dets.push((xywh(&det_boxes[d as usize]), score(det_scores[d as usize])));
+            di += 1;
+        }
+        // np.argsort(-score, kind="mergesort"): stable, descending.
+        dets.sort_by(|a, b| b.1.total_cmp(&a.1));
+        dets.truncate(MAX_DETS);
+        out.push(CategoryEval {
+            label,
+            npig: gt.len(),
+            dets: match_dets(&gt, &dets, iou_thrs),
+        });
+    }
+    out
 }
 
 /// Greedy matching of score-sorted detections to GT at each threshold: a detection takes
 /// the unmatched GT with the highest IoU ≥ min(t, 1 − 1e−10); equal IoUs go to the later GT.
 fn match_dets(gt: &[Box4], dets: &[(Box4, f64)], iou_thrs: &[f64]) -> Vec<MatchedDet> {
-    let ious: Vec<Vec<f64>> = dets
+    let ious: Vec<f64> = dets
         .iter()
-        .map(|(d, _)| gt.iter().map(|g| iou_coco(d, g)).collect())
+        .flat_map(|(d, _)| gt.iter().map(move |g| iou_coco(d, g)))
         .collect();
     let mut out: Vec<MatchedDet> = dets
         .iter()
@@ -276,7 +287,11 @@ fn match_dets(gt: &[Box4], dets: &[(Box4, f64)], iou_thrs: &[f64]) -> Vec<Matche
     let mut taken = vec![false; gt.len()];
     for (t, thr) in iou_thrs.iter().enumerate().take(16) {
         taken.iter_mut().for_each(|x| *x = false);
-        for (d, row) in ious.iter().enumerate() {
+        for (d, row) in ious
+            .chunks_exact(gt.len().max(1))
+            .take(dets.len())
+            .enumerate()
+        {
             let mut best = thr.min(1.0 - 1e-10);
             let mut m = None;
             for (g, &v) in row.iter().enumerate() {
@@ -311,6 +326,12 @@ pub fn interpolated_ap(
 /// pycocotools' `precision[t, :, k, 0, -1]`, the precision envelope read at the first
 /// index whose recall reaches the threshold, 0 where recall never reaches it. Arguments as
 /// [`interpolated_ap`]; `None` when `npig == 0` (pycocotools' −1 row).
+///
+/// With `recall_i = cumTP_i / npig` and `precision_i = cumTP_i / (cumFP_i + cumTP_i + ε)`
+/// after detection i, the envelope at i is `max_{j ≥ i} precision_j`. A false positive
+/// lowers the precision and keeps the recall, so that maximum is reached at i or at a
+/// true positive after i; recall changes only at true positives. Both are therefore
+/// computed at the true positives alone, with the same floating-point operations.
 pub fn interpolated_precision(
     tp: impl IntoIterator<Item = bool>,
     npig: usize,
@@ -319,29 +340,50 @@ pub fn interpolated_precision(
     if npig == 0 {
         return None;
     }
-    let (mut ctp, mut cfp) = (0.0f64, 0.0f64);
-    let mut rc = Vec::new();
-    let mut pr = Vec::new();
-    for is_tp in tp {
+    // Positions of the true positives; the k-th (from 1) has cumTP = k.
+    let mut n = 0usize;
+    let mut tps: Vec<usize> = Vec::new();
+    for (i, is_tp) in tp.into_iter().enumerate() {
         if is_tp {
-            ctp += 1.0;
-        } else {
-            cfp += 1.0;
+            tps.push(i);
         }
-        rc.push(ctp / npig as f64);
-        pr.push(ctp / (cfp + ctp + f64::EPSILON));
+        n = i + 1;
     }
-    for i in (1..pr.len()).rev() {
-        if pr[i] > pr[i - 1] {
-            pr[i - 1] = pr[i];
-        }
+    // envelope[k]: the envelope at the k-th true positive (0-based).
+    let mut envelope = vec![0.0f64; tps.len()];
+    for k in (0..tps.len()).rev() {
+        let ctp = (k + 1) as f64;
+        let cfp = (tps[k] - k) as f64;
+        let p = ctp / (cfp + ctp + f64::EPSILON);
+        envelope[k] = match envelope.get(k + 1) {
+            Some(&later) if later > p => later,
+            _ => p,
+        };
     }
+    let recall = |k: usize| k as f64 / npig as f64;
     Some(
         rec_thrs
             .iter()
             .map(|&r| {
-                let i = rc.partition_point(|&x| x < r);
-                pr.get(i).copied().unwrap_or(0.0)
+                // The first cumTP level whose recall is not below r (levels are
+                // non-decreasing in recall); its first detection is where r is read.
+                let (mut lo, mut hi) = (0, tps.len() + 1);
+                while lo < hi {
+                    let mid = (lo + hi) / 2;
+                    if recall(mid) < r {
+                        lo = mid + 1;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                match lo {
+                    // Level 0 (before any true positive) starts at detection 0, whose
+                    // precision is 0: the envelope there is that of the first true
+                    // positive, if any.
+                    _ if n == 0 || lo > tps.len() => 0.0,
+                    0 => envelope.first().copied().unwrap_or(0.0),
+                    k => envelope[k - 1],
+                }
             })
             .collect(),
     )
@@ -406,6 +448,60 @@ mod tests {
         assert_eq!(interpolated_ap([false], 1, &rec), Some(0.0));
         assert_eq!(interpolated_ap([], 1, &rec), Some(0.0));
         assert_eq!(interpolated_ap([true], 0, &rec), None);
+    }
+
+    /// pycocotools' `accumulate` written out: recall and precision after every
+    /// detection, the envelope from the right, a search per recall threshold.
+    fn interpolated_precision_reference(tp: &[bool], npig: usize, rec_thrs: &[f64]) -> Vec<f64> {
+        let (mut ctp, mut cfp) = (0.0f64, 0.0f64);
+        let mut rc = Vec::new();
+        let mut pr = Vec::new();
+        for &is_tp in tp {
+            if is_tp {
+                ctp += 1.0;
+            } else {
+                cfp += 1.0;
+            }
+            rc.push(ctp / npig as f64);
+            pr.push(ctp / (cfp + ctp + f64::EPSILON));
+        }
+        for i in (1..pr.len()).rev() {
+            if pr[i] > pr[i - 1] {
+                pr[i - 1] = pr[i];
+            }
+        }
+        rec_thrs
+            .iter()
+            .map(|&r| {
+                let i = rc.partition_point(|&x| x < r);
+                pr.get(i).copied().unwrap_or(0.0)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn interpolated_precision_equals_the_reference_loop() {
+        // A small LCG: seeded, no dependency.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        let mut thresholds = numpy_linspace(0.0, 1.0, 101);
+        thresholds.extend(TORCHMETRICS_REC_THRESHOLDS);
+        thresholds.extend([-0.5, 1.5, f64::NAN, f64::INFINITY, -0.0]);
+        for case in 0..2000 {
+            let n = next(60) as usize;
+            let density = next(5);
+            let tp: Vec<bool> = (0..n).map(|_| next(4) < density).collect();
+            let npig = 1 + next(if case % 2 == 0 { 10 } else { 80 }) as usize;
+            let got = interpolated_precision(tp.iter().copied(), npig, &thresholds).unwrap();
+            let want = interpolated_precision_reference(&tp, npig, &thresholds);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "case {case}: {tp:?}, npig {npig}");
+        }
     }
 
     #[test]

@@ -118,31 +118,29 @@ impl ConfusionCounts {
         score_thresh: f64,
     ) {
         let matches = match_ignoring_labels(gt_boxes, pred_boxes, pred_scores, score_thresh);
-        // The label of the prediction each GT object was matched to.
-        let mut found: Vec<Option<u32>> = vec![None; gt_boxes.len()];
-        for (p, m) in matches.iter().enumerate() {
-            if pred_scores[p] > score_thresh {
-                self.labels.insert(pred_labels[p]);
-            }
-            if let Some(g) = *m {
-                found[g] = Some(pred_labels[p]);
-                *self
-                    .pairs
-                    .entry((gt_labels[g], pred_labels[p]))
-                    .or_default() += 1;
-            }
+        self.add(&ImageConfusion::new(
+            gt_boxes,
+            gt_labels,
+            pred_labels,
+            pred_scores,
+            score_thresh,
+            &matches,
+        ));
+    }
+
+    /// Adds the counts of one image.
+    pub(crate) fn add(&mut self, image: &ImageConfusion) {
+        for &pair in &image.pairs {
+            *self.pairs.entry(pair).or_default() += 1;
         }
-        for (g, &label) in gt_labels.iter().enumerate() {
-            self.labels.insert(label);
-            if found[g].is_none() {
-                *self.missed.entry(label).or_default() += 1;
+        for &label in &image.missed {
+            *self.missed.entry(label).or_default() += 1;
+        }
+        self.labels.extend(&image.labels);
+        for (mine, theirs) in self.by_size.iter_mut().zip(&image.by_size) {
+            for (a, b) in mine.iter_mut().zip(theirs) {
+                *a += b;
             }
-            let b = gt_boxes[g];
-            let size = ((b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0)).sqrt();
-            let bin = &mut self.by_size[size_bin(size)];
-            bin[0] += 1;
-            bin[1] += u64::from(found[g].is_some());
-            bin[2] += u64::from(found[g] == Some(label));
         }
     }
 
@@ -200,6 +198,60 @@ impl ConfusionCounts {
             accuracy: (matched > 0).then(|| correct as f64 / matched as f64),
             recall_by_size,
         }
+    }
+}
+
+/// What one image adds to [`ConfusionCounts`].
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub(crate) struct ImageConfusion {
+    /// (GT label, predicted label) of each matched pair.
+    pairs: Vec<(u32, u32)>,
+    /// The label of each GT object no prediction matched.
+    missed: Vec<u32>,
+    /// The labels of the predictions taking part and of the GT objects.
+    labels: Vec<u32>,
+    by_size: [[u64; 3]; SIZE_EDGES_PX.len() + 1],
+}
+
+impl ImageConfusion {
+    /// The counts of one image matched by [`match_ignoring_labels`] (`matches`). The
+    /// slices are as in an [`ImageRecord`](crate::ImageRecord) (labels already replaced by
+    /// 0 for `classless`).
+    pub(crate) fn new(
+        gt_boxes: &[Box4],
+        gt_labels: &[u32],
+        pred_labels: &[u32],
+        pred_scores: &[f64],
+        score_thresh: f64,
+        matches: &[Option<usize>],
+    ) -> Self {
+        let mut out = Self::default();
+        // The label of the prediction each GT object was matched to.
+        let mut found: Vec<Option<u32>> = vec![None; gt_boxes.len()];
+        for (p, m) in matches.iter().enumerate() {
+            if pred_scores[p] > score_thresh {
+                out.labels.push(pred_labels[p]);
+            }
+            if let Some(g) = *m {
+                found[g] = Some(pred_labels[p]);
+                out.pairs.push((gt_labels[g], pred_labels[p]));
+            }
+        }
+        for (g, &label) in gt_labels.iter().enumerate() {
+            out.labels.push(label);
+            if found[g].is_none() {
+                out.missed.push(label);
+            }
+            let b = gt_boxes[g];
+            let size = ((b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0)).sqrt();
+            let bin = &mut out.by_size[size_bin(size)];
+            bin[0] += 1;
+            bin[1] += u64::from(found[g].is_some());
+            bin[2] += u64::from(found[g] == Some(label));
+        }
+        out.labels.sort_unstable();
+        out.labels.dedup();
+        out
     }
 }
 

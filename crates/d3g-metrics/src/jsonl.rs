@@ -1,11 +1,13 @@
-//! Reading the JSON Lines interchange file as a stream: one record per line, scored and
-//! dropped before the next is read. Blank lines are skipped. Each image appears once: a
-//! second line with an `image_id` already seen is an error naming both lines (only the ids
-//! and their line numbers are kept).
+//! Reading the JSON Lines interchange file as a stream: one record per line, read a few
+//! lines at a time, scored and dropped before the next ones are read. Blank lines are
+//! skipped. Each image appears once: a second line with an `image_id` already seen is an
+//! error naming both lines (only the ids and their line numbers are kept).
 
 use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
+
+use rayon::prelude::*;
 
 use crate::config::EvalConfig;
 use crate::error::MetricsError;
@@ -27,39 +29,80 @@ pub fn evaluate_jsonl(path: &Path, cfg: &EvalConfig) -> Result<Report, MetricsEr
 const UTF8_BOM: &[u8] = b"\xEF\xBB\xBF";
 
 /// As [`evaluate_jsonl`] on any buffered reader; `path` only names the source in errors.
+///
+/// Lines are read a batch at a time (a few per thread), parsed and scored in parallel, and
+/// checked and added in file order, so the report and the first error reported are those
+/// of reading one line after the other.
 pub fn evaluate_reader(
     mut reader: impl BufRead,
     path: &Path,
     cfg: &EvalConfig,
 ) -> Result<Report, MetricsError> {
     let mut evaluator = Evaluator::new(cfg.clone());
-    let mut buf = Vec::new();
+    let batch = 4 * rayon::current_num_threads().max(1);
+    let location = |line_no: usize| format!("{} line {line_no}", path.display());
     let mut line_no = 0usize;
-    loop {
-        buf.clear();
-        let n = reader
-            .read_until(b'\n', &mut buf)
-            .map_err(|cause| MetricsError::Io {
-                path: path.to_path_buf(),
-                cause,
-            })?;
-        if n == 0 {
-            break;
+    let mut at_end = false;
+    while !at_end {
+        // The next non-blank lines, with their numbers, and a read error that ends them.
+        let mut lines: Vec<(usize, Vec<u8>)> = Vec::with_capacity(batch);
+        let mut read_error = None;
+        while lines.len() < batch {
+            let mut buf = Vec::new();
+            match reader.read_until(b'\n', &mut buf) {
+                Ok(0) => at_end = true,
+                Ok(_) => {}
+                Err(cause) => {
+                    read_error = Some(MetricsError::Io {
+                        path: path.to_path_buf(),
+                        cause,
+                    });
+                    at_end = true;
+                }
+            }
+            if at_end {
+                break;
+            }
+            line_no += 1;
+            // A UTF-8 byte-order mark (as some Windows editors write) opens the first line.
+            if line_no == 1 && buf.starts_with(UTF8_BOM) {
+                buf.drain(..UTF8_BOM.len());
+            }
+            if !buf.iter().all(u8::is_ascii_whitespace) {
+                lines.push((line_no, buf));
+            }
         }
-        line_no += 1;
-        // A UTF-8 byte-order mark (as some Windows editors write) opens the first line.
-        if line_no == 1 && buf.starts_with(UTF8_BOM) {
-            buf.drain(..UTF8_BOM.len());
+        let parsed: Vec<Result<ImageRecord, MetricsError>> = lines
+            .par_iter()
+            .map(|(n, buf)| {
+                serde_json::from_slice(buf).map_err(|e| MetricsError::Json {
+                    location: location(*n),
+                    message: json_message(&e),
+                })
+            })
+            .collect();
+        // In file order: the records up to the first that fails to parse, checked one by
+        // one; the first error of the batch is the first line that fails either way.
+        let mut records = Vec::with_capacity(parsed.len());
+        let mut parse_error = None;
+        for r in parsed {
+            match r {
+                Ok(record) => records.push(record),
+                Err(e) => {
+                    parse_error = Some(e);
+                    break;
+                }
+            }
         }
-        if buf.iter().all(u8::is_ascii_whitespace) {
-            continue;
+        let mut admitted = Vec::with_capacity(records.len());
+        for (record, (n, _)) in records.iter().zip(&lines) {
+            let slot = evaluator.admit(record, &|| location(*n))?;
+            admitted.push((record, slot));
         }
-        let location = || format!("{} line {line_no}", path.display());
-        let record: ImageRecord = serde_json::from_slice(&buf).map_err(|e| MetricsError::Json {
-            location: location(),
-            message: json_message(&e),
-        })?;
-        evaluator.add_at(&record, &location)?;
+        if let Some(e) = parse_error.or(read_error) {
+            return Err(e);
+        }
+        evaluator.score_admitted(&admitted);
     }
     if evaluator.is_empty() {
         return Err(MetricsError::EmptyFile {

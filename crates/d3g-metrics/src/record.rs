@@ -56,9 +56,13 @@ impl ImageRecord {
         let n_gt = self.gt.boxes.len();
         check_boxes("gt.boxes", &self.gt.boxes)?;
         check_len("gt.labels", self.gt.labels.len(), "gt.boxes", n_gt)?;
-        check_graph("gt.graph", &self.gt.graph, n_gt, |v: &u8| {
-            (*v > 1).then(|| format!("is {v}, expected 0 or 1"))
-        })?;
+        check_graph(
+            "gt.graph",
+            &self.gt.graph,
+            n_gt,
+            |v: &u8| *v <= 1,
+            |v: &u8| format!("is {v}, expected 0 or 1"),
+        )?;
         let n_pred = self.pred.boxes.len();
         check_boxes("pred.boxes", &self.pred.boxes)?;
         check_len("pred.labels", self.pred.labels.len(), "pred.boxes", n_pred)?;
@@ -68,9 +72,13 @@ impl ImageRecord {
                 return Err(FieldError::new(format!("pred.scores[{i}]"), problem));
             }
         }
-        check_graph("pred.graph", &self.pred.graph, n_pred, |p: &f64| {
-            probability_problem(*p)
-        })
+        check_graph(
+            "pred.graph",
+            &self.pred.graph,
+            n_pred,
+            |p: &f64| (0.0..=1.0).contains(p),
+            |p: &f64| probability_problem(*p).unwrap_or_default(),
+        )
     }
 
     /// Replaces every GT and predicted label by 0 (class-agnostic evaluation).
@@ -120,11 +128,14 @@ fn check_len(field: &str, len: usize, other: &str, expected: usize) -> Result<()
     }
 }
 
+/// Checks a square graph of `n` rows; `valid` tells a good entry (a cheap test, run on
+/// every entry) and `problem` describes a bad one.
 fn check_graph<T>(
     field: &str,
     graph: &[Vec<T>],
     n: usize,
-    entry_problem: impl Fn(&T) -> Option<String>,
+    valid: impl Fn(&T) -> bool,
+    problem: impl Fn(&T) -> String,
 ) -> Result<(), FieldError> {
     if graph.len() != n {
         return Err(FieldError::new(
@@ -139,10 +150,12 @@ fn check_graph<T>(
                 format!("has {} entries, expected {n} (ragged graph)", row.len()),
             ));
         }
-        for (j, v) in row.iter().enumerate() {
-            if let Some(problem) = entry_problem(v) {
-                return Err(FieldError::new(format!("{field}[{i}][{j}]"), problem));
-            }
+        // Entry by entry only in a row that has a bad one.
+        if row.iter().fold(true, |ok, v| ok & valid(v)) {
+            continue;
+        }
+        if let Some((j, v)) = row.iter().enumerate().find(|(_, v)| !valid(v)) {
+            return Err(FieldError::new(format!("{field}[{i}][{j}]"), problem(v)));
         }
     }
     Ok(())

@@ -7,7 +7,9 @@
 //! against the GT ([`match_candidates`]) and counted for recall ([`recall_hits`]). Over the
 //! dataset: the candidates are pooled, sorted by score and integrated by [`relation_ap`].
 
-use std::collections::HashMap;
+use std::borrow::Cow;
+use std::cell::{OnceCell, RefCell};
+use std::collections::BinaryHeap;
 
 use crate::boxes::{iou, iou_legacy, iou_rel_d3g, to_f32, union_box, Box4};
 use crate::config::Protocol;
@@ -50,7 +52,6 @@ pub fn gt_triplets(graph: &[Vec<u8>]) -> Vec<Triplet> {
 /// probability is `> edge_thresh`. For a pair x < y predicted both ways the `d3g` protocol
 /// keeps only `(x, y)` (quirk Q5); `clean` keeps the more probable direction (`(x, y)` on a
 /// tie).
-#[allow(clippy::needless_range_loop)] // reads graph[x][y] and graph[y][x]
 pub fn pred_triplets(
     graph: &[Vec<f64>],
     edge_thresh: f64,
@@ -58,32 +59,40 @@ pub fn pred_triplets(
 ) -> Vec<(Triplet, f64)> {
     let n = graph.len();
     let mut out = Vec::new();
+    // Column x below the diagonal, gathered once per row.
+    let mut column = vec![0.0; n];
     for x in 0..n {
-        for y in x + 1..n {
-            let x_on_y = graph[y][x];
-            let y_on_x = graph[x][y];
-            let a = x_on_y > edge_thresh;
-            let b = y_on_x > edge_thresh;
-            let keep_xy = match protocol {
-                Protocol::D3g => a,
-                Protocol::Clean => a && (!b || x_on_y >= y_on_x),
-            };
-            if keep_xy {
-                out.push((
-                    Triplet {
-                        subject: x,
-                        object: y,
-                    },
-                    x_on_y,
-                ));
-            } else if b {
-                out.push((
-                    Triplet {
-                        subject: y,
-                        object: x,
-                    },
-                    y_on_x,
-                ));
+        let below = &graph[x + 1..];
+        let column = &mut column[..below.len()];
+        for (c, row) in column.iter_mut().zip(below) {
+            *c = row[x];
+        }
+        let right = &graph[x][x + 1..];
+        // 64 pairs at a time: a mask of the pairs with an edge either way, then only those.
+        for (chunk, (col, row)) in column.chunks(64).zip(right.chunks(64)).enumerate() {
+            let mut mask = 0u64;
+            for (i, (&x_on_y, &y_on_x)) in col.iter().zip(row).enumerate() {
+                let edge = (x_on_y > edge_thresh) | (y_on_x > edge_thresh);
+                mask |= u64::from(edge) << i;
+            }
+            while mask != 0 {
+                let i = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let (x_on_y, y_on_x) = (col[i], row[i]);
+                let y = x + 1 + 64 * chunk + i;
+                let a = x_on_y > edge_thresh;
+                let b = y_on_x > edge_thresh;
+                let keep_xy = match protocol {
+                    Protocol::D3g => a,
+                    Protocol::Clean => a && (!b || x_on_y >= y_on_x),
+                };
+                // Otherwise y lies on x: the pair has an edge, and not x on y.
+                let (subject, object, p) = if keep_xy {
+                    (x, y, x_on_y)
+                } else {
+                    (y, x, y_on_x)
+                };
+                out.push((Triplet { subject, object }, p));
             }
         }
     }
@@ -124,7 +133,12 @@ pub fn rank_candidates(
     };
     let mut ranked: Vec<(Triplet, f64)> =
         triplets.iter().map(|(t, p)| (*t, score(t, *p))).collect();
-    ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+    // Only the first `returned` ranked triplets can be returned.
+    let returned = match protocol {
+        Protocol::D3g => top_k.unwrap_or(usize::MAX).min(2 * ranked.len()) / 2,
+        Protocol::Clean => top_k.unwrap_or(usize::MAX).min(ranked.len()),
+    };
+    sort_first(&mut ranked, returned);
     match protocol {
         Protocol::D3g => {
             let entries = top_k.unwrap_or(usize::MAX).min(2 * ranked.len());
@@ -153,6 +167,136 @@ pub fn rank_candidates(
     }
 }
 
+/// The `d3g` candidates of a predicted graph:
+/// `rank_candidates(&pred_triplets(graph, edge_thresh, Protocol::D3g), scores,
+/// Protocol::D3g, top_k, false)`, without listing every triplet.
+///
+/// The `d3g` score of a pair is `s_x·s_y` in f32, whatever its direction, and the cut keeps
+/// the first `top_k / 2` triplets of the ranking (score descending, then the pair in
+/// row-major order), of which those with score ≤ 1e−5 are dropped. So the predictions are
+/// visited by descending score, and for each one its pairs with the lower-scored ones, in
+/// that order, whose scores do not increase: a row stops at the first pair that scores
+/// below the last triplet kept so far (or at most 1e−5), and the search stops at the first
+/// row whose best pair does.
+pub(crate) fn rank_candidates_d3g(
+    graph: &[Vec<f64>],
+    edge_thresh: f64,
+    scores: &[f64],
+    top_k: Option<usize>,
+) -> Vec<Candidate> {
+    let keep = top_k.unwrap_or(usize::MAX) / 2;
+    if keep == 0 {
+        return Vec::new();
+    }
+    let s32: Vec<f32> = scores.iter().map(|&s| s as f32).collect();
+    let score = |a: usize, b: usize| (s32[a] * s32[b]) as f64;
+    let mut order: Vec<usize> = (0..graph.len()).collect();
+    order.sort_by(|&a, &b| s32[b].total_cmp(&s32[a]));
+    // The triplets kept so far, worst on top: ((descending score, x, y), x lies on y), with
+    // x < y the pair.
+    type Kept = BinaryHeap<((u64, usize, usize), bool)>;
+    let mut kept: Kept = BinaryHeap::new();
+    // Whether a pair of this score can enter: > 1e-5, and not below the worst kept one.
+    let can_enter = |kept: &Kept, v: f64| {
+        v > 1e-5
+            && match kept.peek() {
+                Some(&((_, x, y), _)) if kept.len() == keep => v >= score(x, y),
+                _ => true,
+            }
+    };
+    for (i, &a) in order.iter().enumerate() {
+        let Some(&next) = order.get(i + 1) else {
+            break;
+        };
+        if !can_enter(&kept, score(a, next)) {
+            break;
+        }
+        for &b in &order[i + 1..] {
+            let v = score(a, b);
+            if !can_enter(&kept, v) {
+                break;
+            }
+            let (x, y) = (a.min(b), a.max(b));
+            let x_on_y = graph[y][x] > edge_thresh;
+            let y_on_x = graph[x][y] > edge_thresh;
+            if !(x_on_y || y_on_x) {
+                continue;
+            }
+            let key = (descending(v), x, y);
+            if kept.len() < keep {
+                kept.push((key, x_on_y));
+            } else if kept.peek().is_some_and(|worst| key < worst.0) {
+                kept.pop();
+                kept.push((key, x_on_y));
+            }
+        }
+    }
+    let mut ranked = kept.into_vec();
+    ranked.sort_unstable();
+    ranked
+        .into_iter()
+        .enumerate()
+        .map(|(k, ((_, x, y), x_on_y))| Candidate {
+            triplet: if x_on_y {
+                Triplet {
+                    subject: x,
+                    object: y,
+                }
+            } else {
+                Triplet {
+                    subject: y,
+                    object: x,
+                }
+            },
+            score: score(x, y),
+            // entry 2k is the background copy, 2k + 1 the "rel" copy
+            position: 2 * k + 1,
+        })
+        .collect()
+}
+
+/// An integer that orders scores as `f64::total_cmp` does, reversed (highest first).
+pub(crate) fn descending(score: f64) -> u64 {
+    let bits = score.to_bits();
+    // Ascending in total_cmp order: negative values reversed, below the positive ones.
+    !(if bits >> 63 == 1 {
+        !bits
+    } else {
+        bits | 1 << 63
+    })
+}
+
+/// Puts the first `k` entries of the stable descending sort by score of `ranked` in its
+/// first `k` places (the other places are then meaningless): a full stable sort when `k`
+/// covers most of it, else the k-th highest score is selected, the entries above it and
+/// the first ones equal to it are picked in their order, and those are sorted (stably).
+fn sort_first(ranked: &mut [(Triplet, f64)], k: usize) {
+    if 2 * k >= ranked.len() {
+        ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+        return;
+    }
+    if k == 0 {
+        return;
+    }
+    let key = descending;
+    let mut keys: Vec<u64> = ranked.iter().map(|r| key(r.1)).collect();
+    let (_, &mut kth, _) = keys.select_nth_unstable(k - 1);
+    let above = keys[..k].iter().filter(|&&c| c < kth).count();
+    let mut ties = k - above;
+    let mut first: Vec<(Triplet, f64)> = Vec::with_capacity(k);
+    for r in ranked.iter() {
+        let c = key(r.1);
+        if c < kth {
+            first.push(*r);
+        } else if c == kth && ties > 0 {
+            first.push(*r);
+            ties -= 1;
+        }
+    }
+    first.sort_by(|a, b| b.1.total_cmp(&a.1));
+    ranked[..k].copy_from_slice(&first);
+}
+
 /// Boxes and labels of one side (GT or prediction) of an image.
 #[derive(Clone, Copy, Debug)]
 pub struct Side<'a> {
@@ -177,6 +321,8 @@ pub enum MatchMode {
 /// `ovmax = max overlap`, `jmax` its first index. TP iff `ovmax > 0.5` and GT `jmax` is not
 /// yet taken; otherwise FP (no fallback). NaN anywhere → FP. `d3g` uses IoU′
 /// ([`iou_rel_d3g`], f32), `clean` the standard IoU.
+///
+/// To match several candidate lists against the same GT, build one [`RelationMatcher`].
 pub fn match_candidates(
     cands: &[Candidate],
     pred: Side<'_>,
@@ -185,114 +331,682 @@ pub fn match_candidates(
     mode: MatchMode,
     protocol: Protocol,
 ) -> Vec<bool> {
-    let ov = |a: &Box4, b: &Box4| -> f64 {
-        match protocol {
-            Protocol::D3g => iou_rel_d3g(&to_f32(a), &to_f32(b)) as f64,
-            Protocol::Clean => iou(a, b),
-        }
-    };
-    let union = |a: &Box4, b: &Box4| -> Box4 {
-        match protocol {
-            // the reference builds the union box on its f32 tensors
-            Protocol::D3g => {
-                let u = union_box(&to_f32(a), &to_f32(b));
-                [u[0] as f64, u[1] as f64, u[2] as f64, u[3] as f64]
-            }
-            Protocol::Clean => union_box(a, b),
-        }
-    };
-    // Box overlaps pred × GT (relationship mode) and the GT union boxes (phrase mode).
-    let n_gt = gt.boxes.len();
-    let box_ov: Vec<f64> = match mode {
-        MatchMode::Relationship => pred
-            .boxes
-            .iter()
-            .flat_map(|p| gt.boxes.iter().map(move |g| (p, g)))
-            .map(|(p, g)| ov(p, g))
-            .collect(),
-        MatchMode::Phrase => Vec::new(),
-    };
-    let gt_union: Vec<Box4> = match mode {
-        MatchMode::Phrase => gts
-            .iter()
-            .map(|g| union(&gt.boxes[g.subject], &gt.boxes[g.object]))
-            .collect(),
-        MatchMode::Relationship => Vec::new(),
-    };
-    // An entry whose labels differ counts as 0·overlap: exactly 0 unless the overlap is
-    // ±inf or NaN, which IoU′ gives only for boxes under 4 px. Without such boxes only the
-    // label-matching GT can change the outcome, so only those are visited.
-    let tiny = |b: &Box4| b[2] - b[0] < 4.0 || b[3] - b[1] < 4.0;
-    let exhaustive =
-        protocol == Protocol::D3g && (pred.boxes.iter().any(tiny) || gt.boxes.iter().any(tiny));
-    let mut by_labels: HashMap<(u32, u32), Vec<usize>> = HashMap::new();
-    for (j, g) in gts.iter().enumerate() {
-        by_labels
-            .entry((gt.labels[g.subject], gt.labels[g.object]))
-            .or_default()
-            .push(j);
+    RelationMatcher::new(pred, gts, gt, protocol).match_candidates(cands, mode)
+}
+
+/// The GT triplets of one image, indexed once for matching any number of candidate lists
+/// against them ([`RelationMatcher::match_candidates`] gives exactly the flags of
+/// [`match_candidates`]). The indices are built on first use, per [`MatchMode`].
+///
+/// Only a GT triplet whose overlap with the candidate is `> 0.5` can decide the outcome:
+/// the candidate is a TP iff the first GT triplet of maximal overlap has an overlap above
+/// 0.5 and is free. Under `clean` (standard IoU, never NaN) the matcher therefore looks
+/// only at the GT triplets that can pass 0.5, and takes among them the one of maximal
+/// overlap with the lowest index, which is the first maximum of the full scan:
+/// * relationship mode: both boxes must overlap by more than 0.5, so the GT triplets
+///   looked at are the pairs (subject GT, object GT) of the GT objects of the same label
+///   that overlap the candidate's subject and object by more than 0.5, found in an index
+///   of the GT triplets by (subject, object). Where those pairs outnumber the GT triplets
+///   of the candidate's labels (many near-identical boxes), the triplets are scanned
+///   instead;
+/// * phrase mode: the GT union boxes of each label pair with more than a few triplets go
+///   into a k-d tree, searched best-first by an upper bound of the IoU of a subtree's
+///   boxes; the search ends when no bound left reaches the best overlap found (or 0.5,
+///   before one is found). The bound is the IoU of the candidate's union box with its
+///   coordinates clamped to the subtree's ranges, raised by a relative 1e−9 for rounding;
+///   a box outside the range where that covers the rounding (coordinates beyond 1e100, a
+///   candidate area under 1e−100) is matched by the scan instead.
+///
+/// The work per candidate is then about the number of GT triplets it overlaps, instead of
+/// the number of GT triplets of its labels. Under `d3g`, whose IoU′ can be NaN or infinite
+/// and which keeps at most 50 candidates per image by default, the candidates scan the GT
+/// triplets of their labels (or all of them, with degenerate boxes) as the reference does.
+pub struct RelationMatcher<'a> {
+    pred: Side<'a>,
+    gts: &'a [Triplet],
+    gt: Side<'a>,
+    protocol: Protocol,
+    /// The standard IoU of (prediction, GT object) pairs of agreeing labels, row-major by
+    /// prediction, when the caller has it already.
+    ious: Option<&'a [f64]>,
+    groups: LabelGroups,
+    relationship: OnceCell<RelationshipIndex<'a>>,
+    phrase: OnceCell<PhraseIndex>,
+}
+
+impl std::fmt::Debug for RelationMatcher<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RelationMatcher")
+            .field("gt_triplets", &self.gts.len())
+            .field("protocol", &self.protocol)
+            .finish_non_exhaustive()
     }
-    let all: Vec<usize> = (0..gts.len()).collect();
-    let mut taken = vec![false; gts.len()];
-    cands
-        .iter()
-        .map(|c| {
-            let (s, o) = (c.triplet.subject, c.triplet.object);
-            let cand_union = match mode {
-                MatchMode::Phrase => union(&pred.boxes[s], &pred.boxes[o]),
-                MatchMode::Relationship => [0.0; 4],
-            };
-            let visit: &[usize] = if exhaustive {
-                &all
-            } else {
-                by_labels
-                    .get(&(pred.labels[s], pred.labels[o]))
-                    .map_or(&[], Vec::as_slice)
-            };
-            let mut best: Option<(usize, f64)> = None;
-            for &j in visit {
-                let g = &gts[j];
-                let valid =
-                    pred.labels[s] == gt.labels[g.subject] && pred.labels[o] == gt.labels[g.object];
-                // clean overlaps are finite, so an invalid entry is exactly 0
-                let v = if !valid && protocol == Protocol::Clean {
-                    0.0
-                } else {
-                    let v = match mode {
-                        MatchMode::Relationship => {
-                            let a = box_ov[s * n_gt + g.subject];
-                            let b = box_ov[o * n_gt + g.object];
-                            // np.minimum / torch.min propagate NaN
-                            if a.is_nan() || b.is_nan() {
-                                f64::NAN
-                            } else {
-                                a.min(b)
-                            }
-                        }
-                        MatchMode::Phrase => ov(&cand_union, &gt_union[j]),
-                    };
-                    if valid {
-                        v
-                    } else {
-                        0.0 * v
-                    }
+}
+
+impl<'a> RelationMatcher<'a> {
+    /// The matcher of one image's GT triplets `gts` (indices into `gt`) for candidates
+    /// indexing `pred`.
+    pub fn new(pred: Side<'a>, gts: &'a [Triplet], gt: Side<'a>, protocol: Protocol) -> Self {
+        Self::with_ious(pred, gts, gt, protocol, None)
+    }
+
+    /// As [`RelationMatcher::new`], with `ious[p * n_gt + g] = iou(pred p, GT g)` (the
+    /// standard [`iou`]) already computed wherever the labels of p and g agree (other
+    /// entries are not read).
+    pub(crate) fn with_ious(
+        pred: Side<'a>,
+        gts: &'a [Triplet],
+        gt: Side<'a>,
+        protocol: Protocol,
+        ious: Option<&'a [f64]>,
+    ) -> Self {
+        let groups = LabelGroups::new(
+            gts.iter()
+                .map(|g| (gt.labels[g.subject], gt.labels[g.object])),
+        );
+        Self {
+            pred,
+            gts,
+            gt,
+            protocol,
+            ious,
+            groups,
+            relationship: OnceCell::new(),
+            phrase: OnceCell::new(),
+        }
+    }
+
+    /// TP flag of each candidate, in rank order: [`match_candidates`] on this matcher's GT.
+    pub fn match_candidates(&self, cands: &[Candidate], mode: MatchMode) -> Vec<bool> {
+        let mut taken = vec![false; self.gts.len()];
+        let mut queue = BinaryHeap::new();
+        cands
+            .iter()
+            .map(|c| {
+                let best = match (self.protocol, mode) {
+                    (Protocol::D3g, _) => self.best_d3g(c, mode),
+                    (Protocol::Clean, MatchMode::Relationship) => self.best_clean_relationship(c),
+                    (Protocol::Clean, MatchMode::Phrase) => self.best_clean_phrase(c, &mut queue),
                 };
-                if v.is_nan() {
-                    return false;
+                match best {
+                    Some(j) if !taken[j] => {
+                        taken[j] = true;
+                        true
+                    }
+                    _ => false,
                 }
+            })
+            .collect()
+    }
+
+    fn relationship(&self) -> &RelationshipIndex<'a> {
+        self.relationship
+            .get_or_init(|| RelationshipIndex::new(self))
+    }
+
+    fn phrase(&self) -> &PhraseIndex {
+        self.phrase.get_or_init(|| PhraseIndex::new(self))
+    }
+
+    /// The reference scan (`d3g`): the GT triplet of the first maximal overlap, if that
+    /// overlap is `> 0.5` and no overlap looked at is NaN. An entry whose labels differ
+    /// counts as 0·overlap: exactly 0 unless the overlap is ±inf or NaN, which IoU′ gives
+    /// only for boxes under 4 px. Without such boxes only the label-matching GT can change
+    /// the outcome, so only those are visited.
+    fn best_d3g(&self, c: &Candidate, mode: MatchMode) -> Option<usize> {
+        let (pred, gt, gts) = (self.pred, self.gt, self.gts);
+        let (s, o) = (c.triplet.subject, c.triplet.object);
+        let n_gt = gt.boxes.len();
+        let mut rows = None;
+        let (gt_union, exhaustive) = match mode {
+            MatchMode::Relationship => {
+                let r = self.relationship();
+                let mut cache = r.rows.borrow_mut();
+                for p in [s, o] {
+                    cache.fill(p, pred.boxes, gt.boxes);
+                }
+                rows = Some(cache);
+                (&[][..], r.exhaustive)
+            }
+            MatchMode::Phrase => {
+                let p = self.phrase();
+                (p.gt_union.as_slice(), p.exhaustive)
+            }
+        };
+        let box_ov: &[f64] = rows.as_ref().map_or(&[], |r| &r.ov);
+        let cand_union = match mode {
+            MatchMode::Phrase => union_d3g(&pred.boxes[s], &pred.boxes[o]),
+            MatchMode::Relationship => [0.0; 4],
+        };
+        let mut best: Option<(usize, f64)> = None;
+        let mut visit = |j: usize| -> bool {
+            let g = &gts[j];
+            let valid =
+                pred.labels[s] == gt.labels[g.subject] && pred.labels[o] == gt.labels[g.object];
+            let v = match mode {
+                MatchMode::Relationship => {
+                    let a = box_ov[s * n_gt + g.subject];
+                    let b = box_ov[o * n_gt + g.object];
+                    // np.minimum / torch.min propagate NaN
+                    if a.is_nan() || b.is_nan() {
+                        f64::NAN
+                    } else {
+                        a.min(b)
+                    }
+                }
+                MatchMode::Phrase => iou_d3g(&cand_union, &gt_union[j]),
+            };
+            let v = if valid { v } else { 0.0 * v };
+            if v.is_nan() {
+                return false;
+            }
+            if best.is_none_or(|(_, b)| v > b) {
+                best = Some((j, v));
+            }
+            true
+        };
+        if exhaustive {
+            for j in 0..gts.len() {
+                if !visit(j) {
+                    return None;
+                }
+            }
+        } else if let Some((_, group)) = self.groups.get(pred.labels[s], pred.labels[o]) {
+            for &j in group {
+                if !visit(j as usize) {
+                    return None;
+                }
+            }
+        }
+        match best {
+            Some((j, v)) if v > 0.5 => Some(j),
+            _ => None,
+        }
+    }
+
+    /// `clean`, relationship mode: the first GT triplet of maximal
+    /// `min(IoU(sbj, gt_sbj), IoU(obj, gt_obj))` among those of the candidate's labels, if
+    /// that overlap is `> 0.5`.
+    fn best_clean_relationship(&self, c: &Candidate) -> Option<usize> {
+        let (s, o) = (c.triplet.subject, c.triplet.object);
+        let (_, group) = self.groups.get(self.pred.labels[s], self.pred.labels[o])?;
+        let r = self.relationship();
+        let n_gt = self.gt.boxes.len();
+        let ov = r.ov.as_ref();
+        let (near_s, near_o) = (r.near(s), r.near(o));
+        let mut best: Option<(usize, f64)> = None;
+        if near_s.len() * near_o.len() <= group.len() {
+            // Every GT triplet with both overlaps > 0.5 is one of these pairs.
+            for &gs in near_s {
+                let a = ov[s * n_gt + gs as usize];
+                for &go in near_o {
+                    if let Some(j) = r.triplets.find(gs, go) {
+                        let v = a.min(ov[o * n_gt + go as usize]);
+                        if best.is_none_or(|(bj, bv)| v > bv || (v == bv && j < bj)) {
+                            best = Some((j, v));
+                        }
+                    }
+                }
+            }
+            best.map(|(j, _)| j)
+        } else {
+            for &j in group {
+                let g = &self.gts[j as usize];
+                let v = ov[s * n_gt + g.subject].min(ov[o * n_gt + g.object]);
                 if best.is_none_or(|(_, b)| v > b) {
-                    best = Some((j, v));
+                    best = Some((j as usize, v));
                 }
             }
             match best {
-                Some((j, v)) if v > 0.5 && !taken[j] => {
-                    taken[j] = true;
-                    true
-                }
-                _ => false,
+                Some((j, v)) if v > 0.5 => Some(j),
+                _ => None,
             }
+        }
+    }
+
+    /// `clean`, phrase mode: the first GT triplet of maximal `IoU(sbj ∪ obj, gt_sbj ∪
+    /// gt_obj)` among those of the candidate's labels, if that overlap is `> 0.5`.
+    fn best_clean_phrase(&self, c: &Candidate, queue: &mut BinaryHeap<Bound>) -> Option<usize> {
+        let (s, o) = (c.triplet.subject, c.triplet.object);
+        let (k, group) = self.groups.get(self.pred.labels[s], self.pred.labels[o])?;
+        let p = self.phrase();
+        let cand_union = union_box(&self.pred.boxes[s], &self.pred.boxes[o]);
+        if let Some(tree) = &p.trees[k] {
+            if UnionTree::searchable(&cand_union, true) {
+                return tree.best(&cand_union, queue).map(|(j, _)| j as usize);
+            }
+        }
+        let mut best: Option<(usize, f64)> = None;
+        for &j in group {
+            let v = iou(&cand_union, &p.gt_union[j as usize]);
+            if best.is_none_or(|(_, b)| v > b) {
+                best = Some((j as usize, v));
+            }
+        }
+        match best {
+            Some((j, v)) if v > 0.5 => Some(j),
+            _ => None,
+        }
+    }
+}
+
+/// IoU′ of the `d3g` protocol on the f32 boxes the reference holds.
+fn iou_d3g(a: &Box4, b: &Box4) -> f64 {
+    iou_rel_d3g(&to_f32(a), &to_f32(b)) as f64
+}
+
+/// The union box of the `d3g` protocol, built on the reference's f32 tensors.
+fn union_d3g(a: &Box4, b: &Box4) -> Box4 {
+    let u = union_box(&to_f32(a), &to_f32(b));
+    [u[0] as f64, u[1] as f64, u[2] as f64, u[3] as f64]
+}
+
+/// Box overlaps for relationship matching.
+struct RelationshipIndex<'a> {
+    /// `clean`: `ov[p * n_gt + g]`, the IoU of prediction p and GT object g.
+    ov: Cow<'a, [f64]>,
+    /// `d3g`: the IoU′ rows of the predictions met so far.
+    rows: RefCell<OverlapRows>,
+    /// `d3g`: some box is under 4 px, so every GT triplet is visited (an entry of other
+    /// labels can then be NaN).
+    exhaustive: bool,
+    /// `clean`: for prediction p, `near_gt[near_start[p]..near_start[p + 1]]` are the GT
+    /// objects of its label that it overlaps by more than 0.5, ascending.
+    near_start: Vec<u32>,
+    near_gt: Vec<u32>,
+    /// `clean`: the GT triplets by (subject, object).
+    triplets: TripletIndex,
+}
+
+impl<'a> RelationshipIndex<'a> {
+    fn new(m: &RelationMatcher<'a>) -> Self {
+        let (pred, gt) = (m.pred, m.gt);
+        let n_gt = gt.boxes.len();
+        match m.protocol {
+            Protocol::D3g => Self {
+                ov: Cow::Borrowed(&[]),
+                rows: RefCell::new(OverlapRows {
+                    ov: vec![0.0; pred.boxes.len() * n_gt],
+                    done: vec![false; pred.boxes.len()],
+                }),
+                exhaustive: has_tiny_box(pred.boxes) || has_tiny_box(gt.boxes),
+                near_start: Vec::new(),
+                near_gt: Vec::new(),
+                triplets: TripletIndex::default(),
+            },
+            Protocol::Clean => {
+                let ov: Cow<'a, [f64]> = match m.ious {
+                    Some(ious) => Cow::Borrowed(ious),
+                    None => Cow::Owned(
+                        pred.boxes
+                            .iter()
+                            .flat_map(|p| gt.boxes.iter().map(move |g| iou(p, g)))
+                            .collect(),
+                    ),
+                };
+                let mut near_start = Vec::with_capacity(pred.boxes.len() + 1);
+                let mut near_gt = Vec::new();
+                near_start.push(0);
+                for (p, &label) in pred.labels.iter().enumerate() {
+                    let row = &ov[p * n_gt..(p + 1) * n_gt];
+                    near_gt.extend(
+                        (0..n_gt)
+                            .filter(|&g| row[g] > 0.5 && gt.labels[g] == label)
+                            .map(|g| g as u32),
+                    );
+                    near_start.push(near_gt.len() as u32);
+                }
+                Self {
+                    ov,
+                    rows: RefCell::default(),
+                    exhaustive: false,
+                    near_start,
+                    near_gt,
+                    triplets: TripletIndex::new(m.gts, n_gt),
+                }
+            }
+        }
+    }
+
+    fn near(&self, p: usize) -> &[u32] {
+        &self.near_gt[self.near_start[p] as usize..self.near_start[p + 1] as usize]
+    }
+}
+
+/// The IoU′ of predictions and GT objects, one row (prediction) at a time, as the
+/// candidates need them (`d3g` keeps few candidates per image, which involve few
+/// predictions).
+#[derive(Debug, Default)]
+struct OverlapRows {
+    /// `ov[p * n_gt + g]`, valid where `done[p]`.
+    ov: Vec<f64>,
+    done: Vec<bool>,
+}
+
+impl OverlapRows {
+    fn fill(&mut self, p: usize, pred: &[Box4], gt: &[Box4]) {
+        if !self.done[p] {
+            let n_gt = gt.len();
+            for (v, g) in self.ov[p * n_gt..(p + 1) * n_gt].iter_mut().zip(gt) {
+                *v = iou_d3g(&pred[p], g);
+            }
+            self.done[p] = true;
+        }
+    }
+}
+
+/// Whether a box is under 4 px in width or height, where IoU′ can be NaN or infinite.
+fn has_tiny_box(boxes: &[Box4]) -> bool {
+    boxes.iter().any(|b| b[2] - b[0] < 4.0 || b[3] - b[1] < 4.0)
+}
+
+/// GT union boxes for phrase matching.
+struct PhraseIndex {
+    /// The union box of each GT triplet, as the protocol builds it.
+    gt_union: Vec<Box4>,
+    /// `d3g`: every GT triplet is visited (see [`RelationshipIndex`]).
+    exhaustive: bool,
+    /// `clean`: per label group of [`LabelGroups`], a tree of its union boxes when the
+    /// group is large enough to pay for it.
+    trees: Vec<Option<UnionTree>>,
+}
+
+impl PhraseIndex {
+    fn new(m: &RelationMatcher<'_>) -> Self {
+        let boxes = m.gt.boxes;
+        match m.protocol {
+            Protocol::D3g => Self {
+                gt_union: m
+                    .gts
+                    .iter()
+                    .map(|g| union_d3g(&boxes[g.subject], &boxes[g.object]))
+                    .collect(),
+                exhaustive: has_tiny_box(m.pred.boxes) || has_tiny_box(boxes),
+                trees: Vec::new(),
+            },
+            Protocol::Clean => {
+                let gt_union: Vec<Box4> = m
+                    .gts
+                    .iter()
+                    .map(|g| union_box(&boxes[g.subject], &boxes[g.object]))
+                    .collect();
+                let trees = (0..m.groups.len())
+                    .map(|k| {
+                        let group = m.groups.group(k);
+                        if group.len() > UnionTree::MIN_ITEMS {
+                            UnionTree::new(
+                                group.iter().map(|&j| (gt_union[j as usize], j)).collect(),
+                            )
+                        } else {
+                            None
+                        }
+                    })
+                    .collect();
+                Self {
+                    gt_union,
+                    exhaustive: false,
+                    trees,
+                }
+            }
+        }
+    }
+}
+
+/// GT triplet indices grouped by (subject label, object label); ascending within a group.
+#[derive(Debug, Default)]
+struct LabelGroups {
+    keys: Vec<(u32, u32)>,
+    /// Group k is `members[starts[k]..starts[k + 1]]`.
+    starts: Vec<usize>,
+    members: Vec<u32>,
+}
+
+impl LabelGroups {
+    fn new(labels: impl Iterator<Item = (u32, u32)>) -> Self {
+        let mut all: Vec<((u32, u32), u32)> =
+            labels.enumerate().map(|(j, l)| (l, j as u32)).collect();
+        all.sort_unstable();
+        let mut out = Self::default();
+        for (i, &(key, j)) in all.iter().enumerate() {
+            if i == 0 || all[i - 1].0 != key {
+                out.keys.push(key);
+                out.starts.push(i);
+            }
+            out.members.push(j);
+        }
+        out.starts.push(all.len());
+        out
+    }
+
+    fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    fn group(&self, k: usize) -> &[u32] {
+        &self.members[self.starts[k]..self.starts[k + 1]]
+    }
+
+    /// The group of a label pair and its position, if any GT triplet has these labels.
+    fn get(&self, subject: u32, object: u32) -> Option<(usize, &[u32])> {
+        let k = self.keys.binary_search(&(subject, object)).ok()?;
+        Some((k, self.group(k)))
+    }
+}
+
+/// The GT triplets by (subject, object): for each pair, the lowest index of a triplet
+/// with it (a repeated triplet ties with its first occurrence, which is the one a scan
+/// keeps).
+#[derive(Debug, Default)]
+struct TripletIndex {
+    /// The triplets with subject g are `objects[starts[g]..starts[g + 1]]` (ascending)
+    /// with indices `index[..]`.
+    starts: Vec<u32>,
+    objects: Vec<u32>,
+    index: Vec<u32>,
+}
+
+impl TripletIndex {
+    fn new(gts: &[Triplet], n_gt: usize) -> Self {
+        let mut all: Vec<(u32, u32, u32)> = gts
+            .iter()
+            .enumerate()
+            .map(|(j, g)| (g.subject as u32, g.object as u32, j as u32))
+            .collect();
+        all.sort_unstable();
+        all.dedup_by(|b, a| (a.0, a.1) == (b.0, b.1));
+        let n = n_gt.max(all.last().map_or(0, |t| t.0 as usize + 1));
+        let mut starts = vec![0u32; n + 1];
+        for t in &all {
+            starts[t.0 as usize + 1] += 1;
+        }
+        for g in 0..n {
+            starts[g + 1] += starts[g];
+        }
+        Self {
+            starts,
+            objects: all.iter().map(|t| t.1).collect(),
+            index: all.iter().map(|t| t.2).collect(),
+        }
+    }
+
+    fn find(&self, subject: u32, object: u32) -> Option<usize> {
+        let (a, b) = (
+            self.starts[subject as usize] as usize,
+            self.starts[subject as usize + 1] as usize,
+        );
+        let k = self.objects[a..b].binary_search(&object).ok()?;
+        Some(self.index[a + k] as usize)
+    }
+}
+
+/// A k-d tree over boxes (as points `[x1, y1, x2, y2]`) for the box of highest standard
+/// IoU with a query box.
+#[derive(Debug)]
+struct UnionTree {
+    boxes: Vec<Box4>,
+    ids: Vec<u32>,
+    nodes: Vec<TreeNode>,
+}
+
+/// The boxes `start..end` of a [`UnionTree`], with the bounds of each coordinate over
+/// them; `left == NO_CHILD` for a leaf.
+#[derive(Clone, Copy, Debug)]
+struct TreeNode {
+    lo: Box4,
+    hi: Box4,
+    start: u32,
+    end: u32,
+    left: u32,
+    right: u32,
+}
+
+const NO_CHILD: u32 = u32::MAX;
+
+impl UnionTree {
+    /// Groups of at most this many boxes are scanned instead.
+    const MIN_ITEMS: usize = 32;
+    /// Boxes per leaf, at most.
+    const LEAF: usize = 16;
+
+    /// Whether the coordinates of `b` (a query or an item) lie in the range where
+    /// [`iou_bound`] holds: magnitudes at most 1e100 and, for a query, an area of at least
+    /// 1e−100.
+    fn searchable(b: &Box4, query: bool) -> bool {
+        b.iter().all(|v| v.abs() <= 1e100) && (!query || (b[2] - b[0]) * (b[3] - b[1]) >= 1e-100)
+    }
+
+    /// The tree of `items` (box, id), or `None` when a box lies outside the range of
+    /// [`UnionTree::searchable`].
+    fn new(mut items: Vec<(Box4, u32)>) -> Option<Self> {
+        if !items.iter().all(|(b, _)| Self::searchable(b, false)) {
+            return None;
+        }
+        let mut nodes = Vec::with_capacity(2 * items.len() / Self::LEAF + 1);
+        Self::build(&mut items, 0, &mut nodes);
+        Some(Self {
+            boxes: items.iter().map(|i| i.0).collect(),
+            ids: items.iter().map(|i| i.1).collect(),
+            nodes,
         })
-        .collect()
+    }
+
+    fn build(items: &mut [(Box4, u32)], offset: usize, nodes: &mut Vec<TreeNode>) -> u32 {
+        let mut lo = [f64::INFINITY; 4];
+        let mut hi = [f64::NEG_INFINITY; 4];
+        for (b, _) in items.iter() {
+            for k in 0..4 {
+                lo[k] = lo[k].min(b[k]);
+                hi[k] = hi[k].max(b[k]);
+            }
+        }
+        let id = nodes.len() as u32;
+        nodes.push(TreeNode {
+            lo,
+            hi,
+            start: offset as u32,
+            end: (offset + items.len()) as u32,
+            left: NO_CHILD,
+            right: NO_CHILD,
+        });
+        if items.len() > Self::LEAF {
+            let dim = (0..4)
+                .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+                .unwrap_or(0);
+            let mid = items.len() / 2;
+            items.select_nth_unstable_by(mid, |a, b| a.0[dim].total_cmp(&b.0[dim]));
+            let (l, r) = items.split_at_mut(mid);
+            let left = Self::build(l, offset, nodes);
+            let right = Self::build(r, offset + mid, nodes);
+            nodes[id as usize].left = left;
+            nodes[id as usize].right = right;
+        }
+        id
+    }
+
+    /// The box of highest `iou(q, box)` above 0.5, the lowest id among equal IoUs, as
+    /// `(id, iou)`; `None` when no IoU is above 0.5. Best first: the subtree of the highest
+    /// bound is searched next, and the search ends when no bound left reaches the best IoU
+    /// found. `queue` is scratch space.
+    fn best(&self, q: &Box4, queue: &mut BinaryHeap<Bound>) -> Option<(u32, f64)> {
+        // Whether no box under a bound can be the answer.
+        let beaten = |bound: f64, best: Option<(u32, f64)>| match best {
+            None => bound <= 0.5,
+            Some((_, v)) => bound < v,
+        };
+        let mut best: Option<(u32, f64)> = None;
+        queue.clear();
+        queue.push(Bound::new(iou_bound(q, &self.nodes[0]), 0));
+        while let Some(Bound(bound, id)) = queue.pop() {
+            if beaten(bound, best) {
+                break;
+            }
+            let node = &self.nodes[id as usize];
+            if node.left == NO_CHILD {
+                for i in node.start as usize..node.end as usize {
+                    let v = iou(q, &self.boxes[i]);
+                    let j = self.ids[i];
+                    if v > 0.5 && best.is_none_or(|(bj, bv)| v > bv || (v == bv && j < bj)) {
+                        best = Some((j, v));
+                    }
+                }
+            } else {
+                for child in [node.left, node.right] {
+                    let bound = Bound::new(iou_bound(q, &self.nodes[child as usize]), child);
+                    if !beaten(bound.0, best) {
+                        queue.push(bound);
+                    }
+                }
+            }
+        }
+        best
+    }
+}
+
+/// A subtree of a [`UnionTree`] waiting to be searched, ordered by its IoU bound (a NaN
+/// bound, which bounds nothing, counts as +∞).
+#[derive(Clone, Copy, Debug)]
+struct Bound(f64, u32);
+
+impl Bound {
+    fn new(bound: f64, node: u32) -> Self {
+        Self(if bound.is_nan() { f64::INFINITY } else { bound }, node)
+    }
+}
+
+impl PartialEq for Bound {
+    fn eq(&self, other: &Self) -> bool {
+        self.cmp(other) == std::cmp::Ordering::Equal
+    }
+}
+
+impl Eq for Bound {}
+
+impl PartialOrd for Bound {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Bound {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&other.0).then(other.1.cmp(&self.1))
+    }
+}
+
+/// An upper bound of `iou(a, b)` over the boxes b whose coordinates lie within the bounds
+/// of `node`.
+///
+/// Moving one coordinate of b towards the same coordinate of a never lowers their IoU (a
+/// left edge outside a only adds area, one inside adds more intersection than union), so
+/// over a product of coordinate ranges the IoU is highest at c, the coordinates of a
+/// clamped to the ranges; c is a valid box, since the ranges come from valid boxes. The
+/// computed IoU is within 30 units of 2⁻⁵³ of the exact one, relatively, for the boxes
+/// [`UnionTree::searchable`] admits, whenever the exact IoU exceeds 0.49 (no intermediate
+/// result then underflows), so `iou(a, c)` plus a relative 1e−9 bounds the computed IoU
+/// of every box of the node that could match.
+fn iou_bound(a: &Box4, node: &TreeNode) -> f64 {
+    let c: Box4 = std::array::from_fn(|k| a[k].max(node.lo[k]).min(node.hi[k]));
+    iou(a, &c) * (1.0 + 1e-9)
 }
 
 /// Number of GT triplets hit by the candidates at positions `< k` (spec §3.7): labels
@@ -337,9 +1051,10 @@ pub fn relation_ap(
     if npos == 0 {
         return None;
     }
+    let tp = tp.into_iter();
     let (mut ctp, mut cfp) = (0.0f64, 0.0f64);
-    let mut rec = Vec::new();
-    let mut prec = Vec::new();
+    let mut rec = Vec::with_capacity(tp.size_hint().0);
+    let mut prec = Vec::with_capacity(tp.size_hint().0);
     for t in tp {
         if t {
             ctp += 1.0;
@@ -399,6 +1114,50 @@ mod tests {
         // tiny scores are dropped by d3g only
         let c = rank_candidates(&triplets, &[0.001; 6], Protocol::D3g, None, false);
         assert!(c.is_empty());
+    }
+
+    #[test]
+    fn d3g_ranking_without_the_triplet_list_equals_the_full_ranking() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        for case in 0..3000 {
+            let n = next(30) as usize;
+            // Few distinct scores and probabilities: many ties, zeros and -0.0.
+            let levels = 1 + next(12);
+            let scores: Vec<f64> = (0..n)
+                .map(|_| match next(levels + 2) {
+                    0 => -0.0,
+                    v => (v - 1) as f64 / levels as f64,
+                })
+                .collect();
+            let density = next(10);
+            let graph: Vec<Vec<f64>> = (0..n)
+                .map(|_| {
+                    (0..n)
+                        .map(|_| if next(10) < density { 0.75 } else { 0.5 })
+                        .collect()
+                })
+                .collect();
+            let top_k = match case % 5 {
+                0 => None,
+                1 => Some(1 + next(3) as usize),
+                _ => Some(1 + next(120) as usize),
+            };
+            let want = rank_candidates(
+                &pred_triplets(&graph, 0.5, Protocol::D3g),
+                &scores,
+                Protocol::D3g,
+                top_k,
+                false,
+            );
+            let got = rank_candidates_d3g(&graph, 0.5, &scores, top_k);
+            assert_eq!(got, want, "case {case}: scores {scores:?}, top_k {top_k:?}");
+        }
     }
 
     #[test]

@@ -19,6 +19,8 @@
 //! (j lies on i).
 
 use crate::boxes::{iou, Box4};
+use crate::config::Protocol;
+use crate::relation::Triplet;
 
 /// A prediction matches a GT object only when their IoU is **above** this (strict).
 pub const MATCH_IOU: f64 = 0.5;
@@ -57,16 +59,74 @@ pub(crate) fn greedy_match(
     mut order: Vec<usize>,
     allowed: impl Fn(usize, usize) -> bool,
 ) -> Vec<Option<usize>> {
+    sort_by_score(&mut order, pred_scores);
+    let ious = iou_matrix(pred_boxes, gt_boxes);
+    greedy_match_ious(&ious, gt_boxes.len(), pred_boxes.len(), &order, allowed)
+}
+
+/// Sorts prediction indices by descending score, stably (tied scores keep their order).
+pub(crate) fn sort_by_score(order: &mut [usize], pred_scores: &[f64]) {
     order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
-    let mut taken = vec![false; gt_boxes.len()];
-    let mut matches = vec![None; pred_boxes.len()];
-    for p in order {
+}
+
+/// `ious[p * n_gt + g] = iou(pred p, GT g)`, the standard [`iou`] of every pair.
+pub(crate) fn iou_matrix(pred_boxes: &[Box4], gt_boxes: &[Box4]) -> Vec<f64> {
+    let mut out = Vec::with_capacity(pred_boxes.len() * gt_boxes.len());
+    for p in pred_boxes {
+        out.extend(gt_boxes.iter().map(|g| iou(p, g)));
+    }
+    out
+}
+
+/// [`iou_matrix`] on the rows of the predictions with `full_row(p)`, and elsewhere only
+/// where the labels agree (0 in the other entries, which nobody reads).
+pub(crate) fn iou_matrix_where(
+    pred_boxes: &[Box4],
+    gt_boxes: &[Box4],
+    pred_labels: &[u32],
+    gt_labels: &[u32],
+    full_row: impl Fn(usize) -> bool,
+) -> Vec<f64> {
+    let n_gt = gt_boxes.len();
+    let mut out = vec![0.0; pred_boxes.len() * n_gt];
+    for (p, (pb, row)) in pred_boxes
+        .iter()
+        .zip(out.chunks_exact_mut(n_gt.max(1)))
+        .enumerate()
+    {
+        if full_row(p) {
+            for (v, gb) in row.iter_mut().zip(gt_boxes) {
+                *v = iou(pb, gb);
+            }
+        } else {
+            for ((v, gb), &label) in row.iter_mut().zip(gt_boxes).zip(gt_labels) {
+                if label == pred_labels[p] {
+                    *v = iou(pb, gb);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// [`greedy_match`] on the IoUs of [`iou_matrix`], with `order` already sorted by
+/// [`sort_by_score`]; predictions outside `order` stay unmatched.
+pub(crate) fn greedy_match_ious(
+    ious: &[f64],
+    n_gt: usize,
+    n_pred: usize,
+    order: &[usize],
+    allowed: impl Fn(usize, usize) -> bool,
+) -> Vec<Option<usize>> {
+    let mut taken = vec![false; n_gt];
+    let mut matches = vec![None; n_pred];
+    for &p in order {
+        let row = &ious[p * n_gt..(p + 1) * n_gt];
         let mut best: Option<(usize, f64)> = None;
-        for (g, gbox) in gt_boxes.iter().enumerate() {
+        for (g, &v) in row.iter().enumerate() {
             if taken[g] || !allowed(g, p) {
                 continue;
             }
-            let v = iou(&pred_boxes[p], gbox);
             if v > MATCH_IOU && best.is_none_or(|(_, b)| v > b) {
                 best = Some((g, v));
             }
@@ -110,38 +170,55 @@ pub fn image_pairs(
     gt_graph: &[Vec<u8>],
     pred_graph: &[Vec<f64>],
 ) -> ImagePairs {
+    let mut pairs = Vec::new();
+    let (matched, one_way, one_way_correct) =
+        append_image_pairs(matches, gt_graph, pred_graph, &mut pairs);
+    ImagePairs {
+        matched,
+        pairs,
+        one_way,
+        one_way_correct,
+    }
+}
+
+/// [`image_pairs`], appending the samples to `pairs`; returns the other fields of
+/// [`ImagePairs`] as `(matched, one_way, one_way_correct)`.
+pub(crate) fn append_image_pairs(
+    matches: &[Option<usize>],
+    gt_graph: &[Vec<u8>],
+    pred_graph: &[Vec<f64>],
+    pairs: &mut Vec<EdgePair>,
+) -> (u64, u64, u64) {
     let matched: Vec<(usize, usize)> = matches
         .iter()
         .enumerate()
         .filter_map(|(p, g)| g.map(|g| (p, g)))
         .collect();
-    let mut out = ImagePairs {
-        matched: matched.len() as u64,
-        pairs: Vec::with_capacity(matched.len() * matched.len().saturating_sub(1)),
-        ..ImagePairs::default()
-    };
+    pairs.reserve(matched.len() * matched.len().saturating_sub(1));
+    let (mut one_way, mut one_way_correct) = (0u64, 0u64);
     for (i, &(a, ga)) in matched.iter().enumerate() {
+        let (gt_a, pred_a) = (&gt_graph[ga], &pred_graph[a]);
         for &(b, gb) in &matched[i + 1..] {
-            let ab = gt_graph[ga][gb] == 1;
+            let ab = gt_a[gb] == 1;
             let ba = gt_graph[gb][ga] == 1;
-            let (pab, pba) = (pred_graph[a][b], pred_graph[b][a]);
-            out.pairs.push(EdgePair {
+            let (pab, pba) = (pred_a[b], pred_graph[b][a]);
+            pairs.push(EdgePair {
                 score: pab,
                 edge: ab,
             });
-            out.pairs.push(EdgePair {
+            pairs.push(EdgePair {
                 score: pba,
                 edge: ba,
             });
             if ab != ba {
-                out.one_way += 1;
+                one_way += 1;
                 if (ab && pab > pba) || (ba && pba > pab) {
-                    out.one_way_correct += 1;
+                    one_way_correct += 1;
                 }
             }
         }
     }
-    out
+    (matched.len() as u64, one_way, one_way_correct)
 }
 
 /// The predicted graph a perfect relation head would output on these detections:
@@ -160,6 +237,60 @@ pub fn oracle_graph(matches: &[Option<usize>], gt_graph: &[Vec<u8>]) -> Vec<Vec<
                 .collect()
         })
         .collect()
+}
+
+/// The predicted triplets of [`oracle_graph`], as
+/// [`pred_triplets`](crate::relation::pred_triplets)`(&oracle_graph(matches, gt_graph),
+/// edge_thresh, protocol)` gives them, without building the n_pred × n_pred graph: with
+/// `edge_thresh` in [0, 1) (as [`EvalConfig`](crate::EvalConfig) requires), an oracle
+/// edge exists exactly where the graph holds 1.0, which needs two matched predictions,
+/// and a pair holding 1.0 both ways keeps "lower slot on higher slot" under both
+/// protocols (both directions are equally probable).
+pub fn oracle_triplets(
+    matches: &[Option<usize>],
+    gt_graph: &[Vec<u8>],
+    edge_thresh: f64,
+    protocol: Protocol,
+) -> Vec<(Triplet, f64)> {
+    if !(0.0..1.0).contains(&edge_thresh) {
+        return crate::relation::pred_triplets(
+            &oracle_graph(matches, gt_graph),
+            edge_thresh,
+            protocol,
+        );
+    }
+    let matched: Vec<(usize, usize)> = matches
+        .iter()
+        .enumerate()
+        .filter_map(|(p, g)| g.map(|g| (p, g)))
+        .collect();
+    let mut out = Vec::new();
+    for (i, &(x, gx)) in matched.iter().enumerate() {
+        for &(y, gy) in &matched[i + 1..] {
+            if gx == gy {
+                continue;
+            }
+            // graph[y][x] = 1: x lies on y; graph[x][y] = 1: y lies on x.
+            if gt_graph[gy][gx] == 1 {
+                out.push((
+                    Triplet {
+                        subject: x,
+                        object: y,
+                    },
+                    1.0,
+                ));
+            } else if gt_graph[gx][gy] == 1 {
+                out.push((
+                    Triplet {
+                        subject: y,
+                        object: x,
+                    },
+                    1.0,
+                ));
+            }
+        }
+    }
+    out
 }
 
 /// The pooled relation samples of a group, summarised.
@@ -194,10 +325,17 @@ pub struct EdgeSummary {
 /// * A predicted edge is `score > edge_thresh` (strict, as everywhere in the crate). TP: a
 ///   positive predicted, FP: a negative predicted, FN: a positive not predicted.
 pub fn edge_summary(pairs: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
-    let positives = pairs.iter().filter(|p| p.edge).count() as u64;
-    let negatives = pairs.len() as u64 - positives;
     let mut sorted: Vec<EdgePair> = pairs.to_vec();
     sorted.sort_by(|a, b| b.score.total_cmp(&a.score));
+    edge_summary_sorted(&sorted, edge_thresh)
+}
+
+/// [`edge_summary`] of samples already sorted by descending score (`f64::total_cmp`;
+/// the order within equal scores does not matter).
+pub(crate) fn edge_summary_sorted(sorted: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
+    let pairs = sorted;
+    let positives = pairs.iter().filter(|p| p.edge).count() as u64;
+    let negatives = pairs.len() as u64 - positives;
     // Blocks of equal score, from the highest: AP reads precision after each block; AUC
     // counts, for each negative of a block, the positives above it (1) and beside it (½).
     let (mut cum_pos, mut cum_all) = (0u64, 0u64);
@@ -279,6 +417,44 @@ mod tests {
             (s.ap, s.auc, s.precision, s.recall, s.f1),
             (None, None, None, None, None)
         );
+    }
+
+    #[test]
+    fn oracle_triplets_are_those_of_the_oracle_graph() {
+        let mut state = 0x5eed_5eed_5eed_5eedu64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        for case in 0..500 {
+            let (n_gt, n_pred) = (next(12) as usize + 1, next(15) as usize);
+            let gt: Vec<Vec<u8>> = (0..n_gt)
+                .map(|_| (0..n_gt).map(|_| u8::from(next(3) == 0)).collect())
+                .collect();
+            // One-to-one, as match_detections gives it.
+            let mut free: Vec<usize> = (0..n_gt).collect();
+            let matches: Vec<Option<usize>> = (0..n_pred)
+                .map(|_| {
+                    (next(4) != 0 && !free.is_empty())
+                        .then(|| free.swap_remove(next(free.len() as u64) as usize))
+                })
+                .collect();
+            for protocol in [Protocol::D3g, Protocol::Clean] {
+                for thresh in [0.0, 0.5, 0.999, 1.0, -0.5] {
+                    assert_eq!(
+                        oracle_triplets(&matches, &gt, thresh, protocol),
+                        crate::relation::pred_triplets(
+                            &oracle_graph(&matches, &gt),
+                            thresh,
+                            protocol
+                        ),
+                        "case {case}, {protocol}, {thresh}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

@@ -91,61 +91,98 @@ pub fn image_counts(
     edge_thresh: f64,
     protocol: Protocol,
 ) -> Option<VmrnCounts> {
+    image_counts_matched(img, score_thresh, edge_thresh, protocol, None)
+}
+
+/// [`image_counts`], optionally with the matching already made: `matched[p]` must be the
+/// GT object that [`image_counts`]' matching gives each prediction p with score
+/// `> score_thresh` (other entries are not read).
+pub(crate) fn image_counts_matched(
+    img: &VmrnImage<'_>,
+    score_thresh: f64,
+    edge_thresh: f64,
+    protocol: Protocol,
+    matched: Option<&[Option<usize>]>,
+) -> Option<VmrnCounts> {
     let n_gt = img.gt_boxes.len();
     if n_gt < 2 {
         return None;
     }
-    let ngt_rel = (n_gt * (n_gt - 1) / 2) as u64;
     let kept: Vec<usize> = (0..img.pred_boxes.len())
         .filter(|&i| img.pred_scores[i] > score_thresh)
         .collect();
-    let k = kept.len() as u64;
     if kept.len() < 2 {
         return Some(VmrnCounts {
             tp: 0,
             fp: 0,
-            ngt_rel,
+            ngt_rel: (n_gt * (n_gt - 1) / 2) as u64,
             all_correct: false,
         });
     }
-    let mut order = kept.clone();
-    if protocol == Protocol::Clean {
-        order.sort_by(|a, b| img.pred_scores[*b].total_cmp(&img.pred_scores[*a]));
+    if let Some(matched) = matched {
+        return Some(pair_counts(img, &kept, matched, edge_thresh, protocol));
     }
-    let gt_f32: Vec<[f32; 4]> = img.gt_boxes.iter().map(to_f32).collect();
-    let mut gt_taken = vec![false; n_gt];
     let mut matched = vec![None; img.pred_boxes.len()];
-    for &p in &order {
-        let mut cand: Vec<(usize, f64)> = (0..n_gt)
-            .map(|g| {
-                let v = if img.pred_labels[p] != img.gt_labels[g] {
-                    0.0
-                } else if protocol == Protocol::D3g {
-                    iou_torchvision(&to_f32(&img.pred_boxes[p]), &gt_f32[g]) as f64
-                } else {
-                    iou(&img.pred_boxes[p], &img.gt_boxes[g])
-                };
-                (g, v)
-            })
-            .collect();
-        // descending; NaN sorts first, as in torch.sort(descending=True)
-        cand.sort_by(|a, b| match (a.1.is_nan(), b.1.is_nan()) {
-            (true, true) => std::cmp::Ordering::Equal,
-            (true, false) => std::cmp::Ordering::Less,
-            (false, true) => std::cmp::Ordering::Greater,
-            _ => b.1.total_cmp(&a.1),
-        });
-        for (g, v) in cand {
-            if v < 0.5 {
-                break;
-            }
-            if v > 0.5 && !gt_taken[g] {
-                gt_taken[g] = true;
-                matched[p] = Some(g);
-                break;
-            }
+    match protocol {
+        Protocol::D3g => {
+            let gt_f32: Vec<[f32; 4]> = img.gt_boxes.iter().map(to_f32).collect();
+            greedy(img, &kept, &mut matched, |p, g| {
+                iou_torchvision(&to_f32(&img.pred_boxes[p]), &gt_f32[g]) as f64
+            });
+        }
+        Protocol::Clean => {
+            let mut order = kept.clone();
+            order.sort_by(|a, b| img.pred_scores[*b].total_cmp(&img.pred_scores[*a]));
+            greedy(img, &order, &mut matched, |p, g| {
+                iou(&img.pred_boxes[p], &img.gt_boxes[g])
+            });
         }
     }
+    Some(pair_counts(img, &kept, &matched, edge_thresh, protocol))
+}
+
+/// The matching of [`image_counts`]: each prediction of `order` in turn takes the free GT
+/// object of its label with the highest IoU `> 0.5` (the lowest index on ties; a NaN IoU
+/// never matches). The reference sorts the GT objects by IoU, descending (stable, NaN
+/// first), and takes the first free one above 0.5, stopping at the first below: the same
+/// object.
+fn greedy(
+    img: &VmrnImage<'_>,
+    order: &[usize],
+    matched: &mut [Option<usize>],
+    iou_of: impl Fn(usize, usize) -> f64,
+) {
+    let mut gt_taken = vec![false; img.gt_boxes.len()];
+    for &p in order {
+        let mut best: Option<(usize, f64)> = None;
+        for (g, taken) in gt_taken.iter().enumerate() {
+            if *taken || img.pred_labels[p] != img.gt_labels[g] {
+                continue;
+            }
+            let v = iou_of(p, g);
+            if v > 0.5 && best.is_none_or(|(_, b)| v > b) {
+                best = Some((g, v));
+            }
+        }
+        if let Some((g, _)) = best {
+            gt_taken[g] = true;
+            matched[p] = Some(g);
+        }
+    }
+}
+
+/// The counts of an image with n_gt ≥ 2 and at least 2 kept predictions (`kept`, in slot
+/// order), given the GT object each kept prediction is matched to.
+fn pair_counts(
+    img: &VmrnImage<'_>,
+    kept: &[usize],
+    matched: &[Option<usize>],
+    edge_thresh: f64,
+    protocol: Protocol,
+) -> VmrnCounts {
+    let n_gt = img.gt_boxes.len();
+    let ngt_rel = (n_gt * (n_gt - 1) / 2) as u64;
+    let k = kept.len() as u64;
     let mut tp = 0u64;
     for (a, &b1) in kept.iter().enumerate() {
         for &b2 in &kept[a + 1..] {
@@ -158,12 +195,12 @@ pub fn image_counts(
         }
     }
     let fp = k * (k - 1) / 2 - tp;
-    Some(VmrnCounts {
+    VmrnCounts {
         tp,
         fp,
         ngt_rel,
         all_correct: fp == 0 && tp == ngt_rel,
-    })
+    }
 }
 
 /// Running sums over the images with n_gt ≥ 2.
@@ -241,6 +278,110 @@ mod tests {
         assert_eq!(pred_code(&p, 0, 1, 0.5, Protocol::Clean), 1);
         let p = vec![vec![0.0, 0.8], vec![0.7, 0.0]];
         assert_eq!(pred_code(&p, 0, 1, 0.5, Protocol::Clean), 2);
+    }
+
+    /// The reference's matching: per kept prediction, the GT objects sorted by IoU
+    /// descending (stable, NaN first), the first free one above 0.5 taken, the scan
+    /// stopped at the first below 0.5.
+    fn sorted_scan_matching(
+        img: &VmrnImage<'_>,
+        order: &[usize],
+        protocol: Protocol,
+    ) -> Vec<Option<usize>> {
+        let n_gt = img.gt_boxes.len();
+        let mut gt_taken = vec![false; n_gt];
+        let mut matched = vec![None; img.pred_boxes.len()];
+        for &p in order {
+            let mut cand: Vec<(usize, f64)> = (0..n_gt)
+                .map(|g| {
+                    let v = if img.pred_labels[p] != img.gt_labels[g] {
+                        0.0
+                    } else if protocol == Protocol::D3g {
+                        iou_torchvision(&to_f32(&img.pred_boxes[p]), &to_f32(&img.gt_boxes[g]))
+                            as f64
+                    } else {
+                        iou(&img.pred_boxes[p], &img.gt_boxes[g])
+                    };
+                    (g, v)
+                })
+                .collect();
+            cand.sort_by(|a, b| match (a.1.is_nan(), b.1.is_nan()) {
+                (true, true) => std::cmp::Ordering::Equal,
+                (true, false) => std::cmp::Ordering::Less,
+                (false, true) => std::cmp::Ordering::Greater,
+                _ => b.1.total_cmp(&a.1),
+            });
+            for (g, v) in cand {
+                if v < 0.5 {
+                    break;
+                }
+                if v > 0.5 && !gt_taken[g] {
+                    gt_taken[g] = true;
+                    matched[p] = Some(g);
+                    break;
+                }
+            }
+        }
+        matched
+    }
+
+    #[test]
+    fn matching_equals_the_sorted_scan() {
+        let mut state = 0xfeed_beef_1234_4321u64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        // Boxes on a coarse grid (equal IoUs, exactly 0.5, zero-area boxes whose
+        // torchvision IoU is NaN).
+        let mut boxes = |n: usize| -> Vec<Box4> {
+            (0..n)
+                .map(|_| {
+                    let (x, y) = (next(3) as f64 * 10.0, next(3) as f64 * 10.0);
+                    let (w, h) = (next(3) as f64 * 10.0, next(3) as f64 * 10.0);
+                    [x, y, x + w, y + h]
+                })
+                .collect()
+        };
+        for case in 0..1000 {
+            let (n_gt, n_pred) = (2 + case % 9, case % 13);
+            let (gt_boxes, pred_boxes) = (boxes(n_gt), boxes(n_pred));
+            let gt_labels: Vec<u32> = (0..n_gt).map(|g| (g % 2) as u32).collect();
+            let pred_labels: Vec<u32> = (0..n_pred).map(|p| (p % 3 % 2) as u32).collect();
+            let pred_scores: Vec<f64> = (0..n_pred).map(|p| ((p * 7) % 5) as f64 / 4.0).collect();
+            let graph = vec![vec![0; n_gt]; n_gt];
+            let pgraph = vec![vec![0.0; n_pred]; n_pred];
+            let img = VmrnImage {
+                gt_boxes: &gt_boxes,
+                gt_labels: &gt_labels,
+                gt_graph: &graph,
+                pred_boxes: &pred_boxes,
+                pred_labels: &pred_labels,
+                pred_scores: &pred_scores,
+                pred_graph: &pgraph,
+            };
+            let kept: Vec<usize> = (0..n_pred).filter(|&p| pred_scores[p] > 0.3).collect();
+            let mut by_score = kept.clone();
+            by_score.sort_by(|a, b| pred_scores[*b].total_cmp(&pred_scores[*a]));
+            for (protocol, order) in [(Protocol::D3g, &kept), (Protocol::Clean, &by_score)] {
+                let mut got = vec![None; n_pred];
+                match protocol {
+                    Protocol::D3g => greedy(&img, order, &mut got, |p, g| {
+                        iou_torchvision(&to_f32(&pred_boxes[p]), &to_f32(&gt_boxes[g])) as f64
+                    }),
+                    Protocol::Clean => greedy(&img, order, &mut got, |p, g| {
+                        iou(&pred_boxes[p], &gt_boxes[g])
+                    }),
+                }
+                assert_eq!(
+                    got,
+                    sorted_scan_matching(&img, order, protocol),
+                    "case {case}"
+                );
+            }
+        }
     }
 
     #[test]

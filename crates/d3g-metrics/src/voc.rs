@@ -35,6 +35,58 @@ pub fn match_image_class(
         .filter(|((_, l), _)| **l == label)
         .map(|((b, _), s)| (b, *s))
         .collect();
+    match_dets(&gt, &mut dets)
+}
+
+/// One label of an image for VOC: the label, its number of GT objects, and (score, TP) of
+/// its detections in rank order.
+pub(crate) type ImageClass = (u32, usize, Vec<(f64, bool)>);
+
+/// [`match_image_class`] for every label of the image (GT or detection), in ascending
+/// order.
+pub(crate) fn match_image_classes(
+    gt_boxes: &[Box4],
+    gt_labels: &[u32],
+    det_boxes: &[Box4],
+    det_labels: &[u32],
+    det_scores: &[f64],
+) -> Vec<ImageClass> {
+    let by_label = |labels: &[u32]| {
+        let mut idx: Vec<u32> = (0..labels.len() as u32).collect();
+        idx.sort_by_key(|&i| labels[i as usize]);
+        idx
+    };
+    let (gt_idx, det_idx) = (by_label(gt_labels), by_label(det_labels));
+    let (mut gi, mut di) = (0, 0);
+    let mut out = Vec::new();
+    let mut gt: Vec<&Box4> = Vec::new();
+    let mut dets: Vec<(&Box4, f64)> = Vec::new();
+    loop {
+        let next_gt = gt_idx.get(gi).map(|&g| gt_labels[g as usize]);
+        let next_det = det_idx.get(di).map(|&d| det_labels[d as usize]);
+        let Some(label) = next_gt.into_iter().chain(next_det).min() else {
+            break;
+        };
+        gt.clear();
+        while let Some(&g) = gt_idx.get(gi).filter(|&&g| gt_labels[g as usize] == label) {
+            gt.push(&gt_boxes[g as usize]);
+            gi += 1;
+        }
+        dets.clear();
+        while let Some(&d) = det_idx
+            .get(di)
+            .filter(|&&d| det_labels[d as usize] == label)
+        {
+            dets.push((&det_boxes[d as usize], det_scores[d as usize]));
+            di += 1;
+        }
+        out.push((label, gt.len(), match_dets(&gt, &mut dets)));
+    }
+    out
+}
+
+/// The matching of [`match_image_class`] on the GT boxes and detections of one label.
+fn match_dets(gt: &[&Box4], dets: &mut [(&Box4, f64)]) -> Vec<(f64, bool)> {
     dets.sort_by(|a, b| b.1.total_cmp(&a.1));
     let mut taken = vec![false; gt.len()];
     dets.iter()
@@ -61,9 +113,10 @@ pub fn match_image_class(
 /// Recall and precision after each ranked detection: `r_i = cumTP_i / npos`,
 /// `p_i = cumTP_i / max(cumTP_i + cumFP_i, ε)`.
 pub fn pr_points(tp: impl IntoIterator<Item = bool>, npos: usize) -> (Vec<f64>, Vec<f64>) {
+    let tp = tp.into_iter();
     let (mut ctp, mut cfp) = (0.0f64, 0.0f64);
-    let mut rec = Vec::new();
-    let mut prec = Vec::new();
+    let mut rec = Vec::with_capacity(tp.size_hint().0);
+    let mut prec = Vec::with_capacity(tp.size_hint().0);
     for t in tp {
         if t {
             ctp += 1.0;
@@ -79,6 +132,27 @@ pub fn pr_points(tp: impl IntoIterator<Item = bool>, npos: usize) -> (Vec<f64>, 
 /// VOC2007 11-point AP: `(1/11) Σ_{t ∈ {0, 0.1, …, 1}} max{p_i : r_i ≥ t}` (0 for an empty
 /// set). `t` is `np.arange(0, 1.1, 0.1)`, i.e. `i·0.1`.
 pub fn ap_voc07(rec: &[f64], prec: &[f64]) -> f64 {
+    let n = rec.len().min(prec.len());
+    let (rec, prec) = (&rec[..n], &prec[..n]);
+    let monotone = rec.windows(2).all(|w| w[0] <= w[1]);
+    if monotone && prec.iter().all(|p| p.to_bits() >> 63 == 0 && !p.is_nan()) {
+        // Recall non-decreasing (as `pr_points` gives it) and precisions ≥ +0: the
+        // precisions with r ≥ t are a suffix, so each maximum is a suffix maximum.
+        let mut suffix_max = vec![0.0f64; n + 1];
+        for i in (0..n).rev() {
+            suffix_max[i] = if prec[i] > suffix_max[i + 1] {
+                prec[i]
+            } else {
+                suffix_max[i + 1]
+            };
+        }
+        return (0..11)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                suffix_max[rec.partition_point(|&r| r < t)] / 11.0
+            })
+            .sum();
+    }
     (0..11)
         .map(|i| {
             let t = i as f64 * 0.1;
@@ -127,6 +201,44 @@ mod tests {
         let want = (6.0 * 1.0 + 5.0 * (2.0 / 3.0)) / 11.0;
         assert!((ap_voc07(&r, &p) - want).abs() < 1e-15);
         assert_eq!(ap_all_point(&[], &[]), 0.0);
+    }
+
+    #[test]
+    fn voc07_suffix_maxima_equal_the_eleven_scans() {
+        let reference = |rec: &[f64], prec: &[f64]| -> f64 {
+            (0..11)
+                .map(|i| {
+                    let t = i as f64 * 0.1;
+                    rec.iter()
+                        .zip(prec)
+                        .filter(|(r, _)| **r >= t)
+                        .map(|(_, p)| *p)
+                        .fold(0.0, f64::max)
+                        / 11.0
+                })
+                .sum()
+        };
+        let mut state = 0x1234_5678_9abc_def1u64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        for case in 0..2000 {
+            let tp: Vec<bool> = (0..next(50)).map(|_| next(3) == 0).collect();
+            let npos = 1 + next(if case % 2 == 0 { 5 } else { 40 }) as usize;
+            let (rec, prec) = pr_points(tp.iter().copied(), npos);
+            let (got, want) = (ap_voc07(&rec, &prec), reference(&rec, &prec));
+            assert_eq!(
+                got.to_bits(),
+                want.to_bits(),
+                "case {case}: {tp:?} / {npos}"
+            );
+        }
+        // Not from pr_points: the scans.
+        let (rec, prec) = ([0.5, 0.2, 0.9], [0.3, -0.0, f64::NAN]);
+        assert_eq!(ap_voc07(&rec, &prec), reference(&rec, &prec));
     }
 
     #[test]

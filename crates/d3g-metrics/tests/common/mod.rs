@@ -269,3 +269,94 @@ pub const FIXTURE: &str = "fixtures/metrics/synthetic_subsets.jsonl";
 pub fn fixture_records() -> Vec<ImageRecord> {
     dataset(2024, 24, 15, 20, 6)
 }
+
+/// One crowded image: `n` GT objects piled in the bin ([`scene`]: object j > i lies on an
+/// overlapping object i with probability `p_on`), about 90 % of them of class 0 and the
+/// rest of classes 1–3, and `n` prediction slots: a jittered copy of most GT objects (a
+/// few twice, a few with another label), low-score background boxes in the others. The
+/// n×n edge-probability matrix is dense: a true relation (between copies of GT objects
+/// related that way) crosses 0.5 with probability 0.9, any other ordered pair with
+/// probability `p_edge`.
+pub fn crowded_image(seed: u64, n: usize, p_on: f64, p_edge: f64) -> ImageRecord {
+    let mut rng = rng(seed);
+    let mut gt = scene(&mut rng, n, 1, p_on);
+    for l in &mut gt.labels {
+        if rng.random_bool(0.1) {
+            *l = rng.random_range(1..4);
+        }
+    }
+    let jitter = |rng: &mut ChaCha8Rng, b: [f64; 4]| {
+        let (w, h) = (b[2] - b[0], b[3] - b[1]);
+        let j = rng.random_range(0.0..0.2);
+        let dx = rng.random_range(-j..=j) * w;
+        let dy = rng.random_range(-j..=j) * h;
+        let x1 = (b[0] + dx).max(0.0);
+        let y1 = (b[1] + dy).max(0.0);
+        let x2 = (b[2] + dx + rng.random_range(-0.1..0.1) * w).max(x1 + 1.0);
+        let y2 = (b[3] + dy + rng.random_range(-0.1..0.1) * h).max(y1 + 1.0);
+        [round(x1, 2), round(y1, 2), round(x2, 2), round(y2, 2)]
+    };
+    let mut source: Vec<Option<usize>> = Vec::with_capacity(n);
+    let mut boxes = Vec::with_capacity(n);
+    let mut labels = Vec::with_capacity(n);
+    let mut scores = Vec::with_capacity(n);
+    for g in 0..n {
+        let copies = match rng.random_range(0..20) {
+            0 => 0,
+            1 => 2,
+            _ => 1,
+        };
+        for _ in 0..copies {
+            if boxes.len() < n {
+                boxes.push(jitter(&mut rng, gt.boxes[g]));
+                labels.push(if rng.random_bool(0.95) {
+                    gt.labels[g]
+                } else {
+                    rng.random_range(0..4)
+                });
+                scores.push(round(rng.random_range(0.3..1.0), 3));
+                source.push(Some(g));
+            }
+        }
+    }
+    while boxes.len() < n {
+        let (w, h) = (rng.random_range(20.0..140.0), rng.random_range(20.0..140.0));
+        let (x, y) = (
+            rng.random_range(120.0..520.0 - w),
+            rng.random_range(90.0..390.0 - h),
+        );
+        boxes.push([round(x, 2), round(y, 2), round(x + w, 2), round(y + h, 2)]);
+        labels.push(0);
+        scores.push(round(rng.random_range(0.0..0.3), 3));
+        source.push(None);
+    }
+    let graph = (0..n)
+        .map(|i| {
+            (0..n)
+                .map(|j| {
+                    let truth = match (source[i], source[j]) {
+                        (Some(a), Some(b)) if a != b => gt.graph[a][b] == 1,
+                        _ => false,
+                    };
+                    let on = rng.random_bool(if truth { 0.9 } else { p_edge });
+                    match (i == j, on) {
+                        (true, _) => 0.0,
+                        (false, true) => round(rng.random_range(0.5..1.0), 3).max(0.501),
+                        (false, false) => round(rng.random_range(0.0..0.5), 3),
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    ImageRecord {
+        image_id: format!("crowded/{seed}/{n}"),
+        subset: None,
+        gt,
+        pred: Prediction {
+            boxes,
+            labels,
+            scores,
+            graph,
+        },
+    }
+}
