@@ -213,11 +213,7 @@ impl RankedLists {
             .chain(p.voc.values())
             .map(Vec::as_slice)
             .collect();
-        let mut ranked = lists
-            .par_iter()
-            .map(|v| Ranked::new(v, &p.image_bucket, buckets))
-            .collect::<Vec<_>>()
-            .into_iter();
+        let mut ranked = par_map(&lists, |v| Ranked::new(v, &p.image_bucket, buckets)).into_iter();
         let mut next = || ranked.next().expect("one ranked list per list");
         let (rel, phr, oracle_rel, edge_pairs) = (next(), next(), next(), next());
         Self {
@@ -299,20 +295,31 @@ impl Evaluator {
     /// records are checked in order and scored in parallel; the report does not depend on
     /// how many threads run, nor on how the records are split into batches.
     pub fn add_batch(&mut self, records: &[ImageRecord]) -> Result<(), MetricsError> {
-        let mut admitted = Vec::with_capacity(records.len());
-        let mut failure = None;
-        for record in records {
-            let n = self.images as usize + 1;
-            match self.admit(record, &|| format!("record {n}")) {
-                Ok(slot) => admitted.push((record, slot)),
-                Err(e) => {
-                    failure = Some(e);
-                    break;
+        // A few records per thread at a time: each is still in cache when it is scored.
+        for chunk in records.chunks(Self::batch_len()) {
+            let mut admitted = Vec::with_capacity(chunk.len());
+            let mut failure = None;
+            for record in chunk {
+                let n = self.images as usize + 1;
+                match self.admit(record, &|| format!("record {n}")) {
+                    Ok(slot) => admitted.push((record, slot)),
+                    Err(e) => {
+                        failure = Some(e);
+                        break;
+                    }
                 }
             }
+            self.score_admitted(&admitted);
+            if let Some(e) = failure {
+                return Err(e);
+            }
         }
-        self.score_admitted(&admitted);
-        failure.map_or(Ok(()), Err)
+        Ok(())
+    }
+
+    /// How many records are checked, then scored in parallel, at a time.
+    pub(crate) fn batch_len() -> usize {
+        4 * rayon::current_num_threads().max(1)
     }
 
     /// As [`Evaluator::add`], with the location (e.g. `"preds.jsonl line 7"`) used in errors.
@@ -331,10 +338,7 @@ impl Evaluator {
     /// order.
     pub(crate) fn score_admitted(&mut self, admitted: &[(&ImageRecord, (u32, usize))]) {
         let (cfg, thr) = (&self.cfg, &self.thresholds);
-        let scored: Vec<ImageScore> = admitted
-            .par_iter()
-            .map(|(record, _)| score_image(cfg, thr, record))
-            .collect();
+        let scored = par_map(admitted, |(record, _)| score_image(cfg, thr, record));
         for ((record, (img, bucket)), s) in admitted.iter().zip(scored) {
             self.absorb(record, *img, *bucket, s);
         }
@@ -476,10 +480,8 @@ impl Evaluator {
             .map(|(i, name)| (name.as_str(), &self.buckets[i + 1], Group::Bucket(i + 1)))
             .chain([("overall", &all, Group::All)])
             .collect();
-        let mut subsets: Vec<GroupReport> = groups
-            .par_iter()
-            .map(|&(name, b, group)| ctx.report(name, b, group))
-            .collect();
+        let mut subsets: Vec<GroupReport> =
+            par_map(&groups, |&(name, b, group)| ctx.report(name, b, group));
         let overall = subsets.pop().expect("the overall group");
         // Stable: names outside the table keep their order of first appearance.
         subsets.sort_by_key(|g| table_rank(&g.name));
@@ -489,6 +491,16 @@ impl Evaluator {
             subsets,
             overall,
         })
+    }
+}
+
+/// `f` of each item, in order, computed in parallel; on a single thread, in the calling
+/// thread (rather than handed to the pool's).
+pub(crate) fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync + Send) -> Vec<R> {
+    if rayon::current_num_threads() > 1 && items.len() > 1 {
+        items.par_iter().map(f).collect()
+    } else {
+        items.iter().map(f).collect()
     }
 }
 

@@ -7,11 +7,9 @@ use std::fs::File;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 
-use rayon::prelude::*;
-
 use crate::config::EvalConfig;
 use crate::error::MetricsError;
-use crate::evaluator::Evaluator;
+use crate::evaluator::{par_map, Evaluator};
 use crate::record::ImageRecord;
 use crate::report::Report;
 
@@ -39,7 +37,7 @@ pub fn evaluate_reader(
     cfg: &EvalConfig,
 ) -> Result<Report, MetricsError> {
     let mut evaluator = Evaluator::new(cfg.clone());
-    let batch = 4 * rayon::current_num_threads().max(1);
+    let batch = Evaluator::batch_len();
     let location = |line_no: usize| format!("{} line {line_no}", path.display());
     let mut line_no = 0usize;
     let mut at_end = false;
@@ -72,15 +70,12 @@ pub fn evaluate_reader(
                 lines.push((line_no, buf));
             }
         }
-        let parsed: Vec<Result<ImageRecord, MetricsError>> = lines
-            .par_iter()
-            .map(|(n, buf)| {
-                serde_json::from_slice(buf).map_err(|e| MetricsError::Json {
-                    location: location(*n),
-                    message: json_message(&e),
-                })
+        let parsed: Vec<Result<ImageRecord, MetricsError>> = par_map(&lines, |(n, buf)| {
+            serde_json::from_slice(buf).map_err(|e| MetricsError::Json {
+                location: location(*n),
+                message: json_message(&e),
             })
-            .collect();
+        });
         // In file order: the records up to the first that fails to parse, checked one by
         // one; the first error of the batch is the first line that fails either way.
         let mut records = Vec::with_capacity(parsed.len());
