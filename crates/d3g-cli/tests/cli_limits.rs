@@ -2,6 +2,10 @@
 //! bounded, a checkpoint holding NaN and a model card with absurd sizes are refused by name,
 //! and `plan` recomputes a prediction's edges from `edge_probs`, warns when the stored
 //! lists disagree, and refuses out-of-range numbers and thresholds.
+//!
+//! Sizes that would be allocated (a card's parameters, a depth array, a batch, a thread
+//! pool) are refused by their limit before anything is set aside: these runs get a few GiB
+//! of address space at most, so a check that came after the allocation would abort them.
 
 mod common;
 
@@ -18,6 +22,12 @@ use d3g_plan::{assemble, PredictedObject, PredictionFile};
 fn run(args: &[&str]) -> Output {
     let cache = tempfile::tempdir().unwrap();
     common::d3g(cache.path(), args)
+}
+
+/// [`run`] within 4 GiB of address space.
+fn run_capped(args: &[&str]) -> Output {
+    let cache = tempfile::tempdir().unwrap();
+    common::d3g_capped(cache.path(), 4, args)
 }
 
 fn stderr(out: &Output) -> String {
@@ -241,4 +251,198 @@ fn plan_edge_thresh_must_be_a_probability_above_zero() {
         let out = run(&["plan", "--prediction", path.to_str().unwrap(), &arg]);
         assert!(!out.status.success(), "{value} accepted");
     }
+}
+
+/// A freshly initialised model of `cfg` (weights + card) under `dir`.
+fn model_of(dir: &Path, name: &str, cfg: &D3gConfig) -> PathBuf {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    D3g::new(cfg, vb).unwrap();
+    let weights = dir.join(format!("{name}.safetensors"));
+    d3g_model::weights::save(&vm, &weights).unwrap();
+    let card = serde_json::json!({ "model": cfg, "step": 0, "note": "test" });
+    std::fs::write(dir.join(format!("{name}.json")), card.to_string()).unwrap();
+    weights
+}
+
+fn predict_args<'a>(ckpt: &'a Path, out: &'a Path, rest: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "predict",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--out-dir",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(rest);
+    args
+}
+
+#[test]
+fn a_card_of_billions_of_parameters_is_refused_before_allocating() {
+    let dir = tempfile::tempdir().unwrap();
+    // Every field within its own bound; four 4096-channel stages are 2.5 G parameters.
+    let mut cfg = D3gConfig::cpu_small();
+    cfg.detr.backbone.kind = d3g_model::backbone::BackboneKind::Small {
+        channels: vec![4096; 4],
+    };
+    let ckpt = tiny_model(dir.path(), "huge", &cfg);
+    let img = image(dir.path(), "img.png", 40, 30);
+    let out_dir = dir.path().join("out");
+    let start = std::time::Instant::now();
+    let out = run_capped(&predict_args(&ckpt, &out_dir, &[img.to_str().unwrap()]));
+    assert_fails_naming(
+        &out,
+        &["huge.json", "parameters", "MAX_PARAMETERS", "268435456"],
+    );
+    assert!(start.elapsed().as_secs() < 30);
+    assert!(!out_dir.exists());
+}
+
+#[test]
+fn weights_too_small_for_their_card_are_refused_before_building() {
+    let dir = tempfile::tempdir().unwrap();
+    // A card of the CPU model beside the tiny model's weights.
+    let ckpt = tiny_model(dir.path(), "mixed", &D3gConfig::cpu_small());
+    let img = image(dir.path(), "img.png", 40, 30);
+    let out = run_capped(&predict_args(
+        &ckpt,
+        &dir.path().join("out"),
+        &[img.to_str().unwrap()],
+    ));
+    assert_fails_naming(
+        &out,
+        &["mixed.safetensors", "mixed.json", "are not of one model"],
+    );
+}
+
+#[test]
+fn a_depth_npz_of_billions_of_zeros_is_refused_from_its_header() {
+    use d3g_testkit::forge::{npz, Body, Entry};
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = model_of(
+        dir.path(),
+        "rgbd",
+        &D3gConfig::tiny().with_input_channels(4),
+    );
+    let img = image(dir.path(), "img.png", 40, 30);
+    // 25,000 × 25,000 f32 zeros: 2.5 GB inflated, 3.6 MB on disk.
+    let depth = dir.path().join("huge.npz");
+    let zeros = Body::Zeros(4 * 25_000 * 25_000);
+    std::fs::write(
+        &depth,
+        npz(&[Entry::new("depth", "<f4", &[25_000, 25_000], zeros)]),
+    )
+    .unwrap();
+    assert!(std::fs::metadata(&depth).unwrap().len() < 4_000_000);
+    let out = run_capped(&predict_args(
+        &ckpt,
+        &dir.path().join("out"),
+        &["--depth", depth.to_str().unwrap(), img.to_str().unwrap()],
+    ));
+    assert_fails_naming(
+        &out,
+        &["huge.npz", "[25000, 25000]", "MAX_ARRAY_VALUES", "67108864"],
+    );
+}
+
+#[test]
+fn an_all_nan_depth_map_is_used_with_a_warning_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = model_of(
+        dir.path(),
+        "rgbd",
+        &D3gConfig::tiny().with_input_channels(4),
+    );
+    let img = image(dir.path(), "img.png", 40, 30);
+    let depth = dir.path().join("all_nan.npy");
+    ndarray_npy::write_npy(
+        &depth,
+        &ndarray::Array2::<f32>::from_elem((30, 40), f32::NAN),
+    )
+    .unwrap();
+    let out = common::ok(run(&predict_args(
+        &ckpt,
+        &dir.path().join("out"),
+        &["--depth", depth.to_str().unwrap(), img.to_str().unwrap()],
+    )));
+    let err = stderr(&out);
+    assert!(
+        err.contains("WARN") && err.contains("all_nan.npy") && err.contains("no valid pixel"),
+        "{err}"
+    );
+}
+
+/// `d3g train` of the tiny preset for one step with `extra` flags, in 4 GiB.
+fn train_capped(dir: &Path, extra: &[&str]) -> Output {
+    let run_dir = dir.join("run");
+    let mut args = vec![
+        "train",
+        "--preset",
+        "tiny",
+        "--steps",
+        "1",
+        "--phase1-steps",
+        "1",
+        "--out",
+        run_dir.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    common::d3g_capped(&dir.join("cache"), 4, &args)
+}
+
+#[test]
+fn a_billion_image_batch_is_refused_not_reserved() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = train_capped(dir.path(), &["--batch-size", "1000000000"]);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--batch-size") && err.contains("MAX_BATCH_SIZE") && err.contains("1024"),
+        "{err}"
+    );
+    // The same from a configuration file.
+    let toml = dir.path().join("big.toml");
+    std::fs::write(&toml, "batch_size = 1000000000\n").unwrap();
+    let out = train_capped(dir.path(), &["--config", toml.to_str().unwrap()]);
+    assert_fails_naming(&out, &["batch_size", "MAX_BATCH_SIZE", "1024"]);
+    assert!(!dir.path().join("run").exists());
+}
+
+#[test]
+fn three_thousand_threads_are_refused_not_spawned() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = train_capped(dir.path(), &["--threads", "3000"]);
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--threads") && err.contains("MAX_THREADS") && err.contains("512"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    let toml = dir.path().join("threads.toml");
+    std::fs::write(&toml, "threads = 3000\n").unwrap();
+    let out = train_capped(dir.path(), &["--config", toml.to_str().unwrap()]);
+    assert_fails_naming(&out, &["threads", "MAX_THREADS"]);
+    let out = train_capped(dir.path(), &["--workers", "100000"]);
+    assert!(stderr(&out).contains("MAX_WORKERS"), "{}", stderr(&out));
+    assert!(!dir.path().join("run").exists());
+    assert!(!dir.path().join("cache").exists());
+}
+
+#[test]
+fn a_misspelt_config_key_is_refused_naming_table_and_suggestion() {
+    let dir = tempfile::tempdir().unwrap();
+    let toml = dir.path().join("typo.toml");
+    std::fs::write(&toml, "[model.detr]\nnum_querys = 5\n").unwrap();
+    let out = train_capped(dir.path(), &["--config", toml.to_str().unwrap()]);
+    assert_fails_naming(
+        &out,
+        &[
+            "typo.toml",
+            "unknown key `num_querys`",
+            "[model.detr]",
+            "did you mean `num_queries`?",
+        ],
+    );
+    assert!(!dir.path().join("run").exists());
 }

@@ -333,6 +333,18 @@ fn relative(root: &Path, path: &Path) -> PathBuf {
     path.strip_prefix(root).unwrap_or(path).to_path_buf()
 }
 
+/// A `.npy` shape as `A×B` (`A×B×C`, ...; `scalar` for none).
+fn shape_text(shape: &[usize]) -> String {
+    match shape {
+        [] => "a scalar".into(),
+        _ => shape
+            .iter()
+            .map(|d| d.to_string())
+            .collect::<Vec<_>>()
+            .join("×"),
+    }
+}
+
 /// Reads one viewpoint into a record (split is filled in later).
 fn read_view(
     root: &Path,
@@ -362,7 +374,9 @@ fn read_view(
     {
         return Ok(((*old).clone(), true));
     }
-    // By content: the file name says PNG, the bytes decide.
+    // By content: the file name says PNG, the bytes decide. The header's size is checked
+    // against the limits before anything is decoded.
+    let (width, height) = preprocess::dimensions(&rgb)?;
     let (width, height) = if cfg.verify_images {
         let img = preprocess::image_reader(&rgb)?
             .decode()
@@ -372,23 +386,26 @@ fn read_view(
             })?;
         (img.width(), img.height())
     } else {
-        preprocess::dimensions(&rgb)?
+        (width, height)
     };
     let graph = order::read(&order_path)?;
     let mut npz = Npz::open(&npz_path)?;
+    // The masks' shapes, from their headers, before their values are inflated.
+    for key in ["instances_objects", "instances_semantic"] {
+        let shape = npz.shape(key)?;
+        if shape != [height as usize, width as usize] {
+            return Err(DataError::SizeMismatch {
+                path: npz_path.clone(),
+                problem: format!(
+                    "{key} is {} (H×W) but {} is {height}×{width}",
+                    shape_text(&shape),
+                    rgb.display()
+                ),
+            });
+        }
+    }
     let instances = npz.array_i64("instances_objects")?;
     let semantic = npz.array_i64("instances_semantic")?;
-    if instances.dim() != (height as usize, width as usize) {
-        return Err(DataError::SizeMismatch {
-            path: npz_path.clone(),
-            problem: format!(
-                "instances_objects is {}×{} (H×W) but {} is {height}×{width}",
-                instances.nrows(),
-                instances.ncols(),
-                rgb.display()
-            ),
-        });
-    }
     let labels = sample::extract(&instances, &semantic, &graph, &npz_path, &order_path)?;
     if let Some(cycle) = graph::find_cycle(&labels.graph) {
         return Err(DataError::Cycle {

@@ -14,8 +14,17 @@
 //!   are farther from the camera than the median, i.e. lower in the bin.
 //! - **Augmentation**: geometric only (the loader's horizontal flip mirrors the plane with
 //!   the image); the colour jitter never touches depth.
+//! - **Sizes first**: a depth array's shape is read from its header and compared with the
+//!   view (or image) it belongs to, and with [`crate::limits`], before its values are
+//!   inflated.
+//! - **A map without a single valid pixel** (all NaN, all zero) is used as it is, all
+//!   missing, with a warning (`tracing`, once per file) naming the file: such a file is
+//!   almost always a mistake (a wrong unit, a failed capture) that would otherwise go
+//!   unnoticed.
 
-use std::path::Path;
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, OnceLock};
 
 use ndarray::Array2;
 
@@ -44,6 +53,31 @@ pub fn is_valid(d: f32) -> bool {
 /// Reads the `depth` array (cm) of a view's `.npz`.
 pub fn load_npz(path: &Path) -> Result<Array2<f32>> {
     Npz::open(path)?.array_f32("depth")
+}
+
+/// `W×H` of a `.npy` shape `[H, W]`; other ranks as `of shape [..]`.
+fn shape_wh(shape: &[usize]) -> String {
+    match shape {
+        [rows, cols] => format!("{cols}×{rows}"),
+        other => format!("of shape {other:?}"),
+    }
+}
+
+/// Logs, once per file and process, that the depth map of `path` has no valid pixel.
+fn warn_no_valid_pixel(path: &Path) {
+    static WARNED: OnceLock<Mutex<HashSet<PathBuf>>> = OnceLock::new();
+    let first = WARNED
+        .get_or_init(|| Mutex::new(HashSet::new()))
+        .lock()
+        .map(|mut warned| warned.insert(path.to_path_buf()))
+        .unwrap_or(true);
+    if first {
+        tracing::warn!(
+            "{}: the depth map has no valid pixel (every value is 0, negative or not finite); \
+             it is used as all missing",
+            path.display()
+        );
+    }
 }
 
 /// Crops `[x0, y0, w, h]` of `depth` (H × W) and resizes it to `size × size` by nearest
@@ -100,14 +134,19 @@ pub fn load_plane(
     crop: Option<[u32; 4]>,
     size: u32,
 ) -> Result<DepthPlane> {
-    let depth = load_npz(path)?;
-    let (rows, cols) = depth.dim();
-    if (rows, cols) != (height as usize, width as usize) {
+    let mut npz = Npz::open(path)?;
+    // The shape from the header, before the values are inflated.
+    let shape = npz.shape("depth")?;
+    if shape != [height as usize, width as usize] {
         return Err(DataError::SizeMismatch {
             path: path.to_path_buf(),
-            problem: format!("depth is {cols}×{rows} but the view is {width}×{height}"),
+            problem: format!(
+                "depth is {} but the view is {width}×{height}",
+                shape_wh(&shape)
+            ),
         });
     }
+    let depth = npz.array_f32("depth")?;
     let frame = crop.unwrap_or([0, 0, width, height]);
     let [x0, y0, w, h] = frame;
     if w == 0 || h == 0 || x0 + w > width || y0 + h > height {
@@ -116,7 +155,11 @@ pub fn load_plane(
             problem: format!("crop {frame:?} lies outside the {width}×{height} depth"),
         });
     }
-    Ok(normalize(&resize_nearest(&depth, frame, size)))
+    let plane = normalize(&resize_nearest(&depth, frame, size));
+    if plane.median_cm.is_none() {
+        warn_no_valid_pixel(path);
+    }
+    Ok(plane)
 }
 
 /// The unit of the values in a depth file.
@@ -173,17 +216,52 @@ fn extension(path: &Path) -> String {
 /// Reads a depth map for `d3g predict` and returns it in centimetres (`H × W`): a
 /// single-channel PNG (16-bit or 8-bit), a 2-d `.npy`, or the `depth` array of an `.npz`,
 /// with values in `unit` (0, negative and non-finite values stay missing). An image is
-/// recognised by its content whatever its extension; other files go by extension.
+/// recognised by its content whatever its extension; other files go by extension. A size
+/// beyond [`crate::limits`] is refused from the file's header.
 pub fn load_file(path: &Path, unit: DepthUnit) -> Result<Array2<f32>> {
+    load_file_checked(path, unit, None)
+}
+
+/// [`load_file`] for the image `image` of `width × height` pixels: the depth map's size,
+/// from its header, must be the image's before any value is read or decoded.
+pub fn load_file_for(
+    path: &Path,
+    unit: DepthUnit,
+    image: &Path,
+    (width, height): (u32, u32),
+) -> Result<Array2<f32>> {
+    load_file_checked(path, unit, Some((image, width, height)))
+}
+
+fn load_file_checked(
+    path: &Path,
+    unit: DepthUnit,
+    image: Option<(&Path, u32, u32)>,
+) -> Result<Array2<f32>> {
     let bad = |problem: String| DataError::Depth {
         path: path.to_path_buf(),
         problem,
     };
+    // The depth map's size, as its header states it, against the image's.
+    let fits = |size: String, same: bool| match image {
+        Some((image, width, height)) if !same => Err(DataError::SizeMismatch {
+            path: path.to_path_buf(),
+            problem: format!(
+                "the depth map is {size}, its image {} is {width}×{height}",
+                image.display()
+            ),
+        }),
+        _ => Ok(()),
+    };
+    let same_shape =
+        |shape: &[usize]| image.is_none_or(|(_, w, h)| shape == [h as usize, w as usize]);
     // An image is recognised by its content (or, failing that, an image extension), so a
     // depth PNG under another name is still read as one.
     let reader = crate::preprocess::image_reader(path)?;
     let raw: Array2<f32> = match extension(path).as_str() {
         _ if reader.format().is_some() => {
+            let (w, h) = crate::preprocess::dimensions(path)?;
+            fits(format!("{w}×{h}"), same_shape(&[h as usize, w as usize]))?;
             let img = reader.decode().map_err(|source| DataError::Image {
                 path: path.to_path_buf(),
                 source,
@@ -211,14 +289,28 @@ pub fn load_file(path: &Path, unit: DepthUnit) -> Result<Array2<f32>> {
                 .map_err(|e| bad(e.to_string()))?
         }
         // Sizes checked against the file before anything is allocated (`npz::read_npy_f32`).
-        "npy" => crate::npz::read_npy_f32(path)?,
-        "npz" => load_npz(path)?,
+        "npy" => {
+            let shape = crate::npz::npy_shape(path)?;
+            fits(shape_wh(&shape), same_shape(&shape))?;
+            crate::npz::read_npy_f32(path)?
+        }
+        "npz" => {
+            let mut npz = Npz::open(path)?;
+            let shape = npz.shape("depth")?;
+            fits(shape_wh(&shape), same_shape(&shape))?;
+            npz.array_f32("depth")?
+        }
         other => {
             return Err(bad(format!(
                 "unknown depth format {other:?} (expected .png, .npy or .npz)"
             )))
         }
     };
+    let (h, w) = raw.dim();
+    fits(format!("{w}×{h}"), same_shape(&[h, w]))?;
+    if !raw.iter().any(|&v| is_valid(v)) {
+        warn_no_valid_pixel(path);
+    }
     let scale = unit.to_cm();
     Ok(raw.mapv(|v| if is_valid(v) { v * scale } else { 0.0 }))
 }

@@ -86,6 +86,15 @@ pub enum DataError {
         /// The objects on the cycle, e.g. `3 -> 5 -> 3` (1-based object ids, upper -> lower).
         cycle: String,
     },
+    /// A file that states a size above one of the limits of [`crate::limits`]; nothing
+    /// was allocated for it.
+    #[error("{}: {problem}", path.display())]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Which size, and the limit it exceeds (named, with its value).
+        problem: String,
+    },
     /// A manifest that cannot be used.
     #[error("{}: {problem}", path.display())]
     Manifest {
@@ -177,6 +186,7 @@ impl DataError {
             DataError::Csv { .. } | DataError::Json { .. } => "bad_order",
             DataError::SizeMismatch { .. } => "size_mismatch",
             DataError::Cycle { .. } => "cycle",
+            DataError::TooLarge { .. } => "too_large",
             DataError::Manifest { .. } => "bad_manifest",
             DataError::Depth { .. } => "bad_depth",
             DataError::Output { .. } => "refused_output",

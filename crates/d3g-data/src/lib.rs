@@ -7,7 +7,9 @@
 //!   per labelled view ([`build`], [`manifest`], [`summary`]);
 //! * a synthetic bin-scene generator in the same layout ([`synth`]);
 //! * the training loader and shared preprocessing ([`dataset`], [`preprocess`]), depth as
-//!   a fourth input plane ([`depth`]).
+//!   a fourth input plane ([`depth`]);
+//! * the largest inputs accepted, checked before anything is allocated for them
+//!   ([`limits`]).
 //!
 //! Graph convention everywhere: `graph[i][j] = 1` means object i is blocked by object j
 //! (j lies on i, pick j first), which is MetaGraspNetV2's `order == -1` with no transpose.
@@ -33,6 +35,7 @@ pub mod error;
 mod fsio;
 pub mod graph;
 pub mod level;
+pub mod limits;
 pub mod manifest;
 pub mod npz;
 pub mod order;

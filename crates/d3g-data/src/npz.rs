@@ -6,8 +6,15 @@
 //! shape × item size must add up to exactly the entry's uncompressed size, and the entry must
 //! really hold that many bytes. A forged or truncated file is an error naming the file and
 //! the array, never an allocation failure.
+//!
+//! Before an array's values are inflated, its header's shape is held against
+//! [`MAX_ARRAY_VALUES`](crate::limits::MAX_ARRAY_VALUES), and [`Npz::shape`] /
+//! [`npy_shape`] read the shape alone, so that a caller can compare it with the image the
+//! array belongs to first: a 2.4 MB archive of 25,000 × 25,000 zeros is refused from its
+//! header, not after 2.5 GB were inflated and copied.
 
-use std::io::{Cursor, Read};
+use std::fs::File;
+use std::io::{BufReader, Cursor, Read};
 use std::path::{Path, PathBuf};
 
 use ndarray::{Array2, ArrayView2};
@@ -16,6 +23,7 @@ use ndarray_npy::{NpzWriter, ReadNpyError, ReadNpyExt, ReadableElement};
 use zip::{CompressionMethod, ZipArchive};
 
 use crate::error::{DataError, Result};
+use crate::limits::{MAX_ARRAY_FILE_BYTES, MAX_ARRAY_VALUES};
 
 /// Deflate's largest possible expansion: 258 output bytes from 2 bits of input.
 const DEFLATE_MAX_RATIO: u64 = 1032;
@@ -50,9 +58,59 @@ struct NpyBytes {
     unsupported: bool,
 }
 
+/// Why an `.npy` stream was refused.
+enum Refusal {
+    /// Malformed, or its sizes disagree.
+    Bad(String),
+    /// Well formed, but larger than a limit of [`crate::limits`].
+    TooLarge(String),
+}
+
+impl From<String> for Refusal {
+    fn from(problem: String) -> Self {
+        Refusal::Bad(problem)
+    }
+}
+
+impl Refusal {
+    fn into_error(self, path: &Path, what: impl Fn(String) -> String) -> DataError {
+        let path = path.to_path_buf();
+        match self {
+            Refusal::Bad(problem) => DataError::Npz {
+                path,
+                problem: what(problem),
+            },
+            Refusal::TooLarge(problem) => DataError::TooLarge {
+                path,
+                problem: what(problem),
+            },
+        }
+    }
+}
+
+/// The length of the file at `path`, refused above [`MAX_ARRAY_FILE_BYTES`] before it is
+/// read.
+fn checked_file_len(path: &Path) -> Result<u64> {
+    let len = std::fs::metadata(path)
+        .map_err(|e| DataError::io(path, e))?
+        .len();
+    if len > MAX_ARRAY_FILE_BYTES {
+        return Err(DataError::TooLarge {
+            path: path.to_path_buf(),
+            problem: format!(
+                "the file is {len} bytes, more than the limit of {MAX_ARRAY_FILE_BYTES} bytes \
+                 for a .npz / .npy file (MAX_ARRAY_FILE_BYTES)"
+            ),
+        });
+    }
+    Ok(len)
+}
+
 impl Npz {
-    /// Opens an archive (reads the file into memory).
+    /// Opens an archive (reads the file into memory, at most
+    /// [`MAX_ARRAY_FILE_BYTES`]).
     pub fn open(path: &Path) -> Result<Npz> {
+        checked_file_len(path)?;
         let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
         let archive_len = bytes.len() as u64;
         let zip = ZipArchive::new(Cursor::new(bytes)).map_err(|e| DataError::Npz {
@@ -66,13 +124,6 @@ impl Npz {
         })
     }
 
-    fn problem(&self, problem: String) -> DataError {
-        DataError::Npz {
-            path: self.path.clone(),
-            problem,
-        }
-    }
-
     /// The array names in the archive (a single `.npy` suffix stripped, as NumPy does).
     pub fn names(&mut self) -> Result<Vec<String>> {
         Ok((0..self.zip.len())
@@ -81,9 +132,13 @@ impl Npz {
             .collect())
     }
 
-    /// The checked bytes of array `key` (the entry `key`, else `key.npy`, as NumPy looks
-    /// them up).
-    fn entry(&mut self, key: &str) -> Result<NpyBytes> {
+    /// Runs `read` on the entry of array `key` (the entry `key`, else `key.npy`, as NumPy
+    /// looks them up) with its declared and compressed sizes and its compression method.
+    fn with_entry<T>(
+        &mut self,
+        key: &str,
+        read: impl FnOnce(&mut dyn Read, u64, u64, CompressionMethod, u64) -> Result<T, Refusal>,
+    ) -> Result<T> {
         let index = self
             .zip
             .index_for_name(key)
@@ -97,15 +152,34 @@ impl Npz {
             });
         };
         let archive_len = self.archive_len;
-        let checked = match self.zip.by_index(index) {
+        let result = match self.zip.by_index(index) {
             Ok(mut file) => {
                 let (declared, compressed) = (file.size(), file.compressed_size());
                 let method = file.compression();
-                read_checked(&mut file, declared, compressed, method, archive_len)
+                read(&mut file, declared, compressed, method, archive_len)
             }
-            Err(e) => Err(format!("zip file error: {e}")),
+            Err(e) => Err(Refusal::Bad(format!("zip file error: {e}"))),
         };
-        checked.map_err(|problem| self.problem(format!("array `{key}`: {problem}")))
+        result.map_err(|r| r.into_error(&self.path, |p| format!("array `{key}`: {p}")))
+    }
+
+    /// The shape of array `key` as its `.npy` header states it, reading (and inflating)
+    /// only the header, with the checks of [`Npz::array_f32`] that need no values (sizes
+    /// consistent, within [`MAX_ARRAY_VALUES`]): callers compare it with the image before
+    /// the values are read.
+    pub fn shape(&mut self, key: &str) -> Result<Vec<usize>> {
+        self.with_entry(key, |file, declared, compressed, method, archive_len| {
+            let head = read_head(file, declared, compressed, method, archive_len)?;
+            check_head(&head, declared)?;
+            Ok(head.header.shape)
+        })
+    }
+
+    /// The checked bytes of array `key`.
+    fn entry(&mut self, key: &str) -> Result<NpyBytes> {
+        self.with_entry(key, |file, declared, compressed, method, archive_len| {
+            read_checked(file, declared, compressed, method, archive_len)
+        })
     }
 
     /// Reads a 2-D array of any integer, float or bool dtype as `i64` (floats must be
@@ -122,23 +196,35 @@ impl Npz {
     }
 }
 
+/// Opens a standalone `.npy` file (at most [`MAX_ARRAY_FILE_BYTES`]) with its length.
+fn open_npy(path: &Path) -> Result<(BufReader<File>, u64)> {
+    let len = checked_file_len(path)?;
+    let file = File::open(path).map_err(|e| DataError::io(path, e))?;
+    Ok((BufReader::new(file), len))
+}
+
+fn npy_error(path: &Path, refusal: Refusal) -> DataError {
+    refusal.into_error(path, |problem| problem.replace("the zip entry", "the file"))
+}
+
+/// The shape of a standalone `.npy` file as its header states it (only the header is
+/// read), checked as [`Npz::shape`] checks an archive's.
+pub fn npy_shape(path: &Path) -> Result<Vec<usize>> {
+    let (mut file, len) = open_npy(path)?;
+    let checked = read_head(&mut file, len, len, CompressionMethod::Stored, len)
+        .map_err(Refusal::Bad)
+        .and_then(|head| check_head(&head, len).map(|_| head.header.shape));
+    checked.map_err(|refusal| npy_error(path, refusal))
+}
+
 /// Reads a standalone 2-D `.npy` file of any numeric dtype as `f32` (NaN is kept), with the
 /// same checks as an array of an archive: the header's shape × item size must be the file's
-/// length before anything is set aside for the values.
+/// length, and the shape within [`MAX_ARRAY_VALUES`], before anything is set aside for the
+/// values.
 pub fn read_npy_f32(path: &Path) -> Result<Array2<f32>> {
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-    let len = bytes.len() as u64;
-    let npy = read_checked(
-        &mut bytes.as_slice(),
-        len,
-        len,
-        CompressionMethod::Stored,
-        len,
-    )
-    .map_err(|problem| DataError::Npz {
-        path: path.to_path_buf(),
-        problem: problem.replace("the zip entry", "the file"),
-    })?;
+    let (mut file, len) = open_npy(path)?;
+    let npy = read_checked(&mut file, len, len, CompressionMethod::Stored, len)
+        .map_err(|refusal| npy_error(path, refusal))?;
     npy.to_f32(path, "the array")
 }
 
@@ -211,7 +297,13 @@ impl NpyBytes {
                 }
             )*};
         }
-        try_num!(f32, f64, u16, u8, i32, i64, i16, i8, u32, u64);
+        // f32 as it is, without a converted copy.
+        match self.attempt::<f32>(path, what) {
+            Attempt::Ok(a) => return Ok(a),
+            Attempt::Err(e) => return Err(e),
+            Attempt::WrongType => {}
+        }
+        try_num!(f64, u16, u8, i32, i64, i16, i8, u32, u64);
         Err(Self::unsupported(path, what))
     }
 }
@@ -236,15 +328,26 @@ fn item_size(descr: &str) -> Option<u64> {
     digits.parse().ok().filter(|&n| n > 0)
 }
 
-/// Reads one `.npy` stream of `declared` uncompressed bytes (as its zip entry states) that
-/// were stored in `compressed` bytes with `method`, checking every size before it is used.
-fn read_checked(
-    file: &mut impl Read,
+/// The prefix and header of one `.npy` stream, read and parsed.
+struct NpyHead {
+    /// The bytes read so far: magic string, version, header length and header.
+    bytes: Vec<u8>,
+    /// Where the values start.
+    header_end: u64,
+    /// The parsed header.
+    header: Header,
+}
+
+/// Reads the header of one `.npy` stream of `declared` uncompressed bytes (as its zip entry
+/// states) that were stored in `compressed` bytes with `method`, checking every size before
+/// it is used; nothing past the header is read.
+fn read_head(
+    file: &mut dyn Read,
     declared: u64,
     compressed: u64,
     method: CompressionMethod,
     archive_len: u64,
-) -> std::result::Result<NpyBytes, String> {
+) -> std::result::Result<NpyHead, String> {
     if compressed > archive_len {
         return Err(format!(
             "the zip entry claims {compressed} compressed bytes, the whole archive is {archive_len} bytes"
@@ -294,44 +397,88 @@ fn read_checked(
     file.read_exact(&mut bytes[start..]).map_err(io)?;
     let header =
         Header::from_reader(&mut bytes.as_slice()).map_err(|e| format!("bad .npy header: {e}"))?;
+    Ok(NpyHead {
+        bytes,
+        header_end,
+        header,
+    })
+}
+
+/// Checks a header against its stream's `declared` size: for a dtype of known item size
+/// (else `Ok(None)`), shape × item size + header must be exactly `declared`, and the shape
+/// within [`MAX_ARRAY_VALUES`]. Returns the item size.
+fn check_head(head: &NpyHead, declared: u64) -> std::result::Result<Option<u64>, Refusal> {
+    let header = &head.header;
     let Some(item) = header
         .type_descriptor
         .as_string()
         .and_then(|d| item_size(d))
     else {
-        return Ok(NpyBytes {
-            bytes,
-            unsupported: true,
-        });
+        return Ok(None);
     };
-    let expected = header
+    let values = header
         .shape
         .iter()
-        .try_fold(item, |acc, &d| acc.checked_mul(d as u64))
-        .and_then(|data| data.checked_add(header_end));
+        .try_fold(1u64, |acc, &d| acc.checked_mul(d as u64));
+    let expected = values
+        .and_then(|n| n.checked_mul(item))
+        .and_then(|data| data.checked_add(head.header_end));
     if expected != Some(declared) {
         let claimed = match expected {
             Some(n) => format!("{n} bytes"),
             None => "more bytes than 64 bits count".to_string(),
         };
-        return Err(format!(
+        return Err(Refusal::Bad(format!(
             "its .npy header claims shape {:?} of {} ({claimed} with the header), but the zip entry holds {declared} bytes uncompressed",
             header.shape, header.type_descriptor
-        ));
+        )));
     }
+    if let Some(n) = values.filter(|&n| n > MAX_ARRAY_VALUES) {
+        return Err(Refusal::TooLarge(format!(
+            "its .npy header gives shape {:?}, {n} values, more than the limit of \
+             {MAX_ARRAY_VALUES} values per array (MAX_ARRAY_VALUES)",
+            header.shape
+        )));
+    }
+    Ok(Some(item))
+}
+
+/// Reads one whole `.npy` stream ([`read_head`]'s arguments): [`check_head`] before the
+/// values are read, then the stream must hold exactly the declared bytes.
+fn read_checked(
+    file: &mut dyn Read,
+    declared: u64,
+    compressed: u64,
+    method: CompressionMethod,
+    archive_len: u64,
+) -> std::result::Result<NpyBytes, Refusal> {
+    let head = read_head(file, declared, compressed, method, archive_len)?;
+    let known = check_head(&head, declared)?;
+    let NpyHead {
+        mut bytes,
+        header_end,
+        ..
+    } = head;
+    if known.is_none() {
+        return Ok(NpyBytes {
+            bytes,
+            unsupported: true,
+        });
+    }
+    let io = |e: std::io::Error| format!("zip file error: {e}");
     bytes.reserve((declared.min(INITIAL_CAPACITY) as usize).saturating_sub(bytes.len()));
     let rest = declared - header_end;
     let got = file.take(rest + 1).read_to_end(&mut bytes).map_err(io)? as u64;
     if got < rest {
-        return Err(format!(
+        return Err(Refusal::Bad(format!(
             "the zip entry claims {declared} bytes uncompressed but holds only {}",
             header_end + got
-        ));
+        )));
     }
     if got > rest {
-        return Err(format!(
+        return Err(Refusal::Bad(format!(
             "the zip entry claims {declared} bytes uncompressed but holds more"
-        ));
+        )));
     }
     Ok(NpyBytes {
         bytes,

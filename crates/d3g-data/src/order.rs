@@ -14,6 +14,21 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{DataError, Result};
 use crate::graph::Graph;
+use crate::limits::MAX_OBJECTS;
+
+/// Refuses an order file of `n` objects beyond [`MAX_OBJECTS`] (its graph would be `n × n`).
+fn check_objects(path: &Path, n: usize) -> Result<()> {
+    if n > MAX_OBJECTS {
+        return Err(DataError::TooLarge {
+            path: path.to_path_buf(),
+            problem: format!(
+                "the order matrix has {n} objects, more than the limit of {MAX_OBJECTS} objects \
+                 per view (MAX_OBJECTS)"
+            ),
+        });
+    }
+    Ok(())
+}
 
 /// Parses the text of an order CSV (sim or real format) into a graph.
 ///
@@ -35,8 +50,10 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<Graph> {
             }
             return Err(csv_err(line_no, "empty line inside the matrix".into()));
         }
+        check_objects(path, line_no)?;
         let mut row = Vec::new();
         for (col, field) in line.split(',').enumerate() {
+            check_objects(path, col + 1)?;
             let field = field.trim();
             two_char_integers &= matches!(field, "00" | "01" | "-1");
             let value: f64 = field.parse().map_err(|_| {
@@ -130,6 +147,7 @@ pub fn parse_json(text: &str, path: &Path) -> Result<Graph> {
         .as_object()
         .ok_or_else(|| json_err("top level is not an object".into()))?;
     let n = objects.len();
+    check_objects(path, n)?;
     let mut graph = vec![vec![0u8; n]; n];
     for (key, entry) in objects {
         let id: usize = key

@@ -12,6 +12,7 @@ use image::imageops::{self, FilterType};
 use image::RgbImage;
 
 use crate::error::{DataError, Result};
+use crate::limits;
 
 /// ImageNet channel means (RGB), as DETR / D3G normalise.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -26,8 +27,11 @@ pub fn image_reader(path: &Path) -> Result<image::ImageReader<BufReader<File>>> 
         .map_err(|e| DataError::io(path, e))
 }
 
-/// Decodes an image file (format by content) as 8-bit RGB.
+/// Decodes an image file (format by content) as 8-bit RGB. Its size, from the header, must
+/// be within [`MAX_IMAGE_SIDE`](crate::limits::MAX_IMAGE_SIDE) and
+/// [`MAX_IMAGE_PIXELS`](crate::limits::MAX_IMAGE_PIXELS) before it is decoded.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    dimensions(path)?;
     let img = image_reader(path)?
         .decode()
         .map_err(|source| DataError::Image {
@@ -37,14 +41,27 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     Ok(img.into_rgb8())
 }
 
-/// Width and height of an image file (format by content), reading only its header.
+/// Width and height of an image file (format by content), reading only its header; a size
+/// beyond [`crate::limits`] is an error ([`DataError::TooLarge`]).
 pub fn dimensions(path: &Path) -> Result<(u32, u32)> {
-    image_reader(path)?
-        .into_dimensions()
-        .map_err(|source| DataError::Image {
-            path: path.to_path_buf(),
-            source,
-        })
+    let (width, height) =
+        image_reader(path)?
+            .into_dimensions()
+            .map_err(|source| DataError::Image {
+                path: path.to_path_buf(),
+                source,
+            })?;
+    check_size(path, "the image", (width, height))?;
+    Ok((width, height))
+}
+
+/// Refuses `what` (an image or depth map of `path`) of `width × height` pixels beyond
+/// [`crate::limits`].
+pub(crate) fn check_size(path: &Path, what: &str, (width, height): (u32, u32)) -> Result<()> {
+    limits::check_image_size(width.into(), height.into()).map_err(|problem| DataError::TooLarge {
+        path: path.to_path_buf(),
+        problem: format!("{what} is {problem}"),
+    })
 }
 
 /// Crops `[x0, y0, w, h]` (clamped to the image).

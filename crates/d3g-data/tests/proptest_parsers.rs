@@ -9,7 +9,9 @@ use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
 use d3g_data::depth::{self, DepthUnit};
+use d3g_data::limits::MAX_ARRAY_VALUES;
 use d3g_data::{npz, order, preprocess, Graph};
+use d3g_testkit::forge::{self, Body, Entry};
 use ndarray::Array2;
 use ndarray_npy::WriteNpyExt;
 use proptest::prelude::*;
@@ -217,6 +219,72 @@ proptest! {
         bytes.extend_from_slice(&data);
         let (_dir, path) = write("depth.npy", &bytes);
         let _ = npz::read_npy_f32(&path);
+    }
+
+    /// An `.npz` whose `depth` header states a shape that its data (or its zip entry's
+    /// sizes) may disagree with, read against a view of another or the same size: only a
+    /// header whose shape × item size is the data, within the value limit, reads; the
+    /// reader never inflates more than it states; a view of another size is a size
+    /// mismatch from the header alone, whatever the data.
+    #[test]
+    fn npz_headers_that_disagree_with_their_data_are_refused(
+        rows in prop_oneof![0u64..6, Just(9000u64), Just(1u64 << 33), Just(u64::MAX)],
+        cols in prop_oneof![0u64..6, Just(9000u64), Just(1u64 << 33)],
+        descr in prop_oneof![Just("<f4"), Just("|u1"), Just("<f8"), Just("<i2")],
+        body in prop_oneof![
+            proptest::collection::vec(any::<u8>(), 0..200).prop_map(Body::Bytes),
+            (0u64..200).prop_map(Body::Zeros),
+            (0u64..u64::from(u32::MAX), 0u64..300_000)
+                .prop_map(|(declared, compressed)| Body::Claimed { declared, compressed }),
+        ],
+        view in (0u32..6, 0u32..6),
+    ) {
+        let entry = Entry::new("depth", descr, &[rows, cols], body.clone());
+        let item = match descr { "|u1" => 1, "<i2" => 2, "<f4" => 4, _ => 8 };
+        let consistent = match &body {
+            Body::Bytes(data) => rows.checked_mul(cols).and_then(|n| n.checked_mul(item))
+                == Some(data.len() as u64),
+            Body::Zeros(n) => rows.checked_mul(cols).and_then(|v| v.checked_mul(item)) == Some(*n),
+            Body::Claimed { .. } => false,
+        };
+        let (_dir, path) = write("0.npz", &forge::npz(&[entry]));
+        let mut archive = npz::Npz::open(&path).unwrap();
+        let shape = archive.shape("depth");
+        let read = archive.array_f32("depth");
+        match read {
+            Ok(a) => {
+                // Read: a consistent header within the limit (or, by the rarest chance, a
+                // claimed size that happens to be an empty array's).
+                prop_assert!(
+                    (consistent && rows * cols <= MAX_ARRAY_VALUES)
+                        || (matches!(body, Body::Claimed { .. }) && a.is_empty()),
+                    "read {:?} of {}", a.dim(), descr
+                );
+                prop_assert_eq!(a.dim(), (rows as usize, cols as usize));
+                prop_assert_eq!(shape.unwrap(), vec![rows as usize, cols as usize]);
+            }
+            Err(err) => {
+                prop_assert!(!(consistent && rows * cols <= MAX_ARRAY_VALUES), "{}", err);
+                prop_assert!(err.to_string().contains("0.npz"), "{}", err);
+                let kind = if consistent { "too_large" } else { "bad_npz" };
+                prop_assert_eq!(err.kind(), kind, "{}", err);
+            }
+        }
+        let (w, h) = view;
+        let plane = depth::load_plane(&path, (w, h), None, 4);
+        if let Ok(header_shape) = archive.shape("depth") {
+            if header_shape != [h as usize, w as usize] {
+                let err = plane.unwrap_err();
+                prop_assert_eq!(err.kind(), "size_mismatch", "{}", err);
+            }
+        } else {
+            prop_assert!(plane.is_err());
+        }
+        let image = Path::new("img.png");
+        let for_image = depth::load_file_for(&path, DepthUnit::Metres, image, (w, h));
+        if let Ok(d) = for_image {
+            prop_assert_eq!(d.dim(), (h as usize, w as usize));
+        }
     }
 
     #[test]

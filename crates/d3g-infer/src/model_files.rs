@@ -98,8 +98,24 @@ pub fn load_model(files: &ModelFiles) -> Result<(D3g, VarMap)> {
     load_model_on(files, &Device::Cpu)
 }
 
-/// [`load_model`] onto `device`.
+/// [`load_model`] onto `device`. Before the model is built, the weights file's header
+/// must be sound and hold at least as many values as the card's model has parameters
+/// (else the file cannot be this model's, and nothing is allocated for it).
 pub fn load_model_on(files: &ModelFiles, device: &Device) -> Result<(D3g, VarMap)> {
+    let header = weights::read_header(&files.weights)?;
+    let needed = files.card.model.parameter_count();
+    if header.values < needed {
+        return Err(InferError::checkpoint(
+            &files.weights,
+            format!(
+                "holds {} values in {} tensors, but its card {} describes a model of {needed} \
+                 parameters: the two files are not of one model",
+                header.values,
+                header.tensors,
+                card_path(&files.weights).display()
+            ),
+        ));
+    }
     let varmap = VarMap::new();
     // Every variable is overwritten by the strict load below, so their initial values
     // do not matter.

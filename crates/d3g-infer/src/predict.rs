@@ -252,19 +252,9 @@ pub fn run(cfg: &PredictConfig) -> Result<Vec<PredictedImage>> {
                 let unit = cfg
                     .depth_unit
                     .unwrap_or_else(|| DepthUnit::default_for(dpath));
-                let cm = depth::load_file(dpath, unit)?;
-                let (h, w) = cm.dim();
-                if (w as u32, h as u32) != img.dimensions() {
-                    return Err(InferError::input(
-                        dpath.display().to_string(),
-                        format!(
-                            "the depth map is {w}×{h}, its image {} is {}×{}",
-                            path.display(),
-                            img.width(),
-                            img.height()
-                        ),
-                    ));
-                }
+                // Its size is compared with the image's from its header, before its values
+                // are read.
+                let cm = depth::load_file_for(dpath, unit, path, img.dimensions())?;
                 Some(depth::plane_of(&cm, size))
             }
             None => None,

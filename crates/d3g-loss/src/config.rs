@@ -12,6 +12,7 @@ use crate::error::{LossError, Result};
 /// Weights of the three terms of the Hungarian matching cost
 /// (`models/matcher.py::HungarianMatcher.__init__`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MatcherConfig {
     /// Weight of `−p(target class)`.
     pub cost_class: f32,
@@ -134,6 +135,7 @@ impl EncoderLoss {
 /// `total = Σ_layers (weight_ce·ce + weight_bbox·l1 + weight_giou·giou)
 ///        + weight_relation · Σ_layers graph`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LossConfig {
     /// Matching costs.
     pub matcher: MatcherConfig,

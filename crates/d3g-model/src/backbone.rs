@@ -30,6 +30,7 @@ use crate::ModelError;
 
 /// Which network the backbone is.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
 pub enum BackboneKind {
     /// torchvision ResNet-18 (basic blocks 2-2-2-2).
     ResNet18,
@@ -46,6 +47,7 @@ pub enum BackboneKind {
 
 /// Backbone hyper-parameters.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
 pub struct BackboneConfig {
     /// The network.
     pub kind: BackboneKind,

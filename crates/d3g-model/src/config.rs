@@ -43,6 +43,7 @@ impl QuerySelection {
 
 /// The DETR detector.
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DetrConfig {
     /// Convolutional backbone.
     pub backbone: BackboneConfig,
@@ -84,6 +85,7 @@ pub struct DetrConfig {
 /// ground-truth boxes and labels, each copy reconstructing its own objects
 /// ([`crate::denoising`]). Training only; inference never sees them.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DenoisingConfig {
     /// Noised copies of the ground truth per image.
     pub groups: usize,
@@ -107,6 +109,7 @@ impl DenoisingConfig {
 
 /// The whole D3G model: detector plus graph head.
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct D3gConfig {
     /// The detector.
     pub detr: DetrConfig,
@@ -238,22 +241,17 @@ impl DetrConfig {
     /// Checks every rule; the first broken one is returned.
     ///
     /// Sizes also have upper bounds, far above every preset, so that an absurd number in a
-    /// model card is an error naming its field instead of an allocation that fails:
-    /// `image_size` ≤ 4096, `hidden_dim` ≤ 4096, `dim_feedforward` ≤ 16384, `enc_layers` and
-    /// `dec_layers` ≤ 64, `num_queries` ≤ 1000, `num_classes` ≤ 100000, at most 16 stages of
-    /// at most 4096 channels in the small CNN, at most 16384 encoder tokens (a 128×128 token
-    /// grid), at most 2³⁰ transformer weights (4 GiB in f32) and at most 100 denoising groups.
+    /// model card is an error naming its field instead of an allocation that fails
+    /// ([`crate::limits`]): `image_size` ≤ 4096, `hidden_dim` ≤ 4096, `dim_feedforward` ≤
+    /// 16384, `enc_layers` and `dec_layers` ≤ 64, `num_queries` ≤ 1000, `num_classes` ≤
+    /// 100000, at most 16 stages of at most 4096 channels in the small CNN, at most 16384
+    /// encoder tokens (a 128×128 token grid), at most 2³⁰ transformer weights (4 GiB in f32)
+    /// and at most 100 denoising groups.
     pub fn validate(&self) -> Result<()> {
-        const MAX_IMAGE_SIZE: usize = 4096;
-        const MAX_WIDTH: usize = 4096;
-        const MAX_FEEDFORWARD: usize = 16384;
-        const MAX_LAYERS: usize = 64;
-        const MAX_QUERIES: usize = 1000;
-        const MAX_CLASSES: usize = 100_000;
-        const MAX_STAGES: usize = 16;
-        const MAX_TOKENS: usize = 128 * 128;
-        const MAX_WEIGHTS: u64 = 1 << 30;
-        const MAX_DENOISING_GROUPS: usize = 100;
+        use crate::limits::{
+            MAX_CLASSES, MAX_DENOISING_GROUPS, MAX_FEEDFORWARD, MAX_IMAGE_SIZE, MAX_LAYERS,
+            MAX_LAYER_WEIGHTS as MAX_WEIGHTS, MAX_QUERIES, MAX_STAGES, MAX_TOKENS, MAX_WIDTH,
+        };
         let at_most = |field: &str, value: usize, max: usize| {
             if value > max {
                 Err(bad(field, format!("must be at most {max}, got {value}")))
@@ -485,12 +483,13 @@ impl D3gConfig {
     /// Beyond [`DetrConfig::validate`]'s bounds the graph head has its own, far above every
     /// preset: `graph.hidden_dim` ≤ 4096, `graph.num_layers` ≤ 64, at most 2³⁰ weights in
     /// its layers and at most 2³⁰ edge features (`num_queries² · graph.hidden_dim`) per
-    /// image.
+    /// image. Last, the whole model's [`parameter_count`](Self::parameter_count) must be at
+    /// most [`MAX_PARAMETERS`](crate::limits::MAX_PARAMETERS) (2²⁸).
     pub fn validate(&self) -> Result<()> {
-        const MAX_WIDTH: usize = 4096;
-        const MAX_LAYERS: usize = 64;
-        const MAX_WEIGHTS: u64 = 1 << 30;
-        const MAX_EDGE_FEATURES: u64 = 1 << 30;
+        use crate::limits::{
+            MAX_EDGE_FEATURES, MAX_LAYERS, MAX_LAYER_WEIGHTS as MAX_WEIGHTS, MAX_PARAMETERS,
+            MAX_WIDTH,
+        };
         self.detr.validate()?;
         self.graph.validate()?;
         if self.graph.hidden_dim > MAX_WIDTH {
@@ -549,6 +548,264 @@ impl D3gConfig {
                 ),
             ));
         }
+        let count = self.parameter_counts();
+        if count.total() > MAX_PARAMETERS {
+            return Err(bad(
+                "parameters",
+                format!(
+                    "the model would have {} parameters (backbone {}, transformer {}, heads {}, \
+                     graph head {}), more than the limit of {MAX_PARAMETERS} (MAX_PARAMETERS)",
+                    count.total(),
+                    count.backbone,
+                    count.transformer,
+                    count.heads,
+                    count.graph
+                ),
+            ));
+        }
         Ok(())
+    }
+
+    /// The number of values in the model's variables (parameters and batch-norm
+    /// statistics, exactly what [`crate::d3g::D3g::new`] creates and a checkpoint holds),
+    /// computed from the configuration alone: nothing is built. Saturates at `u64::MAX`.
+    pub fn parameter_count(&self) -> u64 {
+        self.parameter_counts().total()
+    }
+
+    /// [`parameter_count`](Self::parameter_count) by part.
+    pub fn parameter_counts(&self) -> ParameterCounts {
+        params::counts(self)
+    }
+}
+
+/// The parameters of a model by part ([`D3gConfig::parameter_counts`]); every count
+/// saturates at `u64::MAX`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ParameterCounts {
+    /// The convolutional backbone (`backbone.*`), batch-norm statistics included.
+    pub backbone: u64,
+    /// The encoder and decoder (`transformer.encoder.*`, `transformer.decoder.layers.*`,
+    /// `transformer.decoder.norm.*`).
+    pub transformer: u64,
+    /// Everything else of the detector: input projection, queries (or the two-stage
+    /// proposal heads), class and box heads, the denoising label embedding.
+    pub heads: u64,
+    /// The graph head (`graph_embed.*`).
+    pub graph: u64,
+}
+
+impl ParameterCounts {
+    /// All parts together.
+    pub fn total(&self) -> u64 {
+        self.backbone
+            .saturating_add(self.transformer)
+            .saturating_add(self.heads)
+            .saturating_add(self.graph)
+    }
+}
+
+/// Parameter counts of each building block, mirroring the constructors (in saturating
+/// arithmetic, so that any configuration that deserializes can be counted).
+mod params {
+    use super::{D3gConfig, ParameterCounts, QuerySelection};
+    use crate::backbone::BackboneKind;
+    use crate::graph_head::EdgeInit;
+
+    fn mul(a: u64, b: u64) -> u64 {
+        a.saturating_mul(b)
+    }
+
+    fn sum<const N: usize>(parts: [u64; N]) -> u64 {
+        parts.into_iter().fold(0, u64::saturating_add)
+    }
+
+    fn n(v: usize) -> u64 {
+        v as u64
+    }
+
+    /// `nn.Linear(i, o)`.
+    fn linear(i: u64, o: u64, bias: bool) -> u64 {
+        sum([mul(i, o), if bias { o } else { 0 }])
+    }
+
+    /// DETR's `MLP(input, hidden, output, layers)`.
+    fn mlp(input: u64, hidden: u64, output: u64, layers: u64) -> u64 {
+        (0..layers)
+            .map(|i| {
+                let a = if i == 0 { input } else { hidden };
+                let b = if i + 1 == layers { output } else { hidden };
+                linear(a, b, true)
+            })
+            .fold(0, u64::saturating_add)
+    }
+
+    /// A bias-free `k × k` convolution.
+    fn conv(c_in: u64, c_out: u64, k: u64) -> u64 {
+        mul(mul(c_in, c_out), k * k)
+    }
+
+    /// Batch norm: weight, bias and the two running statistics.
+    fn norm2d(c: u64) -> u64 {
+        mul(4, c)
+    }
+
+    fn downsample(c_in: u64, c_out: u64, stride: u64) -> u64 {
+        if stride != 1 || c_in != c_out {
+            sum([conv(c_in, c_out, 1), norm2d(c_out)])
+        } else {
+            0
+        }
+    }
+
+    fn basic(c_in: u64, c_out: u64, stride: u64) -> u64 {
+        sum([
+            conv(c_in, c_out, 3),
+            norm2d(c_out),
+            conv(c_out, c_out, 3),
+            norm2d(c_out),
+            downsample(c_in, c_out, stride),
+        ])
+    }
+
+    fn bottleneck(c_in: u64, width: u64, stride: u64) -> u64 {
+        let c_out = mul(width, 4);
+        sum([
+            conv(c_in, width, 1),
+            norm2d(width),
+            conv(width, width, 3),
+            norm2d(width),
+            conv(width, c_out, 1),
+            norm2d(c_out),
+            downsample(c_in, c_out, stride),
+        ])
+    }
+
+    /// The backbone's parameters and output channels.
+    fn backbone(cfg: &crate::backbone::BackboneConfig) -> (u64, u64) {
+        let input = n(cfg.input_channels);
+        let resnet = |depths: [u64; 4], bottlenecks: bool| {
+            let mut total = sum([conv(input, 64, 7), norm2d(64)]);
+            let stages = if cfg.stride16 { 3 } else { 4 };
+            let expansion = if bottlenecks { 4 } else { 1 };
+            let mut c_in = 64;
+            for (i, &depth) in depths.iter().take(stages).enumerate() {
+                let width = 64u64 << i;
+                for j in 0..depth {
+                    let stride = if i > 0 && j == 0 { 2 } else { 1 };
+                    let block = match bottlenecks {
+                        true => bottleneck(c_in, width, stride),
+                        false => basic(c_in, width, stride),
+                    };
+                    total = total.saturating_add(block);
+                    c_in = width * expansion;
+                }
+            }
+            (total, c_in)
+        };
+        match &cfg.kind {
+            BackboneKind::ResNet18 => resnet([2, 2, 2, 2], false),
+            BackboneKind::ResNet34 => resnet([3, 4, 6, 3], false),
+            BackboneKind::ResNet50 => resnet([3, 4, 6, 3], true),
+            BackboneKind::Small { channels } => {
+                let Some(&first) = channels.first() else {
+                    return (0, 0);
+                };
+                let target = if cfg.stride16 { 16 } else { 8 };
+                let mut total = sum([conv(input, n(first), 3), norm2d(n(first))]);
+                let (mut stride, mut c_in) = (2, n(first));
+                for &c in channels {
+                    let s = if stride < target { 2 } else { 1 };
+                    stride *= s;
+                    let c = n(c);
+                    total = sum([total, basic(c_in, c, s), basic(c, c, 1)]);
+                    c_in = c;
+                }
+                (total, c_in)
+            }
+        }
+    }
+
+    /// `nn.MultiheadAttention(d)`: packed in-projection and the out-projection.
+    fn attention(d: u64) -> u64 {
+        sum([linear(d, mul(3, d), true), linear(d, d, true)])
+    }
+
+    pub(super) fn counts(cfg: &D3gConfig) -> ParameterCounts {
+        let detr = &cfg.detr;
+        let (d, ffn) = (n(detr.hidden_dim), n(detr.dim_feedforward));
+        let (q, classes) = (n(detr.num_queries), n(detr.num_classes));
+        let (backbone, c) = backbone(&detr.backbone);
+        let feed_forward = sum([linear(d, ffn, true), linear(ffn, d, true)]);
+        let layer_norm = mul(2, d);
+        let encoder_layer = sum([attention(d), feed_forward, mul(2, layer_norm)]);
+        let decoder_layer = sum([mul(2, attention(d)), feed_forward, mul(3, layer_norm)]);
+        let transformer = sum([
+            mul(n(detr.enc_layers), encoder_layer),
+            if detr.pre_norm { layer_norm } else { 0 },
+            mul(n(detr.dec_layers), decoder_layer),
+            layer_norm,
+        ]);
+        let two_stage = |learned_content: bool| {
+            sum([
+                if learned_content { mul(q, d) } else { 0 },
+                linear(d, d, true),
+                layer_norm,
+                linear(d, classes + 1, true),
+                mlp(d, d, 4, 3),
+                mlp(mul(2, d), d, d, 2),
+            ])
+        };
+        let queries = match detr.query_selection {
+            QuerySelection::Learned => mul(q, d),
+            QuerySelection::TwoStage => two_stage(true),
+            QuerySelection::TwoStageMemory => two_stage(false),
+        };
+        let heads = sum([
+            linear(c, d, true),
+            queries,
+            if detr.denoising.is_some() {
+                mul(classes, d)
+            } else {
+                0
+            },
+            linear(d, classes + 1, true),
+            mlp(d, d, 4, 3),
+        ]);
+        let g = &cfg.graph;
+        let (f0, f) = (n(g.in_dim), n(g.hidden_dim));
+        let fe = match g.edge_init {
+            EdgeInit::Concat => f / 2,
+            _ => f,
+        };
+        let norm = if g.layer_norm { mul(2, f) } else { 0 };
+        let graph_layer = sum([
+            mul(4, linear(f, f, false)),
+            mul(2, linear(f, f, true)),
+            mul(4, norm),
+            mul(
+                2,
+                sum([linear(f, mul(2, f), true), linear(mul(2, f), f, true)]),
+            ),
+        ]);
+        let pair = match n(g.pair_features.dim()) {
+            0 => 0,
+            p => sum([linear(p, f, true), linear(f, f, true)]),
+        };
+        let graph = sum([
+            mul(2, linear(f0, fe, true)),
+            linear(f0, f, true),
+            mul(n(g.num_layers), graph_layer),
+            linear(f, f / 2, true),
+            linear(f / 2, f / 2, true),
+            linear(f / 2, 1, true),
+            pair,
+        ]);
+        ParameterCounts {
+            backbone,
+            transformer,
+            heads,
+            graph,
+        }
     }
 }

@@ -9,7 +9,8 @@
 //!   [`query_selection`]: two-stage queries with box refinement (CPU preset only);
 //!   [`denoising`]: DN-DETR's noised ground-truth queries for training.
 //! - [`graph_head`]: the dense graph transformer of D3G.
-//! - [`config`], [`d3g`]: the whole model and its presets.
+//! - [`config`], [`d3g`]: the whole model and its presets; [`limits`]: the largest model
+//!   a configuration may describe, checked before anything is built.
 //! - [`weights`]: all safetensors I/O and state-dict key checks.
 //! - [`precision`]: mixed precision, a bf16 / f16 compute copy over f32 master weights.
 //! - [`isa`]: which instruction set (baseline, AVX2, AVX-512) the CPU kernels run with.
@@ -82,6 +83,7 @@ pub mod error;
 pub mod graph_head;
 pub mod isa;
 mod kernels;
+pub mod limits;
 pub mod mlp;
 pub mod ops;
 pub mod pool;

@@ -184,6 +184,110 @@ pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     })
 }
 
+/// What a safetensors file's header says it holds ([`read_header`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HeaderSummary {
+    /// Tensors in the file.
+    pub tensors: usize,
+    /// Values of all tensors together.
+    pub values: u64,
+}
+
+/// The largest safetensors header read (the safetensors crate's own limit).
+const MAX_HEADER_BYTES: u64 = 100_000_000;
+
+/// Reads only the header of the safetensors file `path` and checks it against the file's
+/// length: every tensor's byte range must be its shape × item size and lie inside the
+/// data, which must be exactly covered. Cheap (no tensor is read), so a caller can compare
+/// [`HeaderSummary::values`] with what a model needs before allocating it.
+pub fn read_header(path: &Path) -> Result<HeaderSummary> {
+    use std::io::Read;
+    let bad = |reason: String| ModelError::Safetensors {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let mut file = fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let len = file.metadata().map_err(|e| io_err(path, e))?.len();
+    let mut prefix = [0u8; 8];
+    file.read_exact(&mut prefix)
+        .map_err(|_| bad(format!("{len} bytes, too short for a header")))?;
+    let n = u64::from_le_bytes(prefix);
+    if n > MAX_HEADER_BYTES || n > len.saturating_sub(8) {
+        return Err(bad(format!(
+            "the header claims {n} bytes, the file is {len} bytes (headers are at most {MAX_HEADER_BYTES})"
+        )));
+    }
+    let mut text = vec![0u8; n as usize];
+    file.read_exact(&mut text).map_err(|e| io_err(path, e))?;
+    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&text)
+        .map_err(|e| bad(format!("the header is not a JSON object: {e}")))?;
+    let data_len = len.saturating_sub(8) - n;
+    let mut ranges = Vec::new();
+    let mut values = 0u64;
+    for (key, info) in header.iter().filter(|(k, _)| k.as_str() != "__metadata__") {
+        let field = |name: &str| {
+            info.get(name)
+                .ok_or_else(|| bad(format!("tensor {key} has no `{name}`")))
+        };
+        let dtype = field("dtype")?.as_str().unwrap_or_default();
+        let item: u64 = match dtype {
+            "BOOL" | "U8" | "I8" | "F8_E4M3" | "F8_E5M2" => 1,
+            "U16" | "I16" | "F16" | "BF16" => 2,
+            "U32" | "I32" | "F32" => 4,
+            "U64" | "I64" | "F64" => 8,
+            other => return Err(bad(format!("tensor {key} has an unknown dtype {other:?}"))),
+        };
+        let numbers = |name: &str| -> Result<Vec<u64>> {
+            field(name)?
+                .as_array()
+                .and_then(|a| a.iter().map(|v| v.as_u64()).collect::<Option<Vec<_>>>())
+                .ok_or_else(|| bad(format!("tensor {key}: `{name}` is not a list of integers")))
+        };
+        let count = numbers("shape")?
+            .iter()
+            .try_fold(1u64, |acc, &d| acc.checked_mul(d));
+        let offsets = numbers("data_offsets")?;
+        let (start, end) = match offsets[..] {
+            [start, end] if start <= end && end <= data_len => (start, end),
+            _ => {
+                return Err(bad(format!(
+                    "tensor {key}: data offsets {offsets:?} do not lie in the {data_len} data bytes"
+                )))
+            }
+        };
+        if count.and_then(|c| c.checked_mul(item)) != Some(end - start) {
+            return Err(bad(format!(
+                "tensor {key}: its shape of {dtype} needs {} bytes, its data offsets give {}",
+                count
+                    .and_then(|c| c.checked_mul(item))
+                    .map_or("more than 2⁶⁴".to_string(), |b| b.to_string()),
+                end - start
+            )));
+        }
+        values = values.saturating_add(count.unwrap_or(u64::MAX));
+        ranges.push((start, end));
+    }
+    ranges.sort_unstable();
+    let mut covered = 0;
+    for (start, end) in ranges.iter().copied() {
+        if start != covered {
+            return Err(bad(format!(
+                "the tensors' data do not tile the {data_len} data bytes (gap or overlap at byte {covered})"
+            )));
+        }
+        covered = end;
+    }
+    if covered != data_len {
+        return Err(bad(format!(
+            "the tensors cover {covered} of the {data_len} data bytes"
+        )));
+    }
+    Ok(HeaderSummary {
+        tensors: ranges.len(),
+        values,
+    })
+}
+
 /// How many values of `t` are NaN or infinite, and the flat index of the first one
 /// (integer tensors have none).
 fn non_finite(t: &Tensor) -> Result<Option<(usize, usize)>> {

@@ -153,3 +153,103 @@ fn presets_and_large_but_sane_models_pass() {
     big.detr.dec_layers = 64;
     big.validate().unwrap();
 }
+
+/// The values in a freshly built model's variables.
+fn built_count(cfg: &D3gConfig) -> u64 {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    D3g::new(cfg, vb).unwrap();
+    vm.all_vars().iter().map(|v| v.elem_count() as u64).sum()
+}
+
+#[test]
+fn the_parameter_count_from_the_configuration_is_the_built_models() {
+    use d3g_model::graph_head::{EdgeInit, PairFeatures};
+    let edits: Vec<(&str, Edit)> = vec![
+        ("tiny", |_| {}),
+        ("learned queries, pre-norm", |c| {
+            c.detr.query_selection = QuerySelection::Learned;
+            c.detr.pre_norm = true;
+        }),
+        ("memory content", |c| {
+            c.detr.query_selection = QuerySelection::TwoStageMemory
+        }),
+        ("denoising", |c| {
+            c.detr.denoising = Some(DenoisingConfig::dn_detr(3))
+        }),
+        ("stride 16, 3 stages", |c| {
+            c.detr.backbone.stride16 = true;
+            c.detr.backbone.kind = BackboneKind::Small {
+                channels: vec![8, 12, 16],
+            };
+        }),
+        ("rgbd, depth pair features", |c| {
+            *c = c.clone().with_input_channels(4);
+            c.graph.pair_features = PairFeatures::BoxesDepth;
+        }),
+        ("summed edges, no layer norm", |c| {
+            c.graph.edge_init = EdgeInit::Sum;
+            c.graph.layer_norm = false;
+            c.graph.pair_features = PairFeatures::Boxes;
+        }),
+        ("resnet18 at stride 16", |c| {
+            c.detr.backbone.kind = BackboneKind::ResNet18;
+            c.detr.backbone.stride16 = true;
+            c.detr.image_size = 256;
+        }),
+        ("resnet34", |c| {
+            c.detr.backbone.kind = BackboneKind::ResNet34;
+            c.detr.image_size = 256;
+        }),
+    ];
+    for (name, edit) in edits {
+        let mut cfg = D3gConfig::tiny();
+        edit(&mut cfg);
+        cfg.validate().unwrap();
+        assert_eq!(cfg.parameter_count(), built_count(&cfg), "{name}");
+    }
+    for cfg in [
+        D3gConfig::cpu_small(),
+        D3gConfig::cpu_small_rgbd(),
+        D3gConfig::detr_r50_rgbd(),
+    ] {
+        assert_eq!(cfg.parameter_count(), built_count(&cfg));
+    }
+    // The paper's model (building it takes a while): the ResNet-50 backbone's 23.56 M with
+    // its batch-norm statistics, 43.66 M in all.
+    let paper = D3gConfig::detr_r50().parameter_counts();
+    assert_eq!(paper.backbone, 23_561_152);
+    assert_eq!(paper.total(), 43_657_128);
+}
+
+#[test]
+fn a_card_of_billions_of_parameters_is_refused_before_anything_is_built() {
+    use d3g_model::limits::MAX_PARAMETERS;
+    // Every field within its own bound; together 2.4 G parameters (9.7 GB in f32).
+    let mut cfg = D3gConfig::cpu_small();
+    cfg.detr.backbone.kind = BackboneKind::Small {
+        channels: vec![4096; 4],
+    };
+    let count = cfg.parameter_count();
+    assert!(count > 2_000_000_000, "{count}");
+    let start = std::time::Instant::now();
+    let err = cfg.validate().unwrap_err();
+    assert!(matches!(&err, ModelError::Config { field, .. } if field == "parameters"));
+    let msg = err.to_string();
+    assert!(
+        msg.contains(&count.to_string())
+            && msg.contains("MAX_PARAMETERS")
+            && msg.contains(&MAX_PARAMETERS.to_string()),
+        "{msg}"
+    );
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    assert!(matches!(D3g::new(&cfg, vb), Err(ModelError::Config { .. })));
+    assert!(vm.all_vars().is_empty());
+    assert!(start.elapsed().as_secs() < 5);
+    // Counting never overflows, whatever the numbers.
+    cfg.detr.backbone.kind = BackboneKind::Small {
+        channels: vec![usize::MAX; 3],
+    };
+    assert_eq!(cfg.parameter_count(), u64::MAX);
+}

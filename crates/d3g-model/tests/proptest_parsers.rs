@@ -1,6 +1,7 @@
-//! Property tests of the safetensors reader (`weights::read_tensors`, `weights::load_into`):
-//! arbitrary bytes, forged headers and mutated files give `Ok` or an error naming the file,
-//! never a panic; saved tensors read back bit for bit.
+//! Property tests of the safetensors reader (`weights::read_tensors`, `weights::load_into`,
+//! `weights::read_header`): arbitrary bytes, forged headers and mutated files give `Ok` or
+//! an error naming the file, never a panic; the header alone accepts what the full reader
+//! accepts and counts its values; saved tensors read back bit for bit.
 //!
 //! The same reader runs under libFuzzer in `fuzz/` (docs/fuzzing.md).
 
@@ -10,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarMap};
-use d3g_model::weights::{load_into, read_tensors, save_tensors, LoadOptions};
+use d3g_model::weights::{load_into, read_header, read_tensors, save_tensors, LoadOptions};
 use proptest::prelude::*;
 
 /// The variables of a small model: two f32 tensors and an f64 one.
@@ -36,13 +37,25 @@ fn write(bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
     (dir, path)
 }
 
-/// Reads and loads `path` strictly and leniently; every error names the file.
+/// Reads and loads `path` strictly and leniently; every error names the file. The header
+/// alone (`read_header`) accepts every file the full reader accepts, and counts its values.
 fn read_and_load(path: &Path) {
     let name = path.display().to_string();
-    if let Err(e) = read_tensors(path) {
+    let header = read_header(path);
+    if let Err(e) = &header {
         assert!(e.to_string().contains(&name), "{e}");
-        return;
     }
+    let tensors = match read_tensors(path) {
+        Ok(tensors) => tensors,
+        Err(e) => {
+            assert!(e.to_string().contains(&name), "{e}");
+            return;
+        }
+    };
+    let header = header.expect("the header of a readable file is sound");
+    assert_eq!(header.tensors, tensors.len());
+    let values: usize = tensors.values().map(|t| t.elem_count()).sum();
+    assert_eq!(header.values, values as u64);
     for opts in [LoadOptions::strict(), LoadOptions::lenient()] {
         if let Err(e) = load_into(&small_model(), path, &opts) {
             assert!(e.to_string().contains(&name), "{e}");

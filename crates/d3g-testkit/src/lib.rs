@@ -1,7 +1,10 @@
 //! Helpers of the property tests that mutate user files (a dev-dependency only): random
-//! byte edits of a valid file, and the JSON leaves a test replaces one at a time.
+//! byte edits of a valid file, and the JSON leaves a test replaces one at a time; crafted
+//! `.npy` / `.npz` files of the size-limit tests ([`forge`]).
 
 #![deny(missing_docs)]
+
+pub mod forge;
 
 use proptest::prelude::*;
 

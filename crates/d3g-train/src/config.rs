@@ -3,6 +3,10 @@
 //!
 //! Merge order (later wins): the preset's defaults, the `--config` TOML (any subset of the
 //! fields, nested tables included: `[model.detr] num_queries = 30`), the flags.
+//!
+//! Every configuration struct refuses fields it does not have (`deny_unknown_fields`), so
+//! a misspelt key is an error naming the key, its table and the nearest known key
+//! (`num_querys` in `[model.detr]`: did you mean `num_queries`?), never a silent default.
 
 use std::path::{Path, PathBuf};
 
@@ -12,6 +16,7 @@ use d3g_model::graph_head::PairFeatures;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::limits;
 use crate::precision::ComputeDtype;
 
 /// Returns a [`TrainError::Config`] with a formatted message.
@@ -28,6 +33,7 @@ pub const DEFAULT_PRESET: &str = "cpu_small_rgbd";
 
 /// Parameters of the synthetic data generated when no manifest is given.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SynthParams {
     /// Number of scenes.
     pub scenes: u32,
@@ -41,6 +47,7 @@ pub struct SynthParams {
 
 /// Everything that defines a training run.
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TrainConfig {
     /// Name of the model preset the defaults came from (`cpu_small`, `tiny`, `detr_r50`).
     pub preset: String,
@@ -256,11 +263,13 @@ impl TrainConfig {
         let cfg: Self = toml::Value::Table(merged)
             .try_into()
             .map_err(|e: toml::de::Error| {
-                TrainError::Toml {
-                    path: source.to_path_buf(),
-                    source: e,
-                }
-                .in_file(source, "does not describe a training configuration")
+                unknown_name(&e, source).unwrap_or_else(|| {
+                    TrainError::Toml {
+                        path: source.to_path_buf(),
+                        source: e,
+                    }
+                    .in_file(source, "does not describe a training configuration")
+                })
             })?;
         Ok(cfg)
     }
@@ -286,6 +295,26 @@ impl TrainConfig {
         if self.batch_size == 0 || self.eval_batch_size == 0 {
             invalid!("batch_size and eval_batch_size must be at least 1");
         }
+        for (name, n) in [
+            ("batch_size", self.batch_size),
+            ("eval_batch_size", self.eval_batch_size),
+        ] {
+            if let Err(problem) = limits::check_batch_size(n) {
+                invalid!("{name}: {problem}");
+            }
+        }
+        let side = self.model.detr.image_size as u64;
+        let per_image = (self.model.input_channels() as u64).saturating_mul(side * side);
+        let values = per_image.saturating_mul(self.batch_size.max(self.eval_batch_size) as u64);
+        if values > limits::MAX_BATCH_VALUES {
+            invalid!(
+                "a batch of {} images of {} × {side}² input values is {values} values, more \
+                 than the limit of {} (MAX_BATCH_VALUES)",
+                self.batch_size.max(self.eval_batch_size),
+                self.model.input_channels(),
+                limits::MAX_BATCH_VALUES
+            );
+        }
         for (name, v) in [
             ("lr", self.lr),
             ("backbone_lr_mult", self.backbone_lr_mult),
@@ -308,11 +337,87 @@ impl TrainConfig {
         if self.workers == 0 {
             invalid!("workers must be at least 1");
         }
-        if self.threads == Some(0) {
-            invalid!("threads must be at least 1");
+        if self.workers > limits::MAX_WORKERS {
+            invalid!(
+                "workers {} exceeds the limit of {} replicas (MAX_WORKERS)",
+                self.workers,
+                limits::MAX_WORKERS
+            );
+        }
+        if let Some(threads) = self.threads {
+            if let Err(problem) = limits::check_threads(threads) {
+                invalid!("{problem}");
+            }
         }
         Ok(())
     }
+}
+
+/// The [`TrainError::UnknownName`] of a deserialization error that is serde's "unknown
+/// field" or "unknown variant", with the table it stands in (the key path toml's error
+/// carries) and the nearest of the names serde expected there; `None` for other errors.
+fn unknown_name(e: &toml::de::Error, source: &Path) -> Option<TrainError> {
+    let message = e.message();
+    let (what, rest) = if let Some(rest) = message.strip_prefix("unknown field `") {
+        ("key", rest)
+    } else if let Some(rest) = message.strip_prefix("unknown variant `") {
+        ("value", rest)
+    } else {
+        return None;
+    };
+    let (name, expected) = rest.split_once("`, ")?;
+    // serde lists the names in backquotes: "expected `a`", "`a` or `b`", "one of `a`, `b`".
+    let known: Vec<&str> = expected.split('`').skip(1).step_by(2).collect();
+    // toml appends the key path of the value being read: "in `model.detr`".
+    let text = e.to_string();
+    let keys = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("in `")?.strip_suffix('`'))
+        .next_back()
+        .unwrap_or("");
+    let place = match (what, keys) {
+        ("key", "") => "at the top level".to_string(),
+        ("key", table) => format!("in table [{table}]"),
+        (_, key) => format!("for key {key}"),
+    };
+    let nearest = known
+        .iter()
+        .min_by_key(|k| edit_distance(name, k))
+        .map_or_else(String::new, |k| k.to_string());
+    let expected = match known.is_empty() {
+        true => "nothing".to_string(),
+        false => known
+            .iter()
+            .map(|k| format!("`{k}`"))
+            .collect::<Vec<_>>()
+            .join(", "),
+    };
+    Some(TrainError::UnknownName {
+        path: source.to_path_buf(),
+        what,
+        name: name.to_string(),
+        place,
+        nearest,
+        expected,
+    })
+}
+
+/// Levenshtein distance between `a` and `b` (by characters).
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let above = row[j + 1];
+            row[j + 1] = (above + 1)
+                .min(row[j] + 1)
+                .min(diagonal + usize::from(ca != cb));
+            diagonal = above;
+        }
+    }
+    row[b.len()]
 }
 
 /// A `config.json` without `workers` computes each step in one share.
@@ -422,6 +527,136 @@ mod tests {
         let cfg = TrainConfig::from_toml(None, text, Path::new("e.toml")).unwrap();
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("encoder.repeats"), "{err}");
+    }
+
+    /// The message of `from_toml(None, text)` failing, with its causes.
+    fn toml_error(text: &str) -> String {
+        let err = TrainConfig::from_toml(None, text, Path::new("cfg.toml")).unwrap_err();
+        let mut msg = err.to_string();
+        let mut source = std::error::Error::source(&err);
+        while let Some(e) = source {
+            msg = format!("{msg}: {e}");
+            source = e.source();
+        }
+        msg
+    }
+
+    #[test]
+    fn a_misspelt_key_names_its_table_and_the_nearest_key() {
+        for (text, name, place, nearest) in [
+            (
+                "[model.detr]\nnum_querys = 5\n",
+                "num_querys",
+                "in table [model.detr]",
+                "num_queries",
+            ),
+            ("stpes = 3\n", "stpes", "at the top level", "steps"),
+            (
+                "[modle.detr]\nnum_queries = 5\n",
+                "modle",
+                "at the top level",
+                "model",
+            ),
+            (
+                "[loss.matcher]\ncost_clas = 1.0\n",
+                "cost_clas",
+                "in table [loss.matcher]",
+                "cost_class",
+            ),
+            (
+                "[loss]\nweight_relaton = 1.0\n",
+                "weight_relaton",
+                "in table [loss]",
+                "weight_relation",
+            ),
+            (
+                "[synth]\nscene = 3\n",
+                "scene",
+                "in table [synth]",
+                "scenes",
+            ),
+            (
+                "[model.graph]\nnum_layer = 3\n",
+                "num_layer",
+                "in table [model.graph]",
+                "num_layers",
+            ),
+            (
+                "[model.detr.backbone]\nstride_16 = true\n",
+                "stride_16",
+                "in table [model.detr.backbone]",
+                "stride16",
+            ),
+            (
+                "[model.detr.denoising]\ngroups = 2\nlabel_nois = 0.2\nbox_noise = 0.4\n",
+                "label_nois",
+                "in table [model.detr.denoising]",
+                "label_noise",
+            ),
+            ("dtype = \"f33\"\n", "f33", "for key dtype", "f32"),
+            (
+                "[model.detr]\nquery_selection = \"two_stag\"\n",
+                "two_stag",
+                "for key model.detr.query_selection",
+                "two_stage",
+            ),
+        ] {
+            let msg = toml_error(text);
+            assert!(msg.contains("cfg.toml"), "{msg}");
+            assert!(msg.contains(&format!("`{name}`")), "{text}: {msg}");
+            assert!(msg.contains(place), "{text}: {msg}");
+            assert!(
+                msg.contains(&format!("did you mean `{nearest}`?")),
+                "{text}: {msg}"
+            );
+        }
+        // A struct variant of an enumeration refuses unknown fields too.
+        let msg = toml_error("[model.detr.backbone.kind.Small]\nchannels = [8, 8]\nchanels = 3\n");
+        assert!(
+            msg.contains("`chanels`") && msg.contains("did you mean `channels`?"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn edit_distance_counts_single_character_edits() {
+        assert_eq!(edit_distance("num_querys", "num_queries"), 2);
+        assert_eq!(edit_distance("", "abc"), 3);
+        assert_eq!(edit_distance("stpes", "steps"), 2);
+        assert_eq!(edit_distance("same", "same"), 0);
+    }
+
+    #[test]
+    fn batch_thread_and_worker_counts_are_bounded() {
+        let with = |edit: fn(&mut TrainConfig)| {
+            let mut cfg = TrainConfig::preset("tiny").unwrap();
+            edit(&mut cfg);
+            cfg.validate().map(|_| ()).map_err(|e| e.to_string())
+        };
+        let err = with(|c| c.batch_size = 1_000_000_000).unwrap_err();
+        assert!(
+            err.contains("batch_size") && err.contains("MAX_BATCH_SIZE") && err.contains("1024"),
+            "{err}"
+        );
+        let err = with(|c| c.eval_batch_size = 5000).unwrap_err();
+        assert!(err.contains("eval_batch_size"), "{err}");
+        let err = with(|c| c.threads = Some(3000)).unwrap_err();
+        assert!(err.contains("MAX_THREADS") && err.contains("512"), "{err}");
+        let err = with(|c| c.workers = 100_000).unwrap_err();
+        assert!(err.contains("MAX_WORKERS"), "{err}");
+        // Within the count, too many input values: 1024 images of 3 × 2048² values.
+        let err = with(|c| {
+            c.model.detr.backbone.stride16 = true;
+            c.model.detr.image_size = 2048;
+            c.batch_size = 1024;
+        })
+        .unwrap_err();
+        assert!(err.contains("MAX_BATCH_VALUES"), "{err}");
+        with(|c| {
+            c.batch_size = limits::MAX_BATCH_SIZE;
+            c.threads = Some(limits::MAX_THREADS);
+        })
+        .unwrap();
     }
 
     #[test]

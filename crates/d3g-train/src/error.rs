@@ -31,6 +31,26 @@ pub enum TrainError {
         /// The parser's error.
         source: toml::de::Error,
     },
+    /// A configuration file that names a key, or an enumeration value, that does not exist
+    /// where it stands.
+    #[error(
+        "{}: unknown {what} `{name}` {place}: did you mean `{nearest}`? (expected one of {expected})",
+        path.display()
+    )]
+    UnknownName {
+        /// The file.
+        path: PathBuf,
+        /// `"key"` or `"value"`.
+        what: &'static str,
+        /// The name as written.
+        name: String,
+        /// Where: `in table [model.detr]`, `at the top level`, `for key dtype`.
+        place: String,
+        /// The known name nearest to it (edit distance).
+        nearest: String,
+        /// Every known name there, quoted, comma separated.
+        expected: String,
+    },
     /// An error about the content of a file (a configuration, a state file).
     #[error("{}: {what}", path.display())]
     InFile {

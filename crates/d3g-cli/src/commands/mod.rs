@@ -65,10 +65,33 @@ pub fn edge_threshold(s: &str) -> Result<f64, String> {
     }
 }
 
-/// A batch size from the command line: at least 1.
+/// A batch size from the command line: at least 1, at most
+/// [`MAX_BATCH_SIZE`](d3g_train::limits::MAX_BATCH_SIZE).
 pub fn batch_size(s: &str) -> Result<usize, String> {
+    let n = s
+        .parse::<usize>()
+        .map_err(|_| format!("{s:?} is not a positive whole number"))?;
+    d3g_train::limits::check_batch_size(n).map(|()| n)
+}
+
+/// A thread count from the command line: at least 1, at most
+/// [`MAX_THREADS`](d3g_train::limits::MAX_THREADS).
+pub fn threads(s: &str) -> Result<usize, String> {
+    let n = s
+        .parse::<usize>()
+        .map_err(|_| format!("{s:?} is not a positive whole number"))?;
+    d3g_train::limits::check_threads(n).map(|()| n)
+}
+
+/// A replica count from the command line: at least 1, at most
+/// [`MAX_WORKERS`](d3g_train::limits::MAX_WORKERS).
+pub fn workers(s: &str) -> Result<usize, String> {
+    let max = d3g_train::limits::MAX_WORKERS;
     match s.parse::<usize>() {
-        Ok(0) => Err("a batch holds at least one image".into()),
+        Ok(0) => Err("at least one worker computes a step".into()),
+        Ok(n) if n > max => Err(format!(
+            "{n} workers exceed the limit of {max} replicas (MAX_WORKERS)"
+        )),
         Ok(n) => Ok(n),
         Err(_) => Err(format!("{s:?} is not a positive whole number")),
     }

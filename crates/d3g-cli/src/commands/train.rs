@@ -59,11 +59,11 @@ pub struct Args {
     pub seed: Option<u64>,
     /// Matrix-kernel threads in all, divided among the replicas (sets RAYON_NUM_THREADS;
     /// elementwise ops stay at 1).
-    #[arg(long)]
+    #[arg(long, value_parser = super::threads)]
     pub threads: Option<usize>,
     /// Data-parallel shares per step (the batch is split among them; default 2, and at
     /// least one per device of --devices).
-    #[arg(long)]
+    #[arg(long, value_parser = super::workers)]
     pub workers: Option<usize>,
     /// Where to train: `cpu` (default), `cuda:N`, or a comma-separated list, one
     /// data-parallel worker per device with its own weights, all-reducing the gradients

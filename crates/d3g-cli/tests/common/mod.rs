@@ -15,6 +15,22 @@ pub fn d3g(cache: &Path, args: &[&str]) -> Output {
         .expect("run d3g")
 }
 
+/// [`d3g`] with the process's address space limited to `gib` GiB (`ulimit -v`): an
+/// allocation sized by a forged input then fails at once (an abort, which a test sees as
+/// a failure) instead of exhausting the machine.
+pub fn d3g_capped(cache: &Path, gib: u64, args: &[&str]) -> Output {
+    Command::new("sh")
+        .arg("-c")
+        .arg(format!("ulimit -v {} && exec \"$0\" \"$@\"", gib << 20))
+        .arg(env!("CARGO_BIN_EXE_d3g"))
+        .args(args)
+        .env("D3G_CACHE", cache)
+        .env("RAYON_NUM_THREADS", "1")
+        .env("CANDLE_NUM_THREADS", "1")
+        .output()
+        .expect("run d3g")
+}
+
 /// `out`, after checking that the command succeeded (else its stderr is the message).
 pub fn ok(out: Output) -> Output {
     assert!(

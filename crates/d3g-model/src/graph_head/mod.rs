@@ -86,6 +86,7 @@ impl std::str::FromStr for EdgeInit {
 
 /// Hyper-parameters of the graph head (`MODEL.GRAPH_HEAD` of the reference config).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GraphHeadConfig {
     /// Width F0 of the decoder output `hs`.
     pub in_dim: usize,
