@@ -1,6 +1,7 @@
-//! Safetensors weight files (`d3g_model::weights`): `read_tensors`, and `load_into` a small
-//! model under the strict and the lenient options (shape checks, f16/f64 conversion, the
-//! non-finite check).
+//! Safetensors weight files (`d3g_model::weights`): `read_header` (which must accept every
+//! file `read_tensors` accepts, with the same value count), `read_tensors`, and `load_into`
+//! a small model under the strict and the lenient options (shape checks, f16/f64
+//! conversion, the non-finite check).
 #![no_main]
 
 use candle_core::{DType, Device};
@@ -27,9 +28,13 @@ fn small_model() -> VarMap {
 
 fuzz_target!(|data: &[u8]| {
     let path = common::write("model.safetensors", data);
-    if weights::read_tensors(&path).is_err() {
+    let header = weights::read_header(&path);
+    let Ok(tensors) = weights::read_tensors(&path) else {
         return;
-    }
+    };
+    let header = header.expect("read_header accepts what read_tensors accepts");
+    let values: usize = tensors.values().map(|t| t.elem_count()).sum();
+    assert_eq!(header.values, values as u64);
     for opts in [LoadOptions::strict(), LoadOptions::lenient()] {
         let _ = weights::load_into(&small_model(), &path, &opts);
     }

@@ -397,8 +397,7 @@ fn unknown_name(e: &toml::de::Error, source: &Path) -> Option<TrainError> {
         what,
         name: name.to_string(),
         place,
-        nearest,
-        expected,
+        hint: format!("did you mean `{nearest}`? (expected one of {expected})"),
     })
 }
 

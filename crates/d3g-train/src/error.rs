@@ -33,10 +33,7 @@ pub enum TrainError {
     },
     /// A configuration file that names a key, or an enumeration value, that does not exist
     /// where it stands.
-    #[error(
-        "{}: unknown {what} `{name}` {place}: did you mean `{nearest}`? (expected one of {expected})",
-        path.display()
-    )]
+    #[error("{}: unknown {what} `{name}` {place}: {hint}", path.display())]
     UnknownName {
         /// The file.
         path: PathBuf,
@@ -46,10 +43,9 @@ pub enum TrainError {
         name: String,
         /// Where: `in table [model.detr]`, `at the top level`, `for key dtype`.
         place: String,
-        /// The known name nearest to it (edit distance).
-        nearest: String,
-        /// Every known name there, quoted, comma separated.
-        expected: String,
+        /// The known name nearest to it (edit distance) and every known name there:
+        /// ``did you mean `num_queries`? (expected one of `backbone`, …)``.
+        hint: String,
     },
     /// An error about the content of a file (a configuration, a state file).
     #[error("{}: {what}", path.display())]
