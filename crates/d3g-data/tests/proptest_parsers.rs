@@ -114,7 +114,7 @@ const ORDER_FIXTURES: [&str; 4] = [
 
 const NPZ_FIXTURES: [&str; 2] = [
     "synth/tiny/dataset_sim/scene0/0.npz",
-    "demo/scene3010_0.npz",
+    "demo/scene1976_0.npz",
 ];
 
 fn config() -> ProptestConfig {

@@ -15,7 +15,7 @@ use d3g_plan::{
 use proptest::prelude::*;
 
 fn demo_prediction() -> Vec<u8> {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/demo/scene3010_0.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/demo/scene1976_0.json");
     std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
