@@ -33,14 +33,7 @@ fn refused(out: &Output, names: &[&str]) -> String {
 }
 
 /// The file names in `dir`, sorted.
-fn names(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    names.sort();
-    names
-}
+use d3g_testkit::file_names as names;
 
 /// The files under `dir`, relative, with their bytes, sorted.
 fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {

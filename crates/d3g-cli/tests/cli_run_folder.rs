@@ -40,14 +40,7 @@ fn refused(out: &Output, names: &[&str]) {
 }
 
 /// The names in `dir`, sorted.
-fn names(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    names.sort();
-    names
-}
+use d3g_testkit::file_names as names;
 
 /// A hard link or a symbolic link placed at `metrics.jsonl` in a fresh `--out` folder is
 /// refused before anything is written: the file it is keeps its bytes, the folder holds

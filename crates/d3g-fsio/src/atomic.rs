@@ -186,14 +186,7 @@ pub fn sync_parent(path: &Path) {
 mod tests {
     use super::*;
 
-    fn names(dir: &Path) -> Vec<String> {
-        let mut names: Vec<String> = fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        names.sort();
-        names
-    }
+    use d3g_testkit::file_names as names;
 
     #[test]
     fn temporary_names_are_fresh_hidden_and_beside_the_target() {

@@ -66,14 +66,7 @@ mod tests {
         InferError::io("writing", "disk", std::io::Error::other("disk full"))
     }
 
-    fn names(dir: &Path) -> Vec<String> {
-        let mut names: Vec<String> = fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        names.sort();
-        names
-    }
+    use d3g_testkit::file_names as names;
 
     #[test]
     fn atomic_write_replaces_and_leaves_no_tmp() {

@@ -17,14 +17,7 @@ mod tests {
     use super::*;
     use std::fs;
 
-    fn names(dir: &Path) -> Vec<String> {
-        let mut names: Vec<String> = fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        names.sort();
-        names
-    }
+    use d3g_testkit::file_names as names;
 
     #[test]
     fn replaces_the_file_and_leaves_no_temporary() {

@@ -1,12 +1,27 @@
 //! Helpers of the property tests that mutate user files (a dev-dependency only): random
 //! byte edits of a valid file, and the JSON leaves a test replaces one at a time; crafted
-//! `.npy` / `.npz` files of the size-limit tests ([`forge`]).
+//! `.npy` / `.npz` files of the size-limit tests ([`forge`]); the listing of a folder that
+//! the output tests compare ([`file_names`]).
 
 #![deny(missing_docs)]
 
 pub mod forge;
 
+use std::path::Path;
+
 use proptest::prelude::*;
+
+/// The names of a folder's entries, sorted: what an output test compares to prove that a
+/// write left nothing behind (temporary files included). Panics when the folder cannot be
+/// read, as a test should.
+pub fn file_names(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("listing {}: {e}", dir.display()))
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
 
 /// One edit of a byte string: overwrite, insert, delete or truncate at a position taken
 /// modulo the current length.

@@ -170,14 +170,7 @@ mod tests {
     }
 
     /// The names in `dir`, sorted.
-    fn names(dir: &Path) -> Vec<String> {
-        let mut names: Vec<String> = std::fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        names.sort();
-        names
-    }
+    use d3g_testkit::file_names as names;
 
     /// What was at the fixed work folder name `<dir>.tmp` that generation used: a dangling
     /// link is not followed (nothing is created where it points), another process's folder
