@@ -231,36 +231,18 @@ pub fn evaluate_image(
         }
     };
     let score = |s: f64| if f32_inputs { s as f32 as f64 } else { s };
-    // Indices by label (ascending within a label), walked label by label.
-    let by_label = |labels: &[u32]| {
-        let mut idx: Vec<u32> = (0..labels.len() as u32).collect();
-        idx.sort_by_key(|&i| labels[i as usize]);
-        idx
-    };
-    let (gt_idx, det_idx) = (by_label(gt_labels), by_label(det_labels));
-    let (mut gi, mut di) = (0, 0);
     let mut out = Vec::new();
     let mut gt: Vec<Box4> = Vec::new();
     let mut dets: Vec<(Box4, f64)> = Vec::new();
-    loop {
-        let next_gt = gt_idx.get(gi).map(|&g| gt_labels[g as usize]);
-        let next_det = det_idx.get(di).map(|&d| det_labels[d as usize]);
-        let Some(label) = next_gt.into_iter().chain(next_det).min() else {
-            break;
-        };
+    crate::by_label::for_each_label(gt_labels, det_labels, |label, g_idx, d_idx| {
         gt.clear();
-        while let Some(&g) = gt_idx.get(gi).filter(|&&g| gt_labels[g as usize] == label) {
-            gt.push(xywh(&gt_boxes[g as usize]));
-            gi += 1;
-        }
+        gt.extend(g_idx.iter().map(|&g| xywh(&gt_boxes[g as usize])));
         dets.clear();
-        while let Some(&d) = det_idx
-            .get(di)
-            .filter(|&&d| det_labels[d as usize] == label)
-        {
-            dets.push((xywh(&det_boxes[d as usize]), score(det_scores[d as usize])));
-            di += 1;
-        }
+        dets.extend(
+            d_idx
+                .iter()
+                .map(|&d| (xywh(&det_boxes[d as usize]), score(det_scores[d as usize]))),
+        );
         // np.argsort(-score, kind="mergesort"): stable, descending.
         dets.sort_by(|a, b| b.1.total_cmp(&a.1));
         dets.truncate(MAX_DETS);
@@ -269,7 +251,7 @@ pub fn evaluate_image(
             npig: gt.len(),
             dets: match_dets(&gt, &dets, iou_thrs),
         });
-    }
+    });
     out
 }
 

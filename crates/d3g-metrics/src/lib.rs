@@ -45,6 +45,7 @@
 #![deny(missing_docs)]
 
 pub mod boxes;
+mod by_label;
 pub mod coco;
 pub mod coco_format;
 mod config;

@@ -51,37 +51,20 @@ pub(crate) fn match_image_classes(
     det_labels: &[u32],
     det_scores: &[f64],
 ) -> Vec<ImageClass> {
-    let by_label = |labels: &[u32]| {
-        let mut idx: Vec<u32> = (0..labels.len() as u32).collect();
-        idx.sort_by_key(|&i| labels[i as usize]);
-        idx
-    };
-    let (gt_idx, det_idx) = (by_label(gt_labels), by_label(det_labels));
-    let (mut gi, mut di) = (0, 0);
     let mut out = Vec::new();
     let mut gt: Vec<&Box4> = Vec::new();
     let mut dets: Vec<(&Box4, f64)> = Vec::new();
-    loop {
-        let next_gt = gt_idx.get(gi).map(|&g| gt_labels[g as usize]);
-        let next_det = det_idx.get(di).map(|&d| det_labels[d as usize]);
-        let Some(label) = next_gt.into_iter().chain(next_det).min() else {
-            break;
-        };
+    crate::by_label::for_each_label(gt_labels, det_labels, |label, g_idx, d_idx| {
         gt.clear();
-        while let Some(&g) = gt_idx.get(gi).filter(|&&g| gt_labels[g as usize] == label) {
-            gt.push(&gt_boxes[g as usize]);
-            gi += 1;
-        }
+        gt.extend(g_idx.iter().map(|&g| &gt_boxes[g as usize]));
         dets.clear();
-        while let Some(&d) = det_idx
-            .get(di)
-            .filter(|&&d| det_labels[d as usize] == label)
-        {
-            dets.push((&det_boxes[d as usize], det_scores[d as usize]));
-            di += 1;
-        }
+        dets.extend(
+            d_idx
+                .iter()
+                .map(|&d| (&det_boxes[d as usize], det_scores[d as usize])),
+        );
         out.push((label, gt.len(), match_dets(&gt, &mut dets)));
-    }
+    });
     out
 }
 

@@ -1,0 +1,57 @@
+//! One image's GT objects and detections grouped by label, as the per-class metrics (COCO
+//! and VOC mAP) walk them.
+
+/// Calls `f(label, gt, det)` once for every label that the GT or the detections of one
+/// image carry, in ascending label order; `gt` and `det` are the indices (into
+/// `gt_labels` and `det_labels`) of that label, ascending.
+pub(crate) fn for_each_label(
+    gt_labels: &[u32],
+    det_labels: &[u32],
+    mut f: impl FnMut(u32, &[u32], &[u32]),
+) {
+    let sorted = |labels: &[u32]| {
+        let mut idx: Vec<u32> = (0..labels.len() as u32).collect();
+        idx.sort_by_key(|&i| labels[i as usize]);
+        idx
+    };
+    let (gt_idx, det_idx) = (sorted(gt_labels), sorted(det_labels));
+    let run = |idx: &[u32], labels: &[u32], label: u32| {
+        idx.iter()
+            .take_while(|&&i| labels[i as usize] == label)
+            .count()
+    };
+    let (mut gi, mut di) = (0, 0);
+    loop {
+        let next_gt = gt_idx.get(gi).map(|&g| gt_labels[g as usize]);
+        let next_det = det_idx.get(di).map(|&d| det_labels[d as usize]);
+        let Some(label) = next_gt.into_iter().chain(next_det).min() else {
+            break;
+        };
+        let g_end = gi + run(&gt_idx[gi..], gt_labels, label);
+        let d_end = di + run(&det_idx[di..], det_labels, label);
+        f(label, &gt_idx[gi..g_end], &det_idx[di..d_end]);
+        (gi, di) = (g_end, d_end);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn groups_come_in_label_order_with_indices_ascending() {
+        let mut seen = Vec::new();
+        for_each_label(&[3, 1, 3], &[2, 3, 1, 3], |l, g, d| {
+            seen.push((l, g.to_vec(), d.to_vec()))
+        });
+        assert_eq!(
+            seen,
+            vec![
+                (1, vec![1], vec![2]),
+                (2, vec![], vec![0]),
+                (3, vec![0, 2], vec![1, 3]),
+            ]
+        );
+        for_each_label(&[], &[], |_, _, _| panic!("no labels"));
+    }
+}
