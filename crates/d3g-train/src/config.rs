@@ -383,7 +383,7 @@ fn unknown_name(e: &toml::de::Error, source: &Path) -> Option<TrainError> {
     };
     let nearest = known
         .iter()
-        .min_by_key(|k| edit_distance(name, k))
+        .min_by_key(|k| strsim::levenshtein(name, k))
         .map_or_else(String::new, |k| k.to_string());
     let expected = match known.is_empty() {
         true => "nothing".to_string(),
@@ -400,24 +400,6 @@ fn unknown_name(e: &toml::de::Error, source: &Path) -> Option<TrainError> {
         place,
         hint: format!("did you mean `{nearest}`? (expected one of {expected})"),
     })
-}
-
-/// Levenshtein distance between `a` and `b` (by characters).
-fn edit_distance(a: &str, b: &str) -> usize {
-    let b: Vec<char> = b.chars().collect();
-    let mut row: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.chars().enumerate() {
-        let mut diagonal = row[0];
-        row[0] = i + 1;
-        for (j, &cb) in b.iter().enumerate() {
-            let above = row[j + 1];
-            row[j + 1] = (above + 1)
-                .min(row[j] + 1)
-                .min(diagonal + usize::from(ca != cb));
-            diagonal = above;
-        }
-    }
-    row[b.len()]
 }
 
 /// A `config.json` without `workers` computes each step in one share.
@@ -616,14 +598,6 @@ mod tests {
             msg.contains("`chanels`") && msg.contains("did you mean `channels`?"),
             "{msg}"
         );
-    }
-
-    #[test]
-    fn edit_distance_counts_single_character_edits() {
-        assert_eq!(edit_distance("num_querys", "num_queries"), 2);
-        assert_eq!(edit_distance("", "abc"), 3);
-        assert_eq!(edit_distance("stpes", "steps"), 2);
-        assert_eq!(edit_distance("same", "same"), 0);
     }
 
     #[test]

@@ -155,24 +155,6 @@ proptest! {
             .unwrap_or_default()
             .to_string();
         prop_assert!(keys.contains(&suggested), "{} not a key of [{}]: {}", suggested, table, msg);
-        prop_assert!(distance(&typo, &suggested) <= 1, "{}: {}", typo, msg);
+        prop_assert!(strsim::levenshtein(&typo, &suggested) <= 1, "{}: {}", typo, msg);
     }
-}
-
-/// Levenshtein distance.
-fn distance(a: &str, b: &str) -> usize {
-    let b: Vec<char> = b.chars().collect();
-    let mut row: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.chars().enumerate() {
-        let mut diagonal = row[0];
-        row[0] = i + 1;
-        for (j, &cb) in b.iter().enumerate() {
-            let above = row[j + 1];
-            row[j + 1] = (above + 1)
-                .min(row[j] + 1)
-                .min(diagonal + usize::from(ca != cb));
-            diagonal = above;
-        }
-    }
-    row[b.len()]
 }
