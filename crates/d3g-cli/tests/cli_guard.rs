@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{d3g, ok};
+use common::{d3g, ok, refused};
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
@@ -21,38 +21,7 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// The command failed, without a panic, and its stderr names every one of `names`.
-fn refused(out: &Output, names: &[&str]) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!out.status.success(), "expected a refusal: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    for name in names {
-        assert!(err.contains(name), "stderr does not name {name}: {err}");
-    }
-    err
-}
-
-/// The file names in `dir`, sorted.
-use d3g_testkit::file_names as names;
-
-/// The files under `dir`, relative, with their bytes, sorted.
-fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let rel = p.strip_prefix(dir).unwrap().to_string_lossy().into_owned();
-                out.push((rel, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    out.sort();
-    out
-}
+use d3g_testkit::{file_names as names, tree};
 
 /// A hard link placed at the name the report's temporary file used to have, pointing at a
 /// model card, is not written through: the card keeps its bytes, the report is written.

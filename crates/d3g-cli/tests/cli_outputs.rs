@@ -7,7 +7,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-use common::{d3g, ok};
+use common::{d3g, ok, refused};
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
@@ -21,17 +21,6 @@ fn s(p: &Path) -> &str {
 fn run(args: &[&str]) -> Output {
     let cache = tempfile::tempdir().unwrap();
     d3g(cache.path(), args)
-}
-
-/// The command failed, without a panic, and its stderr names every one of `names`.
-fn refused(out: &Output, names: &[&str]) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!out.status.success(), "expected a refusal: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    for name in names {
-        assert!(err.contains(name), "stderr does not name {name}: {err}");
-    }
-    err
 }
 
 /// Copies the demo model (weights + card) into `dir` as `<name>.safetensors/.json`.

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, SystemTime};
 
-use common::ok;
+use common::{ok, refused};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -29,17 +29,6 @@ fn train_in(cwd: &Path, args: &[&str]) -> Output {
         .expect("run d3g")
 }
 
-/// The command failed, without a panic, and its stderr names every one of `names`.
-fn refused(out: &Output, names: &[&str]) {
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "expected a refusal: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    for name in names {
-        assert!(err.contains(name), "stderr does not name {name}: {err}");
-    }
-}
-
-/// The names in `dir`, sorted.
 use d3g_testkit::file_names as names;
 
 /// A hard link or a symbolic link placed at `metrics.jsonl` in a fresh `--out` folder is

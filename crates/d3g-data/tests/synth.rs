@@ -171,20 +171,10 @@ fn bad_config_is_rejected() {
 
 /// The files under `dir`, relative, sorted.
 fn tree_files(dir: &std::path::Path) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p.strip_prefix(dir).unwrap().to_string_lossy().into_owned());
-            }
-        }
-    }
-    out.sort();
-    out
+    d3g_testkit::tree(dir)
+        .into_iter()
+        .map(|(name, _)| name)
+        .collect()
 }
 
 /// A second generation into a root that holds scenes is refused before anything is

@@ -1,7 +1,7 @@
 //! Helpers of the property tests that mutate user files (a dev-dependency only): random
 //! byte edits of a valid file, and the JSON leaves a test replaces one at a time; crafted
 //! `.npy` / `.npz` files of the size-limit tests ([`forge`]); the listing of a folder that
-//! the output tests compare ([`file_names`]).
+//! the output tests compare ([`file_names`], [`tree`]).
 
 #![deny(missing_docs)]
 
@@ -21,6 +21,28 @@ pub fn file_names(dir: &Path) -> Vec<String> {
         .collect();
     names.sort();
     names
+}
+
+/// The files under `dir` (every depth), as paths relative to it with their bytes, sorted:
+/// what an output test compares to prove a tree was left as it was, or equals a fresh one.
+pub fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("listing {}: {e}", d.display())) {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap().to_string_lossy().into_owned();
+                let bytes =
+                    std::fs::read(&p).unwrap_or_else(|e| panic!("reading {}: {e}", p.display()));
+                out.push((rel, bytes));
+            }
+        }
+    }
+    out.sort();
+    out
 }
 
 /// One edit of a byte string: overwrite, insert, delete or truncate at a position taken

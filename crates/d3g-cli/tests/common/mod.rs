@@ -60,3 +60,15 @@ pub fn first_file(dir: &Path, wanted: impl Fn(&Path) -> bool) -> PathBuf {
     }
     panic!("no such file under {}", dir.display());
 }
+
+/// The command failed, without a panic, and its stderr names every one of `names`; returns
+/// that stderr.
+pub fn refused(out: &Output, names: &[&str]) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "expected a refusal: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    for name in names {
+        assert!(err.contains(name), "stderr does not name {name}: {err}");
+    }
+    err
+}
