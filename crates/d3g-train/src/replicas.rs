@@ -381,12 +381,8 @@ pub(crate) mod tests {
         };
         let step = share_gradients(&model, &criterion(&cfg, 1)?, &samples, spec)?;
         // The same forward pass, scored by hand on each set of proposals.
-        let out = model.forward(
-            &collate(&samples, size, model.device())?.images,
-            false,
-            true,
-        )?;
         let batch = collate(&samples, size, model.device())?;
+        let out = model.forward(&batch.images, false, true)?;
         let layers = [LayerPrediction::nodes(
             &out.detr.pred_logits,
             &out.detr.pred_boxes,
