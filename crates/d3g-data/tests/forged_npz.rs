@@ -7,19 +7,7 @@ use std::io::Write;
 
 use common::{build, copy_tree, fixture};
 
-/// A version-1 `.npy` file of dict literal `header` (padded as NumPy pads it) and `data`.
-fn npy(header: &str, data: &[u8]) -> Vec<u8> {
-    let mut dict = header.to_string();
-    while !(10 + dict.len() + 1).is_multiple_of(64) {
-        dict.push(' ');
-    }
-    dict.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(dict.len() as u16).to_le_bytes());
-    out.extend_from_slice(dict.as_bytes());
-    out.extend_from_slice(data);
-    out
-}
+use d3g_testkit::forge::npy_of_dict as npy;
 
 #[test]
 fn forged_npz_is_a_skipped_sample_not_an_abort() {

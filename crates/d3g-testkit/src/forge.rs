@@ -17,7 +17,17 @@ pub fn npy_header(descr: &str, shape: &[u64]) -> Vec<u8> {
             .collect::<Vec<_>>()
             .join(", "),
     };
-    let mut dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({dims}), }}");
+    npy_of_dict(
+        &format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({dims}), }}"),
+        &[],
+    )
+}
+
+/// A version-1.0 `.npy` file whose header is the dict literal `dict`, taken as it is (so a
+/// test can write any header, malformed ones included), padded as NumPy pads it, then
+/// `data`.
+pub fn npy_of_dict(dict: &str, data: &[u8]) -> Vec<u8> {
+    let mut dict = dict.to_string();
     while !(10 + dict.len() + 1).is_multiple_of(64) {
         dict.push(' ');
     }
@@ -25,6 +35,7 @@ pub fn npy_header(descr: &str, shape: &[u64]) -> Vec<u8> {
     let mut out = b"\x93NUMPY\x01\x00".to_vec();
     out.extend_from_slice(&(dict.len() as u16).to_le_bytes());
     out.extend_from_slice(dict.as_bytes());
+    out.extend_from_slice(data);
     out
 }
 

@@ -52,19 +52,7 @@ fn missing_key_lists_present_ones() {
     );
 }
 
-/// A version-1 `.npy` file: `header` is the dict literal, padded as NumPy pads it.
-fn npy(header: &str, data: &[u8]) -> Vec<u8> {
-    let mut dict = header.to_string();
-    while !(10 + dict.len() + 1).is_multiple_of(64) {
-        dict.push(' ');
-    }
-    dict.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(dict.len() as u16).to_le_bytes());
-    out.extend_from_slice(dict.as_bytes());
-    out.extend_from_slice(data);
-    out
-}
+use d3g_testkit::forge::npy_of_dict as npy;
 
 /// An archive of one entry `name` holding `bytes`, stored or deflated.
 fn zip_of(path: &Path, name: &str, bytes: &[u8], method: zip::CompressionMethod) {
