@@ -134,8 +134,9 @@ impl TrainConfig {
                 seed: 1,
             },
             // Sized to the 15-minute budget on 2 cores (docs/benchmarks.md, "Default run"):
-            // with two replicas about 0.05 s per phase-1 step and 0.09 s per phase-2 step on
-            // a Zen 5 EPYC (AVX-512), 3.6 times that on a Zen 3 one (AVX2).
+            // with two replicas 0.047 s per phase-1 step and 0.079 s per phase-2 step on a
+            // Zen 5 EPYC (AVX-512), 3 min 50 s in all; the previous default, which steps as
+            // fast there, took 13 min 53 s on a Zen 3 EPYC (AVX2).
             steps: 4200,
             phase1_steps: 3600,
             batch_size: 8,
