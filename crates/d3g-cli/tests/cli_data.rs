@@ -138,3 +138,64 @@ fn graph_of_a_cyclic_file_says_so_and_bad_files_fail_with_their_name() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("r_order.csv: line 2: ragged row"), "{err}");
 }
+
+/// The names in `dir` that a generation in progress (or killed) holds: its temporary
+/// folder `.dataset_sim.<random>.tmp` and its lock `.dataset_sim.<random>.lock`.
+fn temporaries(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map(|entries| {
+            entries
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(".dataset_sim."))
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    names
+}
+
+/// `data synth` killed (SIGKILL) in the middle of a generation leaves its temporary folder;
+/// the next generation into the same root removes it, and ends with the tree alone.
+#[test]
+fn a_killed_synth_leaves_nothing_after_the_next_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("data");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_d3g"))
+        .args(["data", "synth", "--out", path(&root), "--scenes", "100000"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start d3g data synth");
+    // Wait for the generation to be under way: its temporary folder holds a first scene.
+    let started = std::time::Instant::now();
+    let under_way = loop {
+        let tmp = temporaries(&root)
+            .into_iter()
+            .find(|n| n.ends_with(".tmp"))
+            .map(|n| root.join(n));
+        if tmp.is_some_and(|t| t.join("scene0").is_dir()) {
+            break true;
+        }
+        if started.elapsed() > std::time::Duration::from_secs(60)
+            || child.try_wait().unwrap().is_some()
+        {
+            break false;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(under_way, "the generation never started");
+    assert_eq!(temporaries(&root).len(), 2, "{:?}", temporaries(&root));
+
+    d3g(&["data", "synth", "--out", path(&root), "--scenes", "2"]);
+    assert_eq!(temporaries(&root), Vec::<String>::new());
+    let mut names: Vec<String> = std::fs::read_dir(&root)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["dataset_sim"]);
+    assert!(root.join("dataset_sim/scene1").is_dir());
+    assert!(!root.join("dataset_sim/scene2").exists());
+}

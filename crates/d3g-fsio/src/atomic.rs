@@ -34,11 +34,11 @@ impl WriteError {
 
 /// How many fresh names are tried before giving up (each clash means another process made
 /// that very name, so more than one in a row is already unlikely).
-const ATTEMPTS: usize = 32;
+pub(crate) const ATTEMPTS: usize = 32;
 
 /// 16 hex digits no other process can guess: std's per-process random hash keys over a
 /// counter, the process id and the time.
-fn random_suffix() -> String {
+pub(crate) fn random_suffix() -> String {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
     let mut h = RandomState::new().build_hasher();
     h.write_u64(COUNTER.fetch_add(1, Ordering::Relaxed));
@@ -153,22 +153,6 @@ pub fn write_new(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
         let _ = fs::remove_file(path);
     }
     written
-}
-
-/// Creates a fresh, empty folder `.<stem>.<random>.tmp` inside `parent` (which must exist)
-/// and returns its path; an existing name is never reused.
-pub fn create_temp_dir(parent: &Path, stem: &str) -> Result<PathBuf, WriteError> {
-    let mut last = None;
-    for _ in 0..ATTEMPTS {
-        let dir = temp_name(&parent.join(stem));
-        match fs::create_dir(&dir) {
-            Ok(()) => return Ok(dir),
-            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => last = Some((dir, e)),
-            Err(e) => return Err(WriteError::new("creating a temporary folder in", parent, e)),
-        }
-    }
-    let (dir, e) = last.expect("at least one attempt");
-    Err(WriteError::new("creating", dir, e))
 }
 
 /// Fsyncs the folder holding `path`, which makes a rename into it durable. Not every
@@ -290,18 +274,5 @@ mod tests {
             "{err}"
         );
         assert_eq!(fs::read(&p).unwrap(), b"one");
-    }
-
-    #[test]
-    fn temporary_folders_are_fresh() {
-        let dir = tempfile::tempdir().unwrap();
-        let a = create_temp_dir(dir.path(), "dataset_sim").unwrap();
-        let b = create_temp_dir(dir.path(), "dataset_sim").unwrap();
-        assert!(a.is_dir() && b.is_dir() && a != b);
-        assert!(a
-            .file_name()
-            .unwrap()
-            .to_string_lossy()
-            .starts_with(".dataset_sim."));
     }
 }

@@ -6,8 +6,10 @@
 //!   the old file or the whole new one; a failed write removes the temporary file; and as
 //!   no existing name is ever opened for writing, a link placed at any name (the target's,
 //!   a guessed temporary name) is replaced, never written through.
-//! - [`write_new`] and [`create_temp_dir`]: files and folders that must not exist yet (the
-//!   inside of a fresh folder), with the same refusal to open an existing name.
+//! - [`write_new`] and [`TempDir`]: files and folders that must not exist yet (the inside
+//!   of a fresh folder, the folder itself), with the same refusal to open an existing name.
+//!   A `TempDir` is held locked by its process while it is filled, so that
+//!   [`remove_stale_temp_dirs`] can remove the folders of killed processes and only those.
 //! - [`open_append`]: the one write that opens an existing name, a log a command extends
 //!   (a run's `metrics.jsonl`); it opens only a plain file with no other name, never a
 //!   symbolic link or a file with other hard links ([`check_append`] refuses those early).
@@ -22,12 +24,14 @@
 mod append;
 mod atomic;
 mod guard;
+mod temp_dir;
 
 pub use append::{check_append, open_append};
 pub use atomic::{
-    create_parent, create_temp_dir, sync_parent, temp_name, temp_target, write_atomic,
-    write_atomic_with, write_new, WriteError,
+    create_parent, sync_parent, temp_name, temp_target, write_atomic, write_atomic_with, write_new,
+    WriteError,
 };
 pub use guard::{
     check_outputs, is_hard_linked, resolved_path, same_file, FileKey, NamedPath, OutputClash,
 };
+pub use temp_dir::{remove_stale_temp_dirs, TempDir};

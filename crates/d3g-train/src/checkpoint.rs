@@ -29,23 +29,19 @@ pub fn commit_checkpoint(
     let name = checkpoint_name(step);
     // A fresh folder `.tmp-step-N.<random>.tmp`: never one that exists (or a link placed
     // there), so nothing is written into a folder that is not the run's.
-    let tmp = d3g_fsio::create_temp_dir(dir, &format!("tmp-{name}"))
+    // On any error, dropping `tmp` removes it: a half-written checkpoint folder is of no
+    // use to a resume.
+    let tmp = d3g_fsio::TempDir::create(dir, &format!("tmp-{name}"))
         .map_err(d3g_infer::InferError::from)?;
     let target = dir.join(&name);
-    let placed = fill(&tmp)
-        .and_then(|()| {
-            sync_parent(&tmp.join("x"));
-            if target.exists() {
-                fs::remove_dir_all(&target).map_err(|e| TrainError::io("replacing", &target, e))?;
-            }
-            fs::rename(&tmp, &target)
-                .map_err(|e| TrainError::io(format!("renaming {} to", tmp.display()), &target, e))
-        })
-        .inspect_err(|_| {
-            // A half-written checkpoint folder is of no use to a resume: remove it.
-            let _ = fs::remove_dir_all(&tmp);
-        });
-    placed?;
+    fill(tmp.path())?;
+    sync_parent(&tmp.path().join("x"));
+    if target.exists() {
+        fs::remove_dir_all(&target).map_err(|e| TrainError::io("replacing", &target, e))?;
+    }
+    fs::rename(tmp.path(), &target)
+        .map_err(|e| TrainError::io(format!("renaming {} to", tmp.path().display()), &target, e))?;
+    tmp.keep();
     sync_parent(&target);
     write_bytes_atomic(&dir.join("latest"), name.as_bytes())?;
     prune(dir, keep.max(1))?;

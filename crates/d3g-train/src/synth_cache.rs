@@ -39,8 +39,9 @@ pub fn synth_dir(root: &Path, p: &SynthParams) -> PathBuf {
 /// telling `progress` so, as it takes minutes).
 ///
 /// The testbed is generated, with its manifest, into a fresh folder
-/// `synth-v1/.<parameters>.<random>.tmp` ([`d3g_fsio::create_temp_dir`]: created new, so a
+/// `synth-v1/.<parameters>.<random>.tmp` ([`d3g_fsio::TempDir`]: created new, so a
 /// folder or link placed at any name is never written into) and renamed into place whole.
+/// The folders of generations that were killed (their lock free) are removed first.
 /// Generations of one testbed at the same time (two runs starting together) do not
 /// disturb each other: the first rename wins, and the others remove their copy and use the
 /// winner's, the same scenes. A failed generation removes its folder.
@@ -61,7 +62,10 @@ pub fn ensure(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = d3g_fsio::create_temp_dir(parent, &name)?;
+    for stale in d3g_fsio::remove_stale_temp_dirs(parent, &name)? {
+        tracing::info!("removed {}, left by a killed generation", stale.display());
+    }
+    let tmp = d3g_fsio::TempDir::create(parent, &name)?;
     tracing::info!(
         "generating {} synthetic scenes × {} views into {}",
         p.scenes,
@@ -74,23 +78,24 @@ pub fn ensure(
         p.views,
         dir.display()
     ));
-    let generated = generate(&tmp, p);
-    if generated.is_err() {
-        let _ = std::fs::remove_dir_all(&tmp);
-    }
-    generated?;
-    match std::fs::rename(&tmp, &dir) {
-        Ok(()) => d3g_fsio::sync_parent(&dir),
+    // On any error below, dropping `tmp` removes the copy.
+    generate(tmp.path(), p)?;
+    match std::fs::rename(tmp.path(), &dir) {
+        Ok(()) => {
+            tmp.keep();
+            d3g_fsio::sync_parent(&dir)
+        }
         Err(e) => {
             // Ours or not, this copy is not used now: remove it.
-            let _ = std::fs::remove_dir_all(&tmp);
+            let tmp_path = tmp.path().to_path_buf();
+            drop(tmp);
             if !manifest_path.is_file() {
                 // No complete testbed won the race: something else is at `dir`.
                 return Err(TrainError::io(
                     format!(
                         "renaming the generated testbed {} to (remove what is there to \
                          generate it anew)",
-                        tmp.display()
+                        tmp_path.display()
                     ),
                     &dir,
                     e,

@@ -449,8 +449,10 @@ pub fn check_tree(out_root: &Path, existing: Existing) -> Result<bool> {
 }
 
 /// Generates `<out_root>/dataset_sim/scene<N>/…` for every scene and view (scenes in
-/// parallel), into a fresh temporary folder beside it that is renamed into place when
-/// complete (a failed generation removes it and leaves `out_root` as it was). What happens
+/// parallel), into a fresh temporary folder beside it ([`d3g_fsio::TempDir`]) that is
+/// renamed into place when complete (a failed generation removes it and leaves `out_root`
+/// as it was; the folder of a killed one is removed by the next generation into the same
+/// `out_root`). What happens
 /// to a `dataset_sim/` that holds entries already is `existing`'s choice ([`check_tree`]);
 /// the old and the new scenes are never mixed.
 pub fn generate_into(
@@ -462,20 +464,20 @@ pub fn generate_into(
     let tree = out_root.join("dataset_sim");
     let replace = check_tree(out_root, existing)?;
     std::fs::create_dir_all(out_root).map_err(|e| DataError::io(out_root, e))?;
-    let tmp = d3g_fsio::create_temp_dir(out_root, "dataset_sim")?;
-    let summary = generate_scenes(&tmp, cfg).and_then(|summary| {
-        let marker = format!(
-            "{{\"generator\": \"d3g data synth\", \"scenes\": {}, \"views\": {}, \"size\": {}, \"seed\": {}}}\n",
-            cfg.scenes, cfg.views, cfg.size, cfg.seed
-        );
-        d3g_fsio::write_new(&tmp.join(MARKER), marker.as_bytes())?;
-        swap_in(&tmp, &tree, replace)?;
-        Ok(summary)
-    });
-    if summary.is_err() {
-        let _ = std::fs::remove_dir_all(&tmp);
+    // What a generation killed before its rename left (its lock free): of no use.
+    for stale in d3g_fsio::remove_stale_temp_dirs(out_root, "dataset_sim")? {
+        tracing::info!("removed {}, left by a killed generation", stale.display());
     }
-    summary
+    let tmp = d3g_fsio::TempDir::create(out_root, "dataset_sim")?;
+    let summary = generate_scenes(tmp.path(), cfg)?;
+    let marker = format!(
+        "{{\"generator\": \"d3g data synth\", \"scenes\": {}, \"views\": {}, \"size\": {}, \"seed\": {}}}\n",
+        cfg.scenes, cfg.views, cfg.size, cfg.seed
+    );
+    d3g_fsio::write_new(&tmp.path().join(MARKER), marker.as_bytes())?;
+    swap_in(tmp.path(), &tree, replace)?;
+    tmp.keep();
+    Ok(summary)
 }
 
 /// Renames the complete tree `tmp` to `tree`: `tree` is missing or empty, or (`replace`) a
