@@ -13,7 +13,7 @@ use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
 use d3g_data::manifest::{Manifest, ManifestRecord};
 use d3g_data::split::Split;
 use d3g_metrics::{EvalConfig, Evaluator, GroundTruth, ImageRecord, Prediction, Report};
-use d3g_model::d3g::{postprocess, D3g};
+use d3g_model::d3g::{postprocess, D3g, ForwardOptions};
 
 use crate::error::{InferError, Result};
 use crate::fsio::write_bytes_atomic;
@@ -98,7 +98,7 @@ pub fn evaluate_model(
             (samples.len(), channels, size, size),
             model.device(),
         )?;
-        let out = model.forward(&images, true, false)?;
+        let out = model.forward(&images, ForwardOptions::inference())?;
         let mut batch_records = Vec::with_capacity(samples.len());
         for (k, sample) in samples.iter().enumerate() {
             let record = dataset.record(start + k).ok_or_else(|| {

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use d3g_data::depth::{self, DepthPlane, DepthUnit};
 use d3g_data::preprocess;
-use d3g_model::d3g::{postprocess, D3g};
+use d3g_model::d3g::{postprocess, D3g, ForwardOptions};
 use image::RgbImage;
 use serde::Serialize;
 
@@ -67,7 +67,7 @@ pub fn predict_image(
         }
     }
     let input = Tensor::from_vec(pixels, (1, channels, size, size), model.device())?;
-    let out = model.forward(&input, true, false)?;
+    let out = model.forward(&input, ForwardOptions::inference())?;
     let (w, h) = img.dimensions();
     let det = postprocess(&out, 0, w as f64, h as f64)?;
     let mut keep: Vec<usize> = (0..det.scores.len())

@@ -9,7 +9,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use d3g_model::backbone::Backbone;
 use d3g_model::backbone::{BackboneConfig, BackboneKind};
 use d3g_model::config::{D3gConfig, QuerySelection};
-use d3g_model::d3g::{D3g, D3gOutput};
+use d3g_model::d3g::{D3g, D3gOutput, ForwardOptions};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -50,11 +50,11 @@ fn bench_detr(c: &mut Criterion) {
     let s = cfg.detr.image_size;
     let x = Tensor::randn(0f32, 1.0, (8, 3, s, s), &Device::Cpu).unwrap();
     group.bench_function("cpu_small/forward/B8_128", |b| {
-        b.iter(|| model.forward(&x, true, true).unwrap())
+        b.iter(|| model.forward(&x, ForwardOptions::training()).unwrap())
     });
     group.bench_function("cpu_small/forward_backward/B8_128", |b| {
         b.iter(|| {
-            let out = model.forward(&x, true, true).unwrap();
+            let out = model.forward(&x, ForwardOptions::training()).unwrap();
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
@@ -63,7 +63,7 @@ fn bench_detr(c: &mut Criterion) {
     let model8 = build(&stride8);
     group.bench_function("cpu_small_stride8/forward_backward/B8_128", |b| {
         b.iter(|| {
-            let out = model8.forward(&x, true, true).unwrap();
+            let out = model8.forward(&x, ForwardOptions::training()).unwrap();
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
@@ -79,7 +79,9 @@ fn bench_detr(c: &mut Criterion) {
     });
     group.bench_function("cpu_small/detector_forward_backward/B8_128", |b| {
         b.iter(|| {
-            let out = model.forward(&x, false, true).unwrap();
+            let out = model
+                .forward(&x, ForwardOptions::training().without_graph())
+                .unwrap();
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
@@ -101,7 +103,7 @@ fn bench_detr(c: &mut Criterion) {
     let model = build(&resnet18);
     group.bench_function("resnet18_small/forward_backward/B8_128", |b| {
         b.iter(|| {
-            let out = model.forward(&x, true, true).unwrap();
+            let out = model.forward(&x, ForwardOptions::training()).unwrap();
             surrogate_loss(&out).unwrap().backward().unwrap()
         })
     });
@@ -126,7 +128,7 @@ fn bench_detr(c: &mut Criterion) {
                         let model = &model;
                         sc.spawn(move || {
                             pool.install(|| {
-                                let out = model.forward(half, true, true).unwrap();
+                                let out = model.forward(half, ForwardOptions::training()).unwrap();
                                 surrogate_loss(&out).unwrap().backward().unwrap()
                             })
                         })
@@ -143,10 +145,14 @@ fn bench_detr(c: &mut Criterion) {
     let model = build(&cfg);
     let x = Tensor::randn(0f32, 1.0, (1, 3, 512, 512), &Device::Cpu).unwrap();
     group.bench_function("detr_r50/forward/B1_512", |b| {
-        b.iter(|| model.forward(&x, true, false).unwrap())
+        b.iter(|| model.forward(&x, ForwardOptions::inference()).unwrap())
     });
     group.bench_function("detr_r50/detector_forward/B1_512", |b| {
-        b.iter(|| model.forward(&x, false, false).unwrap())
+        b.iter(|| {
+            model
+                .forward(&x, ForwardOptions::inference().without_graph())
+                .unwrap()
+        })
     });
     group.finish();
 }

@@ -146,7 +146,7 @@ impl Downsample {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward(&x.apply(&self.conv)?, train, false)
+        self.bn.forward(&x.apply(&self.conv)?, train)
     }
 }
 
@@ -212,7 +212,7 @@ impl Block {
         };
         let mut out = x.clone();
         for (c, bn) in inner {
-            out = bn.forward(&out.apply(c)?, train, true)?;
+            out = bn.forward_relu(&out.apply(c)?, train)?;
         }
         let identity = match &self.downsample {
             Some(d) => d.forward(x, train)?,
@@ -232,7 +232,7 @@ struct Stem {
 
 impl Stem {
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn.forward(&x.apply(&self.conv)?, train, true)?;
+        let y = self.bn.forward_relu(&x.apply(&self.conv)?, train)?;
         if self.pool {
             max_pool2d(&y, MaxPool2dConfig::resnet_stem())
         } else {

@@ -2,8 +2,8 @@
 //!
 //! Upstream: paolotron/D3G `models/detr_graph.py::GRAPHDETR` — the graph head
 //! (`graph_embed.*`) runs on the decoder output of every layer (`hs`, `(L, B, Q, d)`), so
-//! every layer's graph is supervised. `with_graph = false` skips it (phase-1 detector
-//! training); its parameters exist either way so checkpoints keep one layout.
+//! every layer's graph is supervised. [`ForwardOptions::without_graph`] skips it (phase-1
+//! detector training); its parameters exist either way so checkpoints keep one layout.
 //!
 //! [`postprocess`] turns one image's outputs into plain Rust data for the CLI and the
 //! evaluator: pixel xyxy boxes, labels = argmax over real classes, score = max softmax
@@ -18,6 +18,50 @@ use crate::denoising::DenoisingQueries;
 use crate::detr::{Detr, DetrOutput};
 use crate::graph_head::{blocked_by_logits, GraphHead, PairInputs};
 use crate::{ops, ModelError, Result};
+
+/// What [`D3g::forward`] runs, and in which mode.
+///
+/// ```
+/// use d3g_model::d3g::ForwardOptions;
+///
+/// let phase1 = ForwardOptions::training().without_graph();
+/// assert_eq!(phase1, ForwardOptions { graph: false, train: true });
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ForwardOptions {
+    /// Run the graph head on every decoder layer; `false` runs the detector alone and
+    /// leaves [`D3gOutput::graph_logits`] `None`.
+    pub graph: bool,
+    /// Training mode (candle's `ModuleT` flag): dropout on, batch norm on batch statistics
+    /// with a running-statistics update. Off, the model is deterministic.
+    pub train: bool,
+}
+
+impl ForwardOptions {
+    /// Evaluation mode with the graph head: what prediction and evaluation run.
+    pub const fn inference() -> Self {
+        Self {
+            graph: true,
+            train: false,
+        }
+    }
+
+    /// Training mode with the graph head.
+    pub const fn training() -> Self {
+        Self {
+            graph: true,
+            train: true,
+        }
+    }
+
+    /// The same mode without the graph head (the detector alone).
+    pub const fn without_graph(self) -> Self {
+        Self {
+            graph: false,
+            ..self
+        }
+    }
+}
 
 /// What [`D3g::forward`] returns.
 #[derive(Debug, Clone)]
@@ -99,10 +143,11 @@ impl D3g {
     }
 
     /// Runs the model on normalized images `(B, C, S, S)` (C = 3, or 4 with the depth plane
-    /// last).
-    pub fn forward(&self, images: &Tensor, with_graph: bool, train: bool) -> Result<D3gOutput> {
+    /// last), with or without the graph head, in training or evaluation mode (`options`).
+    pub fn forward(&self, images: &Tensor, options: ForwardOptions) -> Result<D3gOutput> {
+        let ForwardOptions { graph, train } = options;
         let detr = self.detr.forward(images, train)?;
-        let graph_logits = if with_graph {
+        let graph_logits = if graph {
             Some(self.graph_logits(images, &detr, train)?)
         } else {
             None
@@ -110,7 +155,7 @@ impl D3g {
         Ok(D3gOutput { detr, graph_logits })
     }
 
-    /// [`D3g::forward`] in training with DN-DETR's `denoising` queries decoded beside the
+    /// [`D3g::forward`] in training mode with DN-DETR's `denoising` queries decoded beside the
     /// matching ones ([`Detr::forward_denoising`]); the graph head sees the matching
     /// queries only.
     pub fn forward_denoising(

@@ -48,7 +48,7 @@
 //! use candle_core::{DType, Device, Tensor};
 //! use candle_nn::{VarBuilder, VarMap};
 //! use d3g_model::config::D3gConfig;
-//! use d3g_model::d3g::D3g;
+//! use d3g_model::d3g::{D3g, ForwardOptions};
 //! use d3g_model::graph_head::blocked_by_logits;
 //!
 //! # fn main() -> d3g_model::Result<()> {
@@ -58,7 +58,7 @@
 //!
 //! let (side, queries) = (cfg.detr.image_size, cfg.detr.num_queries);
 //! let images = Tensor::zeros((1, cfg.input_channels(), side, side), DType::F32, &Device::Cpu)?;
-//! let out = model.forward(&images, true, false)?;
+//! let out = model.forward(&images, ForwardOptions::inference())?;
 //!
 //! assert_eq!(out.detr.pred_logits.dims(), [1, queries, cfg.detr.num_classes + 1]);
 //! assert_eq!(out.detr.pred_boxes.dims(), [1, queries, 4]);

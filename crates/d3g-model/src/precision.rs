@@ -118,7 +118,7 @@ mod tests {
         let copy = compute_copy(&cfg, &vars, DType::F16, &dev)?;
         let x = Tensor::randn(0f32, 1.0, (2, 3, 64, 64), &dev)?.to_dtype(DType::F16)?;
         let before: Vec<(String, Vec<f32>)> = running_means(&vars)?;
-        let out = copy.forward(&x, true, true)?;
+        let out = copy.forward(&x, crate::d3g::ForwardOptions::training())?;
         assert_eq!(out.detr.pred_logits.dtype(), DType::F16);
         let after = running_means(&vars)?;
         assert_eq!(before.len(), after.len());

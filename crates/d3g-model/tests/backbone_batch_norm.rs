@@ -23,6 +23,14 @@ fn set(map: &VarMap, name: &str, values: &[f64]) -> Result<()> {
     map.data().lock().unwrap()[name].set(&tensor(values.to_vec(), &[values.len()])?)
 }
 
+/// `bn` in train or eval mode, with or without its fused ReLU.
+fn normalise(bn: &BatchNorm2d, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
+    match relu {
+        true => bn.forward_relu(x, train),
+        false => bn.forward(x, train),
+    }
+}
+
 /// A fresh trainable batch norm with the given affine parameters in a `VarMap`.
 fn trainable(weight: &[f64], bias: &[f64]) -> Result<(VarMap, BatchNorm2d)> {
     let map = VarMap::new();
@@ -78,8 +86,7 @@ fn train_forward_matches_loops_and_updates_running_stats() -> Result<()> {
         for relu in [false, true] {
             let (map, bn) = trainable(&w, &b)?;
             let x = tensor(xs.clone(), &SHAPE)?;
-            let y = bn
-                .forward(&x, true, relu)?
+            let y = normalise(&bn, &x, true, relu)?
                 .flatten_all()?
                 .to_vec1::<f64>()?;
             let (want, mean, var) = reference(&xs, (3, 4, 15), &w, &b, relu);
@@ -95,10 +102,7 @@ fn train_forward_matches_loops_and_updates_running_stats() -> Result<()> {
             assert!(max_diff(&data["bn.running_mean"].as_tensor().to_vec1::<f64>()?, &rm) < 1e-12);
             drop(data);
             // Eval mode uses the running statistics.
-            let e = bn
-                .forward(&x, false, false)?
-                .flatten_all()?
-                .to_vec1::<f64>()?;
+            let e = bn.forward(&x, false)?.flatten_all()?.to_vec1::<f64>()?;
             let want_e: Vec<f64> = (0..n)
                 .map(|i| {
                     (xs[i] - rm[(i / 15) % 4]) / (rv[(i / 15) % 4] + EPS).sqrt() * w[(i / 15) % 4]
@@ -147,13 +151,13 @@ fn train_gradients_match_finite_differences() -> Result<()> {
             let r = tensor(rs.clone(), &SHAPE)?;
             let loss_of = |x: &[f64], w: &[f64], b: &[f64]| -> Result<f64> {
                 let (_, bn) = trainable(w, b)?;
-                (bn.forward(&tensor(x.to_vec(), &SHAPE)?, true, relu)? * &r)?
+                (normalise(&bn, &tensor(x.to_vec(), &SHAPE)?, true, relu)? * &r)?
                     .sum_all()?
                     .to_scalar::<f64>()
             };
             let (map, bn) = trainable(&w, &b)?;
             let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
-            let grads = (bn.forward(x.as_tensor(), true, relu)? * &r)?
+            let grads = (normalise(&bn, x.as_tensor(), true, relu)? * &r)?
                 .sum_all()?
                 .backward()?;
             let data = map.data().lock().unwrap();
@@ -195,14 +199,14 @@ fn eval_mode_gradients_reach_weight_bias_and_input() -> Result<()> {
         let loss_of = |x: &[f64], w: &[f64], b: &[f64]| -> Result<f64> {
             let (map, bn) = trainable(w, b)?;
             stats(&map)?;
-            (bn.forward(&tensor(x.to_vec(), &SHAPE)?, false, true)? * &r)?
+            (bn.forward_relu(&tensor(x.to_vec(), &SHAPE)?, false)? * &r)?
                 .sum_all()?
                 .to_scalar::<f64>()
         };
         let (map, bn) = trainable(&w, &b)?;
         stats(&map)?;
         let x = Var::from_vec(xs.clone(), &SHAPE[..], &Device::Cpu)?;
-        let grads = (bn.forward(x.as_tensor(), false, true)? * &r)?
+        let grads = (bn.forward_relu(x.as_tensor(), false)? * &r)?
             .sum_all()?
             .backward()?;
         let data = map.data().lock().unwrap();
@@ -254,7 +258,7 @@ fn frozen_batch_norm_is_detr_formula_with_input_gradient_only() -> Result<()> {
     }
     let xs = vec![1.0, -2.0, 3.0, 0.5];
     let x = Var::from_vec(xs.clone(), (1, 2, 1, 2), &Device::Cpu)?;
-    let y = bn.forward(x.as_tensor(), false)?;
+    let y = bn.forward(x.as_tensor())?;
     // scale = w / √(rv + eps), shift = b − rm·scale, as DETR's FrozenBatchNorm2d.
     let s = [2.0 / (4.0 + EPS).sqrt(), 0.5 / (0.25 + EPS).sqrt()];
     let want = [
@@ -307,7 +311,7 @@ fn channel_affine_f32_matches_f64_and_checks_shapes() -> Result<()> {
 fn train_mode_rejects_a_single_value_per_channel() -> Result<()> {
     let (_, bn) = trainable(&[1.0, 1.0], &[0.0, 0.0])?;
     assert!(bn
-        .forward(&tensor(vec![1.0, 2.0], &[1, 2, 1, 1])?, true, false)
+        .forward(&tensor(vec![1.0, 2.0], &[1, 2, 1, 1])?, true)
         .is_err());
     Ok(())
 }
@@ -322,13 +326,13 @@ fn running_stats_can_be_left_alone_per_thread() -> Result<()> {
         Ok(v)
     };
     let before = stats(&bn)?;
-    let y_frozen = without_running_stats(|| bn.forward(&x, true, false))?;
+    let y_frozen = without_running_stats(|| bn.forward(&x, true))?;
     assert_eq!(
         stats(&bn)?,
         before,
         "no update inside without_running_stats"
     );
-    let y = bn.forward(&x, true, false)?;
+    let y = bn.forward(&x, true)?;
     assert_ne!(stats(&bn)?, before, "updates again afterwards");
     let same = (y - y_frozen)?.abs()?.max_all()?.to_scalar::<f64>()?;
     assert_eq!(same, 0.0, "the output still uses the batch statistics");
@@ -365,7 +369,7 @@ fn add_relu_is_batch_norm_then_sum_then_relu() -> Result<()> {
                 let y = if fused {
                     bn.forward_add_relu(x.as_tensor(), s.as_tensor(), train)?
                 } else {
-                    (bn.forward(x.as_tensor(), train, false)? + s.as_tensor())?.relu()?
+                    (bn.forward(x.as_tensor(), train)? + s.as_tensor())?.relu()?
                 };
                 let grads = (&y * &r)?.sum_all()?.backward()?;
                 let data = map.data().lock().unwrap();

@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Result as CResult, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::backbone::Backbone;
 use d3g_model::config::{backbone_stride, D3gConfig, QuerySelection};
-use d3g_model::d3g::{postprocess, D3g, D3gOutput};
+use d3g_model::d3g::{postprocess, D3g, D3gOutput, ForwardOptions};
 use d3g_model::detr::DetrOutput;
 use d3g_model::ModelError;
 
@@ -157,7 +157,9 @@ fn check_shapes(out: &D3gOutput, cfg: &D3gConfig, b: usize) -> CResult<()> {
 fn two_stage_forward_shapes() -> CResult<()> {
     let cfg = D3gConfig::tiny();
     let (_vm, model) = build(&cfg);
-    let out = model.forward(&images(2, 64), true, false).unwrap();
+    let out = model
+        .forward(&images(2, 64), ForwardOptions::inference())
+        .unwrap();
     check_shapes(&out, &cfg, 2)?;
     let (el, eb) = out.detr.enc_outputs.as_ref().expect("two-stage proposals");
     assert_eq!(el.dims(), &[2, 8, 99]);
@@ -184,7 +186,9 @@ fn two_stage_forward_shapes() -> CResult<()> {
             assert_eq!(&all_b[token], row_b);
         }
     }
-    let no_graph = model.forward(&images(1, 64), false, false).unwrap();
+    let no_graph = model
+        .forward(&images(1, 64), ForwardOptions::inference().without_graph())
+        .unwrap();
     assert!(no_graph.graph_logits.is_none());
     Ok(())
 }
@@ -197,11 +201,11 @@ fn learned_query_forward_shapes_and_eval_is_deterministic() -> CResult<()> {
     let (vm, model) = build(&cfg);
     assert!(vm.data().lock().unwrap().contains_key("query_embed.weight"));
     let x = images(2, 64);
-    let a = model.forward(&x, true, false).unwrap();
+    let a = model.forward(&x, ForwardOptions::inference()).unwrap();
     check_shapes(&a, &cfg, 2)?;
     assert!(a.detr.enc_outputs.is_none());
     assert!(a.detr.enc_proposals.is_none());
-    let b = model.forward(&x, true, false).unwrap();
+    let b = model.forward(&x, ForwardOptions::inference()).unwrap();
     let diff = (a.detr.pred_logits - b.detr.pred_logits)?
         .abs()?
         .max_all()?
@@ -246,7 +250,9 @@ fn every_trainable_parameter_gets_a_gradient() -> CResult<()> {
                 var.set(&Tensor::randn(0f32, 0.1, var.shape(), &Device::Cpu)?)?;
             }
         }
-        let out = model.forward(&images(2, 64), true, true).unwrap();
+        let out = model
+            .forward(&images(2, 64), ForwardOptions::training())
+            .unwrap();
         let grads = surrogate_loss(&out)?.backward()?;
         let data = vm.data().lock().unwrap();
         let mut checked = 0;
@@ -361,7 +367,7 @@ fn denoising_queries_leave_the_matching_outputs_unchanged() -> CResult<()> {
     )
     .unwrap();
     let x = images(2, 64);
-    let plain = model.forward(&x, true, true).unwrap();
+    let plain = model.forward(&x, ForwardOptions::training()).unwrap();
     let with_dn = model.forward_denoising(&x, true, &dn).unwrap();
     let max_diff =
         |a: &Tensor, b: &Tensor| -> CResult<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };

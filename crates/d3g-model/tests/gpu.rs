@@ -11,7 +11,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::config::D3gConfig;
-use d3g_model::d3g::{D3g, D3gOutput};
+use d3g_model::d3g::{D3g, D3gOutput, ForwardOptions};
 use d3g_model::pool::{max_pool2d, MaxPool2dConfig};
 
 fn cuda() -> Device {
@@ -96,9 +96,9 @@ fn gpu_model_matches_cpu() -> Result<()> {
     let s = cfg.detr.image_size;
     let x = Tensor::randn(0f32, 1.0, (2, cfg.input_channels(), s, s), &Device::Cpu)?;
     let (oc, og) = (
-        mc.forward(&x, true, true)
+        mc.forward(&x, ForwardOptions::training())
             .map_err(candle_core::Error::wrap)?,
-        mg.forward(&x.to_device(&cuda())?, true, true)
+        mg.forward(&x.to_device(&cuda())?, ForwardOptions::training())
             .map_err(candle_core::Error::wrap)?,
     );
     let mut worst = vec![
@@ -167,7 +167,7 @@ fn gpu_detr_r50_timings() -> Result<()> {
         let x = Tensor::randn(0f32, 1.0, (b, 3, s, s), &dev)?;
         let ms = time_ms(&dev, 10, || {
             let out = model
-                .forward(&x, true, false)
+                .forward(&x, ForwardOptions::inference())
                 .map_err(candle_core::Error::wrap)?;
             out.detr.pred_boxes.to_device(&Device::Cpu)?;
             Ok(())
@@ -177,7 +177,7 @@ fn gpu_detr_r50_timings() -> Result<()> {
     let x = Tensor::randn(0f32, 1.0, (8, 3, s, s), &dev)?;
     let ms = time_ms(&dev, 5, || {
         let out = model
-            .forward(&x, true, true)
+            .forward(&x, ForwardOptions::training())
             .map_err(candle_core::Error::wrap)?;
         surrogate_loss(&out)?.backward()?;
         Ok(())

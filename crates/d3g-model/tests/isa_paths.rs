@@ -173,7 +173,7 @@ fn batch_norm_with_residual_end_agrees_on_every_path() -> Result<()> {
     let mask = random(&[3, 6, 7, 9], 44);
     check_paths("batch norm", false, || {
         let y = bn.forward_add_relu(&x, &shortcut, true)?;
-        let z = bn.forward(&x, true, false)?;
+        let z = bn.forward(&x, true)?;
         let loss = ((&y * &mask)?.sum_all()? + (&z * &mask)?.sqr()?.sum_all()?)?;
         let names = ["dx", "dshortcut", "dweight", "dbias"].map(String::from);
         let g = grads(&loss, &[&x, &shortcut, &weight, &bias])?;

@@ -5,7 +5,7 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::config::D3gConfig;
-use d3g_model::d3g::D3g;
+use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::graph_head::PairFeatures;
 use d3g_model::ModelError;
 
@@ -83,7 +83,7 @@ fn graph_logits_read_the_depth_plane() {
         .unwrap();
     let run = |depth: &Tensor| {
         let input = Tensor::cat(&[&rgb, depth], 1).unwrap();
-        model.forward(&input, true, false).unwrap()
+        model.forward(&input, ForwardOptions::inference()).unwrap()
     };
     let (a, b) = (run(&flat), run(&ramp));
     let max_diff = |x: &Tensor, y: &Tensor| {

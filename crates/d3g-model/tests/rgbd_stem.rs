@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::backbone::zero_extra_input_planes;
 use d3g_model::config::D3gConfig;
-use d3g_model::d3g::D3g;
+use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::weights::{load_into, save, LoadOptions};
 
 fn build(cfg: &D3gConfig) -> (VarMap, D3g) {
@@ -77,8 +77,10 @@ fn only_the_stem_changes_and_zero_depth_weights_reproduce_the_rgb_model() {
     let image = Tensor::randn(0f32, 1.0, (2, 3, 64, 64), &Device::Cpu).unwrap();
     let depth = Tensor::randn(0f32, 1.0, (2, 1, 64, 64), &Device::Cpu).unwrap();
     let with_depth = Tensor::cat(&[&image, &depth], 1).unwrap();
-    let want = rgb.forward(&image, true, false).unwrap();
-    let got = rgbd.forward(&with_depth, true, false).unwrap();
+    let want = rgb.forward(&image, ForwardOptions::inference()).unwrap();
+    let got = rgbd
+        .forward(&with_depth, ForwardOptions::inference())
+        .unwrap();
     let diff = |a: &Tensor, b: &Tensor| {
         (a - b)
             .unwrap()
@@ -92,7 +94,7 @@ fn only_the_stem_changes_and_zero_depth_weights_reproduce_the_rgb_model() {
     assert_eq!(diff(&want.detr.pred_logits, &got.detr.pred_logits), 0.0);
     assert_eq!(diff(&want.detr.pred_boxes, &got.detr.pred_boxes), 0.0);
     // A 3-plane input is an error for the RGB-D model, not a silent misuse.
-    assert!(rgbd.forward(&image, true, false).is_err());
+    assert!(rgbd.forward(&image, ForwardOptions::inference()).is_err());
 }
 
 #[test]

@@ -9,7 +9,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Result as CResult, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::config::{D3gConfig, QuerySelection};
-use d3g_model::d3g::D3g;
+use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::weights::{load_into, read_tensors, save, save_tensors, LoadOptions};
 use d3g_model::ModelError;
 
@@ -40,7 +40,7 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
 }
 
 fn outputs(model: &D3g, x: &Tensor) -> Vec<Tensor> {
-    let out = model.forward(x, true, false).unwrap();
+    let out = model.forward(x, ForwardOptions::inference()).unwrap();
     vec![
         out.detr.pred_logits,
         out.detr.pred_boxes,
@@ -242,8 +242,7 @@ fn coco_shaped_detector_checkpoint_loads_with_class_head_reinitialised() -> CRes
     let out = model
         .forward(
             &Tensor::randn(0f32, 1.0, (1, 3, 64, 64), &Device::Cpu)?,
-            true,
-            false,
+            ForwardOptions::inference(),
         )
         .unwrap();
     assert_eq!(out.detr.pred_logits.dims(), &[1, 8, 99]);

@@ -19,7 +19,7 @@ use candle_core::{DType, Tensor, Var};
 use d3g_data::dataset::Sample;
 use d3g_loss::{EncoderTokens, LayerPrediction, SetCriterion};
 use d3g_model::batch_norm::without_running_stats;
-use d3g_model::d3g::D3g;
+use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::graph_head::blocked_by_logits;
 
 use crate::data::{collate, denoising_queries};
@@ -261,7 +261,13 @@ pub(crate) fn share_gradients(
     let denoising = denoising.filter(|dn| !dn.is_empty());
     let out = match &denoising {
         Some(dn) => model.forward_denoising(&images, spec.with_graph, dn)?,
-        None => model.forward(&images, spec.with_graph, true)?,
+        None => model.forward(
+            &images,
+            ForwardOptions {
+                graph: spec.with_graph,
+                train: true,
+            },
+        )?,
     };
     // The loss is taken in f32 whatever the model computes in.
     let out = out.to_dtype(DType::F32)?;
@@ -382,7 +388,7 @@ pub(crate) mod tests {
         let step = share_gradients(&model, &criterion(&cfg, 1)?, &samples, spec)?;
         // The same forward pass, scored by hand on each set of proposals.
         let batch = collate(&samples, size, model.device())?;
-        let out = model.forward(&batch.images, false, true)?;
+        let out = model.forward(&batch.images, ForwardOptions::training().without_graph())?;
         let layers = [LayerPrediction::nodes(
             &out.detr.pred_logits,
             &out.detr.pred_boxes,

@@ -11,7 +11,7 @@
 //!
 //! On the CPU both are fused custom ops with an analytic backward (written as plain tensor
 //! ops, batch norm took half of the backbone's time); the ReLU that follows most batch norms
-//! in a ResNet is fused in as well ([`Norm2d::forward`]'s `relu`), and in train mode so is
+//! in a ResNet is fused in as well ([`Norm2d::forward_relu`]), and in train mode so is
 //! the shortcut sum that ends a residual block ([`Norm2d::forward_add_relu`]). Elsewhere
 //! they fall back to plain (differentiable) tensor ops.
 //! The custom ops and their kernels are in the submodule `cpu_ops`.
@@ -52,11 +52,20 @@ impl FrozenBatchNorm2d {
         })
     }
 
-    /// `x·scale + shift` (then ReLU when `relu`), per channel of `x` (B, C, H, W).
+    /// `x·scale + shift`, per channel of `x` (B, C, H, W).
     ///
     /// The buffers are read at every call (a checkpoint may be loaded into the `VarMap` after
     /// construction) and detached: they get no gradient.
-    pub fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, false)
+    }
+
+    /// [`Self::forward`], then ReLU (one fused op on the CPU).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, true)
+    }
+
+    fn forward_with(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let scale = (self.weight.detach() / (self.running_var.detach() + EPS)?.sqrt()?)?;
         let shift = (self.bias.detach() - (self.running_mean.detach() * &scale)?)?;
         channel_affine(x, &scale, &shift, relu)
@@ -122,9 +131,14 @@ impl BatchNorm2d {
     }
 
     /// Normalises `x` (B, C, H, W): batch statistics and a running-stat update when `train`,
-    /// running statistics otherwise; then ReLU when `relu`.
-    pub fn forward(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
-        self.forward_with(x, None, train, relu)
+    /// running statistics otherwise.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_with(x, None, train, false)
+    }
+
+    /// [`Self::forward`], then ReLU (one fused op on the CPU).
+    pub fn forward_relu(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_with(x, None, train, true)
     }
 
     /// `ReLU(bn(x) + shortcut)`, the end of a residual block.
@@ -263,11 +277,19 @@ impl Norm2d {
         })
     }
 
-    /// Normalises `x` (B, C, H, W), then ReLU when `relu`.
-    pub fn forward(&self, x: &Tensor, train: bool, relu: bool) -> Result<Tensor> {
+    /// Normalises `x` (B, C, H, W); `train` matters to the trainable norm only.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         match self {
-            Self::Frozen(bn) => bn.forward(x, relu),
-            Self::Train(bn) => bn.forward(x, train, relu),
+            Self::Frozen(bn) => bn.forward(x),
+            Self::Train(bn) => bn.forward(x, train),
+        }
+    }
+
+    /// [`Self::forward`], then ReLU (one fused op on the CPU).
+    pub fn forward_relu(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        match self {
+            Self::Frozen(bn) => bn.forward_relu(x),
+            Self::Train(bn) => bn.forward_relu(x, train),
         }
     }
 
@@ -276,7 +298,7 @@ impl Norm2d {
     /// full-size nodes per block, each with its own gradient buffers).
     pub fn forward_add_relu(&self, x: &Tensor, shortcut: &Tensor, train: bool) -> Result<Tensor> {
         match self {
-            Self::Frozen(bn) => add_relu(&bn.forward(x, false)?, shortcut, true),
+            Self::Frozen(bn) => add_relu(&bn.forward(x)?, shortcut, true),
             Self::Train(bn) => bn.forward_add_relu(x, shortcut, train),
         }
     }
