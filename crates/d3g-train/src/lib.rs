@@ -72,4 +72,4 @@ pub mod trainer;
 
 pub use config::TrainConfig;
 pub use error::{Result, TrainError};
-pub use trainer::{train, TrainOptions, TrainOutcome};
+pub use trainer::{train, Run, TrainOptions, TrainOutcome};

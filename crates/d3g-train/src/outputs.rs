@@ -11,7 +11,7 @@ use d3g_infer::outputs::NamedPath;
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::run_dir::RunDir;
-use crate::trainer::TrainOptions;
+use crate::trainer::{Run, TrainOptions};
 
 /// The weights and the card `--export-demo NAME` writes: `NAME.safetensors` and `NAME.json`
 /// (a `.safetensors` extension of `NAME` is taken off first, so `demo` and
@@ -70,49 +70,62 @@ fn run_outputs(run: &Path, new_run: bool) -> Vec<NamedPath> {
 }
 
 /// Refuses a run whose outputs would replace one of its inputs or each other, before it
-/// reads or writes anything else. Outputs: the files of the run folder (`opts.out`, or the
-/// folder of `opts.resume`) and the two files of `opts.export_demo`. Inputs: the manifest
-/// (`data`) and the initial weights (`init_weights`, with the card beside them) of the
-/// configuration (`cfg`, or the resumed run's `config.json`), the resumed run's
+/// reads or writes anything else. Outputs: the files of the run folder (the new run's
+/// `out`, or the resumed folder) and the two files of `opts.export_demo`. Inputs: the
+/// manifest (`data`) and the initial weights (`init_weights`, with the card beside them) of
+/// the configuration (the new run's, or the resumed run's `config.json`), the resumed run's
 /// configuration and latest checkpoint, and `opts.inputs` (the `--config` file). A link at
 /// the run's `metrics.jsonl`, the one file a run appends to, is refused as well
 /// ([`d3g_fsio::check_append`]).
-pub fn check_outputs(cfg: Option<&TrainConfig>, opts: &TrainOptions) -> Result<()> {
-    let mut outputs = Vec::new();
+pub fn check_outputs(run: &Run, opts: &TrainOptions) -> Result<()> {
+    match run {
+        Run::New { config, out } => check_new(config, out.as_deref(), opts),
+        Run::Resume(dir) => check_resumed(dir, opts),
+    }
+}
+
+/// [`check_outputs`] of a new run of `cfg` in `out` (`None`: its folder is not chosen yet).
+pub(crate) fn check_new(cfg: &TrainConfig, out: Option<&Path>, opts: &TrainOptions) -> Result<()> {
+    let outputs = out.map_or_else(Vec::new, |out| run_outputs(out, true));
+    check(outputs, opts.inputs.clone(), Some(cfg), out, opts)
+}
+
+/// [`check_outputs`] of the resumed run in `dir`.
+pub(crate) fn check_resumed(dir: &Path, opts: &TrainOptions) -> Result<()> {
+    let outputs = run_outputs(dir, false);
     let mut inputs = opts.inputs.clone();
-    let saved: Option<TrainConfig>;
-    let cfg = match &opts.resume {
-        Some(dir) => {
-            outputs.extend(run_outputs(dir, false));
-            let run = RunDir::open(dir)?;
-            inputs.push(NamedPath::new(
-                "--resume run configuration",
-                run.config_path(),
-            ));
-            if let Ok(Some(latest)) = latest_checkpoint(&run.checkpoints()) {
-                for name in [
-                    "model.safetensors",
-                    "model.json",
-                    "optim.safetensors",
-                    "state.json",
-                ] {
-                    inputs.push(NamedPath::new("resumed checkpoint", latest.join(name)));
-                }
-            }
-            saved = read_json(&run.config_path()).ok();
-            saved.as_ref()
+    let run = RunDir::open(dir)?;
+    inputs.push(NamedPath::new(
+        "--resume run configuration",
+        run.config_path(),
+    ));
+    if let Ok(Some(latest)) = latest_checkpoint(&run.checkpoints()) {
+        for name in [
+            "model.safetensors",
+            "model.json",
+            "optim.safetensors",
+            "state.json",
+        ] {
+            inputs.push(NamedPath::new("resumed checkpoint", latest.join(name)));
         }
-        None => {
-            if let Some(out) = &opts.out {
-                outputs.extend(run_outputs(out, true));
-            }
-            cfg
-        }
-    };
+    }
+    let saved: Option<TrainConfig> = read_json(&run.config_path()).ok();
+    check(outputs, inputs, saved.as_ref(), Some(dir), opts)
+}
+
+/// The checks both kinds of run share: the run folder's metrics log (`run`), the export
+/// and the configuration's inputs.
+fn check(
+    mut outputs: Vec<NamedPath>,
+    mut inputs: Vec<NamedPath>,
+    cfg: Option<&TrainConfig>,
+    run: Option<&Path>,
+    opts: &TrainOptions,
+) -> Result<()> {
     // The metrics log is the one file of the run that is appended to where it exists: a
     // link placed at its name is refused now, before anything is written (and again,
     // race-free, when it is opened).
-    if let Some(run) = opts.resume.as_ref().or(opts.out.as_ref()) {
+    if let Some(run) = run {
         d3g_fsio::check_append(&run.join("metrics.jsonl"))?;
     }
     if let Some(name) = &opts.export_demo {
@@ -177,27 +190,28 @@ mod tests {
         std::fs::write(&init, b"weights").unwrap();
         let mut cfg = TrainConfig::preset("tiny").unwrap();
         cfg.init_weights = Some(init.clone());
-        let opts = |export: &str, out: &str| TrainOptions {
+        let run = Run::New {
+            config: cfg,
+            out: Some(dir.path().join("run")),
+        };
+        let opts = |export: &str| TrainOptions {
             export_demo: Some(dir.path().join(export)),
-            out: Some(dir.path().join(out)),
             ..TrainOptions::default()
         };
         for export in ["init", "init.safetensors"] {
-            let err = check_outputs(Some(&cfg), &opts(export, "run"))
-                .unwrap_err()
-                .to_string();
+            let err = check_outputs(&run, &opts(export)).unwrap_err().to_string();
             assert!(
                 err.contains("--export-demo weights") && err.contains("--init-weights"),
                 "{err}"
             );
         }
-        let err = check_outputs(Some(&cfg), &opts("run/model", "run"))
+        let err = check_outputs(&run, &opts("run/model"))
             .unwrap_err()
             .to_string();
         assert!(
             err.contains("run's final weights") && err.contains("--export-demo weights"),
             "{err}"
         );
-        check_outputs(Some(&cfg), &opts("demo", "run")).unwrap();
+        check_outputs(&run, &opts("demo")).unwrap();
     }
 }

@@ -39,16 +39,27 @@ use crate::prefetch::Prefetcher;
 use crate::run_dir::{headline, MetricsLog, RunDir};
 use crate::{init, synth_cache};
 
-/// How a training run is started.
+/// Which run [`train`] does: a new one, or one to continue.
+#[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)] // one value per run, taken apart as `train` starts
+pub enum Run {
+    /// A new run of `config`.
+    New {
+        /// What to train and how.
+        config: TrainConfig,
+        /// Its run folder (`None`: `runs/<UTC timestamp>`, with `-2`, `-3`, … appended while
+        /// taken: always a folder created new, checked like a given one; see
+        /// [`RunDir::create_default`]).
+        out: Option<PathBuf>,
+    },
+    /// The run in this folder, continued from its latest checkpoint (from step 0 when it
+    /// has none yet) with the configuration it saved (`config.json`).
+    Resume(PathBuf),
+}
+
+/// How a training run goes, whichever [`Run`] it is.
 #[derive(Clone)]
 pub struct TrainOptions {
-    /// Run folder for a new run (`None`: `runs/<UTC timestamp>`, with `-2`, `-3`, …
-    /// appended while taken: always a folder created new, checked like a given one; see
-    /// [`RunDir::create_default`]).
-    pub out: Option<PathBuf>,
-    /// Continue the run in this folder from its latest checkpoint (from step 0 when it has
-    /// none yet).
-    pub resume: Option<PathBuf>,
     /// Stop (with a checkpoint) once this many steps are done, as if interrupted.
     pub stop_after: Option<u64>,
     /// Where the run reports its progress, validation and notes.
@@ -76,11 +87,9 @@ impl TrainOptions {
 }
 
 impl Default for TrainOptions {
-    /// A new run in a new folder `runs/<UTC timestamp>` that reports nothing.
+    /// A run that reports nothing, trains on the CPU to the end and exports nothing.
     fn default() -> Self {
         Self {
-            out: None,
-            resume: None,
             stop_after: None,
             progress: Arc::new(Silent),
             cancel: Arc::default(),
@@ -179,24 +188,34 @@ fn load_initial_weights(varmap: &VarMap, path: &Path, progress: &dyn Progress) -
     Ok(())
 }
 
-/// Trains as configured (new run) or resumes `opts.resume`. A run whose outputs would
-/// replace an input or each other is refused before anything is read or written
+/// Trains a new run or continues one ([`Run`]). A run whose outputs would replace an input
+/// or each other is refused before anything is read or written
 /// ([`crate::outputs::check_outputs`]).
-pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutcome> {
-    if opts.resume.is_some() || opts.out.is_some() {
-        crate::outputs::check_outputs(cfg.as_ref(), opts)?;
-        return train_checked(cfg, opts);
+pub fn train(run: Run, opts: &TrainOptions) -> Result<TrainOutcome> {
+    let progress = opts.progress.as_ref();
+    let device = opts.primary_device();
+    let (config, out) = match run {
+        Run::Resume(dir) => {
+            crate::outputs::check_resumed(&dir, opts)?;
+            let mut session = Session::resume(&dir, device, progress)?;
+            // A killed run can leave unfinished writes and more than `keep` checkpoints.
+            checkpoint::tidy(&session.run.checkpoints(), session.cfg.keep_checkpoints)?;
+            session.run.tidy()?;
+            return session.run_loop(opts);
+        }
+        Run::New { config, out } => (config, out),
+    };
+    if let Some(out) = out {
+        crate::outputs::check_new(&config, Some(&out), opts)?;
+        return Session::start(config, out, device, progress)?.run_loop(opts);
     }
     // A new run without `--out`: its default folder is checked as `--out` would be, and
     // created new (never a folder that exists).
-    let with_out = |path: &Path| TrainOptions {
-        out: Some(path.to_path_buf()),
-        ..opts.clone()
-    };
     let run = RunDir::create_default(Path::new(DEFAULT_RUNS), SystemTime::now(), |path| {
-        crate::outputs::check_outputs(cfg.as_ref(), &with_out(path))
+        crate::outputs::check_new(&config, Some(path), opts)
     })?;
-    let trained = train_checked(cfg, &with_out(run.path()));
+    let out = run.path().to_path_buf();
+    let trained = Session::start(config, out, device, progress).and_then(|mut s| s.run_loop(opts));
     if trained.is_err() {
         // A run that failed before it wrote anything leaves no empty folder behind
         // (`remove_dir` removes only an empty one).
@@ -207,30 +226,6 @@ pub fn train(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutco
 
 /// The folder that holds the run folders of runs given no `--out`.
 pub const DEFAULT_RUNS: &str = "runs";
-
-/// [`train`], its outputs checked.
-fn train_checked(cfg: Option<TrainConfig>, opts: &TrainOptions) -> Result<TrainOutcome> {
-    let progress = opts.progress.as_ref();
-    let mut session = match &opts.resume {
-        Some(dir) => {
-            let session = Session::resume(dir, opts.primary_device(), progress)?;
-            // A killed run can leave unfinished writes and more than `keep` checkpoints.
-            checkpoint::tidy(&session.run.checkpoints(), session.cfg.keep_checkpoints)?;
-            session.run.tidy()?;
-            session
-        }
-        None => {
-            let cfg = cfg
-                .ok_or_else(|| TrainError::Config("a new run needs a configuration".to_string()))?;
-            let out = opts
-                .out
-                .clone()
-                .ok_or_else(|| TrainError::Config("a new run needs a run folder".to_string()))?;
-            Session::start(cfg, out, opts.primary_device(), progress)?
-        }
-    };
-    session.run_loop(opts)
-}
 
 fn load_manifest(cfg: &TrainConfig, progress: &dyn Progress) -> Result<Manifest> {
     match &cfg.data {

@@ -10,7 +10,7 @@
 
 use d3g_data::{build_manifest, synth, BuildConfig, Manifest, Split, SynthConfig};
 use d3g_metrics::ImageRecord;
-use d3g_train::{self as train, TrainConfig, TrainOptions};
+use d3g_train::{self as train, Run, TrainConfig, TrainOptions};
 
 fn iou(a: [f64; 4], b: [f64; 4]) -> f64 {
     let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
@@ -86,11 +86,11 @@ fn tiny_model_overfits_two_images() {
     cfg.eval_every = 0;
     cfg.checkpoint_every = 10_000;
     let run = tmp.path().join("run");
-    let opts = TrainOptions {
+    let new_run = Run::New {
+        config: cfg,
         out: Some(run.clone()),
-        ..TrainOptions::default()
     };
-    let outcome = train::train(Some(cfg), &opts).unwrap();
+    let outcome = train::train(new_run, &TrainOptions::default()).unwrap();
     assert!(!outcome.interrupted);
 
     let text = std::fs::read_to_string(run.join("predictions.jsonl")).unwrap();

@@ -13,7 +13,7 @@ use anyhow::Context;
 use d3g_infer::fsio::read_json;
 use d3g_infer::outputs::NamedPath;
 use d3g_train::precision::ComputeDtype;
-use d3g_train::{self as train, TrainConfig, TrainOptions};
+use d3g_train::{self as train, Run, TrainConfig, TrainOptions};
 
 use crate::progress::Terminal;
 
@@ -183,17 +183,19 @@ fn configure_threads(threads: Option<usize>) {
 
 /// Runs `d3g train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cfg = if args.resume.is_some() {
-        None
-    } else {
-        Some(args.config()?)
+    let run = match &args.resume {
+        Some(dir) => Run::Resume(dir.clone()),
+        None => Run::New {
+            config: args.config()?,
+            out: args.out.clone(),
+        },
     };
-    let threads = match &args.resume {
-        Some(dir) => {
+    let threads = match &run {
+        Run::Resume(dir) => {
             let saved: TrainConfig = read_json(&dir.join("config.json"))?;
             args.threads.or(saved.threads)
         }
-        None => cfg.as_ref().and_then(|c| c.threads),
+        Run::New { config, .. } => config.threads,
     };
     configure_threads(threads);
     let cancel = Arc::new(AtomicBool::new(false));
@@ -208,8 +210,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })
     .context("installing the Ctrl-C handler")?;
     let opts = TrainOptions {
-        out: args.out.clone(),
-        resume: args.resume.clone(),
         stop_after: args.stop_after,
         progress: Arc::new(Terminal::stderr()),
         cancel,
@@ -225,7 +225,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .map(|d| d.open())
             .collect::<anyhow::Result<_>>()?,
     };
-    let outcome = train::train(cfg, &opts)?;
+    let outcome = train::train(run, &opts)?;
     write_curves(&outcome.run_dir);
     let dir = outcome.run_dir.display();
     if args.json {
