@@ -55,7 +55,7 @@ fn main() -> ExitCode {
     match d3g_model::isa::from_env() {
         Ok(_) => tracing::info!("CPU kernels: {}", d3g_model::isa::active()),
         Err(err) => {
-            eprintln!("d3g: error: {err}");
+            eprintln!("d3g: error: {:#}", anyhow::Error::from(err));
             return ExitCode::FAILURE;
         }
     }

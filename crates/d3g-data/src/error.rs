@@ -8,6 +8,7 @@ use std::path::PathBuf;
 
 /// Everything that can go wrong while reading, building, generating or loading data.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum DataError {
     /// A file or folder could not be read or written. The message is the path; the OS error
     /// is the source.

@@ -11,6 +11,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 /// A file or folder that could not be created, written, synced or renamed.
 #[derive(Debug, thiserror::Error)]
 #[error("{action} {}", path.display())]
+#[non_exhaustive]
 pub struct WriteError {
     /// What was being done (`"creating"`, `"writing"`, `"renaming … to"`).
     pub action: String,

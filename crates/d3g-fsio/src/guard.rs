@@ -129,6 +129,7 @@ impl std::fmt::Display for NamedPath {
 /// Outputs that would destroy an input or each other; the message names both files and
 /// their roles. (The files are boxed to keep the error small in the enums that wrap it.)
 #[derive(Debug, Clone, thiserror::Error)]
+#[non_exhaustive]
 pub enum OutputClash {
     /// An output is the same file as an input.
     #[error(

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 
 /// Everything that can go wrong while loading a model, predicting, rendering or evaluating.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum InferError {
     /// A file or folder could not be read, written, synced or renamed.
     #[error("{action} {}", path.display())]

@@ -1,4 +1,8 @@
 //! The error type of `d3g-model`.
+//!
+//! A variant that wraps a lower-level error (`Io`) exposes it as its
+//! [`source`](std::error::Error::source) and leaves it out of its own message, so a caller
+//! that prints the chain (`anyhow`'s `{:#}`) shows it once.
 
 use std::path::PathBuf;
 
@@ -22,8 +26,9 @@ pub enum ModelError {
         /// The rule it breaks, with the value found.
         reason: String,
     },
-    /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    /// A file could not be read or written. The message is the path; the OS error is the
+    /// source.
+    #[error("{}", path.display())]
     Io {
         /// The file.
         path: PathBuf,

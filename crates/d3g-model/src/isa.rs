@@ -31,6 +31,7 @@ pub enum Isa {
 
 /// A path that cannot be chosen.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
 pub enum IsaError {
     /// The name is none of `baseline`, `avx2`, `avx512`.
     #[error("unknown instruction set {name:?} (expected baseline, avx2 or avx512)")]
@@ -47,11 +48,12 @@ pub enum IsaError {
         missing: String,
     },
     /// `D3G_ISA` names a path that cannot be used.
-    #[error("D3G_ISA={value}: {reason}")]
+    #[error("D3G_ISA={value}")]
     Env {
         /// The variable's value.
         value: String,
         /// Why it cannot be used.
+        #[source]
         reason: Box<IsaError>,
     },
 }
@@ -171,7 +173,7 @@ fn cpu_has(_feature: &str) -> bool {
 /// The path chosen by `D3G_ISA`: `Ok(None)` when it is unset or empty, an error when it
 /// names an unknown path or one this CPU cannot run. Programs call this at start-up to
 /// refuse a bad value; the kernels themselves fall back to [`Isa::detected`] (with a
-/// warning on stderr) rather than fail in the middle of a step.
+/// `tracing` warning) rather than fail in the middle of a step.
 pub fn from_env() -> Result<Option<Isa>, IsaError> {
     let Some(value) = std::env::var_os(ENV_VAR) else {
         return Ok(None);
@@ -206,7 +208,9 @@ pub fn active() -> Isa {
 fn resolve() -> Isa {
     let isa = from_env().unwrap_or_else(|e| {
         let fallback = Isa::detected();
-        eprintln!("warning: {e}; the CPU kernels use {fallback}");
+        // `from_env`'s errors are `Env`, whose one source says why.
+        let reason = std::error::Error::source(&e).map_or_else(String::new, |r| format!(": {r}"));
+        tracing::warn!("{e}{reason}; the CPU kernels use {fallback}");
         Some(fallback)
     });
     let isa = isa.unwrap_or_else(Isa::detected);
@@ -228,8 +232,8 @@ pub fn set_override(isa: Option<Isa>) -> Result<(), IsaError> {
     Ok(())
 }
 
-/// Runs `f` once for every path this CPU has, with the kernels switched to it, and says on
-/// stderr which paths it skips; then restores the previous choice. Calls are serialised
+/// Runs `f` once for every path this CPU has, with the kernels switched to it, and logs
+/// (`tracing`, info) which paths it skips; then restores the previous choice. Calls are serialised
 /// (a process-wide lock), so that tests comparing paths do not switch each other's; do not
 /// nest them. Code running at the same time outside `for_each_available` sees the switch
 /// too, which is harmless: every path computes the same values.
@@ -250,7 +254,7 @@ pub fn for_each_available<E>(mut f: impl FnMut(Isa) -> Result<(), E>) -> Result<
                 ACTIVE.store(isa.code(), Ordering::Relaxed);
                 f(isa)?;
             }
-            Err(e) => eprintln!("note: skipping the {isa} kernels: {e}"),
+            Err(e) => tracing::info!("skipping the {isa} kernels: {e}"),
         }
     }
     Ok(())

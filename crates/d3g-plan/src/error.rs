@@ -1,7 +1,12 @@
 //! The one error type of the crate.
+//!
+//! A variant that wraps a lower-level error (`Read`) exposes it as its
+//! [`source`](std::error::Error::source) and leaves it out of its own message, so a caller
+//! that prints the chain (`anyhow`'s `{:#}`) shows it once.
 
 /// Errors of planning on user-supplied predictions.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum PlanError {
     /// `--target` names no kept object.
     #[error("unknown target id {target}: the kept objects are {kept:?}")]

@@ -1,4 +1,8 @@
 //! The one error type of the crate; every variant names the file it is about.
+//!
+//! Variants that wrap a lower-level error (`Io`, `Encode`) expose it as their
+//! [`source`](std::error::Error::source) and leave it out of their own message, so a caller
+//! that prints the chain (`anyhow`'s `{:#}`) shows it once.
 
 use std::path::{Path, PathBuf};
 
@@ -7,7 +11,7 @@ use std::path::{Path, PathBuf};
 #[non_exhaustive]
 pub enum PlotError {
     /// A file or folder could not be read, created or written.
-    #[error("{action} {}: {source}", path.display())]
+    #[error("{action} {}", path.display())]
     Io {
         /// What was being done ("reading", "creating", "writing", ...).
         action: &'static str,
@@ -39,7 +43,7 @@ pub enum PlotError {
         message: String,
     },
     /// The drawn picture could not be encoded as PNG.
-    #[error("encoding {} as PNG: {source}", path.display())]
+    #[error("encoding {} as PNG", path.display())]
     Encode {
         /// The picture.
         path: PathBuf,

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 
 /// Everything that can go wrong while configuring, running or resuming a training run.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum TrainError {
     /// A file or folder could not be read, written, created or removed.
     #[error("{action} {}", path.display())]
