@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 
 use common::{d3g, ok, refused};
+use d3g_testkit::copy_tree;
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
@@ -50,19 +51,6 @@ fn image_with_depth(dir: &Path, stem: &str) -> (PathBuf, PathBuf) {
     .save(&depth)
     .unwrap();
     (img, depth)
-}
-
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_tree(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
 }
 
 /// A manifest of a copy of the committed tiny synthetic tree (in `dir/tree`), written to

@@ -6,6 +6,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 use candle_core::{Device, Tensor};
+use d3g_testkit::tensor::max_abs_diff;
 
 fn train(cache: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_d3g"))
@@ -21,17 +22,6 @@ fn train(cache: &Path, args: &[&str]) -> Output {
 
 fn tensors(path: &Path) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(path, &Device::Cpu).unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]

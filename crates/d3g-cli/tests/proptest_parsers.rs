@@ -5,7 +5,9 @@
 //!
 //! The same reader runs under libFuzzer in `fuzz/` (docs/fuzzing.md).
 
-use d3g_testkit::{edit_favouring, json_leaves, mutate, JSON_BYTES};
+use d3g_testkit::{
+    edit_favouring, json_value, mutate, temp_file, with_leaves_replaced, JSON_BYTES,
+};
 use std::path::{Path, PathBuf};
 
 use d3g_infer::model_files::resolve_model;
@@ -19,10 +21,7 @@ fn demo_card() -> Vec<u8> {
 /// Writes `bytes` as `model.json` in a fresh temporary folder (the weights it names,
 /// `model.safetensors`, need not exist for the card to resolve).
 fn write(bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("model.json");
-    std::fs::write(&path, bytes).unwrap();
-    (dir, path)
+    temp_file("model.json", bytes)
 }
 
 /// Resolves the card; an error names it, a success re-serializes to the same JSON.
@@ -47,23 +46,13 @@ fn check(bytes: &[u8]) -> Result<(), TestCaseError> {
     Ok(())
 }
 
-fn json_value() -> impl Strategy<Value = serde_json::Value> {
+/// Values for a card's fields: the shared ones, a few a card may hold, and any `u32`.
+fn card_value() -> impl Strategy<Value = serde_json::Value> {
     use serde_json::json;
+    let card = vec![json!(3), json!(1u64 << 31), json!(true), json!("Small")];
     prop_oneof![
-        Just(json!(0)),
-        Just(json!(1)),
-        Just(json!(-1)),
-        Just(json!(3)),
-        Just(json!(1u64 << 31)),
-        Just(json!(u64::MAX)),
-        Just(json!(0.5)),
-        Just(json!(1e300)),
-        Just(json!(null)),
-        Just(json!(true)),
-        Just(json!("Small")),
-        Just(json!([])),
-        Just(json!({})),
-        any::<u32>().prop_map(|v| json!(v)),
+        13 => json_value(card),
+        1 => any::<u32>().prop_map(|v| json!(v)),
     ]
 }
 
@@ -82,18 +71,8 @@ proptest! {
 
     #[test]
     fn any_value_in_any_field_never_panics(
-        picks in proptest::collection::vec((any::<usize>(), json_value()), 1..4),
+        card in with_leaves_replaced(serde_json::from_slice(&demo_card()).unwrap(), card_value()),
     ) {
-        let mut card: serde_json::Value = serde_json::from_slice(&demo_card()).unwrap();
-        for (pick, value) in picks {
-            let mut fields = Vec::new();
-            json_leaves(&card, String::new(), &mut fields);
-            if fields.is_empty() {
-                break;
-            }
-            let field = &fields[pick % fields.len()];
-            *card.pointer_mut(field).unwrap() = value;
-        }
         check(card.to_string().as_bytes())?;
     }
 }

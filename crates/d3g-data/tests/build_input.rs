@@ -6,9 +6,10 @@ mod common;
 
 use std::path::{Component, Path, PathBuf};
 
-use common::{build, copy_tree, fixture};
+use common::{build, fixture};
 use d3g_data::build::{build_manifest, check_output, report_path, write_report, BuildConfig};
 use d3g_data::{Dataset, LoaderConfig, Manifest, Split};
+use d3g_testkit::copy_tree;
 
 fn tiny(root: &Path) {
     copy_tree(&fixture("synth/tiny"), root);

@@ -6,11 +6,12 @@ mod common;
 
 use std::path::Path;
 
-use common::{build, copy_tree, fixture};
+use common::{build, fixture};
 use d3g_data::build::{build_manifest, report_path, write_report, BuildConfig};
 use d3g_data::npz::{self, Npz};
 use d3g_data::synth::{write_view, SceneLayout};
 use d3g_data::{Domain, Level, Manifest, Split};
+use d3g_testkit::copy_tree;
 use image::RgbImage;
 use ndarray::Array2;
 

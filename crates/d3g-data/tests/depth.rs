@@ -4,10 +4,11 @@
 
 mod common;
 
-use common::{build, copy_tree, fixture};
+use common::{build, fixture};
 use d3g_data::depth::{DepthPlane, DEPTH_SCALE_CM};
 use d3g_data::npz::Npz;
 use d3g_data::{Dataset, LoaderConfig, Manifest, Split};
+use d3g_testkit::copy_tree;
 use ndarray::Array2;
 
 fn loader(size: u32, augment: bool, depth: bool) -> LoaderConfig {

@@ -5,7 +5,8 @@ mod common;
 
 use std::io::Write;
 
-use common::{build, copy_tree, fixture};
+use common::{build, fixture};
+use d3g_testkit::copy_tree;
 
 use d3g_testkit::forge::npy_of_dict as npy;
 

@@ -9,11 +9,12 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-use common::{build, copy_tree, fixture};
+use common::{build, fixture};
 use d3g_data::depth::{self, DepthUnit};
 use d3g_data::limits::{MAX_ARRAY_VALUES, MAX_IMAGE_SIDE, MAX_OBJECTS};
 use d3g_data::npz::Npz;
 use d3g_data::{order, preprocess, DataError};
+use d3g_testkit::copy_tree;
 use d3g_testkit::forge::{self, Body, Entry};
 
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {

@@ -4,9 +4,9 @@
 //!
 //! The same parsers run under libFuzzer in `fuzz/` (docs/fuzzing.md).
 
-use d3g_testkit::{edit, mutate, Edit};
+use d3g_testkit::{edit, mutate, temp_file, Edit};
 use std::io::Cursor;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use d3g_data::depth::{self, DepthUnit};
 use d3g_data::limits::MAX_ARRAY_VALUES;
@@ -26,14 +26,6 @@ fn fixture(rel: &str) -> Vec<u8> {
 /// Up to 8 edits of a fixture, and which fixture (an index into the caller's list).
 fn mutation() -> impl Strategy<Value = (usize, Vec<Edit>)> {
     (any::<usize>(), proptest::collection::vec(edit(), 1..8))
-}
-
-/// Writes `bytes` to `name` in a fresh temporary folder (kept alive by the returned guard).
-fn write(name: &str, bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join(name);
-    std::fs::write(&path, bytes).unwrap();
-    (dir, path)
 }
 
 fn square(graph: &Graph) -> bool {
@@ -160,7 +152,7 @@ proptest! {
         let rel = ORDER_FIXTURES[which % ORDER_FIXTURES.len()];
         let bytes = mutate(fixture(rel), &edits);
         let name = Path::new(rel).file_name().unwrap().to_str().unwrap();
-        let (_dir, path) = write(name, &bytes);
+        let (_dir, path) = temp_file(name, &bytes);
         if let Ok(g) = order::read(&path) {
             prop_assert!(square(&g));
         }
@@ -186,13 +178,13 @@ proptest! {
 
     #[test]
     fn npz_and_npy_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {
-        let (_dir, path) = write("0.npz", &bytes);
+        let (_dir, path) = temp_file("0.npz", &bytes);
         if let Ok(mut archive) = npz::Npz::open(&path) {
             let _ = archive.array_i64("depth");
             let _ = archive.array_f32("depth");
         }
         let _ = depth::load_file(&path, DepthUnit::Metres);
-        let (_dir, path) = write("depth.npy", &bytes);
+        let (_dir, path) = temp_file("depth.npy", &bytes);
         let _ = npz::read_npy_f32(&path);
     }
 
@@ -217,7 +209,7 @@ proptest! {
         bytes.extend_from_slice(header.as_bytes());
         bytes.push(b'\n');
         bytes.extend_from_slice(&data);
-        let (_dir, path) = write("depth.npy", &bytes);
+        let (_dir, path) = temp_file("depth.npy", &bytes);
         let _ = npz::read_npy_f32(&path);
     }
 
@@ -247,7 +239,7 @@ proptest! {
             Body::Zeros(n) => rows.checked_mul(cols).and_then(|v| v.checked_mul(item)) == Some(*n),
             Body::Claimed { .. } => false,
         };
-        let (_dir, path) = write("0.npz", &forge::npz(&[entry]));
+        let (_dir, path) = temp_file("0.npz", &forge::npz(&[entry]));
         let mut archive = npz::Npz::open(&path).unwrap();
         let shape = archive.shape("depth");
         let read = archive.array_f32("depth");
@@ -290,7 +282,7 @@ proptest! {
     #[test]
     fn mutated_npz_files_never_panic((which, edits) in mutation()) {
         let bytes = mutate(fixture(NPZ_FIXTURES[which % NPZ_FIXTURES.len()]), &edits);
-        let (_dir, path) = write("0.npz", &bytes);
+        let (_dir, path) = temp_file("0.npz", &bytes);
         if let Ok(mut archive) = npz::Npz::open(&path) {
             for key in ["depth", "instances_objects", "instances_semantic"] {
                 let _ = archive.array_i64(key);
@@ -339,7 +331,7 @@ proptest! {
         } else {
             a.write_npy(&mut bytes).unwrap();
         }
-        let (_dir, path) = write("depth.npy", bytes.get_ref());
+        let (_dir, path) = temp_file("depth.npy", bytes.get_ref());
         let back = npz::read_npy_f32(&path).unwrap();
         prop_assert_eq!(back.dim(), (h, w));
         prop_assert!(back.iter().zip(a.iter()).all(|(x, y)| x.to_bits() == y.to_bits()));
@@ -351,7 +343,7 @@ proptest! {
         if png_magic {
             bytes.splice(0..0, *b"\x89PNG\r\n\x1a\n");
         }
-        let (_dir, path) = write("0_rgb.png", &bytes);
+        let (_dir, path) = temp_file("0_rgb.png", &bytes);
         let _ = preprocess::dimensions(&path);
         let _ = preprocess::load_rgb(&path);
         let _ = depth::load_file(&path, DepthUnit::Millimetres);
@@ -360,7 +352,7 @@ proptest! {
     #[test]
     fn mutated_png_never_panics(edits in proptest::collection::vec(edit(), 1..8)) {
         let bytes = mutate(fixture("synth/tiny/dataset_sim/scene0/0_rgb.png"), &edits);
-        let (_dir, path) = write("0_rgb.png", &bytes);
+        let (_dir, path) = temp_file("0_rgb.png", &bytes);
         let dims = preprocess::dimensions(&path);
         if let Ok(image) = preprocess::load_rgb(&path) {
             prop_assert_eq!(dims.ok(), Some((image.width(), image.height())));
@@ -382,7 +374,7 @@ proptest! {
         image.write_to(&mut png, image::ImageFormat::Png).unwrap();
         // Opened by content: a PNG named `.jpg` is still read as a PNG.
         let name = if jpeg_name { "photo.jpg" } else { "0_rgb.png" };
-        let (_dir, path) = write(name, png.get_ref());
+        let (_dir, path) = temp_file(name, png.get_ref());
         prop_assert_eq!(preprocess::dimensions(&path).unwrap(), (w, h));
         prop_assert_eq!(preprocess::load_rgb(&path).unwrap(), image);
     }
@@ -398,7 +390,7 @@ proptest! {
         let image = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, values.clone()).unwrap();
         let mut png = Cursor::new(Vec::new());
         image.write_to(&mut png, image::ImageFormat::Png).unwrap();
-        let (_dir, path) = write("depth.png", png.get_ref());
+        let (_dir, path) = temp_file("depth.png", png.get_ref());
         let cm = depth::load_file(&path, DepthUnit::Millimetres).unwrap();
         prop_assert_eq!(cm.dim(), (h as usize, w as usize));
         for (got, &mm) in cm.iter().zip(&values) {

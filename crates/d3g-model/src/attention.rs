@@ -92,10 +92,7 @@ impl MultiheadAttention {
         if let Some(mask) = mask {
             scores = scores.broadcast_add(&mask.to_dtype(scores.dtype())?)?;
         }
-        let mut attn = ops::softmax(&scores, D::Minus1)?;
-        if train && self.dropout > 0.0 {
-            attn = candle_nn::ops::dropout(&attn, self.dropout)?;
-        }
+        let attn = ops::dropout(&ops::softmax(&scores, D::Minus1)?, self.dropout, train)?;
         let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, lq, d))?;
         self.out_proj.forward(&out)
     }

@@ -1,7 +1,8 @@
 //! The D3G network in candle.
 //!
 //! Module map (mirrors facebookresearch/detr, one concept per file):
-//! - [`ops`]: differentiable softmax / layer norm (candle 0.11's fused kernels drop gradients).
+//! - [`ops`]: differentiable softmax / layer norm (candle 0.11's fused kernels drop gradients)
+//!   and dropout.
 //! - [`error`]: the crate's error type.
 //! - [`conv`], [`batch_norm`], [`pool`], [`backbone`]: the convolutional backbone (fast CPU
 //!   convolution, batch norm and max pool).

@@ -1,9 +1,11 @@
-//! Differentiable building blocks that candle 0.11 gets wrong for training.
+//! Differentiable building blocks shared by the layers: those that candle 0.11 gets wrong
+//! for training, and dropout.
 //!
 //! `candle_nn::ops::softmax_last_dim`, `candle_nn::ops::layer_norm` and the
 //! `candle_nn::LayerNorm` module dispatch to fused kernels without a backward pass: the
 //! gradient silently stops there. Everything in this crate uses the functions below instead;
-//! they are written with plain tensor ops, so autograd sees through them.
+//! they are written with plain tensor ops, so autograd sees through them. [`dropout`] is
+//! the one train-mode switch of every dropout in the model.
 
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
@@ -56,6 +58,16 @@ impl Module for LayerNorm {
     /// [`layer_norm`] elsewhere.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         crate::graph_head::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
+/// `torch.nn.Dropout(p)`: in training (`train`) each value is zeroed with probability `p`
+/// and the rest scaled by `1 / (1 − p)`; otherwise, or with `p = 0`, `x` as it is.
+pub fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
+    if train && p > 0.0 {
+        candle_nn::ops::dropout(x, p)
+    } else {
+        Ok(x.clone())
     }
 }
 

@@ -14,7 +14,7 @@ use candle_nn::VarBuilder;
 
 use crate::attention::MultiheadAttention;
 use crate::mlp::{linear_xavier, Linear};
-use crate::ops::LayerNorm;
+use crate::ops::{dropout, LayerNorm};
 
 const LN_EPS: f64 = 1e-5;
 
@@ -41,14 +41,6 @@ fn with_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
     match pos {
         Some(p) => x.broadcast_add(p),
         None => Ok(x.clone()),
-    }
-}
-
-fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 {
-        candle_nn::ops::dropout(x, p)
-    } else {
-        Ok(x.clone())
     }
 }
 

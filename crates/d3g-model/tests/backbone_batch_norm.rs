@@ -6,6 +6,7 @@ use d3g_model::batch_norm::{
     channel_affine, without_running_stats, BatchNorm2d, FrozenBatchNorm2d, EPS,
 };
 use d3g_model::isa;
+use d3g_testkit::max_abs_diff;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -67,13 +68,6 @@ fn reference(
     (y, means, vars)
 }
 
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
-
 const SHAPE: [usize; 4] = [3, 4, 3, 5];
 
 #[test]
@@ -90,16 +84,18 @@ fn train_forward_matches_loops_and_updates_running_stats() -> Result<()> {
                 .flatten_all()?
                 .to_vec1::<f64>()?;
             let (want, mean, var) = reference(&xs, (3, 4, 15), &w, &b, relu);
-            assert!(max_diff(&y, &want) < 1e-12, "relu {relu}");
+            assert!(max_abs_diff(&y, &want) < 1e-12, "relu {relu}");
             // PyTorch: running = 0.9·running + 0.1·batch (unbiased variance for running_var).
             let m = 45.0;
             let rm: Vec<f64> = mean.iter().map(|v| 0.1 * v).collect();
             let rv: Vec<f64> = var.iter().map(|v| 0.9 + 0.1 * v * m / (m - 1.0)).collect();
-            assert!(max_diff(&bn.running_mean().to_vec1::<f64>()?, &rm) < 1e-12);
-            assert!(max_diff(&bn.running_var().to_vec1::<f64>()?, &rv) < 1e-12);
+            assert!(max_abs_diff(&bn.running_mean().to_vec1::<f64>()?, &rm) < 1e-12);
+            assert!(max_abs_diff(&bn.running_var().to_vec1::<f64>()?, &rv) < 1e-12);
             // The VarMap holds the same variables, so checkpoints see the update.
             let data = map.data().lock().unwrap();
-            assert!(max_diff(&data["bn.running_mean"].as_tensor().to_vec1::<f64>()?, &rm) < 1e-12);
+            assert!(
+                max_abs_diff(&data["bn.running_mean"].as_tensor().to_vec1::<f64>()?, &rm) < 1e-12
+            );
             drop(data);
             // Eval mode uses the running statistics.
             let e = bn.forward(&x, false)?.flatten_all()?.to_vec1::<f64>()?;
@@ -109,7 +105,7 @@ fn train_forward_matches_loops_and_updates_running_stats() -> Result<()> {
                         + b[(i / 15) % 4]
                 })
                 .collect();
-            assert!(max_diff(&e, &want_e) < 1e-12);
+            assert!(max_abs_diff(&e, &want_e) < 1e-12);
         }
         Ok(())
     })
@@ -267,14 +263,14 @@ fn frozen_batch_norm_is_detr_formula_with_input_gradient_only() -> Result<()> {
         xs[2] * s[1] - 1.0,
         xs[3] * s[1] - 1.0,
     ];
-    assert!(max_diff(&y.flatten_all()?.to_vec1::<f64>()?, &want) < 1e-12);
+    assert!(max_abs_diff(&y.flatten_all()?.to_vec1::<f64>()?, &want) < 1e-12);
     let grads = y.sum_all()?.backward()?;
     let gx = grads
         .get(x.as_tensor())
         .expect("input gradient")
         .flatten_all()?
         .to_vec1::<f64>()?;
-    assert!(max_diff(&gx, &[s[0], s[0], s[1], s[1]]) < 1e-12);
+    assert!(max_abs_diff(&gx, &[s[0], s[0], s[1], s[1]]) < 1e-12);
     for (_, v) in map.data().lock().unwrap().iter() {
         assert!(
             grads.get(v.as_tensor()).is_none(),
@@ -300,7 +296,7 @@ fn channel_affine_f32_matches_f64_and_checks_shapes() -> Result<()> {
             .to_dtype(DType::F64)?
             .flatten_all()?
             .to_vec1::<f64>()?;
-        assert!(max_diff(&y64, &y32) < 1e-6);
+        assert!(max_abs_diff(&y64, &y32) < 1e-6);
         assert!(y64.iter().all(|&v| v >= 0.0));
         assert!(channel_affine(&x, &tensor(vec![1.0, 2.0], &[2])?, &s, false).is_err());
         Ok(())
@@ -392,13 +388,13 @@ fn add_relu_is_batch_norm_then_sum_then_relu() -> Result<()> {
             };
             let (fused, plain) = (run(true)?, run(false)?);
             assert!(
-                max_diff(&fused.y, &plain.y) < 1e-12,
+                max_abs_diff(&fused.y, &plain.y) < 1e-12,
                 "train {train}: output"
             );
             assert!(fused.y.contains(&0.0), "the ReLU clips something");
             assert_eq!(fused.stats, plain.stats, "running stats");
             for (i, (a, p)) in fused.grads.iter().zip(&plain.grads).enumerate() {
-                assert!(max_diff(a, p) < 1e-10, "train {train}: gradient {i}");
+                assert!(max_abs_diff(a, p) < 1e-10, "train {train}: gradient {i}");
             }
             if train {
                 let loss_of = |x: &[f64], s: &[f64]| -> Result<f64> {

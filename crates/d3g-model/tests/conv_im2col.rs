@@ -5,6 +5,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder, VarMap};
 use d3g_model::conv::{conv2d, conv2d_with, Conv2d, Conv2dConfig, ConvParallelism};
 use d3g_model::isa;
+use d3g_testkit::tensor::max_abs_diff;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -79,16 +80,6 @@ fn cfg(c: &Case) -> Conv2dConfig {
     }
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)?
-        .abs()?
-        .flatten_all()?
-        .max(0)?
-        .to_dtype(DType::F64)?
-        .to_scalar::<f64>()
-}
-
 #[test]
 fn forward_matches_candle_builtin_f32_and_f64() -> Result<()> {
     isa::for_each_available(|isa| {
@@ -99,7 +90,7 @@ fn forward_matches_candle_builtin_f32_and_f64() -> Result<()> {
                 let builtin = x.conv2d(&k, c.padding, c.stride, c.dilation, 1)?;
                 for par in [ConvParallelism::Batch, ConvParallelism::Gemm] {
                     let ours = conv2d_with(&x, &k, cfg(c), par)?;
-                    let d = max_abs_diff(&ours, &builtin)?;
+                    let d = max_abs_diff(&ours, &builtin);
                     assert!(d < tol, "{c:?} {dtype:?} {par:?}: max diff {d}");
                 }
             }
@@ -140,11 +131,11 @@ fn gradients_match_builtin_where_it_works_and_finite_differences_everywhere() ->
                     x.conv2d(k, c.padding, c.stride, c.dilation, 1)
                 }) {
                     assert!(
-                        max_abs_diff(&gx, &bx)? < 1e-11,
+                        max_abs_diff(&gx, &bx) < 1e-11,
                         "{c:?}: input grad vs builtin"
                     );
                     assert!(
-                        max_abs_diff(&gk, &bk)? < 1e-11,
+                        max_abs_diff(&gk, &bk) < 1e-11,
                         "{c:?}: kernel grad vs builtin"
                     );
                     compared_with_builtin += 1;
@@ -219,8 +210,8 @@ fn f32_gradients_match_f64() -> Result<()> {
         let (gx32, gk32) = grads(&f32s(&x)?, &f32s(&k)?, &f32s(&r)?, |x, k| {
             conv2d(x, k, cfg(&c))
         })?;
-        assert!(max_abs_diff(&gx32.to_dtype(DType::F64)?, &gx64)? < 1e-5);
-        assert!(max_abs_diff(&gk32.to_dtype(DType::F64)?, &gk64)? < 1e-5);
+        assert!(max_abs_diff(&gx32.to_dtype(DType::F64)?, &gx64) < 1e-5);
+        assert!(max_abs_diff(&gk32.to_dtype(DType::F64)?, &gk64) < 1e-5);
         Ok(())
     })
 }
@@ -270,7 +261,7 @@ fn layer_has_torch_names_and_adds_its_bias() -> Result<()> {
     let want = x
         .conv2d(conv.weight(), 1, 2, 1, 1)?
         .broadcast_add(&bias.reshape((1, 5, 1, 1))?)?;
-    assert!(max_abs_diff(&conv.forward(&x)?, &want)? < 1e-5);
+    assert!(max_abs_diff(&conv.forward(&x)?, &want) < 1e-5);
     Ok(())
 }
 
@@ -320,7 +311,7 @@ fn non_contiguous_input_is_handled() -> Result<()> {
             dilation: 1,
         };
         let want = x.contiguous()?.conv2d(&k, 1, 2, 1, 1)?;
-        assert!(max_abs_diff(&conv2d(&x, &k, cfg)?, &want)? < 1e-5);
+        assert!(max_abs_diff(&conv2d(&x, &k, cfg)?, &want) < 1e-5);
         Ok(())
     })
 }

@@ -9,6 +9,7 @@ use d3g_model::config::{backbone_stride, D3gConfig, QuerySelection};
 use d3g_model::d3g::{postprocess, D3g, D3gOutput, ForwardOptions};
 use d3g_model::detr::DetrOutput;
 use d3g_model::ModelError;
+use d3g_testkit::tensor::max_abs_diff;
 
 fn build(cfg: &D3gConfig) -> (VarMap, D3g) {
     let vm = VarMap::new();
@@ -369,16 +370,14 @@ fn denoising_queries_leave_the_matching_outputs_unchanged() -> CResult<()> {
     let x = images(2, 64);
     let plain = model.forward(&x, ForwardOptions::training()).unwrap();
     let with_dn = model.forward_denoising(&x, true, &dn).unwrap();
-    let max_diff =
-        |a: &Tensor, b: &Tensor| -> CResult<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
-    assert!(max_diff(&plain.detr.pred_logits, &with_dn.detr.pred_logits)? < 1e-5);
-    assert!(max_diff(&plain.detr.pred_boxes, &with_dn.detr.pred_boxes)? < 1e-5);
-    assert!(max_diff(&plain.detr.hs, &with_dn.detr.hs)? < 1e-5);
+    assert!(max_abs_diff(&plain.detr.pred_logits, &with_dn.detr.pred_logits) < 1e-5);
+    assert!(max_abs_diff(&plain.detr.pred_boxes, &with_dn.detr.pred_boxes) < 1e-5);
+    assert!(max_abs_diff(&plain.detr.hs, &with_dn.detr.hs) < 1e-5);
     let (g0, g1) = (
         plain.graph_logits.as_ref().unwrap(),
         with_dn.graph_logits.as_ref().unwrap(),
     );
-    assert!(max_diff(g0, g1)? < 1e-5);
+    assert!(max_abs_diff(g0, g1) < 1e-5);
     assert!(plain.detr.denoising.is_empty());
     assert_eq!(with_dn.detr.denoising.len(), cfg.detr.dec_layers);
     for (logits, boxes) in &with_dn.detr.denoising {

@@ -13,6 +13,7 @@ use candle_nn::{VarBuilder, VarMap};
 use d3g_model::config::D3gConfig;
 use d3g_model::d3g::{D3g, D3gOutput, ForwardOptions};
 use d3g_model::pool::{max_pool2d, MaxPool2dConfig};
+use d3g_testkit::tensor::max_abs_diff;
 
 fn cuda() -> Device {
     Device::new_cuda(0).expect("a CUDA device")
@@ -61,7 +62,7 @@ fn surrogate_loss(out: &D3gOutput) -> Result<Tensor> {
 fn rel_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
     let a = a.to_device(&Device::Cpu)?.to_dtype(DType::F32)?;
     let b = b.to_device(&Device::Cpu)?.to_dtype(DType::F32)?;
-    let diff = (&a - &b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    let diff = max_abs_diff(&a, &b) as f32;
     let scale = b.abs()?.max_all()?.to_scalar::<f32>()?;
     Ok(diff / scale.max(1e-6))
 }

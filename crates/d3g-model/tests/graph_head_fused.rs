@@ -6,19 +6,7 @@ use d3g_model::graph_head::fused::{
     layer_norm, linear, linear_plain, pairwise_score, pairwise_score_plain,
 };
 use d3g_model::isa;
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap()
-}
+use d3g_testkit::tensor::max_abs_diff;
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {
     // Deterministic pseudo-random values without a RNG dependency in the library.
@@ -51,12 +39,12 @@ fn fused_ops_match_plain_candle_with_gradients() -> Result<()> {
             for bias in [None, Some(b.as_tensor())] {
                 let fused = linear(&x, &w, bias, res, relu)?;
                 let plain = linear_plain(&x, &w, bias, res, relu)?;
-                assert!(max_diff(&fused, &plain) < 1e-12);
+                assert!(max_abs_diff(&fused, &plain) < 1e-12);
                 let gf = (fused * &m)?.sum_all()?.backward()?;
                 let gp = (plain * &m)?.sum_all()?.backward()?;
                 for v in [x.as_tensor(), w.as_tensor(), b.as_tensor(), r.as_tensor()] {
                     match (gf.get(v), gp.get(v)) {
-                        (Some(a), Some(c)) => assert!(max_diff(a, c) < 1e-12),
+                        (Some(a), Some(c)) => assert!(max_abs_diff(a, c) < 1e-12),
                         (None, None) => {}
                         (a, c) => panic!(
                             "gradient presence differs: {} vs {}",
@@ -73,22 +61,22 @@ fn fused_ops_match_plain_candle_with_gradients() -> Result<()> {
         let mp = randn(&[2, 3, 3, 4], 9);
         let fused = pairwise_score(&q, &k, &p, 0.5)?;
         let plain = pairwise_score_plain(&q, &k, &p, 0.5)?;
-        assert!(max_diff(&fused, &plain) < 1e-12);
+        assert!(max_abs_diff(&fused, &plain) < 1e-12);
         let gf = (fused * &mp)?.sum_all()?.backward()?;
         let gp = (plain * &mp)?.sum_all()?.backward()?;
         for v in [&q, &k, &p] {
-            assert!(max_diff(gf.get(v).unwrap(), gp.get(v).unwrap()) < 1e-12);
+            assert!(max_abs_diff(gf.get(v).unwrap(), gp.get(v).unwrap()) < 1e-12);
         }
         let lw = Var::from_tensor(&randn(&[5], 10))?;
         let lb = Var::from_tensor(&randn(&[5], 11))?;
         let ml = randn(&[2, 3, 5], 12);
         let fused = layer_norm(&x, &lw, &lb, 1e-5)?;
         let plain = d3g_model::ops::layer_norm(&x, &lw, &lb, 1e-5)?;
-        assert!(max_diff(&fused, &plain) < 1e-12);
+        assert!(max_abs_diff(&fused, &plain) < 1e-12);
         let gf = (fused * &ml)?.sum_all()?.backward()?;
         let gp = (plain * &ml)?.sum_all()?.backward()?;
         for v in [&x, &lw, &lb] {
-            assert!(max_diff(gf.get(v).unwrap(), gp.get(v).unwrap()) < 1e-11);
+            assert!(max_abs_diff(gf.get(v).unwrap(), gp.get(v).unwrap()) < 1e-11);
         }
         Ok(())
     })
@@ -197,15 +185,15 @@ fn fused_edge_stream_matches_the_unfused_layer() -> Result<()> {
                     let what = format!(
                         "layer_norm {layer_norm}, {threads} threads, loss on h {on_h} e {on_e}"
                     );
-                    assert!(max_diff(&hf, &hu) < 1e-10, "h differs ({what})");
-                    assert!(max_diff(&ef, &eu) < 1e-10, "e differs ({what})");
+                    assert!(max_abs_diff(&hf, &hu) < 1e-10, "h differs ({what})");
+                    assert!(max_abs_diff(&ef, &eu) < 1e-10, "e differs ({what})");
                     for (name, v) in &vars {
                         // A parameter the loss does not reach has no gradient in the unfused
                         // layer and a zero one in the fused op (its parameters travel together).
                         let zero = v.zeros_like()?;
                         let a = gf.get(v).unwrap_or(&zero);
                         let c = gu.get(v).unwrap_or(&zero);
-                        let d = max_diff(a, c);
+                        let d = max_abs_diff(a, c);
                         assert!(d < 1e-9, "gradient of {name} differs by {d} ({what})");
                         assert!(
                             gu.get(v).is_none() || gf.get(v).is_some(),

@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use d3g_model::graph_head::{EdgeInit, GraphHead, GraphHeadConfig, GraphTransformerLayer};
 use d3g_model::isa;
+use d3g_testkit::tensor::max_abs_diff;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -200,22 +201,13 @@ fn dropout_only_in_training() {
         spread(&a) > 1e-3,
         "the test head is degenerate (constant logits)"
     );
-    let diff = |x: &Tensor, y: &Tensor| {
-        (x - y)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
+    let diff = max_abs_diff;
     assert_eq!(diff(&a, &b), 0.0, "eval mode is deterministic");
     // candle's dropout masks cannot be seeded: a single draw on a shape this small can
     // leave the output (nearly) unchanged, so take the largest change over a few draws.
     let changed = (0..8)
         .map(|_| diff(&a, &head.forward(&hs, true).unwrap()))
-        .fold(0.0f32, f32::max);
+        .fold(0.0, f64::max);
     assert!(changed > 1e-4, "training mode applies dropout");
     let no_drop = GraphHead::new(
         &GraphHeadConfig {

@@ -8,6 +8,7 @@ use d3g_model::config::D3gConfig;
 use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::graph_head::PairFeatures;
 use d3g_model::ModelError;
+use d3g_testkit::tensor::max_abs_diff;
 
 fn with_pairs(cfg: D3gConfig, kind: PairFeatures) -> D3gConfig {
     let mut cfg = cfg;
@@ -86,18 +87,11 @@ fn graph_logits_read_the_depth_plane() {
         model.forward(&input, ForwardOptions::inference()).unwrap()
     };
     let (a, b) = (run(&flat), run(&ramp));
-    let max_diff = |x: &Tensor, y: &Tensor| {
-        (x - y)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
-    assert_eq!(max_diff(&a.detr.pred_boxes, &b.detr.pred_boxes), 0.0);
+    assert_eq!(max_abs_diff(&a.detr.pred_boxes, &b.detr.pred_boxes), 0.0);
     let (ga, gb) = (a.graph_logits.unwrap(), b.graph_logits.unwrap());
     assert_eq!(ga.dims(), gb.dims());
-    assert!(max_diff(&ga, &gb) > 1e-4, "the graph logits ignore depth");
+    assert!(
+        max_abs_diff(&ga, &gb) > 1e-4,
+        "the graph logits ignore depth"
+    );
 }

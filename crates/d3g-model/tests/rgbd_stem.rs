@@ -8,6 +8,7 @@ use d3g_model::backbone::zero_extra_input_planes;
 use d3g_model::config::D3gConfig;
 use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::weights::{load_into, save, LoadOptions};
+use d3g_testkit::tensor::max_abs_diff;
 
 fn build(cfg: &D3gConfig) -> (VarMap, D3g) {
     let vm = VarMap::new();
@@ -81,18 +82,14 @@ fn only_the_stem_changes_and_zero_depth_weights_reproduce_the_rgb_model() {
     let got = rgbd
         .forward(&with_depth, ForwardOptions::inference())
         .unwrap();
-    let diff = |a: &Tensor, b: &Tensor| {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
-    assert_eq!(diff(&want.detr.pred_logits, &got.detr.pred_logits), 0.0);
-    assert_eq!(diff(&want.detr.pred_boxes, &got.detr.pred_boxes), 0.0);
+    assert_eq!(
+        max_abs_diff(&want.detr.pred_logits, &got.detr.pred_logits),
+        0.0
+    );
+    assert_eq!(
+        max_abs_diff(&want.detr.pred_boxes, &got.detr.pred_boxes),
+        0.0
+    );
     // A 3-plane input is an error for the RGB-D model, not a silent misuse.
     assert!(rgbd.forward(&image, ForwardOptions::inference()).is_err());
 }
@@ -128,13 +125,7 @@ fn an_rgb_checkpoint_widens_into_an_rgbd_stem() {
     let stem = var(&vm, &key);
     let rgb = var(&rgb_vm, &key);
     let first = stem.as_tensor().narrow(1, 0, 3).unwrap();
-    let same = (first - rgb.as_tensor())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap();
-    assert_eq!(same.to_scalar::<f32>().unwrap(), 0.0);
+    assert_eq!(max_abs_diff(&first, rgb.as_tensor()), 0.0);
     let depth = stem
         .as_tensor()
         .narrow(1, 3, 1)

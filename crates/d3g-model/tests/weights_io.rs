@@ -12,6 +12,7 @@ use d3g_model::config::{D3gConfig, QuerySelection};
 use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::weights::{load_into, read_tensors, save, save_tensors, LoadOptions};
 use d3g_model::ModelError;
+use d3g_testkit::tensor::max_abs_diff;
 
 fn build(cfg: &D3gConfig) -> (VarMap, D3g) {
     let vm = VarMap::new();
@@ -26,17 +27,6 @@ fn tensors(vm: &VarMap) -> BTreeMap<String, Tensor> {
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().copy().unwrap()))
         .collect()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 fn outputs(model: &D3g, x: &Tensor) -> Vec<Tensor> {
@@ -66,7 +56,7 @@ fn round_trip_gives_identical_outputs() -> CResult<()> {
     let (vm2, m2) = build(&cfg);
     let fresh = outputs(&m2, &x);
     assert!(
-        max_diff(&before[0], &fresh[0]) > 0.0,
+        max_abs_diff(&before[0], &fresh[0]) > 0.0,
         "fresh init must differ, or this test proves nothing"
     );
     let report = load_into(&vm2, &path, &LoadOptions::strict()).unwrap();
@@ -78,7 +68,7 @@ fn round_trip_gives_identical_outputs() -> CResult<()> {
     assert_eq!(report.loaded.len(), vm1.all_vars().len());
     let after = outputs(&m2, &x);
     for (a, b) in before.iter().zip(&after) {
-        assert_eq!(max_diff(a, b), 0.0);
+        assert_eq!(max_abs_diff(a, b), 0.0);
     }
     // overwriting an existing checkpoint works
     save(&vm2, &path).unwrap();
@@ -165,7 +155,7 @@ fn a_failed_strict_load_changes_nothing() {
     assert!(load_into(&vm_b, &p, &LoadOptions::strict()).is_err());
     let after = tensors(&vm_b);
     for (k, v) in &before {
-        assert_eq!(max_diff(v, &after[k]), 0.0, "{k} changed");
+        assert_eq!(max_abs_diff(v, &after[k]), 0.0, "{k} changed");
     }
 }
 
@@ -236,9 +226,9 @@ fn coco_shaped_detector_checkpoint_loads_with_class_head_reinitialised() -> CRes
     assert_eq!(r.loaded.len(), detector.len() - 2);
     let now = tensors(&vm);
     for k in &r.loaded {
-        assert_eq!(max_diff(&now[k], &detector[k]), 0.0, "{k}");
+        assert_eq!(max_abs_diff(&now[k], &detector[k]), 0.0, "{k}");
     }
-    assert_eq!(max_diff(&now["class_embed.weight"], &class_before), 0.0);
+    assert_eq!(max_abs_diff(&now["class_embed.weight"], &class_before), 0.0);
     let out = model
         .forward(
             &Tensor::randn(0f32, 1.0, (1, 3, 64, 64), &Device::Cpu)?,

@@ -5,7 +5,9 @@
 //!
 //! The same reader runs under libFuzzer in `fuzz/` (docs/fuzzing.md).
 
-use d3g_testkit::{edit_favouring, json_leaves, mutate, JSON_BYTES};
+use d3g_testkit::{
+    edit_favouring, json_value, mutate, temp_file, with_leaves_replaced, JSON_BYTES,
+};
 use std::path::{Path, PathBuf};
 
 use d3g_plan::{
@@ -21,10 +23,7 @@ fn demo_prediction() -> Vec<u8> {
 
 /// Writes `bytes` as `prediction.json` in a fresh temporary folder.
 fn write(bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("prediction.json");
-    std::fs::write(&path, bytes).unwrap();
-    (dir, path)
+    temp_file("prediction.json", bytes)
 }
 
 /// Loads the file (from disk and from memory, which must agree), then plans on what
@@ -60,24 +59,16 @@ fn check(bytes: &[u8]) -> Result<(), TestCaseError> {
     Ok(())
 }
 
-fn json_value() -> impl Strategy<Value = serde_json::Value> {
+/// Values for a prediction's fields: the shared ones and a few a prediction may hold.
+fn prediction_value() -> impl Strategy<Value = serde_json::Value> {
     use serde_json::json;
-    prop_oneof![
-        Just(json!(0)),
-        Just(json!(1)),
-        Just(json!(-1)),
-        Just(json!(7)),
-        Just(json!(u64::MAX)),
-        Just(json!(0.5)),
-        Just(json!(-0.5)),
-        Just(json!(1.5)),
-        Just(json!(1e300)),
-        Just(json!(null)),
-        Just(json!("x")),
-        Just(json!([])),
-        Just(json!([0.9])),
-        Just(json!({})),
-    ]
+    json_value(vec![
+        json!(7),
+        json!(-0.5),
+        json!(1.5),
+        json!("x"),
+        json!([0.9]),
+    ])
 }
 
 /// Thousandths: short decimals that read back exactly with or without serde_json's
@@ -144,18 +135,11 @@ proptest! {
 
     #[test]
     fn any_value_in_any_field_never_panics(
-        picks in proptest::collection::vec((any::<usize>(), json_value()), 1..4),
+        pred in with_leaves_replaced(
+            serde_json::from_slice(&demo_prediction()).unwrap(),
+            prediction_value(),
+        ),
     ) {
-        let mut pred: serde_json::Value = serde_json::from_slice(&demo_prediction()).unwrap();
-        for (pick, value) in picks {
-            let mut fields = Vec::new();
-            json_leaves(&pred, String::new(), &mut fields);
-            if fields.is_empty() {
-                break;
-            }
-            let field = &fields[pick % fields.len()];
-            *pred.pointer_mut(field).unwrap() = value;
-        }
         check(pred.to_string().as_bytes())?;
     }
 

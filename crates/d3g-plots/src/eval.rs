@@ -9,8 +9,8 @@ use plotters::prelude::*;
 
 use crate::error::Result;
 use crate::render::{
-    centred, group_colour, msg, nice_ticks, pct, text, tick_label, write_png, write_svg, Drawn,
-    Figure, Ticked, AXIS, LEGEND, MUTED, NOTE, TEXT, TICK, TITLE,
+    centred, draw_series_legend, group_colour, msg, new_chart, nice_ticks, pct, style_mesh,
+    write_png, write_svg, Drawn, Figure, Ticked, MUTED, NOTE, TICK,
 };
 
 /// File stem of the AP_rel precision–recall chart.
@@ -124,46 +124,58 @@ fn group_styles(groups: &[&GroupReport]) -> Vec<(RGBColor, u32)> {
         .collect()
 }
 
-fn ap_rel_line(g: &GroupReport, (colour, width): (RGBColor, u32)) -> PrLine {
-    let label = match g.ap_rel {
-        Some(v) if !g.ap_rel_curve.is_empty() => format!(
-            "{}: AP_rel {} ({} GT relations)",
-            g.name,
-            pct(v),
-            g.gt_relations
-        ),
-        Some(v) => format!("{}: AP_rel {} (no curve in the report)", g.name, pct(v)),
-        None => format!("{}: no GT relation, no curve", g.name),
+/// What the legend entry of a group's line says of its metric.
+struct Summary<'a> {
+    /// The metric's name (`AP_rel`).
+    metric: &'a str,
+    /// Its value; `None` where it is undefined.
+    value: Option<f64>,
+    /// What it is taken over (`12 GT relations`).
+    over: String,
+    /// Why it is undefined (`no GT relation`).
+    undefined: &'a str,
+}
+
+/// The line of group `name` through `points`, its legend entry giving the metric's value
+/// and what it is taken over, or why there is no curve.
+fn pr_line(
+    name: &str,
+    (colour, width): (RGBColor, u32),
+    s: Summary,
+    points: Vec<(f64, f64)>,
+) -> PrLine {
+    let label = match s.value {
+        Some(v) if !points.is_empty() => format!("{name}: {} {} ({})", s.metric, pct(v), s.over),
+        Some(v) => format!("{name}: {} {} (no curve in the report)", s.metric, pct(v)),
+        None => format!("{name}: {}, no curve", s.undefined),
     };
     PrLine {
         label,
         colour,
         width,
-        points: envelope_steps(&g.ap_rel_curve),
+        points,
     }
 }
 
-fn map50_line(g: &GroupReport, (colour, width): (RGBColor, u32)) -> PrLine {
-    let label = match g.map_50 {
-        Some(v) if !g.map_50_curve.is_empty() => format!(
-            "{}: mAP@50 {} ({} GT objects)",
-            g.name,
-            pct(v),
-            g.gt_objects
-        ),
-        Some(v) => format!("{}: mAP@50 {} (no curve in the report)", g.name, pct(v)),
-        None => format!("{}: no GT object, no curve", g.name),
+fn ap_rel_line(g: &GroupReport, style: (RGBColor, u32)) -> PrLine {
+    let summary = Summary {
+        metric: "AP_rel",
+        value: g.ap_rel,
+        over: format!("{} GT relations", g.gt_relations),
+        undefined: "no GT relation",
     };
-    PrLine {
-        label,
-        colour,
-        width,
-        points: g
-            .map_50_curve
-            .iter()
-            .map(|p| (p.recall, p.precision))
-            .collect(),
-    }
+    pr_line(&g.name, style, summary, envelope_steps(&g.ap_rel_curve))
+}
+
+fn map50_line(g: &GroupReport, style: (RGBColor, u32)) -> PrLine {
+    let summary = Summary {
+        metric: "mAP@50",
+        value: g.map_50,
+        over: format!("{} GT objects", g.gt_objects),
+        undefined: "no GT object",
+    };
+    let points = g.map_50_curve.iter().map(|p| (p.recall, p.precision));
+    pr_line(&g.name, style, summary, points.collect())
 }
 
 /// The all-point interpolated envelope of ranked (recall, precision) points as a step line:
@@ -200,27 +212,14 @@ impl Figure for PrChart {
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Drawn {
         let ticks = nice_ticks(0.0, 1.0, 5);
-        let mut chart = ChartBuilder::on(root)
-            .caption(&self.title, text(TITLE))
-            .margin(20)
-            .x_label_area_size(60)
-            .y_label_area_size(75)
-            .build_cartesian_2d(
-                Ticked::new(0f64..1.0, ticks.clone()),
-                Ticked::new(0f64..1.02, ticks),
-            )
-            .map_err(msg)?;
-        chart
-            .configure_mesh()
-            .x_desc("recall")
-            .y_desc("precision")
-            .axis_desc_style(text(AXIS))
-            .label_style(text(TICK))
-            .x_label_formatter(&|v| tick_label(*v))
-            .y_label_formatter(&|v| tick_label(*v))
-            .light_line_style(WHITE)
-            .bold_line_style(RGBColor(225, 225, 225))
-            .axis_style(TEXT)
+        let mut chart = new_chart(
+            root,
+            &self.title,
+            (60, 75),
+            Ticked::new(0f64..1.0, ticks.clone()),
+            Ticked::new(0f64..1.02, ticks),
+        )?;
+        style_mesh(&mut chart.configure_mesh(), "recall", "precision")
             .draw()
             .map_err(msg)?;
         for line in &self.lines {
@@ -241,16 +240,7 @@ impl Figure for PrChart {
                 )))
                 .map_err(msg)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerLeft)
-            .margin(12)
-            .label_font(text(LEGEND))
-            .background_style(WHITE.mix(0.9))
-            .border_style(RGBColor(190, 190, 190))
-            .draw()
-            .map_err(msg)?;
-        Ok(())
+        draw_series_legend(&mut chart, SeriesLabelPosition::LowerLeft)
     }
 }
 
@@ -278,16 +268,13 @@ impl Figure for ClassChart {
         let keys: Vec<f64> = (0..n).step_by(every).map(|i| i as f64).collect();
         let labels: Vec<String> = self.classes.iter().map(|c| c.label.to_string()).collect();
         let yticks = nice_ticks(0.0, 1.0, 5);
-        let mut chart = ChartBuilder::on(root)
-            .caption(&self.title, text(TITLE))
-            .margin(20)
-            .x_label_area_size(80)
-            .y_label_area_size(75)
-            .build_cartesian_2d(
-                Ticked::new(-0.5f64..(n.max(1) as f64 - 0.5), keys),
-                Ticked::new(0f64..1.2, yticks),
-            )
-            .map_err(msg)?;
+        let mut chart = new_chart(
+            root,
+            &self.title,
+            (80, 75),
+            Ticked::new(-0.5f64..(n.max(1) as f64 - 0.5), keys),
+            Ticked::new(0f64..1.2, yticks),
+        )?;
         let label_of = |v: &f64| {
             let i = v.round();
             if i >= 0.0 && (i as usize) < labels.len() {
@@ -296,20 +283,15 @@ impl Figure for ClassChart {
                 String::new()
             }
         };
-        chart
-            .configure_mesh()
-            .x_desc("class label (and its GT boxes)")
-            .y_desc("AP")
-            .axis_desc_style(text(AXIS))
-            .label_style(text(TICK))
-            .x_label_formatter(&label_of)
-            .y_label_formatter(&|v| tick_label(*v))
-            .disable_x_mesh()
-            .light_line_style(WHITE)
-            .bold_line_style(RGBColor(225, 225, 225))
-            .axis_style(TEXT)
-            .draw()
-            .map_err(msg)?;
+        style_mesh(
+            &mut chart.configure_mesh(),
+            "class label (and its GT boxes)",
+            "AP",
+        )
+        .x_label_formatter(&label_of)
+        .disable_x_mesh()
+        .draw()
+        .map_err(msg)?;
         if n == 0 {
             chart
                 .draw_series(std::iter::once(Text::new(
@@ -382,16 +364,7 @@ impl Figure for ClassChart {
             ))
             .map_err(msg)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .margin(12)
-            .label_font(text(LEGEND))
-            .background_style(WHITE.mix(0.9))
-            .border_style(RGBColor(190, 190, 190))
-            .draw()
-            .map_err(msg)?;
-        Ok(())
+        draw_series_legend(&mut chart, SeriesLabelPosition::UpperRight)
     }
 }
 

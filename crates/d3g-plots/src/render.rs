@@ -8,6 +8,7 @@ use ab_glyph::FontRef;
 use image::ImageEncoder;
 use std::ops::Range;
 
+use plotters::chart::MeshStyle;
 use plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint, Ranged};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -175,6 +176,67 @@ pub(crate) fn side_legend<DB: DrawingBackend>(
         .map_err(msg)?;
     }
     Ok(())
+}
+
+/// A chart on two [`Ticked`] axes.
+pub(crate) type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<Ticked, Ticked>>;
+
+/// A chart on `area` in the crate's style: `title` above it, `label_areas` (x, y) pixels
+/// for the tick labels and axis descriptions, axes `x` and `y`.
+pub(crate) fn new_chart<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+    title: &str,
+    label_areas: (u32, u32),
+    x: Ticked,
+    y: Ticked,
+) -> std::result::Result<Chart<'a, DB>, String> {
+    ChartBuilder::on(area)
+        .caption(title, text(TITLE))
+        .margin(20)
+        .x_label_area_size(label_areas.0)
+        .y_label_area_size(label_areas.1)
+        .build_cartesian_2d(x, y)
+        .map_err(msg)
+}
+
+/// [`tick_label`] as a label formatter.
+fn tick_text(v: &f64) -> String {
+    tick_label(*v)
+}
+
+/// The crate's grid on a chart's `mesh`: the axis descriptions, tick labels by
+/// [`tick_label`] (a caller may set other formatters after), light grey lines at the ticks
+/// only and near-black axes.
+pub(crate) fn style_mesh<'m, 'a, 'b, DB: DrawingBackend>(
+    mesh: &'m mut MeshStyle<'a, 'b, Ticked, Ticked, DB>,
+    x_desc: &str,
+    y_desc: &str,
+) -> &'m mut MeshStyle<'a, 'b, Ticked, Ticked, DB> {
+    mesh.x_desc(x_desc)
+        .y_desc(y_desc)
+        .axis_desc_style(text(AXIS))
+        .label_style(text(TICK))
+        .x_label_formatter(&tick_text)
+        .y_label_formatter(&tick_text)
+        .light_line_style(WHITE)
+        .bold_line_style(RGBColor(225, 225, 225))
+        .axis_style(TEXT)
+}
+
+/// Draws the legend of a chart's labelled series at `position`, in a framed white box.
+pub(crate) fn draw_series_legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut Chart<'a, DB>,
+    position: SeriesLabelPosition,
+) -> Drawn {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .margin(12)
+        .label_font(text(LEGEND))
+        .background_style(WHITE.mix(0.9))
+        .border_style(RGBColor(190, 190, 190))
+        .draw()
+        .map_err(msg)
 }
 
 /// Near-black for text and axes.

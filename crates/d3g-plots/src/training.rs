@@ -10,8 +10,8 @@ use serde_json::Value;
 
 use crate::error::{PlotError, Result};
 use crate::render::{
-    centred, msg, nice_ticks, pct, side_legend, text, tick_label, write_png, Drawn, Figure, Mark,
-    Ticked, AXIS, MUTED, NOTE, TEXT, TICK, TITLE,
+    centred, msg, new_chart, nice_ticks, pct, side_legend, style_mesh, tick_label, write_png,
+    Drawn, Figure, Mark, Ticked, MUTED, NOTE,
 };
 
 /// The loss terms drawn next to the total: the final decoder layer's DETR terms and the
@@ -234,6 +234,8 @@ impl YAxis {
     }
 }
 
+/// Pixels for the tick labels and axis descriptions of each panel (x, y).
+const PANEL_LABEL_AREAS: (u32, u32) = (55, 80);
 /// Width of the legend column right of each panel.
 const LEGEND_WIDTH: u32 = 300;
 /// Where a legend's first entry sits: level with the top of the plot.
@@ -312,27 +314,15 @@ impl Curves<'_> {
         } else {
             "Training loss"
         };
-        let mut chart = ChartBuilder::on(area)
-            .caption(title, text(TITLE))
-            .margin(20)
-            .x_label_area_size(55)
-            .y_label_area_size(80)
-            .build_cartesian_2d(
-                Ticked::new(0f64..last, xticks.to_vec()),
-                Ticked::new(y.lo..y.hi, y.ticks.clone()),
-            )
-            .map_err(msg)?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .y_desc("loss")
-            .axis_desc_style(text(AXIS))
-            .label_style(text(TICK))
-            .x_label_formatter(&|v| tick_label(*v))
+        let mut chart = new_chart(
+            area,
+            title,
+            PANEL_LABEL_AREAS,
+            Ticked::new(0f64..last, xticks.to_vec()),
+            Ticked::new(y.lo..y.hi, y.ticks.clone()),
+        )?;
+        style_mesh(&mut chart.configure_mesh(), "step", "loss")
             .y_label_formatter(&|v| y.label(*v))
-            .light_line_style(WHITE)
-            .bold_line_style(RGBColor(225, 225, 225))
-            .axis_style(TEXT)
             .draw()
             .map_err(msg)?;
         if loss.is_empty() {
@@ -425,27 +415,14 @@ impl Curves<'_> {
             1.0
         };
         let split = log.eval_split.as_deref().unwrap_or("val");
-        let mut chart = ChartBuilder::on(area)
-            .caption(format!("Validation ({split} split)"), text(TITLE))
-            .margin(20)
-            .x_label_area_size(55)
-            .y_label_area_size(80)
-            .build_cartesian_2d(
-                Ticked::new(0f64..last, xticks.to_vec()),
-                Ticked::new(0f64..hi, nice_ticks(0.0, hi, 5)),
-            )
-            .map_err(msg)?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .y_desc("mAP@50, AP_rel")
-            .axis_desc_style(text(AXIS))
-            .label_style(text(TICK))
-            .x_label_formatter(&|v| tick_label(*v))
-            .y_label_formatter(&|v| tick_label(*v))
-            .light_line_style(WHITE)
-            .bold_line_style(RGBColor(225, 225, 225))
-            .axis_style(TEXT)
+        let mut chart = new_chart(
+            area,
+            &format!("Validation ({split} split)"),
+            PANEL_LABEL_AREAS,
+            Ticked::new(0f64..last, xticks.to_vec()),
+            Ticked::new(0f64..hi, nice_ticks(0.0, hi, 5)),
+        )?;
+        style_mesh(&mut chart.configure_mesh(), "step", "mAP@50, AP_rel")
             .draw()
             .map_err(msg)?;
         if log.eval.is_empty() && log.test.is_none() {

@@ -1,15 +1,47 @@
-//! Helpers of the property tests that mutate user files (a dev-dependency only): random
-//! byte edits of a valid file, and the JSON leaves a test replaces one at a time; crafted
-//! `.npy` / `.npz` files of the size-limit tests ([`forge`]); the listing of a folder that
-//! the output tests compare ([`file_names`], [`tree`]).
+//! Helpers shared by the tests of the d3g crates (a dev-dependency only): random byte edits
+//! of a valid file, and JSON files with any value in any field ([`json_value`],
+//! [`with_leaves_replaced`]), for the property tests of the parsers; crafted `.npy` / `.npz`
+//! files of the size-limit tests ([`forge`]); a file written into a fresh folder
+//! ([`temp_file`]), a copied folder ([`copy_tree`]) and the listing of a folder that the
+//! output tests compare ([`file_names`], [`tree`]); the largest difference of two results
+//! ([`max_abs_diff`], and with the `candle` feature [`tensor::max_abs_diff`]).
 
 #![deny(missing_docs)]
 
 pub mod forge;
+#[cfg(feature = "candle")]
+pub mod tensor;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
+
+/// `bytes` written as `name` in a fresh temporary folder, which lives as long as the
+/// returned guard. Panics when the write fails, as a test should.
+pub fn temp_file(name: &str, bytes: &[u8]) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    let path = dir.path().join(name);
+    std::fs::write(&path, bytes).unwrap_or_else(|e| panic!("writing {}: {e}", path.display()));
+    (dir, path)
+}
+
+/// Copies the folder `from` to `to` (created if missing), every depth. Panics when a read or
+/// write fails, as a test should.
+pub fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap_or_else(|e| panic!("creating {}: {e}", to.display()));
+    for entry in
+        std::fs::read_dir(from).unwrap_or_else(|e| panic!("listing {}: {e}", from.display()))
+    {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target)
+                .unwrap_or_else(|e| panic!("copying to {}: {e}", target.display()));
+        }
+    }
+}
 
 /// The names of a folder's entries, sorted: what an output test compares to prove that a
 /// write left nothing behind (temporary files included). Panics when the folder cannot be
@@ -97,6 +129,64 @@ pub fn mutate(mut bytes: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
         }
     }
     bytes
+}
+
+/// `max |a[i] − b[i]|` (0 for empty slices). A NaN difference gives NaN, so that a test
+/// comparing the result with a tolerance fails on it. Panics when the lengths differ, as a
+/// test should.
+pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(
+        a.len(),
+        b.len(),
+        "max_abs_diff of slices of different lengths"
+    );
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, |max, d| if d > max || d.is_nan() { d } else { max })
+}
+
+/// JSON values to put into a field of a file: numbers at the edges of their types, a
+/// fraction, null and empty containers, and the format's own `extra` values, drawn alike.
+pub fn json_value(extra: Vec<serde_json::Value>) -> impl Strategy<Value = serde_json::Value> {
+    use serde_json::json;
+    let mut values = vec![
+        json!(0),
+        json!(1),
+        json!(-1),
+        json!(u64::MAX),
+        json!(0.5),
+        json!(1e300),
+        json!(null),
+        json!([]),
+        json!({}),
+    ];
+    values.extend(extra);
+    proptest::sample::select(values)
+}
+
+/// `base` with one to three leaves replaced in turn, each by a value of `values`: the leaf
+/// taken is the drawn index modulo the leaves there are at that point (a replaced leaf that
+/// is an object or array brings its own).
+pub fn with_leaves_replaced(
+    base: serde_json::Value,
+    values: impl Strategy<Value = serde_json::Value>,
+) -> impl Strategy<Value = serde_json::Value> {
+    proptest::collection::vec((any::<usize>(), values), 1..4).prop_map(move |picks| {
+        let mut value = base.clone();
+        for (pick, replacement) in picks {
+            let mut fields = Vec::new();
+            json_leaves(&value, String::new(), &mut fields);
+            if fields.is_empty() {
+                break;
+            }
+            let field = &fields[pick % fields.len()];
+            *value
+                .pointer_mut(field)
+                .unwrap_or_else(|| panic!("no leaf at {field}")) = replacement;
+        }
+        value
+    })
 }
 
 /// Every leaf of a JSON value, as a JSON pointer below `at`, appended to `out`.

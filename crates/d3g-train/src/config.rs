@@ -496,12 +496,7 @@ mod tests {
         assert_eq!(cfg.loss.encoder.repeats, 1);
         let text = "[loss.encoder]\ntokens = \"all\"\nrepeat = 4\n";
         let err = TrainConfig::from_toml(None, text, Path::new("typo.toml")).unwrap_err();
-        let mut msg = err.to_string();
-        let mut source = std::error::Error::source(&err);
-        while let Some(e) = source {
-            msg = format!("{msg}: {e}");
-            source = e.source();
-        }
+        let msg = d3g_data::error::chain(&err);
         assert!(
             msg.contains("typo.toml") && msg.contains("`repeat`"),
             "{msg}"
@@ -515,13 +510,7 @@ mod tests {
     /// The message of `from_toml(None, text)` failing, with its causes.
     fn toml_error(text: &str) -> String {
         let err = TrainConfig::from_toml(None, text, Path::new("cfg.toml")).unwrap_err();
-        let mut msg = err.to_string();
-        let mut source = std::error::Error::source(&err);
-        while let Some(e) = source {
-            msg = format!("{msg}: {e}");
-            source = e.source();
-        }
-        msg
+        d3g_data::error::chain(&err)
     }
 
     #[test]

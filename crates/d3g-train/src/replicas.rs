@@ -468,7 +468,7 @@ pub(crate) mod tests {
                 .grads
                 .get(var.as_tensor())
                 .unwrap_or_else(|| panic!("{name}: no combined gradient"));
-            let err = (got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            let err = d3g_testkit::tensor::max_abs_diff(got, &want) as f32;
             let scale = want.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-6);
             assert!(err <= 1e-5 * scale.max(1.0), "{name}: off by {err}");
             compared += 1;

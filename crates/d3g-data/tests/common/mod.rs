@@ -12,20 +12,6 @@ pub fn fixture(rel: &str) -> PathBuf {
         .join(rel)
 }
 
-/// Recursively copies a folder.
-pub fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_tree(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), &target).unwrap();
-        }
-    }
-}
-
 /// Builds with default settings and no progress output.
 pub fn build(root: &Path) -> BuildOutput {
     build_manifest(

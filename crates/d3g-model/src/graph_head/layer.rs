@@ -20,6 +20,7 @@ use candle_nn::{Init, VarBuilder};
 use super::fused;
 use super::GraphHeadConfig;
 use crate::mlp::{linear_with, Linear};
+use crate::ops::dropout;
 
 /// `torch.nn.LayerNorm`'s default epsilon.
 const LN_EPS: f64 = 1e-5;
@@ -53,14 +54,6 @@ impl Norm {
 
     fn params(&self) -> Option<(&Tensor, &Tensor)> {
         self.0.as_ref().map(|(w, b)| (w, b))
-    }
-}
-
-fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 {
-        candle_nn::ops::dropout(x, p)
-    } else {
-        Ok(x.clone())
     }
 }
 

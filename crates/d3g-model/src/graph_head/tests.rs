@@ -196,8 +196,7 @@ fn pair_features_add_only_pair_embed_and_start_as_the_paper_head() -> Result<()>
     };
     let a = plain.forward(&hs, false)?;
     let b = paired.forward_with_pairs(&hs, Some(&pairs), false)?;
-    let diff = (a - &b)?.abs()?.max_all()?.to_scalar::<f32>()?;
-    assert_eq!(diff, 0.0);
+    assert_eq!(d3g_testkit::tensor::max_abs_diff(&a, &b), 0.0);
     // Missing or misshapen boxes are errors naming what is wrong.
     let err = paired.forward(&hs, false).unwrap_err().to_string();
     assert!(err.contains("pair_features"), "{err}");
@@ -225,8 +224,7 @@ fn pair_features_add_only_pair_embed_and_start_as_the_paper_head() -> Result<()>
     assert!(g.abs()?.max_all()?.to_scalar::<f32>()? > 0.0);
     w.set(&(w.as_tensor() - (g * 10.0)?)?)?;
     let c = paired.forward_with_pairs(&hs, Some(&pairs), false)?;
-    let moved = (c - &b)?.abs()?.max_all()?.to_scalar::<f32>()?;
-    assert!(moved > 0.0);
+    assert!(d3g_testkit::tensor::max_abs_diff(&c, &b) > 0.0);
     Ok(())
 }
 

@@ -292,6 +292,7 @@ pub fn tensor_of(a: &ArrayD<f64>, dtype: DType) -> Tensor {
     .unwrap()
 }
 
+/// The largest difference of a tensor and the reference array of its shape.
 pub fn max_abs_diff(t: &Tensor, a: &ArrayD<f64>) -> f64 {
     assert_eq!(t.dims(), a.shape());
     let v = t
@@ -301,10 +302,8 @@ pub fn max_abs_diff(t: &Tensor, a: &ArrayD<f64>) -> f64 {
         .unwrap()
         .to_vec1::<f64>()
         .unwrap();
-    v.iter()
-        .zip(a.iter())
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
+    let reference: Vec<f64> = a.iter().copied().collect();
+    d3g_testkit::max_abs_diff(&v, &reference)
 }
 
 pub fn cfg(edge_init: EdgeInit, layers: usize) -> GraphHeadConfig {
