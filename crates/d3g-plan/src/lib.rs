@@ -31,7 +31,6 @@ pub mod prediction;
 
 pub use error::PlanError;
 pub use plan::{
-    plan, plan_prediction, render_text, stored_list_disagreements, Edge, Plan, PlanConfig,
-    TargetPlan,
+    plan, plan_prediction, render_text, stored_list_disagreements, Plan, PlanConfig, TargetPlan,
 };
-pub use prediction::{assemble, PredictedObject, PredictionFile};
+pub use prediction::{assemble, Edge, PredictedObject, PredictionFile};

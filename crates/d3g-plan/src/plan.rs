@@ -48,7 +48,7 @@ use pathfinding::prelude::bfs_reach;
 use serde::{Deserialize, Serialize};
 
 use crate::error::PlanError;
-use crate::prediction::PredictionFile;
+use crate::prediction::{Edge, PredictionFile};
 
 fn check_thresholds(score_thresh: f64, edge_thresh: f64) -> Result<(), PlanError> {
     if !(score_thresh.is_finite() && (0.0..=1.0).contains(&score_thresh)) {
@@ -66,17 +66,6 @@ fn check_thresholds(score_thresh: f64, edge_thresh: f64) -> Result<(), PlanError
         });
     }
     Ok(())
-}
-
-/// An edge "blocked is blocked by blocker" with its probability.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Edge {
-    /// The object underneath.
-    pub blocked: usize,
-    /// The object lying on it (to pick first).
-    pub blocker: usize,
-    /// Predicted probability.
-    pub prob: f64,
 }
 
 /// The plan for one target.

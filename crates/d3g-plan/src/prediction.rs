@@ -12,7 +12,17 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::error::PlanError;
-use crate::plan::Edge;
+
+/// An edge "blocked is blocked by blocker" with its probability.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Edge {
+    /// The object underneath.
+    pub blocked: usize,
+    /// The object lying on it (to pick first).
+    pub blocker: usize,
+    /// Predicted probability.
+    pub prob: f64,
+}
 
 /// One detected object.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
