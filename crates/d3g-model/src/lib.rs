@@ -2,11 +2,13 @@
 //!
 //! Module map (mirrors facebookresearch/detr, one concept per file):
 //! - [`ops`]: differentiable softmax / layer norm (candle 0.11's fused kernels drop gradients)
-//!   and dropout.
+//!   and dropout; [`dtype`]: half-precision helpers (reductions in f32).
+//! - [`fused`]: the fused CPU linear and layer-norm kernels; [`mlp`] and [`layer_norm`]: the
+//!   `nn.Linear`, MLP and `nn.LayerNorm` layers over them.
 //! - [`error`]: the crate's error type.
 //! - [`conv`], [`batch_norm`], [`pool`], [`backbone`]: the convolutional backbone (fast CPU
 //!   convolution, batch norm and max pool).
-//! - [`position_encoding`], [`attention`], [`transformer`], [`mlp`], [`detr`]: the detector;
+//! - [`position_encoding`], [`attention`], [`transformer`], [`detr`]: the detector;
 //!   [`query_selection`]: two-stage queries with box refinement (CPU preset only);
 //!   [`denoising`]: DN-DETR's noised ground-truth queries for training.
 //! - [`graph_head`]: the dense graph transformer of D3G.
@@ -80,10 +82,13 @@ pub mod conv;
 pub mod d3g;
 pub mod denoising;
 pub mod detr;
+pub mod dtype;
 pub mod error;
+pub mod fused;
 pub mod graph_head;
 pub mod isa;
 mod kernels;
+pub mod layer_norm;
 pub mod limits;
 pub mod mlp;
 pub mod ops;

@@ -7,7 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::graph_head::fused;
+use crate::fused;
 
 /// `nn.Linear`: `y = x·Wᵀ + b`, computed by the fused CPU op ([`fused::linear`]: one gemm
 /// with the bias, a backward without broadcast reductions) and by plain candle ops on

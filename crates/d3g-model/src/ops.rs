@@ -3,17 +3,17 @@
 //!
 //! `candle_nn::ops::softmax_last_dim`, `candle_nn::ops::layer_norm` and the
 //! `candle_nn::LayerNorm` module dispatch to fused kernels without a backward pass: the
-//! gradient silently stops there. Everything in this crate uses the functions below instead;
-//! they are written with plain tensor ops, so autograd sees through them. [`dropout`] is
-//! the one train-mode switch of every dropout in the model.
+//! gradient silently stops there. Everything in this crate uses the functions below instead
+//! (and [`LayerNorm`](crate::layer_norm::LayerNorm) as the layer); they are written with
+//! plain tensor ops, so autograd sees through them. [`dropout`] is the one train-mode switch
+//! of every dropout in the model.
 
-use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::VarBuilder;
+use candle_core::{DType, Result, Tensor, D};
 
 /// Softmax over `dim`, differentiable: `exp(x - max) / sum(exp(x - max))` (in f32 for
 /// half-precision inputs, cast back).
 pub fn softmax(x: &Tensor, dim: D) -> Result<Tensor> {
-    crate::precision::in_f32(x, |x| {
+    crate::dtype::in_f32(x, |x| {
         let max = x.max_keepdim(dim)?.detach();
         let e = x.broadcast_sub(&max)?.exp()?;
         let s = e.sum_keepdim(dim)?;
@@ -26,7 +26,7 @@ pub fn softmax(x: &Tensor, dim: D) -> Result<Tensor> {
 /// `y = (x - mean) / sqrt(var + eps) * weight + bias`, with the biased variance as PyTorch
 /// (in f32 for half-precision inputs, cast back).
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    crate::precision::in_f32(x, |x| {
+    crate::dtype::in_f32(x, |x| {
         let mean = x.mean_keepdim(D::Minus1)?;
         let centered = x.broadcast_sub(&mean)?;
         let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
@@ -34,31 +34,6 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
         let (weight, bias) = (weight.to_dtype(x.dtype())?, bias.to_dtype(x.dtype())?);
         normed.broadcast_mul(&weight)?.broadcast_add(&bias)
     })
-}
-
-/// `torch.nn.LayerNorm` with parameters `weight` and `bias`, differentiable.
-#[derive(Debug, Clone)]
-pub struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
-    eps: f64,
-}
-
-impl LayerNorm {
-    /// Loads `weight` (init 1) and `bias` (init 0) of size `dim` under `vb`.
-    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
-        let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
-        Ok(Self { weight, bias, eps })
-    }
-}
-
-impl Module for LayerNorm {
-    /// The fused CPU op ([`crate::graph_head::fused::layer_norm`]), which falls back to
-    /// [`layer_norm`] elsewhere.
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        crate::graph_head::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
-    }
 }
 
 /// `torch.nn.Dropout(p)`: in training (`train`) each value is zeroed with probability `p`

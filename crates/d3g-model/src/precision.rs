@@ -27,20 +27,6 @@ fn is_running_stat(name: &str) -> bool {
         || name.ends_with(".num_batches_tracked")
 }
 
-/// Whether `dtype` is a half-precision type that computes its reductions in f32.
-pub fn is_half(dtype: DType) -> bool {
-    matches!(dtype, DType::BF16 | DType::F16)
-}
-
-/// `f(x)` in f32 when `x` is half precision, cast back to `x`'s dtype; `f(x)` otherwise.
-pub fn in_f32(x: &Tensor, f: impl FnOnce(&Tensor) -> CResult<Tensor>) -> CResult<Tensor> {
-    if is_half(x.dtype()) {
-        f(&x.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
-    } else {
-        f(x)
-    }
-}
-
 /// The backend of a compute copy: every variable of a `VarMap`, cast.
 struct Cast {
     vars: VarMap,

@@ -27,8 +27,9 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
+use crate::layer_norm::LayerNorm;
 use crate::mlp::{linear, Linear, Mlp};
-use crate::ops::{self, LayerNorm};
+use crate::ops;
 use crate::position_encoding::box_sine_embed;
 use crate::transformer::TransformerDecoder;
 

@@ -13,8 +13,9 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::attention::MultiheadAttention;
+use crate::layer_norm::LayerNorm;
 use crate::mlp::{linear_xavier, Linear};
-use crate::ops::{dropout, LayerNorm};
+use crate::ops::dropout;
 
 const LN_EPS: f64 = 1e-5;
 

@@ -2,9 +2,8 @@
 //! plain candle ops, values and gradients, in f64.
 
 use candle_core::{Device, Result, Tensor, Var};
-use d3g_model::graph_head::fused::{
-    layer_norm, linear, linear_plain, pairwise_score, pairwise_score_plain,
-};
+use d3g_model::fused::{layer_norm, linear, linear_plain};
+use d3g_model::graph_head::fused::{pairwise_score, pairwise_score_plain};
 use d3g_model::isa;
 use d3g_testkit::tensor::max_abs_diff;
 

@@ -155,7 +155,7 @@ impl BatchNorm2d {
         train: bool,
         relu: bool,
     ) -> Result<Tensor> {
-        if crate::precision::is_half(x.dtype()) {
+        if crate::dtype::is_half(x.dtype()) {
             // Half precision (a compute copy): statistics and normalisation in f32.
             let f32 = |t: &Tensor| t.to_dtype(DType::F32);
             let shortcut = shortcut.map(f32).transpose()?;

@@ -153,7 +153,7 @@ pub fn conv2d_with(
     Geometry::new(x.dims(), kernel.dims(), cfg)?;
     // Off the CPU, and in half precision (a compute copy, `crate::precision`), candle's
     // own convolution runs.
-    let half = x.dtype() == kernel.dtype() && crate::precision::is_half(x.dtype());
+    let half = x.dtype() == kernel.dtype() && crate::dtype::is_half(x.dtype());
     if !x.device().is_cpu() || half {
         return x.conv2d(kernel, cfg.padding, cfg.stride, cfg.dilation, 1);
     }

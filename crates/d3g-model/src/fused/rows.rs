@@ -1,6 +1,6 @@
-//! Layer-norm row kernels shared by [`super::layer_norm`] and [`super::edge_stream`]: the
-//! statistics of one row, its normalisation and its backward (`torch.nn.LayerNorm`, biased
-//! variance).
+//! Layer-norm row kernels shared by [`super::layer_norm`] and the graph head's
+//! [`edge_stream`](crate::graph_head::fused::edge_stream): the statistics of one row, its
+//! normalisation and its backward (`torch.nn.LayerNorm`, biased variance).
 //!
 //! Every reduction accumulates in f64 over [`LANES`] independent partial sums. f64 keeps an
 //! f32 row's mean, variance and gradient sums exact to f32 precision; the independent lanes
@@ -15,7 +15,7 @@ const LANES: usize = 16;
 
 /// `Σ_c x[c]`, in f64.
 #[inline(always)]
-pub(super) fn sum<T: WithDType>(x: &[T]) -> f64 {
+pub(crate) fn sum<T: WithDType>(x: &[T]) -> f64 {
     let mut acc = [0f64; LANES];
     let xc = x.chunks_exact(LANES);
     let tail = xc.remainder().iter().fold(0f64, |s, v| s + v.to_f64());
@@ -75,7 +75,7 @@ pub(super) fn row_stats<T: WithDType>(x: &[T], eps: f64) -> (T, T) {
 
 /// Layer norm of one row into `y`; returns the row's [`row_stats`].
 #[inline(always)]
-pub(super) fn ln_row<T: WithDType>(x: &[T], g: &[T], b: &[T], eps: f64, y: &mut [T]) -> (T, T) {
+pub(crate) fn ln_row<T: WithDType>(x: &[T], g: &[T], b: &[T], eps: f64, y: &mut [T]) -> (T, T) {
     let stats = row_stats(x, eps);
     ln_apply(x, stats, g, b, y);
     stats
@@ -83,7 +83,7 @@ pub(super) fn ln_row<T: WithDType>(x: &[T], g: &[T], b: &[T], eps: f64, y: &mut 
 
 /// `y = (x - mean) · rstd · g + b`.
 #[inline(always)]
-pub(super) fn ln_apply<T: WithDType>(x: &[T], (mean, rstd): (T, T), g: &[T], b: &[T], y: &mut [T]) {
+pub(crate) fn ln_apply<T: WithDType>(x: &[T], (mean, rstd): (T, T), g: &[T], b: &[T], y: &mut [T]) {
     let (x, g, b, y) = (&x[..y.len()], &g[..y.len()], &b[..y.len()], &mut *y);
     for c in 0..y.len() {
         y[c] = (x[c] - mean) * rstd * g[c] + b[c];
@@ -95,7 +95,7 @@ pub(super) fn ln_apply<T: WithDType>(x: &[T], (mean, rstd): (T, T), g: &[T], b: 
 /// is scratch of the row's width.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-pub(super) fn ln_row_bwd<T: WithDType>(
+pub(crate) fn ln_row_bwd<T: WithDType>(
     x: &[T],
     (mean, rstd): (T, T),
     g: &[T],

@@ -47,7 +47,7 @@ impl Norm {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match &self.0 {
-            Some((w, b)) => fused::layer_norm(x, w, b, LN_EPS),
+            Some((w, b)) => crate::fused::layer_norm(x, w, b, LN_EPS),
             None => Ok(x.clone()),
         }
     }
@@ -159,7 +159,7 @@ impl GraphTransformerLayer {
     /// ([`fused::edge_stream`]); otherwise as [`Self::forward_unfused`].
     pub fn forward(&self, h: &Tensor, e: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let dropout_active = train && self.dropout > 0.0;
-        let fusable = fused::runs_fused(e) && e.elem_count() > 0;
+        let fusable = crate::fused::runs_fused(e) && e.elem_count() > 0;
         if dropout_active || !fusable {
             return self.forward_unfused(h, e, train);
         }

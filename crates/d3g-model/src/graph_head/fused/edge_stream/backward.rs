@@ -13,8 +13,8 @@ use super::{
     assume_init, edge_nodes, gemm, lock, partition, q_k, split_rows, uninit, write, Dims,
     EdgeStreamOp, ParamLayout, Params, Saved, CHUNK, STATS,
 };
-use crate::graph_head::fused::rows::{ln_apply, ln_row_bwd};
-use crate::graph_head::fused::with_slices;
+use crate::fused::rows::{ln_apply, ln_row_bwd};
+use crate::fused::with_slices;
 
 impl EdgeStreamOp {
     /// The gradients of `(e, [q | k], params)` from the head sums' gradient and the `e2`

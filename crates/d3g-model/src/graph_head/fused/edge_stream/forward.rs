@@ -11,7 +11,7 @@ use super::{
     assume_init, gemm, lock, partition, q_k, split_rows, uninit, write, Dims, EdgeStreamOp, Params,
     Saved, CHUNK, STATS,
 };
-use crate::graph_head::fused::rows::{ln_row, sum};
+use crate::fused::rows::{ln_row, sum};
 
 /// `dst = residual + bias`, row by row (rows of `bias.len()`).
 #[inline(always)]

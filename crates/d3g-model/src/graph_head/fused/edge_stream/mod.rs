@@ -23,7 +23,7 @@
 //! order); if `e2` does not reach the loss, its gradient is zero.
 //!
 //! [`forward`] holds the forward worker, [`backward`] the backward one; both normalise rows
-//! with the layer-norm kernels of [`super::rows`].
+//! with the layer-norm kernels of [`crate::fused::rows`].
 
 mod backward;
 mod forward;
