@@ -8,10 +8,7 @@
 
 use candle_core::{Device, Tensor};
 use d3g_data::Sample;
-use d3g_loss::box_ops::plain;
 use d3g_loss::Target;
-use d3g_model::config::DenoisingConfig;
-use d3g_model::denoising::{DenoisingQueries, DenoisingTarget};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -73,45 +70,6 @@ pub fn aug_seed(seed: u64, step: u64, slot: usize) -> u64 {
 /// Seed of the denoising noise of 0-based `step`.
 pub fn noise_seed(seed: u64, step: u64) -> u64 {
     stream_seed(seed ^ step.wrapping_mul(0x2545_f491_4f6c_dd1d), "denoising")
-}
-
-/// DN-DETR's denoising queries of `samples` (all of side `spec.size`) for a model of
-/// `(num_classes, num_queries)`. Each image's noise is seeded by the step's
-/// `spec.noise_seed` and the sample's id, so it does not depend on how the batch is split
-/// into shares.
-pub fn denoising_queries(
-    cfg: &DenoisingConfig,
-    samples: &[Sample],
-    spec: crate::replicas::ShareSpec,
-    (num_classes, num_queries): (usize, usize),
-    device: &Device,
-) -> Result<DenoisingQueries> {
-    let side = spec.size.max(1) as f32;
-    let boxes: Vec<Vec<[f32; 4]>> = samples
-        .iter()
-        .map(|s| {
-            s.boxes
-                .iter()
-                .map(|b| plain::box_xyxy_to_cxcywh(b.map(|v| v / side)))
-                .collect()
-        })
-        .collect();
-    let targets: Vec<DenoisingTarget> = samples
-        .iter()
-        .zip(&boxes)
-        .map(|(s, boxes)| DenoisingTarget {
-            labels: &s.labels,
-            boxes,
-            seed: stream_seed(spec.noise_seed, &s.id),
-        })
-        .collect();
-    Ok(DenoisingQueries::new(
-        cfg,
-        &targets,
-        num_classes,
-        num_queries,
-        device,
-    )?)
 }
 
 /// A collated batch.
@@ -184,37 +142,5 @@ mod tests {
         assert_ne!(aug_seed(1, 0, 0), aug_seed(1, 1, 0));
         assert_ne!(aug_seed(1, 0, 0), aug_seed(1, 0, 1));
         assert_eq!(aug_seed(1, 5, 2), aug_seed(1, 5, 2));
-    }
-
-    #[test]
-    fn an_images_denoising_noise_depends_on_the_step_and_itself_only() {
-        use crate::replicas::tests::sample;
-        use crate::replicas::ShareSpec;
-        let cfg = DenoisingConfig::dn_detr(2);
-        let spec = |step| ShareSpec {
-            size: 32,
-            with_graph: false,
-            noise_seed: noise_seed(7, step),
-            dtype: candle_core::DType::F32,
-            loss_scale: 1.0,
-        };
-        let boxes_of = |samples: &[Sample], step: u64, image: usize| -> Vec<Vec<f32>> {
-            let dn = denoising_queries(&cfg, samples, spec(step), (98, 5), &Device::Cpu).unwrap();
-            dn.boxes.get(image).unwrap().to_vec2().unwrap()
-        };
-        let (a, b) = (sample(1, 32), sample(2, 32));
-        let together = boxes_of(&[a.clone(), b.clone()], 3, 1);
-        let alone = boxes_of(&[b], 3, 0);
-        assert_eq!(together, alone, "same noise whatever the rest of the batch");
-        assert_ne!(
-            boxes_of(std::slice::from_ref(&a), 3, 0),
-            boxes_of(&[a], 4, 0)
-        );
-        // Two objects in 2 groups; the noised boxes stay near the sample's first box, whose
-        // normalized centre is (0.3, 0.4) and size 0.4 × 0.4.
-        assert_eq!(together.len(), 4);
-        let first = &together[0];
-        assert!((first[0] - 0.3).abs() <= 0.4 * 0.2 + 1e-6, "{first:?}");
-        assert!((first[2] - 0.4).abs() <= 0.4 * 0.4 + 1e-6, "{first:?}");
     }
 }

@@ -2,7 +2,6 @@
 //! ([`Replicas`]), or one worker per device, each with its own weights ([`DataParallel`]).
 //! Both take the same step for the same configuration (see `data_parallel`).
 
-use candle_core::backprop::GradStore;
 use candle_core::Device;
 use candle_nn::VarMap;
 use d3g_data::dataset::Sample;
@@ -13,9 +12,10 @@ use crate::config::TrainConfig;
 use crate::data_parallel::DataParallel;
 use crate::error::Result;
 use crate::optim::{AdamW, StepStats};
-use crate::phases::lr_of;
-use crate::precision::{compute_model, unscale};
-use crate::replicas::{Replicas, ShareSpec, StepLoss};
+use crate::precision::compute_model;
+use crate::replicas::Replicas;
+use crate::share::{ShareSpec, StepLoss};
+use crate::update::optimizer_step;
 
 /// The step engine of a run.
 pub enum Engine {
@@ -86,20 +86,4 @@ impl Engine {
             ),
         }
     }
-}
-
-/// The AdamW step of 0-based `step` on the summed `grads`: unscaled first when the loss
-/// was scaled (f16), and skipped when they overflowed; clipped by `cfg.clip_max_norm`.
-pub(crate) fn optimizer_step(
-    cfg: &TrainConfig,
-    optim: &mut AdamW,
-    grads: &mut GradStore,
-    step: u64,
-    loss_scale: f64,
-) -> Result<StepStats> {
-    if cfg.dtype.scales_loss() && !unscale(grads, optim.params(), loss_scale)? {
-        return Ok(StepStats::skipped());
-    }
-    let clip = (cfg.clip_max_norm > 0.0).then_some(cfg.clip_max_norm);
-    optim.step(grads, |name| lr_of(cfg, step, name), clip)
 }

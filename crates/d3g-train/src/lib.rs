@@ -4,12 +4,15 @@
 //! - [`config`]: a preset, TOML overrides and flags merged into one validated
 //!   [`TrainConfig`], saved as the run's `config.json`.
 //! - [`trainer`]: the two-phase loop ([`train`]): detector alone, then graph head and
-//!   detector fine-tuning; validation keeping `best.safetensors`; the final test report.
+//!   detector fine-tuning; validation keeping `best.safetensors`; the final test report;
+//!   [`options`]: how a run is started ([`Run`], [`TrainOptions`]); [`outputs`]: what a run writes,
+//!   checked against what it reads before it starts.
 //! - [`phases`] and [`schedule`]: which phase a step is in, and each parameter group's
 //!   learning rate (warmup + cosine per phase).
 //! - [`optim`]: AdamW as `torch.optim.AdamW`, with a state that a checkpoint holds.
-//! - [`replicas`]: data-parallel gradients of one step on several threads over one set of
-//!   weights (the CPU).
+//! - [`share`]: one share of a step's batch (its forward pass, loss and backward pass), as
+//!   both step engines compute it; [`replicas`]: data-parallel gradients of one step on
+//!   several threads over one set of weights (the CPU).
 //! - [`data_parallel`]: one worker per device (`cuda:0,cuda:1,…`), each with its own
 //!   weights, kept equal by an all-reduce of the gradients ([`collective`]: in-process or
 //!   NCCL); [`engine`] picks one of the two for a run.
@@ -60,6 +63,7 @@ pub mod error;
 pub mod init;
 pub mod limits;
 pub mod optim;
+pub mod options;
 pub mod outputs;
 pub mod phases;
 pub mod precision;
@@ -67,9 +71,12 @@ pub mod prefetch;
 pub mod replicas;
 pub mod run_dir;
 pub mod schedule;
+pub mod share;
 pub mod synth_cache;
 pub mod trainer;
+mod update;
 
 pub use config::TrainConfig;
 pub use error::{Result, TrainError};
-pub use trainer::{train, Run, TrainOptions, TrainOutcome};
+pub use options::{Run, TrainOptions};
+pub use trainer::{train, TrainOutcome};

@@ -10,8 +10,8 @@ use d3g_infer::outputs::NamedPath;
 
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
+use crate::options::{Run, TrainOptions};
 use crate::run_dir::RunDir;
-use crate::trainer::{Run, TrainOptions};
 
 /// The weights and the card `--export-demo NAME` writes: `NAME.safetensors` and `NAME.json`
 /// (a `.safetensors` extension of `NAME` is taken off first, so `demo` and

@@ -15,69 +15,14 @@
 //! combined in a fixed order.
 
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Tensor, Var};
+use candle_core::Var;
 use d3g_data::dataset::Sample;
-use d3g_loss::{EncoderTokens, LayerPrediction, SetCriterion};
+use d3g_loss::SetCriterion;
 use d3g_model::batch_norm::without_running_stats;
-use d3g_model::d3g::{D3g, ForwardOptions};
-use d3g_model::graph_head::blocked_by_logits;
+use d3g_model::d3g::D3g;
 
-use crate::data::{collate, denoising_queries};
 use crate::error::{Result, TrainError};
-
-/// The loss of one optimizer step.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepLoss {
-    /// Weighted total loss (share-size weighted mean).
-    pub total: f32,
-    /// Every unweighted loss term (share-size weighted mean).
-    pub terms: Vec<(String, f32)>,
-}
-
-/// Loss and gradients of one optimizer step.
-pub struct StepGradients {
-    /// The loss.
-    pub loss: StepLoss,
-    /// Averaged gradients of the parameters.
-    pub grads: GradStore,
-}
-
-impl StepLoss {
-    /// The value of the term `name`, if it was computed (as `LossOutput::term`).
-    pub fn term(&self, name: &str) -> Option<f32> {
-        self.terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v)
-    }
-}
-
-/// What every share of one step is computed with.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ShareSpec {
-    /// Side of the (square) input images.
-    pub size: usize,
-    /// Whether the graph head runs (phase 2).
-    pub with_graph: bool,
-    /// Seed of the step's denoising noise (each image's noise is drawn from this and its
-    /// id, [`crate::data::denoising_queries`]); unused without `model.detr.denoising`.
-    pub noise_seed: u64,
-    /// The dtype the model computes in (its compute copy's, `crate::precision`).
-    pub dtype: DType,
-    /// Factor of the loss before the backward pass (f16 loss scaling; 1 otherwise). The
-    /// gradients come back scaled; the reported loss does not.
-    pub loss_scale: f64,
-}
-
-impl ShareSpec {
-    /// The spec of 0-based `step`, in `phase`, of a run with `cfg`, at `loss_scale`.
-    pub fn new(cfg: &crate::config::TrainConfig, step: u64, phase: u8, loss_scale: f64) -> Self {
-        Self {
-            size: cfg.model.detr.image_size,
-            with_graph: phase == 2,
-            noise_seed: crate::data::noise_seed(cfg.seed, step),
-            dtype: cfg.dtype.dtype(),
-            loss_scale,
-        }
-    }
-}
+use crate::share::{combine_losses, share_gradients, split, ShareSpec, StepGradients, StepLoss};
 
 /// The replicas of a data-parallel step: one thread pool per worker.
 pub struct Replicas {
@@ -158,47 +103,6 @@ impl Replicas {
     }
 }
 
-/// `samples` in `workers` contiguous shares of nearly equal size (none empty).
-pub(crate) fn split(samples: &[Sample], workers: usize) -> Vec<&[Sample]> {
-    let w = workers.min(samples.len()).max(1);
-    let (base, extra) = (samples.len() / w, samples.len() % w);
-    let mut out = Vec::with_capacity(w);
-    let mut start = 0;
-    for i in 0..w {
-        let len = base + usize::from(i < extra);
-        out.push(&samples[start..start + len]);
-        start += len;
-    }
-    out
-}
-
-/// Share-size weighted mean of the shares' total losses and loss terms (in share order),
-/// each given as `(total, terms)`.
-pub(crate) fn combine_losses(
-    shares: &[(f32, Vec<(String, f32)>)],
-    weights: &[f64],
-) -> (f32, Vec<(String, f32)>) {
-    let total = shares
-        .iter()
-        .zip(weights)
-        .map(|((t, _), &w)| f64::from(*t) * w)
-        .sum::<f64>() as f32;
-    let mut terms: Vec<(String, f32)> = Vec::new();
-    let Some((_, first)) = shares.first() else {
-        return (total, terms);
-    };
-    for (name, _) in first {
-        let mut v = 0f64;
-        for ((_, share_terms), &w) in shares.iter().zip(weights) {
-            // A term missing from a share (it has no objects of that kind) counts as 0.
-            let term = share_terms.iter().find(|(k, _)| k == name).map(|&(_, v)| v);
-            v += f64::from(term.unwrap_or(0.0)) * w;
-        }
-        terms.push((name.clone(), v as f32));
-    }
-    (total, terms)
-}
-
 /// Share-size weighted mean of the replicas' losses, terms and gradients.
 fn combine(
     results: Vec<StepGradients>,
@@ -232,189 +136,15 @@ fn combine(
     })
 }
 
-/// A decoder layer's `(logits, boxes)` as the criterion takes it.
-fn nodes((logits, boxes): &(Tensor, Tensor)) -> LayerPrediction<'_> {
-    LayerPrediction::nodes(logits, boxes)
-}
-
-/// Forward, loss and backward of one share on the current thread, on the model's device.
-pub(crate) fn share_gradients(
-    model: &D3g,
-    criterion: &SetCriterion,
-    samples: &[Sample],
-    spec: ShareSpec,
-) -> Result<StepGradients> {
-    let batch = collate(samples, spec.size, model.device())?;
-    let images = batch.images.to_dtype(spec.dtype)?;
-    let detr_cfg = &model.config().detr;
-    let denoising = match &detr_cfg.denoising {
-        Some(dn) => Some(denoising_queries(
-            dn,
-            samples,
-            spec,
-            (detr_cfg.num_classes, detr_cfg.num_queries),
-            model.device(),
-        )?),
-        None => None,
-    };
-    // A share without objects has nothing to denoise.
-    let denoising = denoising.filter(|dn| !dn.is_empty());
-    let out = match &denoising {
-        Some(dn) => model.forward_denoising(&images, spec.with_graph, dn)?,
-        None => model.forward(
-            &images,
-            ForwardOptions {
-                graph: spec.with_graph,
-                train: true,
-            },
-        )?,
-    };
-    // The loss is taken in f32 whatever the model computes in.
-    let out = out.to_dtype(DType::F32)?;
-    let detr = &out.detr;
-    let graphs = match &out.graph_logits {
-        Some(g) => (0..g.dim(0)?)
-            .map(|l| blocked_by_logits(&g.get(l)?))
-            .collect::<std::result::Result<Vec<_>, d3g_model::ModelError>>()?,
-        None => Vec::new(),
-    };
-    let mut layers: Vec<LayerPrediction> = detr.aux_outputs.iter().map(nodes).collect();
-    layers.push(LayerPrediction::nodes(&detr.pred_logits, &detr.pred_boxes));
-    for (layer, graph) in layers.iter_mut().zip(&graphs) {
-        layer.blocked_by_logits = Some(graph);
-    }
-    // The encoder terms supervise the selected proposals, or every token's.
-    let enc = match criterion.config().encoder.tokens {
-        EncoderTokens::Selected => detr.enc_outputs.as_ref(),
-        EncoderTokens::All => detr.enc_proposals.as_ref(),
-    };
-    let enc = enc.map(nodes);
-    let mut loss = criterion.loss(&layers, enc, &batch.targets)?;
-    if let Some(dn) = &denoising {
-        let dn_layers: Vec<LayerPrediction> = detr.denoising.iter().map(nodes).collect();
-        let dn_loss = criterion.denoising_loss(&dn_layers, &dn.assignment(), &batch.targets)?;
-        loss.total = (loss.total + dn_loss.total)?;
-        loss.terms.extend(dn_loss.terms);
-    }
-    let total = loss.total.to_scalar::<f32>()?;
-    // With loss scaling, a non-finite loss (an f16 overflow in the forward pass) gives
-    // non-finite gradients, and the step is skipped (`crate::precision::unscale`).
-    if !total.is_finite() && spec.loss_scale == 1.0 {
-        return Err(TrainError::Diverged {
-            what: "loss",
-            value: f64::from(total),
-        });
-    }
-    let grads = if spec.loss_scale == 1.0 {
-        loss.total.backward()?
-    } else {
-        loss.total.affine(spec.loss_scale, 0.0)?.backward()?
-    };
-    Ok(StepGradients {
-        loss: StepLoss {
-            total,
-            terms: loss.terms,
-        },
-        grads,
-    })
-}
-
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
     use crate::config::TrainConfig;
     use crate::init::seeded_var_builder;
     use crate::phases::criterion;
-    use candle_core::Device;
+    use crate::share::tests::sample;
+    use candle_core::{DType, Device};
     use candle_nn::VarMap;
-    use d3g_data::level::Level;
-
-    /// A synthetic two-object sample of side `size`, different for every `seed`.
-    pub(crate) fn sample(seed: u64, size: usize) -> Sample {
-        let image = (0..3 * size * size)
-            .map(|i| (((i as u64 * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0) - 1.0)
-            .collect();
-        let s = size as f32;
-        Sample {
-            id: format!("s{seed}"),
-            level: Level::Easy,
-            image,
-            size: (size as u32, size as u32),
-            boxes: vec![
-                [0.1 * s, 0.2 * s, 0.5 * s, 0.6 * s],
-                [0.3 * s + seed as f32, 0.1 * s, 0.9 * s, 0.7 * s],
-            ],
-            labels: vec![1 + seed as u32 % 3, 60],
-            graph: vec![vec![0, 1], vec![0, 0]],
-            depth: None,
-        }
-    }
-
-    #[test]
-    fn shares_are_contiguous_nearly_equal_and_never_empty() {
-        let samples: Vec<Sample> = (0..5).map(|i| sample(i, 8)).collect();
-        let ids = |shares: Vec<&[Sample]>| -> Vec<Vec<String>> {
-            shares
-                .iter()
-                .map(|s| s.iter().map(|x| x.id.clone()).collect())
-                .collect()
-        };
-        assert_eq!(
-            ids(split(&samples, 2)),
-            vec![vec!["s0", "s1", "s2"], vec!["s3", "s4"]]
-        );
-        assert_eq!(split(&samples, 8).len(), 5, "no empty shares");
-        assert_eq!(split(&samples, 1).len(), 1);
-    }
-
-    /// With `loss.encoder.tokens = "all"` the encoder terms are those of every token's
-    /// proposal (against the repeated targets), not of the selected ones.
-    #[test]
-    fn the_encoder_loss_takes_the_configured_proposals() -> Result<()> {
-        use d3g_loss::{EncoderLoss, LossConfig};
-        let mut cfg = TrainConfig::preset("tiny")?;
-        cfg.loss.encoder = EncoderLoss::all(3);
-        let size = cfg.model.detr.image_size;
-        let varmap = VarMap::new();
-        let model = D3g::new(&cfg.model, seeded_var_builder(&varmap, 3, &Device::Cpu))?;
-        let samples: Vec<Sample> = (0..2).map(|i| sample(i, size)).collect();
-        let spec = ShareSpec {
-            size,
-            with_graph: false,
-            noise_seed: 0,
-            dtype: DType::F32,
-            loss_scale: 1.0,
-        };
-        let step = share_gradients(&model, &criterion(&cfg, 1)?, &samples, spec)?;
-        // The same forward pass, scored by hand on each set of proposals.
-        let batch = collate(&samples, size, model.device())?;
-        let out = model.forward(&batch.images, ForwardOptions::training().without_graph())?;
-        let layers = [LayerPrediction::nodes(
-            &out.detr.pred_logits,
-            &out.detr.pred_boxes,
-        )];
-        let enc_term = |loss: LossConfig, proposals: &(Tensor, Tensor)| -> Result<f32> {
-            let crit = SetCriterion::new(cfg.model.detr.num_classes, loss)?;
-            let out = crit.loss(&layers, Some(nodes(proposals)), &batch.targets)?;
-            Ok(out.term("loss_bbox_enc").expect("encoder term"))
-        };
-        let plain = LossConfig {
-            weight_relation: 0.0,
-            ..cfg.loss
-        };
-        let every = enc_term(plain, out.detr.enc_proposals.as_ref().unwrap())?;
-        let selected = enc_term(plain, out.detr.enc_outputs.as_ref().unwrap())?;
-        let got = step.loss.term("loss_bbox_enc").unwrap();
-        assert!(
-            (got - every).abs() < 1e-5,
-            "{got} against every token's {every}"
-        );
-        assert!(
-            (got - selected).abs() > 1e-4,
-            "{got} is the selected ones' {selected}"
-        );
-        Ok(())
-    }
 
     /// Two replicas give the share-size weighted mean of what each share gives alone, with
     /// denoising queries too.

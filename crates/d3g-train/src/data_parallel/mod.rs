@@ -31,13 +31,13 @@ use d3g_model::d3g::D3g;
 
 use crate::collective::{AllReduce, ThreadGroup};
 use crate::config::TrainConfig;
-use crate::engine::optimizer_step;
 use crate::error::{Result, TrainError};
 use crate::init::{adamw, build_model};
 use crate::optim::{AdamW, StepStats};
 use crate::phases::criterion;
 use crate::precision::compute_model;
-use crate::replicas::{combine_losses, share_gradients, split, ShareSpec, StepLoss};
+use crate::share::{combine_losses, share_gradients, split, ShareSpec, StepLoss};
+use crate::update::optimizer_step;
 
 /// One share of a step's batch as a worker receives it.
 #[derive(Clone)]

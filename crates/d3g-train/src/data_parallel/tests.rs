@@ -1,7 +1,8 @@
 use super::*;
 use crate::phases::lr_of;
-use crate::replicas::tests::sample;
-use crate::replicas::{Replicas, ShareSpec};
+use crate::replicas::Replicas;
+use crate::share::tests::sample;
+use crate::share::ShareSpec;
 
 fn values(varmap: &VarMap) -> Vec<(String, Vec<u32>)> {
     host_copy(varmap)
