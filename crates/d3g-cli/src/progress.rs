@@ -6,7 +6,7 @@ use std::io::IsTerminal;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use d3g_infer::Progress;
+use d3g_data::Progress;
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// A log line is written when the job advanced this fraction of its length…

@@ -9,7 +9,9 @@
 //! * the training loader and shared preprocessing ([`dataset`], [`preprocess`]), depth as
 //!   a fourth input plane ([`depth`]);
 //! * the largest inputs accepted, checked before anything is allocated for them
-//!   ([`limits`]).
+//!   ([`limits`]);
+//! * how long jobs (generation, training, evaluation) report how far they are
+//!   ([`progress`]).
 //!
 //! Graph convention everywhere: `graph[i][j] = 1` means object i is blocked by object j
 //! (j lies on i, pick j first), which is MetaGraspNetV2's `order == -1` with no transpose.
@@ -40,6 +42,7 @@ pub mod manifest;
 pub mod npz;
 pub mod order;
 pub mod preprocess;
+pub mod progress;
 pub mod sample;
 pub mod split;
 pub mod summary;
@@ -51,6 +54,7 @@ pub use error::{DataError, Result};
 pub use graph::{Graph, GraphStats};
 pub use level::Level;
 pub use manifest::{Domain, Manifest, ManifestRecord};
+pub use progress::{Progress, Silent};
 pub use split::Split;
 pub use summary::Summary;
 pub use synth::{SynthConfig, SynthSummary};

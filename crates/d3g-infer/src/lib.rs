@@ -9,8 +9,8 @@
 //!   overlay PNG and a Graphviz DOT graph.
 //! - [`evaluate`]: a model over a manifest split → interchange JSONL records and the
 //!   d3g-metrics report.
-//! - [`fsio`] (atomic writes), [`outputs`] (no output may replace an input), [`progress`]
-//!   (how long jobs report), [`error`].
+//! - [`fsio`] (atomic writes), [`outputs`] (no output may replace an input), [`error`];
+//!   long jobs report through [`d3g_data::Progress`].
 //!
 //! Invariants: boxes leave this crate in absolute pixels `[x1, y1, x2, y2]` of the image
 //! they belong to; graphs leave it in the blocked-by convention of the workspace; every
@@ -51,8 +51,6 @@ pub mod fsio;
 pub mod model_files;
 pub mod outputs;
 pub mod predict;
-pub mod progress;
 pub mod render;
 
 pub use error::{InferError, Result};
-pub use progress::{Progress, Silent};

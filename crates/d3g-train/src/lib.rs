@@ -25,7 +25,7 @@
 //! Invariants: the same configuration and seed give bit-identical weights, metrics and
 //! reports, whether the run went through or was killed and resumed any number of times
 //! (every file is written atomically; a checkpoint holds the weights, the optimizer moments
-//! and the data stream's position). Progress goes to a [`d3g_infer::Progress`] and never
+//! and the data stream's position). Progress goes to a [`d3g_data::Progress`] and never
 //! to the terminal directly.
 //!
 //! ```

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use d3g_infer::outputs::NamedPath;
-use d3g_infer::{Progress, Silent};
+use d3g_data::{Progress, Silent};
 
 use crate::config::TrainConfig;
 

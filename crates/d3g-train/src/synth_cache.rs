@@ -11,7 +11,7 @@ use d3g_data::build::{build_manifest, BuildConfig};
 use d3g_data::manifest::Manifest;
 use d3g_data::synth::{self, SynthConfig};
 
-use d3g_infer::Progress;
+use d3g_data::Progress;
 
 use crate::config::SynthParams;
 use crate::error::{Result, TrainError};
@@ -153,7 +153,7 @@ fn generate(tmp: &Path, p: &SynthParams) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use d3g_infer::Silent;
+    use d3g_data::Silent;
 
     fn params() -> SynthParams {
         SynthParams {

@@ -24,7 +24,7 @@ use d3g_infer::fsio::{read_json, write_json_atomic};
 use d3g_infer::model_files::{
     latest_checkpoint, load_model_into, save_model, ModelCard, Precision,
 };
-use d3g_infer::Progress;
+use d3g_data::Progress;
 
 use crate::checkpoint;
 use crate::config::TrainConfig;

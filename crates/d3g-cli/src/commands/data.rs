@@ -6,9 +6,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use d3g_data::{
-    build, error, graph, order, synth, GraphStats, Level, Manifest, Summary, SynthConfig,
+    build, error, graph, order, synth, GraphStats, Level, Manifest, Progress, Summary, SynthConfig,
 };
-use d3g_infer::Progress;
 
 use crate::progress::Terminal;
 

@@ -1,6 +1,7 @@
-//! How long jobs (training, evaluation) report how far they are. The libraries only call
-//! this trait; the `d3g` binary draws a bar on a terminal and writes log lines otherwise,
-//! and a program embedding the libraries passes [`Silent`] or its own reporter.
+//! How long jobs (data generation, training, evaluation) report how far they are. The
+//! libraries only call this trait; the `d3g` binary draws a bar on a terminal and writes log
+//! lines otherwise, and a program embedding the libraries passes [`Silent`] or its own
+//! reporter.
 
 /// Receives the progress of one job at a time.
 pub trait Progress: Send + Sync {
