@@ -108,17 +108,17 @@ fn unreadable_image_is_named() {
     let vb = d3g_train::init::seeded_var_builder(&varmap, 1, &candle_core::Device::Cpu);
     let cfg = d3g_model::config::D3gConfig::tiny();
     d3g_model::d3g::D3g::new(&cfg, vb).unwrap();
-    let card = d3g_infer::model_files::ModelCard {
+    let card = d3g_model::model_files::ModelCard {
         model: cfg,
         step: 0,
         note: "untrained".into(),
     };
     let ckpt = dir.path().join("m.safetensors");
-    d3g_infer::model_files::save_model(
+    d3g_model::model_files::save_model(
         &varmap,
         &ckpt,
         &card,
-        d3g_infer::model_files::Precision::F16,
+        d3g_model::model_files::Precision::F16,
     )
     .unwrap();
     let bad = dir.path().join("garbage.png");

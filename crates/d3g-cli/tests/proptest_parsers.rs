@@ -1,4 +1,4 @@
-//! Property tests of the model card reader (`checkpoint::resolve_model`): arbitrary bytes,
+//! Property tests of the model card reader (`model_files::resolve_model`): arbitrary bytes,
 //! mutated copies of the demo card and cards with any value in any field give `Ok` or an
 //! error naming the card, never a panic; a card that resolves, written back, resolves to the
 //! same card.
@@ -10,7 +10,7 @@ use d3g_testkit::{
 };
 use std::path::{Path, PathBuf};
 
-use d3g_infer::model_files::resolve_model;
+use d3g_model::model_files::resolve_model;
 use proptest::prelude::*;
 
 fn demo_card() -> Vec<u8> {

@@ -37,24 +37,6 @@ pub enum InferError {
         /// The encoder's error.
         source: image::ImageError,
     },
-    /// A model file, card or checkpoint folder is missing or unusable.
-    #[error("{}: {problem}", path.display())]
-    Checkpoint {
-        /// The file or folder.
-        path: PathBuf,
-        /// What is wrong with it.
-        problem: String,
-    },
-    /// A model card whose configuration the model crate refuses.
-    #[error("{}: {what}", path.display())]
-    Card {
-        /// The card (`.json` beside the weights).
-        path: PathBuf,
-        /// `"invalid model configuration"` or `"cannot build the model"`.
-        what: &'static str,
-        /// The model crate's error.
-        source: d3g_model::ModelError,
-    },
     /// An input that does not fit the model (depth missing or of the wrong size, an RGB
     /// model given depth).
     #[error("{subject}: {problem}")]
@@ -108,14 +90,6 @@ impl InferError {
             action: action.into(),
             path: path.into(),
             source,
-        }
-    }
-
-    /// A problem with the checkpoint file or folder `path`.
-    pub fn checkpoint(path: impl Into<PathBuf>, problem: impl Into<String>) -> Self {
-        Self::Checkpoint {
-            path: path.into(),
-            problem: problem.into(),
         }
     }
 

@@ -15,10 +15,10 @@ use d3g_data::split::Split;
 use d3g_data::Progress;
 use d3g_metrics::{EvalConfig, Evaluator, GroundTruth, ImageRecord, Prediction, Report};
 use d3g_model::d3g::{postprocess, D3g, ForwardOptions};
+use d3g_model::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
 
 use crate::error::{InferError, Result};
 use crate::fsio::write_bytes_atomic;
-use crate::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
 use crate::outputs::{check_outputs as refuse_clashes, sample_inputs, NamedPath};
 
 /// What [`evaluate_model`] needs besides the model.

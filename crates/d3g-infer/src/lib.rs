@@ -1,8 +1,5 @@
-//! Running a trained D3G model: the model files on disk, prediction on images, and
-//! evaluation over a D3GD split.
+//! Running a trained D3G model: prediction on images, and evaluation over a D3GD split.
 //!
-//! - [`model_files`]: weights (safetensors, the reference code's parameter names) with a
-//!   JSON card holding the architecture; finding the model of a checkpoint or run folder.
 //! - [`predict`]: a model on an image (optionally with its depth map) → a
 //!   [`d3g_plan::PredictionFile`]: boxes in the image's pixels, labels, scores and
 //!   `edge_probs[i][j]` = P(object i is blocked by object j); [`render`] draws it as an
@@ -10,7 +7,9 @@
 //! - [`evaluate`]: a model over a manifest split → interchange JSONL records and the
 //!   d3g-metrics report.
 //! - [`fsio`] (atomic writes), [`outputs`] (no output may replace an input), [`error`];
-//!   long jobs report through [`d3g_data::Progress`].
+//!   long jobs report through [`d3g_data::Progress`]. The model files it loads (weights
+//!   with their JSON card, the checkpoints of a run folder) are [`d3g_model::model_files`],
+//!   which training writes too.
 //!
 //! Invariants: boxes leave this crate in absolute pixels `[x1, y1, x2, y2]` of the image
 //! they belong to; graphs leave it in the blocked-by convention of the workspace; every
@@ -18,9 +17,9 @@
 //!
 //! ```
 //! use candle_nn::VarMap;
-//! use d3g_infer::model_files::{load_model, resolve_model, save_model, ModelCard, Precision};
 //! use d3g_infer::predict::predict_image;
 //! use d3g_model::config::D3gConfig;
+//! use d3g_model::model_files::{load_model, resolve_model, save_model, ModelCard, Precision};
 //!
 //! // A small untrained model, saved and loaded back as `d3g predict --checkpoint` does.
 //! let dir = tempfile::tempdir()?;
@@ -48,7 +47,6 @@
 pub mod error;
 pub mod evaluate;
 pub mod fsio;
-pub mod model_files;
 pub mod outputs;
 pub mod predict;
 pub mod render;

@@ -11,12 +11,12 @@ use candle_core::{Device, Tensor};
 use d3g_data::depth::{self, DepthPlane, DepthUnit};
 use d3g_data::preprocess;
 use d3g_model::d3g::{postprocess, D3g, ForwardOptions};
+use d3g_model::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
 use image::RgbImage;
 use serde::Serialize;
 
 use crate::error::{InferError, Result};
 use crate::fsio::{write_bytes_atomic, write_json_atomic};
-use crate::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
 use crate::outputs::{check_outputs as refuse_clashes, resolved_path, NamedPath};
 use crate::render;
 

@@ -1,6 +1,6 @@
 //! The error type of `d3g-model`.
 //!
-//! A variant that wraps a lower-level error (`Io`) exposes it as its
+//! A variant that wraps a lower-level error (`Io`, `Json`, `Card`) exposes it as its
 //! [`source`](std::error::Error::source) and leaves it out of its own message, so a caller
 //! that prints the chain (`anyhow`'s `{:#}`) shows it once.
 
@@ -85,4 +85,48 @@ pub enum ModelError {
         /// How many of its values are NaN or infinite.
         count: usize,
     },
+    /// A JSON file (a model card) could not be parsed, or a value could not be serialised.
+    #[error("parsing {}", path.display())]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The parser's error.
+        source: serde_json::Error,
+    },
+    /// A model file, card or checkpoint folder is missing or unusable.
+    #[error("{}: {problem}", path.display())]
+    Checkpoint {
+        /// The file or folder.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// A model card whose configuration the model refuses.
+    #[error("{}: {what}", path.display())]
+    Card {
+        /// The card (`.json` beside the weights).
+        path: PathBuf,
+        /// `"invalid model configuration"` or `"cannot build the model"`.
+        what: &'static str,
+        /// Why the configuration is refused.
+        source: Box<ModelError>,
+    },
+}
+
+impl ModelError {
+    /// A failed read or write of `path`.
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    /// A problem with the checkpoint file or folder `path`.
+    pub(crate) fn checkpoint(path: impl Into<PathBuf>, problem: impl Into<String>) -> Self {
+        Self::Checkpoint {
+            path: path.into(),
+            problem: problem.into(),
+        }
+    }
 }

@@ -14,7 +14,8 @@
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets; [`limits`]: the largest model
 //!   a configuration may describe, checked before anything is built.
-//! - [`weights`]: all safetensors I/O and state-dict key checks.
+//! - [`weights`]: all safetensors I/O and state-dict key checks; [`model_files`]: a trained
+//!   model on disk (weights with their JSON card, checkpoint folders) and loading it.
 //! - [`precision`]: mixed precision, a bf16 / f16 compute copy over f32 master weights.
 //! - [`isa`]: which instruction set (baseline, AVX2, AVX-512) the CPU kernels run with.
 //!
@@ -32,8 +33,10 @@
 //!   `transformer.decoder.layers.0.multihead_attn.in_proj_weight`, `graph_embed.*`), so
 //!   converted checkpoints load without a rename table. Parts the reference lacks (the small
 //!   CNN backbone, two-stage query selection, pair features) are named in the same style.
-//! - **Only [`weights`] does file I/O**: every safetensors read and every (atomic) write of
-//!   the crate, [`graph_head::parity`]'s included, goes through it.
+//! - **Only [`weights`] and [`model_files`] do file I/O**: every safetensors read and write
+//!   of the crate, [`graph_head::parity`]'s included, goes through [`weights`];
+//!   [`model_files`] reads and writes the JSON card beside a weights file and finds the
+//!   checkpoints of a run folder. Every write is atomic (`d3g_fsio`).
 //! - **The custom CPU ops fall back off the CPU.** Fused linear, pairwise score, layer norm,
 //!   edge stream, convolution, batch norm and max pool run their kernels on CPU f32 / f64
 //!   tensors; on other devices the same maths runs as candle ops. The one gap is max pooling
@@ -91,6 +94,7 @@ mod kernels;
 pub mod layer_norm;
 pub mod limits;
 pub mod mlp;
+pub mod model_files;
 pub mod ops;
 pub mod pool;
 pub mod position_encoding;

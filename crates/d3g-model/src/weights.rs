@@ -118,13 +118,6 @@ fn widened(t: &Tensor, dims: &[usize]) -> Result<Option<Tensor>> {
     Ok(Some(Tensor::cat(&[t, &extra], 1)?))
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> ModelError {
-    ModelError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
 /// Writes named tensors as safetensors, replacing `path` atomically through a fresh
 /// temporary file (`d3g_fsio::write_atomic`): a reader sees the old file or the whole new
 /// one, and a link at `path` is replaced, never written through.
@@ -157,7 +150,7 @@ fn poisoned() -> ModelError {
 
 /// Reads every tensor of a safetensors file (on the CPU).
 pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
-    let bytes = fs::read(path).map_err(|e| io_err(path, e))?;
+    let bytes = fs::read(path).map_err(|e| ModelError::io(path, e))?;
     candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).map_err(|e| {
         ModelError::Safetensors {
             path: path.to_path_buf(),
@@ -188,8 +181,8 @@ pub fn read_header(path: &Path) -> Result<HeaderSummary> {
         path: path.to_path_buf(),
         reason,
     };
-    let mut file = fs::File::open(path).map_err(|e| io_err(path, e))?;
-    let len = file.metadata().map_err(|e| io_err(path, e))?.len();
+    let mut file = fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
+    let len = file.metadata().map_err(|e| ModelError::io(path, e))?.len();
     let mut prefix = [0u8; 8];
     file.read_exact(&mut prefix)
         .map_err(|_| bad(format!("{len} bytes, too short for a header")))?;
@@ -200,7 +193,8 @@ pub fn read_header(path: &Path) -> Result<HeaderSummary> {
         )));
     }
     let mut text = vec![0u8; n as usize];
-    file.read_exact(&mut text).map_err(|e| io_err(path, e))?;
+    file.read_exact(&mut text)
+        .map_err(|e| ModelError::io(path, e))?;
     let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&text)
         .map_err(|e| bad(format!("the header is not a JSON object: {e}")))?;
     let data_len = len.saturating_sub(8) - n;

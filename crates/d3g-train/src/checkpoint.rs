@@ -1,6 +1,6 @@
 //! Training checkpoints that a killed run resumes: each is a folder
 //! `checkpoints/step-N/{model.safetensors, model.json, optim.safetensors, state.json}`
-//! (layout: [`d3g_infer::model_files`]).
+//! (layout: [`d3g_model::model_files`]).
 //!
 //! A checkpoint folder is written under a fresh temporary name, every file fsynced, then renamed
 //! into place, and only then does `latest` (itself replaced atomically) point at it, so a
@@ -11,8 +11,8 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use d3g_infer::fsio::{sync_parent, write_bytes_atomic};
-use d3g_infer::model_files::{checkpoint_name, latest_checkpoint, step_of};
+use d3g_fsio::sync_parent;
+use d3g_model::model_files::{checkpoint_name, latest_checkpoint, step_of};
 
 use crate::error::{Result, TrainError};
 
@@ -31,8 +31,7 @@ pub fn commit_checkpoint(
     // there), so nothing is written into a folder that is not the run's.
     // On any error, dropping `tmp` removes it: a half-written checkpoint folder is of no
     // use to a resume.
-    let tmp = d3g_fsio::TempDir::create(dir, &format!("tmp-{name}"))
-        .map_err(d3g_infer::InferError::from)?;
+    let tmp = d3g_fsio::TempDir::create(dir, &format!("tmp-{name}"))?;
     let target = dir.join(&name);
     fill(tmp.path())?;
     sync_parent(&tmp.path().join("x"));
@@ -43,7 +42,7 @@ pub fn commit_checkpoint(
         .map_err(|e| TrainError::io(format!("renaming {} to", tmp.path().display()), &target, e))?;
     tmp.keep();
     sync_parent(&target);
-    write_bytes_atomic(&dir.join("latest"), name.as_bytes())?;
+    d3g_fsio::write_atomic(&dir.join("latest"), name.as_bytes())?;
     prune(dir, keep.max(1))?;
     Ok(target)
 }
@@ -112,9 +111,8 @@ fn prune(dir: &Path, keep: usize) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use d3g_infer::fsio::write_json_atomic;
-
     use super::*;
+    use crate::json::write_json_atomic;
 
     fn killed() -> TrainError {
         TrainError::run("model.safetensors", "killed")
@@ -126,7 +124,7 @@ mod tests {
         let ck = dir.path().join("checkpoints");
         for step in [10, 20, 30] {
             commit_checkpoint(&ck, step, 2, |tmp| {
-                Ok(write_json_atomic(&tmp.join("state.json"), &step)?)
+                write_json_atomic(&tmp.join("state.json"), &step)
             })
             .unwrap();
         }
@@ -159,7 +157,7 @@ mod tests {
         let ck = dir.path().join("checkpoints");
         for step in [10, 20, 30] {
             commit_checkpoint(&ck, step, 3, |tmp| {
-                Ok(write_json_atomic(&tmp.join("state.json"), &step)?)
+                write_json_atomic(&tmp.join("state.json"), &step)
             })
             .unwrap();
         }

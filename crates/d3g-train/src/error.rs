@@ -24,6 +24,15 @@ pub enum TrainError {
     /// A training setting out of its range, or an unknown preset.
     #[error("{0}")]
     Config(String),
+    /// A JSON file of a run (`config.json`, `state.json`) that does not parse, or a value
+    /// that cannot be serialised.
+    #[error("parsing {}", path.display())]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The parser's error.
+        source: serde_json::Error,
+    },
     /// A TOML configuration file that does not parse.
     #[error("{}: not valid TOML", path.display())]
     Toml {
@@ -124,9 +133,13 @@ pub enum TrainError {
     /// A replica's thread pool could not be started.
     #[error("starting a replica thread pool")]
     ThreadPool(#[source] rayon::ThreadPoolBuildError),
-    /// Running the model (model files, evaluation); boxed, as it is large.
+    /// Evaluating the trained model; boxed, as it is large.
     #[error(transparent)]
     Infer(Box<d3g_infer::InferError>),
+    /// An output that is the same file as an input or another output (`d3g_fsio`'s guard;
+    /// the message names both files and their roles).
+    #[error(transparent)]
+    Clash(#[from] d3g_fsio::OutputClash),
     /// A model error (building, weights files).
     #[error(transparent)]
     Model(#[from] d3g_model::ModelError),

@@ -19,8 +19,8 @@
 //! - [`data`] (the seeded data stream and collation), [`prefetch`] (the next batch loaded
 //!   while a step computes), [`init`] (seeded weights),
 //!   [`synth_cache`] (the default synthetic data), [`run_dir`] (the run folder and its
-//!   metrics log), [`checkpoint`] (resumable checkpoints), [`error`]; [`limits`] (the
-//!   largest batch and thread counts accepted).
+//!   metrics log), [`json`] (the run's JSON files), [`checkpoint`] (resumable checkpoints),
+//!   [`error`]; [`limits`] (the largest batch and thread counts accepted).
 //!
 //! Invariants: the same configuration and seed give bit-identical weights, metrics and
 //! reports, whether the run went through or was killed and resumed any number of times
@@ -61,6 +61,7 @@ pub mod data_parallel;
 pub mod engine;
 pub mod error;
 pub mod init;
+pub mod json;
 pub mod limits;
 pub mod optim;
 pub mod options;

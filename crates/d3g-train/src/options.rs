@@ -7,8 +7,8 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use candle_core::Device;
-use d3g_infer::outputs::NamedPath;
 use d3g_data::{Progress, Silent};
+use d3g_fsio::NamedPath;
 
 use crate::config::TrainConfig;
 

@@ -4,12 +4,12 @@
 
 use std::path::{Path, PathBuf};
 
-use d3g_infer::fsio::read_json;
-use d3g_infer::model_files::{card_path, latest_checkpoint};
-use d3g_infer::outputs::NamedPath;
+use d3g_fsio::NamedPath;
+use d3g_model::model_files::{card_path, latest_checkpoint};
 
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
+use crate::json::read_json;
 use crate::options::{Run, TrainOptions};
 use crate::run_dir::RunDir;
 
@@ -142,10 +142,7 @@ fn check(
             inputs.push(NamedPath::new("card of --init-weights", card_path(init)));
         }
     }
-    Ok(
-        d3g_infer::outputs::check_outputs(&outputs, &inputs)
-            .map_err(d3g_infer::InferError::from)?,
-    )
+    Ok(d3g_fsio::check_outputs(&outputs, &inputs)?)
 }
 
 #[cfg(test)]

@@ -14,23 +14,22 @@ use candle_nn::VarMap;
 use d3g_data::dataset::{Dataset, LoaderConfig};
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
+use d3g_data::Progress;
+use d3g_infer::evaluate::{evaluate_model, write_jsonl, EvalOptions};
 use d3g_metrics::{EvalConfig, Protocol, Report};
 use d3g_model::d3g::D3g;
-use d3g_model::weights::{load_into, LoadOptions};
-use serde::{Deserialize, Serialize};
-
-use d3g_infer::evaluate::{evaluate_model, write_jsonl, EvalOptions};
-use d3g_infer::fsio::{read_json, write_json_atomic};
-use d3g_infer::model_files::{
+use d3g_model::model_files::{
     latest_checkpoint, load_model_into, save_model, ModelCard, Precision,
 };
-use d3g_data::Progress;
+use d3g_model::weights::{load_into, LoadOptions};
+use serde::{Deserialize, Serialize};
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::data::DataOrder;
 use crate::engine::Engine;
 use crate::error::{Result, TrainError};
+use crate::json::{read_json, write_json_atomic};
 use crate::optim::AdamW;
 use crate::options::{Run, TrainOptions};
 use crate::phases::{criterion, lr_of, phase_of};
@@ -291,7 +290,7 @@ impl Session {
                     Precision::F32,
                 )?;
                 optim.save_moments(&tmp.join("optim.safetensors"))?;
-                Ok(write_json_atomic(&tmp.join("state.json"), state)?)
+                write_json_atomic(&tmp.join("state.json"), state)
             },
         )
     }

@@ -18,13 +18,12 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
-use d3g_model::config::D3gConfig;
-use d3g_model::d3g::D3g;
-use d3g_model::weights::{self, LoadOptions};
-use serde::{Deserialize, Serialize};
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
-use crate::error::{InferError, Result};
-use crate::fsio::{read_json, write_json_atomic};
+use crate::config::D3gConfig;
+use crate::d3g::D3g;
+use crate::weights::{self, LoadOptions};
+use crate::{ModelError, Result};
 
 /// What a model file needs to be rebuilt: the architecture, and where it came from.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -52,7 +51,7 @@ pub fn card_path(model: &Path) -> PathBuf {
 }
 
 /// Saves every tensor of `varmap` under its name (safetensors, atomically, through
-/// `d3g_model::weights`) and the card beside it.
+/// [`weights`]) and the card beside it.
 pub fn save_model(
     varmap: &VarMap,
     path: &Path,
@@ -105,7 +104,7 @@ pub fn load_model_on(files: &ModelFiles, device: &Device) -> Result<(D3g, VarMap
     let header = weights::read_header(&files.weights)?;
     let needed = files.card.model.parameter_count();
     if header.values < needed {
-        return Err(InferError::checkpoint(
+        return Err(ModelError::checkpoint(
             &files.weights,
             format!(
                 "holds {} values in {} tensors, but its card {} describes a model of {needed} \
@@ -120,10 +119,10 @@ pub fn load_model_on(files: &ModelFiles, device: &Device) -> Result<(D3g, VarMap
     // Every variable is overwritten by the strict load below, so their initial values
     // do not matter.
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-    let model = D3g::new(&files.card.model, vb).map_err(|source| InferError::Card {
+    let model = D3g::new(&files.card.model, vb).map_err(|source| ModelError::Card {
         path: card_path(&files.weights),
         what: "cannot build the model",
-        source,
+        source: Box::new(source),
     })?;
     load_model_into(&varmap, &files.weights)?;
     Ok((model, varmap))
@@ -134,7 +133,7 @@ pub fn load_model_on(files: &ModelFiles, device: &Device) -> Result<(D3g, VarMap
 /// checkpoint).
 pub fn resolve_model(path: &Path) -> Result<ModelFiles> {
     if !path.exists() {
-        return Err(InferError::checkpoint(path, "checkpoint not found"));
+        return Err(ModelError::checkpoint(path, "checkpoint not found"));
     }
     let weights = if path.is_dir() {
         let in_ckpt = path.join("model.safetensors");
@@ -146,7 +145,7 @@ pub fn resolve_model(path: &Path) -> Result<ModelFiles> {
         } else if let Some(latest) = latest_checkpoint(&path.join("checkpoints"))? {
             latest.join("model.safetensors")
         } else {
-            return Err(InferError::checkpoint(
+            return Err(ModelError::checkpoint(
                 path,
                 "no model.safetensors, best.safetensors or checkpoints/latest inside",
             ));
@@ -158,7 +157,7 @@ pub fn resolve_model(path: &Path) -> Result<ModelFiles> {
     };
     let card_file = card_path(&weights);
     if !card_file.is_file() {
-        return Err(InferError::checkpoint(
+        return Err(ModelError::checkpoint(
             &weights,
             format!(
                 "model card {} is missing (it holds the model configuration)",
@@ -167,10 +166,10 @@ pub fn resolve_model(path: &Path) -> Result<ModelFiles> {
         ));
     }
     let card: ModelCard = read_json(&card_file)?;
-    card.model.validate().map_err(|source| InferError::Card {
+    card.model.validate().map_err(|source| ModelError::Card {
         path: card_file.clone(),
         what: "invalid model configuration",
-        source,
+        source: Box::new(source),
     })?;
     Ok(ModelFiles { weights, card })
 }
@@ -196,9 +195,9 @@ pub fn latest_checkpoint(dir: &Path) -> Result<Option<PathBuf>> {
             return Ok(None);
         }
         let mut newest: Option<(u64, PathBuf)> = None;
-        let entries = fs::read_dir(dir).map_err(|e| InferError::io("reading", dir, e))?;
+        let entries = fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
         for entry in entries {
-            let entry = entry.map_err(|e| InferError::io("reading", dir, e))?;
+            let entry = entry.map_err(|e| ModelError::io(dir, e))?;
             let name = entry.file_name().to_string_lossy().into_owned();
             if let Some(step) = step_of(&name) {
                 let path = entry.path();
@@ -211,15 +210,35 @@ pub fn latest_checkpoint(dir: &Path) -> Result<Option<PathBuf>> {
         }
         return Ok(newest.map(|(_, path)| path));
     }
-    let name = fs::read_to_string(&pointer).map_err(|e| InferError::io("reading", &pointer, e))?;
+    let name = fs::read_to_string(&pointer).map_err(|e| ModelError::io(&pointer, e))?;
     let folder = dir.join(name.trim());
     if !folder.join("state.json").is_file() {
-        return Err(InferError::checkpoint(
+        return Err(ModelError::checkpoint(
             &pointer,
             format!("points at {}, which has no state.json", folder.display()),
         ));
     }
     Ok(Some(folder))
+}
+
+/// Writes `value` as pretty JSON (with a final newline) to `path` atomically
+/// (`d3g_fsio::write_atomic`).
+fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let mut bytes = serde_json::to_vec_pretty(value).map_err(|source| ModelError::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    bytes.push(b'\n');
+    Ok(d3g_fsio::write_atomic(path, &bytes)?)
+}
+
+/// Reads and parses a JSON file, naming the file in every error.
+fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+    serde_json::from_str(&text).map_err(|source| ModelError::Json {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 #[cfg(test)]
