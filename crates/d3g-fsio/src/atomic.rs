@@ -264,6 +264,20 @@ mod tests {
             .is_symlink());
     }
 
+    /// A hard link where a temporary file used to be written (`<name>.tmp`), pointing at a
+    /// model card, is not written through: the card keeps its bytes.
+    #[cfg(unix)]
+    #[test]
+    fn a_link_at_the_old_temporary_name_is_not_written_through() {
+        let dir = tempfile::tempdir().unwrap();
+        let card = dir.path().join("m.json");
+        fs::write(&card, b"{\"card\": 1}").unwrap();
+        fs::hard_link(&card, dir.path().join("report.json.tmp")).unwrap();
+        write_atomic(&dir.path().join("report.json"), b"[1]").unwrap();
+        assert_eq!(fs::read(&card).unwrap(), b"{\"card\": 1}");
+        assert_eq!(fs::read(dir.path().join("report.json")).unwrap(), b"[1]");
+    }
+
     #[test]
     fn write_new_refuses_an_existing_name_and_leaves_it() {
         let dir = tempfile::tempdir().unwrap();

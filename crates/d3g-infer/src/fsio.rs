@@ -1,42 +1,17 @@
-//! Atomic file writes and JSON reads that name the file: the write helpers of `d3g-infer`
-//! and `d3g-train`, over `d3g_fsio`. A file is replaced through a fresh temporary file
-//! beside it (never an existing name, so a link placed at any name is replaced, not written
-//! through), fsynced and renamed into place; a reader sees the old file or the whole new
-//! one, and a failed write leaves no temporary file behind.
+//! The crate's file writes and JSON reads, naming the file: writes go through
+//! `d3g_fsio::write_atomic` (a fresh temporary file beside the target, fsynced and renamed
+//! into place), their errors as [`InferError`]s.
 
-use std::fs::{self, File};
-use std::io::Write;
+use std::fs;
 use std::path::Path;
 
 use serde::{de::DeserializeOwned, Serialize};
 
 use crate::error::{InferError, Result};
 
-pub use d3g_fsio::sync_parent;
-
-/// Writes a file atomically through `write(file)` on a fresh temporary file
-/// ([`d3g_fsio::write_atomic_with`]). On any error the temporary file is removed and `path`
-/// keeps its old content. `write` may fail with any error that an [`InferError`] converts
-/// into.
-pub fn write_atomic_with<E: From<InferError>>(
-    path: &Path,
-    write: impl FnOnce(&mut File) -> Result<(), E>,
-) -> Result<(), E> {
-    struct Failed<E>(E);
-    impl<E: From<InferError>> From<d3g_fsio::WriteError> for Failed<E> {
-        fn from(e: d3g_fsio::WriteError) -> Self {
-            Failed(E::from(InferError::from(e)))
-        }
-    }
-    d3g_fsio::write_atomic_with(path, |file| write(file).map_err(Failed)).map_err(|f| f.0)
-}
-
-/// Writes `bytes` to `path` atomically.
+/// Writes `bytes` to `path` atomically (`d3g_fsio::write_atomic`).
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_atomic_with(path, |file| {
-        file.write_all(bytes)
-            .map_err(|e| InferError::io("writing", path, e))
-    })
+    Ok(d3g_fsio::write_atomic(path, bytes)?)
 }
 
 /// Writes `value` as pretty JSON to `path` atomically.
@@ -62,10 +37,6 @@ pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
 mod tests {
     use super::*;
 
-    fn disk_full() -> InferError {
-        InferError::io("writing", "disk", std::io::Error::other("disk full"))
-    }
-
     use d3g_testkit::file_names as names;
 
     #[test]
@@ -76,60 +47,6 @@ mod tests {
         write_json_atomic(&p, &vec![3]).unwrap();
         assert_eq!(read_json::<Vec<i32>>(&p).unwrap(), vec![3]);
         assert_eq!(names(dir.path()), ["a.json"]);
-    }
-
-    #[test]
-    fn failed_write_keeps_the_old_file() {
-        let dir = tempfile::tempdir().unwrap();
-        let p = dir.path().join("a.txt");
-        write_bytes_atomic(&p, b"good").unwrap();
-        let err = write_atomic_with(&p, |_| Err(disk_full()));
-        assert!(err.is_err());
-        assert_eq!(fs::read(&p).unwrap(), b"good");
-        assert_eq!(names(dir.path()), ["a.txt"]);
-    }
-
-    #[test]
-    fn failed_rename_or_write_removes_the_tmp() {
-        let dir = tempfile::tempdir().unwrap();
-        // A non-empty folder cannot be replaced by a file: the rename fails.
-        let p = dir.path().join("report.json");
-        fs::create_dir(&p).unwrap();
-        fs::write(p.join("inside"), b"x").unwrap();
-        let err = write_json_atomic(&p, &vec![1]).unwrap_err().to_string();
-        assert!(
-            err.contains("renaming") && err.contains("report.json"),
-            "{err}"
-        );
-        assert_eq!(names(dir.path()), ["report.json"]);
-        assert_eq!(fs::read(p.join("inside")).unwrap(), b"x");
-
-        // A writer that fails after writing part of the file.
-        let q = dir.path().join("a.bin");
-        let err = write_atomic_with(&q, |f| {
-            f.write_all(b"half").unwrap();
-            Err(disk_full())
-        });
-        assert!(err.is_err());
-        assert!(!q.exists());
-        assert_eq!(names(dir.path()), ["report.json"]);
-    }
-
-    /// A hard link where the temporary file used to be written (`<name>.tmp`), pointing at
-    /// a model card, is not written through: the card keeps its bytes.
-    #[cfg(unix)]
-    #[test]
-    fn a_link_at_the_old_temporary_name_is_not_written_through() {
-        let dir = tempfile::tempdir().unwrap();
-        let card = dir.path().join("m.json");
-        fs::write(&card, b"{\"card\": 1}").unwrap();
-        fs::hard_link(&card, dir.path().join("report.json.tmp")).unwrap();
-        write_json_atomic(&dir.path().join("report.json"), &vec![1]).unwrap();
-        assert_eq!(fs::read(&card).unwrap(), b"{\"card\": 1}");
-        assert_eq!(
-            read_json::<Vec<i32>>(&dir.path().join("report.json")).unwrap(),
-            vec![1]
-        );
     }
 
     #[test]
