@@ -14,6 +14,7 @@ make it; the exit status is 1 if there is any. `--layers` also prints, per crate
 top-level modules in layers: each module sits on (uses) only modules in lower layers.
 
 Usage: scripts/module_cycles.py [--layers] [--top-level] [crates-dir]
+       scripts/module_cycles.py --self-test   (checks the scanner on small made-up crates)
 """
 
 import os
@@ -380,7 +381,51 @@ def layers(nodes, edges):
     return level
 
 
+def self_test():
+    """Checks the scanner on small crates written to a temporary folder; returns 0 or 1."""
+    import tempfile
+
+    crates = {
+        # a -> b by `use crate::`, b -> a by `super::`: one cycle.
+        "paths": {"lib.rs": "mod a; mod b;", "a.rs": "use crate::b::X;",
+                  "b.rs": "fn f() { super::a::y(); }"},
+        # d names `crate::Z`, which the root re-exports from c; c uses d.
+        "reexport": {"lib.rs": "mod c; mod d; pub use c::{Z, W as V};", "d.rs": "use crate::V;",
+                     "c.rs": "pub struct Z; pub struct W; fn g() { crate::d::h() }"},
+        # Comments, strings, `pub(in ..)` and `$crate` are no dependency: no cycle.
+        "ignored": {"lib.rs": "mod e; mod f;", "e.rs": "/// [`crate::f::G`]\nconst S: &str = \"crate::f::x\";\n"
+                    "pub(in crate::e) fn p() {}\nmacro_rules! m { () => { $crate::f::g() } }",
+                    "f.rs": "use crate::e::p;"},
+        # Inside the folder module g: h -> i by `super::`, i -> h by a `crate::` path.
+        "folder": {"lib.rs": "mod g;", "g/mod.rs": "mod h; mod i;", "g/h.rs": "use super::i::A;",
+                   "g/i.rs": "use crate::g::{h::{self, B}};"},
+        # An inline test module's `super::super::` leaves j for k; k uses j.
+        "inline": {"lib.rs": "mod j; mod k;", "j.rs": "#[cfg(test)]\nmod tests { use super::super::k::T; }",
+                   "k.rs": "use crate::j;"},
+    }
+    expected = {"paths": [[(), ["a", "b"]]], "reexport": [[(), ["c", "d"]]], "ignored": [],
+                "folder": [[("g",), ["h", "i"]]], "inline": [[(), ["j", "k"]]]}
+    failures = 0
+    with tempfile.TemporaryDirectory() as root:
+        for name, files in crates.items():
+            for rel, text in files.items():
+                path = os.path.join(root, name, "src", rel)
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                with open(path, "w", encoding="utf-8") as f:
+                    f.write(text + "\n")
+            crate = Crate(name, os.path.join(root, name, "src"))
+            found = [[parent, comp] for parent in crate.parents()
+                     for comp in strongly_connected(crate.fs_children[parent], crate.edges(parent))
+                     if len(comp) > 1]
+            if found != expected[name]:
+                print(f"self-test {name}: found {found}, expected {expected[name]}", file=sys.stderr)
+                failures += 1
+    return 1 if failures else 0
+
+
 def main(argv):
+    if "--self-test" in argv:
+        return self_test()
     show_layers = "--layers" in argv
     top_only = "--top-level" in argv
     rest = [a for a in argv if not a.startswith("--")]

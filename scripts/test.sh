@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's test command (README, .ci/run): installs the pycocotools reference into
-# .venv if it is missing, then runs the whole test suite in the release profile; then
+# .venv if it is missing, checks that no crate's modules depend on each other in a cycle,
+# then runs the whole test suite in the release profile; then
 # builds the Python bindings (crates/d3g-metrics-py) into a wheel, installs it into .venv
 # and runs their pytest suite against target/release/d3g.
 set -euo pipefail
@@ -11,6 +12,10 @@ if ! .venv/bin/python -c "import pycocotools" >/dev/null 2>&1; then
 fi
 export D3G_PYTHON="$PWD/.venv/bin/python"
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-2}" CANDLE_NUM_THREADS="${CANDLE_NUM_THREADS:-1}"
+# No module of a crate may use a module that uses it, directly or through others
+# (docs/ARCHITECTURE.md, "Module layers"): any cycle fails the run, before anything builds.
+python3 scripts/module_cycles.py --self-test
+python3 scripts/module_cycles.py
 # The Python bindings are tested by pytest below, not by cargo (their build needs maturin's
 # settings; leaving them out also keeps PyO3's features out of the other crates' build).
 cargo test --release --workspace --exclude d3g-metrics-py "$@"
