@@ -4,6 +4,9 @@
 //! `d3g-train`.
 
 #![deny(missing_docs)]
+// The arguments' doc comments are clap's `--help` text: plain text whose `<split>`-style
+// placeholders rustdoc would read as HTML tags.
+#![allow(rustdoc::invalid_html_tags)]
 
 pub mod commands;
 pub mod logging;

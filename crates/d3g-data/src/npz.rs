@@ -8,7 +8,7 @@
 //! the array, never an allocation failure.
 //!
 //! Before an array's values are inflated, its header's shape is held against
-//! [`MAX_ARRAY_VALUES`](crate::limits::MAX_ARRAY_VALUES), and [`Npz::shape`] /
+//! [`MAX_ARRAY_VALUES`], and [`Npz::shape`] /
 //! [`npy_shape`] read the shape alone, so that a caller can compare it with the image the
 //! array belongs to first: a 2.4 MB archive of 25,000 × 25,000 zeros is refused from its
 //! header, not after 2.5 GB were inflated and copied.
@@ -488,7 +488,7 @@ fn read_checked(
 
 /// Writes `depth` (f32), `instances_objects` and `instances_semantic` (u8) as a compressed
 /// npz (deflate level 1, which NumPy's `np.load` reads like any other), replacing `path`
-/// atomically ([`crate::fsio::write_atomic`]).
+/// atomically (through `d3g_fsio::write_atomic`).
 pub fn write_view(
     path: &Path,
     depth: ArrayView2<f32>,

@@ -24,7 +24,7 @@ const TERMS: [&str; 4] = ["loss_ce", "loss_bbox", "loss_giou", "loss_graph"];
 pub struct TrainingLog {
     /// `"kind": "step"` lines: step → total loss.
     pub loss: BTreeMap<u64, f64>,
-    /// Per term of [`TERMS`] present: step → value.
+    /// Per term of `TERMS` present: step → value.
     pub terms: BTreeMap<String, BTreeMap<u64, f64>>,
     /// The first step of phase 2, if the log reaches it.
     pub phase2_from: Option<u64>,

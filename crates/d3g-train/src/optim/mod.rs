@@ -279,7 +279,7 @@ impl AdamW {
     }
 
     /// Global L2 norm of the gradients present in `grads` for our parameters: each
-    /// gradient's sum of squares in f64 ([`sum_of_squares`] on the CPU, tensor ops
+    /// gradient's sum of squares in f64 (`sum_of_squares` on the CPU, tensor ops
     /// elsewhere), added in parameter order.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut sum = 0f64;
