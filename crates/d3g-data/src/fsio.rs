@@ -29,4 +29,34 @@ mod tests {
         assert_eq!(std::fs::read(&p).unwrap(), b"2nd");
         assert_eq!(names(&dir.path().join("sub")), ["m.json"]);
     }
+
+    #[test]
+    fn failed_rename_names_the_target_and_removes_the_tmp() {
+        let dir = tempfile::tempdir().unwrap();
+        // A non-empty folder cannot be replaced by a file.
+        let p = dir.path().join("m.json");
+        std::fs::create_dir(&p).unwrap();
+        std::fs::write(p.join("keep"), b"x").unwrap();
+        let err = write_atomic(&p, b"data").unwrap_err().to_string();
+        assert!(err.contains("m.json"), "{err}");
+        assert_eq!(names(dir.path()), ["m.json"]);
+        assert_eq!(std::fs::read(p.join("keep")).unwrap(), b"x");
+    }
+
+    /// A hard link placed where a temporary file used to be written (`<name>.tmp`) is not
+    /// written through: the file it links to keeps its content.
+    #[cfg(unix)]
+    #[test]
+    fn a_link_at_the_old_temporary_name_is_not_written_through() {
+        let dir = tempfile::tempdir().unwrap();
+        let kept = dir.path().join("kept.json");
+        std::fs::write(&kept, b"the user's file").unwrap();
+        std::fs::hard_link(&kept, dir.path().join("m.json.tmp")).unwrap();
+        write_atomic(&dir.path().join("m.json"), b"manifest").unwrap();
+        assert_eq!(std::fs::read(&kept).unwrap(), b"the user's file");
+        assert_eq!(
+            std::fs::read(dir.path().join("m.json")).unwrap(),
+            b"manifest"
+        );
+    }
 }

@@ -28,4 +28,28 @@ mod tests {
         assert_eq!(fs::read(&path).unwrap(), b"two");
         assert_eq!(names(path.parent().unwrap()), ["a.png"]);
     }
+
+    #[test]
+    fn a_failed_write_names_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        // The target is a folder: the rename fails and the temporary file goes away.
+        let path = dir.path().join("taken");
+        fs::create_dir_all(path.join("inner")).unwrap();
+        let err = write_atomic(&path, b"x").unwrap_err().to_string();
+        assert!(err.contains("taken"), "{err}");
+        assert_eq!(names(dir.path()), ["taken"]);
+    }
+
+    /// A hard link where the temporary file used to be (`<name>.tmp`) is not written
+    /// through.
+    #[cfg(unix)]
+    #[test]
+    fn a_link_at_the_old_temporary_name_is_not_written_through() {
+        let dir = tempfile::tempdir().unwrap();
+        let kept = dir.path().join("kept.svg");
+        fs::write(&kept, b"<svg>mine</svg>").unwrap();
+        fs::hard_link(&kept, dir.path().join("pr_map50.svg.tmp")).unwrap();
+        write_atomic(&dir.path().join("pr_map50.svg"), b"<svg/>").unwrap();
+        assert_eq!(fs::read(&kept).unwrap(), b"<svg>mine</svg>");
+    }
 }
