@@ -1,37 +1,67 @@
 //! One image's GT objects and detections grouped by label, as the per-class metrics (COCO
 //! and VOC mAP) walk them.
 
+/// The indices of one image's GT objects and detections sorted by label (ascending
+/// indices within a label), built once for every per-class metric.
+#[derive(Debug, Default)]
+pub(crate) struct ByLabel {
+    gt: Vec<u32>,
+    det: Vec<u32>,
+}
+
+impl ByLabel {
+    /// Sorts the indices of `gt_labels` and `det_labels` by label, reusing the buffers.
+    pub(crate) fn fill(&mut self, gt_labels: &[u32], det_labels: &[u32]) {
+        for (idx, labels) in [(&mut self.gt, gt_labels), (&mut self.det, det_labels)] {
+            idx.clear();
+            idx.extend(0..labels.len() as u32);
+            // (label, index) are distinct: the unstable sort is the stable one.
+            idx.sort_unstable_by_key(|&i| (labels[i as usize], i));
+        }
+    }
+
+    /// Calls `f(label, gt, det)` once for every label that the GT or the detections carry,
+    /// in ascending label order; `gt` and `det` are the indices (into `gt_labels` and
+    /// `det_labels`, the labels [`ByLabel::fill`] was given) of that label, ascending.
+    pub(crate) fn for_each(
+        &self,
+        gt_labels: &[u32],
+        det_labels: &[u32],
+        mut f: impl FnMut(u32, &[u32], &[u32]),
+    ) {
+        let (gt_idx, det_idx) = (&self.gt[..], &self.det[..]);
+        let run = |idx: &[u32], labels: &[u32], label: u32| {
+            idx.iter()
+                .take_while(|&&i| labels[i as usize] == label)
+                .count()
+        };
+        let (mut gi, mut di) = (0, 0);
+        loop {
+            let next_gt = gt_idx.get(gi).map(|&g| gt_labels[g as usize]);
+            let next_det = det_idx.get(di).map(|&d| det_labels[d as usize]);
+            let Some(label) = next_gt.into_iter().chain(next_det).min() else {
+                break;
+            };
+            let g_end = gi + run(&gt_idx[gi..], gt_labels, label);
+            let d_end = di + run(&det_idx[di..], det_labels, label);
+            f(label, &gt_idx[gi..g_end], &det_idx[di..d_end]);
+            (gi, di) = (g_end, d_end);
+        }
+    }
+}
+
 /// Calls `f(label, gt, det)` once for every label that the GT or the detections of one
 /// image carry, in ascending label order; `gt` and `det` are the indices (into
 /// `gt_labels` and `det_labels`) of that label, ascending.
+#[cfg(test)]
 pub(crate) fn for_each_label(
     gt_labels: &[u32],
     det_labels: &[u32],
-    mut f: impl FnMut(u32, &[u32], &[u32]),
+    f: impl FnMut(u32, &[u32], &[u32]),
 ) {
-    let sorted = |labels: &[u32]| {
-        let mut idx: Vec<u32> = (0..labels.len() as u32).collect();
-        idx.sort_by_key(|&i| labels[i as usize]);
-        idx
-    };
-    let (gt_idx, det_idx) = (sorted(gt_labels), sorted(det_labels));
-    let run = |idx: &[u32], labels: &[u32], label: u32| {
-        idx.iter()
-            .take_while(|&&i| labels[i as usize] == label)
-            .count()
-    };
-    let (mut gi, mut di) = (0, 0);
-    loop {
-        let next_gt = gt_idx.get(gi).map(|&g| gt_labels[g as usize]);
-        let next_det = det_idx.get(di).map(|&d| det_labels[d as usize]);
-        let Some(label) = next_gt.into_iter().chain(next_det).min() else {
-            break;
-        };
-        let g_end = gi + run(&gt_idx[gi..], gt_labels, label);
-        let d_end = di + run(&det_idx[di..], det_labels, label);
-        f(label, &gt_idx[gi..g_end], &det_idx[di..d_end]);
-        (gi, di) = (g_end, d_end);
-    }
+    let mut by = ByLabel::default();
+    by.fill(gt_labels, det_labels);
+    by.for_each(gt_labels, det_labels, f);
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@
 //! do; `clean` uses pycocotools' own float64 `np.linspace` thresholds and the f64 inputs.
 
 use crate::boxes::{iou_coco, Box4};
+use crate::by_label::ByLabel;
 
 /// Largest number of detections per image and category (`maxDets[-1]`).
 pub const MAX_DETS: usize = 100;
@@ -217,6 +218,79 @@ pub fn evaluate_image(
     iou_thrs: &[f64],
     f32_inputs: bool,
 ) -> Vec<CategoryEval> {
+    let mut by_label = ByLabel::default();
+    by_label.fill(gt_labels, det_labels);
+    let mut out = ImageCoco::default();
+    let image = ImageDets {
+        gt_boxes,
+        gt_labels,
+        det_boxes,
+        det_labels,
+        det_scores,
+    };
+    evaluate_image_into(
+        &image,
+        &by_label,
+        iou_thrs,
+        f32_inputs,
+        &mut CocoScratch::default(),
+        &mut out,
+    );
+    out.categories
+        .iter()
+        .map(|c| CategoryEval {
+            label: c.label,
+            npig: c.npig,
+            dets: out.dets[c.dets.clone()].to_vec(),
+        })
+        .collect()
+}
+
+/// The GT objects and the detections of one image, as the per-class metrics read them.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct ImageDets<'a> {
+    pub(crate) gt_boxes: &'a [Box4],
+    pub(crate) gt_labels: &'a [u32],
+    pub(crate) det_boxes: &'a [Box4],
+    pub(crate) det_labels: &'a [u32],
+    pub(crate) det_scores: &'a [f64],
+}
+
+/// One category of [`ImageCoco`]: its label, GT count and detections.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct CategoryRange {
+    pub(crate) label: u32,
+    pub(crate) npig: usize,
+    /// Its detections in [`ImageCoco::dets`].
+    pub(crate) dets: std::ops::Range<usize>,
+}
+
+/// [`evaluate_image`]'s result, flat: the categories in ascending label order, and the
+/// detections of all of them one category after the other.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ImageCoco {
+    pub(crate) categories: Vec<CategoryRange>,
+    pub(crate) dets: Vec<MatchedDet>,
+}
+
+/// Buffers of [`evaluate_image_into`], kept from one image to the next.
+#[derive(Debug, Default)]
+pub(crate) struct CocoScratch {
+    gt: Vec<Box4>,
+    dets: Vec<(Box4, f64)>,
+    ious: Vec<f64>,
+    taken: Vec<bool>,
+}
+
+/// [`evaluate_image`] into `out` (cleared first), with the image's indices by label.
+pub(crate) fn evaluate_image_into(
+    image: &ImageDets<'_>,
+    by_label: &ByLabel,
+    iou_thrs: &[f64],
+    f32_inputs: bool,
+    scratch: &mut CocoScratch,
+    out: &mut ImageCoco,
+) {
     let xywh = |b: &Box4| -> Box4 {
         if f32_inputs {
             let f = crate::boxes::to_f32(b);
@@ -231,42 +305,58 @@ pub fn evaluate_image(
         }
     };
     let score = |s: f64| if f32_inputs { s as f32 as f64 } else { s };
-    let mut out = Vec::new();
-    let mut gt: Vec<Box4> = Vec::new();
-    let mut dets: Vec<(Box4, f64)> = Vec::new();
-    crate::by_label::for_each_label(gt_labels, det_labels, |label, g_idx, d_idx| {
+    out.categories.clear();
+    out.dets.clear();
+    let CocoScratch {
+        gt,
+        dets,
+        ious,
+        taken,
+    } = scratch;
+    by_label.for_each(image.gt_labels, image.det_labels, |label, g_idx, d_idx| {
         gt.clear();
-        gt.extend(g_idx.iter().map(|&g| xywh(&gt_boxes[g as usize])));
+        gt.extend(g_idx.iter().map(|&g| xywh(&image.gt_boxes[g as usize])));
         dets.clear();
-        dets.extend(
-            d_idx
-                .iter()
-                .map(|&d| (xywh(&det_boxes[d as usize]), score(det_scores[d as usize]))),
-        );
+        dets.extend(d_idx.iter().map(|&d| {
+            (
+                xywh(&image.det_boxes[d as usize]),
+                score(image.det_scores[d as usize]),
+            )
+        }));
         // np.argsort(-score, kind="mergesort"): stable, descending.
         dets.sort_by(|a, b| b.1.total_cmp(&a.1));
         dets.truncate(MAX_DETS);
-        out.push(CategoryEval {
+        let start = out.dets.len();
+        match_dets(gt, dets, iou_thrs, ious, taken, &mut out.dets);
+        out.categories.push(CategoryRange {
             label,
             npig: gt.len(),
-            dets: match_dets(&gt, &dets, iou_thrs),
+            dets: start..out.dets.len(),
         });
     });
-    out
 }
 
 /// Greedy matching of score-sorted detections to GT at each threshold: a detection takes
-/// the unmatched GT with the highest IoU ≥ min(t, 1 − 1e−10); equal IoUs go to the later GT.
-fn match_dets(gt: &[Box4], dets: &[(Box4, f64)], iou_thrs: &[f64]) -> Vec<MatchedDet> {
-    let ious: Vec<f64> = dets
-        .iter()
-        .flat_map(|(d, _)| gt.iter().map(move |g| iou_coco(d, g)))
-        .collect();
-    let mut out: Vec<MatchedDet> = dets
-        .iter()
-        .map(|(_, s)| MatchedDet { score: *s, tp: 0 })
-        .collect();
-    let mut taken = vec![false; gt.len()];
+/// the unmatched GT with the highest IoU ≥ min(t, 1 − 1e−10); equal IoUs go to the later
+/// GT. Appends the detections to `out`; `ious` and `taken` are scratch space.
+fn match_dets(
+    gt: &[Box4],
+    dets: &[(Box4, f64)],
+    iou_thrs: &[f64],
+    ious: &mut Vec<f64>,
+    taken: &mut Vec<bool>,
+    out: &mut Vec<MatchedDet>,
+) {
+    ious.clear();
+    ious.extend(
+        dets.iter()
+            .flat_map(|(d, _)| gt.iter().map(move |g| iou_coco(d, g))),
+    );
+    let start = out.len();
+    out.extend(dets.iter().map(|(_, s)| MatchedDet { score: *s, tp: 0 }));
+    let out = &mut out[start..];
+    taken.clear();
+    taken.resize(gt.len(), false);
     for (t, thr) in iou_thrs.iter().enumerate().take(16) {
         taken.iter_mut().for_each(|x| *x = false);
         for (d, row) in ious
@@ -289,7 +379,6 @@ fn match_dets(gt: &[Box4], dets: &[(Box4, f64)], iou_thrs: &[f64]) -> Vec<Matche
             }
         }
     }
-    out
 }
 
 /// 101-point interpolated AP of one (threshold, category), as pycocotools `accumulate`:
@@ -324,18 +413,24 @@ pub fn interpolated_precision(
     }
     // Positions of the true positives; the k-th (from 1) has cumTP = k.
     let mut n = 0usize;
-    let mut tps: Vec<usize> = Vec::new();
+    let mut tps: Vec<u32> = Vec::new();
     for (i, is_tp) in tp.into_iter().enumerate() {
         if is_tp {
-            tps.push(i);
+            tps.push(i as u32);
         }
         n = i + 1;
     }
+    Some(precision_at_positions(&tps, n, npig, rec_thrs))
+}
+
+/// [`interpolated_precision`] of a ranked list of `n` detections whose true positives are
+/// at `tps` (ascending), with `npig > 0`.
+fn precision_at_positions(tps: &[u32], n: usize, npig: usize, rec_thrs: &[f64]) -> Vec<f64> {
     // envelope[k]: the envelope at the k-th true positive (0-based).
     let mut envelope = vec![0.0f64; tps.len()];
     for k in (0..tps.len()).rev() {
         let ctp = (k + 1) as f64;
-        let cfp = (tps[k] - k) as f64;
+        let cfp = (tps[k] as usize - k) as f64;
         let p = ctp / (cfp + ctp + f64::EPSILON);
         envelope[k] = match envelope.get(k + 1) {
             Some(&later) if later > p => later,
@@ -343,30 +438,57 @@ pub fn interpolated_precision(
         };
     }
     let recall = |k: usize| k as f64 / npig as f64;
+    rec_thrs
+        .iter()
+        .map(|&r| {
+            // The first cumTP level whose recall is not below r (levels are
+            // non-decreasing in recall); its first detection is where r is read.
+            let (mut lo, mut hi) = (0, tps.len() + 1);
+            while lo < hi {
+                let mid = (lo + hi) / 2;
+                if recall(mid) < r {
+                    lo = mid + 1;
+                } else {
+                    hi = mid;
+                }
+            }
+            match lo {
+                // Level 0 (before any true positive) starts at detection 0, whose
+                // precision is 0: the envelope there is that of the first true
+                // positive, if any.
+                _ if n == 0 || lo > tps.len() => 0.0,
+                0 => envelope.first().copied().unwrap_or(0.0),
+                k => envelope[k - 1],
+            }
+        })
+        .collect()
+}
+
+/// [`interpolated_precision`] at every IoU threshold at once: `flags` holds the TP mask of
+/// every pooled detection in ranked order (bit t: a TP at threshold t, as
+/// [`MatchedDet::tp`]); row t of the result is `interpolated_precision` of bit t, for t
+/// in `0..thresholds` (at most 16). `None` when `npig == 0`.
+pub(crate) fn precision_by_threshold(
+    flags: &[u16],
+    thresholds: usize,
+    npig: usize,
+    rec_thrs: &[f64],
+) -> Option<Vec<Vec<f64>>> {
+    if npig == 0 {
+        return None;
+    }
+    let thresholds = thresholds.min(16);
+    let mut tps: Vec<Vec<u32>> = vec![Vec::new(); thresholds];
+    for (i, &mask) in flags.iter().enumerate() {
+        let mut m = mask & ((1u32 << thresholds) - 1) as u16;
+        while m != 0 {
+            tps[m.trailing_zeros() as usize].push(i as u32);
+            m &= m - 1;
+        }
+    }
     Some(
-        rec_thrs
-            .iter()
-            .map(|&r| {
-                // The first cumTP level whose recall is not below r (levels are
-                // non-decreasing in recall); its first detection is where r is read.
-                let (mut lo, mut hi) = (0, tps.len() + 1);
-                while lo < hi {
-                    let mid = (lo + hi) / 2;
-                    if recall(mid) < r {
-                        lo = mid + 1;
-                    } else {
-                        hi = mid;
-                    }
-                }
-                match lo {
-                    // Level 0 (before any true positive) starts at detection 0, whose
-                    // precision is 0: the envelope there is that of the first true
-                    // positive, if any.
-                    _ if n == 0 || lo > tps.len() => 0.0,
-                    0 => envelope.first().copied().unwrap_or(0.0),
-                    k => envelope[k - 1],
-                }
-            })
+        tps.iter()
+            .map(|t| precision_at_positions(t, flags.len(), npig, rec_thrs))
             .collect(),
     )
 }
@@ -483,6 +605,34 @@ mod tests {
             let want = interpolated_precision_reference(&tp, npig, &thresholds);
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&got), bits(&want), "case {case}: {tp:?}, npig {npig}");
+        }
+    }
+
+    #[test]
+    fn precision_by_threshold_is_interpolated_precision_of_each_bit() {
+        let mut state = 0x51ce_d00d_0000_0001u64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        let rec = numpy_linspace(0.0, 1.0, 101);
+        for case in 0..500 {
+            // Masks as matching makes them: a TP at threshold t is one at every lower t.
+            let flags: Vec<u16> = (0..next(60))
+                .map(|_| match next(3) {
+                    0 => 0,
+                    _ => ((1u32 << next(11)) - 1) as u16,
+                })
+                .collect();
+            let npig = next(12) as usize;
+            let thresholds = 1 + next(10) as usize;
+            let got = precision_by_threshold(&flags, thresholds, npig, &rec);
+            let want: Option<Vec<Vec<f64>>> = (0..thresholds)
+                .map(|t| interpolated_precision(flags.iter().map(|m| m >> t & 1 == 1), npig, &rec))
+                .collect();
+            assert_eq!(format!("{got:?}"), format!("{want:?}"), "case {case}");
         }
     }
 

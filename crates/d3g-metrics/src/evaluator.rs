@@ -21,28 +21,18 @@ use std::collections::{BTreeMap, HashMap};
 
 use rayon::prelude::*;
 
+use crate::by_label::ByLabel;
 use crate::coco::{self, CocoThresholds};
 use crate::config::{EvalConfig, Protocol};
 use crate::confusion::{ConfusionCounts, ImageConfusion};
 use crate::error::MetricsError;
+use crate::pooled::{self, Entry};
 use crate::record::ImageRecord;
-use crate::relation::{self, descending, Candidate, MatchMode, RelationMatcher, Side, Triplet};
-use crate::relation_quality::{self, EdgePair};
+use crate::relation::{self, Candidate, MatchMode, RelationMatcher, Side, Triplet};
+use crate::relation_quality::{self, ScoreBlock};
 use crate::report::{ClassReport, GroupReport, PrPoint, Report};
 use crate::vmrn::{self, VmrnCounts, VmrnImage, VmrnTotals};
 use crate::voc;
-
-/// One scored detection, candidate or relation sample of a pooled list. Its rank within
-/// its image is its position among the image's entries, which come together and in rank
-/// order.
-#[derive(Clone, Copy, Debug)]
-struct Entry {
-    score: f64,
-    img: u32,
-    /// TP flags: bit t for COCO threshold t; bit 0 elsewhere (for relation samples, the
-    /// GT edge).
-    tp: u16,
-}
 
 /// What one subset (or the records without subset) sums up.
 #[derive(Debug, Default)]
@@ -89,140 +79,78 @@ impl Bucket {
 /// The pooled lists of every group, in the order the images came.
 #[derive(Debug, Default)]
 struct Pooled {
-    /// The bucket of each image, by image number.
-    image_bucket: Vec<u32>,
     coco: BTreeMap<u32, Vec<Entry>>,
     voc: BTreeMap<u32, Vec<Entry>>,
     rel: Vec<Entry>,
     phr: Vec<Entry>,
     oracle_rel: Vec<Entry>,
-    edge_pairs: Vec<Entry>,
+    /// The relation samples of each bucket, as [`pooled::edge_key`]s.
+    edge_keys: Vec<Vec<u64>>,
 }
 
-/// A pooled list in pooled order: the positions of its entries sorted by score
-/// descending, ties in list order (which is image order, then rank), and the same split
-/// by bucket.
-struct Ranked {
-    order: Vec<usize>,
-    /// `by_bucket[starts[b]..starts[b + 1]]`: the positions of bucket b's entries, in
-    /// pooled order.
-    by_bucket: Vec<usize>,
-    starts: Vec<usize>,
+/// Every pooled list in pooled order, split by group: a list's `[g]` holds the TP flags
+/// of group g (bucket g, or all buckets for g = the number of buckets).
+struct GroupLists {
+    coco: BTreeMap<u32, Vec<Vec<u16>>>,
+    voc: BTreeMap<u32, Vec<Vec<u16>>>,
+    rel: Vec<Vec<u16>>,
+    phr: Vec<Vec<u16>>,
+    oracle_rel: Vec<Vec<u16>>,
+    /// The relation samples of each group as blocks of equal score.
+    edges: Vec<Vec<ScoreBlock>>,
 }
 
-/// Which images a group holds.
-#[derive(Clone, Copy, Debug)]
-enum Group {
-    All,
-    Bucket(usize),
+/// One list of [`Pooled`] to put in order: ranked entries, or a bucket's relation samples.
+enum ListTask<'a> {
+    Ranked(&'a [Entry]),
+    Edges(&'a [u64]),
 }
 
-impl Ranked {
-    fn new(entries: &[Entry], image_bucket: &[u32], buckets: usize) -> Self {
-        let keys: Vec<u64> = entries.iter().map(|e| descending(e.score)).collect();
-        let order = stable_order(&keys);
-        let bucket = |i: usize| image_bucket[entries[i].img as usize] as usize;
-        let mut starts = vec![0usize; buckets + 1];
-        for &i in &order {
-            starts[bucket(i) + 1] += 1;
-        }
-        for b in 0..buckets {
-            starts[b + 1] += starts[b];
-        }
-        let mut next = starts.clone();
-        let mut by_bucket = vec![0usize; order.len()];
-        for &i in &order {
-            let b = bucket(i);
-            by_bucket[next[b]] = i;
-            next[b] += 1;
-        }
-        Self {
-            order,
-            by_bucket,
-            starts,
-        }
-    }
-
-    /// The positions of a group's entries, in pooled order.
-    fn of(&self, group: Group) -> &[usize] {
-        match group {
-            Group::All => &self.order,
-            Group::Bucket(b) => &self.by_bucket[self.starts[b]..self.starts[b + 1]],
-        }
-    }
+/// A list of [`ListTask`] in order.
+enum ListDone {
+    Ranked(Vec<Vec<u16>>),
+    Edges(Vec<ScoreBlock>),
 }
 
-/// The positions `0..keys.len()` sorted by key, ties in position order: a stable radix
-/// sort on 11-bit digits that skips the digits all keys share (large lists), or a stable
-/// comparison sort (small ones).
-fn stable_order(keys: &[u64]) -> Vec<usize> {
-    const BITS: u32 = 11;
-    const DIGITS: usize = 64_usize.div_ceil(BITS as usize);
-    const MASK: u64 = (1 << BITS) - 1;
-    let n = keys.len();
-    if n < 1024 {
-        let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by_key(|&i| keys[i]);
-        return order;
-    }
-    let mut counts = vec![[0usize; 1 << BITS]; DIGITS];
-    for &k in keys {
-        for (d, c) in counts.iter_mut().enumerate() {
-            c[((k >> (BITS * d as u32)) & MASK) as usize] += 1;
-        }
-    }
-    let mut items: Vec<(u64, usize)> = keys.iter().copied().zip(0..).collect();
-    let mut scratch = vec![(0u64, 0usize); n];
-    for (d, c) in counts.iter_mut().enumerate() {
-        if c.contains(&n) {
-            continue;
-        }
-        let mut start = 0;
-        for slot in c.iter_mut() {
-            let count = *slot;
-            *slot = start;
-            start += count;
-        }
-        for &item in &items {
-            let digit = ((item.0 >> (BITS * d as u32)) & MASK) as usize;
-            scratch[c[digit]] = item;
-            c[digit] += 1;
-        }
-        std::mem::swap(&mut items, &mut scratch);
-    }
-    items.into_iter().map(|(_, i)| i).collect()
-}
-
-/// Every pooled list of [`Pooled`] in pooled order.
-struct RankedLists {
-    coco: BTreeMap<u32, Ranked>,
-    voc: BTreeMap<u32, Ranked>,
-    rel: Ranked,
-    phr: Ranked,
-    oracle_rel: Ranked,
-    edge_pairs: Ranked,
-}
-
-impl RankedLists {
+impl GroupLists {
     /// Sorts the lists, in parallel (each list alone, so the result is the same on any
     /// number of threads).
     fn new(p: &Pooled, buckets: usize) -> Self {
-        let lists: Vec<&[Entry]> = [&p.rel, &p.phr, &p.oracle_rel, &p.edge_pairs]
+        let tasks: Vec<ListTask<'_>> = [&p.rel, &p.phr, &p.oracle_rel]
             .into_iter()
             .chain(p.coco.values())
             .chain(p.voc.values())
-            .map(Vec::as_slice)
+            .map(|v| ListTask::Ranked(v))
+            .chain(
+                (0..buckets)
+                    .map(|b| ListTask::Edges(p.edge_keys.get(b).map_or(&[][..], Vec::as_slice))),
+            )
             .collect();
-        let mut ranked = par_map(&lists, |v| Ranked::new(v, &p.image_bucket, buckets)).into_iter();
+        let done = par_map(&tasks, |task| match task {
+            ListTask::Ranked(entries) => ListDone::Ranked(pooled::flags_by_group(entries, buckets)),
+            ListTask::Edges(keys) => ListDone::Edges(pooled::edge_blocks(keys.to_vec())),
+        });
+        let mut ranked = Vec::new();
+        let mut edges = Vec::new();
+        for d in done {
+            match d {
+                ListDone::Ranked(f) => ranked.push(f),
+                ListDone::Edges(b) => edges.push(b),
+            }
+        }
+        let refs: Vec<&[ScoreBlock]> = edges.iter().map(Vec::as_slice).collect();
+        let all = pooled::merge_blocks(&refs);
+        edges.push(all);
+        let mut ranked = ranked.into_iter();
         let mut next = || ranked.next().expect("one ranked list per list");
-        let (rel, phr, oracle_rel, edge_pairs) = (next(), next(), next(), next());
+        let (rel, phr, oracle_rel) = (next(), next(), next());
         Self {
             rel,
             phr,
             oracle_rel,
-            edge_pairs,
             coco: p.coco.keys().map(|&l| (l, next())).collect(),
             voc: p.voc.keys().map(|&l| (l, next())).collect(),
+            edges,
         }
     }
 }
@@ -241,6 +169,9 @@ pub struct Evaluator {
     pooled: Pooled,
     /// Where each `image_id` added so far was given (`record 3`, `preds.jsonl line 7`).
     first_seen: HashMap<String, String>,
+    /// What the images of a batch contribute, kept from one batch to the next (their
+    /// buffers are reused).
+    scored: Vec<ImageScore>,
 }
 
 impl Evaluator {
@@ -264,6 +195,7 @@ impl Evaluator {
             buckets: vec![Bucket::default()],
             pooled: Pooled::default(),
             first_seen: HashMap::new(),
+            scored: Vec::new(),
         }
     }
 
@@ -328,9 +260,8 @@ impl Evaluator {
         record: &ImageRecord,
         location: &dyn Fn() -> String,
     ) -> Result<(), MetricsError> {
-        let (img, bucket) = self.admit(record, location)?;
-        let scored = score_image(&self.cfg, &self.thresholds, record);
-        self.absorb(record, img, bucket, scored);
+        let slot = self.admit(record, location)?;
+        self.score_admitted(&[(record, slot)]);
         Ok(())
     }
 
@@ -338,10 +269,28 @@ impl Evaluator {
     /// order.
     pub(crate) fn score_admitted(&mut self, admitted: &[(&ImageRecord, (u32, usize))]) {
         let (cfg, thr) = (&self.cfg, &self.thresholds);
-        let scored = par_map(admitted, |(record, _)| score_image(cfg, thr, record));
-        for ((record, (img, bucket)), s) in admitted.iter().zip(scored) {
-            self.absorb(record, *img, *bucket, s);
+        let mut scored = std::mem::take(&mut self.scored);
+        if scored.len() < admitted.len() {
+            scored.resize_with(admitted.len(), ImageScore::default);
         }
+        let scored_now = &mut scored[..admitted.len()];
+        let score = |(record, _): &(&ImageRecord, (u32, usize)), out: &mut ImageScore| {
+            SCRATCH.with_borrow_mut(|scratch| score_image(cfg, thr, record, scratch, out))
+        };
+        if rayon::current_num_threads() > 1 && admitted.len() > 1 {
+            scored_now
+                .par_iter_mut()
+                .zip(admitted)
+                .for_each(|(out, a)| score(a, out));
+        } else {
+            for (out, a) in scored_now.iter_mut().zip(admitted) {
+                score(a, out);
+            }
+        }
+        for ((record, (_, bucket)), s) in admitted.iter().zip(scored_now.iter()) {
+            self.absorb(record, *bucket, s);
+        }
+        self.scored = scored;
     }
 
     /// Checks a record and gives it its image number and bucket; it must then be scored
@@ -387,56 +336,53 @@ impl Evaluator {
 
     /// Appends what [`score_image`] found in image `img` (the record `r`) to its bucket
     /// and to the pooled lists.
-    fn absorb(&mut self, r: &ImageRecord, img: u32, bucket: usize, s: ImageScore) {
+    fn absorb(&mut self, r: &ImageRecord, bucket: usize, s: &ImageScore) {
         let b = &mut self.buckets[bucket];
         let p = &mut self.pooled;
-        p.image_bucket.push(bucket as u32);
+        let entry = |score: f64, tp: u16| Entry {
+            score,
+            bucket: bucket as u32,
+            tp,
+        };
         b.images += 1;
         b.gt_objects += r.gt.boxes.len() as u64;
         b.predictions += r.pred.boxes.len() as u64;
         b.gt_relations += s.gt_relations;
-        for cat in s.coco {
+        for cat in &s.coco.categories {
             *b.coco_npos.entry(cat.label).or_default() += cat.npig;
-            p.coco
-                .entry(cat.label)
-                .or_default()
-                .extend(cat.dets.iter().map(|d| Entry {
-                    score: d.score,
-                    img,
-                    tp: d.tp,
-                }));
+            p.coco.entry(cat.label).or_default().extend(
+                s.coco.dets[cat.dets.clone()]
+                    .iter()
+                    .map(|d| entry(d.score, d.tp)),
+            );
         }
-        for (label, npos, dets) in s.voc {
-            *b.voc_npos.entry(label).or_default() += npos;
-            p.voc
-                .entry(label)
-                .or_default()
-                .extend(dets.iter().map(|&(score, tp)| Entry {
-                    score,
-                    img,
-                    tp: u16::from(tp),
-                }));
+        for class in &s.voc.classes {
+            *b.voc_npos.entry(class.label).or_default() += class.npos;
+            p.voc.entry(class.label).or_default().extend(
+                s.voc.dets[class.dets.clone()]
+                    .iter()
+                    .map(|&(score, tp)| entry(score, u16::from(tp))),
+            );
         }
         for (list, scored) in [
             (&mut p.rel, &s.rel),
             (&mut p.phr, &s.phr),
             (&mut p.oracle_rel, &s.oracle_rel),
         ] {
-            list.extend(scored.iter().map(|&(score, tp)| Entry {
-                score,
-                img,
-                tp: u16::from(tp),
-            }));
+            list.extend(
+                scored
+                    .iter()
+                    .map(|&(score, tp)| entry(score, u16::from(tp))),
+            );
         }
         b.recall_hits += s.recall_hits;
         b.matched_objects += s.matched_objects;
         b.one_way += s.one_way;
         b.one_way_correct += s.one_way_correct;
-        p.edge_pairs.extend(s.edge_pairs.iter().map(|e| Entry {
-            score: e.score,
-            img,
-            tp: u16::from(e.edge),
-        }));
+        if p.edge_keys.len() <= bucket {
+            p.edge_keys.resize_with(bucket + 1, Vec::new);
+        }
+        p.edge_keys[bucket].extend_from_slice(&s.edge_keys);
         b.confusion.add(&s.confusion);
         if let Some(c) = s.vmrn {
             b.vmrn.add(&c);
@@ -461,24 +407,24 @@ impl Evaluator {
         if self.images == 0 {
             return Err(MetricsError::NoImages);
         }
-        let ranked = RankedLists::new(&self.pooled, self.buckets.len());
+        let buckets = self.buckets.len();
+        let lists = GroupLists::new(&self.pooled, buckets);
         let ctx = GroupContext {
             cfg: &self.cfg,
             thr: &self.thresholds,
-            pooled: &self.pooled,
-            ranked: &ranked,
+            lists: &lists,
         };
         let mut all = Bucket::default();
         for b in &self.buckets {
             all.merge(b);
         }
         // Every group alone, in parallel; the overall group last.
-        let groups: Vec<(&str, &Bucket, Group)> = self
+        let groups: Vec<(&str, &Bucket, usize)> = self
             .subsets
             .iter()
             .enumerate()
-            .map(|(i, name)| (name.as_str(), &self.buckets[i + 1], Group::Bucket(i + 1)))
-            .chain([("overall", &all, Group::All)])
+            .map(|(i, name)| (name.as_str(), &self.buckets[i + 1], i + 1))
+            .chain([("overall", &all, buckets)])
             .collect();
         let mut subsets: Vec<GroupReport> =
             par_map(&groups, |&(name, b, group)| ctx.report(name, b, group));
@@ -513,48 +459,81 @@ fn table_rank(name: &str) -> usize {
 }
 
 /// What one image contributes, before it joins its bucket and the pooled lists.
+#[derive(Debug, Default)]
 struct ImageScore {
     gt_relations: u64,
-    coco: Vec<coco::CategoryEval>,
-    /// Per label: the label, its GT objects, (score, TP) of its detections in rank order.
-    voc: Vec<voc::ImageClass>,
+    coco: coco::ImageCoco,
+    voc: voc::ImageVoc,
     /// (score, TP) of the ranked AP_rel, phrase and oracle candidates.
     rel: Vec<(f64, bool)>,
     phr: Vec<(f64, bool)>,
     oracle_rel: Vec<(f64, bool)>,
     recall_hits: u64,
     matched_objects: u64,
-    edge_pairs: Vec<EdgePair>,
+    /// The relation samples, as [`pooled::edge_key`]s.
+    edge_keys: Vec<u64>,
     one_way: u64,
     one_way_correct: u64,
     confusion: ImageConfusion,
     vmrn: Option<VmrnCounts>,
 }
 
+/// Buffers of [`score_image`], kept from one image to the next on each thread.
+#[derive(Debug, Default)]
+struct Scratch {
+    by_label: ByLabel,
+    coco: coco::CocoScratch,
+    voc: voc::VocScratch,
+    zeros_gt: Vec<u32>,
+    zeros_pred: Vec<u32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
 /// Every per-image computation of one record.
-fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord) -> ImageScore {
-    let zeros_gt;
-    let zeros_pred;
+fn score_image(
+    cfg: &EvalConfig,
+    thr: &CocoThresholds,
+    r: &ImageRecord,
+    scratch: &mut Scratch,
+    out: &mut ImageScore,
+) {
+    let Scratch {
+        by_label,
+        coco: coco_scratch,
+        voc: voc_scratch,
+        zeros_gt,
+        zeros_pred,
+    } = scratch;
     let (gt_labels, pred_labels): (&[u32], &[u32]) = if cfg.classless {
-        zeros_gt = vec![0u32; r.gt.labels.len()];
-        zeros_pred = vec![0u32; r.pred.labels.len()];
-        (&zeros_gt, &zeros_pred)
+        zeros_gt.clear();
+        zeros_gt.resize(r.gt.labels.len(), 0);
+        zeros_pred.clear();
+        zeros_pred.resize(r.pred.labels.len(), 0);
+        (zeros_gt, zeros_pred)
     } else {
         (&r.gt.labels, &r.pred.labels)
     };
     let (gt, pred) = (&r.gt, &r.pred);
-
-    let coco = coco::evaluate_image(
-        &gt.boxes,
+    let image = coco::ImageDets {
+        gt_boxes: &gt.boxes,
         gt_labels,
-        &pred.boxes,
-        pred_labels,
-        &pred.scores,
+        det_boxes: &pred.boxes,
+        det_labels: pred_labels,
+        det_scores: &pred.scores,
+    };
+    by_label.fill(gt_labels, pred_labels);
+    coco::evaluate_image_into(
+        &image,
+        by_label,
         &thr.iou,
         cfg.protocol == Protocol::D3g,
+        coco_scratch,
+        &mut out.coco,
     );
-    let voc =
-        voc::match_image_classes(&gt.boxes, gt_labels, &pred.boxes, pred_labels, &pred.scores);
+    voc::match_image_classes(&image, by_label, voc_scratch, &mut out.voc);
 
     // One IoU matrix and one score order serve the matchings of relation quality, class
     // confusion and (clean) OR/OP/IA, and the clean AP_rel matching. Only the label-blind
@@ -567,7 +546,6 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord) -> Image
         });
     let mut order: Vec<usize> = (0..n_pred).collect();
     relation_quality::sort_by_score(&mut order, &pred.scores);
-
     let gts = relation::gt_triplets(&gt.graph);
     let cands = match cfg.protocol {
         Protocol::D3g => {
@@ -588,8 +566,8 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord) -> Image
         labels: gt_labels,
     };
     let matcher = RelationMatcher::with_ious(pside, &gts, gside, cfg.protocol, Some(&ious));
-    let rel = matched(&matcher, &cands, MatchMode::Relationship);
-    let phr = matched(&matcher, &cands, MatchMode::Phrase);
+    matched(&matcher, &cands, MatchMode::Relationship, &mut out.rel);
+    matched(&matcher, &cands, MatchMode::Phrase, &mut out.phr);
     let recall_hits =
         relation::recall_hits(&cands, cfg.recall_k, pside, &gts, gside, cfg.protocol) as u64;
 
@@ -597,18 +575,21 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord) -> Image
     let matches = relation_quality::greedy_match_ious(&ious, n_gt, n_pred, &order, |g, p| {
         gt_labels[g] == pred_labels[p]
     });
-    let mut edge_pairs = Vec::new();
+    let edge_keys = &mut out.edge_keys;
+    edge_keys.clear();
     let (matched_objects, one_way, one_way_correct) =
-        relation_quality::append_image_pairs(&matches, &gt.graph, &pred.graph, &mut edge_pairs);
+        relation_quality::append_image_pairs(&matches, &gt.graph, &pred.graph, |p| {
+            edge_keys.push(pooled::edge_key(p.score, p.edge))
+        });
     // The oracle graph goes through the very AP_rel path of the real prediction above.
     let oracle =
         relation_quality::oracle_triplets(&matches, &gt.graph, cfg.edge_thresh, cfg.protocol);
-    let oracle_rel = matched(
+    matched(
         &matcher,
         &ranked_candidates(cfg, oracle, &pred.scores),
         MatchMode::Relationship,
+        &mut out.oracle_rel,
     );
-
     // Class confusion: the predictions above the score threshold, labels ignored by the
     // matching and counted afterwards.
     let confident: Vec<usize> = order
@@ -618,7 +599,7 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord) -> Image
         .collect();
     let label_blind =
         relation_quality::greedy_match_ious(&ious, n_gt, n_pred, &confident, |_, _| true);
-    let confusion = ImageConfusion::new(
+    out.confusion = ImageConfusion::new(
         &gt.boxes,
         gt_labels,
         pred_labels,
@@ -626,7 +607,6 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord) -> Image
         cfg.score_thresh,
         &label_blind,
     );
-
     let vimg = VmrnImage {
         gt_boxes: &gt.boxes,
         gt_labels,
@@ -643,28 +623,18 @@ fn score_image(cfg: &EvalConfig, thr: &CocoThresholds, r: &ImageRecord) -> Image
         Protocol::Clean => Some(matches.as_slice()),
         Protocol::D3g => None,
     };
-    let vmrn = vmrn::image_counts_matched(
+    out.vmrn = vmrn::image_counts_matched(
         &vimg,
         cfg.score_thresh,
         cfg.edge_thresh,
         cfg.protocol,
         vmrn_matches,
     );
-    ImageScore {
-        gt_relations: gts.len() as u64,
-        coco,
-        voc,
-        rel,
-        phr,
-        oracle_rel,
-        recall_hits,
-        matched_objects,
-        edge_pairs,
-        one_way,
-        one_way_correct,
-        confusion,
-        vmrn,
-    }
+    out.gt_relations = gts.len() as u64;
+    out.recall_hits = recall_hits;
+    out.matched_objects = matched_objects;
+    out.one_way = one_way;
+    out.one_way_correct = one_way_correct;
 }
 
 /// One image's AP_rel candidates: its predicted triplets, ranked and cut as the protocol
@@ -683,14 +653,16 @@ fn ranked_candidates(
     )
 }
 
-/// (score, TP) of each candidate, in rank order.
+/// (score, TP) of each candidate, in rank order, into `out` (cleared first).
 fn matched(
     matcher: &RelationMatcher<'_>,
     cands: &[Candidate],
     mode: MatchMode,
-) -> Vec<(f64, bool)> {
+    out: &mut Vec<(f64, bool)>,
+) {
     let tps = matcher.match_candidates(cands, mode);
-    cands.iter().zip(tps).map(|(c, tp)| (c.score, tp)).collect()
+    out.clear();
+    out.extend(cands.iter().zip(tps).map(|(c, tp)| (c.score, tp)));
 }
 
 fn mean(v: impl IntoIterator<Item = f64>) -> Option<f64> {
@@ -706,41 +678,29 @@ fn mean(v: impl IntoIterator<Item = f64>) -> Option<f64> {
 struct GroupContext<'a> {
     cfg: &'a EvalConfig,
     thr: &'a CocoThresholds,
-    pooled: &'a Pooled,
-    ranked: &'a RankedLists,
+    lists: &'a GroupLists,
+}
+
+/// The positions of the entries with bit 0 of their flags set.
+fn tp_positions(flags: &[u16]) -> Vec<u32> {
+    (0..flags.len() as u32)
+        .filter(|&i| flags[i as usize] & 1 == 1)
+        .collect()
 }
 
 impl GroupContext<'_> {
-    /// The TP flags of a group's entries of a pooled list, in pooled order.
-    fn flags<'b>(
-        list: &'b [Entry],
-        ranked: &'b Ranked,
-        group: Group,
-    ) -> impl ExactSizeIterator<Item = u16> + 'b {
-        ranked.of(group).iter().map(move |&i| list[i].tp)
-    }
-
-    /// The dataset-level metrics of one group: its sums `b`, and its entries (`group`) of
+    /// The dataset-level metrics of one group: its sums `b`, and its flags (group `g`) of
     /// the pooled lists.
-    fn report(&self, name: &str, b: &Bucket, group: Group) -> GroupReport {
-        let (cfg, thr, pooled, ranked) = (self.cfg, self.thr, self.pooled, self.ranked);
+    fn report(&self, name: &str, b: &Bucket, g: usize) -> GroupReport {
+        let (cfg, thr, lists) = (self.cfg, self.thr, self.lists);
         let mut notes = Vec::new();
         let mut per_class: BTreeMap<u32, ClassReport> = BTreeMap::new();
         let mut coco_rows = Vec::new();
         // Per class with GT, its interpolated precision at IoU 0.5 (the row map_50 averages).
         let mut precision_50: Vec<Vec<f64>> = Vec::new();
         for (&label, &npos) in &b.coco_npos {
-            let flags: Vec<u16> =
-                Self::flags(&pooled.coco[&label], &ranked.coco[&label], group).collect();
-            let precision: Option<Vec<Vec<f64>>> = (0..thr.iou.len())
-                .map(|t| {
-                    coco::interpolated_precision(
-                        flags.iter().map(|tp| tp >> t & 1 == 1),
-                        npos,
-                        &thr.rec,
-                    )
-                })
-                .collect();
+            let flags = &lists.coco[&label][g];
+            let precision = coco::precision_by_threshold(flags, thr.iou.len(), npos, &thr.rec);
             let c = per_class
                 .entry(label)
                 .or_insert_with(|| ClassReport::empty(label));
@@ -764,8 +724,7 @@ impl GroupContext<'_> {
             if npos == 0 {
                 continue;
             }
-            let flags = Self::flags(&pooled.voc[&label], &ranked.voc[&label], group);
-            let (rec, prec) = voc::pr_points(flags.map(|tp| tp == 1), npos);
+            let (rec, prec) = voc::tp_points(&tp_positions(&lists.voc[&label][g]), npos as f64);
             let c = per_class
                 .entry(label)
                 .or_insert_with(|| ClassReport::empty(label));
@@ -783,40 +742,37 @@ impl GroupContext<'_> {
             Protocol::Clean => 0.0,
         };
         let npos = b.gt_relations as usize;
-        let ap = |list: &[Entry], r: &Ranked| {
-            relation::relation_ap(Self::flags(list, r, group).map(|tp| tp == 1), npos, eps)
+        let ap = |flags: &[Vec<u16>]| {
+            relation::relation_ap_of_positions(&tp_positions(&flags[g]), npos, eps)
         };
-        let rel = ap(&pooled.rel, &ranked.rel);
-        let phr = ap(&pooled.phr, &ranked.phr);
+        // The AP_rel curve, where the report keeps it: one point per candidate.
+        let rel_curve = match cfg.keep_pr_curve {
+            true => relation::relation_ap(lists.rel[g].iter().map(|&tp| tp == 1), npos, eps),
+            false => None,
+        };
+        let ap_rel = ap(&lists.rel);
+        let phrase_ap = ap(&lists.phr);
         let recall = (npos > 0).then(|| b.recall_hits as f64 / (npos as f64 + eps));
         if npos == 0 {
             notes
                 .push("no GT relation: AP_rel, phrase AP, R@K and score are undefined".to_string());
         }
-        let ap_rel = rel.as_ref().map(|r| r.0);
-        let oracle_ap_rel = ap(&pooled.oracle_rel, &ranked.oracle_rel).map(|r| r.0);
-        let pairs: Vec<EdgePair> = ranked
-            .edge_pairs
-            .of(group)
-            .iter()
-            .map(|&i| EdgePair {
-                score: pooled.edge_pairs[i].score,
-                edge: pooled.edge_pairs[i].tp == 1,
-            })
-            .collect();
-        let edges = relation_quality::edge_summary_sorted(&pairs, cfg.edge_thresh);
-        let phrase_ap = phr.as_ref().map(|r| r.0);
+        let oracle_ap_rel = ap(&lists.oracle_rel);
+        let edges = relation_quality::edge_summary_of_blocks(
+            lists.edges[g].iter().copied(),
+            cfg.edge_thresh,
+        );
         let score = match (ap_rel, phrase_ap, recall) {
             (Some(a), Some(p), Some(r)) => Some(0.4 * a + 0.4 * p + 0.2 * r),
             _ => None,
         };
-        let ap_rel_curve = match (&rel, cfg.keep_pr_curve) {
-            (Some((_, rec, prec)), true) => rec
+        let ap_rel_curve = match rel_curve {
+            Some((_, rec, prec)) => rec
                 .iter()
-                .zip(prec)
+                .zip(&prec)
                 .map(|(&recall, &precision)| PrPoint { recall, precision })
                 .collect(),
-            _ => Vec::new(),
+            None => Vec::new(),
         };
         if b.vmrn.images == 0 {
             notes.push(
@@ -859,39 +815,6 @@ impl GroupContext<'_> {
             matched_edges: edges.edges,
             direction_pairs: b.one_way,
             confusion: b.confusion.summary(),
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn stable_order_is_the_stable_sort() {
-        let mut state = 0x0bad_cafe_f00d_d00du64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
-        for n in [0, 1, 5, 1023, 1024, 1025, 5000, 40_000] {
-            for spread in [1, 3, 1000, u64::MAX] {
-                // Few distinct scores (ties) or many; negative, -0.0 and large ones too.
-                let scores: Vec<f64> = (0..n)
-                    .map(|_| match next(spread.min(1 << 31)) {
-                        0 => -0.0,
-                        1 => -2.5,
-                        v if spread == u64::MAX => (v as f64).sqrt() * 1e30,
-                        v => v as f64 / 7.0,
-                    })
-                    .collect();
-                let keys: Vec<u64> = scores.iter().map(|&s| descending(s)).collect();
-                let mut want: Vec<usize> = (0..n).collect();
-                want.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
-                assert_eq!(stable_order(&keys), want, "n {n}, spread {spread}");
-            }
         }
     }
 }

@@ -53,6 +53,7 @@ pub mod confusion;
 mod error;
 mod evaluator;
 mod jsonl;
+mod pooled;
 mod record;
 pub mod relation;
 pub mod relation_quality;

@@ -1051,20 +1051,22 @@ pub fn relation_ap(
     if npos == 0 {
         return None;
     }
-    let tp = tp.into_iter();
-    let (mut ctp, mut cfp) = (0.0f64, 0.0f64);
-    let mut rec = Vec::with_capacity(tp.size_hint().0);
-    let mut prec = Vec::with_capacity(tp.size_hint().0);
-    for t in tp {
-        if t {
-            ctp += 1.0;
-        } else {
-            cfp += 1.0;
-        }
-        rec.push(ctp / (npos as f64 + recall_eps));
-        prec.push(ctp / (ctp + cfp).max(f64::EPSILON));
-    }
+    let (rec, prec) = crate::voc::cumulative_pr(tp, npos as f64 + recall_eps);
     Some((crate::voc::ap_all_point(&rec, &prec), rec, prec))
+}
+
+/// The AP of [`relation_ap`] from the positions of the true positives in the ranked list
+/// (ascending), without the curve.
+pub(crate) fn relation_ap_of_positions(
+    positions: &[u32],
+    npos: usize,
+    recall_eps: f64,
+) -> Option<f64> {
+    if npos == 0 {
+        return None;
+    }
+    let (rec, prec) = crate::voc::tp_points(positions, npos as f64 + recall_eps);
+    Some(crate::voc::ap_all_point(&rec, &prec))
 }
 
 #[cfg(test)]
@@ -1169,5 +1171,27 @@ mod tests {
         assert!(relation_ap([true], 0, 1e-12).is_none());
         let (ap, ..) = relation_ap([true], 1, 1e-12).unwrap();
         assert!(ap < 1.0 && ap > 1.0 - 1e-11);
+    }
+
+    #[test]
+    fn relation_ap_of_positions_is_relation_ap() {
+        let mut state = 0x7a11_0fc0_ffeeu64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        for case in 0..2000 {
+            let density = next(5);
+            let tp: Vec<bool> = (0..next(70)).map(|_| next(4) < density).collect();
+            let npos = tp.iter().filter(|&&t| t).count() + next(4) as usize;
+            let positions: Vec<u32> = (0..tp.len() as u32).filter(|&i| tp[i as usize]).collect();
+            for eps in [0.0, 1e-12] {
+                let want = relation_ap(tp.iter().copied(), npos, eps).map(|a| a.0.to_bits());
+                let got = relation_ap_of_positions(&positions, npos, eps).map(f64::to_bits);
+                assert_eq!(got, want, "case {case}: {tp:?}, npos {npos}, eps {eps}");
+            }
+        }
     }
 }

@@ -172,7 +172,7 @@ pub fn image_pairs(
 ) -> ImagePairs {
     let mut pairs = Vec::new();
     let (matched, one_way, one_way_correct) =
-        append_image_pairs(matches, gt_graph, pred_graph, &mut pairs);
+        append_image_pairs(matches, gt_graph, pred_graph, |p| pairs.push(p));
     ImagePairs {
         matched,
         pairs,
@@ -181,20 +181,19 @@ pub fn image_pairs(
     }
 }
 
-/// [`image_pairs`], appending the samples to `pairs`; returns the other fields of
+/// [`image_pairs`], handing each sample to `push`; returns the other fields of
 /// [`ImagePairs`] as `(matched, one_way, one_way_correct)`.
 pub(crate) fn append_image_pairs(
     matches: &[Option<usize>],
     gt_graph: &[Vec<u8>],
     pred_graph: &[Vec<f64>],
-    pairs: &mut Vec<EdgePair>,
+    mut push: impl FnMut(EdgePair),
 ) -> (u64, u64, u64) {
     let matched: Vec<(usize, usize)> = matches
         .iter()
         .enumerate()
         .filter_map(|(p, g)| g.map(|g| (p, g)))
         .collect();
-    pairs.reserve(matched.len() * matched.len().saturating_sub(1));
     let (mut one_way, mut one_way_correct) = (0u64, 0u64);
     for (i, &(a, ga)) in matched.iter().enumerate() {
         let (gt_a, pred_a) = (&gt_graph[ga], &pred_graph[a]);
@@ -202,11 +201,11 @@ pub(crate) fn append_image_pairs(
             let ab = gt_a[gb] == 1;
             let ba = gt_graph[gb][ga] == 1;
             let (pab, pba) = (pred_a[b], pred_graph[b][a]);
-            pairs.push(EdgePair {
+            push(EdgePair {
                 score: pab,
                 edge: ab,
             });
-            pairs.push(EdgePair {
+            push(EdgePair {
                 score: pba,
                 edge: ba,
             });
@@ -332,46 +331,73 @@ pub fn edge_summary(pairs: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
 
 /// [`edge_summary`] of samples already sorted by descending score (`f64::total_cmp`;
 /// the order within equal scores does not matter).
-pub(crate) fn edge_summary_sorted(sorted: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
-    let pairs = sorted;
-    let positives = pairs.iter().filter(|p| p.edge).count() as u64;
-    let negatives = pairs.len() as u64 - positives;
-    // Blocks of equal score, from the highest: AP reads precision after each block; AUC
-    // counts, for each negative of a block, the positives above it (1) and beside it (½).
-    let (mut cum_pos, mut cum_all) = (0u64, 0u64);
-    let mut ap_sum = 0.0f64;
-    let mut auc_twice: u128 = 0;
+fn edge_summary_sorted(sorted: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
+    // Blocks of equal score, from the highest.
     let mut i = 0;
-    while i < sorted.len() {
-        let s = sorted[i].score;
-        let mut j = i;
+    let blocks = std::iter::from_fn(|| {
+        let s = sorted.get(i)?.score;
         let (mut pos_b, mut neg_b) = (0u64, 0u64);
-        while j < sorted.len() && sorted[j].score == s {
-            if sorted[j].edge {
+        while i < sorted.len() && sorted[i].score == s {
+            if sorted[i].edge {
                 pos_b += 1;
             } else {
                 neg_b += 1;
             }
-            j += 1;
+            i += 1;
         }
+        Some(ScoreBlock {
+            score: s,
+            positives: pos_b,
+            negatives: neg_b,
+        })
+    });
+    edge_summary_of_blocks(blocks, edge_thresh)
+}
+
+/// The samples of one score: how many are positive and how many negative.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct ScoreBlock {
+    pub(crate) score: f64,
+    pub(crate) positives: u64,
+    pub(crate) negatives: u64,
+}
+
+/// [`edge_summary`] of the samples given as blocks of equal score, from the highest score
+/// (every sample of a score in its one block).
+pub(crate) fn edge_summary_of_blocks(
+    blocks: impl IntoIterator<Item = ScoreBlock>,
+    edge_thresh: f64,
+) -> EdgeSummary {
+    // AP reads precision after each block; AUC counts, for each negative of a block, the
+    // positives above it (1) and beside it (½).
+    let (mut cum_pos, mut cum_all) = (0u64, 0u64);
+    let mut ap_sum = 0.0f64;
+    let mut auc_twice: u128 = 0;
+    // The samples predicted as edges (`score > edge_thresh`, strict, as everywhere in the
+    // crate): positives (TP) and negatives (FP).
+    let (mut tp, mut fp) = (0u64, 0u64);
+    for b in blocks {
+        let (pos_b, neg_b) = (b.positives, b.negatives);
         auc_twice += u128::from(neg_b) * u128::from(2 * cum_pos + pos_b);
         cum_pos += pos_b;
         cum_all += pos_b + neg_b;
         if pos_b > 0 {
             ap_sum += pos_b as f64 * (cum_pos as f64 / cum_all as f64);
         }
-        i = j;
+        if b.score > edge_thresh {
+            tp += pos_b;
+            fp += neg_b;
+        }
     }
+    let positives = cum_pos;
+    let negatives = cum_all - cum_pos;
     let ap = (positives > 0).then(|| ap_sum / positives as f64);
     let auc = (positives > 0 && negatives > 0)
         .then(|| auc_twice as f64 / (2.0 * positives as f64 * negatives as f64));
-    let predicted = |p: &&EdgePair| p.score > edge_thresh;
-    let tp = pairs.iter().filter(|p| p.edge).filter(predicted).count() as u64;
-    let fp = pairs.iter().filter(|p| !p.edge).filter(predicted).count() as u64;
     let fneg = positives - tp;
     let ratio = |num: u64, den: u64| (den > 0).then(|| num as f64 / den as f64);
     EdgeSummary {
-        pairs: pairs.len() as u64,
+        pairs: cum_all,
         edges: positives,
         ap,
         auc,

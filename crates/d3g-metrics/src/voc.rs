@@ -8,6 +8,8 @@
 //! `vmrd` default) or [`ap_all_point`] (VOC2010+); mAP = mean over classes with GT.
 
 use crate::boxes::{iou_voc, Box4};
+use crate::by_label::ByLabel;
+use crate::coco::ImageDets;
 
 /// VOC match threshold (strict).
 pub const VOC_IOU: f64 = 0.5;
@@ -22,80 +24,122 @@ pub fn match_image_class(
     det_scores: &[f64],
     label: u32,
 ) -> Vec<(f64, bool)> {
-    let gt: Vec<&Box4> = gt_boxes
+    let gt: Vec<Box4> = gt_boxes
         .iter()
         .zip(gt_labels)
         .filter(|(_, l)| **l == label)
-        .map(|(b, _)| b)
+        .map(|(b, _)| *b)
         .collect();
-    let mut dets: Vec<(&Box4, f64)> = det_boxes
+    let mut dets: Vec<(Box4, f64)> = det_boxes
         .iter()
         .zip(det_labels)
         .zip(det_scores)
         .filter(|((_, l), _)| **l == label)
-        .map(|((b, _), s)| (b, *s))
+        .map(|((b, _), s)| (*b, *s))
         .collect();
-    match_dets(&gt, &mut dets)
+    let mut out = Vec::with_capacity(dets.len());
+    match_dets(&gt, &mut dets, &mut Vec::new(), &mut out);
+    out
 }
 
-/// One label of an image for VOC: the label, its number of GT objects, and (score, TP) of
-/// its detections in rank order.
-pub(crate) type ImageClass = (u32, usize, Vec<(f64, bool)>);
+/// One label of an image for VOC: its label, its number of GT objects, and its detections
+/// in [`ImageVoc::dets`].
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct ImageClass {
+    pub(crate) label: u32,
+    pub(crate) npos: usize,
+    pub(crate) dets: std::ops::Range<usize>,
+}
 
-/// [`match_image_class`] for every label of the image (GT or detection), in ascending
-/// order.
+/// [`match_image_class`] for every label of an image (GT or detection), in ascending
+/// order: the labels, and (score, TP) of the detections of all of them, one label after
+/// the other, each in rank order.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ImageVoc {
+    pub(crate) classes: Vec<ImageClass>,
+    pub(crate) dets: Vec<(f64, bool)>,
+}
+
+/// Buffers of [`match_image_classes`], kept from one image to the next.
+#[derive(Debug, Default)]
+pub(crate) struct VocScratch {
+    gt: Vec<Box4>,
+    dets: Vec<(Box4, f64)>,
+    taken: Vec<bool>,
+}
+
+/// Fills `out` with the [`ImageVoc`] of one image, given its indices by label.
 pub(crate) fn match_image_classes(
-    gt_boxes: &[Box4],
-    gt_labels: &[u32],
-    det_boxes: &[Box4],
-    det_labels: &[u32],
-    det_scores: &[f64],
-) -> Vec<ImageClass> {
-    let mut out = Vec::new();
-    let mut gt: Vec<&Box4> = Vec::new();
-    let mut dets: Vec<(&Box4, f64)> = Vec::new();
-    crate::by_label::for_each_label(gt_labels, det_labels, |label, g_idx, d_idx| {
+    image: &ImageDets<'_>,
+    by_label: &ByLabel,
+    scratch: &mut VocScratch,
+    out: &mut ImageVoc,
+) {
+    out.classes.clear();
+    out.dets.clear();
+    let VocScratch { gt, dets, taken } = scratch;
+    by_label.for_each(image.gt_labels, image.det_labels, |label, g_idx, d_idx| {
         gt.clear();
-        gt.extend(g_idx.iter().map(|&g| &gt_boxes[g as usize]));
+        gt.extend(g_idx.iter().map(|&g| image.gt_boxes[g as usize]));
         dets.clear();
         dets.extend(
             d_idx
                 .iter()
-                .map(|&d| (&det_boxes[d as usize], det_scores[d as usize])),
+                .map(|&d| (image.det_boxes[d as usize], image.det_scores[d as usize])),
         );
-        out.push((label, gt.len(), match_dets(&gt, &mut dets)));
+        let start = out.dets.len();
+        match_dets(gt, dets, taken, &mut out.dets);
+        out.classes.push(ImageClass {
+            label,
+            npos: gt.len(),
+            dets: start..out.dets.len(),
+        });
     });
-    out
 }
 
-/// The matching of [`match_image_class`] on the GT boxes and detections of one label.
-fn match_dets(gt: &[&Box4], dets: &mut [(&Box4, f64)]) -> Vec<(f64, bool)> {
+/// The matching of [`match_image_class`] on the GT boxes and detections of one label:
+/// appends (score, TP) of each detection, in rank order, to `out`; `taken` is scratch
+/// space.
+fn match_dets(
+    gt: &[Box4],
+    dets: &mut [(Box4, f64)],
+    taken: &mut Vec<bool>,
+    out: &mut Vec<(f64, bool)>,
+) {
     dets.sort_by(|a, b| b.1.total_cmp(&a.1));
-    let mut taken = vec![false; gt.len()];
-    dets.iter()
-        .map(|(d, s)| {
-            let mut best: Option<(usize, f64)> = None;
-            for (j, g) in gt.iter().enumerate() {
-                let v = iou_voc(d, g);
-                if best.is_none_or(|(_, b)| v > b) {
-                    best = Some((j, v));
-                }
+    taken.clear();
+    taken.resize(gt.len(), false);
+    out.extend(dets.iter().map(|(d, s)| {
+        let mut best: Option<(usize, f64)> = None;
+        for (j, g) in gt.iter().enumerate() {
+            let v = iou_voc(d, g);
+            if best.is_none_or(|(_, b)| v > b) {
+                best = Some((j, v));
             }
-            let tp = match best {
-                Some((j, v)) if v > VOC_IOU && !taken[j] => {
-                    taken[j] = true;
-                    true
-                }
-                _ => false,
-            };
-            (*s, tp)
-        })
-        .collect()
+        }
+        let tp = match best {
+            Some((j, v)) if v > VOC_IOU && !taken[j] => {
+                taken[j] = true;
+                true
+            }
+            _ => false,
+        };
+        (*s, tp)
+    }));
 }
 
 /// Recall and precision after each ranked detection: `r_i = cumTP_i / npos`,
 /// `p_i = cumTP_i / max(cumTP_i + cumFP_i, ε)`.
 pub fn pr_points(tp: impl IntoIterator<Item = bool>, npos: usize) -> (Vec<f64>, Vec<f64>) {
+    cumulative_pr(tp, npos as f64)
+}
+
+/// The cumulative precision–recall loop of VOC and AP_rel: after each ranked entry,
+/// `r_i = cumTP_i / recall_denominator` and `p_i = cumTP_i / max(cumTP_i + cumFP_i, ε)`.
+pub(crate) fn cumulative_pr(
+    tp: impl IntoIterator<Item = bool>,
+    recall_denominator: f64,
+) -> (Vec<f64>, Vec<f64>) {
     let tp = tp.into_iter();
     let (mut ctp, mut cfp) = (0.0f64, 0.0f64);
     let mut rec = Vec::with_capacity(tp.size_hint().0);
@@ -106,10 +150,33 @@ pub fn pr_points(tp: impl IntoIterator<Item = bool>, npos: usize) -> (Vec<f64>, 
         } else {
             cfp += 1.0;
         }
-        rec.push(ctp / npos as f64);
+        rec.push(ctp / recall_denominator);
         prec.push(ctp / (ctp + cfp).max(f64::EPSILON));
     }
     (rec, prec)
+}
+
+/// The points of [`cumulative_pr`] at the true positives alone, given their positions in
+/// the ranked list (ascending): the k-th (from 0) at position `pos` has
+/// `r = (k + 1) / recall_denominator` and `p = (k + 1) / max(pos + 1, ε)`, the very numbers
+/// the loop computes there (its counts are whole numbers, exact in f64).
+///
+/// [`ap_all_point`] and [`ap_voc07`] give on these points exactly what they give on every
+/// point: a false positive keeps the recall of the entry before it (0 before the first
+/// true positive, the left sentinel's) and has a precision below that entry's, so it adds
+/// no term to the all-point sum and changes no suffix maximum.
+pub(crate) fn tp_points(positions: &[u32], recall_denominator: f64) -> (Vec<f64>, Vec<f64>) {
+    positions
+        .iter()
+        .enumerate()
+        .map(|(k, &pos)| {
+            let ctp = (k + 1) as f64;
+            (
+                ctp / recall_denominator,
+                ctp / ((pos as f64) + 1.0).max(f64::EPSILON),
+            )
+        })
+        .unzip()
 }
 
 /// VOC2007 11-point AP: `(1/11) Σ_{t ∈ {0, 0.1, …, 1}} max{p_i : r_i ≥ t}` (0 for an empty
@@ -222,6 +289,45 @@ mod tests {
         // Not from pr_points: the scans.
         let (rec, prec) = ([0.5, 0.2, 0.9], [0.3, -0.0, f64::NAN]);
         assert_eq!(ap_voc07(&rec, &prec), reference(&rec, &prec));
+    }
+
+    #[test]
+    fn the_true_positives_alone_give_the_same_aps() {
+        let mut state = 0x0ddb_a11c_afef_00d1u64;
+        let mut next = |m: u64| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) % m
+        };
+        for case in 0..3000 {
+            let density = next(6);
+            let tp: Vec<bool> = (0..next(80)).map(|_| next(5) < density).collect();
+            let hits = tp.iter().filter(|&&t| t).count();
+            // As many GT as hits or more; with a tiny epsilon, as AP_rel's d3g protocol.
+            let npos = (hits + next(if case % 2 == 0 { 3 } else { 30 }) as usize).max(1);
+            let denominator = npos as f64 + [0.0, 1e-12][case % 2];
+            let positions: Vec<u32> = (0..tp.len() as u32).filter(|&i| tp[i as usize]).collect();
+            let (rec, prec) = cumulative_pr(tp.iter().copied(), denominator);
+            let (rec_tp, prec_tp) = tp_points(&positions, denominator);
+            let bits = |v: f64| v.to_bits();
+            assert_eq!(
+                bits(ap_all_point(&rec_tp, &prec_tp)),
+                bits(ap_all_point(&rec, &prec)),
+                "case {case}: {tp:?} / {denominator}"
+            );
+            assert_eq!(
+                bits(ap_voc07(&rec_tp, &prec_tp)),
+                bits(ap_voc07(&rec, &prec)),
+                "case {case}: {tp:?} / {denominator}"
+            );
+            let at_tps: Vec<(f64, f64)> = (0..tp.len())
+                .filter(|&i| tp[i])
+                .map(|i| (rec[i], prec[i]))
+                .collect();
+            let (r2, p2): (Vec<f64>, Vec<f64>) = at_tps.into_iter().unzip();
+            assert_eq!((rec_tp, prec_tp), (r2, p2), "case {case}");
+        }
     }
 
     #[test]
