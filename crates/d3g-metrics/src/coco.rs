@@ -279,6 +279,7 @@ pub(crate) struct CocoScratch {
     gt: Vec<Box4>,
     dets: Vec<(Box4, f64)>,
     ious: Vec<f64>,
+    row_max: Vec<f64>,
     taken: Vec<bool>,
 }
 
@@ -311,6 +312,7 @@ pub(crate) fn evaluate_image_into(
         gt,
         dets,
         ious,
+        row_max,
         taken,
     } = scratch;
     by_label.for_each(image.gt_labels, image.det_labels, |label, g_idx, d_idx| {
@@ -327,7 +329,7 @@ pub(crate) fn evaluate_image_into(
         dets.sort_by(|a, b| b.1.total_cmp(&a.1));
         dets.truncate(MAX_DETS);
         let start = out.dets.len();
-        match_dets(gt, dets, iou_thrs, ious, taken, &mut out.dets);
+        match_dets(gt, dets, iou_thrs, ious, row_max, taken, &mut out.dets);
         out.categories.push(CategoryRange {
             label,
             npig: gt.len(),
@@ -338,12 +340,13 @@ pub(crate) fn evaluate_image_into(
 
 /// Greedy matching of score-sorted detections to GT at each threshold: a detection takes
 /// the unmatched GT with the highest IoU ≥ min(t, 1 − 1e−10); equal IoUs go to the later
-/// GT. Appends the detections to `out`; `ious` and `taken` are scratch space.
+/// GT. Appends the detections to `out`; `ious`, `row_max` and `taken` are scratch space.
 fn match_dets(
     gt: &[Box4],
     dets: &[(Box4, f64)],
     iou_thrs: &[f64],
     ious: &mut Vec<f64>,
+    row_max: &mut Vec<f64>,
     taken: &mut Vec<bool>,
     out: &mut Vec<MatchedDet>,
 ) {
@@ -357,14 +360,33 @@ fn match_dets(
     let out = &mut out[start..];
     taken.clear();
     taken.resize(gt.len(), false);
+    // The highest IoU of each detection (NaN if any is NaN): a detection whose highest IoU
+    // is below a threshold takes no GT there.
+    row_max.clear();
+    row_max.extend(ious.chunks_exact(gt.len().max(1)).map(|row| {
+        row.iter().fold(
+            f64::NEG_INFINITY,
+            |m, &v| {
+                if m.is_nan() || v < m {
+                    m
+                } else {
+                    v
+                }
+            },
+        )
+    }));
     for (t, thr) in iou_thrs.iter().enumerate().take(16) {
         taken.iter_mut().for_each(|x| *x = false);
+        let threshold = thr.min(1.0 - 1e-10);
         for (d, row) in ious
             .chunks_exact(gt.len().max(1))
             .take(dets.len())
             .enumerate()
         {
-            let mut best = thr.min(1.0 - 1e-10);
+            if row_max[d] < threshold {
+                continue;
+            }
+            let mut best = threshold;
             let mut m = None;
             for (g, &v) in row.iter().enumerate() {
                 if taken[g] || v < best {
@@ -438,30 +460,41 @@ fn precision_at_positions(tps: &[u32], n: usize, npig: usize, rec_thrs: &[f64]) 
         };
     }
     let recall = |k: usize| k as f64 / npig as f64;
-    rec_thrs
-        .iter()
-        .map(|&r| {
-            // The first cumTP level whose recall is not below r (levels are
-            // non-decreasing in recall); its first detection is where r is read.
-            let (mut lo, mut hi) = (0, tps.len() + 1);
-            while lo < hi {
-                let mid = (lo + hi) / 2;
-                if recall(mid) < r {
-                    lo = mid + 1;
-                } else {
-                    hi = mid;
-                }
+    // The precision read at cumTP level `lo`.
+    let read = |lo: usize| match lo {
+        // Level 0 (before any true positive) starts at detection 0, whose precision is 0:
+        // the envelope there is that of the first true positive, if any.
+        _ if n == 0 || lo > tps.len() => 0.0,
+        0 => envelope.first().copied().unwrap_or(0.0),
+        k => envelope[k - 1],
+    };
+    // The first cumTP level whose recall is not below r (levels are non-decreasing in
+    // recall); its first detection is where r is read.
+    let first_level = |r: f64, mut lo: usize| {
+        let mut hi = tps.len() + 1;
+        while lo < hi {
+            let mid = (lo + hi) / 2;
+            if recall(mid) < r {
+                lo = mid + 1;
+            } else {
+                hi = mid;
             }
-            match lo {
-                // Level 0 (before any true positive) starts at detection 0, whose
-                // precision is 0: the envelope there is that of the first true
-                // positive, if any.
-                _ if n == 0 || lo > tps.len() => 0.0,
-                0 => envelope.first().copied().unwrap_or(0.0),
-                k => envelope[k - 1],
-            }
-        })
-        .collect()
+        }
+        lo
+    };
+    if rec_thrs.windows(2).all(|w| w[0] <= w[1]) {
+        // Ascending thresholds (as both libraries' are) reach ascending levels: each
+        // search starts where the one before ended.
+        let mut lo = 0;
+        return rec_thrs
+            .iter()
+            .map(|&r| {
+                lo = first_level(r, lo);
+                read(lo)
+            })
+            .collect();
+    }
+    rec_thrs.iter().map(|&r| read(first_level(r, 0))).collect()
 }
 
 /// [`interpolated_precision`] at every IoU threshold at once: `flags` holds the TP mask of
@@ -596,15 +629,20 @@ mod tests {
         let mut thresholds = numpy_linspace(0.0, 1.0, 101);
         thresholds.extend(TORCHMETRICS_REC_THRESHOLDS);
         thresholds.extend([-0.5, 1.5, f64::NAN, f64::INFINITY, -0.0]);
+        let mut sorted: Vec<f64> = thresholds.iter().copied().filter(|t| !t.is_nan()).collect();
+        sorted.sort_by(f64::total_cmp);
         for case in 0..2000 {
             let n = next(60) as usize;
             let density = next(5);
             let tp: Vec<bool> = (0..n).map(|_| next(4) < density).collect();
             let npig = 1 + next(if case % 2 == 0 { 10 } else { 80 }) as usize;
-            let got = interpolated_precision(tp.iter().copied(), npig, &thresholds).unwrap();
-            let want = interpolated_precision_reference(&tp, npig, &thresholds);
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&got), bits(&want), "case {case}: {tp:?}, npig {npig}");
+            // Unsorted thresholds, and sorted ones (read by one sweep).
+            for thresholds in [&thresholds[..], &thresholds[..101], &sorted] {
+                let got = interpolated_precision(tp.iter().copied(), npig, thresholds).unwrap();
+                let want = interpolated_precision_reference(&tp, npig, thresholds);
+                assert_eq!(bits(&got), bits(&want), "case {case}: {tp:?}, npig {npig}");
+            }
         }
     }
 

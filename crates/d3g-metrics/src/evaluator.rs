@@ -25,7 +25,7 @@ use crate::by_label::ByLabel;
 use crate::coco::{self, CocoThresholds};
 use crate::config::{EvalConfig, Protocol};
 use crate::confusion::{ConfusionCounts, ImageConfusion};
-use crate::error::MetricsError;
+use crate::error::{FieldError, MetricsError};
 use crate::pooled::{self, Entry};
 use crate::record::ImageRecord;
 use crate::relation::{self, Candidate, MatchMode, RelationMatcher, Side, Triplet};
@@ -219,89 +219,100 @@ impl Evaluator {
     /// [`MetricsError::DuplicateImage`]; a refused record changes nothing.
     pub fn add(&mut self, record: &ImageRecord) -> Result<(), MetricsError> {
         let n = self.images as usize + 1;
-        self.add_at(record, &|| format!("record {n}"))
+        self.add_in_order(&[record], &|_| format!("record {n}"))
     }
 
     /// Scores records as [`Evaluator::add`] does one after the other, the first error
     /// ending the batch: the records before it are added, it and those after are not. The
-    /// records are checked in order and scored in parallel; the report does not depend on
-    /// how many threads run, nor on how the records are split into batches.
+    /// records are checked and scored in parallel and added in order; the report does not
+    /// depend on how many threads run, nor on how the records are split into batches.
     pub fn add_batch(&mut self, records: &[ImageRecord]) -> Result<(), MetricsError> {
-        // A few records per thread at a time: each is still in cache when it is scored.
+        // A few records per thread at a time, to keep what they add before it is pooled
+        // small.
+        let mut refs: Vec<&ImageRecord> = Vec::with_capacity(Self::batch_len());
         for chunk in records.chunks(Self::batch_len()) {
-            let mut admitted = Vec::with_capacity(chunk.len());
-            let mut failure = None;
-            for record in chunk {
-                let n = self.images as usize + 1;
-                match self.admit(record, &|| format!("record {n}")) {
-                    Ok(slot) => admitted.push((record, slot)),
-                    Err(e) => {
-                        failure = Some(e);
-                        break;
-                    }
-                }
-            }
-            self.score_admitted(&admitted);
-            if let Some(e) = failure {
-                return Err(e);
-            }
+            refs.clear();
+            refs.extend(chunk);
+            // Record i of the chunk is added once the i before it are.
+            let base = self.images as usize;
+            self.add_in_order(&refs, &|i| format!("record {}", base + i + 1))?;
         }
         Ok(())
     }
 
-    /// How many records are checked, then scored in parallel, at a time.
+    /// How many records are checked and scored in parallel at a time.
     pub(crate) fn batch_len() -> usize {
-        4 * rayon::current_num_threads().max(1)
+        16 * rayon::current_num_threads().max(1)
     }
 
-    /// As [`Evaluator::add`], with the location (e.g. `"preds.jsonl line 7"`) used in errors.
-    pub(crate) fn add_at(
+    /// Checks and scores `records` in parallel, then adds them in order up to the first
+    /// that is refused (invalid, or an `image_id` given before), whose error is returned:
+    /// what adding them one after the other does. `location(i)` names record i in errors
+    /// (e.g. `"preds.jsonl line 7"`).
+    pub(crate) fn add_in_order(
         &mut self,
-        record: &ImageRecord,
-        location: &dyn Fn() -> String,
+        records: &[&ImageRecord],
+        location: &dyn Fn(usize) -> String,
     ) -> Result<(), MetricsError> {
-        let slot = self.admit(record, location)?;
-        self.score_admitted(&[(record, slot)]);
-        Ok(())
-    }
-
-    /// Scores records that [`Evaluator::admit`] took, in parallel, and adds them in their
-    /// order.
-    pub(crate) fn score_admitted(&mut self, admitted: &[(&ImageRecord, (u32, usize))]) {
+        if records.is_empty() {
+            return Ok(());
+        }
+        self.check_config()?;
         let (cfg, thr) = (&self.cfg, &self.thresholds);
         let mut scored = std::mem::take(&mut self.scored);
-        if scored.len() < admitted.len() {
-            scored.resize_with(admitted.len(), ImageScore::default);
+        if scored.len() < records.len() {
+            scored.resize_with(records.len(), ImageScore::default);
         }
-        let scored_now = &mut scored[..admitted.len()];
-        let score = |(record, _): &(&ImageRecord, (u32, usize)), out: &mut ImageScore| {
-            SCRATCH.with_borrow_mut(|scratch| score_image(cfg, thr, record, scratch, out))
+        let scored_now = &mut scored[..records.len()];
+        // An invalid record is not scored (its fields may not fit together).
+        let check = |record: &ImageRecord, out: &mut ImageScore| {
+            record.validate()?;
+            SCRATCH.with_borrow_mut(|scratch| score_image(cfg, thr, record, scratch, out));
+            Ok(())
         };
-        if rayon::current_num_threads() > 1 && admitted.len() > 1 {
-            scored_now
-                .par_iter_mut()
-                .zip(admitted)
-                .for_each(|(out, a)| score(a, out));
-        } else {
-            for (out, a) in scored_now.iter_mut().zip(admitted) {
-                score(a, out);
+        let checked: Vec<Result<(), FieldError>> =
+            if rayon::current_num_threads() > 1 && records.len() > 1 {
+                scored_now
+                    .par_iter_mut()
+                    .zip(records)
+                    .map(|(out, record)| check(record, out))
+                    .collect()
+            } else {
+                scored_now
+                    .iter_mut()
+                    .zip(records)
+                    .map(|(out, record)| check(record, out))
+                    .collect()
+            };
+        let mut outcome = Ok(());
+        for (i, ((record, valid), s)) in records
+            .iter()
+            .zip(checked)
+            .zip(scored_now.iter())
+            .enumerate()
+        {
+            match self.admit(record, valid, &|| location(i)) {
+                Ok(bucket) => self.absorb(record, bucket, s),
+                Err(e) => {
+                    outcome = Err(e);
+                    break;
+                }
             }
         }
-        for ((record, (_, bucket)), s) in admitted.iter().zip(scored_now.iter()) {
-            self.absorb(record, *bucket, s);
-        }
         self.scored = scored;
+        outcome
     }
 
-    /// Checks a record and gives it its image number and bucket; it must then be scored
-    /// and absorbed before the next one is.
-    pub(crate) fn admit(
+    /// Takes a record that [`ImageRecord::validate`] judged (`valid`) and gives it its
+    /// bucket, or refuses it; what it scored must then be absorbed before the next record
+    /// is admitted.
+    fn admit(
         &mut self,
         record: &ImageRecord,
+        valid: Result<(), FieldError>,
         location: &dyn Fn() -> String,
-    ) -> Result<(u32, usize), MetricsError> {
-        self.check_config()?;
-        record.validate().map_err(|e| MetricsError::InvalidRecord {
+    ) -> Result<usize, MetricsError> {
+        valid.map_err(|e| MetricsError::InvalidRecord {
             location: location(),
             image_id: record.image_id.clone(),
             field: e.field,
@@ -329,13 +340,12 @@ impl Evaluator {
                 }
             },
         };
-        let img = self.images;
         self.images += 1;
-        Ok((img, bucket))
+        Ok(bucket)
     }
 
-    /// Appends what [`score_image`] found in image `img` (the record `r`) to its bucket
-    /// and to the pooled lists.
+    /// Appends what [`score_image`] found in the record `r` to its bucket and to the
+    /// pooled lists.
     fn absorb(&mut self, r: &ImageRecord, bucket: usize, s: &ImageScore) {
         let b = &mut self.buckets[bucket];
         let p = &mut self.pooled;
@@ -540,7 +550,7 @@ fn score_image(
     // confusion matching, of the predictions above the score threshold, reads the IoU of
     // a prediction and a GT object of different labels.
     let (n_gt, n_pred) = (gt.boxes.len(), pred.boxes.len());
-    let ious =
+    let (ious, hits) =
         relation_quality::iou_matrix_where(&pred.boxes, &gt.boxes, pred_labels, gt_labels, |p| {
             pred.scores[p] > cfg.score_thresh
         });
@@ -572,9 +582,14 @@ fn score_image(
         relation::recall_hits(&cands, cfg.recall_k, pside, &gts, gside, cfg.protocol) as u64;
 
     // Relation quality on the detections that found a GT object (every slot, by score).
-    let matches = relation_quality::greedy_match_ious(&ious, n_gt, n_pred, &order, |g, p| {
-        gt_labels[g] == pred_labels[p]
-    });
+    let matches = relation_quality::greedy_match_ious(
+        &ious,
+        n_gt,
+        n_pred,
+        &order,
+        |p| hits[p] & 1 == 1,
+        |g, p| gt_labels[g] == pred_labels[p],
+    );
     let edge_keys = &mut out.edge_keys;
     edge_keys.clear();
     let (matched_objects, one_way, one_way_correct) =
@@ -597,8 +612,14 @@ fn score_image(
         .copied()
         .filter(|&p| pred.scores[p] > cfg.score_thresh)
         .collect();
-    let label_blind =
-        relation_quality::greedy_match_ious(&ious, n_gt, n_pred, &confident, |_, _| true);
+    let label_blind = relation_quality::greedy_match_ious(
+        &ious,
+        n_gt,
+        n_pred,
+        &confident,
+        |p| hits[p] & 2 == 2,
+        |_, _| true,
+    );
     out.confusion = ImageConfusion::new(
         &gt.boxes,
         gt_labels,

@@ -114,16 +114,12 @@ pub fn evaluate_reader_with(
                 }
             }
         }
-        let mut admitted = Vec::with_capacity(records.len());
-        for (record, (n, _)) in records.iter().zip(&lines) {
-            let slot = evaluator.admit(record, &|| location(*n))?;
-            admitted.push((record, slot));
-        }
+        let refs: Vec<&ImageRecord> = records.iter().collect();
+        evaluator.add_in_order(&refs, &|i| location(lines[i].0))?;
         if let Some(e) = parse_error.or(read_error) {
             return Err(e);
         }
-        evaluator.score_admitted(&admitted);
-        for (record, _) in &admitted {
+        for record in &records {
             each(record);
         }
     }

@@ -11,7 +11,7 @@
 
 use std::collections::BinaryHeap;
 
-use crate::relation::descending;
+use crate::relation::{descending, descending_f32};
 use crate::relation_quality::ScoreBlock;
 
 /// One scored entry of a ranked list.
@@ -46,22 +46,14 @@ pub(crate) fn flags_by_group(entries: &[Entry], buckets: usize) -> Vec<Vec<u16>>
     flags
 }
 
-/// [`descending`] for an f32.
-fn descending_f32(score: f32) -> u32 {
-    let bits = score.to_bits();
-    !(if bits >> 31 == 1 {
-        !bits
-    } else {
-        bits | 1 << 31
-    })
-}
-
 /// The positions of `entries` in pooled order: by score descending (`f64::total_cmp`),
 /// ties in position order.
 ///
-/// Long lists are sorted by radix. Where every score is an f32 (the `d3g` protocol rounds
-/// scores through f32, as the reference's tensors), whose order as f64 is its order as f32,
-/// the key is the f32's: 32 bits, packed with the position into one u64.
+/// Long lists are sorted by radix on 32-bit keys packed with the position into one u64.
+/// Where every score is an f32 (the `d3g` protocol rounds scores through f32, as the
+/// reference's tensors), whose order as f64 is its order as f32, the key is the f32's;
+/// elsewhere it is the high half of the f64's, and the runs that tie there are sorted by
+/// the whole key.
 pub(crate) fn pooled_order(entries: &[Entry]) -> Vec<u32> {
     let n = entries.len();
     assert!(
@@ -86,8 +78,39 @@ pub(crate) fn pooled_order(entries: &[Entry]) -> Vec<u32> {
         radix_sort(&mut items, 32);
         return items.into_iter().map(|item| item as u32).collect();
     }
+    // By the high 32 bits of the key first (the sign, the exponent and 20 bits of the
+    // mantissa: most distinct scores differ there), then each run of equal high bits by
+    // the whole key, ties by position.
     let keys: Vec<u64> = entries.iter().map(|e| descending(e.score)).collect();
-    stable_order(&keys)
+    let mut items: Vec<u64> = keys
+        .iter()
+        .zip(0u64..)
+        .map(|(&k, i)| k & !u64::from(u32::MAX) | i)
+        .collect();
+    radix_sort(&mut items, 32);
+    for_each_run(&mut items, |run| {
+        run.sort_unstable_by_key(|&item| (keys[item as u32 as usize], item as u32))
+    });
+    items.into_iter().map(|item| item as u32).collect()
+}
+
+/// Calls `f` on every run of two or more items with the same high 32 bits (`items` sorted
+/// by them).
+fn for_each_run(items: &mut [u64], mut f: impl FnMut(&mut [u64])) {
+    let high = |item: u64| item >> 32;
+    let mut start = 0;
+    while start < items.len() {
+        let h = high(items[start]);
+        let end = start
+            + items[start..]
+                .iter()
+                .position(|&item| high(item) != h)
+                .unwrap_or(items.len() - start);
+        if end - start > 1 {
+            f(&mut items[start..end]);
+        }
+        start = end;
+    }
 }
 
 /// Digits of the radix sorts.
@@ -127,45 +150,6 @@ fn radix_sort(items: &mut Vec<u64>, low_bit: u32) {
     }
 }
 
-/// The positions `0..keys.len()` sorted by key, ties in position order: a stable radix
-/// sort on 11-bit digits that skips the digits all keys share (large lists), or a stable
-/// comparison sort (small ones).
-fn stable_order(keys: &[u64]) -> Vec<u32> {
-    const DIGITS: usize = 64_usize.div_ceil(BITS as usize);
-    let n = keys.len();
-    if n < 1024 {
-        let mut order: Vec<u32> = (0..n as u32).collect();
-        order.sort_by_key(|&i| keys[i as usize]);
-        return order;
-    }
-    let mut counts = vec![[0usize; RADIX]; DIGITS];
-    for &k in keys {
-        for (d, c) in counts.iter_mut().enumerate() {
-            c[((k >> (BITS * d as u32)) & MASK) as usize] += 1;
-        }
-    }
-    let mut items: Vec<(u64, u32)> = keys.iter().copied().zip(0..).collect();
-    let mut scratch = vec![(0u64, 0u32); n];
-    for (d, c) in counts.iter_mut().enumerate() {
-        if c.contains(&n) {
-            continue;
-        }
-        let mut start = 0;
-        for slot in c.iter_mut() {
-            let count = *slot;
-            *slot = start;
-            start += count;
-        }
-        for &item in &items {
-            let digit = ((item.0 >> (BITS * d as u32)) & MASK) as usize;
-            scratch[c[digit]] = item;
-            c[digit] += 1;
-        }
-        std::mem::swap(&mut items, &mut scratch);
-    }
-    items.into_iter().map(|(_, i)| i).collect()
-}
-
 /// A relation sample as a sort key: the bits of its score (a probability, `-0.0` taken as
 /// `+0.0`), which order non-negative scores as their values, then the GT edge.
 pub(crate) fn edge_key(score: f64, edge: bool) -> u64 {
@@ -181,7 +165,9 @@ pub(crate) fn edge_blocks(mut keys: Vec<u64>) -> Vec<ScoreBlock> {
     if keys.len() < 1024 {
         keys.sort_unstable();
     } else {
-        radix_sort(&mut keys, 0);
+        // By the high 32 bits, then each run of equal ones whole.
+        radix_sort(&mut keys, 32);
+        for_each_run(&mut keys, <[u64]>::sort_unstable);
     }
     let mut blocks: Vec<ScoreBlock> = Vec::new();
     for &key in keys.iter().rev() {

@@ -8,7 +8,10 @@
 //! dataset: the candidates are pooled, sorted by score and integrated by [`relation_ap`].
 
 use std::borrow::Cow;
-use std::cell::{OnceCell, RefCell};
+use std::cell::RefCell;
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
 use std::collections::BinaryHeap;
 
 use crate::boxes::{iou, iou_legacy, iou_rel_d3g, to_f32, union_box, Box4};
@@ -173,11 +176,12 @@ pub fn rank_candidates(
 ///
 /// The `d3g` score of a pair is `s_x·s_y` in f32, whatever its direction, and the cut keeps
 /// the first `top_k / 2` triplets of the ranking (score descending, then the pair in
-/// row-major order), of which those with score ≤ 1e−5 are dropped. So the predictions are
-/// visited by descending score, and for each one its pairs with the lower-scored ones, in
-/// that order, whose scores do not increase: a row stops at the first pair that scores
-/// below the last triplet kept so far (or at most 1e−5), and the search stops at the first
-/// row whose best pair does.
+/// row-major order), of which those with score ≤ 1e−5 are dropped. So the pairs are
+/// visited by descending score, each prediction's pairs with the lower-scored ones making
+/// one row whose scores do not increase (f32 products are monotone), the rows merged by a
+/// heap; the search stops at the first pair that scores below the worst of the triplets
+/// kept so far (or at most 1e−5), which every pair left scores below too. It visits about
+/// the pairs that score above the last one kept.
 pub(crate) fn rank_candidates_d3g(
     graph: &[Vec<f64>],
     edge_thresh: f64,
@@ -185,50 +189,69 @@ pub(crate) fn rank_candidates_d3g(
     top_k: Option<usize>,
 ) -> Vec<Candidate> {
     let keep = top_k.unwrap_or(usize::MAX) / 2;
-    if keep == 0 {
+    let n = graph.len();
+    if keep == 0 || n < 2 {
         return Vec::new();
     }
+    assert!(u32::try_from(n).is_ok(), "2³² predictions or more");
     let s32: Vec<f32> = scores.iter().map(|&s| s as f32).collect();
     let score = |a: usize, b: usize| (s32[a] * s32[b]) as f64;
-    let mut order: Vec<usize> = (0..graph.len()).collect();
-    order.sort_by(|&a, &b| s32[b].total_cmp(&s32[a]));
-    // The triplets kept so far, worst on top: ((descending score, x, y), x lies on y), with
-    // x < y the pair.
-    type Kept = BinaryHeap<((u64, usize, usize), bool)>;
-    let mut kept: Kept = BinaryHeap::new();
-    // Whether a pair of this score can enter: > 1e-5, and not below the worst kept one.
-    let can_enter = |kept: &Kept, v: f64| {
-        v > 1e-5
-            && match kept.peek() {
-                Some(&((_, x, y), _)) if kept.len() == keep => v >= score(x, y),
-                _ => true,
-            }
+    // The predictions by descending score, ties by slot: (descending key, slot) are
+    // distinct, so the unstable sort is the stable one.
+    let mut order: Vec<u64> = (0..n)
+        .map(|i| u64::from(descending_f32(s32[i])) << 32 | i as u64)
+        .collect();
+    order.sort_unstable();
+    let order: Vec<usize> = order.into_iter().map(|k| k as u32 as usize).collect();
+    // Row i holds the pairs (order[i], order[j]), j > i, by descending score. Each row
+    // waits with its next pair in `rows`, the row of the highest-scored pair on top, so
+    // that the pairs come out by descending score: (f32 score ascending key, row), and
+    // the row's next j in `next`.
+    let ascending = |v: f64| !descending_f32(v as f32);
+    let mut next: Vec<u32> = (1..=n as u32).collect();
+    let mut rows: BinaryHeap<u64> = (0..n - 1)
+        .map(|i| u64::from(ascending(score(order[i], order[i + 1]))) << 32 | i as u64)
+        .collect();
+    // The triplets kept so far, worst on top: (descending score, x, y) packed, with x < y
+    // the pair; and the score of the worst once `keep` are kept.
+    let pack = |v: f64, x: usize, y: usize| {
+        u128::from(descending(v)) << 64 | (x as u128) << 32 | y as u128
     };
-    for (i, &a) in order.iter().enumerate() {
-        let Some(&next) = order.get(i + 1) else {
-            break;
-        };
-        if !can_enter(&kept, score(a, next)) {
+    let unpack = |key: u128| ((key >> 32) as u32 as usize, key as u32 as usize);
+    let mut kept: BinaryHeap<u128> = BinaryHeap::with_capacity(keep.min(n.saturating_mul(n) / 2));
+    let mut worst = f64::NEG_INFINITY;
+    while let Some(mut top) = rows.peek_mut() {
+        let i = (*top & u64::from(u32::MAX)) as usize;
+        let j = next[i] as usize;
+        let (a, b) = (order[i], order[j]);
+        let v = score(a, b);
+        // Every pair left scores at most v: none can enter once v is ≤ 1e-5 or below the
+        // worst of `keep` kept triplets (an equal score can, with a lower pair).
+        if !(v > 1e-5 && (kept.len() < keep || v >= worst)) {
             break;
         }
-        for &b in &order[i + 1..] {
-            let v = score(a, b);
-            if !can_enter(&kept, v) {
-                break;
-            }
-            let (x, y) = (a.min(b), a.max(b));
-            let x_on_y = graph[y][x] > edge_thresh;
-            let y_on_x = graph[x][y] > edge_thresh;
-            if !(x_on_y || y_on_x) {
-                continue;
-            }
-            let key = (descending(v), x, y);
-            if kept.len() < keep {
-                kept.push((key, x_on_y));
-            } else if kept.peek().is_some_and(|worst| key < worst.0) {
-                kept.pop();
-                kept.push((key, x_on_y));
-            }
+        if j + 1 < n {
+            next[i] += 1;
+            *top = u64::from(ascending(score(a, order[j + 1]))) << 32 | i as u64;
+        } else {
+            std::collections::binary_heap::PeekMut::pop(top);
+        }
+        let (x, y) = (a.min(b), a.max(b));
+        if !(graph[y][x] > edge_thresh || graph[x][y] > edge_thresh) {
+            continue;
+        }
+        let key = pack(v, x, y);
+        if kept.len() < keep {
+            kept.push(key);
+        } else if kept.peek().is_some_and(|&w| key < w) {
+            kept.pop();
+            kept.push(key);
+        } else {
+            continue;
+        }
+        if kept.len() == keep {
+            let (wx, wy) = unpack(*kept.peek().expect("keep > 0 triplets kept"));
+            worst = score(wx, wy);
         }
     }
     let mut ranked = kept.into_vec();
@@ -236,8 +259,9 @@ pub(crate) fn rank_candidates_d3g(
     ranked
         .into_iter()
         .enumerate()
-        .map(|(k, ((_, x, y), x_on_y))| Candidate {
-            triplet: if x_on_y {
+        .map(|(k, key)| {
+            let (x, y) = unpack(key);
+            let triplet = if graph[y][x] > edge_thresh {
                 Triplet {
                     subject: x,
                     object: y,
@@ -247,12 +271,25 @@ pub(crate) fn rank_candidates_d3g(
                     subject: y,
                     object: x,
                 }
-            },
-            score: score(x, y),
-            // entry 2k is the background copy, 2k + 1 the "rel" copy
-            position: 2 * k + 1,
+            };
+            Candidate {
+                triplet,
+                score: score(x, y),
+                // entry 2k is the background copy, 2k + 1 the "rel" copy
+                position: 2 * k + 1,
+            }
         })
         .collect()
+}
+
+/// [`descending`] for an f32.
+pub(crate) fn descending_f32(score: f32) -> u32 {
+    let bits = score.to_bits();
+    !(if bits >> 31 == 1 {
+        !bits
+    } else {
+        bits | 1 << 31
+    })
 }
 
 /// An integer that orders scores as `f64::total_cmp` does, reversed (highest first).
@@ -370,8 +407,10 @@ pub struct RelationMatcher<'a> {
     /// prediction, when the caller has it already.
     ious: Option<&'a [f64]>,
     groups: LabelGroups,
-    relationship: OnceCell<RelationshipIndex<'a>>,
-    phrase: OnceCell<PhraseIndex>,
+    relationship: OnceLock<RelationshipIndex<'a>>,
+    phrase: OnceLock<PhraseIndex>,
+    /// `d3g`: the IoU′ rows of the predictions met so far.
+    d3g_rows: RefCell<OverlapRows>,
 }
 
 impl std::fmt::Debug for RelationMatcher<'_> {
@@ -411,32 +450,59 @@ impl<'a> RelationMatcher<'a> {
             protocol,
             ious,
             groups,
-            relationship: OnceCell::new(),
-            phrase: OnceCell::new(),
+            relationship: OnceLock::new(),
+            phrase: OnceLock::new(),
+            d3g_rows: RefCell::default(),
         }
     }
 
     /// TP flag of each candidate, in rank order: [`match_candidates`] on this matcher's GT.
+    ///
+    /// Under `clean`, the GT triplet each candidate would take is found for long lists in
+    /// parallel (it depends on the candidate alone); whether it is still free is then
+    /// decided in rank order.
     pub fn match_candidates(&self, cands: &[Candidate], mode: MatchMode) -> Vec<bool> {
-        let mut taken = vec![false; self.gts.len()];
-        let mut queue = BinaryHeap::new();
-        cands
-            .iter()
-            .map(|c| {
-                let best = match (self.protocol, mode) {
-                    (Protocol::D3g, _) => self.best_d3g(c, mode),
-                    (Protocol::Clean, MatchMode::Relationship) => self.best_clean_relationship(c),
-                    (Protocol::Clean, MatchMode::Phrase) => self.best_clean_phrase(c, &mut queue),
+        let best: Vec<Option<usize>> = match self.protocol {
+            Protocol::D3g => cands.iter().map(|c| self.best_d3g(c, mode)).collect(),
+            Protocol::Clean => {
+                let view = self.clean_view(mode);
+                let best_of = |chunk: &[Candidate]| {
+                    let mut queue = BinaryHeap::new();
+                    chunk
+                        .iter()
+                        .map(|c| view.best(c, mode, &mut queue))
+                        .collect::<Vec<_>>()
                 };
-                match best {
-                    Some(j) if !taken[j] => {
-                        taken[j] = true;
-                        true
-                    }
-                    _ => false,
+                const CHUNK: usize = 1024;
+                if cands.len() > CHUNK && rayon::current_num_threads() > 1 {
+                    cands.par_chunks(CHUNK).flat_map_iter(best_of).collect()
+                } else {
+                    best_of(cands)
                 }
+            }
+        };
+        let mut taken = vec![false; self.gts.len()];
+        best.into_iter()
+            .map(|best| match best {
+                Some(j) if !taken[j] => {
+                    taken[j] = true;
+                    true
+                }
+                _ => false,
             })
             .collect()
+    }
+
+    /// What the `clean` matching of `mode` reads, its index built.
+    fn clean_view(&self, mode: MatchMode) -> CleanView<'_, 'a> {
+        CleanView {
+            pred: self.pred,
+            gt: self.gt,
+            gts: self.gts,
+            groups: &self.groups,
+            relationship: (mode == MatchMode::Relationship).then(|| self.relationship()),
+            phrase: (mode == MatchMode::Phrase).then(|| self.phrase()),
+        }
     }
 
     fn relationship(&self) -> &RelationshipIndex<'a> {
@@ -461,7 +527,13 @@ impl<'a> RelationMatcher<'a> {
         let (gt_union, exhaustive) = match mode {
             MatchMode::Relationship => {
                 let r = self.relationship();
-                let mut cache = r.rows.borrow_mut();
+                let mut cache = self.d3g_rows.borrow_mut();
+                if cache.done.is_empty() {
+                    *cache = OverlapRows {
+                        ov: vec![0.0; pred.boxes.len() * n_gt],
+                        done: vec![false; pred.boxes.len()],
+                    };
+                }
                 for p in [s, o] {
                     cache.fill(p, pred.boxes, gt.boxes);
                 }
@@ -523,14 +595,38 @@ impl<'a> RelationMatcher<'a> {
             _ => None,
         }
     }
+}
+
+/// What the `clean` matching reads, without the `d3g` row cache: shared by the threads
+/// that look candidates up.
+#[derive(Clone, Copy)]
+struct CleanView<'m, 'a> {
+    pred: Side<'a>,
+    gt: Side<'a>,
+    gts: &'a [Triplet],
+    groups: &'m LabelGroups,
+    relationship: Option<&'m RelationshipIndex<'a>>,
+    phrase: Option<&'m PhraseIndex>,
+}
+
+impl CleanView<'_, '_> {
+    /// The GT triplet a candidate would take in `mode`, if free.
+    fn best(&self, c: &Candidate, mode: MatchMode, queue: &mut BinaryHeap<Bound>) -> Option<usize> {
+        match mode {
+            MatchMode::Relationship => self.best_relationship(c),
+            MatchMode::Phrase => self.best_phrase(c, queue),
+        }
+    }
 
     /// `clean`, relationship mode: the first GT triplet of maximal
     /// `min(IoU(sbj, gt_sbj), IoU(obj, gt_obj))` among those of the candidate's labels, if
     /// that overlap is `> 0.5`.
-    fn best_clean_relationship(&self, c: &Candidate) -> Option<usize> {
+    fn best_relationship(&self, c: &Candidate) -> Option<usize> {
         let (s, o) = (c.triplet.subject, c.triplet.object);
         let (_, group) = self.groups.get(self.pred.labels[s], self.pred.labels[o])?;
-        let r = self.relationship();
+        let r = self
+            .relationship
+            .expect("the relationship index of the view");
         let n_gt = self.gt.boxes.len();
         let ov = r.ov.as_ref();
         let (near_s, near_o) = (r.near(s), r.near(o));
@@ -566,10 +662,10 @@ impl<'a> RelationMatcher<'a> {
 
     /// `clean`, phrase mode: the first GT triplet of maximal `IoU(sbj ∪ obj, gt_sbj ∪
     /// gt_obj)` among those of the candidate's labels, if that overlap is `> 0.5`.
-    fn best_clean_phrase(&self, c: &Candidate, queue: &mut BinaryHeap<Bound>) -> Option<usize> {
+    fn best_phrase(&self, c: &Candidate, queue: &mut BinaryHeap<Bound>) -> Option<usize> {
         let (s, o) = (c.triplet.subject, c.triplet.object);
         let (k, group) = self.groups.get(self.pred.labels[s], self.pred.labels[o])?;
-        let p = self.phrase();
+        let p = self.phrase.expect("the phrase index of the view");
         let cand_union = union_box(&self.pred.boxes[s], &self.pred.boxes[o]);
         if let Some(tree) = &p.trees[k] {
             if UnionTree::searchable(&cand_union, true) {
@@ -605,8 +701,6 @@ fn union_d3g(a: &Box4, b: &Box4) -> Box4 {
 struct RelationshipIndex<'a> {
     /// `clean`: `ov[p * n_gt + g]`, the IoU of prediction p and GT object g.
     ov: Cow<'a, [f64]>,
-    /// `d3g`: the IoU′ rows of the predictions met so far.
-    rows: RefCell<OverlapRows>,
     /// `d3g`: some box is under 4 px, so every GT triplet is visited (an entry of other
     /// labels can then be NaN).
     exhaustive: bool,
@@ -625,10 +719,6 @@ impl<'a> RelationshipIndex<'a> {
         match m.protocol {
             Protocol::D3g => Self {
                 ov: Cow::Borrowed(&[]),
-                rows: RefCell::new(OverlapRows {
-                    ov: vec![0.0; pred.boxes.len() * n_gt],
-                    done: vec![false; pred.boxes.len()],
-                }),
                 exhaustive: has_tiny_box(pred.boxes) || has_tiny_box(gt.boxes),
                 near_start: Vec::new(),
                 near_gt: Vec::new(),
@@ -658,7 +748,6 @@ impl<'a> RelationshipIndex<'a> {
                 }
                 Self {
                     ov,
-                    rows: RefCell::default(),
                     exhaustive: false,
                     near_start,
                     near_gt,

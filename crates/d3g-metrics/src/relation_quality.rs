@@ -61,7 +61,14 @@ pub(crate) fn greedy_match(
 ) -> Vec<Option<usize>> {
     sort_by_score(&mut order, pred_scores);
     let ious = iou_matrix(pred_boxes, gt_boxes);
-    greedy_match_ious(&ious, gt_boxes.len(), pred_boxes.len(), &order, allowed)
+    greedy_match_ious(
+        &ious,
+        gt_boxes.len(),
+        pred_boxes.len(),
+        &order,
+        |_| true,
+        allowed,
+    )
 }
 
 /// Sorts prediction indices by descending score, stably (tied scores keep their order).
@@ -79,48 +86,62 @@ pub(crate) fn iou_matrix(pred_boxes: &[Box4], gt_boxes: &[Box4]) -> Vec<f64> {
 }
 
 /// [`iou_matrix`] on the rows of the predictions with `full_row(p)`, and elsewhere only
-/// where the labels agree (0 in the other entries, which nobody reads).
+/// where the labels agree (0 in the other entries, which nobody reads); with, for each
+/// prediction, whether one of its entries exceeds [`MATCH_IOU`]: bit 0 among those of its
+/// label, bit 1 among all (in full rows only).
 pub(crate) fn iou_matrix_where(
     pred_boxes: &[Box4],
     gt_boxes: &[Box4],
     pred_labels: &[u32],
     gt_labels: &[u32],
     full_row: impl Fn(usize) -> bool,
-) -> Vec<f64> {
+) -> (Vec<f64>, Vec<u8>) {
     let n_gt = gt_boxes.len();
     let mut out = vec![0.0; pred_boxes.len() * n_gt];
+    let mut hits = vec![0u8; pred_boxes.len()];
     for (p, (pb, row)) in pred_boxes
         .iter()
         .zip(out.chunks_exact_mut(n_gt.max(1)))
         .enumerate()
     {
+        let label = pred_labels[p];
+        let mut hit = 0u8;
         if full_row(p) {
-            for (v, gb) in row.iter_mut().zip(gt_boxes) {
+            for ((v, gb), &l) in row.iter_mut().zip(gt_boxes).zip(gt_labels) {
                 *v = iou(pb, gb);
+                let over = *v > MATCH_IOU;
+                hit |= u8::from(over && l == label) | u8::from(over) << 1;
             }
         } else {
-            for ((v, gb), &label) in row.iter_mut().zip(gt_boxes).zip(gt_labels) {
-                if label == pred_labels[p] {
+            for ((v, gb), &l) in row.iter_mut().zip(gt_boxes).zip(gt_labels) {
+                if l == label {
                     *v = iou(pb, gb);
+                    hit |= u8::from(*v > MATCH_IOU);
                 }
             }
         }
+        hits[p] = hit;
     }
-    out
+    (out, hits)
 }
 
 /// [`greedy_match`] on the IoUs of [`iou_matrix`], with `order` already sorted by
-/// [`sort_by_score`]; predictions outside `order` stay unmatched.
+/// [`sort_by_score`]; predictions outside `order` stay unmatched, and so do those without
+/// `may_match(p)`, which must hold wherever an allowed IoU of p exceeds [`MATCH_IOU`].
 pub(crate) fn greedy_match_ious(
     ious: &[f64],
     n_gt: usize,
     n_pred: usize,
     order: &[usize],
+    may_match: impl Fn(usize) -> bool,
     allowed: impl Fn(usize, usize) -> bool,
 ) -> Vec<Option<usize>> {
     let mut taken = vec![false; n_gt];
     let mut matches = vec![None; n_pred];
     for &p in order {
+        if !may_match(p) {
+            continue;
+        }
         let row = &ious[p * n_gt..(p + 1) * n_gt];
         let mut best: Option<(usize, f64)> = None;
         for (g, &v) in row.iter().enumerate() {
