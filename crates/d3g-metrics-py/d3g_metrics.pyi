@@ -1,15 +1,17 @@
 """The D3G relationship-reasoning metrics, computed by the Rust crate d3g-metrics.
 
-`evaluate` scores records given as Python objects (numpy arrays accepted), `evaluate_jsonl`
-an interchange JSON Lines file, `Evaluator` records one at a time. Every report is the dict
-that `json.load` makes of `d3g eval --json` for the same input, and every error message is
-the one `d3g eval` prints (records are named `record <n>`, counting from 1).
+`evaluate` scores records given as Python objects (numpy arrays accepted) or read by
+`load_jsonl`, `evaluate_jsonl` an interchange JSON Lines file, `Evaluator` records one at a
+time. Every report is the dict that `json.load` makes of `d3g eval --json` for the same
+input, and every error message is the one `d3g eval` prints (records given as objects are
+named `record <n>`, counting from 1).
 """
 
 import os
+import pathlib
 from typing import Any, Dict, Iterable, Mapping, Optional, Union, final
 
-__all__ = ["evaluate", "evaluate_jsonl", "Evaluator", "__version__"]
+__all__ = ["evaluate", "evaluate_jsonl", "load_jsonl", "Records", "Evaluator", "__version__"]
 
 __version__: str
 
@@ -22,7 +24,7 @@ _Record = Mapping[str, Any]
 "pred": {"boxes", "labels", "scores", "graph"}}`; lists or numpy arrays."""
 
 def evaluate(
-    records: Iterable[_Record],
+    records: Union[Iterable[_Record], "Records"],
     protocol: str = "d3g",
     score_thresh: float = 0.5,
     classless: bool = False,
@@ -34,6 +36,10 @@ def evaluate(
     Wherever it has a list or a number, a numpy array or scalar of any int, float or bool
     dtype is accepted: boxes (N, 4), labels (N,), scores (N,), graphs (N, N). In the labels
     and the GT graph, a whole-number float or a boolean of an array is that integer.
+
+    `records` may also be the `Records` of `load_jsonl(path)`: they are checked and scored
+    in parallel, and the report and the errors (which then name the file and the line) are
+    those of `evaluate_jsonl(path)`.
 
     `protocol` ("d3g" or "clean"), `score_thresh`, `classless` and `rank_by_edge_prob` are
     `d3g eval --protocol`, `--score-thresh`, `--classless` and `--rank-by-edge-prob`.
@@ -56,6 +62,27 @@ def evaluate_jsonl(
     Raises ValueError with the message of `d3g eval` (file, line, field), and OSError
     (FileNotFoundError, ...) when the file cannot be read.
     """
+
+def load_jsonl(path: Union[str, "os.PathLike[str]"]) -> "Records":
+    """Reads and parses an interchange JSON Lines file into `Records`, without checking or
+    scoring them; `evaluate(records)` then returns what `evaluate_jsonl(path)` returns. Lets
+    the scoring be timed (or repeated with other options) apart from reading the file.
+
+    Raises ValueError for a line that is not a valid JSON record or a file without records,
+    and OSError (FileNotFoundError, ...) when the file cannot be read, with the messages of
+    `d3g eval`.
+    """
+
+@final
+class Records:
+    """The records of an interchange JSON Lines file, parsed and kept in Rust (immutable):
+    what `load_jsonl` returns and `evaluate` accepts."""
+
+    @property
+    def path(self) -> "pathlib.Path":
+        """The file they were read from."""
+    def __len__(self) -> int:
+        """Number of records."""
 
 @final
 class Evaluator:

@@ -2,8 +2,11 @@
 //! Rust crate and of `d3g eval`.
 //!
 //! * `evaluate(records, ...)` scores a list (or any iterable) of interchange records given
-//!   as Python objects (dicts, lists, numbers, numpy arrays);
+//!   as Python objects (dicts, lists, numbers, numpy arrays), or the `Records` of
+//!   `load_jsonl`;
 //! * `evaluate_jsonl(path, ...)` scores an interchange JSONL file, as `d3g eval --input`;
+//! * `load_jsonl(path)` reads and parses such a file into `Records`, kept in Rust, so that
+//!   scoring them (`evaluate`) can be timed (or repeated) apart from reading the file;
 //! * `Evaluator` takes records one at a time.
 //!
 //! Each returns the report as the dict that `json.load` makes of `d3g eval --json`: the
@@ -27,8 +30,8 @@ use std::io::ErrorKind;
 use std::path::PathBuf;
 
 use d3g_metrics::{
-    EvalConfig, Evaluator as RustEvaluator, GroundTruth, ImageRecord, MetricsError, Prediction,
-    Report,
+    EvalConfig, Evaluator as RustEvaluator, GroundTruth, ImageRecord, JsonlRecords, MetricsError,
+    Prediction, Report,
 };
 use pyo3::exceptions::{
     PyFileNotFoundError, PyIsADirectoryError, PyOSError, PyPermissionError, PyRuntimeError,
@@ -37,12 +40,12 @@ use pyo3::exceptions::{
 use pyo3::prelude::*;
 
 /// The exception a `MetricsError` raises: `OSError` (or its subclass for the cause) for a
-/// file that cannot be read, `ValueError` for everything else; the message is the error's
-/// `Display`, which is what `d3g eval` prints (the error has no source chain).
+/// file that cannot be read, `ValueError` for everything else; the message is what `d3g
+/// eval` prints: the error and its chain of sources, joined by `": "`.
 fn py_err(err: MetricsError) -> PyErr {
-    let message = err.to_string();
+    let message = chain_message(&err);
     match &err {
-        MetricsError::Io { cause, .. } => match cause.kind() {
+        MetricsError::Io { source, .. } => match source.kind() {
             ErrorKind::NotFound => PyFileNotFoundError::new_err(message),
             ErrorKind::PermissionDenied => PyPermissionError::new_err(message),
             ErrorKind::IsADirectory => PyIsADirectoryError::new_err(message),
@@ -50,6 +53,18 @@ fn py_err(err: MetricsError) -> PyErr {
         },
         _ => PyValueError::new_err(message),
     }
+}
+
+/// An error and its sources, `": "` between them (what `anyhow`'s `{:#}` prints).
+fn chain_message(err: &dyn std::error::Error) -> String {
+    let mut message = err.to_string();
+    let mut cause = err.source();
+    while let Some(c) = cause {
+        message.push_str(": ");
+        message.push_str(&c.to_string());
+        cause = c.source();
+    }
+    message
 }
 
 /// The settings of `d3g eval --protocol P --score-thresh S [--classless]
@@ -127,7 +142,9 @@ impl Scorer {
 /// report: the dict that `json.load` gives for `d3g eval --json` on the same records.
 ///
 /// `records` is an iterable of dicts `{"image_id", "subset"?, "gt": {"boxes", "labels",
-/// "graph"}, "pred": {"boxes", "labels", "scores", "graph"}}`. Wherever the format has a
+/// "graph"}, "pred": {"boxes", "labels", "scores", "graph"}}`, or the `Records` that
+/// `load_jsonl` read (checked and scored in parallel, errors naming the file and the line,
+/// as `evaluate_jsonl` on that file). Wherever the format has a
 /// list or a number, a numpy array or scalar of any int, float or bool dtype is accepted
 /// (boxes (N, 4), labels (N,), scores (N,), graphs (N, N)): in the labels and the GT graph
 /// a whole-number float or a boolean of an array counts as that integer.
@@ -151,6 +168,11 @@ fn evaluate(
     rank_by_edge_prob: bool,
 ) -> PyResult<Py<PyAny>> {
     let cfg = eval_config(protocol, score_thresh, classless, rank_by_edge_prob)?;
+    if let Ok(loaded) = records.cast::<Records>() {
+        let loaded = &loaded.get().records;
+        let report = py.detach(|| loaded.evaluate(&cfg)).map_err(py_err)?;
+        return report_to_py(py, &report_json(&report)?);
+    }
     let mut scorer = Scorer::new(cfg);
     for obj in records.try_iter()? {
         let record: ImageRecord = scorer.parse(&obj?)?;
@@ -181,6 +203,49 @@ fn evaluate_jsonl(
         .detach(|| d3g_metrics::evaluate_jsonl(&path, &cfg))
         .map_err(py_err)?;
     report_to_py(py, &report_json(&report)?)
+}
+
+/// The records of an interchange JSON Lines file, parsed and kept in Rust: what
+/// `load_jsonl` returns and `evaluate` scores. Immutable.
+#[pyclass(module = "d3g_metrics", name = "Records", frozen)]
+struct Records {
+    records: JsonlRecords,
+}
+
+#[pymethods]
+impl Records {
+    /// Number of records.
+    fn __len__(&self) -> usize {
+        self.records.len()
+    }
+
+    /// The file they were read from.
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.records.path().to_path_buf()
+    }
+
+    /// The file and the number of records.
+    fn __repr__(&self) -> String {
+        format!(
+            "<d3g_metrics.Records: {} records of {}>",
+            self.records.len(),
+            self.records.path().display()
+        )
+    }
+}
+
+/// Reads and parses an interchange JSON Lines file (lines in parallel, blank lines
+/// skipped) into `Records`, without checking or scoring them: `evaluate(records)` then
+/// returns what `evaluate_jsonl(path)` returns. Raises `ValueError` for a line that is not
+/// a valid JSON record or a file without records, and `OSError` when the file cannot be
+/// read, with the messages of `d3g eval`.
+#[pyfunction]
+fn load_jsonl(py: Python<'_>, path: PathBuf) -> PyResult<Records> {
+    let records = py
+        .detach(|| d3g_metrics::read_jsonl(&path))
+        .map_err(py_err)?;
+    Ok(Records { records })
 }
 
 /// Where an `Evaluator` stands.
@@ -314,12 +379,12 @@ impl Evaluator {
 /// The D3G relationship-reasoning metrics (COCO and PascalVOC mAP, AP_rel, phrase AP, R@50,
 /// OR, OP, IA, relation quality, class confusion), computed by the Rust crate d3g-metrics:
 /// the numbers of `d3g eval`. `evaluate` scores records given as Python objects (numpy
-/// arrays accepted), `evaluate_jsonl` an interchange JSON Lines file, and `Evaluator`
-/// records one at a time. Reports are the dicts of `d3g eval --json`.
+/// arrays accepted) or read by `load_jsonl`, `evaluate_jsonl` an interchange JSON Lines
+/// file, and `Evaluator` records one at a time. Reports are the dicts of `d3g eval --json`.
 #[pymodule(name = "d3g_metrics")]
 mod d3g_metrics_py {
     #[pymodule_export]
-    use super::{evaluate, evaluate_jsonl, Evaluator};
+    use super::{evaluate, evaluate_jsonl, load_jsonl, Evaluator, Records};
     #[pymodule_export]
     use crate::parse_hooks::{_parse_json, _parse_object};
 

@@ -619,13 +619,7 @@ mod tests {
     #[test]
     fn interpolated_precision_equals_the_reference_loop() {
         // A small LCG: seeded, no dependency.
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0x2545_f491_4f6c_dd1d);
         let mut thresholds = numpy_linspace(0.0, 1.0, 101);
         thresholds.extend(TORCHMETRICS_REC_THRESHOLDS);
         thresholds.extend([-0.5, 1.5, f64::NAN, f64::INFINITY, -0.0]);
@@ -648,13 +642,7 @@ mod tests {
 
     #[test]
     fn precision_by_threshold_is_interpolated_precision_of_each_bit() {
-        let mut state = 0x51ce_d00d_0000_0001u64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0x51ce_d00d_0000_0001);
         let rec = numpy_linspace(0.0, 1.0, 101);
         for case in 0..500 {
             // Masks as matching makes them: a TP at threshold t is one at every lower t.

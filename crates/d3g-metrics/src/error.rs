@@ -1,5 +1,9 @@
 //! The one error type of `d3g-metrics`: every variant names where the problem is (file and
 //! line, or record number) and which field is wrong.
+//!
+//! A variant that wraps a lower-level error (`Io`) exposes it as its
+//! [`source`](std::error::Error::source) and leaves it out of its own message, so a caller
+//! that prints the chain (`anyhow`'s `{:#}`) shows it once.
 
 use std::path::PathBuf;
 
@@ -7,13 +11,13 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum MetricsError {
-    /// The input file could not be opened or read.
-    #[error("cannot read {path}: {cause}")]
+    /// The input file could not be opened or read. The OS error is the source.
+    #[error("cannot read {path}")]
     Io {
         /// The file.
         path: PathBuf,
         /// What the operating system said.
-        cause: std::io::Error,
+        source: std::io::Error,
     },
     /// The input file holds no image record (empty, or only blank lines).
     #[error("{path}: no image record (the file is empty)")]

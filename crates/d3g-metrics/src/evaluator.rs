@@ -267,7 +267,11 @@ impl Evaluator {
         // An invalid record is not scored (its fields may not fit together).
         let check = |record: &ImageRecord, out: &mut ImageScore| {
             record.validate()?;
-            SCRATCH.with_borrow_mut(|scratch| score_image(cfg, thr, record, scratch, out));
+            // Taken out while in use: scoring may wait on rayon, which can run the scoring
+            // of another record on this thread meanwhile (that one gets fresh buffers).
+            let mut scratch = SCRATCH.take();
+            score_image(cfg, thr, record, &mut scratch, out);
+            SCRATCH.set(scratch);
             Ok(())
         };
         let checked: Vec<Result<(), FieldError>> =

@@ -12,7 +12,8 @@
 //! metric's definition and every difference between the two.
 //!
 //! Input is the JSON Lines interchange format, one [`ImageRecord`] per line
-//! ([`evaluate_jsonl`]), or records handed one at a time to an [`Evaluator`]. This crate
+//! ([`evaluate_jsonl`], or [`read_jsonl`] then [`JsonlRecords::evaluate`]), or records
+//! handed one at a time to an [`Evaluator`]. This crate
 //! has no dependency on the rest of d3g (or on candle).
 //!
 //! # Example
@@ -58,6 +59,8 @@ mod record;
 pub mod relation;
 pub mod relation_quality;
 mod report;
+#[cfg(test)]
+mod testutil;
 pub mod vmrn;
 pub mod voc;
 
@@ -65,6 +68,9 @@ pub use config::{EvalConfig, Protocol};
 pub use confusion::ClassConfusion;
 pub use error::{FieldError, MetricsError};
 pub use evaluator::Evaluator;
-pub use jsonl::{evaluate_jsonl, evaluate_jsonl_with, evaluate_reader, evaluate_reader_with};
+pub use jsonl::{
+    evaluate_jsonl, evaluate_jsonl_with, evaluate_reader, evaluate_reader_with, read_jsonl,
+    JsonlRecords,
+};
 pub use record::{GroundTruth, ImageRecord, Prediction};
 pub use report::{ClassReport, GroupReport, PrPoint, Report};

@@ -219,16 +219,7 @@ pub(crate) fn merge_blocks(lists: &[&[ScoreBlock]]) -> Vec<ScoreBlock> {
 mod tests {
     use super::*;
     use crate::relation_quality::{edge_summary, EdgePair};
-
-    fn lcg(seed: u64) -> impl FnMut(u64) -> u64 {
-        let mut state = seed;
-        move |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        }
-    }
+    use crate::testutil::lcg;
 
     #[test]
     fn pooled_order_is_the_stable_sort() {

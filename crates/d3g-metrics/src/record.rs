@@ -88,7 +88,9 @@ impl ImageRecord {
     }
 }
 
-fn probability_problem(p: f64) -> Option<String> {
+/// What is wrong with a probability (a score or an edge probability): NaN, or outside
+/// [0, 1].
+pub(crate) fn probability_problem(p: f64) -> Option<String> {
     if p.is_nan() {
         Some("is NaN".to_string())
     } else if !(0.0..=1.0).contains(&p) {

@@ -1209,13 +1209,7 @@ mod tests {
 
     #[test]
     fn d3g_ranking_without_the_triplet_list_equals_the_full_ranking() {
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0x9e37_79b9_7f4a_7c15);
         for case in 0..3000 {
             let n = next(30) as usize;
             // Few distinct scores and probabilities: many ties, zeros and -0.0.
@@ -1264,13 +1258,7 @@ mod tests {
 
     #[test]
     fn relation_ap_of_positions_is_relation_ap() {
-        let mut state = 0x7a11_0fc0_ffeeu64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0x7a11_0fc0_ffee);
         for case in 0..2000 {
             let density = next(5);
             let tp: Vec<bool> = (0..next(70)).map(|_| next(4) < density).collect();

@@ -468,13 +468,7 @@ mod tests {
 
     #[test]
     fn oracle_triplets_are_those_of_the_oracle_graph() {
-        let mut state = 0x5eed_5eed_5eed_5eedu64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0x5eed_5eed_5eed_5eed);
         for case in 0..500 {
             let (n_gt, n_pred) = (next(12) as usize + 1, next(15) as usize);
             let gt: Vec<Vec<u8>> = (0..n_gt)

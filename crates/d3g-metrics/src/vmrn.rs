@@ -327,13 +327,7 @@ mod tests {
 
     #[test]
     fn matching_equals_the_sorted_scan() {
-        let mut state = 0xfeed_beef_1234_4321u64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0xfeed_beef_1234_4321);
         // Boxes on a coarse grid (equal IoUs, exactly 0.5, zero-area boxes whose
         // torchvision IoU is NaN).
         let mut boxes = |n: usize| -> Vec<Box4> {

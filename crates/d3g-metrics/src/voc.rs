@@ -203,6 +203,11 @@ pub fn ap_voc07(rec: &[f64], prec: &[f64]) -> f64 {
             })
             .sum();
     }
+    ap_voc07_scans(rec, prec)
+}
+
+/// [`ap_voc07`] as written: one scan of the points per recall threshold.
+fn ap_voc07_scans(rec: &[f64], prec: &[f64]) -> f64 {
     (0..11)
         .map(|i| {
             let t = i as f64 * 0.1;
@@ -255,26 +260,8 @@ mod tests {
 
     #[test]
     fn voc07_suffix_maxima_equal_the_eleven_scans() {
-        let reference = |rec: &[f64], prec: &[f64]| -> f64 {
-            (0..11)
-                .map(|i| {
-                    let t = i as f64 * 0.1;
-                    rec.iter()
-                        .zip(prec)
-                        .filter(|(r, _)| **r >= t)
-                        .map(|(_, p)| *p)
-                        .fold(0.0, f64::max)
-                        / 11.0
-                })
-                .sum()
-        };
-        let mut state = 0x1234_5678_9abc_def1u64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let reference = ap_voc07_scans;
+        let mut next = crate::testutil::lcg(0x1234_5678_9abc_def1);
         for case in 0..2000 {
             let tp: Vec<bool> = (0..next(50)).map(|_| next(3) == 0).collect();
             let npos = 1 + next(if case % 2 == 0 { 5 } else { 40 }) as usize;
@@ -293,13 +280,7 @@ mod tests {
 
     #[test]
     fn the_true_positives_alone_give_the_same_aps() {
-        let mut state = 0x0ddb_a11c_afef_00d1u64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0x0ddb_a11c_afef_00d1);
         for case in 0..3000 {
             let density = next(6);
             let tp: Vec<bool> = (0..next(80)).map(|_| next(5) < density).collect();

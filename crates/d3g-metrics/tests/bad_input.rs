@@ -3,7 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use d3g_metrics::{evaluate_jsonl, EvalConfig, Evaluator, ImageRecord, MetricsError, Protocol};
+use d3g_metrics::{
+    evaluate_jsonl, read_jsonl, EvalConfig, Evaluator, ImageRecord, MetricsError, Protocol,
+};
 
 const GOOD: &str = r#"{"image_id":"a","gt":{"boxes":[[0,0,10,10],[20,0,30,10]],"labels":[1,2],"graph":[[0,1],[0,0]]},"pred":{"boxes":[[0,0,10,10]],"labels":[1],"scores":[0.9],"graph":[[0.0]]}}"#;
 
@@ -178,6 +180,13 @@ fn empty_and_missing_files() {
     let err = evaluate_jsonl(&path, &EvalConfig::new(Protocol::D3g)).unwrap_err();
     assert!(matches!(err, MetricsError::Io { .. }));
     assert!(err.to_string().contains("nope.jsonl"), "{err}");
+    // The OS error is the source, not repeated in the message.
+    let source = std::error::Error::source(&err).expect("the OS error");
+    assert!(
+        source.downcast_ref::<std::io::Error>().is_some(),
+        "{source}"
+    );
+    assert!(!err.to_string().contains(&source.to_string()), "{err}");
     let err = Evaluator::new(EvalConfig::new(Protocol::D3g))
         .finish()
         .unwrap_err();
@@ -265,4 +274,44 @@ fn a_byte_order_mark_is_not_an_error() {
     );
     let msg = evaluate_jsonl(&late, &cfg).unwrap_err().to_string();
     assert!(msg.contains("late.jsonl line 2"), "{msg}");
+}
+
+#[test]
+fn records_read_first_are_refused_as_the_file_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = EvalConfig::new(Protocol::D3g);
+    let same_error = |path: &Path, err: MetricsError| {
+        let want = evaluate_jsonl(path, &cfg).unwrap_err();
+        assert_eq!(err.to_string(), want.to_string());
+        err.to_string()
+    };
+    // A blank line 2: the bad record is line 3; checks fail when scoring.
+    let bad = edited("\"scores\":[0.9]", "\"scores\":[1.5]");
+    let path = write(dir.path(), "bad.jsonl", &format!("{GOOD}\n\n{bad}\n"));
+    let records = read_jsonl(&path).unwrap();
+    assert_eq!((records.len(), records.lines()), (2, &[1, 3][..]));
+    assert_eq!(records.path(), path);
+    let msg = same_error(&path, records.evaluate(&cfg).unwrap_err());
+    assert!(msg.contains(&format!("{} line 3", path.display())), "{msg}");
+    let path = write(dir.path(), "twice.jsonl", &format!("{GOOD}\n{GOOD}\n"));
+    let err = read_jsonl(&path).unwrap().evaluate(&cfg).unwrap_err();
+    assert!(matches!(err, MetricsError::DuplicateImage { .. }), "{err}");
+    same_error(&path, err);
+    // A line that does not parse, an empty file and a missing one: when reading.
+    let path = write(
+        dir.path(),
+        "broken.jsonl",
+        &format!("{GOOD}\n{{\"image_id\": \n"),
+    );
+    let err = read_jsonl(&path).unwrap_err();
+    assert!(matches!(err, MetricsError::Json { .. }), "{err}");
+    same_error(&path, err);
+    let path = write(dir.path(), "empty.jsonl", "\n \n");
+    let err = read_jsonl(&path).unwrap_err();
+    assert!(matches!(err, MetricsError::EmptyFile { .. }), "{err}");
+    same_error(&path, err);
+    let path = dir.path().join("absent.jsonl");
+    let err = read_jsonl(&path).unwrap_err();
+    assert!(matches!(err, MetricsError::Io { .. }), "{err}");
+    same_error(&path, err);
 }

@@ -15,7 +15,8 @@ use d3g_metrics::relation::{
 use d3g_metrics::relation_quality::{edge_summary, image_pairs, match_detections, oracle_graph};
 use d3g_metrics::vmrn::{image_counts, VmrnImage, VmrnTotals};
 use d3g_metrics::{
-    evaluate_jsonl, EvalConfig, Evaluator, GroupReport, ImageRecord, MetricsError, Protocol, Report,
+    evaluate_jsonl, read_jsonl, EvalConfig, Evaluator, GroupReport, ImageRecord, MetricsError,
+    Protocol, Report,
 };
 
 fn evaluate(records: &[ImageRecord], cfg: &EvalConfig) -> Report {
@@ -241,9 +242,10 @@ fn threads_and_batches_do_not_change_the_report() {
                     json(&pieces.finish().unwrap()),
                     json(&evaluate_jsonl(&path, &cfg).unwrap()),
                     json(&evaluate(&records, &cfg)),
+                    json(&read_jsonl(&path).unwrap().evaluate(&cfg).unwrap()),
                 ]
             });
-            for (how, got) in ["one batch", "batches of 7", "jsonl", "add"]
+            for (how, got) in ["one batch", "batches of 7", "jsonl", "add", "read_jsonl"]
                 .iter()
                 .zip(got)
             {

@@ -2,7 +2,7 @@
 //! graphs over them, and the box conversions.
 
 use crate::error::{FieldError, MetricsError};
-use crate::record::{GroundTruth, ImageRecord, Prediction};
+use crate::record::{probability_problem, GroundTruth, ImageRecord, Prediction};
 use serde::de::DeserializeOwned;
 use std::collections::HashMap;
 use std::path::Path;
@@ -17,9 +17,9 @@ pub(super) struct Files<'a> {
 }
 
 pub(super) fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, MetricsError> {
-    let text = std::fs::read_to_string(path).map_err(|cause| MetricsError::Io {
+    let text = std::fs::read_to_string(path).map_err(|source| MetricsError::Io {
         path: path.to_path_buf(),
-        cause,
+        source,
     })?;
     let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
     if text.trim().is_empty() {
@@ -364,16 +364,6 @@ pub(super) fn check_graph<T>(
         }
     }
     Ok(())
-}
-
-pub(super) fn probability_problem(p: f64) -> Option<String> {
-    if p.is_nan() {
-        Some("is NaN".to_string())
-    } else if !(0.0..=1.0).contains(&p) {
-        Some(format!("is {p}, outside [0, 1]"))
-    } else {
-        None
-    }
 }
 
 /// `[x, y, w, h]` → `[x, y, x + w, y + h]`, or what is wrong with the box.
