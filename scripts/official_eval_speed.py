@@ -24,18 +24,25 @@ Three evaluators score the same interchange JSON Lines file (docs/metrics.md, "I
   A first run after some seconds of other work or idleness takes longer than back-to-back
   repeats (on the machine this was written on, about 0.3 s against 0.15 s, the difference
   being system time); the interleaving measures the first kind.
-* **d3g_metrics.evaluate_jsonl**: the Python binding of the crate, if the interpreter given
-  by `--d3g-python` imports it. A short child process imports it and times the call
-  `d3g_metrics.evaluate_jsonl(FILE)` in-process (`perf_counter` around the call only, so
-  interpreter start and import are excluded; reading and parsing the file are included).
+* **d3g_metrics**: the Python binding of the crate, if the interpreter given by
+  `--d3g-python` imports it. A short child process imports it and times, in-process
+  (`perf_counter` around each call only, so interpreter start and import are excluded):
+  `records = d3g_metrics.load_jsonl(FILE)` (reading and parsing the file into records
+  kept in Rust), then `d3g_metrics.evaluate(records, protocol="d3g")`: **d3g scoring
+  only**, the counterpart of the released *metric only* time (checking and scoring every
+  image, the data-set metrics, and the report handed back as a dict); then
+  `d3g_metrics.evaluate_jsonl(FILE)`, reading, parsing and scoring in one call. The
+  binding checks that the two reports are the same.
 
 Each evaluator runs `--rounds` times (default 3), alternating (released, d3g eval,
-evaluate_jsonl, then again). Before each round the script waits until the 1-minute load
+d3g_metrics, then again). Before each round the script waits until the 1-minute load
 average (`os.getloadavg()`, what `uptime` prints) is below `--max-load` (default 2.5),
 polling every 10 s for up to 10 minutes, then goes on and notes the load. It reports the
 min and the median of each, their ratios, and, as a check that the same thing was
 computed, the released numbers (mAP, mAP@50, AP_rel, phrase AP, R@50, OR, OP, IA) next to
-the `overall` group of the d3g report. After the timing (not timed) it reruns the released
+the `overall` group of the d3g report. The like-for-like ratio is released metric only over
+d3g scoring only (both exclude reading and parsing the file); the whole-process ratios are
+released metric only over `d3g eval` and over `evaluate_jsonl`. After the timing (not timed) it reruns the released
 `eval_rel_results` once as released and once with its numpy argsorts made stable: the
 released code sorts with numpy's default quicksort, which orders exact score ties
 arbitrarily, where d3g sorts stably (docs/metrics.md, Q7), so AP_rel, phrase AP and R@50
@@ -525,18 +532,26 @@ def run_d3g_cli(binary: str, path: str, report: str) -> dict:
 PY_CHILD = r"""
 import json, sys, time
 import d3g_metrics
-t = time.perf_counter()
+t0 = time.perf_counter()
+records = d3g_metrics.load_jsonl(sys.argv[1])
+t1 = time.perf_counter()
+scored = d3g_metrics.evaluate(records, protocol="d3g")
+t2 = time.perf_counter()
 report = d3g_metrics.evaluate_jsonl(sys.argv[1], protocol="d3g")
-dt = time.perf_counter() - t
-print(json.dumps({"call_s": dt, "version": getattr(d3g_metrics, "__version__", "?"),
+t3 = time.perf_counter()
+print(json.dumps({"load_s": t1 - t0, "score_s": t2 - t1, "call_s": t3 - t2,
+                  "same_report": scored == report,
+                  "version": getattr(d3g_metrics, "__version__", "?"),
                   "overall": report["overall"]}))
 """
 
 
 def d3g_python_ok(python: str | None) -> bool:
+    """Whether `python` imports a d3g_metrics that has load_jsonl (the scoring-only time)."""
     if not python or not Path(python).exists():
         return False
-    p = subprocess.run([python, "-c", "import d3g_metrics"], capture_output=True)
+    p = subprocess.run([python, "-c", "import d3g_metrics; d3g_metrics.load_jsonl"],
+                       capture_output=True)
     return p.returncode == 0
 
 
@@ -545,10 +560,12 @@ def run_d3g_py(python: str, path: str) -> dict:
     p = subprocess.run([python, "-c", PY_CHILD, path], capture_output=True, text=True)
     wall = time.perf_counter() - t
     if p.returncode != 0:
-        raise SystemExit(f"d3g_metrics.evaluate_jsonl failed:\n{p.stderr[-4000:]}")
+        raise SystemExit(f"d3g_metrics failed:\n{p.stderr[-4000:]}")
     out = json.loads(p.stdout.strip().splitlines()[-1])
-    return {"call_s": out["call_s"], "process_wall_s": wall, "version": out["version"],
-            "overall": out["overall"]}
+    if not out["same_report"]:
+        raise SystemExit("d3g_metrics: evaluate(load_jsonl(FILE)) differs from evaluate_jsonl(FILE)")
+    return {"load_s": out["load_s"], "score_s": out["score_s"], "call_s": out["call_s"],
+            "process_wall_s": wall, "version": out["version"], "overall": out["overall"]}
 
 
 # --------------------------------------------------------------------------------------
@@ -596,6 +613,8 @@ def main() -> int:
     ap.add_argument("--no-tie-check", action="store_true",
                     help="skip rerunning eval_rel_results with stable sorts after the timing")
     ap.add_argument("--out", help="also write every measurement here (JSON)")
+    ap.add_argument("--machine", default=None,
+                    help="the machine's name in the JSON (default: the CPU's model name)")
     args = ap.parse_args()
     rounds = 1 if args.quick else args.rounds
     path = str(Path(args.input).resolve())
@@ -660,7 +679,8 @@ def main() -> int:
     print("  shims: torchvision.ops (box_iou, box_area, box_convert, with torch) + dist-info 0.17.0;"
           " detectron2.evaluation.DatasetEvaluator (empty base class)")
     if not use_py:
-        print(f"  d3g_metrics not importable from {args.d3g_python}: evaluate_jsonl skipped")
+        print(f"  d3g_metrics (with load_jsonl) not importable from {args.d3g_python}:"
+              " its timings are skipped")
     sys.stdout.flush()
 
     released, cli, py, loads = [], [], [], []
@@ -685,8 +705,9 @@ def main() -> int:
             p = run_d3g_py(args.d3g_python, path)
             p["load1_after"] = os.getloadavg()[0]
             py.append(p)
-            print(f"  d3g_metrics.evaluate_jsonl: {p['call_s']:.3f} s in-process"
-                  f" ({p['process_wall_s']:.3f} s with interpreter start)", flush=True)
+            print(f"  d3g_metrics: load_jsonl {p['load_s']:.3f} s, evaluate(records)"
+                  f" {p['score_s']:.4f} s (scoring only); evaluate_jsonl {p['call_s']:.3f} s"
+                  f" ({p['process_wall_s']:.3f} s the child process)", flush=True)
 
     # ---- times
     rm, rmed = summary([x["metric_s"] for x in released])
@@ -696,14 +717,28 @@ def main() -> int:
     print(f"  released, metric only          {rm:9.3f} / {rmed:9.3f}")
     print(f"  released, with parsing         {pm:9.3f} / {pmed:9.3f}")
     print(f"  d3g eval (whole process)       {cm:9.3f} / {cmed:9.3f}")
+    times = {
+        "released_metric_only_s": (rm, rmed),
+        "released_with_parsing_s": (pm, pmed),
+        "d3g_eval_process_s": (cm, cmed),
+    }
     ratios = {
         "released_metric_over_d3g_eval": (rm / cm, rmed / cmed),
         "released_with_parsing_over_d3g_eval": (pm / cm, pmed / cmed),
     }
     if py:
+        sm, smed = summary([x["score_s"] for x in py])
+        lm, lmed = summary([x["load_s"] for x in py])
         qm, qmed = summary([x["call_s"] for x in py])
-        print(f"  d3g_metrics.evaluate_jsonl     {qm:9.3f} / {qmed:9.3f}"
-              f"   (d3g_metrics {py[0]['version']}, call only)")
+        print(f"  d3g scoring only (evaluate)    {sm:9.4f} / {smed:9.4f}"
+              f"   (d3g_metrics {py[0]['version']}, records already loaded)")
+        print(f"  d3g_metrics.load_jsonl         {lm:9.3f} / {lmed:9.3f}")
+        print(f"  d3g_metrics.evaluate_jsonl     {qm:9.3f} / {qmed:9.3f}   (call only)")
+        times["d3g_scoring_only_s"] = (sm, smed)
+        times["d3g_metrics_load_jsonl_s"] = (lm, lmed)
+        times["d3g_metrics_evaluate_jsonl_s"] = (qm, qmed)
+        # Like for like first: neither side reads or parses the file.
+        ratios = {"released_metric_over_d3g_scoring": (rm / sm, rmed / smed), **ratios}
         ratios["released_metric_over_evaluate_jsonl"] = (rm / qm, rmed / qmed)
         ratios["released_with_parsing_over_evaluate_jsonl"] = (pm / qm, pmed / qmed)
     print("== ratios (min/min, median/median)")
@@ -738,7 +773,7 @@ def main() -> int:
     if py:
         same = all(py[-1]["overall"].get(k) == o.get(k) for k in
                    ("map", "map_50", "ap_rel", "phrase_ap", "recall_at_k", "or", "op", "ia"))
-        print(f"  evaluate_jsonl report equals the d3g eval report on these: {same}")
+        print(f"  d3g_metrics report equals the d3g eval report on these: {same}")
 
     ties = None
     if not args.no_tie_check:
@@ -753,13 +788,16 @@ def main() -> int:
 
     if args.out:
         Path(args.out).write_text(json.dumps({
+            "machine": args.machine or env["cpu"],
+            "command": " ".join([Path(sys.executable).name, *sys.argv]),
             "environment": env,
             "patches": [{"file": f, "why": w} for f, _o, _n, w in PATCHES]
             + [{"file": f, "why": w} for f, w in REPLACED],
             "loads": loads,
             "released": released,
             "d3g_eval": cli,
-            "d3g_evaluate_jsonl": [{k: v for k, v in x.items() if k != "overall"} for x in py],
+            "d3g_metrics": [{k: v for k, v in x.items() if k != "overall"} for x in py],
+            "times": {k: {"min": a, "median": b} for k, (a, b) in times.items()},
             "ratios": {k: {"min": a, "median": b} for k, (a, b) in ratios.items()},
             "sanity": [{"metric": n, "released": a, "d3g": b} for n, a, b in rows],
             "tie_check": ties,

@@ -10,7 +10,8 @@
 //! * `Evaluator` takes records one at a time.
 //!
 //! Each returns the report as the dict that `json.load` makes of `d3g eval --json`: the
-//! report is serialised by `serde_json` and parsed by Python's `json` module.
+//! report's serde serialisation builds the Python objects directly ([`to_python`]), as
+//! `json.loads` would make them of the JSON text.
 //!
 //! Records are read by a serde deserializer over Python objects ([`convert`]) into
 //! `d3g_metrics::ImageRecord` and checked by `Evaluator::add`, so parser and validation
@@ -25,6 +26,7 @@
 
 mod convert;
 mod parse_hooks;
+mod to_python;
 
 use std::io::ErrorKind;
 use std::path::PathBuf;
@@ -83,17 +85,9 @@ fn eval_config(
     Ok(cfg)
 }
 
-/// The report as `json.loads` reads `d3g eval --json`.
-fn report_to_py(py: Python<'_>, report: &str) -> PyResult<Py<PyAny>> {
-    Ok(py
-        .import("json")?
-        .call_method1("loads", (report,))?
-        .unbind())
-}
-
-/// The report as `serde_json` writes it for `d3g eval --json` (without the indentation).
-fn report_json(report: &Report) -> PyResult<String> {
-    serde_json::to_string(report).map_err(|e| PyValueError::new_err(e.to_string()))
+/// The report as `json.loads` reads `d3g eval --json`, built directly ([`to_python`]).
+fn report_to_py(py: Python<'_>, report: &Report) -> PyResult<Py<PyAny>> {
+    Ok(to_python::to_python(py, report)?.unbind())
 }
 
 /// The Rust evaluator, with parser errors located at the record they come from.
@@ -130,11 +124,10 @@ impl Scorer {
         py.detach(|| evaluator.add(record)).map_err(py_err)
     }
 
-    /// The report as JSON text.
-    fn finish(self, py: Python<'_>) -> PyResult<String> {
+    /// The report.
+    fn finish(self, py: Python<'_>) -> PyResult<Report> {
         let evaluator = self.evaluator;
-        let report = py.detach(|| evaluator.finish()).map_err(py_err)?;
-        report_json(&report)
+        py.detach(|| evaluator.finish()).map_err(py_err)
     }
 }
 
@@ -171,7 +164,7 @@ fn evaluate(
     if let Ok(loaded) = records.cast::<Records>() {
         let loaded = &loaded.get().records;
         let report = py.detach(|| loaded.evaluate(&cfg)).map_err(py_err)?;
-        return report_to_py(py, &report_json(&report)?);
+        return report_to_py(py, &report);
     }
     let mut scorer = Scorer::new(cfg);
     for obj in records.try_iter()? {
@@ -202,7 +195,7 @@ fn evaluate_jsonl(
     let report = py
         .detach(|| d3g_metrics::evaluate_jsonl(&path, &cfg))
         .map_err(py_err)?;
-    report_to_py(py, &report_json(&report)?)
+    report_to_py(py, &report)
 }
 
 /// The records of an interchange JSON Lines file, parsed and kept in Rust: what
@@ -252,10 +245,10 @@ fn load_jsonl(py: Python<'_>, path: PathBuf) -> PyResult<Records> {
 enum State {
     /// Taking records.
     Open(Box<Scorer>),
-    /// `summary()` was called: the report, as JSON text, and the number of images.
+    /// `summary()` was called: the report and the number of images.
     Finished {
         /// The report.
-        report: String,
+        report: Box<Report>,
         /// Images scored.
         images: usize,
     },
@@ -342,7 +335,10 @@ impl Evaluator {
             };
             let images = scorer.evaluator.len();
             let report = scorer.finish(py)?;
-            self.state = State::Finished { report, images };
+            self.state = State::Finished {
+                report: Box::new(report),
+                images,
+            };
         }
         match &self.state {
             State::Finished { report, .. } => report_to_py(py, report),

@@ -387,9 +387,9 @@ pub fn match_candidates(
 ///   of the candidate's labels (many near-identical boxes), the triplets are scanned
 ///   instead;
 /// * phrase mode: the GT union boxes of each label pair with more than a few triplets go
-///   into a k-d tree, searched best-first by an upper bound of the IoU of a subtree's
-///   boxes; the search ends when no bound left reaches the best overlap found (or 0.5,
-///   before one is found). The bound is the IoU of the candidate's union box with its
+///   into a k-d tree, searched depth first (the higher bound first) by an upper bound of
+///   the IoU of a subtree's boxes, skipping every subtree whose bound does not reach the
+///   best overlap found (or 0.5, before one is found). The bound is the IoU of the candidate's union box with its
 ///   coordinates clamped to the subtree's ranges, raised by a relative 1e−9 for rounding;
 ///   a box outside the range where that covers the rounding (coordinates beyond 1e100, a
 ///   candidate area under 1e−100) is matched by the scan instead.
@@ -467,10 +467,10 @@ impl<'a> RelationMatcher<'a> {
             Protocol::Clean => {
                 let view = self.clean_view(mode);
                 let best_of = |chunk: &[Candidate]| {
-                    let mut queue = BinaryHeap::new();
+                    let mut stack = Vec::new();
                     chunk
                         .iter()
-                        .map(|c| view.best(c, mode, &mut queue))
+                        .map(|c| view.best(c, mode, &mut stack))
                         .collect::<Vec<_>>()
                 };
                 const CHUNK: usize = 1024;
@@ -611,10 +611,10 @@ struct CleanView<'m, 'a> {
 
 impl CleanView<'_, '_> {
     /// The GT triplet a candidate would take in `mode`, if free.
-    fn best(&self, c: &Candidate, mode: MatchMode, queue: &mut BinaryHeap<Bound>) -> Option<usize> {
+    fn best(&self, c: &Candidate, mode: MatchMode, stack: &mut Vec<Bound>) -> Option<usize> {
         match mode {
             MatchMode::Relationship => self.best_relationship(c),
-            MatchMode::Phrase => self.best_phrase(c, queue),
+            MatchMode::Phrase => self.best_phrase(c, stack),
         }
     }
 
@@ -662,14 +662,14 @@ impl CleanView<'_, '_> {
 
     /// `clean`, phrase mode: the first GT triplet of maximal `IoU(sbj ∪ obj, gt_sbj ∪
     /// gt_obj)` among those of the candidate's labels, if that overlap is `> 0.5`.
-    fn best_phrase(&self, c: &Candidate, queue: &mut BinaryHeap<Bound>) -> Option<usize> {
+    fn best_phrase(&self, c: &Candidate, stack: &mut Vec<Bound>) -> Option<usize> {
         let (s, o) = (c.triplet.subject, c.triplet.object);
         let (k, group) = self.groups.get(self.pred.labels[s], self.pred.labels[o])?;
         let p = self.phrase.expect("the phrase index of the view");
         let cand_union = union_box(&self.pred.boxes[s], &self.pred.boxes[o]);
         if let Some(tree) = &p.trees[k] {
             if UnionTree::searchable(&cand_union, true) {
-                return tree.best(&cand_union, queue).map(|(j, _)| j as usize);
+                return tree.best(&cand_union, stack).map(|(j, _)| j as usize);
             }
         }
         let mut best: Option<(usize, f64)> = None;
@@ -1013,21 +1013,22 @@ impl UnionTree {
     }
 
     /// The box of highest `iou(q, box)` above 0.5, the lowest id among equal IoUs, as
-    /// `(id, iou)`; `None` when no IoU is above 0.5. Best first: the subtree of the highest
-    /// bound is searched next, and the search ends when no bound left reaches the best IoU
-    /// found. `queue` is scratch space.
-    fn best(&self, q: &Box4, queue: &mut BinaryHeap<Bound>) -> Option<(u32, f64)> {
+    /// `(id, iou)`; `None` when no IoU is above 0.5. Depth first, the child of the higher
+    /// bound first, skipping every subtree whose bound does not reach the best IoU found
+    /// (or 0.5, before one is found): every box that could be the answer is looked at.
+    /// `stack` is scratch space.
+    fn best(&self, q: &Box4, stack: &mut Vec<Bound>) -> Option<(u32, f64)> {
         // Whether no box under a bound can be the answer.
         let beaten = |bound: f64, best: Option<(u32, f64)>| match best {
             None => bound <= 0.5,
             Some((_, v)) => bound < v,
         };
         let mut best: Option<(u32, f64)> = None;
-        queue.clear();
-        queue.push(Bound::new(iou_bound(q, &self.nodes[0]), 0));
-        while let Some(Bound(bound, id)) = queue.pop() {
+        stack.clear();
+        stack.push(Bound::new(iou_bound(q, &self.nodes[0]), 0));
+        while let Some(Bound(bound, id)) = stack.pop() {
             if beaten(bound, best) {
-                break;
+                continue;
             }
             let node = &self.nodes[id as usize];
             if node.left == NO_CHILD {
@@ -1039,10 +1040,13 @@ impl UnionTree {
                     }
                 }
             } else {
-                for child in [node.left, node.right] {
-                    let bound = Bound::new(iou_bound(q, &self.nodes[child as usize]), child);
-                    if !beaten(bound.0, best) {
-                        queue.push(bound);
+                let [l, r] = [node.left, node.right]
+                    .map(|child| Bound::new(iou_bound(q, &self.nodes[child as usize]), child));
+                // The higher bound goes on top.
+                let (low, high) = if l.0 > r.0 { (r, l) } else { (l, r) };
+                for b in [low, high] {
+                    if !beaten(b.0, best) {
+                        stack.push(b);
                     }
                 }
             }
@@ -1051,34 +1055,14 @@ impl UnionTree {
     }
 }
 
-/// A subtree of a [`UnionTree`] waiting to be searched, ordered by its IoU bound (a NaN
-/// bound, which bounds nothing, counts as +∞).
+/// A subtree of a [`UnionTree`] waiting to be searched, with its IoU bound (a NaN bound,
+/// which bounds nothing, counts as +∞).
 #[derive(Clone, Copy, Debug)]
 struct Bound(f64, u32);
 
 impl Bound {
     fn new(bound: f64, node: u32) -> Self {
         Self(if bound.is_nan() { f64::INFINITY } else { bound }, node)
-    }
-}
-
-impl PartialEq for Bound {
-    fn eq(&self, other: &Self) -> bool {
-        self.cmp(other) == std::cmp::Ordering::Equal
-    }
-}
-
-impl Eq for Bound {}
-
-impl PartialOrd for Bound {
-    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(other))
-    }
-}
-
-impl Ord for Bound {
-    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
-        self.0.total_cmp(&other.0).then(other.1.cmp(&self.1))
     }
 }
 
@@ -1094,7 +1078,8 @@ impl Ord for Bound {
 /// result then underflows), so `iou(a, c)` plus a relative 1e−9 bounds the computed IoU
 /// of every box of the node that could match.
 fn iou_bound(a: &Box4, node: &TreeNode) -> f64 {
-    let c: Box4 = std::array::from_fn(|k| a[k].max(node.lo[k]).min(node.hi[k]));
+    // Finite coordinates and lo ≤ hi (UnionTree::searchable): clamp is max then min.
+    let c: Box4 = std::array::from_fn(|k| a[k].clamp(node.lo[k], node.hi[k]));
     iou(a, &c) * (1.0 + 1e-9)
 }
 
