@@ -558,8 +558,7 @@ fn score_image(
         relation_quality::iou_matrix_where(&pred.boxes, &gt.boxes, pred_labels, gt_labels, |p| {
             pred.scores[p] > cfg.score_thresh
         });
-    let mut order: Vec<usize> = (0..n_pred).collect();
-    relation_quality::sort_by_score(&mut order, &pred.scores);
+    let order = relation_quality::score_order(&pred.scores);
     let gts = relation::gt_triplets(&gt.graph);
     let cands = match cfg.protocol {
         Protocol::D3g => {

@@ -522,21 +522,15 @@ impl<'a> RelationMatcher<'a> {
     fn best_d3g(&self, c: &Candidate, mode: MatchMode) -> Option<usize> {
         let (pred, gt, gts) = (self.pred, self.gt, self.gts);
         let (s, o) = (c.triplet.subject, c.triplet.object);
-        let n_gt = gt.boxes.len();
         let mut rows = None;
+        // Where the IoU′ rows of the subject and the object start in `box_ov`.
+        let (mut s_row, mut o_row) = (0, 0);
         let (gt_union, exhaustive) = match mode {
             MatchMode::Relationship => {
                 let r = self.relationship();
                 let mut cache = self.d3g_rows.borrow_mut();
-                if cache.done.is_empty() {
-                    *cache = OverlapRows {
-                        ov: vec![0.0; pred.boxes.len() * n_gt],
-                        done: vec![false; pred.boxes.len()],
-                    };
-                }
-                for p in [s, o] {
-                    cache.fill(p, pred.boxes, gt.boxes);
-                }
+                s_row = cache.row(s, pred.boxes, gt.boxes);
+                o_row = cache.row(o, pred.boxes, gt.boxes);
                 rows = Some(cache);
                 (&[][..], r.exhaustive)
             }
@@ -557,8 +551,8 @@ impl<'a> RelationMatcher<'a> {
                 pred.labels[s] == gt.labels[g.subject] && pred.labels[o] == gt.labels[g.object];
             let v = match mode {
                 MatchMode::Relationship => {
-                    let a = box_ov[s * n_gt + g.subject];
-                    let b = box_ov[o * n_gt + g.object];
+                    let a = box_ov[s_row + g.subject];
+                    let b = box_ov[o_row + g.object];
                     // np.minimum / torch.min propagate NaN
                     if a.is_nan() || b.is_nan() {
                         f64::NAN
@@ -767,20 +761,23 @@ impl<'a> RelationshipIndex<'a> {
 /// predictions).
 #[derive(Debug, Default)]
 struct OverlapRows {
-    /// `ov[p * n_gt + g]`, valid where `done[p]`.
+    /// The rows made so far, one after the other.
     ov: Vec<f64>,
-    done: Vec<bool>,
+    /// Where the row of each prediction starts in `ov` (`u32::MAX`: not made yet).
+    start: Vec<u32>,
 }
 
 impl OverlapRows {
-    fn fill(&mut self, p: usize, pred: &[Box4], gt: &[Box4]) {
-        if !self.done[p] {
-            let n_gt = gt.len();
-            for (v, g) in self.ov[p * n_gt..(p + 1) * n_gt].iter_mut().zip(gt) {
-                *v = iou_d3g(&pred[p], g);
-            }
-            self.done[p] = true;
+    /// Where the row of prediction p starts in `ov`, made first if need be.
+    fn row(&mut self, p: usize, pred: &[Box4], gt: &[Box4]) -> usize {
+        if self.start.is_empty() {
+            self.start = vec![u32::MAX; pred.len()];
         }
+        if self.start[p] == u32::MAX {
+            self.start[p] = u32::try_from(self.ov.len()).expect("IoU′ rows under 2³² entries");
+            self.ov.extend(gt.iter().map(|g| iou_d3g(&pred[p], g)));
+        }
+        self.start[p] as usize
     }
 }
 

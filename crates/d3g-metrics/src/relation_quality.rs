@@ -76,6 +76,18 @@ pub(crate) fn sort_by_score(order: &mut [usize], pred_scores: &[f64]) {
     order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
 }
 
+/// Every prediction index sorted by [`sort_by_score`]: by descending score, ties by index.
+pub(crate) fn score_order(pred_scores: &[f64]) -> Vec<usize> {
+    let mut keys: Vec<(u64, usize)> = pred_scores
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| (crate::relation::descending(s), i))
+        .collect();
+    // The keys are distinct: the unstable sort is the stable one.
+    keys.sort_unstable();
+    keys.into_iter().map(|(_, i)| i).collect()
+}
+
 /// `ious[p * n_gt + g] = iou(pred p, GT g)`, the standard [`iou`] of every pair.
 pub(crate) fn iou_matrix(pred_boxes: &[Box4], gt_boxes: &[Box4]) -> Vec<f64> {
     let mut out = Vec::with_capacity(pred_boxes.len() * gt_boxes.len());
@@ -495,6 +507,22 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn score_order_is_the_stable_sort() {
+        let mut next = crate::testutil::lcg(0x5c0e_0bde_0000_0009);
+        for n in [0, 1, 7, 100, 1000] {
+            let scores: Vec<f64> = (0..n)
+                .map(|_| match next(6) {
+                    0 => -0.0,
+                    v => v as f64 / 5.0,
+                })
+                .collect();
+            let mut want: Vec<usize> = (0..n).collect();
+            sort_by_score(&mut want, &scores);
+            assert_eq!(score_order(&scores), want, "n {n}");
         }
     }
 
