@@ -115,7 +115,11 @@ Measured on an AMD EPYC Zen 5, 2 vCPUs, AVX-512 (EPYC-Zen5-AVX512), shared, 1-mi
 parsing), `d3g eval` 0.33 / 0.34 s (min / median), `evaluate_jsonl` 0.22 / 0.23 s: the
 released evaluation takes about 85x as long as `d3g eval` (127x the in-process call). The
 numbers agree (OR, OP, IA exactly; mAP, mAP@50 to 1e-8, torchmetrics' float32 output;
-AP_rel, phrase AP, R@50 exactly once the released sorts are made stable, Q7).
+AP_rel, phrase AP, R@50 exactly once the released sorts are made stable, Q7). A later run
+with the scoring-only time, at load 3.4-3.5 (other builds on both vCPUs: released 61-89 s
+metric only), measured d3g scoring only at 0.132 / 0.134 s, 461x / 487x faster than the
+released metric-only time (docs/results/2026-12-24-amd-epyc-zen5-avx512-official-eval-
+speed.json).
 """
 
 from __future__ import annotations
@@ -127,6 +131,7 @@ import io
 import json
 import os
 import platform
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -789,7 +794,7 @@ def main() -> int:
     if args.out:
         Path(args.out).write_text(json.dumps({
             "machine": args.machine or env["cpu"],
-            "command": " ".join([Path(sys.executable).name, *sys.argv]),
+            "command": shlex.join([Path(sys.executable).name, *sys.argv]),
             "environment": env,
             "patches": [{"file": f, "why": w} for f, _o, _n, w in PATCHES]
             + [{"file": f, "why": w} for f, w in REPLACED],

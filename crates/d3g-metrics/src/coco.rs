@@ -375,9 +375,24 @@ fn match_dets(
             },
         )
     }));
+    // The highest IoU of all (NaN if any is NaN): no detection matches at a threshold
+    // above it.
+    let top = row_max.iter().fold(
+        f64::NEG_INFINITY,
+        |m, &v| {
+            if m.is_nan() || v < m {
+                m
+            } else {
+                v
+            }
+        },
+    );
     for (t, thr) in iou_thrs.iter().enumerate().take(16) {
-        taken.iter_mut().for_each(|x| *x = false);
         let threshold = thr.min(1.0 - 1e-10);
+        if top < threshold {
+            continue;
+        }
+        taken.iter_mut().for_each(|x| *x = false);
         for (d, row) in ious
             .chunks_exact(gt.len().max(1))
             .take(dets.len())
