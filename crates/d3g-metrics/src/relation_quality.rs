@@ -61,12 +61,31 @@ pub(crate) fn greedy_match(
 ) -> Vec<Option<usize>> {
     sort_by_score(&mut order, pred_scores);
     let ious = iou_matrix(pred_boxes, gt_boxes);
-    greedy_match_ious(&ious, gt_boxes.len(), pred_boxes.len(), &order, allowed)
+    greedy_match_ious(
+        &ious,
+        gt_boxes.len(),
+        pred_boxes.len(),
+        &order,
+        |_| true,
+        allowed,
+    )
 }
 
 /// Sorts prediction indices by descending score, stably (tied scores keep their order).
 pub(crate) fn sort_by_score(order: &mut [usize], pred_scores: &[f64]) {
     order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
+}
+
+/// Every prediction index sorted by [`sort_by_score`]: by descending score, ties by index.
+pub(crate) fn score_order(pred_scores: &[f64]) -> Vec<usize> {
+    let mut keys: Vec<(u64, usize)> = pred_scores
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| (crate::relation::descending(s), i))
+        .collect();
+    // The keys are distinct: the unstable sort is the stable one.
+    keys.sort_unstable();
+    keys.into_iter().map(|(_, i)| i).collect()
 }
 
 /// `ious[p * n_gt + g] = iou(pred p, GT g)`, the standard [`iou`] of every pair.
@@ -79,48 +98,62 @@ pub(crate) fn iou_matrix(pred_boxes: &[Box4], gt_boxes: &[Box4]) -> Vec<f64> {
 }
 
 /// [`iou_matrix`] on the rows of the predictions with `full_row(p)`, and elsewhere only
-/// where the labels agree (0 in the other entries, which nobody reads).
+/// where the labels agree (0 in the other entries, which nobody reads); with, for each
+/// prediction, whether one of its entries exceeds [`MATCH_IOU`]: bit 0 among those of its
+/// label, bit 1 among all (in full rows only).
 pub(crate) fn iou_matrix_where(
     pred_boxes: &[Box4],
     gt_boxes: &[Box4],
     pred_labels: &[u32],
     gt_labels: &[u32],
     full_row: impl Fn(usize) -> bool,
-) -> Vec<f64> {
+) -> (Vec<f64>, Vec<u8>) {
     let n_gt = gt_boxes.len();
     let mut out = vec![0.0; pred_boxes.len() * n_gt];
+    let mut hits = vec![0u8; pred_boxes.len()];
     for (p, (pb, row)) in pred_boxes
         .iter()
         .zip(out.chunks_exact_mut(n_gt.max(1)))
         .enumerate()
     {
+        let label = pred_labels[p];
+        let mut hit = 0u8;
         if full_row(p) {
-            for (v, gb) in row.iter_mut().zip(gt_boxes) {
+            for ((v, gb), &l) in row.iter_mut().zip(gt_boxes).zip(gt_labels) {
                 *v = iou(pb, gb);
+                let over = *v > MATCH_IOU;
+                hit |= u8::from(over && l == label) | u8::from(over) << 1;
             }
         } else {
-            for ((v, gb), &label) in row.iter_mut().zip(gt_boxes).zip(gt_labels) {
-                if label == pred_labels[p] {
+            for ((v, gb), &l) in row.iter_mut().zip(gt_boxes).zip(gt_labels) {
+                if l == label {
                     *v = iou(pb, gb);
+                    hit |= u8::from(*v > MATCH_IOU);
                 }
             }
         }
+        hits[p] = hit;
     }
-    out
+    (out, hits)
 }
 
 /// [`greedy_match`] on the IoUs of [`iou_matrix`], with `order` already sorted by
-/// [`sort_by_score`]; predictions outside `order` stay unmatched.
+/// [`sort_by_score`]; predictions outside `order` stay unmatched, and so do those without
+/// `may_match(p)`, which must hold wherever an allowed IoU of p exceeds [`MATCH_IOU`].
 pub(crate) fn greedy_match_ious(
     ious: &[f64],
     n_gt: usize,
     n_pred: usize,
     order: &[usize],
+    may_match: impl Fn(usize) -> bool,
     allowed: impl Fn(usize, usize) -> bool,
 ) -> Vec<Option<usize>> {
     let mut taken = vec![false; n_gt];
     let mut matches = vec![None; n_pred];
     for &p in order {
+        if !may_match(p) {
+            continue;
+        }
         let row = &ious[p * n_gt..(p + 1) * n_gt];
         let mut best: Option<(usize, f64)> = None;
         for (g, &v) in row.iter().enumerate() {
@@ -172,7 +205,7 @@ pub fn image_pairs(
 ) -> ImagePairs {
     let mut pairs = Vec::new();
     let (matched, one_way, one_way_correct) =
-        append_image_pairs(matches, gt_graph, pred_graph, &mut pairs);
+        append_image_pairs(matches, gt_graph, pred_graph, |p| pairs.push(p));
     ImagePairs {
         matched,
         pairs,
@@ -181,20 +214,19 @@ pub fn image_pairs(
     }
 }
 
-/// [`image_pairs`], appending the samples to `pairs`; returns the other fields of
+/// [`image_pairs`], handing each sample to `push`; returns the other fields of
 /// [`ImagePairs`] as `(matched, one_way, one_way_correct)`.
 pub(crate) fn append_image_pairs(
     matches: &[Option<usize>],
     gt_graph: &[Vec<u8>],
     pred_graph: &[Vec<f64>],
-    pairs: &mut Vec<EdgePair>,
+    mut push: impl FnMut(EdgePair),
 ) -> (u64, u64, u64) {
     let matched: Vec<(usize, usize)> = matches
         .iter()
         .enumerate()
         .filter_map(|(p, g)| g.map(|g| (p, g)))
         .collect();
-    pairs.reserve(matched.len() * matched.len().saturating_sub(1));
     let (mut one_way, mut one_way_correct) = (0u64, 0u64);
     for (i, &(a, ga)) in matched.iter().enumerate() {
         let (gt_a, pred_a) = (&gt_graph[ga], &pred_graph[a]);
@@ -202,11 +234,11 @@ pub(crate) fn append_image_pairs(
             let ab = gt_a[gb] == 1;
             let ba = gt_graph[gb][ga] == 1;
             let (pab, pba) = (pred_a[b], pred_graph[b][a]);
-            pairs.push(EdgePair {
+            push(EdgePair {
                 score: pab,
                 edge: ab,
             });
-            pairs.push(EdgePair {
+            push(EdgePair {
                 score: pba,
                 edge: ba,
             });
@@ -332,46 +364,73 @@ pub fn edge_summary(pairs: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
 
 /// [`edge_summary`] of samples already sorted by descending score (`f64::total_cmp`;
 /// the order within equal scores does not matter).
-pub(crate) fn edge_summary_sorted(sorted: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
-    let pairs = sorted;
-    let positives = pairs.iter().filter(|p| p.edge).count() as u64;
-    let negatives = pairs.len() as u64 - positives;
-    // Blocks of equal score, from the highest: AP reads precision after each block; AUC
-    // counts, for each negative of a block, the positives above it (1) and beside it (½).
-    let (mut cum_pos, mut cum_all) = (0u64, 0u64);
-    let mut ap_sum = 0.0f64;
-    let mut auc_twice: u128 = 0;
+fn edge_summary_sorted(sorted: &[EdgePair], edge_thresh: f64) -> EdgeSummary {
+    // Blocks of equal score, from the highest.
     let mut i = 0;
-    while i < sorted.len() {
-        let s = sorted[i].score;
-        let mut j = i;
+    let blocks = std::iter::from_fn(|| {
+        let s = sorted.get(i)?.score;
         let (mut pos_b, mut neg_b) = (0u64, 0u64);
-        while j < sorted.len() && sorted[j].score == s {
-            if sorted[j].edge {
+        while i < sorted.len() && sorted[i].score == s {
+            if sorted[i].edge {
                 pos_b += 1;
             } else {
                 neg_b += 1;
             }
-            j += 1;
+            i += 1;
         }
+        Some(ScoreBlock {
+            score: s,
+            positives: pos_b,
+            negatives: neg_b,
+        })
+    });
+    edge_summary_of_blocks(blocks, edge_thresh)
+}
+
+/// The samples of one score: how many are positive and how many negative.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct ScoreBlock {
+    pub(crate) score: f64,
+    pub(crate) positives: u64,
+    pub(crate) negatives: u64,
+}
+
+/// [`edge_summary`] of the samples given as blocks of equal score, from the highest score
+/// (every sample of a score in its one block).
+pub(crate) fn edge_summary_of_blocks(
+    blocks: impl IntoIterator<Item = ScoreBlock>,
+    edge_thresh: f64,
+) -> EdgeSummary {
+    // AP reads precision after each block; AUC counts, for each negative of a block, the
+    // positives above it (1) and beside it (½).
+    let (mut cum_pos, mut cum_all) = (0u64, 0u64);
+    let mut ap_sum = 0.0f64;
+    let mut auc_twice: u128 = 0;
+    // The samples predicted as edges (`score > edge_thresh`, strict, as everywhere in the
+    // crate): positives (TP) and negatives (FP).
+    let (mut tp, mut fp) = (0u64, 0u64);
+    for b in blocks {
+        let (pos_b, neg_b) = (b.positives, b.negatives);
         auc_twice += u128::from(neg_b) * u128::from(2 * cum_pos + pos_b);
         cum_pos += pos_b;
         cum_all += pos_b + neg_b;
         if pos_b > 0 {
             ap_sum += pos_b as f64 * (cum_pos as f64 / cum_all as f64);
         }
-        i = j;
+        if b.score > edge_thresh {
+            tp += pos_b;
+            fp += neg_b;
+        }
     }
+    let positives = cum_pos;
+    let negatives = cum_all - cum_pos;
     let ap = (positives > 0).then(|| ap_sum / positives as f64);
     let auc = (positives > 0 && negatives > 0)
         .then(|| auc_twice as f64 / (2.0 * positives as f64 * negatives as f64));
-    let predicted = |p: &&EdgePair| p.score > edge_thresh;
-    let tp = pairs.iter().filter(|p| p.edge).filter(predicted).count() as u64;
-    let fp = pairs.iter().filter(|p| !p.edge).filter(predicted).count() as u64;
     let fneg = positives - tp;
     let ratio = |num: u64, den: u64| (den > 0).then(|| num as f64 / den as f64);
     EdgeSummary {
-        pairs: pairs.len() as u64,
+        pairs: cum_all,
         edges: positives,
         ap,
         auc,
@@ -421,13 +480,7 @@ mod tests {
 
     #[test]
     fn oracle_triplets_are_those_of_the_oracle_graph() {
-        let mut state = 0x5eed_5eed_5eed_5eedu64;
-        let mut next = |m: u64| {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 33) % m
-        };
+        let mut next = crate::testutil::lcg(0x5eed_5eed_5eed_5eed);
         for case in 0..500 {
             let (n_gt, n_pred) = (next(12) as usize + 1, next(15) as usize);
             let gt: Vec<Vec<u8>> = (0..n_gt)
@@ -454,6 +507,22 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn score_order_is_the_stable_sort() {
+        let mut next = crate::testutil::lcg(0x5c0e_0bde_0000_0009);
+        for n in [0, 1, 7, 100, 1000] {
+            let scores: Vec<f64> = (0..n)
+                .map(|_| match next(6) {
+                    0 => -0.0,
+                    v => v as f64 / 5.0,
+                })
+                .collect();
+            let mut want: Vec<usize> = (0..n).collect();
+            sort_by_score(&mut want, &scores);
+            assert_eq!(score_order(&scores), want, "n {n}");
         }
     }
 
