@@ -3,6 +3,11 @@
 //! header against `MAX_IMAGE_SIDE`, an order file's object count against `MAX_OBJECTS`; a
 //! depth map without a valid pixel is read with a warning naming the file.
 
+// A test binary of its own (not a module of tests/d3g_data): the warning test captures
+// `tracing` events with a subscriber set for its thread, and tracing caches per log call
+// site whether anyone listens; a test on another thread reaching the same call site while
+// that subscriber is the only one set would cache "no one" and the event would be lost.
+#[path = "d3g_data/common/mod.rs"]
 mod common;
 
 use std::io::Write;

@@ -2,7 +2,7 @@
 //!
 //! candle 0.11's fused `candle_nn::ops::softmax_last_dim` / `log_softmax` paths drop
 //! gradients; these are written with plain tensor ops so autograd sees through them
-//! (proved by the finite-difference tests in `tests/gradients.rs`).
+//! (proved by the finite-difference tests in `tests/d3g_loss/gradients.rs`).
 
 use candle_core::{Result, Tensor, D};
 

@@ -8,7 +8,7 @@
 //!
 //! `cargo bench -p d3g-metrics --bench evaluator -- --warm-up-time 1 --measurement-time 3`
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/d3g_metrics/common/mod.rs"]
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion};

@@ -5,7 +5,7 @@
 //!
 //! `cargo run --release -p d3g-metrics --example bench_dataset -- [N] > bench1000.jsonl`
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/d3g_metrics/common/mod.rs"]
 mod common;
 
 use std::io::Write;

@@ -3,7 +3,7 @@
 //!
 //! `cargo run --release -p d3g-metrics --example make_fixture`
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/d3g_metrics/common/mod.rs"]
 mod common;
 
 use std::path::PathBuf;

@@ -5,7 +5,7 @@
 //!
 //! `cargo bench -p d3g-plan --bench plan -- --warm-up-time 1 --measurement-time 3`
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/d3g_plan/common/mod.rs"]
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion};

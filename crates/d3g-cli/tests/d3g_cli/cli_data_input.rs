@@ -3,7 +3,7 @@
 //! (listed on stderr and in the report); a relative `--root` works from any directory; an
 //! OS error is printed once.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::{Command, Output};

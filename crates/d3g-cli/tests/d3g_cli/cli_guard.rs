@@ -4,7 +4,7 @@
 //! synthetic tree is never generated into an existing one, `--export-demo` writes two
 //! files, and `eval` exports exactly the records it scored, also from a pipe or FIFO.
 
-mod common;
+use crate::common;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -7,7 +7,7 @@
 //! pool) are refused by their limit before anything is set aside: these runs get a few GiB
 //! of address space at most, so a check that came after the allocation would abort them.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Output;

@@ -2,7 +2,7 @@
 //! failed write leaves no temporary file: through the built binary, on copies of the
 //! committed fixtures in temporary folders.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Output;

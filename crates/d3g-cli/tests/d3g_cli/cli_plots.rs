@@ -1,7 +1,7 @@
 //! `d3g eval --plots DIR` writes the report's pictures; `d3g train` leaves
 //! `<run>/curves.png`, after an interrupted run as after a finished one.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -3,7 +3,7 @@
 //! refused rather than appended through (on a new run and on `--resume`), and a run given
 //! no `--out` gets a folder of its own, created new, never one that exists.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

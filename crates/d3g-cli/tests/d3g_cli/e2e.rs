@@ -2,7 +2,7 @@
 //! train (both phases) → test evaluation → predict on a generated image → plan. Asserts that
 //! every file exists, parses and agrees with the others — not accuracy.
 
-mod common;
+use crate::common;
 
 use d3g_metrics::ImageRecord;
 use d3g_plan::PredictionFile;

@@ -28,7 +28,7 @@ use std::time::{Duration, Instant, SystemTime};
 
 use candle_core::Device;
 
-mod common;
+use crate::common;
 use common::{d3g, ok};
 
 const STEPS: u64 = 40;

@@ -4,7 +4,7 @@
 //! (the same prediction either way), refuses an RGB-D model without depth, an RGB model with
 //! depth, and a depth map of another size.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Output;

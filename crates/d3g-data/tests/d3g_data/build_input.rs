@@ -2,7 +2,7 @@
 //! dataset's own files, scene folders it cannot use, a build without a usable sample, images
 //! whose extension lies, and a manifest root that only worked from one directory.
 
-mod common;
+use crate::common;
 
 use std::path::{Component, Path, PathBuf};
 

@@ -2,7 +2,7 @@
 //! real-format views (view 3, crop, two-digit CSV) are read, bad inputs are reported by file,
 //! and a re-run reuses every record and writes the same manifest.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

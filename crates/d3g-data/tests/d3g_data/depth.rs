@@ -2,7 +2,7 @@
 //! the view's median, masked where missing, flipped with the image and untouched by the
 //! colour jitter; and the errors for a depth array of the wrong size.
 
-mod common;
+use crate::common;
 
 use common::{build, fixture};
 use d3g_data::depth::{DepthPlane, DEPTH_SCALE_CM};

@@ -1,7 +1,7 @@
 //! A view whose `.npz` states absurd sizes is reported as a skipped sample naming the file,
 //! the array and both sizes; the build goes on with the other views.
 
-mod common;
+use crate::common;
 
 use std::io::Write;
 

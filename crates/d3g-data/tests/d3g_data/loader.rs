@@ -1,7 +1,7 @@
 //! The training loader: shapes, ImageNet normalisation, resize scaling, real crops, and seeded
 //! augmentation (pure in `(index, aug_seed)`, flips mirror boxes, jitter changes pixels).
 
-mod common;
+use crate::common;
 
 use common::{build, fixture};
 use d3g_data::preprocess::{IMAGENET_MEAN, IMAGENET_STD};

@@ -1,8 +1,6 @@
 //! The generator: determinism, physical consistency of the order matrix with depth, useful
 //! level proportions, and the on-disk layout `data build` reads.
 
-mod common;
-
 use std::collections::BTreeMap;
 
 use d3g_data::synth::{generate, generate_into, Existing, SceneLayout, SynthConfig};

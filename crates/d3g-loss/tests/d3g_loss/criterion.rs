@@ -1,6 +1,6 @@
 //! `SetCriterion` against hand-computed small cases and an independent loop implementation.
 
-mod common;
+use crate::common;
 
 use candle_core::{DType, Device, Tensor};
 use d3g_loss::{LayerPrediction, LossConfig, LossError, SetCriterion, Target};

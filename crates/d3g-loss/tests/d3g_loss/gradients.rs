@@ -3,7 +3,7 @@
 //! The matching is piecewise constant in the predictions, so for a small step it does not
 //! change and the finite difference of the whole criterion is the gradient of the term.
 
-mod common;
+use crate::common;
 
 use candle_core::{Tensor, Var};
 use d3g_loss::{LayerPrediction, LossConfig, MatcherConfig, SetCriterion, Target};

@@ -1,7 +1,7 @@
 //! Matcher tests in the style of DETR's `test_all.py::test_hungarian`, plus a hand-checked
 //! assignment and a brute-force comparison on random small cost matrices.
 
-mod common;
+use crate::common;
 
 use candle_core::{Device, Tensor};
 use d3g_loss::{linear_sum_assignment, HungarianMatcher, LossError, MatcherConfig, Target};

@@ -3,8 +3,8 @@
 //! and the same report; every malformed input is an error naming its file; pycocotools reads
 //! our export and finds our COCO mAP.
 
-mod common;
-mod reference_python;
+use crate::common;
+use crate::reference_python;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

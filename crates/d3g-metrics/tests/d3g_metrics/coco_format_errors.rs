@@ -1,7 +1,7 @@
 //! Every malformed COCO input (`coco_format`) is an error that names its file and the
 //! entry: each case edits one of the three files of fixtures/metrics/coco.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

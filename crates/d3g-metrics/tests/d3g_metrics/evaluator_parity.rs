@@ -6,7 +6,7 @@
 //! threads, record by record and in batches; and pin the numbers of a crowded image of 60
 //! objects of one class.
 
-mod common;
+use crate::common;
 
 use d3g_metrics::confusion::ConfusionCounts;
 use d3g_metrics::relation::{

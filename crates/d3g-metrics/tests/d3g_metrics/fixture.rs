@@ -1,7 +1,7 @@
 //! The committed multi-image fixture is exactly what the seeded generator writes, and it
 //! exercises every part of the report.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 

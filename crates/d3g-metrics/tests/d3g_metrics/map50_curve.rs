@@ -6,7 +6,7 @@
 //! (scripts/test.sh makes it). Without pycocotools that check fails when `$CI` is set and
 //! is skipped otherwise, as in pycocotools.rs.
 
-mod reference_python;
+use crate::reference_python;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

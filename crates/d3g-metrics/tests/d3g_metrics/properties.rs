@@ -3,7 +3,7 @@
 //! them all); transposing the predicted graph drops AP_rel; transposing both GT and
 //! prediction changes nothing; subsets are scored as if evaluated alone.
 
-mod common;
+use crate::common;
 
 use d3g_metrics::{EvalConfig, Evaluator, GroupReport, ImageRecord, Protocol, Report};
 use rand::Rng;

@@ -7,8 +7,8 @@
 //! Interpreter: `$D3G_PYTHON`, else `<workspace>/.venv/bin/python` (scripts/test.sh makes
 //! it). Without pycocotools the test fails when `$CI` is set and is skipped otherwise.
 
-mod common;
-mod reference_python;
+use crate::common;
+use crate::reference_python;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -5,7 +5,7 @@
 //! object, a k-d tree of union boxes). Seeded random cases with ties, degenerate and
 //! duplicated boxes, and images of 1,000 objects of (nearly) one class.
 
-mod common;
+use crate::common;
 
 use d3g_metrics::boxes::{iou, iou_rel_d3g, to_f32, union_box, Box4};
 use d3g_metrics::relation::{

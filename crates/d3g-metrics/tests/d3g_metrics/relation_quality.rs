@@ -6,7 +6,7 @@
 //! `gt[0][1] = 1` (1 lies on 0) and `gt[1][2] = 1` (2 lies on 1): 6 ordered pairs, of
 //! which (0,1) and (1,2) are GT edges, and 2 one-way pairs, {0,1} and {1,2}.
 
-mod common;
+use crate::common;
 
 use d3g_metrics::relation_quality::match_detections;
 use d3g_metrics::{

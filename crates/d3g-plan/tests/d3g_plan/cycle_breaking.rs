@@ -1,8 +1,8 @@
 //! Planning on 1,000-object graphs full of cycles: the plan is checked against
-//! independently computed reachability (tests/common), and where the right answer is known
-//! in advance, against that answer.
+//! independently computed reachability (the `common` module), and where the right answer is
+//! known in advance, against that answer.
 
-mod common;
+use crate::common;
 
 use common::{all_blocking, check_plan, has, planted_order, random_dense, sparse_acyclic, CFG};
 use d3g_plan::{plan, Edge};

@@ -2,9 +2,9 @@
 //! force (every subset of the edges, Floyd–Warshall reachability, removal by repeated
 //! search), on graphs of up to 60 objects against a plain re-implementation of the
 //! documented cycle-breaking rule, and on graphs of up to 1,000 objects against the
-//! independent checks of tests/common.
+//! independent checks of the `common` module.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeSet;
 

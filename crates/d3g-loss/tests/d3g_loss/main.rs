@@ -1,0 +1,7 @@
+//! The integration tests of d3g-loss, in one test binary (the dependencies are linked once
+//! instead of once per file). The modules share the `common` helpers and references.
+
+mod common;
+mod criterion;
+mod gradients;
+mod matcher;
