@@ -406,7 +406,7 @@ fn read_head(
 
 /// Checks a header against its stream's `declared` size: for a dtype of known item size
 /// (else `Ok(None)`), shape × item size + header must be exactly `declared`, and the shape
-/// within [`MAX_ARRAY_VALUES`]. Returns the item size.
+/// and each of its axes within [`MAX_ARRAY_VALUES`]. Returns the item size.
 fn check_head(head: &NpyHead, declared: u64) -> std::result::Result<Option<u64>, Refusal> {
     let header = &head.header;
     let Some(item) = header
@@ -431,6 +431,15 @@ fn check_head(head: &NpyHead, declared: u64) -> std::result::Result<Option<u64>,
         return Err(Refusal::Bad(format!(
             "its .npy header claims shape {:?} of {} ({claimed} with the header), but the zip entry holds {declared} bytes uncompressed",
             header.shape, header.type_descriptor
+        )));
+    }
+    // An axis longer than the value limit is refused even where another axis is 0 (no
+    // values): no array type can hold an axis beyond `isize::MAX`.
+    if let Some(&axis) = header.shape.iter().find(|&&d| d as u64 > MAX_ARRAY_VALUES) {
+        return Err(Refusal::TooLarge(format!(
+            "its .npy header gives shape {:?}, an axis of {axis}, more than the limit of \
+             {MAX_ARRAY_VALUES} values per array (MAX_ARRAY_VALUES)",
+            header.shape
         )));
     }
     if let Some(n) = values.filter(|&n| n > MAX_ARRAY_VALUES) {

@@ -248,7 +248,7 @@ proptest! {
                 // Read: a consistent header within the limit (or, by the rarest chance, a
                 // claimed size that happens to be an empty array's).
                 prop_assert!(
-                    (consistent && rows * cols <= MAX_ARRAY_VALUES)
+                    (consistent && rows.max(cols) <= MAX_ARRAY_VALUES && rows * cols <= MAX_ARRAY_VALUES)
                         || (matches!(body, Body::Claimed { .. }) && a.is_empty()),
                     "read {:?} of {}", a.dim(), descr
                 );
@@ -256,7 +256,7 @@ proptest! {
                 prop_assert_eq!(shape.unwrap(), vec![rows as usize, cols as usize]);
             }
             Err(err) => {
-                prop_assert!(!(consistent && rows * cols <= MAX_ARRAY_VALUES), "{}", err);
+                prop_assert!(!(consistent && rows.max(cols) <= MAX_ARRAY_VALUES && rows * cols <= MAX_ARRAY_VALUES), "{}", err);
                 prop_assert!(err.to_string().contains("0.npz"), "{}", err);
                 let kind = if consistent { "too_large" } else { "bad_npz" };
                 prop_assert_eq!(err.kind(), kind, "{}", err);
@@ -397,4 +397,27 @@ proptest! {
             prop_assert_eq!(*got, f32::from(mm) * 0.1);
         }
     }
+}
+
+/// A header with an axis beyond any array's reach and another axis of 0 holds no values, so
+/// its data (none) agrees with it; it is refused as too large, naming the file, where
+/// building the array would overflow.
+#[test]
+fn an_empty_array_with_an_axis_beyond_the_limit_is_refused() {
+    for rows in [u64::MAX, 1 << 63, MAX_ARRAY_VALUES + 1] {
+        let entry = Entry::new("depth", "<f4", &[rows, 0], Body::Zeros(0));
+        let (_dir, path) = temp_file("0.npz", &forge::npz(&[entry]));
+        let mut archive = npz::Npz::open(&path).unwrap();
+        for err in [
+            archive.shape("depth").unwrap_err(),
+            archive.array_f32("depth").unwrap_err(),
+        ] {
+            assert_eq!(err.kind(), "too_large", "{err}");
+            assert!(err.to_string().contains("0.npz"), "{err}");
+        }
+    }
+    let entry = Entry::new("depth", "<f4", &[MAX_ARRAY_VALUES, 0], Body::Zeros(0));
+    let (_dir, path) = temp_file("0.npz", &forge::npz(&[entry]));
+    let a = npz::Npz::open(&path).unwrap().array_f32("depth").unwrap();
+    assert_eq!(a.dim(), (MAX_ARRAY_VALUES as usize, 0));
 }
