@@ -16,11 +16,15 @@ use crate::report::Report;
 /// Scores every record of a JSONL file (see docs/metrics.md for the format). Errors name
 /// the file, the line (counting from 1) and the field.
 pub fn evaluate_jsonl(path: &Path, cfg: &EvalConfig) -> Result<Report, MetricsError> {
-    let file = File::open(path).map_err(|source| MetricsError::Io {
+    evaluate_jsonl_with(path, cfg, |_| {})
+}
+
+/// Opens the input file, naming it in the error.
+fn open(path: &Path) -> Result<File, MetricsError> {
+    File::open(path).map_err(|source| MetricsError::Io {
         path: path.to_path_buf(),
         source,
-    })?;
-    evaluate_reader(BufReader::new(file), path, cfg)
+    })
 }
 
 /// The UTF-8 byte-order mark.
@@ -34,10 +38,7 @@ pub fn evaluate_jsonl_with(
     cfg: &EvalConfig,
     each: impl FnMut(&ImageRecord),
 ) -> Result<Report, MetricsError> {
-    let file = File::open(path).map_err(|source| MetricsError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let file = open(path)?;
     evaluate_reader_with(BufReader::new(file), path, cfg, each)
 }
 
@@ -142,10 +143,7 @@ impl JsonlRecords {
 /// a file that cannot be read or holds no record. [`JsonlRecords::evaluate`] then scores
 /// them as [`evaluate_jsonl`] scores the file.
 pub fn read_jsonl(path: &Path) -> Result<JsonlRecords, MetricsError> {
-    let file = File::open(path).map_err(|source| MetricsError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let file = open(path)?;
     let mut batches = Batches::new(BufReader::new(file), path);
     let mut out = JsonlRecords {
         path: path.to_path_buf(),
