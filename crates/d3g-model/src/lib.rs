@@ -11,6 +11,8 @@
 //! - [`position_encoding`], [`attention`], [`transformer`], [`detr`]: the detector;
 //!   [`query_selection`]: two-stage queries with box refinement (CPU preset only);
 //!   [`denoising`]: DN-DETR's noised ground-truth queries for training.
+//! - [`deformable`]: Deformable DETR's multi-scale deformable attention (a sampling core
+//!   with a fast CPU kernel, and the `MSDeformAttn` layer).
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets; [`limits`]: the largest model
 //!   a configuration may describe, checked before anything is built.
@@ -83,6 +85,7 @@ pub mod batch_norm;
 pub mod config;
 pub mod conv;
 pub mod d3g;
+pub mod deformable;
 pub mod denoising;
 pub mod detr;
 pub mod dtype;

@@ -7,6 +7,7 @@ mod d3g_model;
 mod detr_gradients;
 mod detr_keys;
 mod graph_head_parity;
+mod msda_parity;
 mod non_finite;
 mod pair_features;
 mod proptest_parsers;
