@@ -138,6 +138,7 @@ fn bench_backbones(c: &mut Criterion) {
                 stride16,
                 frozen_bn,
                 input_channels: 3,
+                small_stride: None,
             },
             vb,
         )

@@ -97,6 +97,7 @@ fn bench_detr(c: &mut Criterion) {
         stride16: true,
         frozen_bn: false,
         input_channels: 3,
+        small_stride: None,
     };
     resnet18.detr.num_queries = 16;
     resnet18.detr.query_selection = QuerySelection::Learned;

@@ -61,6 +61,11 @@ pub struct BackboneConfig {
     /// (`Cout × input_channels × k × k`); absent from older configurations, which are RGB.
     #[serde(default = "rgb_channels")]
     pub input_channels: usize,
+    /// `Small` only: the output stride its stages downsample to (a power of two from 4 to
+    /// 64), in place of `stride16`'s 16 or 8. A multi-scale detector reads the last stages
+    /// at strides 8, 16 and 32 ([`Backbone::forward_stages`]). Absent: `stride16` decides.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub small_stride: Option<usize>,
 }
 
 fn rgb_channels() -> usize {
@@ -78,6 +83,22 @@ impl BackboneConfig {
                     self.input_channels
                 ),
             });
+        }
+        if let Some(stride) = self.small_stride {
+            if !matches!(self.kind, BackboneKind::Small { .. }) {
+                return Err(ModelError::Config {
+                    field: "backbone.small_stride".into(),
+                    reason:
+                        "applies to the small CNN only (ResNets stride 32, or 16 with stride16)"
+                            .into(),
+                });
+            }
+            if !(stride.is_power_of_two() && (4..=64).contains(&stride)) {
+                return Err(ModelError::Config {
+                    field: "backbone.small_stride".into(),
+                    reason: format!("must be a power of two from 4 to 64, got {stride}"),
+                });
+            }
         }
         if let BackboneKind::Small { channels } = &self.kind {
             if channels.is_empty() {
@@ -242,6 +263,16 @@ impl Stem {
 }
 
 impl BackboneConfig {
+    /// The output stride the small CNN's stages downsample to: `small_stride`, else 16 with
+    /// `stride16`, else 8.
+    pub fn small_target_stride(&self) -> usize {
+        match (self.small_stride, self.stride16) {
+            (Some(s), _) => s,
+            (None, true) => 16,
+            (None, false) => 8,
+        }
+    }
+
     /// The stem convolution's weight, relative to the backbone's builder: the only
     /// parameter whose shape depends on `input_channels`.
     pub fn stem_weight_key(&self) -> &'static str {
@@ -272,6 +303,8 @@ pub fn zero_extra_input_planes(weight: &candle_core::Var) -> Result<()> {
 pub struct Backbone {
     stem: Stem,
     stages: Vec<Vec<Block>>,
+    /// Output channels and stride of each stage, first to last.
+    stage_shapes: Vec<(usize, usize)>,
     out_channels: usize,
     stride: usize,
 }
@@ -286,7 +319,7 @@ impl Backbone {
             BackboneKind::ResNet34 => Self::resnet(&[3, 4, 6, 3], false, cfg, vb),
             BackboneKind::ResNet50 => Self::resnet(&[3, 4, 6, 3], true, cfg, vb),
             BackboneKind::Small { channels } => {
-                let target = if cfg.stride16 { 16 } else { 8 };
+                let target = cfg.small_target_stride();
                 let svb = vb.pp("stem");
                 let stem = Stem {
                     conv: conv(cfg.input_channels, channels[0], 3, 2, svb.pp("conv"))?,
@@ -295,6 +328,7 @@ impl Backbone {
                 };
                 let (mut stride, mut c_in) = (2, channels[0]);
                 let mut stages = Vec::with_capacity(channels.len());
+                let mut stage_shapes = Vec::with_capacity(channels.len());
                 for (i, &c) in channels.iter().enumerate() {
                     let s = if stride < target { 2 } else { 1 };
                     stride *= s;
@@ -303,11 +337,13 @@ impl Backbone {
                         Block::basic(c_in, c, s, frozen, vb.pp(0))?,
                         Block::basic(c, c, 1, frozen, vb.pp(1))?,
                     ]);
+                    stage_shapes.push((c, stride));
                     c_in = c;
                 }
                 Ok(Self {
                     stem,
                     stages,
+                    stage_shapes,
                     out_channels: c_in,
                     stride,
                 })
@@ -343,6 +379,7 @@ impl Backbone {
         let expansion = if bottleneck { 4 } else { 1 };
         let (mut c_in, mut stride) = (64, 4);
         let mut stages = Vec::with_capacity(n_layers);
+        let mut stage_shapes = Vec::with_capacity(n_layers);
         for (i, &depth) in depths.iter().take(n_layers).enumerate() {
             let width = 64 << i;
             let s = if i == 0 { 1 } else { 2 };
@@ -359,10 +396,12 @@ impl Backbone {
                 c_in = width * expansion;
             }
             stages.push(blocks);
+            stage_shapes.push((c_in, stride));
         }
         Ok(Self {
             stem,
             stages,
+            stage_shapes,
             out_channels: c_in,
             stride,
         })
@@ -377,6 +416,26 @@ impl Backbone {
             y = block.forward(&y, train)?;
         }
         Ok(y)
+    }
+
+    /// The output of every stage, first to last (a ResNet's `layer1..layer4`, the small
+    /// CNN's `stages.*`): what a multi-scale detector reads (Deformable DETR takes the last
+    /// three, `return_interm_layers`). The last one is [`Backbone::forward`]'s.
+    pub fn forward_stages(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
+        let mut y = self.stem.forward(x, train)?;
+        let mut outs = Vec::with_capacity(self.stages.len());
+        for stage in &self.stages {
+            for block in stage {
+                y = block.forward(&y, train)?;
+            }
+            outs.push(y.clone());
+        }
+        Ok(outs)
+    }
+
+    /// `(channels, stride)` of each stage's output, first to last.
+    pub fn stage_shapes(&self) -> &[(usize, usize)] {
+        &self.stage_shapes
     }
 
     /// Channels of the output feature map.

@@ -79,6 +79,52 @@ pub struct DetrConfig {
     /// the queries left when too few remain. `None`: plain top-k.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub query_nms_iou: Option<f64>,
+    /// Deformable DETR's multi-scale encoder and decoder in place of DETR's
+    /// ([`crate::deformable`]); `None`: DETR. Absent from older configurations.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deformable: Option<DeformableConfig>,
+}
+
+/// Deformable DETR (Zhu et al., 2021) as D3G configures it (`configs/def_detr_graphdense.yaml`
+/// of paolotron/D3G): multi-scale deformable attention over several feature levels, learned
+/// queries with predicted reference points, no two-stage and no box refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeformableConfig {
+    /// Feature levels (`num_feature_levels`, 4 in the reference): the backbone's last three
+    /// stages (strides 8, 16, 32 of a ResNet), then 3×3 stride-2 convolutions, the first on
+    /// the last stage, each further one on the previous level. 1 reads the last stage only.
+    pub num_feature_levels: usize,
+    /// Sampling points per head and level in the encoder (`enc_n_points`, 4).
+    pub enc_n_points: usize,
+    /// Sampling points per head and level in the decoder's cross-attention (`dec_n_points`, 4).
+    pub dec_n_points: usize,
+    /// The reference's class head: `num_classes` sigmoid logits, no "no object" column,
+    /// trained with a sigmoid focal loss. `false`: `num_classes + 1` softmax logits as DETR,
+    /// so that a comparison with the DETR detector differs in the transformer only.
+    pub sigmoid_classes: bool,
+}
+
+impl DeformableConfig {
+    /// The reference's settings: 4 levels, 4 points in encoder and decoder, sigmoid classes.
+    pub fn reference() -> Self {
+        Self {
+            num_feature_levels: 4,
+            enc_n_points: 4,
+            dec_n_points: 4,
+            sigmoid_classes: true,
+        }
+    }
+
+    /// Levels read from the backbone: the last three stages, or the last one with a single
+    /// level.
+    pub fn backbone_levels(&self) -> usize {
+        if self.num_feature_levels == 1 {
+            1
+        } else {
+            3
+        }
+    }
 }
 
 /// DN-DETR's denoising training: every step also decodes `groups` noised copies of the
@@ -130,13 +176,35 @@ fn bad(field: &str, reason: impl Into<String>) -> ModelError {
 pub fn backbone_stride(cfg: &BackboneConfig) -> usize {
     match &cfg.kind {
         BackboneKind::Small { channels } => {
-            let target = if cfg.stride16 { 16 } else { 8 };
+            let target = cfg.small_target_stride();
             channels
                 .iter()
                 .fold(2, |s, _| if s < target { s * 2 } else { s })
         }
         _ if cfg.stride16 => 16,
         _ => 32,
+    }
+}
+
+/// Output stride of every backbone stage, first to last, as
+/// [`crate::backbone::Backbone::stage_shapes`] will report it once built.
+pub fn backbone_stage_strides(cfg: &BackboneConfig) -> Vec<usize> {
+    match &cfg.kind {
+        BackboneKind::Small { channels } => {
+            let target = cfg.small_target_stride();
+            let mut stride = 2;
+            channels
+                .iter()
+                .map(|_| {
+                    if stride < target {
+                        stride *= 2;
+                    }
+                    stride
+                })
+                .collect()
+        }
+        _ if cfg.stride16 => vec![4, 8, 16],
+        _ => vec![4, 8, 16, 32],
     }
 }
 
@@ -150,6 +218,7 @@ impl DetrConfig {
                 stride16: false,
                 frozen_bn: true,
                 input_channels: 3,
+                small_stride: None,
             },
             hidden_dim: 256,
             nheads: 8,
@@ -164,7 +233,38 @@ impl DetrConfig {
             query_selection: QuerySelection::Learned,
             denoising: None,
             query_nms_iou: None,
+            deformable: None,
         }
+    }
+
+    /// D3G-Deformable's detector (`configs/def_detr_graphdense.yaml`): ResNet-50 (frozen BN)
+    /// read at strides 8, 16, 32 plus one extra level at 64, d=256, 8 heads, 6+6 layers, FFN
+    /// 1024, 4 sampling points, 100 learned queries, 98 sigmoid classes, dropout 0.1, 512²
+    /// input.
+    pub fn deformable_r50() -> Self {
+        Self {
+            dim_feedforward: 1024,
+            deformable: Some(DeformableConfig::reference()),
+            ..Self::detr_r50()
+        }
+    }
+
+    /// The small CPU Deformable detector: [`DetrConfig::cpu_small`]'s CNN, d, heads, layers
+    /// and FFN, its stages downsampled to stride 32 and read at strides 8, 16, 32 plus an
+    /// extra level at 64 (16², 8², 4² and 2² tokens at 128²: 340 in all), 4 sampling points,
+    /// 20 learned queries and the softmax class head of DETR (`sigmoid_classes` off), so
+    /// that it differs from the default detector in the transformer only.
+    pub fn cpu_small_deformable() -> Self {
+        let mut cfg = Self::cpu_small();
+        cfg.backbone.stride16 = false;
+        cfg.backbone.small_stride = Some(32);
+        cfg.query_selection = QuerySelection::Learned;
+        cfg.query_nms_iou = None;
+        cfg.deformable = Some(DeformableConfig {
+            sigmoid_classes: false,
+            ..DeformableConfig::reference()
+        });
+        cfg
     }
 
     /// The default CPU training detector: the small 32/48/96/160 CNN at stride 16 (8×8
@@ -187,6 +287,7 @@ impl DetrConfig {
                 stride16: true,
                 frozen_bn: false,
                 input_channels: 3,
+                small_stride: None,
             },
             hidden_dim: 128,
             nheads: 8,
@@ -201,6 +302,7 @@ impl DetrConfig {
             query_selection: QuerySelection::TwoStageMemory,
             denoising: None,
             query_nms_iou: Some(0.5),
+            deformable: None,
         }
     }
 
@@ -216,6 +318,7 @@ impl DetrConfig {
                 stride16: false,
                 frozen_bn: false,
                 input_channels: 3,
+                small_stride: None,
             },
             hidden_dim: 32,
             nheads: 4,
@@ -230,12 +333,59 @@ impl DetrConfig {
             query_selection: QuerySelection::TwoStage,
             denoising: None,
             query_nms_iou: None,
+            deformable: None,
         }
+    }
+
+    /// Test-only: [`DetrConfig::tiny`] as a Deformable detector: its CNN downsampled to
+    /// stride 32 and read at 8, 16, 32 plus one extra level (8², 4², 2² and 1² tokens at
+    /// 64²), 2 sampling points, learned queries, softmax classes.
+    pub fn tiny_deformable() -> Self {
+        let mut cfg = Self::tiny();
+        cfg.backbone.small_stride = Some(32);
+        cfg.query_selection = QuerySelection::Learned;
+        cfg.deformable = Some(DeformableConfig {
+            num_feature_levels: 4,
+            enc_n_points: 2,
+            dec_n_points: 2,
+            sigmoid_classes: false,
+        });
+        cfg
     }
 
     /// Feature-map side `image_size / stride`.
     pub fn feature_size(&self) -> usize {
         self.image_size / backbone_stride(&self.backbone)
+    }
+
+    /// Side of every feature level the transformer reads, first (finest) to last: DETR's one
+    /// map of [`feature_size`](Self::feature_size); Deformable DETR's backbone levels
+    /// (`image_size / stride`) then its extra stride-2 levels (`⌈side / 2⌉` each). Empty
+    /// when the backbone has fewer stages than the levels need ([`DetrConfig::validate`]
+    /// says so).
+    pub fn level_sides(&self) -> Vec<usize> {
+        let Some(def) = &self.deformable else {
+            return vec![self.feature_size()];
+        };
+        let strides = backbone_stage_strides(&self.backbone);
+        let from_backbone = def.backbone_levels().min(def.num_feature_levels);
+        if strides.len() < from_backbone {
+            return Vec::new();
+        }
+        let mut sides: Vec<usize> = strides[strides.len() - from_backbone..]
+            .iter()
+            .map(|&s| self.image_size / s)
+            .collect();
+        while sides.len() < def.num_feature_levels {
+            let last = *sides.last().unwrap_or(&1);
+            sides.push(last.div_ceil(2));
+        }
+        sides
+    }
+
+    /// Encoder tokens per image: the cells of every feature level.
+    pub fn tokens(&self) -> usize {
+        self.level_sides().iter().map(|s| s * s).sum()
     }
 
     /// Checks every rule; the first broken one is returned.
@@ -340,7 +490,20 @@ impl DetrConfig {
             ));
         }
         at_most("detr.image_size", self.image_size, MAX_IMAGE_SIZE)?;
-        let tokens = self.feature_size() * self.feature_size();
+        if let Some(def) = &self.deformable {
+            self.validate_deformable(def)?;
+        }
+        let tokens = self.tokens();
+        if self.deformable.is_some() && tokens > MAX_TOKENS {
+            return Err(bad(
+                "detr.image_size",
+                format!(
+                    "{} gives feature levels of sides {:?}, {tokens} encoder tokens, more than {MAX_TOKENS}",
+                    self.image_size,
+                    self.level_sides()
+                ),
+            ));
+        }
         if tokens > MAX_TOKENS {
             return Err(bad(
                 "detr.image_size",
@@ -402,6 +565,69 @@ impl DetrConfig {
     }
 }
 
+impl DetrConfig {
+    /// The rules of a Deformable detector ([`DetrConfig::validate`] runs them).
+    fn validate_deformable(&self, def: &DeformableConfig) -> Result<()> {
+        use crate::limits::{MAX_FEATURE_LEVELS, MAX_SAMPLING_POINTS};
+        if self.query_selection != QuerySelection::Learned {
+            return Err(bad(
+                "detr.query_selection",
+                "a Deformable detector uses learned queries (the reference runs without two-stage)",
+            ));
+        }
+        if self.denoising.is_some() {
+            return Err(bad(
+                "detr.denoising",
+                "denoising queries need two-stage query selection, which a Deformable detector does not use",
+            ));
+        }
+        if self.pre_norm {
+            return Err(bad(
+                "detr.pre_norm",
+                "the Deformable transformer is post-norm only",
+            ));
+        }
+        if !self.hidden_dim.is_multiple_of(32) {
+            return Err(bad(
+                "detr.hidden_dim",
+                format!(
+                    "a Deformable detector's input projections end in GroupNorm(32, hidden_dim): must be a multiple of 32, got {}",
+                    self.hidden_dim
+                ),
+            ));
+        }
+        let levels = def.num_feature_levels;
+        if levels == 0 || levels == 2 || levels > MAX_FEATURE_LEVELS {
+            return Err(bad(
+                "detr.deformable.num_feature_levels",
+                format!("must be 1 or 3 to {MAX_FEATURE_LEVELS} (the backbone gives the last stage, or the last three), got {levels}"),
+            ));
+        }
+        let stages = backbone_stage_strides(&self.backbone).len();
+        if stages < def.backbone_levels() {
+            return Err(bad(
+                "detr.backbone",
+                format!(
+                    "{levels} feature levels read the last {} backbone stages; it has {stages}",
+                    def.backbone_levels()
+                ),
+            ));
+        }
+        for (field, points) in [
+            ("detr.deformable.enc_n_points", def.enc_n_points),
+            ("detr.deformable.dec_n_points", def.dec_n_points),
+        ] {
+            if points == 0 || points > MAX_SAMPLING_POINTS {
+                return Err(bad(
+                    field,
+                    format!("must be 1 to {MAX_SAMPLING_POINTS}, got {points}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl D3gConfig {
     /// The paper's model: [`DetrConfig::detr_r50`] plus the graph head of D3G's
     /// `configs/detr_graphdense.yaml` (F=256, S=2 heads, L=2 layers, concat edges, layer norm,
@@ -410,6 +636,31 @@ impl D3gConfig {
         let detr = DetrConfig::detr_r50();
         let graph = Self::graph_for(&detr, 256, 2, 2);
         Self { detr, graph }
+    }
+
+    /// D3G-Deformable, the paper's best model: [`DetrConfig::deformable_r50`] plus the same
+    /// graph head as [`D3gConfig::detr_r50`] (`configs/def_detr_graphdense.yaml`).
+    pub fn deformable_r50() -> Self {
+        let detr = DetrConfig::deformable_r50();
+        let graph = Self::graph_for(&detr, 256, 2, 2);
+        Self { detr, graph }
+    }
+
+    /// The small CPU D3G-Deformable: [`DetrConfig::cpu_small_deformable`] plus
+    /// [`D3gConfig::cpu_small`]'s graph head (box pair features).
+    pub fn cpu_small_deformable() -> Self {
+        let detr = DetrConfig::cpu_small_deformable();
+        let mut graph = Self::graph_for(&detr, 128, 2, 2);
+        graph.pair_features = PairFeatures::Boxes;
+        Self { detr, graph }
+    }
+
+    /// [`D3gConfig::cpu_small_deformable`] with RGB-D input and depth in the pair features,
+    /// as [`D3gConfig::cpu_small_rgbd`].
+    pub fn cpu_small_deformable_rgbd() -> Self {
+        let mut cfg = Self::cpu_small_deformable().with_input_channels(4);
+        cfg.graph.pair_features = PairFeatures::BoxesDepth;
+        cfg
     }
 
     /// The default CPU training model: [`DetrConfig::cpu_small`] plus a graph head with
@@ -456,6 +707,13 @@ impl D3gConfig {
     /// Test-only: [`DetrConfig::tiny`] plus a graph head with F=16, S=2, L=1.
     pub fn tiny() -> Self {
         let detr = DetrConfig::tiny();
+        let graph = Self::graph_for(&detr, 16, 2, 1);
+        Self { detr, graph }
+    }
+
+    /// Test-only: [`DetrConfig::tiny_deformable`] plus [`D3gConfig::tiny`]'s graph head.
+    pub fn tiny_deformable() -> Self {
+        let detr = DetrConfig::tiny_deformable();
         let graph = Self::graph_for(&detr, 16, 2, 1);
         Self { detr, graph }
     }
@@ -711,7 +969,7 @@ mod params {
                 let Some(&first) = channels.first() else {
                     return (0, 0);
                 };
-                let target = if cfg.stride16 { 16 } else { 8 };
+                let target = n(cfg.small_target_stride());
                 let mut total = sum([conv(input, n(first), 3), norm2d(n(first))]);
                 let (mut stride, mut c_in) = (2, n(first));
                 for &c in channels {
@@ -729,6 +987,73 @@ mod params {
     /// `nn.MultiheadAttention(d)`: packed in-projection and the out-projection.
     fn attention(d: u64) -> u64 {
         sum([linear(d, mul(3, d), true), linear(d, d, true)])
+    }
+
+    /// Output channels of every backbone stage, first to last.
+    fn stage_channels(cfg: &crate::backbone::BackboneConfig) -> Vec<u64> {
+        let stages = if cfg.stride16 { 3 } else { 4 };
+        match &cfg.kind {
+            BackboneKind::ResNet18 | BackboneKind::ResNet34 => {
+                [64, 128, 256, 512].into_iter().take(stages).collect()
+            }
+            BackboneKind::ResNet50 => [256, 512, 1024, 2048].into_iter().take(stages).collect(),
+            BackboneKind::Small { channels } => channels.iter().map(|&c| n(c)).collect(),
+        }
+    }
+
+    /// `MSDeformAttn(d, levels, heads, points)`: offsets, attention weights, value and
+    /// output projections.
+    fn msda(d: u64, levels: u64, heads: u64, points: u64) -> u64 {
+        let samples = mul(mul(heads, levels), points);
+        sum([
+            linear(d, mul(2, samples), true),
+            linear(d, samples, true),
+            mul(2, linear(d, d, true)),
+        ])
+    }
+
+    /// The transformer and heads of a Deformable detector (`transformer`, `heads`).
+    fn deformable(cfg: &super::DetrConfig, def: &super::DeformableConfig) -> (u64, u64) {
+        let (d, ffn) = (n(cfg.hidden_dim), n(cfg.dim_feedforward));
+        let (levels, heads) = (n(def.num_feature_levels), n(cfg.nheads));
+        let feed_forward = sum([linear(d, ffn, true), linear(ffn, d, true)]);
+        let layer_norm = mul(2, d);
+        let encoder_layer = sum([
+            msda(d, levels, heads, n(def.enc_n_points)),
+            feed_forward,
+            mul(2, layer_norm),
+        ]);
+        let decoder_layer = sum([
+            attention(d),
+            msda(d, levels, heads, n(def.dec_n_points)),
+            feed_forward,
+            mul(3, layer_norm),
+        ]);
+        let transformer = sum([
+            mul(n(cfg.enc_layers), encoder_layer),
+            mul(n(cfg.dec_layers), decoder_layer),
+            mul(levels, d),
+            linear(d, 2, true),
+        ]);
+        let stages = stage_channels(&cfg.backbone);
+        let read = def.backbone_levels().min(stages.len());
+        let mut input_proj = 0;
+        for &c in &stages[stages.len() - read..] {
+            input_proj = sum([input_proj, conv(c, d, 1), d, mul(2, d)]);
+        }
+        let mut c_in = stages.last().copied().unwrap_or(0);
+        for _ in read..def.num_feature_levels {
+            input_proj = sum([input_proj, conv(c_in, d, 3), d, mul(2, d)]);
+            c_in = d;
+        }
+        let classes = n(cfg.num_classes) + u64::from(!def.sigmoid_classes);
+        let heads = sum([
+            input_proj,
+            mul(n(cfg.num_queries), mul(2, d)),
+            linear(d, classes, true),
+            mlp(d, d, 4, 3),
+        ]);
+        (transformer, heads)
     }
 
     pub(super) fn counts(cfg: &D3gConfig) -> ParameterCounts {
@@ -761,16 +1086,22 @@ mod params {
             QuerySelection::TwoStage => two_stage(true),
             QuerySelection::TwoStageMemory => two_stage(false),
         };
+        let (transformer, heads) = match &detr.deformable {
+            Some(def) => deformable(detr, def),
+            None => (transformer, sum([linear(c, d, true), queries])),
+        };
         let heads = sum([
-            linear(c, d, true),
-            queries,
+            heads,
             if detr.denoising.is_some() {
                 mul(classes, d)
             } else {
                 0
             },
-            linear(d, classes + 1, true),
-            mlp(d, d, 4, 3),
+            if detr.deformable.is_some() {
+                0
+            } else {
+                sum([linear(d, classes + 1, true), mlp(d, d, 4, 3)])
+            },
         ]);
         let g = &cfg.graph;
         let (f0, f) = (n(g.in_dim), n(g.hidden_dim));

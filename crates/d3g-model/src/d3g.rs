@@ -7,15 +7,18 @@
 //!
 //! [`postprocess`] turns one image's outputs into plain Rust data for the CLI and the
 //! evaluator: pixel xyxy boxes, labels = argmax over real classes, score = max softmax
-//! probability over real classes (as D3G's `inference`), and `blocked_by[i][j]` =
+//! probability over real classes (as D3G's `inference`; a sigmoid class head's score is its
+//! largest sigmoid, see [`ClassHead`]), and `blocked_by[i][j]` =
 //! sigmoid of [`crate::graph_head::blocked_by_logits`] with the diagonal zeroed.
 
 use candle_core::{DType, Device, Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::backbone::Backbone;
 use crate::config::D3gConfig;
+use crate::deformable::detector::DeformableDetr;
 use crate::denoising::DenoisingQueries;
-use crate::detr::{Detr, DetrOutput};
+use crate::detr::{ClassHead, Detr, DetrOutput};
 use crate::graph_head::{blocked_by_logits, GraphHead, PairInputs};
 use crate::{ops, ModelError, Result};
 
@@ -99,16 +102,52 @@ impl D3gOutput {
                     .iter()
                     .map(pair)
                     .collect::<candle_core::Result<_>>()?,
+                class_head: d.class_head,
             },
             graph_logits: self.graph_logits.as_ref().map(cast).transpose()?,
         })
     }
 }
 
-/// DETR + dense graph transformer.
+/// The detector whose decoder queries the graph head reads.
+#[derive(Debug, Clone)]
+pub enum Detector {
+    /// DETR (`detr.deformable` absent).
+    Detr(Detr),
+    /// Deformable DETR (`detr.deformable` set).
+    Deformable(DeformableDetr),
+}
+
+impl Detector {
+    /// Builds the detector that `cfg.detr` describes under `vb` (the model root).
+    pub fn new(cfg: &D3gConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(match cfg.detr.deformable {
+            Some(_) => Self::Deformable(DeformableDetr::new(&cfg.detr, vb)?),
+            None => Self::Detr(Detr::new(&cfg.detr, vb)?),
+        })
+    }
+
+    /// Runs the detector on normalized images `(B, C, H, W)`.
+    pub fn forward(&self, images: &Tensor, train: bool) -> Result<DetrOutput> {
+        match self {
+            Self::Detr(d) => d.forward(images, train),
+            Self::Deformable(d) => d.forward(images, train),
+        }
+    }
+
+    /// The backbone.
+    pub fn backbone(&self) -> &Backbone {
+        match self {
+            Self::Detr(d) => d.backbone(),
+            Self::Deformable(d) => d.backbone(),
+        }
+    }
+}
+
+/// A detector + dense graph transformer: D3G on DETR or on Deformable DETR.
 #[derive(Debug, Clone)]
 pub struct D3g {
-    detr: Detr,
+    detector: Detector,
     graph_embed: GraphHead,
     device: Device,
     config: D3gConfig,
@@ -120,7 +159,7 @@ impl D3g {
     pub fn new(cfg: &D3gConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         Ok(Self {
-            detr: Detr::new(&cfg.detr, vb.clone())?,
+            detector: Detector::new(cfg, vb.clone())?,
             graph_embed: GraphHead::new(&cfg.graph, vb.pp("graph_embed"))?,
             device: vb.device().clone(),
             config: cfg.clone(),
@@ -138,15 +177,15 @@ impl D3g {
     }
 
     /// The detector alone.
-    pub fn detr(&self) -> &Detr {
-        &self.detr
+    pub fn detector(&self) -> &Detector {
+        &self.detector
     }
 
     /// Runs the model on normalized images `(B, C, S, S)` (C = 3, or 4 with the depth plane
     /// last), with or without the graph head, in training or evaluation mode (`options`).
     pub fn forward(&self, images: &Tensor, options: ForwardOptions) -> Result<D3gOutput> {
         let ForwardOptions { graph, train } = options;
-        let detr = self.detr.forward(images, train)?;
+        let detr = self.detector.forward(images, train)?;
         let graph_logits = if graph {
             Some(self.graph_logits(images, &detr, train)?)
         } else {
@@ -164,7 +203,13 @@ impl D3g {
         with_graph: bool,
         denoising: &DenoisingQueries,
     ) -> Result<D3gOutput> {
-        let detr = self.detr.forward_denoising(images, denoising)?;
+        let Detector::Detr(detector) = &self.detector else {
+            return Err(ModelError::Input {
+                what: "denoising queries".into(),
+                reason: "a Deformable detector has no denoising queries".into(),
+            });
+        };
+        let detr = detector.forward_denoising(images, denoising)?;
         let graph_logits = if with_graph {
             Some(self.graph_logits(images, &detr, true)?)
         } else {
@@ -202,7 +247,8 @@ pub struct Detections {
     pub boxes: Vec<[f64; 4]>,
     /// Argmax over the real classes (the "no object" logit excluded).
     pub labels: Vec<u32>,
-    /// Max softmax probability over the real classes.
+    /// Max softmax probability over the real classes (max sigmoid with a sigmoid class
+    /// head).
     pub scores: Vec<f64>,
     /// `blocked_by[i][j]`: probability that query i is blocked by query j (j lies on i);
     /// diagonal 0. Empty when the model ran without its graph head.
@@ -241,7 +287,10 @@ pub fn postprocess(out: &D3gOutput, index: usize, width: f64, height: f64) -> Re
     finite("class logits", &image_logits)?;
     let image_boxes = out.detr.pred_boxes.get(index)?;
     finite("boxes", &image_boxes)?;
-    let probs = ops::softmax(&image_logits, D::Minus1)?.narrow(1, 0, c1 - 1)?;
+    let probs = match out.detr.class_head {
+        ClassHead::Softmax => ops::softmax(&image_logits, D::Minus1)?.narrow(1, 0, c1 - 1)?,
+        ClassHead::Sigmoid => candle_nn::ops::sigmoid(&image_logits)?,
+    };
     let probs = rows(&probs)?;
     let mut labels = Vec::with_capacity(probs.len());
     let mut scores = Vec::with_capacity(probs.len());

@@ -21,6 +21,17 @@ use crate::query_selection::{DenoisingInputs, TwoStageQueries};
 use crate::transformer::{Transformer, TransformerConfig};
 use crate::{ModelError, Result};
 
+/// How the class logits turn into probabilities.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ClassHead {
+    /// DETR: `C + 1` logits, a softmax over them, the last being "no object".
+    #[default]
+    Softmax,
+    /// Deformable DETR: `C` independent sigmoid logits, no "no object" column (trained with
+    /// a sigmoid focal loss).
+    Sigmoid,
+}
+
 /// What the detector returns (shapes for batch `B`, `Q` queries, `C` classes, `L` decoder layers).
 #[derive(Debug, Clone)]
 pub struct DetrOutput {
@@ -41,6 +52,8 @@ pub struct DetrOutput {
     /// `(logits (B, N, C + 1), boxes (B, N, 4))` of the denoising queries at every decoder
     /// layer, first to last; empty unless run by [`Detr::forward_denoising`].
     pub denoising: Vec<(Tensor, Tensor)>,
+    /// How the logits read: with [`ClassHead::Sigmoid`] every `C + 1` above is `C`.
+    pub class_head: ClassHead,
 }
 
 #[derive(Debug, Clone)]
@@ -245,12 +258,13 @@ impl Detr {
             enc_proposals,
             hs,
             denoising,
+            class_head: ClassHead::Softmax,
         })
     }
 }
 
 /// `(logits, boxes)` of every decoder layer from the stacked `(L, B, Q, ·)` tensors.
-fn per_layer(logits: &Tensor, boxes: &Tensor) -> CResult<Vec<(Tensor, Tensor)>> {
+pub(crate) fn per_layer(logits: &Tensor, boxes: &Tensor) -> CResult<Vec<(Tensor, Tensor)>> {
     (0..logits.dim(0)?)
         .map(|i| Ok((logits.get(i)?, boxes.get(i)?)))
         .collect()

@@ -11,8 +11,9 @@
 //! - [`position_encoding`], [`attention`], [`transformer`], [`detr`]: the detector;
 //!   [`query_selection`]: two-stage queries with box refinement (CPU preset only);
 //!   [`denoising`]: DN-DETR's noised ground-truth queries for training.
-//! - [`deformable`]: Deformable DETR's multi-scale deformable attention (a sampling core
-//!   with a fast CPU kernel, and the `MSDeformAttn` layer).
+//! - [`deformable`]: Deformable DETR, the detector of D3G-Deformable: multi-scale
+//!   deformable attention (a sampling core and the `MSDeformAttn` layer), its encoder and
+//!   decoder, and the whole detector.
 //! - [`graph_head`]: the dense graph transformer of D3G.
 //! - [`config`], [`d3g`]: the whole model and its presets; [`limits`]: the largest model
 //!   a configuration may describe, checked before anything is built.

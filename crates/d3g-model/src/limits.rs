@@ -53,3 +53,11 @@ pub const MAX_DENOISING_GROUPS: usize = 100;
 ///
 /// [`D3gConfig::parameter_count`]: crate::config::D3gConfig::parameter_count
 pub const MAX_PARAMETERS: u64 = 1 << 28;
+
+/// Most feature levels of a Deformable detector (`detr.deformable.num_feature_levels`; the
+/// reference uses 4).
+pub const MAX_FEATURE_LEVELS: usize = 8;
+
+/// Most sampling points per head and level of deformable attention
+/// (`detr.deformable.enc_n_points`, `dec_n_points`; the reference uses 4).
+pub const MAX_SAMPLING_POINTS: usize = 32;

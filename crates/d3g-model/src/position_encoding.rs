@@ -21,6 +21,9 @@ pub struct PositionEmbeddingSine {
     pub normalize: bool,
     /// Scale applied to normalized positions (DETR: 2π).
     pub scale: f64,
+    /// Subtracted from the 1-based index before normalizing: 0 in DETR, 0.5 in Deformable
+    /// DETR (`cumsum − 0.5`, so that positions are cell centres).
+    pub offset: f64,
 }
 
 impl PositionEmbeddingSine {
@@ -31,6 +34,16 @@ impl PositionEmbeddingSine {
             temperature: 10000.0,
             normalize: true,
             scale: 2.0 * std::f64::consts::PI,
+            offset: 0.0,
+        }
+    }
+
+    /// Deformable DETR's configuration: [`PositionEmbeddingSine::detr`] with positions at
+    /// cell centres (`offset` 0.5).
+    pub fn deformable(hidden_dim: usize) -> Self {
+        Self {
+            offset: 0.5,
+            ..Self::detr(hidden_dim)
         }
     }
 
@@ -46,14 +59,14 @@ impl PositionEmbeddingSine {
     ///
     /// Channel `k < num_pos_feats` encodes the row, `num_pos_feats + k` the column; within an
     /// axis even channels are `sin(p / dim_t[k])`, odd ones `cos(p / dim_t[k])`, where `p` is
-    /// the 1-based index (DETR's `cumsum` of an all-valid mask), optionally normalized by the
-    /// last index (+1e-6) and scaled.
+    /// the 1-based index (DETR's `cumsum` of an all-valid mask) minus `offset`, optionally
+    /// normalized by the last index (+1e-6) and scaled.
     pub fn values(&self, h: usize, w: usize) -> Vec<f32> {
         let eps = 1e-6;
         let dim_t = self.dim_t();
         let npf = self.num_pos_feats;
         let pos = |i: usize, extent: usize| {
-            let p = (i + 1) as f64;
+            let p = (i + 1) as f64 - self.offset;
             if self.normalize {
                 p / (extent as f64 + eps) * self.scale
             } else {

@@ -17,7 +17,8 @@ use crate::layer_norm::LayerNorm;
 use crate::mlp::{linear_xavier, Linear};
 use crate::ops::dropout;
 
-const LN_EPS: f64 = 1e-5;
+/// PyTorch's `nn.LayerNorm` default epsilon.
+pub(crate) const LN_EPS: f64 = 1e-5;
 
 /// Sizes shared by every layer of the transformer.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,7 +39,8 @@ pub struct TransformerConfig {
     pub pre_norm: bool,
 }
 
-fn with_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
+/// `x + pos`, or `x` without positions.
+pub(crate) fn with_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
     match pos {
         Some(p) => x.broadcast_add(p),
         None => Ok(x.clone()),
@@ -47,14 +49,15 @@ fn with_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
 
 /// `linear2(dropout(relu(linear1(x))))`.
 #[derive(Debug, Clone)]
-struct FeedForward {
+pub(crate) struct FeedForward {
     linear1: Linear,
     linear2: Linear,
     dropout: f32,
 }
 
 impl FeedForward {
-    fn new(cfg: &TransformerConfig, vb: &VarBuilder) -> Result<Self> {
+    /// `linear1` and `linear2` under `vb`, xavier-initialised.
+    pub(crate) fn new(cfg: &TransformerConfig, vb: &VarBuilder) -> Result<Self> {
         Ok(Self {
             linear1: linear_xavier(cfg.d_model, cfg.dim_feedforward, vb.pp("linear1"))?,
             linear2: linear_xavier(cfg.dim_feedforward, cfg.d_model, vb.pp("linear2"))?,
@@ -62,7 +65,8 @@ impl FeedForward {
         })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    /// The block on `x (…, d)`; dropout only when `train`.
+    pub(crate) fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let h = dropout(&self.linear1.forward(x)?.relu()?, self.dropout, train)?;
         self.linear2.forward(&h)
     }

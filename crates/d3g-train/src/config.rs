@@ -175,7 +175,9 @@ impl TrainConfig {
                 // The paper's model keeps the paper's head; the CPU presets read depth in
                 // the graph head's pair features as well.
                 "detr_r50" => D3gConfig::detr_r50_rgbd(),
+                "deformable_r50" => D3gConfig::deformable_r50().with_input_channels(4),
                 "cpu_small" => D3gConfig::cpu_small_rgbd(),
+                "cpu_small_deformable" => D3gConfig::cpu_small_deformable_rgbd(),
                 _ => {
                     let mut model = cfg.model.with_input_channels(4);
                     model.graph.pair_features = PairFeatures::BoxesDepth;
@@ -202,6 +204,21 @@ impl TrainConfig {
                     ..base.loss
                 },
                 ..base
+            },
+            // The default's schedule, data and relation weighting on the small Deformable
+            // detector: learned queries, so no encoder terms.
+            "cpu_small_deformable" => Self {
+                model: D3gConfig::cpu_small_deformable(),
+                loss: LossConfig {
+                    relation_pos_weight: 2.0,
+                    ..base.loss
+                },
+                ..base
+            },
+            "tiny_deformable" => Self {
+                preset: name.to_string(),
+                model: D3gConfig::tiny_deformable(),
+                ..Self::preset("tiny")?
             },
             "tiny" => Self {
                 model: D3gConfig::tiny(),
@@ -237,8 +254,8 @@ impl TrainConfig {
                 ..base
             },
             other => invalid!(
-                "unknown preset {other:?} (expected cpu_small, tiny or detr_r50, each also with \
-                 the suffix _rgbd for RGB-D input)"
+                "unknown preset {other:?} (expected cpu_small, cpu_small_deformable, tiny, \
+                 tiny_deformable or detr_r50, each also with the suffix _rgbd for RGB-D input)"
             ),
         })
     }
@@ -426,9 +443,25 @@ mod tests {
 
     #[test]
     fn presets_validate() {
-        for name in ["cpu_small", "tiny", "detr_r50"] {
-            TrainConfig::preset(name).unwrap().validate().unwrap();
+        for name in [
+            "cpu_small",
+            "tiny",
+            "detr_r50",
+            "cpu_small_deformable",
+            "cpu_small_deformable_rgbd",
+            "tiny_deformable",
+            "tiny_deformable_rgbd",
+        ] {
+            let cfg = TrainConfig::preset(name).unwrap();
+            cfg.validate().unwrap();
+            assert_eq!(cfg.preset, name);
         }
+        let deformable = TrainConfig::preset("cpu_small_deformable_rgbd").unwrap();
+        assert_eq!(
+            deformable.model.graph.pair_features,
+            PairFeatures::BoxesDepth
+        );
+        assert!(deformable.model.detr.deformable.is_some());
         let err = TrainConfig::preset("huge").unwrap_err().to_string();
         assert!(err.contains("huge"), "{err}");
     }

@@ -16,6 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use d3g_model::backbone::zero_extra_input_planes;
 use d3g_model::d3g::D3g;
+use d3g_model::deformable::detector::reset_parameters;
 
 use crate::config::TrainConfig;
 use crate::error::Result;
@@ -142,11 +143,15 @@ pub fn seeded_var_builder(varmap: &VarMap, seed: u64, device: &Device) -> VarBui
 }
 
 /// The model of `cfg` on `device` with its seeded initial weights; the depth planes of an
-/// RGB-D stem start at zero, so the model starts as its RGB twin.
+/// RGB-D stem start at zero, so the model starts as its RGB twin, and a Deformable
+/// detector's sampling offsets and box head start as the reference initialises them.
 pub fn build_model(cfg: &TrainConfig, device: &Device) -> Result<(D3g, VarMap)> {
     let varmap = VarMap::new();
     let vb = seeded_var_builder(&varmap, cfg.seed, device);
     let model = D3g::new(&cfg.model, vb)?;
+    if cfg.model.detr.deformable.is_some() {
+        reset_parameters(&cfg.model.detr, &varmap)?;
+    }
     if cfg.model.input_channels() > 3 {
         let key = cfg.model.stem_weight_key();
         let stem = varmap.data().lock().expect("VarMap lock poisoned")[&key].clone();

@@ -142,6 +142,10 @@ fn presets_and_large_but_sane_models_pass() {
         D3gConfig::cpu_small(),
         D3gConfig::cpu_small_rgbd(),
         D3gConfig::tiny(),
+        D3gConfig::deformable_r50(),
+        D3gConfig::cpu_small_deformable(),
+        D3gConfig::cpu_small_deformable_rgbd(),
+        D3gConfig::tiny_deformable(),
     ] {
         cfg.validate().unwrap();
     }
@@ -208,10 +212,37 @@ fn the_parameter_count_from_the_configuration_is_the_built_models() {
         cfg.validate().unwrap();
         assert_eq!(cfg.parameter_count(), built_count(&cfg), "{name}");
     }
+    let deformable_edits: Vec<(&str, Edit)> = vec![
+        ("tiny deformable", |_| {}),
+        ("one level", |c| {
+            c.detr.deformable.as_mut().unwrap().num_feature_levels = 1
+        }),
+        ("five levels, other points", |c| {
+            let def = c.detr.deformable.as_mut().unwrap();
+            (def.num_feature_levels, def.enc_n_points, def.dec_n_points) = (5, 3, 1);
+        }),
+        ("sigmoid classes, rgbd", |c| {
+            *c = c.clone().with_input_channels(4);
+            c.detr.deformable.as_mut().unwrap().sigmoid_classes = true;
+        }),
+        ("resnet18", |c| {
+            c.detr.backbone.kind = BackboneKind::ResNet18;
+            c.detr.backbone.small_stride = None;
+            c.detr.image_size = 128;
+        }),
+    ];
+    for (name, edit) in deformable_edits {
+        let mut cfg = D3gConfig::tiny_deformable();
+        edit(&mut cfg);
+        cfg.validate().unwrap();
+        assert_eq!(cfg.parameter_count(), built_count(&cfg), "{name}");
+    }
     for cfg in [
         D3gConfig::cpu_small(),
         D3gConfig::cpu_small_rgbd(),
         D3gConfig::detr_r50_rgbd(),
+        D3gConfig::cpu_small_deformable_rgbd(),
+        D3gConfig::deformable_r50(),
     ] {
         assert_eq!(cfg.parameter_count(), built_count(&cfg));
     }

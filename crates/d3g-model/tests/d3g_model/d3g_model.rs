@@ -306,6 +306,7 @@ fn postprocess_matches_hand_computed_values() -> CResult<()> {
             enc_proposals: None,
             hs,
             denoising: Vec::new(),
+            class_head: Default::default(),
         },
         graph_logits: Some(graph),
     };

@@ -29,7 +29,7 @@ fn cfg(pre_norm: bool) -> TransformerConfig {
     }
 }
 
-fn rand_var(shape: &[usize]) -> Result<Var> {
+pub(crate) fn rand_var(shape: &[usize]) -> Result<Var> {
     Var::from_tensor(&Tensor::randn(0f64, 1.0, shape, &Device::Cpu)?)
 }
 
@@ -41,7 +41,7 @@ fn set_elem(v: &Var, i: usize, x: f64) -> Result<()> {
 
 /// Checks d(sum(f() ⊙ R))/dθ against central differences for sampled elements of every
 /// variable in `vars` (model parameters and inputs), named for the failure message.
-fn check(vars: &[(String, Var)], f: &dyn Fn() -> Result<Tensor>) -> Result<()> {
+pub(crate) fn check(vars: &[(String, Var)], f: &dyn Fn() -> Result<Tensor>) -> Result<()> {
     let out = f()?;
     let r = Tensor::randn(0f64, 1.0, out.shape(), &Device::Cpu)?;
     let loss = |o: &Tensor| -> Result<f64> { (o * &r)?.sum_all()?.to_scalar::<f64>() };
@@ -78,7 +78,7 @@ fn check(vars: &[(String, Var)], f: &dyn Fn() -> Result<Tensor>) -> Result<()> {
     Ok(())
 }
 
-fn params(vm: &VarMap) -> Vec<(String, Var)> {
+pub(crate) fn params(vm: &VarMap) -> Vec<(String, Var)> {
     let mut v: Vec<(String, Var)> = vm
         .data()
         .lock()
@@ -90,7 +90,7 @@ fn params(vm: &VarMap) -> Vec<(String, Var)> {
     v
 }
 
-fn with_inputs(vm: &VarMap, inputs: &[(&str, &Var)]) -> Vec<(String, Var)> {
+pub(crate) fn with_inputs(vm: &VarMap, inputs: &[(&str, &Var)]) -> Vec<(String, Var)> {
     let mut v = params(vm);
     v.extend(inputs.iter().map(|(n, x)| (n.to_string(), (*x).clone())));
     v

@@ -114,6 +114,7 @@ fn outputs(logits: f32, boxes: f32, graph: f32) -> CResult<D3gOutput> {
             enc_proposals: None,
             hs: Tensor::zeros((1, 1, 2, 4), DType::F32, &dev)?,
             denoising: Vec::new(),
+            class_head: Default::default(),
         },
         graph_logits: Some(raw),
     })

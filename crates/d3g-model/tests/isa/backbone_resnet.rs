@@ -18,6 +18,7 @@ fn build(kind: BackboneKind, stride16: bool, frozen_bn: bool) -> Result<(VarMap,
         stride16,
         frozen_bn,
         input_channels: 3,
+        small_stride: None,
     };
     let bb = Backbone::new(&cfg, vb.pp("backbone").pp(0).pp("body"))?;
     Ok((map, bb))
@@ -257,6 +258,7 @@ fn invalid_small_configs_are_config_errors() {
             stride16: true,
             frozen_bn: false,
             input_channels: 3,
+            small_stride: None,
         };
         let err = cfg.validate().expect_err("invalid config");
         assert!(
@@ -277,6 +279,7 @@ fn config_round_trips_through_json() {
             stride16: false,
             frozen_bn: false,
             input_channels,
+            small_stride: None,
         };
         let json = serde_json::to_string(&cfg).unwrap();
         assert_eq!(serde_json::from_str::<BackboneConfig>(&json).unwrap(), cfg);
@@ -315,6 +318,7 @@ fn check_backbone_fd(
             stride16: true,
             frozen_bn: false,
             input_channels: 3,
+            small_stride: None,
         },
         vb,
     )?;

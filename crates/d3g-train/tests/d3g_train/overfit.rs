@@ -62,17 +62,28 @@ fn two_image_manifest(dir: &std::path::Path) -> std::path::PathBuf {
 
 #[test]
 fn tiny_model_overfits_two_images() {
+    overfits_two_images("tiny", 1500, 500);
+}
+
+#[test]
+fn tiny_deformable_model_overfits_two_images() {
+    overfits_two_images("tiny_deformable", 1500, 500);
+}
+
+/// Trains `preset` (with the test's graph head and schedule) on the two images and checks
+/// what it predicts for them.
+fn overfits_two_images(preset: &str, steps: u64, phase1_steps: u64) {
     let tmp = tempfile::tempdir().unwrap();
     let manifest = two_image_manifest(&tmp.path().join("data"));
-    let mut cfg = TrainConfig::preset("tiny").unwrap();
+    let mut cfg = TrainConfig::preset(preset).unwrap();
     cfg.data = Some(manifest);
     cfg.model.detr.num_queries = 12;
     // The tiny preset's 16-wide, 1-layer graph head underfits the ~10-object scene; the
     // test model keeps the tiny detector with a 32-wide, 2-layer head.
     cfg.model.graph.hidden_dim = 32;
     cfg.model.graph.num_layers = 2;
-    cfg.steps = 1500;
-    cfg.phase1_steps = 500;
+    cfg.steps = steps;
+    cfg.phase1_steps = phase1_steps;
     cfg.batch_size = 2;
     // One replica: a share of one image would normalise each batch norm over one image.
     cfg.workers = 1;
