@@ -45,6 +45,8 @@ enum Command {
     Predict(commands::predict::Args),
     /// Turn a predicted graph into pick decisions.
     Plan(commands::plan::Args),
+    /// Compare trained models (run folders or reports) as the paper's Table III.
+    Compare(commands::compare::Args),
 }
 
 fn main() -> ExitCode {
@@ -65,6 +67,7 @@ fn main() -> ExitCode {
         Command::Train(args) => commands::train::run(args),
         Command::Predict(args) => commands::predict::run(args),
         Command::Plan(args) => commands::plan::run(args),
+        Command::Compare(args) => commands::compare::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,6 +6,8 @@
 //! - [`write_training_curves`]: from a run's `metrics.jsonl`, its loss and validation
 //!   mAP@50 / AP_rel against the step, one PNG of two panels; what `d3g train` leaves as
 //!   `<run>/curves.png`.
+//! - [`write_comparison_chart`]: several models' metrics per difficulty level as grouped
+//!   bars; what `d3g compare --plots DIR` writes.
 //!
 //! Text is drawn with an embedded DejaVu Sans subset (fonts/, with its license), so the
 //! pictures are the same on every machine and need no system font. Every file is written
@@ -29,6 +31,7 @@
 //! ```
 #![deny(missing_docs)]
 
+mod comparison;
 mod error;
 mod eval;
 mod fsio;
@@ -36,6 +39,7 @@ mod render;
 mod text;
 mod training;
 
+pub use comparison::{write_comparison_chart, ChartPanel, ComparisonChart};
 pub use error::{PlotError, Result};
 pub use eval::{eval_plot_paths, write_eval_plots, AP_REL_PR, MAP50_PR, PER_CLASS_AP};
 pub use training::{write_training_curves, TrainingLog};

@@ -1,5 +1,6 @@
 //! One module per subcommand: each has `Args` (clap) and `run(Args) -> anyhow::Result<()>`.
 
+pub mod compare;
 pub mod data;
 pub mod eval;
 pub mod plan;

@@ -4,6 +4,7 @@
 
 mod cli_args;
 mod cli_coco;
+mod cli_compare;
 mod cli_data;
 mod cli_data_input;
 mod cli_eval;
