@@ -20,8 +20,7 @@ pub fn log_softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// Element-wise `BCEWithLogits(x, y) = −[y·log σ(x) + (1 − y)·log σ(−x)]`, computed as
 /// `max(x, 0) − x·y + log(1 + exp(−|x|))` (PyTorch's stable form; no reduction).
 pub fn binary_cross_entropy_with_logits(x: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let softplus_neg_abs = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
-    (x.maximum(0.0)? - (x * y)?)? + softplus_neg_abs
+    softplus(x)? - (x * y)?
 }
 
 /// [`binary_cross_entropy_with_logits`] with the positive term weighted by `pos_weight`
@@ -36,9 +35,21 @@ pub fn binary_cross_entropy_with_logits_weighted(
     if pos_weight == 1.0 {
         return binary_cross_entropy_with_logits(x, y);
     }
-    let softplus_neg = ((x.abs()?.neg()?.exp()? + 1.0)?.log()? + x.neg()?.maximum(0.0)?)?;
     let log_weight = y.affine(pos_weight - 1.0, 1.0)?;
-    (y.affine(-1.0, 1.0)? * x)? + (log_weight * softplus_neg)?
+    (y.affine(-1.0, 1.0)? * x)? + (log_weight * softplus(&x.neg()?)?)?
+}
+
+/// `softplus(x) = log(1 + exp(x)) = max(x, 0) + log(1 + exp(−|x|))`, stable, with the exact
+/// gradient `σ(x)` everywhere.
+///
+/// `max(x, 0)` and `|x|` are written as `m·x` and `(2m − 1)·x` with the detached mask
+/// `m = [x ≥ 0]`, so that both pieces take the same side at `x = 0`: candle's own `maximum`
+/// splits a tie's gradient in halves while `abs` takes the positive side, which would give
+/// 0 instead of `σ(0) = 1/2` there. The values are those of `max` and `abs`, bit for bit.
+fn softplus(x: &Tensor) -> Result<Tensor> {
+    let m = x.ge(0.0)?.to_dtype(x.dtype())?;
+    let abs = (x * m.affine(2.0, -1.0)?)?;
+    (x * m)? + (abs.neg()?.exp()? + 1.0)?.log()?
 }
 
 #[cfg(test)]
@@ -82,6 +93,31 @@ mod tests {
             (v[0] - 800.0).abs() < 1e-3 && (v[1] - 2400.0).abs() < 1e-2,
             "{v:?}"
         );
+        Ok(())
+    }
+
+    #[test]
+    fn bce_gradient_is_sigmoid_minus_target_at_zero_too() -> Result<()> {
+        // d/dx BCE(x, y) = σ(x) − y; at x = 0 that is 1/2 − y (and w·(σ − 1)·y + (1 − y)·σ
+        // with pos_weight w).
+        let dev = Device::Cpu;
+        let x = candle_core::Var::from_slice(&[0.0f64, 0.0, 0.0, 1.5, -2.0], 5, &dev)?;
+        let y = Tensor::from_slice(&[0.0f64, 1.0, 0.25, 1.0, 0.0], 5, &dev)?;
+        for w in [1.0, 3.0] {
+            let loss = binary_cross_entropy_with_logits_weighted(x.as_tensor(), &y, w)?;
+            let grads = loss.sum_all()?.backward()?;
+            let g = grads.get(x.as_tensor()).unwrap().to_vec1::<f64>()?;
+            let (xs, ys) = (x.as_tensor().to_vec1::<f64>()?, y.to_vec1::<f64>()?);
+            for k in 0..5 {
+                let s = 1.0 / (1.0 + (-xs[k]).exp());
+                let want = w * (s - 1.0) * ys[k] + (1.0 - ys[k]) * s;
+                assert!(
+                    (g[k] - want).abs() < 1e-12,
+                    "w {w}, {k}: {} vs {want}",
+                    g[k]
+                );
+            }
+        }
         Ok(())
     }
 
