@@ -2,8 +2,9 @@
 //!
 //! Mirrors the loss flags of facebookresearch/detr `main.py` (`set_cost_class`,
 //! `set_cost_bbox`, `set_cost_giou`, `eos_coef`, `*_loss_coef`) and of paolotron/D3G
-//! `utils/configs.py` (`GIOU_WEIGHT`, `L1_WEIGHT`, `NO_OBJECT_WEIGHT`, `GRAPH_WEIGHT`).
-//! There is no `Default`: pick a preset or write every field.
+//! `utils/configs.py` (`GIOU_WEIGHT`, `L1_WEIGHT`, `NO_OBJECT_WEIGHT`, `GRAPH_WEIGHT`), and
+//! the class loss of fundamentalvision/Deformable-DETR (`focal_alpha`, the sigmoid focal loss
+//! and its matching cost). There is no `Default`: pick a preset or write every field.
 
 use serde::{Deserialize, Serialize};
 
@@ -14,7 +15,8 @@ use crate::error::{LossError, Result};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MatcherConfig {
-    /// Weight of `−p(target class)`.
+    /// Weight of the class cost: `−p(target class)` under the softmax cross-entropy, the
+    /// focal cost of [`ClassLoss::SigmoidFocal`] under the focal loss.
     pub cost_class: f32,
     /// Weight of the L1 distance between normalized `cx, cy, w, h` boxes.
     pub cost_bbox: f32,
@@ -130,6 +132,81 @@ impl EncoderLoss {
     }
 }
 
+/// The classification loss of the detector head, and with it the class term of the matching
+/// cost and the width of the class logits.
+///
+/// TOML: `class_loss = "softmax_cross_entropy"` (the default when the field is absent) or
+/// `class_loss = { sigmoid_focal = { alpha = 0.25, gamma = 2.0 } }`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum ClassLoss {
+    /// DETR: softmax cross-entropy over `num_classes + 1` logits, the last being no-object
+    /// (weighted by `eos_coef`); matching cost `−softmax(logits)[label]`.
+    #[default]
+    SoftmaxCrossEntropy,
+    /// Deformable DETR: a sigmoid focal loss over `num_classes` logits (no no-object
+    /// column; an unmatched query's targets are all 0), summed over images, queries and
+    /// classes and divided by the number of target boxes. Matching cost, on
+    /// `p = σ(logit of the target class)`:
+    /// `α(1 − p)^γ·(−log(p + 1e-8)) − (1 − α)p^γ·(−log(1 − p + 1e-8))`.
+    SigmoidFocal {
+        /// Weight of the positive terms, `1 − α` of the negative ones (in `[0, 1]`).
+        alpha: f32,
+        /// Focusing exponent of `(1 − p_t)` (finite, `≥ 0`; 0 is plain BCE).
+        gamma: f32,
+    },
+}
+
+impl ClassLoss {
+    /// Deformable DETR's focal loss and cost: `α = 0.25`, `γ = 2` (`focal_alpha` default;
+    /// the reference matcher hard-codes the same two values).
+    pub const DEFORMABLE_DETR: Self = Self::SigmoidFocal {
+        alpha: 0.25,
+        gamma: 2.0,
+    };
+
+    /// The number of class logits per query for `num_classes` real classes:
+    /// `num_classes + 1` (no-object) for the softmax, `num_classes` for the sigmoid.
+    pub fn logit_columns(&self, num_classes: usize) -> usize {
+        match self {
+            Self::SoftmaxCrossEntropy => num_classes + 1,
+            Self::SigmoidFocal { .. } => num_classes,
+        }
+    }
+
+    /// The number of real classes behind `columns` logits, the inverse of
+    /// [`ClassLoss::logit_columns`] (0 for a softmax head of no columns).
+    pub fn num_classes(&self, columns: usize) -> usize {
+        match self {
+            Self::SoftmaxCrossEntropy => columns.saturating_sub(1),
+            Self::SigmoidFocal { .. } => columns,
+        }
+    }
+
+    /// The configuration name of the variant (`softmax_cross_entropy`, `sigmoid_focal`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::SoftmaxCrossEntropy => "softmax_cross_entropy",
+            Self::SigmoidFocal { .. } => "sigmoid_focal",
+        }
+    }
+
+    /// Checks the focal parameters: `alpha` in `[0, 1]`, `gamma` finite and `≥ 0`.
+    pub fn validate(&self) -> Result<()> {
+        if let Self::SigmoidFocal { alpha, gamma } = *self {
+            if !(0.0..=1.0).contains(&alpha) {
+                return Err(LossError::Config {
+                    field: "class_loss.alpha",
+                    value: alpha,
+                    reason: "must be between 0 and 1",
+                });
+            }
+            check_weight("class_loss.gamma", gamma)?;
+        }
+        Ok(())
+    }
+}
+
 /// The matcher plus the weight of every loss term.
 ///
 /// `total = Σ_layers (weight_ce·ce + weight_bbox·l1 + weight_giou·giou)
@@ -139,9 +216,11 @@ impl EncoderLoss {
 pub struct LossConfig {
     /// Matching costs.
     pub matcher: MatcherConfig,
-    /// Relative cross-entropy weight of the no-object class (DETR `eos_coef`).
+    /// Relative cross-entropy weight of the no-object class (DETR `eos_coef`). Unused with
+    /// [`ClassLoss::SigmoidFocal`], which has no no-object class.
     pub eos_coef: f32,
-    /// Weight of `loss_ce` (DETR `weight_dict["loss_ce"]`).
+    /// Weight of `loss_ce` (DETR `weight_dict["loss_ce"]`), the class term of either
+    /// [`ClassLoss`].
     pub weight_ce: f32,
     /// Weight of `loss_bbox` (D3G `L1_WEIGHT`).
     pub weight_bbox: f32,
@@ -157,6 +236,10 @@ pub struct LossConfig {
     /// Which two-stage proposals the encoder terms supervise (ignored without them).
     #[serde(default)]
     pub encoder: EncoderLoss,
+    /// The classification loss and matching cost (softmax cross-entropy when absent, so
+    /// configurations written before the focal loss keep their meaning).
+    #[serde(default)]
+    pub class_loss: ClassLoss,
 }
 
 impl LossConfig {
@@ -172,6 +255,17 @@ impl LossConfig {
             weight_relation: 1.0,
             relation_pos_weight: 1.0,
             encoder: EncoderLoss::SELECTED,
+            class_loss: ClassLoss::SoftmaxCrossEntropy,
+        }
+    }
+
+    /// D3G on Deformable DETR: [`LossConfig::d3g`]'s costs and weights (class 1, L1 5,
+    /// GIoU 2, relation 1; D3G's class cost and weight, where upstream Deformable DETR uses
+    /// 2 and 2) with the sigmoid focal loss [`ClassLoss::DEFORMABLE_DETR`].
+    pub fn d3g_deformable() -> Self {
+        Self {
+            class_loss: ClassLoss::DEFORMABLE_DETR,
+            ..Self::d3g()
         }
     }
 
@@ -183,9 +277,10 @@ impl LossConfig {
         }
     }
 
-    /// Checks every weight (finite, non-negative) and the matcher.
+    /// Checks every weight (finite, non-negative), the matcher and the class loss.
     pub fn validate(&self) -> Result<()> {
         self.matcher.validate()?;
+        self.class_loss.validate()?;
         check_weight("eos_coef", self.eos_coef)?;
         check_weight("weight_ce", self.weight_ce)?;
         check_weight("weight_bbox", self.weight_bbox)?;

@@ -6,6 +6,10 @@
 //!
 //! - every layer is matched on its own (DETR rematches each `aux_outputs` entry);
 //! - `num_boxes` = total number of targets in the batch, at least 1;
+//! - the class term follows [`LossConfig::class_loss`]: DETR's softmax cross-entropy
+//!   ([`loss_labels`]) or Deformable DETR's sigmoid focal loss ([`loss_labels_focal`]),
+//!   with the matching class cost to go with it, at every layer; its key is `loss_ce`
+//!   either way (the reference keeps the name for the focal term);
 //! - keys: the final layer gives `loss_ce`, `loss_bbox`, `loss_giou`, `loss_graph`;
 //!   auxiliary layer `i` (first decoder layer = 0) the same with suffix `_i`; two-stage
 //!   encoder proposals the node terms with suffix `_enc`; plus `class_error` and
@@ -19,21 +23,24 @@
 //! copies of the targets (`bin_targets`, labels zeroed, for its sigmoid focal loss) and
 //! D3G's graph model never enables two-stage. Our detector uses DETR's softmax over
 //! `num_classes + 1` with a shared class head, so the proposals are matched and supervised
-//! with the **real labels** (as the project's two-stage design specifies); they get no
-//! relation loss unless `blocked_by_logits` is given for them.
+//! with the **real labels** (as the project's two-stage design specifies), under either
+//! class loss; they get no relation loss unless `blocked_by_logits` is given for them.
 
 use candle_core::{DType, Tensor};
 
-use crate::config::LossConfig;
+use crate::config::{ClassLoss, LossConfig};
 use crate::error::{LossError, Result};
-use crate::losses::{loss_boxes, loss_graph_weighted, loss_labels, loss_labels_assigned};
+use crate::losses::{
+    loss_boxes, loss_graph_weighted, loss_labels, loss_labels_assigned, loss_labels_focal,
+};
 use crate::matcher::{dims3, HostPredictions, HungarianMatcher};
 use crate::target::{HostTarget, Target};
 
 /// The outputs of one prediction layer.
 #[derive(Debug, Clone, Copy)]
 pub struct LayerPrediction<'a> {
-    /// `(B, Q, num_classes + 1)` class logits, the last column is "no object".
+    /// Class logits: `(B, Q, num_classes + 1)` under the softmax cross-entropy, the last
+    /// column being "no object"; `(B, Q, num_classes)` under the sigmoid focal loss.
     pub logits: &'a Tensor,
     /// `(B, Q, 4)` boxes, normalized `cx, cy, w, h`.
     pub boxes: &'a Tensor,
@@ -81,7 +88,8 @@ pub struct SetCriterion {
 
 impl SetCriterion {
     /// A criterion for `num_classes` real classes (DETR's meaning: max id + 1; logits have
-    /// `num_classes + 1` columns, the last being no-object). Validates `cfg`.
+    /// `num_classes + 1` columns under the softmax cross-entropy, the last being no-object,
+    /// and `num_classes` under the sigmoid focal loss). Validates `cfg`.
     pub fn new(num_classes: usize, cfg: LossConfig) -> Result<Self> {
         cfg.validate()?;
         if num_classes == 0 {
@@ -94,7 +102,7 @@ impl SetCriterion {
         Ok(Self {
             num_classes,
             cfg,
-            matcher: HungarianMatcher::new(cfg.matcher)?,
+            matcher: HungarianMatcher::with_class_loss(cfg.matcher, cfg.class_loss)?,
         })
     }
 
@@ -150,7 +158,14 @@ impl SetCriterion {
             };
             let host_pred = HostPredictions::new(pred.logits, pred.boxes)?;
             let indices = self.matcher.match_host(layer_name, &host_pred, host)?;
-            let ce = loss_labels(pred.logits, &indices, host, self.cfg.eos_coef)?;
+            let ce = match self.cfg.class_loss {
+                ClassLoss::SoftmaxCrossEntropy => {
+                    loss_labels(pred.logits, &indices, host, self.cfg.eos_coef)?
+                }
+                ClassLoss::SigmoidFocal { alpha, gamma } => {
+                    loss_labels_focal(pred.logits, &indices, host, num_boxes, alpha, gamma)?
+                }
+            };
             let (l1, giou) = loss_boxes(pred.boxes, &indices, host, num_boxes)?;
             let mut layer_total = self.node_total(&ce, &l1, &giou)?;
             terms.push((format!("loss_ce{suffix}"), scalar(&ce)?));
@@ -174,7 +189,7 @@ impl SetCriterion {
                 ));
                 terms.push((
                     "cardinality_error".into(),
-                    cardinality_error(&host_pred, host),
+                    cardinality_error(&host_pred, host, self.cfg.class_loss),
                 ));
                 final_indices = indices;
             }
@@ -194,12 +209,22 @@ impl SetCriterion {
     /// `1 − GIoU` divided by the number of pairs, weighted as the matching terms.
     /// Terms: `loss_ce_dn`, `loss_bbox_dn`, `loss_giou_dn` for the final layer and
     /// `…_dn_{i}` for decoder layer `i` before it. `indices` of the result is `assignment`.
+    ///
+    /// Defined for the softmax cross-entropy only (Deformable DETR has no denoising
+    /// queries): under the sigmoid focal loss it is a [`LossError::ClassLossUnsupported`].
     pub fn denoising_loss(
         &self,
         layers: &[LayerPrediction],
         assignment: &[Vec<(usize, usize)>],
         targets: &[Target],
     ) -> Result<LossOutput> {
+        if self.cfg.class_loss != ClassLoss::SoftmaxCrossEntropy {
+            return Err(LossError::ClassLossUnsupported {
+                operation: "the denoising loss",
+                class_loss: self.cfg.class_loss.name(),
+                reason: "it supervises softmax logits with a no-object column",
+            });
+        }
         let Some(last) = layers.len().checked_sub(1) else {
             return Err(LossError::NoLayers);
         };
@@ -277,25 +302,33 @@ impl SetCriterion {
             + giou.affine(f64::from(self.cfg.weight_giou), 0.0)?)?)
     }
 
-    /// Shape checks of one layer against the batch.
+    /// Shape checks of one layer against the batch and the class loss.
     fn check_layer(&self, layer: &str, pred: &LayerPrediction, batch: usize) -> Result<()> {
-        let c1 = self.num_classes + 1;
-        let (b, q, c) = dims3(pred.logits, layer, "logits", &format!("[{batch}, Q, {c1}]"))?;
+        let columns = self.cfg.class_loss.logit_columns(self.num_classes);
+        let expected = format!("[{batch}, Q ≥ 1, {columns}]");
+        let (b, q, c) = dims3(pred.logits, layer, "logits", &expected)?;
         let shape_err = |field, got: &Tensor, expected: String| LossError::PredictionShape {
             layer: layer.into(),
             field,
             got: got.dims().to_vec(),
             expected,
         };
-        if b != batch || c != c1 || q == 0 {
+        if b != batch || q == 0 {
             return Err(shape_err(
                 "logits",
                 pred.logits,
-                format!(
-                    "[{batch}, Q ≥ 1, {c1}] ({batch} targets, {} classes + no-object)",
-                    self.num_classes
-                ),
+                format!("{expected} ({batch} targets)"),
             ));
+        }
+        if c != columns {
+            return Err(LossError::LogitColumns {
+                layer: layer.into(),
+                shape: pred.logits.dims().to_vec(),
+                got: c,
+                expected: columns,
+                num_classes: self.num_classes,
+                class_loss: self.cfg.class_loss.name(),
+            });
         }
         if pred.boxes.dims() != [b, q, 4] {
             return Err(shape_err("boxes", pred.boxes, format!("[{b}, {q}, 4]")));
@@ -331,6 +364,8 @@ fn argmax(row: &[f32]) -> usize {
 }
 
 /// `100 − top-1 accuracy (%)` of the matched queries (DETR `class_error`; 100 when none).
+/// The argmax runs over every column: under the focal loss these are the real classes, as
+/// in Deformable DETR's `accuracy(src_logits[idx], target_classes_o)`.
 fn class_error(
     pred: &HostPredictions,
     indices: &[Vec<(usize, usize)>],
@@ -352,15 +387,24 @@ fn class_error(
     }
 }
 
-/// Mean over images of `|#queries not predicting no-object − P|` (DETR `cardinality_error`).
-fn cardinality_error(pred: &HostPredictions, host: &[HostTarget]) -> f32 {
-    let no_object = pred.classes - 1;
+/// Mean over images of `|#queries predicting an object − P|` (DETR `cardinality_error`).
+///
+/// A query predicts an object when its argmax is not the no-object column (softmax), or when
+/// its highest sigmoid score is above 0.5, i.e. its highest logit above 0 (focal). Deformable
+/// DETR keeps DETR's formula for its sigmoid head, so it counts the queries whose argmax is
+/// not the **last real class**, which is not a cardinality; the value is only logged, so the
+/// meaningful count is used instead.
+fn cardinality_error(pred: &HostPredictions, host: &[HostTarget], class_loss: ClassLoss) -> f32 {
+    let predicts_object = |row: &[f32]| match class_loss {
+        ClassLoss::SoftmaxCrossEntropy => argmax(row) != pred.classes - 1,
+        ClassLoss::SigmoidFocal { .. } => row.iter().any(|&x| x > 0.0),
+    };
     let sum: f32 = (0..pred.batch)
         .map(|image| {
             let count = (0..pred.queries)
                 .filter(|&q| {
                     let start = (image * pred.queries + q) * pred.classes;
-                    argmax(&pred.logits[start..start + pred.classes]) != no_object
+                    predicts_object(&pred.logits[start..start + pred.classes])
                 })
                 .count();
             (count as f32 - host[image].labels.len() as f32).abs()

@@ -124,6 +124,34 @@ pub enum LossError {
         /// The count it must equal (an assignment's images) or stay below (an index).
         expected: usize,
     },
+    /// The class logits' width does not fit the configured class loss: `num_classes + 1`
+    /// for the softmax cross-entropy (the last column is no-object), `num_classes` for the
+    /// sigmoid focal loss.
+    #[error("{layer}: logits of shape {shape:?} have {got} class columns, but {class_loss} over {num_classes} classes needs {expected} (softmax_cross_entropy: num_classes + 1, the last being no-object; sigmoid_focal: num_classes)")]
+    LogitColumns {
+        /// Which layer.
+        layer: String,
+        /// The logits' shape.
+        shape: Vec<usize>,
+        /// The columns the logits have.
+        got: usize,
+        /// The columns the class loss needs.
+        expected: usize,
+        /// The number of real classes of the criterion.
+        num_classes: usize,
+        /// The class loss's configuration name (`softmax_cross_entropy`, `sigmoid_focal`).
+        class_loss: &'static str,
+    },
+    /// An operation is not defined under the configured class loss.
+    #[error("{operation} is not defined with class_loss = {class_loss}: {reason}")]
+    ClassLossUnsupported {
+        /// What was asked (`denoising loss`).
+        operation: &'static str,
+        /// The class loss's configuration name.
+        class_loss: &'static str,
+        /// Why not.
+        reason: &'static str,
+    },
 }
 
 fn expected_text(what: &str, expected: usize) -> String {

@@ -6,12 +6,14 @@
 //!
 //! - [`box_ops`]: box conversions, IoU and GIoU, as tensors and as plain `f32`.
 //! - [`matcher`]: [`HungarianMatcher`], the CPU Kuhn–Munkres matching of queries to targets.
-//! - [`losses`]: the terms of one layer: `loss_ce`, `loss_bbox`, `loss_giou` and the
+//! - [`losses`]: the terms of one layer: `loss_ce` (DETR's softmax cross-entropy or,
+//!   for Deformable DETR's sigmoid head, the focal loss), `loss_bbox`, `loss_giou` and the
 //!   relation loss `loss_graph` through the selection matrix `Tᵀ·E·T`.
 //! - [`criterion`]: [`SetCriterion`], every decoder layer (auxiliary losses, per-layer
 //!   matching) and the two-stage proposals, weighted into one scalar.
-//! - [`ops`]: differentiable log-softmax and BCE-with-logits.
-//! - [`config`], [`target`], [`error`]: configuration presets, targets, the error type.
+//! - [`ops`]: differentiable log-softmax, BCE-with-logits and sigmoid focal loss.
+//! - [`config`], [`target`], [`error`]: configuration presets (the class loss among them,
+//!   [`ClassLoss`]), targets, the error type.
 //!
 //! Conventions: boxes are normalized `cx, cy, w, h`; graphs and relation logits use the
 //! project's blocked-by orientation (`[i][j] = 1`: i is blocked by j).
@@ -61,7 +63,7 @@ pub mod matcher;
 pub mod ops;
 pub mod target;
 
-pub use config::{EncoderLoss, EncoderTokens, LossConfig, MatcherConfig};
+pub use config::{ClassLoss, EncoderLoss, EncoderTokens, LossConfig, MatcherConfig};
 pub use criterion::{LayerPrediction, LossOutput, SetCriterion};
 pub use error::{LossError, Result};
 pub use matcher::{linear_sum_assignment, HungarianMatcher};

@@ -1,7 +1,8 @@
 //! The individual loss terms of one prediction layer, given its matching.
 //!
 //! - [`loss_labels`] mirrors DETR `SetCriterion.loss_labels` (`loss_ce`);
-//!   [`loss_labels_assigned`] is its form over assigned queries only (DN-DETR's denoising).
+//!   [`loss_labels_assigned`] is its form over assigned queries only (DN-DETR's denoising);
+//!   [`loss_labels_focal`] mirrors Deformable DETR's sigmoid focal `loss_labels`.
 //! - [`loss_boxes`] mirrors DETR `SetCriterion.loss_boxes` (`loss_bbox`, `loss_giou`).
 //! - [`loss_graph`] mirrors paolotron/D3G `GraphSetCriterion.loss_graph`
 //!   (`bce_densegraph_loss`), the relation loss through the selection matrix.
@@ -12,8 +13,10 @@
 use candle_core::{DType, Device, Tensor};
 
 use crate::box_ops::{box_cxcywh_to_xyxy, generalized_box_iou_paired};
-use crate::error::Result;
-use crate::ops::{binary_cross_entropy_with_logits_weighted, log_softmax_last_dim};
+use crate::error::{LossError, Result};
+use crate::ops::{
+    binary_cross_entropy_with_logits_weighted, log_softmax_last_dim, sigmoid_focal_loss,
+};
 use crate::target::{HostTarget, Target};
 
 /// Cross-entropy over `num_classes + 1` classes, `logits` `(B, Q, C+1)`.
@@ -50,6 +53,43 @@ pub fn loss_labels(
         .squeeze(1)?;
     let w = Tensor::from_vec(weights, b * q, dev)?.to_dtype(logits.dtype())?;
     Ok(((picked * w)?.sum_all()?.neg()? / denom)?)
+}
+
+/// Sigmoid focal loss over `num_classes` logits, `logits` `(B, Q, C)` (no no-object
+/// column), Deformable DETR's `SetCriterion.loss_labels`.
+///
+/// The targets are one-hot: a matched query's row has a 1 in its target's label column, an
+/// unmatched query's row is all 0. The element-wise [`sigmoid_focal_loss`] is summed over
+/// every image, query and class and divided by `num_boxes`; the reference writes this as
+/// `loss.mean(1).sum() / num_boxes * num_queries`, the same value. A label of `C` or above
+/// is a [`LossError::LabelOutOfRange`].
+pub fn loss_labels_focal(
+    logits: &Tensor,
+    indices: &[Vec<(usize, usize)>],
+    targets: &[HostTarget],
+    num_boxes: f64,
+    alpha: f32,
+    gamma: f32,
+) -> Result<Tensor> {
+    let (b, q, c) = logits.dims3()?;
+    let mut onehot = vec![0f32; b * q * c];
+    for (image, pairs) in indices.iter().enumerate() {
+        for &(query, target) in pairs {
+            let label = targets[image].labels[target];
+            if label as usize >= c {
+                return Err(LossError::LabelOutOfRange {
+                    image,
+                    object: target,
+                    label,
+                    num_classes: c,
+                });
+            }
+            onehot[(image * q + query) * c + label as usize] = 1.0;
+        }
+    }
+    let t = Tensor::from_vec(onehot, (b, q, c), logits.device())?.to_dtype(logits.dtype())?;
+    let loss = sigmoid_focal_loss(logits, &t, f64::from(alpha), f64::from(gamma))?;
+    Ok((loss.sum_all()? / num_boxes)?)
 }
 
 /// Cross-entropy of the assigned queries alone, `logits` `(B, Q, C+1)`: the mean of

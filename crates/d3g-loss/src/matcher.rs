@@ -5,10 +5,15 @@
 //!
 //! `C[i][j] = cost_bbox·L1(cxcywh) − cost_class·softmax(logits_i)[label_j] − cost_giou·GIoU`
 //!
-//! solved as a linear sum assignment. DETR calls SciPy's `linear_sum_assignment` on the
-//! detached CPU cost; here the cost is built in plain `f32` from host copies of the detached
-//! tensors and solved with `pathfinding`'s Kuhn–Munkres, which needs integer weights and at
-//! most as many rows as columns. Costs are therefore shifted and scaled to `0..=2^40`
+//! solved as a linear sum assignment. Under the sigmoid focal class loss the class term is
+//! Deformable DETR's (`models/matcher.py`): with `p = σ(logits_i[label_j])`,
+//! `cost_class·[α(1 − p)^γ·(−log(p + 1e-8)) − (1 − α)p^γ·(−log(1 − p + 1e-8))]`, where
+//! `α`, `γ` are the configured ones (the reference hard-codes 0.25 and 2, the preset's).
+//!
+//! DETR calls SciPy's `linear_sum_assignment` on the detached CPU cost; here the cost is
+//! built in plain `f32` (the focal class term in `f64`, see `focal_class_cost`) from host
+//! copies of the detached tensors and solved with `pathfinding`'s Kuhn–Munkres, which needs
+//! integer weights and at most as many rows as columns. Costs are therefore shifted and scaled to `0..=2^40`
 //! (exact far beyond `f32` precision; shifting every entry by one constant cannot change the
 //! optimum because every row of the smaller side is assigned), and the matrix is transposed
 //! so that the smaller side forms the rows.
@@ -20,20 +25,23 @@ use candle_core::{DType, Tensor};
 use pathfinding::prelude::{kuhn_munkres, Matrix};
 
 use crate::box_ops::plain;
-use crate::config::MatcherConfig;
+use crate::config::{ClassLoss, MatcherConfig};
 use crate::error::{LossError, Result};
 use crate::target::{HostTarget, Target};
 
 /// Resolution of the integer weights handed to Kuhn–Munkres.
 const SCALE: f64 = (1u64 << 40) as f64;
 
-/// The Hungarian matcher of DETR.
+/// The Hungarian matcher of DETR (and of Deformable DETR, with the focal class cost).
 #[derive(Debug, Clone)]
 pub struct HungarianMatcher {
     cfg: MatcherConfig,
+    class_loss: ClassLoss,
 }
 
-/// Detached CPU copy of one layer's predictions: `(B, Q, C+1)` logits and `(B, Q, 4)` boxes.
+/// Detached CPU copy of one layer's predictions: `(B, Q, columns)` raw logits and
+/// `(B, Q, 4)` boxes. The logits stay raw for either class loss: the softmax cost
+/// normalizes each row once, the focal cost takes the sigmoid of the one logit it reads.
 #[derive(Debug, Clone)]
 pub(crate) struct HostPredictions {
     pub batch: usize,
@@ -76,10 +84,16 @@ impl HostPredictions {
 }
 
 impl HungarianMatcher {
-    /// A matcher with the given costs (validated).
+    /// A matcher with the given costs (validated) and DETR's softmax class cost.
     pub fn new(cfg: MatcherConfig) -> Result<Self> {
+        Self::with_class_loss(cfg, ClassLoss::SoftmaxCrossEntropy)
+    }
+
+    /// A matcher with the given costs and the class cost of `class_loss` (both validated).
+    pub fn with_class_loss(cfg: MatcherConfig, class_loss: ClassLoss) -> Result<Self> {
         cfg.validate()?;
-        Ok(Self { cfg })
+        class_loss.validate()?;
+        Ok(Self { cfg, class_loss })
     }
 
     /// The matching costs.
@@ -87,8 +101,14 @@ impl HungarianMatcher {
         &self.cfg
     }
 
-    /// Matches a batch: `logits` `(B, Q, C+1)`, `boxes` `(B, Q, 4)` normalized `cx, cy, w, h`,
-    /// one [`Target`] per image. Returns per image the `(query, target)` pairs, sorted by
+    /// The class loss whose class cost the matcher uses.
+    pub fn class_loss(&self) -> ClassLoss {
+        self.class_loss
+    }
+
+    /// Matches a batch: `logits` `(B, Q, C+1)` under the softmax cost or `(B, Q, C)` under
+    /// the focal cost, `boxes` `(B, Q, 4)` normalized `cx, cy, w, h`, one [`Target`] per
+    /// image (labels below `C`). Returns per image the `(query, target)` pairs, sorted by
     /// query, `min(Q, P)` of them.
     pub fn forward(
         &self,
@@ -97,7 +117,11 @@ impl HungarianMatcher {
         targets: &[Target],
     ) -> Result<Vec<Vec<(usize, usize)>>> {
         let layer = "predictions";
-        let (b, q, c) = dims3(logits, layer, "logits", "(B, Q, C+1)")?;
+        let expected = match self.class_loss {
+            ClassLoss::SoftmaxCrossEntropy => "(B, Q, C+1)",
+            ClassLoss::SigmoidFocal { .. } => "(B, Q, C)",
+        };
+        let (b, q, c) = dims3(logits, layer, "logits", expected)?;
         if boxes.dims() != [b, q, 4] {
             return Err(LossError::PredictionShape {
                 layer: layer.into(),
@@ -117,7 +141,7 @@ impl HungarianMatcher {
         let host: Vec<HostTarget> = targets
             .iter()
             .enumerate()
-            .map(|(i, t)| HostTarget::new(t, i, c.saturating_sub(1)))
+            .map(|(i, t)| HostTarget::new(t, i, self.class_loss.num_classes(c)))
             .collect::<Result<_>>()?;
         self.match_host(layer, &HostPredictions::new(logits, boxes)?, &host)
     }
@@ -155,8 +179,8 @@ impl HungarianMatcher {
     }
 
     /// The `Q × P` cost matrix (row-major) of one image: `logits` is `Q × classes`
-    /// (row-major, including the no-object column), `boxes` is `Q × 4` normalized
-    /// `cx, cy, w, h`; target boxes are normalized `cx, cy, w, h` too.
+    /// (row-major; including the no-object column under the softmax cost), `boxes` is
+    /// `Q × 4` normalized `cx, cy, w, h`; target boxes are normalized `cx, cy, w, h` too.
     pub fn cost_matrix(
         &self,
         logits: &[f32],
@@ -173,9 +197,7 @@ impl HungarianMatcher {
         let mut cost = Vec::with_capacity(queries * tgt_labels.len());
         for q in 0..queries {
             let row = &logits[q * classes..(q + 1) * classes];
-            // softmax(row)[label] = exp(row[label] − max) / Σ exp(row − max)
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let sum: f32 = row.iter().map(|&x| (x - max).exp()).sum();
+            let class_cost = RowClassCost::new(self.class_loss, row);
             let pb = [
                 boxes[4 * q],
                 boxes[4 * q + 1],
@@ -184,18 +206,62 @@ impl HungarianMatcher {
             ];
             let pb_xyxy = plain::box_cxcywh_to_xyxy(pb);
             for (t, (&label, tb)) in tgt_labels.iter().zip(tgt_boxes).enumerate() {
-                let prob = (row[label as usize] - max).exp() / sum;
+                let class = class_cost.cost(row[label as usize]);
                 let l1: f32 = (0..4).map(|k| (pb[k] - tb[k]).abs()).sum();
                 let giou = plain::generalized_box_iou(pb_xyxy, tgt_xyxy[t]);
                 cost.push(
-                    self.cfg.cost_bbox * l1
-                        - self.cfg.cost_class * prob
+                    self.cfg.cost_bbox * l1 + self.cfg.cost_class * class
                         - self.cfg.cost_giou * giou,
                 );
             }
         }
         cost
     }
+}
+
+/// The class cost of one query as a function of its logit of the target class.
+enum RowClassCost {
+    /// `−softmax(row)[label] = −exp(row[label] − max) / Σ exp(row − max)`, the row's max and
+    /// sum computed once.
+    Softmax { max: f32, sum: f32 },
+    /// Deformable DETR's focal cost (see [`focal_class_cost`]).
+    Focal { alpha: f32, gamma: f32 },
+}
+
+impl RowClassCost {
+    fn new(class_loss: ClassLoss, row: &[f32]) -> Self {
+        match class_loss {
+            ClassLoss::SoftmaxCrossEntropy => {
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let sum: f32 = row.iter().map(|&x| (x - max).exp()).sum();
+                Self::Softmax { max, sum }
+            }
+            ClassLoss::SigmoidFocal { alpha, gamma } => Self::Focal { alpha, gamma },
+        }
+    }
+
+    fn cost(&self, logit: f32) -> f32 {
+        match *self {
+            Self::Softmax { max, sum } => -((logit - max).exp() / sum),
+            Self::Focal { alpha, gamma } => focal_class_cost(logit, alpha, gamma),
+        }
+    }
+}
+
+/// Deformable DETR's matching class cost of one logit: `p = σ(logit)`,
+/// `pos = α(1 − p)^γ·(−log(p + 1e-8))`, `neg = (1 − α)p^γ·(−log(1 − p + 1e-8))`, cost
+/// `pos − neg` (lower for a confident correct class; finite even for infinite logits).
+///
+/// Evaluated in `f64`: in `f32` (the reference's precision) `1 − p` is a few ulps where `σ`
+/// saturates, e.g. `σ(15) = 1 − 3.1e-7`, and the cost is off by 0.11 there; elsewhere the two
+/// agree to `f32` rounding.
+fn focal_class_cost(logit: f32, alpha: f32, gamma: f32) -> f32 {
+    let (x, alpha, gamma) = (f64::from(logit), f64::from(alpha), f64::from(gamma));
+    // p and 1 − p = σ(−x), each to full relative precision.
+    let (p, q) = (1.0 / (1.0 + (-x).exp()), 1.0 / (1.0 + x.exp()));
+    let pos = alpha * q.powf(gamma) * -(p + 1e-8).ln();
+    let neg = (1.0 - alpha) * p.powf(gamma) * -(q + 1e-8).ln();
+    (pos - neg) as f32
 }
 
 /// Minimum-cost assignment of a `rows × cols` row-major cost matrix: `min(rows, cols)`

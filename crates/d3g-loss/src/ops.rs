@@ -1,8 +1,10 @@
-//! Differentiable, numerically stable log-softmax and binary cross-entropy with logits.
+//! Differentiable, numerically stable log-softmax, binary cross-entropy with logits and the
+//! sigmoid focal loss.
 //!
 //! candle 0.11's fused `candle_nn::ops::softmax_last_dim` / `log_softmax` paths drop
-//! gradients; these are written with plain tensor ops so autograd sees through them
-//! (proved by the finite-difference tests in `tests/d3g_loss/gradients.rs`).
+//! gradients; these are written with plain tensor ops (and `candle_nn::ops::sigmoid`, whose
+//! backward is implemented) so autograd sees through them (proved by the finite-difference
+//! tests in `tests/d3g_loss/gradients.rs`).
 
 use candle_core::{Result, Tensor, D};
 
@@ -52,6 +54,42 @@ fn softplus(x: &Tensor) -> Result<Tensor> {
     (x * m)? + (abs.neg()?.exp()? + 1.0)?.log()?
 }
 
+/// Element-wise sigmoid focal loss (Lin et al. 2017), torchvision's
+/// `ops.sigmoid_focal_loss(x, t, alpha, gamma, reduction="none")` and Deformable DETR's
+/// `sigmoid_focal_loss` before its reduction:
+///
+/// `p = σ(x)`, `ce = BCEWithLogits(x, t)`, `p_t = p·t + (1 − p)(1 − t)`,
+/// `α_t = α·t + (1 − α)(1 − t)`, `loss = α_t · ce · (1 − p_t)^γ`.
+///
+/// `ce` is the stable form of [`binary_cross_entropy_with_logits`], so large logits stay
+/// finite. `(1 − p_t)^γ` is a product for integral `γ ≤ 8` (exact, and its gradient is
+/// finite where `1 − p_t = 0`), 1 for `γ = 0`, and otherwise `powf` of `1 − p_t` clamped to
+/// the smallest normal `f32` (for `γ < 1` the derivative of `u^γ` is unbounded at 0).
+pub fn sigmoid_focal_loss(x: &Tensor, t: &Tensor, alpha: f64, gamma: f64) -> Result<Tensor> {
+    let p = candle_nn::ops::sigmoid(x)?;
+    let ce = binary_cross_entropy_with_logits(x, t)?;
+    let one_minus_t = t.affine(-1.0, 1.0)?;
+    let p_t = ((&p * t)? + (p.affine(-1.0, 1.0)? * &one_minus_t)?)?;
+    let modulating = pow_nonnegative(&p_t.affine(-1.0, 1.0)?, gamma)?;
+    let alpha_t = (t.affine(alpha, 0.0)? + one_minus_t.affine(1.0 - alpha, 0.0)?)?;
+    (alpha_t * ce)? * modulating
+}
+
+/// `u^gamma` of a non-negative `u`, with finite gradients (see [`sigmoid_focal_loss`]).
+fn pow_nonnegative(u: &Tensor, gamma: f64) -> Result<Tensor> {
+    if gamma == 0.0 {
+        return u.ones_like();
+    }
+    if gamma.fract() == 0.0 && gamma <= 8.0 {
+        let mut acc = u.clone();
+        for _ in 1..gamma as usize {
+            acc = (acc * u)?;
+        }
+        return Ok(acc);
+    }
+    u.maximum(f64::from(f32::MIN_POSITIVE))?.powf(gamma)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -93,6 +131,46 @@ mod tests {
             (v[0] - 800.0).abs() < 1e-3 && (v[1] - 2400.0).abs() < 1e-2,
             "{v:?}"
         );
+        Ok(())
+    }
+
+    #[test]
+    fn focal_matches_definition_for_every_gamma_and_is_stable() -> Result<()> {
+        let dev = Device::Cpu;
+        let xs = [-3.0f64, -0.5, 0.0, 0.7, 4.0, 2.0];
+        let ts = [0.0f64, 1.0, 1.0, 0.0, 1.0, 0.0];
+        let x = Tensor::from_slice(&xs, 6, &dev)?;
+        let t = Tensor::from_slice(&ts, 6, &dev)?;
+        for (alpha, gamma) in [(0.25, 2.0), (0.5, 0.0), (1.0, 1.0), (0.0, 3.0), (0.3, 1.5)] {
+            let got = sigmoid_focal_loss(&x, &t, alpha, gamma)?.to_vec1::<f64>()?;
+            for k in 0..6 {
+                let p = 1.0 / (1.0 + (-xs[k]).exp());
+                let (pt, at) = if ts[k] == 1.0 {
+                    (p, alpha)
+                } else {
+                    (1.0 - p, 1.0 - alpha)
+                };
+                let want = -at * (1.0 - pt).powf(gamma) * pt.ln();
+                assert!(
+                    (got[k] - want).abs() < 1e-12,
+                    "α {alpha} γ {gamma}, {k}: {} vs {want}",
+                    got[k]
+                );
+            }
+        }
+        // Saturated logits: finite values (≈ α_t·|x| for the wrong side, 0 for the right
+        // side) and finite gradients, also for a fractional γ below 1.
+        let x = candle_core::Var::from_slice(&[90.0f32, -90.0, 90.0, -90.0], 4, &dev)?;
+        let t = Tensor::from_slice(&[0.0f32, 1.0, 1.0, 0.0], 4, &dev)?;
+        for gamma in [2.0, 0.5] {
+            let loss = sigmoid_focal_loss(x.as_tensor(), &t, 0.25, gamma)?;
+            let v = loss.to_vec1::<f32>()?;
+            assert!((v[0] - 0.75 * 90.0).abs() < 1e-3 && (v[1] - 0.25 * 90.0).abs() < 1e-3);
+            assert!(v[2] == 0.0 && v[3] == 0.0, "{v:?}");
+            let grad = loss.sum_all()?.backward()?;
+            let g = grad.get(x.as_tensor()).unwrap().to_vec1::<f32>()?;
+            assert!(g.iter().all(|v| v.is_finite()), "γ {gamma}: {g:?}");
+        }
         Ok(())
     }
 

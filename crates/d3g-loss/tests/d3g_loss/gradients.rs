@@ -6,7 +6,7 @@
 use crate::common;
 
 use candle_core::{Tensor, Var};
-use d3g_loss::{LayerPrediction, LossConfig, MatcherConfig, SetCriterion, Target};
+use d3g_loss::{ClassLoss, LayerPrediction, LossConfig, MatcherConfig, SetCriterion, Target};
 
 const B: usize = 2;
 const Q: usize = 4;
@@ -22,11 +22,14 @@ fn only(ce: f32, bbox: f32, giou: f32, relation: f32) -> SetCriterion {
         weight_relation: relation,
         relation_pos_weight: 1.0,
         encoder: d3g_loss::EncoderLoss::SELECTED,
+        class_loss: ClassLoss::SoftmaxCrossEntropy,
     };
     SetCriterion::new(C, cfg).unwrap()
 }
 
 struct Case {
+    /// Class logit columns: C + 1 (softmax) or C (focal).
+    cols: usize,
     logits: Vec<f64>,
     boxes: Vec<f64>,
     graph: Vec<f64>,
@@ -34,13 +37,18 @@ struct Case {
 }
 
 fn case(seed: u64) -> Case {
+    case_with_columns(seed, C + 1)
+}
+
+fn case_with_columns(seed: u64, cols: usize) -> Case {
     let mut rng = common::rng(seed);
-    let (logits, boxes, graph) = common::random_layer(&mut rng, B, Q, C + 1);
+    let (logits, boxes, graph) = common::random_layer(&mut rng, B, Q, cols);
     let targets = vec![
         common::random_target(&mut rng, 3, C),
         common::random_target(&mut rng, 2, C),
     ];
     Case {
+        cols,
         logits,
         boxes,
         graph,
@@ -50,7 +58,7 @@ fn case(seed: u64) -> Case {
 
 fn total(crit: &SetCriterion, case: &Case, l: &[f64], b: &[f64], g: &[f64]) -> f64 {
     let (lt, bt, gt) = (
-        common::t64(l, &[B, Q, C + 1]),
+        common::t64(l, &[B, Q, case.cols]),
         common::t64(b, &[B, Q, 4]),
         common::t64(g, &[B, Q, Q]),
     );
@@ -75,7 +83,7 @@ enum Input {
 }
 
 fn check(crit: &SetCriterion, case: &Case, input: Input) {
-    let lv = Var::from_tensor(&common::t64(&case.logits, &[B, Q, C + 1])).unwrap();
+    let lv = Var::from_tensor(&common::t64(&case.logits, &[B, Q, case.cols])).unwrap();
     let bv = Var::from_tensor(&common::t64(&case.boxes, &[B, Q, 4])).unwrap();
     let gv = Var::from_tensor(&common::t64(&case.graph, &[B, Q, Q])).unwrap();
     let layer = LayerPrediction {
@@ -150,6 +158,34 @@ fn relation_gradient_matches_finite_differences() {
 fn weighted_total_gradient_matches_finite_differences() {
     let crit = SetCriterion::new(C, LossConfig::d3g()).unwrap();
     let c = case(5);
+    check(&crit, &c, Input::Logits);
+    check(&crit, &c, Input::Boxes);
+    check(&crit, &c, Input::Graph);
+}
+
+#[test]
+fn focal_gradient_matches_finite_differences() {
+    // Every (α, γ) path of the modulating factor: the squared product, γ = 0, and powf.
+    for (k, (alpha, gamma)) in [(0.25, 2.0), (0.4, 0.0), (0.25, 1.5)]
+        .into_iter()
+        .enumerate()
+    {
+        let cfg = LossConfig {
+            weight_bbox: 0.0,
+            weight_giou: 0.0,
+            weight_relation: 0.0,
+            class_loss: ClassLoss::SigmoidFocal { alpha, gamma },
+            ..LossConfig::d3g_deformable()
+        };
+        let crit = SetCriterion::new(C, cfg).unwrap();
+        check(&crit, &case_with_columns(6 + k as u64, C), Input::Logits);
+    }
+}
+
+#[test]
+fn focal_weighted_total_gradient_matches_finite_differences() {
+    let crit = SetCriterion::new(C, LossConfig::d3g_deformable()).unwrap();
+    let c = case_with_columns(9, C);
     check(&crit, &c, Input::Logits);
     check(&crit, &c, Input::Boxes);
     check(&crit, &c, Input::Graph);

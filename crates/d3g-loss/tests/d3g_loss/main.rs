@@ -3,5 +3,6 @@
 
 mod common;
 mod criterion;
+mod focal;
 mod gradients;
 mod matcher;
