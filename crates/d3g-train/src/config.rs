@@ -238,6 +238,26 @@ impl TrainConfig {
                 checkpoint_every: 20,
                 ..base
             },
+            // D3G-Deformable as `configs/def_detr_graphdense.yaml` trains it: AdamW 5e-4 with
+            // the backbone at 0.1, sigmoid focal classes, 30,000 steps. The reference's
+            // batch of 32 is spread over several GPUs and clips gradients at norm 0.01;
+            // here one device takes 8 images a step, with DETR's clipping at 0.1.
+            "deformable_r50" => Self {
+                model: D3gConfig::deformable_r50(),
+                loss: LossConfig::d3g_deformable(),
+                steps: 30_000,
+                phase1_steps: 20_000,
+                batch_size: 8,
+                lr: 5e-4,
+                backbone_lr_mult: 0.1,
+                warmup_steps: 0,
+                final_lr_ratio: 0.01,
+                eval_every: 2000,
+                val_limit: None,
+                eval_batch_size: 4,
+                checkpoint_every: 1000,
+                ..base
+            },
             "detr_r50" => Self {
                 model: D3gConfig::detr_r50(),
                 steps: 150_000,
@@ -255,7 +275,8 @@ impl TrainConfig {
             },
             other => invalid!(
                 "unknown preset {other:?} (expected cpu_small, cpu_small_deformable, tiny, \
-                 tiny_deformable or detr_r50, each also with the suffix _rgbd for RGB-D input)"
+                 tiny_deformable, detr_r50 or deformable_r50, each also with the suffix _rgbd \
+                 for RGB-D input)"
             ),
         })
     }
@@ -300,6 +321,23 @@ impl TrainConfig {
         }
         if let Err(e) = self.loss.validate() {
             invalid!("loss: {e}");
+        }
+        let sigmoid = self
+            .model
+            .detr
+            .deformable
+            .is_some_and(|d| d.sigmoid_classes);
+        let focal = matches!(
+            self.loss.class_loss,
+            d3g_loss::ClassLoss::SigmoidFocal { .. }
+        );
+        if sigmoid != focal {
+            invalid!(
+                "loss.class_loss is {} but the model's class head has {} (model.detr.deformable.sigmoid_classes = {sigmoid}): \
+                 a sigmoid head trains with sigmoid_focal, a softmax head with softmax_cross_entropy",
+                self.loss.class_loss.name(),
+                if sigmoid { "sigmoid logits, no \"no object\" column" } else { "softmax logits with a \"no object\" column" }
+            );
         }
         if self.steps == 0 {
             invalid!("steps must be at least 1");
@@ -451,6 +489,8 @@ mod tests {
             "cpu_small_deformable_rgbd",
             "tiny_deformable",
             "tiny_deformable_rgbd",
+            "deformable_r50",
+            "deformable_r50_rgbd",
         ] {
             let cfg = TrainConfig::preset(name).unwrap();
             cfg.validate().unwrap();
@@ -462,6 +502,18 @@ mod tests {
             PairFeatures::BoxesDepth
         );
         assert!(deformable.model.detr.deformable.is_some());
+        // The paper's D3G-Deformable keeps the paper's head, and trains its sigmoid
+        // classes with the focal loss; a mismatch of head and loss is refused.
+        let paper = TrainConfig::preset("deformable_r50_rgbd").unwrap();
+        assert_eq!(paper.model.graph, D3gConfig::deformable_r50().graph);
+        assert_eq!(paper.loss.class_loss, d3g_loss::ClassLoss::DEFORMABLE_DETR);
+        let mut wrong = paper.clone();
+        wrong.loss.class_loss = d3g_loss::ClassLoss::SoftmaxCrossEntropy;
+        let err = wrong.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("sigmoid_focal") && err.contains("sigmoid_classes"),
+            "{err}"
+        );
         let err = TrainConfig::preset("huge").unwrap_err().to_string();
         assert!(err.contains("huge"), "{err}");
     }

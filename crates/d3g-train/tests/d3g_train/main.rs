@@ -3,3 +3,4 @@
 
 mod overfit;
 mod proptest_config;
+mod short_runs;

@@ -62,17 +62,27 @@ fn two_image_manifest(dir: &std::path::Path) -> std::path::PathBuf {
 
 #[test]
 fn tiny_model_overfits_two_images() {
-    overfits_two_images("tiny", 1500, 500);
+    overfits_two_images("tiny", |_| {});
 }
 
 #[test]
 fn tiny_deformable_model_overfits_two_images() {
-    overfits_two_images("tiny_deformable", 1500, 500);
+    overfits_two_images("tiny_deformable", |_| {});
 }
 
-/// Trains `preset` (with the test's graph head and schedule) on the two images and checks
-/// what it predicts for them.
-fn overfits_two_images(preset: &str, steps: u64, phase1_steps: u64) {
+/// The class head and loss of the paper's D3G-Deformable (sigmoid classes, focal loss) on
+/// the tiny Deformable detector.
+#[test]
+fn tiny_deformable_model_with_sigmoid_classes_overfits_two_images() {
+    overfits_two_images("tiny_deformable", |cfg| {
+        cfg.model.detr.deformable.as_mut().unwrap().sigmoid_classes = true;
+        cfg.loss.class_loss = d3g_loss::ClassLoss::DEFORMABLE_DETR;
+    });
+}
+
+/// Trains `preset` (with the test's graph head and schedule, then `edit`) on the two
+/// images and checks what it predicts for them.
+fn overfits_two_images(preset: &str, edit: fn(&mut TrainConfig)) {
     let tmp = tempfile::tempdir().unwrap();
     let manifest = two_image_manifest(&tmp.path().join("data"));
     let mut cfg = TrainConfig::preset(preset).unwrap();
@@ -82,8 +92,8 @@ fn overfits_two_images(preset: &str, steps: u64, phase1_steps: u64) {
     // test model keeps the tiny detector with a 32-wide, 2-layer head.
     cfg.model.graph.hidden_dim = 32;
     cfg.model.graph.num_layers = 2;
-    cfg.steps = steps;
-    cfg.phase1_steps = phase1_steps;
+    cfg.steps = 1500;
+    cfg.phase1_steps = 500;
     cfg.batch_size = 2;
     // One replica: a share of one image would normalise each batch norm over one image.
     cfg.workers = 1;
@@ -96,6 +106,7 @@ fn overfits_two_images(preset: &str, steps: u64, phase1_steps: u64) {
     cfg.augment = false;
     cfg.eval_every = 0;
     cfg.checkpoint_every = 10_000;
+    edit(&mut cfg);
     let run = tmp.path().join("run");
     let new_run = Run::New {
         config: cfg,
