@@ -5,6 +5,7 @@
 mod config_bounds;
 mod d3g_model;
 mod deformable_model;
+mod deformable_parity;
 mod detr_gradients;
 mod detr_keys;
 mod graph_head_parity;
