@@ -37,10 +37,13 @@ use crate::transformer::TransformerDecoder;
 const ANCHOR_WH: f64 = 0.05;
 const INV_SIGMOID_EPS: f64 = 1e-5;
 
-/// `log(x / (1 - x))` with `x` clamped to `[eps, 1 - eps]` (Deformable DETR's `inverse_sigmoid`).
+/// Deformable DETR's `inverse_sigmoid`: `x` clamped to `[0, 1]`, then `log(x₁ / x₂)` with
+/// `x₁ = max(x, eps)` and `x₂ = max(1 − x, eps)`.
 pub fn inverse_sigmoid(x: &Tensor) -> Result<Tensor> {
-    let x = x.clamp(INV_SIGMOID_EPS, 1.0 - INV_SIGMOID_EPS)?;
-    (&x / (1.0 - &x)?)?.log()
+    let x = x.clamp(0.0, 1.0)?;
+    let x1 = x.maximum(INV_SIGMOID_EPS)?;
+    let x2 = (1.0 - &x)?.maximum(INV_SIGMOID_EPS)?;
+    (x1 / x2)?.log()
 }
 
 /// What two-stage decoding produces.
@@ -387,6 +390,18 @@ mod tests {
         let y = inverse_sigmoid(&candle_nn::ops::sigmoid(&x)?)?.to_vec1::<f64>()?;
         for (a, b) in y.iter().zip([-3.0, 0.0, 2.5]) {
             assert!((a - b).abs() < 1e-9);
+        }
+        // Near 1 only the denominator is clamped, as the reference does: x stays x.
+        let x = Tensor::new(&[1.0 - 1e-7, 2.0, -1.0, 1e-7], &candle_core::Device::Cpu)?;
+        let y = inverse_sigmoid(&x)?.to_vec1::<f64>()?;
+        let expected = [
+            ((1.0 - 1e-7) / 1e-5f64).ln(),
+            (1.0 / 1e-5f64).ln(),
+            (1e-5f64).ln(),
+            (1e-5f64 / (1.0 - 1e-7)).ln(),
+        ];
+        for (a, b) in y.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
         }
         Ok(())
     }
