@@ -40,10 +40,11 @@
 //!   [`model_files`] reads and writes the JSON card beside a weights file and finds the
 //!   checkpoints of a run folder. Every write is atomic (`d3g_fsio`).
 //! - **The custom CPU ops fall back off the CPU.** Fused linear, pairwise score, layer norm,
-//!   edge stream, convolution, batch norm and max pool run their kernels on CPU f32 / f64
-//!   tensors; on other devices the same maths runs as candle ops. The one gap is max pooling
-//!   with padding (the ResNet stem's), which exists on the CPU only. On the CPU, other dtypes
-//!   fall back too, except in convolution and max pool, which reject them.
+//!   edge stream, convolution, batch norm, max pool and deformable-attention sampling run
+//!   their kernels on CPU f32 / f64 tensors; on other devices the same maths runs as candle
+//!   ops. The one gap is max pooling with padding (the ResNet stem's), which exists on the
+//!   CPU only. On the CPU, other dtypes fall back too, except in convolution and max pool,
+//!   which reject them.
 //! - **Kernel paths agree**: the baseline, AVX2 and AVX-512 compilations of a loop give the
 //!   same bits ([`isa`]); only the `gemm` crate's micro-kernels round differently by CPU.
 //!

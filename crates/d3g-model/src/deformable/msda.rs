@@ -35,6 +35,8 @@ use candle_nn::{Init, VarBuilder, VarMap};
 use crate::mlp::{xavier, Linear};
 use crate::{ModelError, Result};
 
+mod kernel;
+
 /// The levels of a flattened multi-scale feature map: (H_l, W_l) per level, in order.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Levels {
@@ -204,18 +206,32 @@ fn core_dims(value: &Tensor, levels: &Levels, loc: &Tensor, attw: &Tensor) -> Re
 /// The MSDA core: bilinear samples of `value` at `sampling_locations`, weighted by
 /// `attention_weights` and summed over levels and points.
 ///
-/// value (B, S, M, Dh); sampling_locations (B, Lq, M, L, P, 2) normalised [0,1] (x, y);
+/// value (B, S, M, Dh); sampling_locations (B, Lq, M, L, P, 2) normalised `[0, 1]` (x, y);
 /// attention_weights (B, Lq, M, L, P) (already softmaxed) → (B, Lq, M*Dh). Differentiable in all three.
 ///
 /// Equals `ms_deform_attn_core_pytorch` of the reference (module doc). Wrong shapes, a level
 /// list that does not match `S` or the level axis, and mixed dtypes are errors.
+///
+/// On f32 / f64 CPU tensors a custom op samples and accumulates directly and has its own
+/// backward (deterministic, the same bits for any thread count and instruction set); other
+/// devices and dtypes run [`ms_deform_attn_core_composed`]. A non-finite location makes its
+/// output row NaN.
 pub fn ms_deform_attn_core(
     value: &Tensor,
     levels: &Levels,
     sampling_locations: &Tensor,
     attention_weights: &Tensor,
 ) -> Result<Tensor> {
-    ms_deform_attn_core_composed(value, levels, sampling_locations, attention_weights)
+    let dims = core_dims(value, levels, sampling_locations, attention_weights)?;
+    if !crate::kernels::runs_fused(value) {
+        return ms_deform_attn_core_composed(value, levels, sampling_locations, attention_weights);
+    }
+    let op = kernel::MsdaOp(kernel::Geometry::new(dims, levels));
+    Ok(value.contiguous()?.apply_op3(
+        &sampling_locations.contiguous()?,
+        &attention_weights.contiguous()?,
+        op,
+    )?)
 }
 
 /// [`ms_deform_attn_core`] built from candle ops only (any device and float dtype): the four

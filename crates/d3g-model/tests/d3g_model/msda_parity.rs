@@ -23,7 +23,7 @@ const CORES: [(&str, Core); 2] = [
     ("composed", ms_deform_attn_core_composed),
 ];
 
-/// f64 and f32, with the tolerance each is held to against the f64 reference.
+/// f64 and f32, with the tolerance each is held to against the f64 reference ([`diff`]).
 const DTYPES: [(DType, f64); 2] = [(DType::F64, 1e-10), (DType::F32, 1e-5)];
 
 fn fixture(name: &str) -> HashMap<String, Tensor> {
@@ -45,9 +45,17 @@ fn levels_of(f: &HashMap<String, Tensor>) -> Levels {
     Levels::new(hw.iter().map(|r| (r[0] as usize, r[1] as usize)).collect()).unwrap()
 }
 
-/// `max |a − b|` after casting `a` to f64 (`b` is the f64 reference).
+/// `max |a − b| / max(1, max |b|)` after casting `a` to f64 (`b` is the f64 reference): the
+/// error relative to the reference's scale (location gradients grow with the level sizes).
 fn diff(a: &Tensor, b: &Tensor) -> f64 {
-    max_abs_diff(&a.to_dtype(DType::F64).unwrap(), b)
+    let scale = b
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap();
+    max_abs_diff(&a.to_dtype(DType::F64).unwrap(), b) / scale.max(1.0)
 }
 
 #[test]
@@ -84,7 +92,7 @@ fn core_matches_pytorch_grid_sample_with_gradients() {
             ];
             eprintln!("core {name} {dtype:?}: {errs:?}");
             for (what, err) in errs {
-                assert!(err < tol, "{name} {dtype:?} {what}: max error {err:e}");
+                assert!(err < tol, "{name} {dtype:?} {what}: relative error {err:e}");
             }
         }
     }
@@ -204,7 +212,7 @@ fn layer_matches_pytorch_msdeformattn_with_padding() {
         }
         eprintln!("layer {dtype:?}: {errs:?}");
         for (what, err) in errs {
-            assert!(err < tol, "{dtype:?} {what}: max error {err:e}");
+            assert!(err < tol, "{dtype:?} {what}: relative error {err:e}");
         }
     }
 }
@@ -549,4 +557,159 @@ fn shape_errors_are_errors() {
         input_err(layer.forward(&q, &r, &x, &two, None)),
         "level count"
     );
+}
+
+/// A random core problem at detector-like proportions (dims `(B, M, Dh, Lq, P)`), `loc` in
+/// [−0.2, 1.2], softmaxed weights; inputs and the upstream gradient in `dtype`.
+fn large_problem(
+    dtype: DType,
+    (b, m, dh, lq, p): (usize, usize, usize, usize, usize),
+) -> [Tensor; 4] {
+    use rand::{Rng, SeedableRng};
+    let levels = Levels::new(vec![(8, 9), (4, 5), (2, 3), (1, 1)]).unwrap();
+    let l = levels.len();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut t = |shape: &[usize], lo: f64, hi: f64| {
+        let n = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu)
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    };
+    let value = t(&[b, levels.total(), m, dh], -1.0, 1.0);
+    let loc = t(&[b, lq, m, l, p, 2], -0.2, 1.2);
+    let logits = t(&[b, lq, m, l * p], -2.0, 2.0);
+    let attw = d3g_model::ops::softmax(&logits, candle_core::D::Minus1)
+        .unwrap()
+        .reshape((b, lq, m, l, p))
+        .unwrap();
+    let grad = t(&[b, lq, m * dh], -1.0, 1.0);
+    [value, loc, attw, grad]
+}
+
+fn large_levels() -> Levels {
+    Levels::new(vec![(8, 9), (4, 5), (2, 3), (1, 1)]).unwrap()
+}
+
+/// Output and the three gradients of `sum(core(..) · grad)`, as f64 vectors.
+fn run_core(core: Core, levels: &Levels, [value, loc, attw, grad]: &[Tensor; 4]) -> Vec<Vec<f64>> {
+    let vars = [value, loc, attw].map(|t| Var::from_tensor(t).unwrap());
+    let out = core(&vars[0], levels, &vars[1], &vars[2]).unwrap();
+    let grads = (&out * grad)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let flat = |t: &Tensor| {
+        t.to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()
+    };
+    let mut res = vec![flat(&out)];
+    res.extend(
+        vars.iter()
+            .map(|v| flat(grads.get(v).expect("every input has a gradient"))),
+    );
+    res
+}
+
+#[test]
+fn kernel_matches_composed_path_at_detector_proportions() {
+    let levels = large_levels();
+    for (dtype, tol) in [(DType::F64, 1e-12), (DType::F32, 1e-4)] {
+        let problem = large_problem(dtype, (2, 4, 8, 40, 4));
+        let kernel = run_core(ms_deform_attn_core, &levels, &problem);
+        let composed = run_core(ms_deform_attn_core_composed, &levels, &problem);
+        for (what, (k, c)) in ["out", "value", "loc", "attw"]
+            .iter()
+            .zip(kernel.iter().zip(&composed))
+        {
+            let scale = c.iter().fold(1f64, |m, v| m.max(v.abs()));
+            let err = k.iter().zip(c).fold(0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                err <= tol * scale,
+                "{dtype:?} {what}: {err:e} (scale {scale})"
+            );
+        }
+    }
+}
+
+#[test]
+fn kernel_gives_the_same_bits_for_any_thread_count() {
+    let levels = large_levels();
+    for dtype in [DType::F32, DType::F64] {
+        let problem = large_problem(dtype, (2, 4, 8, 40, 4));
+        let in_pool = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| run_core(ms_deform_attn_core, &levels, &problem))
+        };
+        let one = in_pool(1);
+        for threads in [2, 3, 5] {
+            let many = in_pool(threads);
+            for (what, (a, b)) in ["out", "value", "loc", "attw"]
+                .iter()
+                .zip(one.iter().zip(&many))
+            {
+                let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(
+                    same,
+                    "{dtype:?} {what}: 1 thread and {threads} threads differ"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn kernel_takes_strided_inputs_and_partial_gradients() {
+    // Non-contiguous inputs are made contiguous; inputs without a gradient get none.
+    let levels = large_levels();
+    let [value, loc, attw, grad] = large_problem(DType::F64, (1, 2, 4, 6, 2));
+    let value_t = value
+        .transpose(2, 3)
+        .unwrap()
+        .contiguous()
+        .unwrap()
+        .transpose(2, 3)
+        .unwrap();
+    assert!(!value_t.is_contiguous());
+    let loc_var = Var::from_tensor(&loc).unwrap();
+    let out = ms_deform_attn_core(&value_t, &levels, &loc_var, &attw).unwrap();
+    let reference = ms_deform_attn_core_composed(&value, &levels, &loc, &attw).unwrap();
+    assert!(max_abs_diff(&out, &reference) < 1e-12);
+    let grads = (&out * &grad)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    assert!(grads.get(&loc_var).is_some());
+    assert!(grads.get(&value_t).is_none() && grads.get(&attw).is_none());
+}
+
+#[test]
+fn non_finite_locations_give_nan_rows() {
+    let levels = large_levels();
+    let [value, loc, attw, _] = large_problem(DType::F32, (1, 2, 4, 3, 2));
+    let mut v = loc.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v[0] = f32::NAN; // query 0, head 0
+    v[loc.elem_count() - 1] = f32::INFINITY; // the last query, last head
+    let loc = Tensor::from_vec(v, loc.shape(), &Device::Cpu).unwrap();
+    let out = ms_deform_attn_core(&value, &levels, &loc, &attw)
+        .unwrap()
+        .to_vec3::<f32>()
+        .unwrap();
+    assert!(
+        out[0][0][..4].iter().all(|x| x.is_nan()) && out[0][0][4..].iter().all(|x| x.is_finite())
+    );
+    assert!(out[0][1].iter().all(|x| x.is_finite()));
+    assert!(out[0][2][4..].iter().all(|x| x.is_nan()));
 }

@@ -11,3 +11,4 @@ mod conv_im2col;
 mod graph_head_fused;
 mod graph_head_grad;
 mod isa_paths;
+mod msda_paths;
