@@ -91,7 +91,21 @@ fn gpu_padded_max_pool_matches_cpu() -> Result<()> {
 #[test]
 #[ignore = "needs a CUDA device"]
 fn gpu_model_matches_cpu() -> Result<()> {
-    let cfg = D3gConfig::cpu_small();
+    model_matches_cpu(&D3gConfig::cpu_small())
+}
+
+/// The small D3G-Deformable with depth (the deformable sampling core's custom op and the
+/// group norms too), the same check.
+#[test]
+#[ignore = "needs a CUDA device"]
+fn gpu_deformable_model_matches_cpu() -> Result<()> {
+    model_matches_cpu(&D3gConfig::cpu_small_deformable_rgbd())
+}
+
+/// `cfg` on the CPU and on the GPU with the same random weights, in train mode: outputs and
+/// every parameter's gradient agree to 2e-3 (relative).
+fn model_matches_cpu(cfg: &D3gConfig) -> Result<()> {
+    let cfg = cfg.clone();
     let ((mc, vc), (mg, vg)) = (build(&cfg, &Device::Cpu)?, build(&cfg, &cuda())?);
     randomise(&vc, &vg)?;
     let s = cfg.detr.image_size;
