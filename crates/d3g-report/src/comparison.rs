@@ -112,7 +112,7 @@ impl Comparison {
             let (a, b) = (&first.report, &other.report);
             if a.protocol != b.protocol {
                 return Err(differ(format!(
-                    "protocol {:?} against {:?}",
+                    "protocol {} against {}",
                     a.protocol, b.protocol
                 )));
             }
@@ -200,7 +200,7 @@ impl Comparison {
         let scored = &self.reference().config;
         let _ = writeln!(
             s,
-            "Protocol `{:?}` (score threshold {}, edge threshold {}); %.\n",
+            "Protocol `{}` (score threshold {}, edge threshold {}); %.\n",
             self.reference().protocol,
             scored.score_thresh,
             scored.edge_thresh
