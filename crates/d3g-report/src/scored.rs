@@ -28,7 +28,8 @@ pub struct ScoredModel {
     pub input: Option<String>,
     /// Training steps at the evaluation (from `metrics.jsonl`).
     pub steps: Option<u64>,
-    /// Training wall time in seconds, evaluations excluded (from `metrics.jsonl`).
+    /// Training wall time in seconds, the validations included and the final test
+    /// evaluation not (`train_s` of `metrics.jsonl`).
     pub train_s: Option<f64>,
     /// The evaluation.
     pub report: Report,
