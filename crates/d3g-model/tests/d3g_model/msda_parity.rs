@@ -713,3 +713,15 @@ fn non_finite_locations_give_nan_rows() {
     assert!(out[0][1].iter().all(|x| x.is_finite()));
     assert!(out[0][2][4..].iter().all(|x| x.is_nan()));
 }
+
+#[test]
+fn half_precision_falls_back_to_the_composed_path() {
+    let levels = large_levels();
+    let problem = large_problem(DType::F32, (1, 2, 4, 6, 2));
+    let reference = ms_deform_attn_core(&problem[0], &levels, &problem[1], &problem[2]).unwrap();
+    let half = problem.each_ref().map(|t| t.to_dtype(DType::BF16).unwrap());
+    let out = ms_deform_attn_core(&half[0], &levels, &half[1], &half[2]).unwrap();
+    assert_eq!(out.dtype(), DType::BF16);
+    let err = max_abs_diff(&out.to_dtype(DType::F32).unwrap(), &reference);
+    assert!(err < 0.05, "bf16 against f32: {err}");
+}

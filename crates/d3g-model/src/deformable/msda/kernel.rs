@@ -194,11 +194,7 @@ fn bwd_task_body<T: WithDType>(
             for (c, pos) in smp.pos.iter().enumerate() {
                 let Some(pos) = *pos else { continue };
                 let at = ((base + pos) * m + mi) * dh;
-                let mut dot = T::zero();
-                for (&gd, &v) in g.iter().zip(&value[at..at + dh]) {
-                    dot += gd * v;
-                }
-                dots[c] = dot;
+                dots[c] = dot(g, &value[at..at + dh]);
                 if want_value {
                     let coef = wc[c] * a;
                     let dst = &mut out.value[pos * dh..(pos + 1) * dh];
@@ -217,6 +213,31 @@ fn bwd_task_body<T: WithDType>(
         }
     }
     out
+}
+
+/// Independent partial sums in [`dot`].
+const LANES: usize = 8;
+
+/// `Σ a_i·b_i` in a fixed order that does not depend on the instruction set: lane `k` sums
+/// the products `i ≡ k (mod 8)` in order, the lanes are added pairwise, then the tail. Eight
+/// independent chains instead of one (the compiler may not reassociate a single running sum,
+/// whose add latency would bound the backward pass).
+#[inline(always)]
+fn dot<T: WithDType>(a: &[T], b: &[T]) -> T {
+    let mut lanes = [T::zero(); LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: T = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .fold(T::zero(), |s, (&x, &y)| s + x * y);
+    for (xa, xb) in ca.zip(cb) {
+        for k in 0..LANES {
+            lanes[k] += xa[k] * xb[k];
+        }
+    }
+    let [l0, l1, l2, l3, l4, l5, l6, l7] = lanes;
+    (((l0 + l1) + (l2 + l3)) + ((l4 + l5) + (l6 + l7))) + tail
 }
 
 /// The forward pass on slices.
