@@ -344,7 +344,7 @@ fn init_grid_bias_sets_the_varmap_entry() {
     layer.init_grid_bias(&mut varmap).unwrap();
     let after = varmap.data().lock().unwrap()[key].to_vec1::<f32>().unwrap();
     assert_eq!(after, grid_init_bias(cfg));
-    // The layer reads the same variable.
+    // Nothing else was added to the map.
     assert_eq!(
         varmap.data().lock().unwrap().len(),
         8,
