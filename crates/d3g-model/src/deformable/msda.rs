@@ -30,7 +30,7 @@
 //! batched `matmul`) everywhere else. Both are differentiable in all three inputs.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Init, VarBuilder, VarMap};
+use candle_nn::{Init, VarBuilder};
 
 use crate::mlp::{xavier, Linear};
 use crate::{ModelError, Result};
@@ -324,8 +324,6 @@ pub struct MsDeformAttn {
     attention_weights: Linear,
     value_proj: Linear,
     output_proj: Linear,
-    /// The key of `sampling_offsets.bias` under the builder's prefix.
-    offsets_bias_key: String,
 }
 
 impl MsDeformAttn {
@@ -333,8 +331,8 @@ impl MsDeformAttn {
     ///
     /// Fresh parameters follow the reference's `_reset_parameters`, except the grid init of
     /// `sampling_offsets.bias`, which starts at 0 here: a [`VarBuilder`] cannot take
-    /// per-element values, so a model trained from scratch calls
-    /// [`MsDeformAttn::init_grid_bias`] afterwards. `sampling_offsets.weight` and both
+    /// per-element values, so a model trained from scratch gets [`grid_init_bias`] from
+    /// [`crate::deformable::detector::reset_parameters`] afterwards. `sampling_offsets.weight` and both
     /// `attention_weights` tensors are 0, the projections Xavier-uniform with zero bias.
     pub fn new(cfg: MsDeformAttnConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
@@ -352,38 +350,24 @@ impl MsDeformAttn {
                 Some(vb.get_with_hints(d, "bias", zero)?),
             ))
         };
-        let offsets_vb = vb.pp("sampling_offsets");
-        let offsets_bias_key = format!("{}.bias", offsets_vb.prefix());
         Ok(Self {
             cfg,
-            sampling_offsets: zero_linear(cfg.n_heads * cfg.samples() * 2, offsets_vb)?,
+            sampling_offsets: zero_linear(
+                cfg.n_heads * cfg.samples() * 2,
+                vb.pp("sampling_offsets"),
+            )?,
             attention_weights: zero_linear(
                 cfg.n_heads * cfg.samples(),
                 vb.pp("attention_weights"),
             )?,
             value_proj: xavier_linear(vb.pp("value_proj"))?,
             output_proj: xavier_linear(vb.pp("output_proj"))?,
-            offsets_bias_key,
         })
     }
 
     /// The layer's sizes.
     pub fn config(&self) -> MsDeformAttnConfig {
         self.cfg
-    }
-
-    /// Sets `sampling_offsets.bias` in `varmap` (the map the layer was built from) to
-    /// [`grid_init_bias`], completing the reference's initialisation for training from
-    /// scratch.
-    pub fn init_grid_bias(&self, varmap: &mut VarMap) -> Result<()> {
-        let bias = self
-            .sampling_offsets
-            .bias()
-            .ok_or_else(|| invalid("sampling_offsets", "has no bias".into()))?;
-        let grid = Tensor::from_vec(grid_init_bias(self.cfg), bias.dims(), bias.device())?
-            .to_dtype(bias.dtype())?;
-        varmap.set_one(&self.offsets_bias_key, grid)?;
-        Ok(())
     }
 
     /// query (B, Lq, d), reference_points (B, Lq, L, 2) normalised (x, y), input (B, S, d),

@@ -318,40 +318,6 @@ fn grid_init_bias_matches_reference_reset_parameters() {
     assert!(err < 1e-5, "max error {err:e}");
 }
 
-#[test]
-fn init_grid_bias_sets_the_varmap_entry() {
-    let cfg = MsDeformAttnConfig {
-        d_model: 16,
-        n_levels: 2,
-        n_heads: 4,
-        n_points: 3,
-    };
-    let mut varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-    let layer = MsDeformAttn::new(cfg, vb.pp("encoder").pp(0).pp("self_attn")).unwrap();
-    let key = "encoder.0.self_attn.sampling_offsets.bias";
-    let before = varmap.data().lock().unwrap()[key].flatten_all().unwrap();
-    assert_eq!(
-        before
-            .abs()
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap(),
-        0.0
-    );
-    layer.init_grid_bias(&mut varmap).unwrap();
-    let after = varmap.data().lock().unwrap()[key].to_vec1::<f32>().unwrap();
-    assert_eq!(after, grid_init_bias(cfg));
-    // Nothing else was added to the map.
-    assert_eq!(
-        varmap.data().lock().unwrap().len(),
-        8,
-        "four linear layers, weight and bias each"
-    );
-}
-
 /// A small random core problem in f64 whose locations keep at least 1e-3 (in pixels) away
 /// from integer corner positions, where the bilinear weights have a kink.
 fn random_problem(seed: u64) -> (Levels, Tensor, Tensor, Tensor) {
