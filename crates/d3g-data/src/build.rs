@@ -30,10 +30,33 @@ use crate::split::{self, Split};
 mod output_guard;
 pub use output_guard::check_output;
 
+/// The layout of a dataset root.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    /// MetaGraspNetV2: `dataset_sim/` and `dataset_real/` ([`build_manifest`]).
+    MetaGraspNet,
+    /// VMRD: `JPEGImages/`, `Annotations/`, `ImageSets/Main/` ([`crate::vmrd`]).
+    Vmrd,
+}
+
+/// Builds the manifest of `root` read as `format` ([`build_manifest`] or
+/// [`crate::vmrd::build_manifest`]).
+pub fn build_format(
+    format: Format,
+    root: &Path,
+    cfg: &BuildConfig,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<BuildOutput> {
+    match format {
+        Format::MetaGraspNet => build_manifest(root, cfg, progress),
+        Format::Vmrd => crate::vmrd::build_manifest(root, cfg, progress),
+    }
+}
+
 /// Builder settings.
 #[derive(Clone, Debug)]
 pub struct BuildConfig {
-    /// Seed of the 80:10:10 scene split.
+    /// Seed of the 80:10:10 scene split (VMRD: of the validation ids taken from trainval).
     pub seed: u64,
     /// Decode every RGB image fully (catches corrupt PNGs); otherwise read only the header.
     pub verify_images: bool,
@@ -55,9 +78,10 @@ pub struct Skipped {
 }
 
 impl Skipped {
-    /// Whether the entry is a whole scene folder (`sim/sceneabc`) rather than one view.
+    /// Whether the entry is a whole scene folder (`sim/sceneabc`) rather than one view (or
+    /// one VMRD image, `vmrd/00035`).
     pub fn is_scene_folder(&self) -> bool {
-        self.id.matches('/').count() == 1
+        self.id.matches('/').count() == 1 && !self.id.starts_with("vmrd/")
     }
 }
 
@@ -72,6 +96,10 @@ pub struct BuildOutput {
     pub excluded_trivial: Vec<String>,
     /// Records reused from `BuildConfig::previous`.
     pub reused: usize,
+    /// VMRD relations listed on one side only (in `children` of the lower object but not
+    /// in `father` of the upper one, or the other way round); the union is used. Empty for
+    /// MetaGraspNetV2.
+    pub one_sided: Vec<crate::vmrd::OneSided>,
 }
 
 impl BuildOutput {
@@ -140,7 +168,7 @@ impl BuildOutput {
 
 /// Whether two paths name the same folder (compared after resolving links and `..`; as
 /// given when either does not exist).
-fn same_folder(a: &Path, b: &Path) -> bool {
+pub(crate) fn same_folder(a: &Path, b: &Path) -> bool {
     match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
         (Ok(a), Ok(b)) => a == b,
         _ => a == b,
@@ -263,7 +291,7 @@ fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, V
             let mut views: Vec<u32> = files
                 .iter()
                 .filter(|f| match domain {
-                    Domain::Sim => {
+                    Domain::Sim | Domain::Vmrd => {
                         f.ends_with(".npz") || f.ends_with("_rgb.png") || f.contains("_order.")
                     }
                     Domain::Real => f.ends_with("_order.csv") || f.ends_with("_order.json"),
@@ -279,7 +307,9 @@ fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, V
             views.dedup();
             if views.is_empty() {
                 let problem = match domain {
-                    Domain::Sim => "no labelled view (no <v>_rgb.png, <v>.npz or <v>_order file)",
+                    Domain::Sim | Domain::Vmrd => {
+                        "no labelled view (no <v>_rgb.png, <v>.npz or <v>_order file)"
+                    }
                     Domain::Real => "no labelled view (no <v>_order.csv or <v>_order.json)",
                 };
                 let e = DataError::SceneFolder {
@@ -309,7 +339,7 @@ fn discover(root: &Path, skipped: &mut Vec<Skipped>) -> Result<(Vec<ViewTask>, V
     Ok((tasks, sim_scenes))
 }
 
-fn fingerprint(paths: &[&Path]) -> u64 {
+pub(crate) fn fingerprint(paths: &[&Path]) -> u64 {
     // FNV-1a over (length, mtime) of each file: stable across runs and Rust versions.
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for path in paths {
@@ -329,7 +359,7 @@ fn fingerprint(paths: &[&Path]) -> u64 {
     h
 }
 
-fn relative(root: &Path, path: &Path) -> PathBuf {
+pub(crate) fn relative(root: &Path, path: &Path) -> PathBuf {
     path.strip_prefix(root).unwrap_or(path).to_path_buf()
 }
 
@@ -430,6 +460,7 @@ fn read_view(
         boxes: labels.boxes,
         labels: labels.labels,
         object_ids: labels.object_ids,
+        difficult: Vec::new(),
         graph: labels.graph,
         level: Level::classify(&stats),
         stats,
@@ -481,7 +512,9 @@ pub fn build_manifest(
                 reused += usize::from(was_reused);
                 record.split = match record.domain {
                     Domain::Real => Split::Real,
-                    Domain::Sim => splits.get(&record.scene).copied().unwrap_or(Split::Train),
+                    Domain::Sim | Domain::Vmrd => {
+                        splits.get(&record.scene).copied().unwrap_or(Split::Train)
+                    }
                 };
                 if record.split.is_test() && record.level == Level::Trivial {
                     excluded_trivial.push(record.id);
@@ -509,6 +542,7 @@ pub fn build_manifest(
         skipped,
         excluded_trivial,
         reused,
+        one_sided: Vec::new(),
     })
 }
 

@@ -144,6 +144,18 @@ impl Dataset {
             });
         }
         let records: Vec<ManifestRecord> = manifest.split(split).cloned().collect();
+        if config.depth {
+            if let Some(r) = records.iter().find(|r| !r.domain.has_depth()) {
+                return Err(DataError::Config {
+                    problem: format!(
+                        "depth input asked for, but record {} is a {} image (RGB only, no \
+                         depth map); use an RGB preset",
+                        r.id,
+                        r.domain.as_str().to_uppercase()
+                    ),
+                });
+            }
+        }
         let targets = records
             .iter()
             .map(|r| target_of(r, config.image_size))

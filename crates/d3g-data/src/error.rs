@@ -71,6 +71,34 @@ pub enum DataError {
         /// What is wrong with it.
         problem: String,
     },
+    /// A VMRD annotation (VOC XML) that is not well-formed or does not follow the VMRD
+    /// schema: a missing or malformed field, a duplicate `index`, a `father` / `children`
+    /// entry that names no object of the image.
+    #[error("{}: {problem}", path.display())]
+    Xml {
+        /// The annotation file.
+        path: PathBuf,
+        /// What is wrong with it (with the line and column for XML syntax errors).
+        problem: String,
+    },
+    /// A VMRD object whose class name is not one of the 31 VMRD classes.
+    #[error("{}: {object}: unknown class `{name}` (not one of the 31 VMRD classes)", path.display())]
+    UnknownClass {
+        /// The annotation file.
+        path: PathBuf,
+        /// Which object (position in the file and its `index`).
+        object: String,
+        /// The name as written.
+        name: String,
+    },
+    /// A VMRD split list (`ImageSets/Main/*.txt`) entry that cannot be used.
+    #[error("{}: {problem}", path.display())]
+    SplitList {
+        /// The list file.
+        path: PathBuf,
+        /// What is wrong with the entry.
+        problem: String,
+    },
     /// Two files of one view disagree on a size.
     #[error("{}: {problem}", path.display())]
     SizeMismatch {
@@ -82,9 +110,10 @@ pub enum DataError {
     /// The dependency graph has a cycle, so it is not a valid pick order.
     #[error("{}: the dependency graph has a cycle: {cycle}", path.display())]
     Cycle {
-        /// The order file the graph came from.
+        /// The order file (or VMRD annotation) the graph came from.
         path: PathBuf,
-        /// The objects on the cycle, e.g. `3 -> 5 -> 3` (1-based object ids, upper -> lower).
+        /// The objects on the cycle, upper -> lower: e.g. `3 -> 5 -> 3` (1-based object ids;
+        /// VMRD: `index 3 -> index 5 -> index 3`, the annotation's own ids).
         cycle: String,
     },
     /// A file that states a size above one of the limits of [`crate::limits`]; nothing
@@ -191,6 +220,9 @@ impl DataError {
             DataError::Image { .. } => "corrupt_image",
             DataError::Npz { .. } | DataError::NpzKey { .. } => "bad_npz",
             DataError::Csv { .. } | DataError::Json { .. } => "bad_order",
+            DataError::Xml { .. } => "bad_xml",
+            DataError::UnknownClass { .. } => "unknown_class",
+            DataError::SplitList { .. } => "bad_split_list",
             DataError::SizeMismatch { .. } => "size_mismatch",
             DataError::Cycle { .. } => "cycle",
             DataError::TooLarge { .. } => "too_large",

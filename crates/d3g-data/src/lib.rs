@@ -1,6 +1,8 @@
-//! MetaGraspNetV2 / D3GD data for D3G (Rabino & Tommasi 2024).
+//! MetaGraspNetV2 / D3GD and VMRD data for D3G (Rabino & Tommasi 2024).
 //!
 //! * reading MGN-Sim and MGN-Real views ([`order`], [`npz`], [`sample`]);
+//! * reading VMRD (VOC XML with `father` / `children` relations) into the same manifest
+//!   ([`vmrd`]);
 //! * dependency-graph statistics, Table I levels and the scene split ([`graph`], [`level`],
 //!   [`split`]);
 //! * the testbed builder and its manifest, one JSON document (`manifest.json`) with a record
@@ -14,7 +16,8 @@
 //!   ([`progress`]).
 //!
 //! Graph convention everywhere: `graph[i][j] = 1` means object i is blocked by object j
-//! (j lies on i, pick j first), which is MetaGraspNetV2's `order == -1` with no transpose.
+//! (j lies on i, pick j first), which is MetaGraspNetV2's `order == -1` with no transpose,
+//! and VMRD's `j ∈ children(i)` (a child lies on its father).
 //!
 //! # Example
 //!
@@ -47,6 +50,7 @@ pub mod sample;
 pub mod split;
 pub mod summary;
 pub mod synth;
+pub mod vmrd;
 
 pub use build::{build_manifest, BuildConfig, BuildOutput, Skipped};
 pub use dataset::{Dataset, LoaderConfig, Sample};

@@ -30,6 +30,11 @@ pub const MAX_ARRAY_FILE_BYTES: u64 = 2 << 30;
 /// and twenty times the most crowded MetaGraspNetV2 bin.
 pub const MAX_OBJECTS: usize = 1000;
 
+/// The largest VMRD annotation (VOC XML) read, in bytes. A real one is about 2 KB (a few
+/// objects); 16 MiB leaves room for [`MAX_OBJECTS`] objects with every relation listed, and
+/// the parsed document of such a file stays well under 1 GB.
+pub const MAX_ANNOTATION_BYTES: u64 = 16 << 20;
+
 /// `Err(problem)` when an image of `width × height` exceeds [`MAX_IMAGE_SIDE`] or
 /// [`MAX_IMAGE_PIXELS`]; the problem names the limit and its value.
 pub fn check_image_size(width: u64, height: u64) -> Result<(), String> {

@@ -1,5 +1,8 @@
 //! The D3GD manifest: one record per labelled viewpoint (paths, boxes, labels, graph,
-//! statistics, level, split), saved as JSON atomically.
+//! statistics, level, split), saved as JSON atomically. VMRD images ([`Domain::Vmrd`]) are
+//! records of the same shape: the fields MetaGraspNetV2 alone has are empty or zero there
+//! (docs/dataset.md, "VMRD"), and the fields VMRD added have serde defaults, so manifests
+//! written before them still load.
 
 use std::path::{Path, PathBuf};
 
@@ -14,7 +17,7 @@ use crate::split::Split;
 /// Format version written into every manifest.
 pub const MANIFEST_VERSION: u32 = 1;
 
-/// Which MetaGraspNetV2 tree a record comes from.
+/// Which dataset tree a record comes from.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[serde(rename_all = "lowercase")]
 pub enum Domain {
@@ -22,42 +25,54 @@ pub enum Domain {
     Sim,
     /// `dataset_real/` (MGN-Real).
     Real,
+    /// A VMRD image (`JPEGImages/` + `Annotations/`, RGB only).
+    Vmrd,
 }
 
 impl Domain {
-    /// `"sim" | "real"`, also the name prefix of record ids.
+    /// `"sim" | "real" | "vmrd"`, also the name prefix of record ids.
     pub fn as_str(self) -> &'static str {
         match self {
             Domain::Sim => "sim",
             Domain::Real => "real",
+            Domain::Vmrd => "vmrd",
         }
     }
 
-    /// The folder under the dataset root.
+    /// The folder under the dataset root (VMRD: the root itself, `""`).
     pub fn folder(self) -> &'static str {
         match self {
             Domain::Sim => "dataset_sim",
             Domain::Real => "dataset_real",
+            Domain::Vmrd => "",
         }
+    }
+
+    /// Whether the records of this domain have a depth map (VMRD is RGB only).
+    pub fn has_depth(self) -> bool {
+        self != Domain::Vmrd
     }
 }
 
-/// One labelled viewpoint.
+/// One labelled viewpoint (MetaGraspNetV2) or image (VMRD).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct ManifestRecord {
-    /// `"<domain>/scene<N>/<v>"`, e.g. `"sim/scene1557/0"`.
+    /// `"<domain>/scene<N>/<v>"`, e.g. `"sim/scene1557/0"`; VMRD `"vmrd/<image id>"`, e.g.
+    /// `"vmrd/00035"`.
     pub id: String,
-    /// Sim or real.
+    /// Sim, real or VMRD.
     pub domain: Domain,
-    /// Scene number.
+    /// Scene number (VMRD: the image id as a number).
     pub scene: u32,
-    /// Viewpoint number.
+    /// Viewpoint number (VMRD: 0).
     pub view: u32,
     /// RGB image, relative to the dataset root.
     pub rgb_path: PathBuf,
-    /// Dense labels (`<v>.npz`), relative to the dataset root.
+    /// Dense labels (`<v>.npz`), relative to the dataset root; empty for VMRD (no depth, no
+    /// masks).
     pub npz_path: PathBuf,
-    /// Order file (CSV, or JSON when the CSV is missing), relative to the dataset root.
+    /// Order file (CSV, or JSON when the CSV is missing), relative to the dataset root; for
+    /// VMRD the annotation (`Annotations/<id>.xml`) the graph comes from.
     pub order_path: PathBuf,
     /// Image width in pixels (full frame, before any crop).
     pub width: u32,
@@ -66,12 +81,19 @@ pub struct ManifestRecord {
     /// `[x0, y0, w, h]` crop the loader applies (real images: the centred square D3G uses).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub crop: Option<[u32; 4]>,
-    /// Pixel `[x1, y1, x2, y2]` per object, full-frame coordinates, x2/y2 exclusive.
+    /// Pixel `[x1, y1, x2, y2]` per object, full-frame coordinates, x2/y2 exclusive
+    /// (MetaGraspNetV2). VMRD: the annotation's 1-based inclusive corners minus 1 each, as
+    /// the VMRN loader reads them, so 0-based with x2/y2 the last pixel inside the box.
     pub boxes: Vec<[f32; 4]>,
-    /// Category ids (labels.csv).
+    /// Category ids: MetaGraspNetV2 `labels.csv` ids, or VMRD class indices 1..=31
+    /// ([`crate::vmrd::classes`]).
     pub labels: Vec<u32>,
-    /// Object ids in `instances_objects`.
+    /// Object ids in `instances_objects` (VMRD: each object's `index`).
     pub object_ids: Vec<u32>,
+    /// Per object, whether the annotation marks it `difficult` (VMRD; VOC mAP ignores such
+    /// objects). Empty means none is, as for MetaGraspNetV2, which has no such flag.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub difficult: Vec<bool>,
     /// `graph[i][j] = 1`: object i is blocked by object j.
     pub graph: Graph,
     /// Statistics of `graph`.
@@ -93,13 +115,16 @@ impl ManifestRecord {
             || self.object_ids.len() != n
             || self.graph.len() != n
             || !graph::is_square(&self.graph)
+            || !(self.difficult.is_empty() || self.difficult.len() == n)
         {
             return Err(format!(
-                "record {}: {} boxes, {} labels, {} object ids and a {}-row graph do not match",
+                "record {}: {} boxes, {} labels, {} object ids, {} difficult flags and a {}-row \
+                 graph do not match",
                 self.id,
                 n,
                 self.labels.len(),
                 self.object_ids.len(),
+                self.difficult.len(),
                 self.graph.len()
             ));
         }

@@ -1,8 +1,11 @@
 //! Train / val / test split of the D3GD testbed: 80:10:10 **by scene**, deterministic from a
 //! seed, so every view of a scene lands in one split. Real scenes form the cross-domain test
 //! set. Trivial samples are left out of the test sets (see `build`).
+//!
+//! VMRD ships only `trainval` and `test`; [`carve_val`] holds a seeded tenth of `trainval`
+//! out as the validation set, with the same count rule and shuffle.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -59,6 +62,28 @@ impl std::str::FromStr for Split {
     }
 }
 
+/// The size of a 10 % subset of `n`: rounded, at least 1 when `n ≥ 3`, none of fewer.
+fn tenth(n: usize) -> usize {
+    if n >= 3 {
+        ((n as f64 * 0.1).round() as usize).max(1)
+    } else {
+        0
+    }
+}
+
+/// The ids of a list without a validation split (VMRD's `trainval`) that become the
+/// validation set: a tenth of them by the count rule of [`assign_scenes`], the first ones
+/// of the sorted, deduplicated ids shuffled by the seeded ChaCha8 generator, so the choice
+/// depends only on the set of ids and the seed.
+pub fn carve_val(ids: &[String], seed: u64) -> BTreeSet<String> {
+    let mut ids: Vec<&String> = ids.iter().collect();
+    ids.sort_unstable();
+    ids.dedup();
+    ids.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+    let n_val = tenth(ids.len());
+    ids.into_iter().take(n_val).cloned().collect()
+}
+
 /// Assigns each synthetic scene id to Train, Val or Test.
 ///
 /// The sorted, de-duplicated scene ids are shuffled with ChaCha8 seeded by `seed`; the first
@@ -70,13 +95,6 @@ pub fn assign_scenes(scenes: &[u32], seed: u64) -> BTreeMap<u32, Split> {
     ids.dedup();
     ids.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
     let n = ids.len();
-    let tenth = |n: usize| {
-        if n >= 3 {
-            ((n as f64 * 0.1).round() as usize).max(1)
-        } else {
-            0
-        }
-    };
     let (n_val, n_test) = (tenth(n), tenth(n));
     let n_train = n - n_val - n_test;
     ids.iter()
@@ -113,6 +131,23 @@ mod tests {
             "order of input must not matter"
         );
         assert_ne!(a, assign_scenes(&scenes, 8), "seed must matter");
+    }
+
+    #[test]
+    fn a_seeded_tenth_of_trainval_is_carved_out() {
+        let ids: Vec<String> = (0..45).map(|i| format!("{i:05}")).collect();
+        let val = carve_val(&ids, 3);
+        assert_eq!(val.len(), 5); // round(4.5) = 5 (half away from zero)
+        let mut reversed = ids.clone();
+        reversed.reverse();
+        assert_eq!(
+            carve_val(&reversed, 3),
+            val,
+            "order of input must not matter"
+        );
+        assert_ne!(carve_val(&ids, 4), val, "seed must matter");
+        assert_eq!(carve_val(&ids[..4], 0).len(), 1);
+        assert!(carve_val(&ids[..2], 0).is_empty());
     }
 
     #[test]

@@ -1,5 +1,5 @@
-//! `d3g data`: build, inspect and synthesise D3GD / MetaGraspNetV2 data. Parsing and printing
-//! only; the work is in `d3g_data`.
+//! `d3g data`: build, inspect and synthesise D3GD / MetaGraspNetV2 data, and build VMRD
+//! manifests. Parsing and printing only; the work is in `d3g_data`.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,23 +18,46 @@ pub struct Args {
     command: Command,
 }
 
+/// The layout `d3g data build` reads.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Format {
+    /// MetaGraspNetV2: dataset_sim/ and dataset_real/.
+    Metagraspnet,
+    /// VMRD: JPEGImages/, Annotations/ and ImageSets/Main/{trainval,test}.txt.
+    Vmrd,
+}
+
+impl From<Format> for build::Format {
+    fn from(f: Format) -> Self {
+        match f {
+            Format::Metagraspnet => build::Format::MetaGraspNet,
+            Format::Vmrd => build::Format::Vmrd,
+        }
+    }
+}
+
 #[derive(Debug, clap::Subcommand)]
 enum Command {
-    /// Scan a root with dataset_sim/ and dataset_real/ and write the D3GD manifest.
+    /// Scan a dataset root (MetaGraspNetV2's dataset_sim/ and dataset_real/, or a VMRD tree
+    /// with --format vmrd) and write the manifest.
     Build {
-        /// Dataset root (holds dataset_sim/ and/or dataset_real/).
+        /// Dataset root (holds dataset_sim/ and/or dataset_real/; for VMRD, JPEGImages/,
+        /// Annotations/ and ImageSets/).
         #[arg(long)]
         root: PathBuf,
+        /// Layout of the root.
+        #[arg(long, value_enum, default_value_t = Format::Metagraspnet)]
+        format: Format,
         /// Manifest to write; the skipped-sample report goes to <out>.skipped.json.
         #[arg(long)]
         out: PathBuf,
-        /// Seed of the 80:10:10 scene split.
+        /// Seed of the 80:10:10 scene split (VMRD: of the validation tenth of trainval).
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Rebuild every record instead of reusing unchanged ones from an existing <out>.
         #[arg(long)]
         fresh: bool,
-        /// Read only PNG headers instead of decoding every image.
+        /// Read only image headers instead of decoding every image.
         #[arg(long)]
         no_verify: bool,
     },
@@ -85,11 +108,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     match args.command {
         Command::Build {
             root,
+            format,
             out,
             seed,
             fresh,
             no_verify,
-        } => run_build(root, out, seed, fresh, no_verify),
+        } => run_build(root, format.into(), out, seed, fresh, no_verify),
         Command::Stats { manifest, json } => {
             let manifest = Manifest::load(&manifest)?;
             let summary = Summary::of(&manifest);
@@ -141,6 +165,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 fn run_build(
     root: PathBuf,
+    format: build::Format,
     out: PathBuf,
     seed: u64,
     fresh: bool,
@@ -165,9 +190,13 @@ fn run_build(
         verify_images: !no_verify,
         previous,
     };
-    let output = build::build_manifest(&root, &cfg, &|done, total| {
+    let unit = match format {
+        build::Format::MetaGraspNet => "views",
+        build::Format::Vmrd => "images",
+    };
+    let output = build::build_format(format, &root, &cfg, &|done, total| {
         if !started.swap(true, Ordering::SeqCst) {
-            progress.start("views", total, 0);
+            progress.start(unit, total, 0);
         }
         progress.update(done);
     })?;
@@ -189,7 +218,29 @@ fn run_build(
         output.excluded_trivial.len()
     );
     print_skipped(&output.skipped, &report);
+    print_one_sided(&output.one_sided);
     Ok(())
+}
+
+/// VMRD relations listed under `father` or `children` only (kept: the union is used).
+fn print_one_sided(one_sided: &[d3g_data::vmrd::OneSided]) {
+    if one_sided.is_empty() {
+        return;
+    }
+    let mut images: Vec<&str> = one_sided.iter().map(|e| e.id.as_str()).collect();
+    images.dedup();
+    eprintln!(
+        "{} relations listed on one side only, in {} images (kept: father and children lists \
+         are joined)",
+        one_sided.len(),
+        images.len()
+    );
+    for e in one_sided.iter().take(5) {
+        eprintln!(
+            "  {}: index {} on index {} is only under <{}>",
+            e.id, e.upper, e.lower, e.listed_in
+        );
+    }
 }
 
 /// The skip summary on stderr: counts by kind, the scene folders that were not read (the

@@ -7,6 +7,7 @@ mod cli_coco;
 mod cli_compare;
 mod cli_data;
 mod cli_data_input;
+mod cli_data_vmrd;
 mod cli_eval;
 mod cli_guard;
 mod cli_isa;

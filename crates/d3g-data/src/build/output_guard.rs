@@ -10,9 +10,19 @@ use crate::error::{DataError, Result};
 use crate::manifest::Domain;
 
 /// The folders that make up the dataset tree under `root`, links resolved: the root, its
-/// `dataset_sim/` and `dataset_real/`, and every folder directly inside those (the scenes).
+/// `dataset_sim/` and `dataset_real/`, and every folder directly inside those (the scenes);
+/// and VMRD's `JPEGImages/`, `Annotations/`, `ImageSets/`, `ImageSets/Main/` and `Grasps/`.
 fn dataset_folders(root: &Path) -> Vec<PathBuf> {
     let mut folders: Vec<PathBuf> = std::fs::canonicalize(root).into_iter().collect();
+    for vmrd in [
+        "JPEGImages",
+        "Annotations",
+        "ImageSets",
+        "ImageSets/Main",
+        "Grasps",
+    ] {
+        folders.extend(std::fs::canonicalize(root.join(vmrd)));
+    }
     for domain in [Domain::Sim, Domain::Real] {
         let tree = root.join(domain.folder());
         folders.extend(std::fs::canonicalize(&tree));

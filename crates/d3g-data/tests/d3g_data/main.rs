@@ -10,4 +10,5 @@ mod forged_npz;
 mod loader;
 mod proptest_parsers;
 mod synth;
+mod vmrd;
 mod worked_table;
