@@ -8,8 +8,12 @@
 //! relation counts as TP. `ngt_rel = n_gt(n_gt − 1)/2`, `all_correct = (FP = 0 ∧ TP = ngt_rel)`.
 //!
 //! `OR = ΣTP / Σngt_rel`, `OP = ΣTP / Σ(TP + FP)` (0 if no pair), `IA = #all_correct / #images`.
+//!
+//! [`image_counts_vmrn_reference`] counts one image as VMRN's own evaluation on VMRD does
+//! (+1-pixel IoU, predictions in the order given, score ≥ the threshold), for comparison
+//! with VMRN-era papers; docs/metrics.md ("VMRN's own conventions") lists the differences.
 
-use crate::boxes::{iou, iou_torchvision, to_f32, Box4};
+use crate::boxes::{iou, iou_torchvision, iou_voc, to_f32, Box4};
 use crate::config::Protocol;
 
 /// OR/OP/IA counts of one image.
@@ -139,6 +143,46 @@ pub(crate) fn image_counts_matched(
         }
     }
     Some(pair_counts(img, &kept, &matched, edge_thresh, protocol))
+}
+
+/// The counts of one image as VMRN's `evaluate_relationships` makes them on VMRD:
+/// predictions with score **≥** `score_thresh` (its `OBJ_DET_THRESHOLD`, 0.5) are matched
+/// in the order given, each to the free GT object of its label with the highest IoU > 0.5
+/// under VOC's +1-pixel convention ([`iou_voc`], f64); a pair predicted both ways takes the
+/// more probable direction (the argmax of VMRN's three-way relation score). Pairs are then
+/// counted as in [`image_counts`]. `None` for fewer than 2 GT objects (VMRD's test images
+/// hold 2–5).
+pub fn image_counts_vmrn_reference(
+    img: &VmrnImage<'_>,
+    score_thresh: f64,
+    edge_thresh: f64,
+) -> Option<VmrnCounts> {
+    let n_gt = img.gt_boxes.len();
+    if n_gt < 2 {
+        return None;
+    }
+    let kept: Vec<usize> = (0..img.pred_boxes.len())
+        .filter(|&i| img.pred_scores[i] >= score_thresh)
+        .collect();
+    let mut matched = vec![None; img.pred_boxes.len()];
+    greedy(img, &kept, &mut matched, |p, g| {
+        iou_voc(&img.pred_boxes[p], &img.gt_boxes[g])
+    });
+    if kept.len() < 2 {
+        return Some(VmrnCounts {
+            tp: 0,
+            fp: 0,
+            ngt_rel: (n_gt * (n_gt - 1) / 2) as u64,
+            all_correct: false,
+        });
+    }
+    Some(pair_counts(
+        img,
+        &kept,
+        &matched,
+        edge_thresh,
+        Protocol::Clean,
+    ))
 }
 
 /// The matching of [`image_counts`]: each prediction of `order` in turn takes the free GT
@@ -376,6 +420,39 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_vmrn_reference_uses_the_plus_one_iou_and_keeps_a_score_at_the_threshold() {
+        // GT 1 lies on GT 0. Prediction 0 against GT 0: standard IoU 100 / 200 = 0.5 (no
+        // match), +1 IoU 11·11 / (11·21) = 0.524 (match). Prediction 1 is GT 1; its score
+        // 0.5 is at the threshold. The predicted graph has 1 on 0, as the GT.
+        let gt = [[0.0, 0.0, 10.0, 20.0], [50.0, 0.0, 60.0, 10.0]];
+        let pred = [[0.0, 0.0, 10.0, 10.0], [50.0, 0.0, 60.0, 10.0]];
+        let img = VmrnImage {
+            gt_boxes: &gt,
+            gt_labels: &[1, 2],
+            gt_graph: &[vec![0, 1], vec![0, 0]],
+            pred_boxes: &pred,
+            pred_labels: &[1, 2],
+            pred_scores: &[0.5, 0.9],
+            pred_graph: &[vec![0.0, 0.8], vec![0.1, 0.0]],
+        };
+        let reference = image_counts_vmrn_reference(&img, 0.5, 0.5).unwrap();
+        assert_eq!(
+            reference,
+            VmrnCounts {
+                tp: 1,
+                fp: 0,
+                ngt_rel: 1,
+                all_correct: true
+            }
+        );
+        // The evaluator's rule: score 0.5 is not > 0.5, and the standard IoU is 0.5.
+        let clean = image_counts(&img, 0.5, 0.5, Protocol::Clean).unwrap();
+        assert_eq!((clean.tp, clean.all_correct), (0, false));
+        let clean = image_counts(&img, 0.4, 0.5, Protocol::Clean).unwrap();
+        assert_eq!((clean.tp, clean.fp), (0, 1), "IoU 0.5 is no match");
     }
 
     #[test]

@@ -6,6 +6,13 @@
 //! otherwise an FP (no fallback to the next-best GT). `recall = cumTP / npos`,
 //! `precision = cumTP / max(cumTP + cumFP, ε)`; per-class AP by [`ap_voc07`] (11-point, the
 //! `vmrd` default) or [`ap_all_point`] (VOC2010+); mAP = mean over classes with GT.
+//!
+//! The evaluator's `voc07_map_50` counts every GT object. VMRN's own number on VMRD also
+//! ignores the objects marked `difficult` ([`match_image_class_difficult`], [`voc_map`]):
+//! they are not in `npos`, and a detection whose argmax-IoU GT is difficult (IoU > 0.5) is
+//! neither a TP nor an FP.
+
+use std::collections::BTreeMap;
 
 use crate::boxes::{iou_voc, Box4};
 use crate::by_label::ByLabel;
@@ -40,6 +47,114 @@ pub fn match_image_class(
     let mut out = Vec::with_capacity(dets.len());
     match_dets(&gt, &mut dets, &mut Vec::new(), &mut out);
     out
+}
+
+/// [`match_image_class`] with `voc_eval.py`'s difficult flags (`gt_difficult[g]`; an
+/// empty slice means none is difficult): the detections of `label` in stable descending
+/// score order, each matched to its argmax-IoU GT of the label, difficult ones included.
+/// IoU > 0.5 with a difficult GT drops the detection (neither TP nor FP); otherwise it is a
+/// TP when that GT is free, else an FP. Returns the (score, TP) of the detections that
+/// count and `npos`, the number of GT objects of the label that are not difficult.
+pub fn match_image_class_difficult(image: &VocImage<'_>, label: u32) -> (Vec<(f64, bool)>, usize) {
+    let difficult = |g: usize| image.gt_difficult.get(g).copied().unwrap_or(false);
+    let gt: Vec<(Box4, bool)> = (0..image.gt_boxes.len())
+        .filter(|&g| image.gt_labels[g] == label)
+        .map(|g| (image.gt_boxes[g], difficult(g)))
+        .collect();
+    let npos = gt.iter().filter(|(_, d)| !d).count();
+    let mut dets: Vec<(Box4, f64)> = (0..image.det_boxes.len())
+        .filter(|&d| image.det_labels[d] == label)
+        .map(|d| (image.det_boxes[d], image.det_scores[d]))
+        .collect();
+    dets.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let mut taken = vec![false; gt.len()];
+    let mut out = Vec::with_capacity(dets.len());
+    for (d, score) in dets {
+        let mut best: Option<(usize, f64)> = None;
+        for (j, (g, _)) in gt.iter().enumerate() {
+            let v = iou_voc(&d, g);
+            if best.is_none_or(|(_, b)| v > b) {
+                best = Some((j, v));
+            }
+        }
+        match best {
+            Some((j, v)) if v > VOC_IOU => {
+                if gt[j].1 {
+                    continue;
+                }
+                out.push((score, !taken[j]));
+                taken[j] = true;
+            }
+            _ => out.push((score, false)),
+        }
+    }
+    (out, npos)
+}
+
+/// One image for [`voc_map`] and [`match_image_class_difficult`].
+#[derive(Clone, Copy, Debug)]
+pub struct VocImage<'a> {
+    /// GT boxes, `[x1, y1, x2, y2]` with x2/y2 the last pixel (the +1 convention).
+    pub gt_boxes: &'a [Box4],
+    /// GT labels.
+    pub gt_labels: &'a [u32],
+    /// GT difficult flags, one per GT object, or empty for none.
+    pub gt_difficult: &'a [bool],
+    /// Detected boxes.
+    pub det_boxes: &'a [Box4],
+    /// Detected labels.
+    pub det_labels: &'a [u32],
+    /// Detection scores.
+    pub det_scores: &'a [f64],
+}
+
+/// Per-class APs and their mean, from [`voc_map`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct VocMap {
+    /// AP of each label with at least one GT object that is not difficult.
+    pub per_class: BTreeMap<u32, f64>,
+    /// The mean of `per_class`; `None` when it is empty.
+    pub map: Option<f64>,
+}
+
+/// PascalVOC mAP@0.5 as `voc_eval.py` computes it over a dataset, difficult GT ignored
+/// ([`match_image_class_difficult`]): per label, the counted detections of all images
+/// ranked by score (stable, image order on ties), `recall = cumTP/npos`, AP by [`ap_voc07`]
+/// (`use_07_metric`, VMRN's VMRD setting) or [`ap_all_point`]. Labels whose every GT
+/// object is difficult, or that have no GT object, have no AP (the reference divides by
+/// zero there) and stay out of the mean.
+pub fn voc_map(images: &[VocImage<'_>], use_07_metric: bool) -> VocMap {
+    let mut labels: Vec<u32> = images
+        .iter()
+        .flat_map(|i| i.gt_labels.iter().chain(i.det_labels))
+        .copied()
+        .collect();
+    labels.sort_unstable();
+    labels.dedup();
+    let mut per_class = BTreeMap::new();
+    for label in labels {
+        let mut ranked: Vec<(f64, bool)> = Vec::new();
+        let mut npos = 0;
+        for image in images {
+            let (dets, n) = match_image_class_difficult(image, label);
+            ranked.extend(dets);
+            npos += n;
+        }
+        if npos == 0 {
+            continue;
+        }
+        ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let (rec, prec) = pr_points(ranked.iter().map(|(_, tp)| *tp), npos);
+        let ap = if use_07_metric {
+            ap_voc07(&rec, &prec)
+        } else {
+            ap_all_point(&rec, &prec)
+        };
+        per_class.insert(label, ap);
+    }
+    let map =
+        (!per_class.is_empty()).then(|| per_class.values().sum::<f64>() / per_class.len() as f64);
+    VocMap { per_class, map }
 }
 
 /// One label of an image for VOC: its label, its number of GT objects, and its detections
@@ -309,6 +424,70 @@ mod tests {
             let (r2, p2): (Vec<f64>, Vec<f64>) = at_tps.into_iter().unzip();
             assert_eq!((rec_tp, prec_tp), (r2, p2), "case {case}");
         }
+    }
+
+    #[test]
+    fn difficult_gt_are_ignored_as_voc_eval_ignores_them() {
+        // GT 0 (class 1) is difficult, GT 1 (class 1) and GT 2 (class 2) are not.
+        let gt = [
+            [0.0, 0.0, 9.0, 9.0],
+            [20.0, 0.0, 29.0, 9.0],
+            [40.0, 0.0, 49.0, 9.0],
+        ];
+        // Scores: on the difficult GT (dropped), on GT 1 (TP), a duplicate on GT 1 (FP),
+        // nowhere (FP); class 2: one TP.
+        let dets = [
+            [0.0, 0.0, 9.0, 9.0],
+            [20.0, 0.0, 29.0, 9.0],
+            [21.0, 0.0, 29.0, 9.0],
+            [60.0, 60.0, 70.0, 70.0],
+            [40.0, 0.0, 49.0, 9.0],
+        ];
+        let image = VocImage {
+            gt_boxes: &gt,
+            gt_labels: &[1, 1, 2],
+            gt_difficult: &[true, false, false],
+            det_boxes: &dets,
+            det_labels: &[1, 1, 1, 1, 2],
+            det_scores: &[0.95, 0.9, 0.8, 0.7, 0.6],
+        };
+        let (m, npos) = match_image_class_difficult(&image, 1);
+        assert_eq!(npos, 1);
+        assert_eq!(m, vec![(0.9, true), (0.8, false), (0.7, false)]);
+        let result = voc_map(&[image], true);
+        // Class 1: recall 1 from the first counted detection at precision 1 → AP 1.
+        // (eleven terms of 1/11 each: 1 up to rounding).
+        let near = |v: f64| (v - 1.0).abs() < 1e-15;
+        assert_eq!(result.per_class.keys().collect::<Vec<_>>(), [&1, &2]);
+        assert!(result.per_class.values().all(|&ap| near(ap)), "{result:?}");
+        assert!(near(result.map.unwrap()));
+        assert_eq!(voc_map(&[image], false).map, Some(1.0));
+        // Without the flags the 0.95 detection is a TP on GT 0: class 1 has TP, TP, FP, FP
+        // with npos 2, as match_image_class gives it.
+        let plain = VocImage {
+            gt_difficult: &[],
+            ..image
+        };
+        let (m, npos) = match_image_class_difficult(&plain, 1);
+        assert_eq!(npos, 2);
+        assert_eq!(m.iter().filter(|(_, tp)| *tp).count(), 2);
+        assert_eq!(
+            m,
+            match_image_class(
+                &gt,
+                &[1, 1, 2],
+                &dets,
+                &[1, 1, 1, 1, 2],
+                plain.det_scores,
+                1
+            )
+        );
+        // A class whose only GT is difficult has no AP; one with none either.
+        let only_difficult = VocImage {
+            gt_difficult: &[true, true, true],
+            ..image
+        };
+        assert_eq!(voc_map(&[only_difficult], true).map, None);
     }
 
     #[test]
