@@ -55,6 +55,14 @@ impl MultiheadAttention {
         })
     }
 
+    /// The query and key in-projections `W_q·query + b_q`, `W_k·key + b_k` (heads
+    /// concatenated, `(B, L, d)` each), without the `1/sqrt(d/h)` scale that
+    /// [`MultiheadAttention::forward`] applies to the query: the values EGTR reads its
+    /// relations from ([`crate::egtr`]).
+    pub fn in_projections_qk(&self, query: &Tensor, key: &Tensor) -> Result<(Tensor, Tensor)> {
+        Ok((self.q_proj.forward(query)?, self.k_proj.forward(key)?))
+    }
+
     /// `(B, Lq, d)` queries attend over `(B, Lk, d)` keys / values → `(B, Lq, d)`.
     pub fn forward(
         &self,

@@ -11,6 +11,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::backbone::{BackboneConfig, BackboneKind};
+use crate::egtr::EgtrConfig;
 use crate::graph_head::{EdgeInit, GraphHeadConfig, PairFeatures};
 use crate::{ModelError, Result};
 
@@ -153,14 +154,42 @@ impl DenoisingConfig {
     }
 }
 
-/// The whole D3G model: detector plus graph head.
+/// Which head predicts the relations between the decoder queries.
+///
+/// JSON `"dense"` (the default: a model card without the field is D3G) or
+/// `{"egtr": {…}}`; TOML `relation_head = "dense"` or a `[model.relation_head.egtr]` table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RelationHead {
+    /// D3G's dense graph transformer over the decoder outputs ([`crate::graph_head`],
+    /// configured by [`D3gConfig::graph`]), on every decoder layer.
+    #[default]
+    Dense,
+    /// EGTR's head on the self-attention of every decoder layer ([`crate::egtr`]), the
+    /// final layer only. Needs a Deformable detector (`detr.deformable`); the `graph`
+    /// settings are then not read.
+    Egtr(EgtrConfig),
+}
+
+impl RelationHead {
+    /// Whether this is D3G's dense head (the default, left out of a written card).
+    pub fn is_dense(&self) -> bool {
+        matches!(self, Self::Dense)
+    }
+}
+
+/// The whole D3G model: detector plus relation head.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct D3gConfig {
     /// The detector.
     pub detr: DetrConfig,
-    /// The graph head (`graph.in_dim` must equal `detr.hidden_dim`).
+    /// D3G's graph head (`graph.in_dim` must equal `detr.hidden_dim`); read only when
+    /// `relation_head` is [`RelationHead::Dense`].
     pub graph: GraphHeadConfig,
+    /// Which relation head the model has; absent from cards written before EGTR (dense).
+    #[serde(default, skip_serializing_if = "RelationHead::is_dense")]
+    pub relation_head: RelationHead,
 }
 
 fn bad(field: &str, reason: impl Into<String>) -> ModelError {
@@ -635,7 +664,11 @@ impl D3gConfig {
     pub fn detr_r50() -> Self {
         let detr = DetrConfig::detr_r50();
         let graph = Self::graph_for(&detr, 256, 2, 2);
-        Self { detr, graph }
+        Self {
+            detr,
+            graph,
+            relation_head: RelationHead::Dense,
+        }
     }
 
     /// D3G-Deformable, the paper's best model: [`DetrConfig::deformable_r50`] plus the same
@@ -643,7 +676,11 @@ impl D3gConfig {
     pub fn deformable_r50() -> Self {
         let detr = DetrConfig::deformable_r50();
         let graph = Self::graph_for(&detr, 256, 2, 2);
-        Self { detr, graph }
+        Self {
+            detr,
+            graph,
+            relation_head: RelationHead::Dense,
+        }
     }
 
     /// The small CPU D3G-Deformable: [`DetrConfig::cpu_small_deformable`] plus
@@ -652,7 +689,11 @@ impl D3gConfig {
         let detr = DetrConfig::cpu_small_deformable();
         let mut graph = Self::graph_for(&detr, 128, 2, 2);
         graph.pair_features = PairFeatures::Boxes;
-        Self { detr, graph }
+        Self {
+            detr,
+            graph,
+            relation_head: RelationHead::Dense,
+        }
     }
 
     /// [`D3gConfig::cpu_small_deformable`] with RGB-D input and depth in the pair features,
@@ -670,7 +711,11 @@ impl D3gConfig {
         let detr = DetrConfig::cpu_small();
         let mut graph = Self::graph_for(&detr, 128, 2, 2);
         graph.pair_features = PairFeatures::Boxes;
-        Self { detr, graph }
+        Self {
+            detr,
+            graph,
+            relation_head: RelationHead::Dense,
+        }
     }
 
     /// [`D3gConfig::cpu_small`] with depth as the fourth input plane and depth in the pair
@@ -685,6 +730,49 @@ impl D3gConfig {
     /// other layer, and every parameter name, is the paper's.
     pub fn detr_r50_rgbd() -> Self {
         Self::detr_r50().with_input_channels(4)
+    }
+
+    /// The EGTR baseline as the D3G paper's Table III compares it: D3G-Deformable's detector
+    /// ([`DetrConfig::deformable_r50`]) with EGTR's relation head ([`crate::egtr`]) in place
+    /// of the graph transformer.
+    ///
+    /// *Unverified* query count: 100, D3G-Deformable's, where EGTR's own default is 200. EGTR
+    /// starts from a Deformable DETR pretrained for detection on the target data, and the
+    /// D3GD one is D3G's (`defdetr_pretrain`), whose query embedding has 100 rows; D3GD
+    /// scenes hold far fewer objects than 100.
+    pub fn egtr_r50() -> Self {
+        Self {
+            relation_head: RelationHead::Egtr(EgtrConfig::default()),
+            ..Self::deformable_r50()
+        }
+    }
+
+    /// The small CPU EGTR: [`D3gConfig::cpu_small_deformable`]'s detector (softmax classes
+    /// included, so that it differs from the CPU D3G-Deformable in the relation head only)
+    /// with EGTR's relation head.
+    pub fn cpu_small_egtr() -> Self {
+        Self {
+            relation_head: RelationHead::Egtr(EgtrConfig::default()),
+            ..Self::cpu_small_deformable()
+        }
+    }
+
+    /// Test-only: [`D3gConfig::tiny_deformable`] with EGTR's relation head.
+    pub fn tiny_egtr() -> Self {
+        Self {
+            relation_head: RelationHead::Egtr(EgtrConfig::default()),
+            ..Self::tiny_deformable()
+        }
+    }
+
+    /// The state-dict prefixes of the relation head's parameters (each ending in `.`):
+    /// `graph_embed.` for D3G's head, EGTR's names ([`crate::egtr::PARAMETER_PREFIXES`])
+    /// otherwise. The training schedule gives these their own learning rate.
+    pub fn relation_head_prefixes(&self) -> Vec<&'static str> {
+        match self.relation_head {
+            RelationHead::Dense => vec!["graph_embed."],
+            RelationHead::Egtr(_) => crate::egtr::PARAMETER_PREFIXES.to_vec(),
+        }
     }
 
     /// The same model with `input_channels` input planes (3: RGB, 4: RGB-D).
@@ -708,14 +796,22 @@ impl D3gConfig {
     pub fn tiny() -> Self {
         let detr = DetrConfig::tiny();
         let graph = Self::graph_for(&detr, 16, 2, 1);
-        Self { detr, graph }
+        Self {
+            detr,
+            graph,
+            relation_head: RelationHead::Dense,
+        }
     }
 
     /// Test-only: [`DetrConfig::tiny_deformable`] plus [`D3gConfig::tiny`]'s graph head.
     pub fn tiny_deformable() -> Self {
         let detr = DetrConfig::tiny_deformable();
         let graph = Self::graph_for(&detr, 16, 2, 1);
-        Self { detr, graph }
+        Self {
+            detr,
+            graph,
+            relation_head: RelationHead::Dense,
+        }
     }
 
     fn graph_for(
@@ -736,19 +832,70 @@ impl D3gConfig {
         }
     }
 
-    /// Checks the detector, the graph head and that they fit together.
+    /// Checks the detector, the relation head and that they fit together.
     ///
-    /// Beyond [`DetrConfig::validate`]'s bounds the graph head has its own, far above every
+    /// Beyond [`DetrConfig::validate`]'s bounds D3G's graph head has its own, far above every
     /// preset: `graph.hidden_dim` ≤ 4096, `graph.num_layers` ≤ 64, at most 2³⁰ weights in
     /// its layers and at most 2³⁰ edge features (`num_queries² · graph.hidden_dim`) per
-    /// image. Last, the whole model's [`parameter_count`](Self::parameter_count) must be at
+    /// image. EGTR's head needs a Deformable detector and at most 2³⁰ pair features
+    /// (`num_queries² · 2 · hidden_dim`) per image; `graph` is not checked then. Last, the whole model's [`parameter_count`](Self::parameter_count) must be at
     /// most [`MAX_PARAMETERS`](crate::limits::MAX_PARAMETERS) (2²⁸).
     pub fn validate(&self) -> Result<()> {
-        use crate::limits::{
-            MAX_EDGE_FEATURES, MAX_LAYERS, MAX_LAYER_WEIGHTS as MAX_WEIGHTS, MAX_PARAMETERS,
-            MAX_WIDTH,
-        };
+        use crate::limits::MAX_PARAMETERS;
         self.detr.validate()?;
+        if let RelationHead::Egtr(_) = self.relation_head {
+            self.validate_egtr()?;
+        } else {
+            self.validate_dense()?;
+        }
+        let count = self.parameter_counts();
+        if count.total() > MAX_PARAMETERS {
+            return Err(bad(
+                "parameters",
+                format!(
+                    "the model would have {} parameters (backbone {}, transformer {}, heads {}, \
+                     relation head {}), more than the limit of {MAX_PARAMETERS} (MAX_PARAMETERS)",
+                    count.total(),
+                    count.backbone,
+                    count.transformer,
+                    count.heads,
+                    count.graph
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The rules of an EGTR relation head: a Deformable detector, and at most
+    /// [`MAX_EDGE_FEATURES`](crate::limits::MAX_EDGE_FEATURES) first-layer pair features
+    /// (`num_queries² · 2 · hidden_dim`) per image.
+    fn validate_egtr(&self) -> Result<()> {
+        use crate::limits::MAX_EDGE_FEATURES;
+        if self.detr.deformable.is_none() {
+            return Err(bad(
+                "relation_head",
+                "the EGTR head reads the self-attention of a Deformable decoder: set detr.deformable",
+            ));
+        }
+        let (q, d) = (self.detr.num_queries as u64, self.detr.hidden_dim as u64);
+        if q * q * 2 * d > MAX_EDGE_FEATURES {
+            return Err(bad(
+                "relation_head",
+                format!(
+                    "{} features on each of the {q}×{q} query pairs make {} pair features per image, more than {MAX_EDGE_FEATURES}",
+                    2 * d,
+                    q * q * 2 * d
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The rules of D3G's dense graph head ([`D3gConfig::validate`]).
+    fn validate_dense(&self) -> Result<()> {
+        use crate::limits::{
+            MAX_EDGE_FEATURES, MAX_LAYERS, MAX_LAYER_WEIGHTS as MAX_WEIGHTS, MAX_WIDTH,
+        };
         self.graph.validate()?;
         if self.graph.hidden_dim > MAX_WIDTH {
             return Err(bad(
@@ -806,21 +953,6 @@ impl D3gConfig {
                 ),
             ));
         }
-        let count = self.parameter_counts();
-        if count.total() > MAX_PARAMETERS {
-            return Err(bad(
-                "parameters",
-                format!(
-                    "the model would have {} parameters (backbone {}, transformer {}, heads {}, \
-                     graph head {}), more than the limit of {MAX_PARAMETERS} (MAX_PARAMETERS)",
-                    count.total(),
-                    count.backbone,
-                    count.transformer,
-                    count.heads,
-                    count.graph
-                ),
-            ));
-        }
         Ok(())
     }
 
@@ -849,7 +981,8 @@ pub struct ParameterCounts {
     /// Everything else of the detector: input projection, queries (or the two-stage
     /// proposal heads), class and box heads, the denoising label embedding.
     pub heads: u64,
-    /// The graph head (`graph_embed.*`).
+    /// The relation head: D3G's graph head (`graph_embed.*`) or EGTR's
+    /// ([`crate::egtr::PARAMETER_PREFIXES`]).
     pub graph: u64,
 }
 
@@ -1103,6 +1236,31 @@ mod params {
                 sum([linear(d, classes + 1, true), mlp(d, d, 4, 3)])
             },
         ]);
+        let graph = match cfg.relation_head {
+            crate::config::RelationHead::Dense => dense_graph(cfg),
+            crate::config::RelationHead::Egtr(_) => egtr(d, n(detr.dec_layers)),
+        };
+        ParameterCounts {
+            backbone,
+            transformer,
+            heads,
+            graph,
+        }
+    }
+
+    /// EGTR's head: `proj_q`, `proj_k` per layer, the two final projections, the gate and
+    /// two MLPs `2d → d → d → 1`.
+    fn egtr(d: u64, layers: u64) -> u64 {
+        sum([
+            mul(mul(2, layers), linear(d, d, true)),
+            mul(2, linear(d, d, true)),
+            linear(mul(2, d), 1, true),
+            mul(2, mlp(mul(2, d), d, 1, 3)),
+        ])
+    }
+
+    /// D3G's dense graph head (`graph_embed.*`).
+    fn dense_graph(cfg: &D3gConfig) -> u64 {
         let g = &cfg.graph;
         let (f0, f) = (n(g.in_dim), n(g.hidden_dim));
         let fe = match g.edge_init {
@@ -1123,7 +1281,7 @@ mod params {
             0 => 0,
             p => sum([linear(p, f, true), linear(f, f, true)]),
         };
-        let graph = sum([
+        sum([
             mul(2, linear(f0, fe, true)),
             linear(f0, f, true),
             mul(n(g.num_layers), graph_layer),
@@ -1131,12 +1289,6 @@ mod params {
             linear(f / 2, f / 2, true),
             linear(f / 2, 1, true),
             pair,
-        ]);
-        ParameterCounts {
-            backbone,
-            transformer,
-            heads,
-            graph,
-        }
+        ])
     }
 }

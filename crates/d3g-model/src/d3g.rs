@@ -1,9 +1,11 @@
-//! The whole D3G model (detector + graph head) and its inference post-processing.
+//! The whole D3G model (detector + relation head) and its inference post-processing.
 //!
 //! Upstream: paolotron/D3G `models/detr_graph.py::GRAPHDETR` — the graph head
 //! (`graph_embed.*`) runs on the decoder output of every layer (`hs`, `(L, B, Q, d)`), so
 //! every layer's graph is supervised. [`ForwardOptions::without_graph`] skips it (phase-1
 //! detector training); its parameters exist either way so checkpoints keep one layout.
+//! With [`RelationHead::Egtr`] EGTR's head ([`crate::egtr`]) takes its place: it reads the
+//! self-attention of every decoder layer and predicts the final layer's relations only.
 //!
 //! [`postprocess`] turns one image's outputs into plain Rust data for the CLI and the
 //! evaluator: pixel xyxy boxes, labels = argmax over real classes, score = max softmax
@@ -15,10 +17,11 @@ use candle_core::{DType, Device, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::backbone::Backbone;
-use crate::config::D3gConfig;
+use crate::config::{D3gConfig, RelationHead};
 use crate::deformable::detector::DeformableDetr;
 use crate::denoising::DenoisingQueries;
 use crate::detr::{ClassHead, Detr, DetrOutput};
+use crate::egtr::{EgtrHead, RelationLogits};
 use crate::graph_head::{blocked_by_logits, GraphHead, PairInputs};
 use crate::{ops, ModelError, Result};
 
@@ -72,8 +75,13 @@ pub struct D3gOutput {
     /// The detector's outputs.
     pub detr: DetrOutput,
     /// Raw graph logits of every decoder layer `(L, B, Q, Q)`, reference orientation
-    /// (`[i][j]`: query i lies on query j); `None` when run without the graph head.
+    /// (`[i][j]`: query i lies on query j); `None` when run without the graph head. With
+    /// EGTR's head, the final layer only (`L = 1`): the logit of its edge probability
+    /// ([`crate::egtr::EdgeProbability`]).
     pub graph_logits: Option<Tensor>,
+    /// EGTR's relation and connectivity logits of the final layer, which its loss reads;
+    /// `None` with D3G's head or without the graph head.
+    pub relation: Option<RelationLogits>,
 }
 
 impl D3gOutput {
@@ -105,6 +113,11 @@ impl D3gOutput {
                 class_head: d.class_head,
             },
             graph_logits: self.graph_logits.as_ref().map(cast).transpose()?,
+            relation: self
+                .relation
+                .as_ref()
+                .map(|r| r.to_dtype(dtype))
+                .transpose()?,
         })
     }
 }
@@ -144,23 +157,44 @@ impl Detector {
     }
 }
 
-/// A detector + dense graph transformer: D3G on DETR or on Deformable DETR.
+/// The head that relates the decoder queries.
+#[derive(Debug, Clone)]
+enum Relations {
+    /// D3G's dense graph transformer (`graph_embed.*`).
+    Dense(GraphHead),
+    /// EGTR's head (parameters at the root).
+    Egtr(EgtrHead),
+}
+
+/// A detector + relation head: D3G (the dense graph transformer) on DETR or on Deformable
+/// DETR, or the EGTR baseline on Deformable DETR.
 #[derive(Debug, Clone)]
 pub struct D3g {
     detector: Detector,
-    graph_embed: GraphHead,
+    relations: Relations,
     device: Device,
     config: D3gConfig,
 }
 
 impl D3g {
     /// Validates `cfg` and loads the model under `vb` (the root: `backbone.0.body.*`,
-    /// `transformer.*`, …, `graph_embed.*`).
+    /// `transformer.*`, …, `graph_embed.*` or EGTR's `proj_q.*`, …).
     pub fn new(cfg: &D3gConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
+        let relations = match &cfg.relation_head {
+            RelationHead::Dense => {
+                Relations::Dense(GraphHead::new(&cfg.graph, vb.pp("graph_embed"))?)
+            }
+            RelationHead::Egtr(egtr) => Relations::Egtr(EgtrHead::new(
+                egtr,
+                cfg.detr.hidden_dim,
+                cfg.detr.dec_layers,
+                vb.clone(),
+            )?),
+        };
         Ok(Self {
             detector: Detector::new(cfg, vb.clone())?,
-            graph_embed: GraphHead::new(&cfg.graph, vb.pp("graph_embed"))?,
+            relations,
             device: vb.device().clone(),
             config: cfg.clone(),
         })
@@ -186,12 +220,36 @@ impl D3g {
     pub fn forward(&self, images: &Tensor, options: ForwardOptions) -> Result<D3gOutput> {
         let ForwardOptions { graph, train } = options;
         let detr = self.detector.forward(images, train)?;
-        let graph_logits = if graph {
-            Some(self.graph_logits(images, &detr, train)?)
-        } else {
-            None
-        };
-        Ok(D3gOutput { detr, graph_logits })
+        if !graph {
+            return Ok(D3gOutput {
+                detr,
+                graph_logits: None,
+                relation: None,
+            });
+        }
+        if let Relations::Egtr(head) = &self.relations {
+            let Detector::Deformable(detector) = &self.detector else {
+                return Err(ModelError::Config {
+                    field: "relation_head".into(),
+                    reason: "the EGTR head needs a Deformable detector".into(),
+                });
+            };
+            let qk = detector.self_attention_qk(&detr.hs)?;
+            let last = detr.hs.get(detr.hs.dim(0)? - 1)?;
+            let relation = head.forward(&qk, &last)?;
+            let edges = relation.edge_logits(head.config().edge_probability)?;
+            return Ok(D3gOutput {
+                detr,
+                graph_logits: Some(edges.unsqueeze(0)?),
+                relation: Some(relation),
+            });
+        }
+        let graph_logits = Some(self.graph_logits(images, &detr, train)?);
+        Ok(D3gOutput {
+            detr,
+            graph_logits,
+            relation: None,
+        })
     }
 
     /// [`D3g::forward`] in training mode with DN-DETR's `denoising` queries decoded beside the
@@ -215,13 +273,24 @@ impl D3g {
         } else {
             None
         };
-        Ok(D3gOutput { detr, graph_logits })
+        Ok(D3gOutput {
+            detr,
+            graph_logits,
+            relation: None,
+        })
     }
 
+    /// D3G's graph head on every decoder layer.
     fn graph_logits(&self, images: &Tensor, detr: &DetrOutput, train: bool) -> Result<Tensor> {
+        let Relations::Dense(graph_embed) = &self.relations else {
+            return Err(ModelError::Config {
+                field: "relation_head".into(),
+                reason: "the EGTR head runs with a Deformable detector only".into(),
+            });
+        };
         let kind = self.config.graph.pair_features;
         if kind.dim() == 0 {
-            return self.graph_embed.forward(&detr.hs, train);
+            return graph_embed.forward(&detr.hs, train);
         }
         // Every decoder layer's boxes, first to last, as the head's deep supervision sees them.
         let mut layers: Vec<&Tensor> = detr.aux_outputs.iter().map(|(_, b)| b).collect();
@@ -235,8 +304,7 @@ impl D3g {
             boxes: &boxes,
             depth: depth.as_ref(),
         };
-        self.graph_embed
-            .forward_with_pairs(&detr.hs, Some(&pairs), train)
+        graph_embed.forward_with_pairs(&detr.hs, Some(&pairs), train)
     }
 }
 

@@ -14,7 +14,8 @@
 //! - [`deformable`]: Deformable DETR, the detector of D3G-Deformable: multi-scale
 //!   deformable attention (a sampling core and the `MSDeformAttn` layer), its encoder and
 //!   decoder, and the whole detector.
-//! - [`graph_head`]: the dense graph transformer of D3G.
+//! - [`graph_head`]: the dense graph transformer of D3G; [`egtr`]: EGTR's relation head
+//!   on a Deformable decoder's self-attention (the EGTR baseline).
 //! - [`config`], [`d3g`]: the whole model and its presets; [`limits`]: the largest model
 //!   a configuration may describe, checked before anything is built.
 //! - [`weights`]: all safetensors I/O and state-dict key checks; [`model_files`]: a trained
@@ -90,6 +91,7 @@ pub mod deformable;
 pub mod denoising;
 pub mod detr;
 pub mod dtype;
+pub mod egtr;
 pub mod error;
 pub mod fused;
 pub mod graph_head;

@@ -59,14 +59,20 @@ impl LoadOptions {
     }
 
     /// Detector weights from a converted COCO DETR checkpoint: strict on the detector,
-    /// `graph_embed.*` and the denoising label embedding `label_enc.*` may be missing,
+    /// the relation heads (`graph_embed.*`, EGTR's [`crate::egtr::PARAMETER_PREFIXES`]: an
+    /// EGTR run starts from a detector trained alone) and the denoising label embedding
+    /// `label_enc.*` may be missing,
     /// `class_embed.*` and `label_enc.*` are re-initialised when the class count differs, and an RGB stem widens into an RGB-D one (depth weights at zero, see
     /// [`crate::backbone::zero_extra_input_planes`]).
     pub fn detector_from_coco() -> Self {
         Self {
             strict: true,
             reinit_prefixes: vec!["class_embed.".to_string(), "label_enc.".to_string()],
-            allow_missing_prefixes: vec!["graph_embed.".to_string(), "label_enc.".to_string()],
+            allow_missing_prefixes: ["graph_embed.", "label_enc."]
+                .into_iter()
+                .chain(crate::egtr::PARAMETER_PREFIXES)
+                .map(String::from)
+                .collect(),
             widen_input_planes: ["conv1.weight", "stem.conv.weight"]
                 .map(|k| format!("backbone.0.body.{k}"))
                 .to_vec(),

@@ -46,6 +46,11 @@ impl DeformableDecoderLayer {
         })
     }
 
+    /// The layer's query self-attention.
+    pub fn self_attn(&self) -> &MultiheadAttention {
+        &self.self_attn
+    }
+
     /// Queries `tgt (B, Q, d)` with positions `query_pos (B, Q, d)` and reference points
     /// `(B, Q, L, 2)`, over the encoder `memory (B, S, d)`.
     pub fn forward(
@@ -84,6 +89,11 @@ impl DeformableDecoder {
             .map(|i| DeformableDecoderLayer::new(cfg, msda, vb.pp("layers").pp(i)))
             .collect::<Result<_>>()?;
         Ok(Self { layers })
+    }
+
+    /// The layers, first to last.
+    pub fn layers(&self) -> &[DeformableDecoderLayer] {
+        &self.layers
     }
 
     /// Every layer's output `(L, B, Q, d)`, for queries `tgt (B, Q, d)`, `query_pos (B, Q,

@@ -184,6 +184,44 @@ impl DeformableDetr {
         &self.backbone
     }
 
+    /// The query and key of every decoder layer's self-attention, `(B, Q, d)` each, first
+    /// layer to last, as that layer computed them for the decoder outputs `hs` `(L, B, Q,
+    /// d)` of [`DeformableDetr::forward`]: layer `l` projects `h_{l−1} + query_pos` (the
+    /// content query `tgt` for the first layer, `hs[l − 2]` after it) with its
+    /// `self_attn.in_proj_*`, without the `1/sqrt(d/h)` query scale. Recomputed from `hs`
+    /// rather than kept by the decoder: the same values (the decoder's self-attention reads
+    /// exactly these inputs, dropout acts after it), at two `Q × d × d` products per layer,
+    /// and the decoder stays as it is. Gradients reach the in-projections, the query
+    /// embedding and `hs`, as through the reference's by-products.
+    pub fn self_attention_qk(&self, hs: &Tensor) -> Result<Vec<(Tensor, Tensor)>> {
+        let (layers, b, q, d) = hs.dims4()?;
+        let decoder_layers = self.decoder.layers();
+        if layers != decoder_layers.len() || d != self.hidden_dim || q != self.query_embed.dim(0)? {
+            return Err(ModelError::Input {
+                what: "decoder outputs".into(),
+                reason: format!(
+                    "expected ({}, B, {}, {}), got {:?}",
+                    decoder_layers.len(),
+                    self.query_embed.dim(0)?,
+                    self.hidden_dim,
+                    hs.dims()
+                ),
+            });
+        }
+        let expand = |t: Tensor| t.unsqueeze(0)?.broadcast_as((b, q, d));
+        let query_pos = expand(self.query_embed.narrow(1, 0, d)?)?;
+        let mut input = expand(self.query_embed.narrow(1, d, d)?)?;
+        let mut out = Vec::with_capacity(layers);
+        for (l, layer) in decoder_layers.iter().enumerate() {
+            let x = (&input + &query_pos)?;
+            out.push(layer.self_attn().in_projections_qk(&x, &x)?);
+            if l + 1 < layers {
+                input = hs.get(l)?;
+            }
+        }
+        Ok(out)
+    }
+
     /// The projected feature levels `(B, d, H_l, W_l)`, finest first.
     fn levels(&self, images: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let stages = self.backbone.forward_stages(images, train)?;

@@ -230,6 +230,10 @@ fn the_parameter_count_from_the_configuration_is_the_built_models() {
             c.detr.backbone.small_stride = None;
             c.detr.image_size = 128;
         }),
+        ("egtr head, three decoder layers", |c| {
+            c.relation_head = d3g_model::config::RelationHead::Egtr(Default::default());
+            c.detr.dec_layers = 3;
+        }),
     ];
     for (name, edit) in deformable_edits {
         let mut cfg = D3gConfig::tiny_deformable();
@@ -243,6 +247,7 @@ fn the_parameter_count_from_the_configuration_is_the_built_models() {
         D3gConfig::detr_r50_rgbd(),
         D3gConfig::cpu_small_deformable_rgbd(),
         D3gConfig::deformable_r50(),
+        D3gConfig::cpu_small_egtr(),
     ] {
         assert_eq!(cfg.parameter_count(), built_count(&cfg));
     }

@@ -309,6 +309,7 @@ fn postprocess_matches_hand_computed_values() -> CResult<()> {
             class_head: Default::default(),
         },
         graph_logits: Some(graph),
+        relation: None,
     };
     let det = postprocess(&out, 0, 200.0, 100.0).unwrap();
     assert_eq!(det.labels, vec![1, 0]);

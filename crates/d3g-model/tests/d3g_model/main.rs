@@ -7,6 +7,7 @@ mod d3g_model;
 mod deformable_model;
 mod detr_gradients;
 mod detr_keys;
+mod egtr_model;
 mod graph_head_parity;
 mod msda_parity;
 mod non_finite;

@@ -117,6 +117,7 @@ fn outputs(logits: f32, boxes: f32, graph: f32) -> CResult<D3gOutput> {
             class_head: Default::default(),
         },
         graph_logits: Some(raw),
+        relation: None,
     })
 }
 
