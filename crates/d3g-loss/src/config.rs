@@ -8,6 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::egtr::{EgtrLossConfig, RelationLoss};
 use crate::error::{LossError, Result};
 
 /// Weights of the three terms of the Hungarian matching cost
@@ -240,6 +241,10 @@ pub struct LossConfig {
     /// configurations written before the focal loss keep their meaning).
     #[serde(default)]
     pub class_loss: ClassLoss,
+    /// The relation loss: D3G's (the default when absent) or EGTR's, which goes with
+    /// EGTR's relation head.
+    #[serde(default, skip_serializing_if = "RelationLoss::is_dense")]
+    pub relation: RelationLoss,
 }
 
 impl LossConfig {
@@ -256,6 +261,7 @@ impl LossConfig {
             relation_pos_weight: 1.0,
             encoder: EncoderLoss::SELECTED,
             class_loss: ClassLoss::SoftmaxCrossEntropy,
+            relation: RelationLoss::Dense,
         }
     }
 
@@ -265,6 +271,25 @@ impl LossConfig {
     pub fn d3g_deformable() -> Self {
         Self {
             class_loss: ClassLoss::DEFORMABLE_DETR,
+            ..Self::d3g()
+        }
+    }
+
+    /// The EGTR baseline's objective (naver-ai/egtr `train_egtr.py` defaults): matching cost
+    /// 2·focal class + 5·L1 + 2·GIoU, detection terms with the same weights on the final
+    /// layer only, the relation loss at 15 and the connectivity loss at 30
+    /// ([`EgtrLossConfig::OFFICIAL`]).
+    pub fn egtr() -> Self {
+        Self {
+            matcher: MatcherConfig {
+                cost_class: 2.0,
+                cost_bbox: 5.0,
+                cost_giou: 2.0,
+            },
+            weight_ce: 2.0,
+            weight_relation: 15.0,
+            class_loss: ClassLoss::DEFORMABLE_DETR,
+            relation: RelationLoss::Egtr(EgtrLossConfig::OFFICIAL),
             ..Self::d3g()
         }
     }
@@ -293,6 +318,9 @@ impl LossConfig {
                 value: self.relation_pos_weight,
                 reason: "must be above 0 and at most 100",
             });
+        }
+        if let RelationLoss::Egtr(egtr) = &self.relation {
+            egtr.validate()?;
         }
         self.encoder.validate()
     }

@@ -29,6 +29,7 @@
 use candle_core::{DType, Tensor};
 
 use crate::config::{ClassLoss, LossConfig};
+use crate::egtr::{relation_losses, RelationLoss, RelationPrediction};
 use crate::error::{LossError, Result};
 use crate::losses::{
     loss_boxes, loss_graph_weighted, loss_labels, loss_labels_assigned, loss_labels_focal,
@@ -172,6 +173,12 @@ impl SetCriterion {
             terms.push((format!("loss_bbox{suffix}"), scalar(&l1)?));
             terms.push((format!("loss_giou{suffix}"), scalar(&giou)?));
             if let Some(graph_logits) = pred.blocked_by_logits {
+                if !self.cfg.relation.is_dense() {
+                    return Err(LossError::RelationLossUnsupported {
+                        operation: "a relation loss on every decoder layer",
+                        relation_loss: "egtr",
+                    });
+                }
                 let pos_weight = f64::from(self.cfg.relation_pos_weight);
                 let graph = loss_graph_weighted(graph_logits, &indices, targets, pos_weight)?;
                 terms.push((format!("loss_graph{suffix}"), scalar(&graph)?));
@@ -199,6 +206,82 @@ impl SetCriterion {
             total,
             terms,
             indices: final_indices,
+        })
+    }
+
+    /// The EGTR baseline's objective on the final layer `last` and its relation logits
+    /// `relation` (naver-ai/egtr `SceneGraphGenerationLoss` in training mode, no auxiliary
+    /// layers): `weight_ce·ce + weight_bbox·l1 + weight_giou·giou + weight_relation·rel +
+    /// weight_connectivity·connectivity`, the relation terms as [`crate::egtr`] describes.
+    /// Terms: `loss_ce`, `loss_bbox`, `loss_giou`, `loss_rel`, `loss_connectivity`,
+    /// `class_error`, `cardinality_error`. The configuration's relation loss must be
+    /// [`RelationLoss::Egtr`]; `last.blocked_by_logits` is not read.
+    pub fn egtr_loss(
+        &self,
+        last: LayerPrediction,
+        relation: RelationPrediction,
+        targets: &[Target],
+    ) -> Result<LossOutput> {
+        let RelationLoss::Egtr(egtr) = self.cfg.relation else {
+            return Err(LossError::RelationLossUnsupported {
+                operation: "the EGTR loss",
+                relation_loss: "dense",
+            });
+        };
+        let layer = "final layer";
+        self.check_layer(layer, &last, targets.len())?;
+        let (b, q) = (last.logits.dim(0)?, last.logits.dim(1)?);
+        for (field, t) in [
+            ("relation logits", relation.relation),
+            ("connectivity logits", relation.connectivity),
+        ] {
+            if t.dims() != [b, q, q] {
+                return Err(LossError::PredictionShape {
+                    layer: layer.into(),
+                    field,
+                    got: t.dims().to_vec(),
+                    expected: format!("[{b}, {q}, {q}]"),
+                });
+            }
+        }
+        let host = self.host_targets(targets)?;
+        let num_boxes = (host.iter().map(|t| t.labels.len()).sum::<usize>()).max(1) as f64;
+        let host_pred = HostPredictions::new(last.logits, last.boxes)?;
+        let indices = self.matcher.match_host(layer, &host_pred, &host)?;
+        let costs = self.matcher.matching_costs(&host_pred, &host, &indices);
+        let ce = match self.cfg.class_loss {
+            ClassLoss::SoftmaxCrossEntropy => {
+                loss_labels(last.logits, &indices, &host, self.cfg.eos_coef)?
+            }
+            ClassLoss::SigmoidFocal { alpha, gamma } => {
+                loss_labels_focal(last.logits, &indices, &host, num_boxes, alpha, gamma)?
+            }
+        };
+        let (l1, giou) = loss_boxes(last.boxes, &indices, &host, num_boxes)?;
+        let settings = (&self.cfg.matcher, self.cfg.class_loss, &egtr);
+        let (rel, connectivity) = relation_losses(relation, &indices, &costs, targets, settings)?;
+        let total = ((self.node_total(&ce, &l1, &giou)?
+            + rel.affine(f64::from(self.cfg.weight_relation), 0.0)?)?
+            + connectivity.affine(f64::from(egtr.weight_connectivity), 0.0)?)?;
+        let terms = vec![
+            ("loss_ce".to_string(), scalar(&ce)?),
+            ("loss_bbox".to_string(), scalar(&l1)?),
+            ("loss_giou".to_string(), scalar(&giou)?),
+            ("loss_rel".to_string(), scalar(&rel)?),
+            ("loss_connectivity".to_string(), scalar(&connectivity)?),
+            (
+                "class_error".to_string(),
+                class_error(&host_pred, &indices, &host),
+            ),
+            (
+                "cardinality_error".to_string(),
+                cardinality_error(&host_pred, &host, self.cfg.class_loss),
+            ),
+        ];
+        Ok(LossOutput {
+            total,
+            terms,
+            indices,
         })
     }
 

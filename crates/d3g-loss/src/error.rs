@@ -152,6 +152,15 @@ pub enum LossError {
         /// Why not.
         reason: &'static str,
     },
+    /// An operation does not go with the configured relation loss: D3G's dense graph loss
+    /// and EGTR's are computed by different calls.
+    #[error("{operation} does not go with relation = {relation_loss} (SetCriterion::loss takes D3G's per-layer graph logits, SetCriterion::egtr_loss EGTR's relation logits)")]
+    RelationLossUnsupported {
+        /// What was asked.
+        operation: &'static str,
+        /// The configured relation loss (`dense`, `egtr`).
+        relation_loss: &'static str,
+    },
 }
 
 fn expected_text(what: &str, expected: usize) -> String {

@@ -11,6 +11,8 @@
 //!   relation loss `loss_graph` through the selection matrix `Tᵀ·E·T`.
 //! - [`criterion`]: [`SetCriterion`], every decoder layer (auxiliary losses, per-layer
 //!   matching) and the two-stage proposals, weighted into one scalar.
+//! - [`egtr`]: the EGTR baseline's relation and connectivity losses (relation smoothing,
+//!   hard-negative sampling), through [`SetCriterion::egtr_loss`].
 //! - [`ops`]: differentiable log-softmax, BCE-with-logits and sigmoid focal loss.
 //! - [`config`], [`target`], [`error`]: configuration presets (the class loss among them,
 //!   [`ClassLoss`]), targets, the error type.
@@ -57,6 +59,7 @@
 pub mod box_ops;
 pub mod config;
 pub mod criterion;
+pub mod egtr;
 pub mod error;
 pub mod losses;
 pub mod matcher;
@@ -65,6 +68,7 @@ pub mod target;
 
 pub use config::{ClassLoss, EncoderLoss, EncoderTokens, LossConfig, MatcherConfig};
 pub use criterion::{LayerPrediction, LossOutput, SetCriterion};
+pub use egtr::{EgtrLossConfig, RelationLoss, RelationPrediction};
 pub use error::{LossError, Result};
 pub use matcher::{linear_sum_assignment, HungarianMatcher};
 pub use target::{HostTarget, Target};

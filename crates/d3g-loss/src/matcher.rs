@@ -178,6 +178,33 @@ impl HungarianMatcher {
             .collect()
     }
 
+    /// The cost of every matched pair of `indices` (the result of
+    /// [`HungarianMatcher::match_host`] on the same predictions and targets), per image in
+    /// the same order: EGTR's relation smoothing reads them.
+    pub(crate) fn matching_costs(
+        &self,
+        preds: &HostPredictions,
+        targets: &[HostTarget],
+        indices: &[Vec<(usize, usize)>],
+    ) -> Vec<Vec<f32>> {
+        indices
+            .iter()
+            .enumerate()
+            .map(|(b, pairs)| {
+                let t = &targets[b];
+                let p = t.labels.len();
+                let cost = self.cost_matrix(
+                    preds.image_logits(b),
+                    preds.classes,
+                    preds.image_boxes(b),
+                    &t.labels,
+                    &t.boxes,
+                );
+                pairs.iter().map(|&(q, j)| cost[q * p + j]).collect()
+            })
+            .collect()
+    }
+
     /// The `Q × P` cost matrix (row-major) of one image: `logits` is `Q × classes`
     /// (row-major; including the no-object column under the softmax cost), `boxes` is
     /// `Q × 4` normalized `cx, cy, w, h`; target boxes are normalized `cx, cy, w, h` too.

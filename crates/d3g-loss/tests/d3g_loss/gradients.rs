@@ -23,6 +23,7 @@ fn only(ce: f32, bbox: f32, giou: f32, relation: f32) -> SetCriterion {
         relation_pos_weight: 1.0,
         encoder: d3g_loss::EncoderLoss::SELECTED,
         class_loss: ClassLoss::SoftmaxCrossEntropy,
+        relation: d3g_loss::RelationLoss::Dense,
     };
     SetCriterion::new(C, cfg).unwrap()
 }

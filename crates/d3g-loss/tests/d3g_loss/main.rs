@@ -3,6 +3,7 @@
 
 mod common;
 mod criterion;
+mod egtr;
 mod focal;
 mod gradients;
 mod matcher;
