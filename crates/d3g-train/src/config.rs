@@ -178,6 +178,8 @@ impl TrainConfig {
                 "deformable_r50" => D3gConfig::deformable_r50().with_input_channels(4),
                 "cpu_small" => D3gConfig::cpu_small_rgbd(),
                 "cpu_small_deformable" => D3gConfig::cpu_small_deformable_rgbd(),
+                // EGTR's head has no pair features: depth reaches it through the detector.
+                "egtr_r50" | "cpu_small_egtr" | "tiny_egtr" => cfg.model.with_input_channels(4),
                 _ => {
                     let mut model = cfg.model.with_input_channels(4);
                     model.graph.pair_features = PairFeatures::BoxesDepth;
@@ -213,6 +215,60 @@ impl TrainConfig {
                     relation_pos_weight: 2.0,
                     ..base.loss
                 },
+                ..base
+            },
+            // The EGTR baseline on the small CPU Deformable detector: the default schedule
+            // and data, EGTR's objective with the class loss of the detector's softmax head
+            // (cross-entropy with no-object where EGTR has the focal loss). Phase 1 trains
+            // the detector with auxiliary losses, as EGTR's detector pre-training; phase 2
+            // EGTR's objective, final layer only. The relation head keeps the default's
+            // phase-2 rates (full LR, detector at 1×, backbone 0.1×) so that the run
+            // compares with cpu_small_deformable's.
+            "cpu_small_egtr" => Self {
+                model: D3gConfig::cpu_small_egtr(),
+                loss: LossConfig {
+                    class_loss: d3g_loss::ClassLoss::SoftmaxCrossEntropy,
+                    ..LossConfig::egtr()
+                },
+                ..base
+            },
+            "tiny_egtr" => Self {
+                preset: name.to_string(),
+                model: D3gConfig::tiny_egtr(),
+                loss: LossConfig {
+                    class_loss: d3g_loss::ClassLoss::SoftmaxCrossEntropy,
+                    ..LossConfig::egtr()
+                },
+                ..Self::preset("tiny")?
+            },
+            // EGTR (naver-ai/egtr `train_egtr.py`) on D3GD, with D3G-Deformable's detector
+            // and data pipeline. *Unverified* (the D3G paper does not give EGTR's
+            // schedule): phase 1 is the detector pre-training (D3G-Deformable's 20,000
+            // steps, LR 2e-4, backbone 0.1×, auxiliary losses on); phase 2 is EGTR's
+            // training, 10,000 steps with the relation head at 2e-4, the detector at 2e-6
+            // and the backbone at 2e-7 (EGTR's three rates; its 2e-7 for
+            // `reference_points` and `sampling_offsets` is not reproduced, they train at the
+            // detector's rate), gradient clipping 0.1 and weight decay 1e-4 as EGTR, one
+            // cosine to 0.1× where EGTR runs ≤ 50 epochs with early stopping and 25 more at
+            // 0.1×. Batch 8 per step on one device (EGTR: 64). To start from a trained
+            // detector, as EGTR does, set `init_weights` to its checkpoint and
+            // `phase1_steps = 0` (EGTR's parameters may be missing from it).
+            "egtr_r50" => Self {
+                model: D3gConfig::egtr_r50(),
+                loss: LossConfig::egtr(),
+                steps: 30_000,
+                phase1_steps: 20_000,
+                batch_size: 8,
+                lr: 2e-4,
+                backbone_lr_mult: 0.1,
+                phase2_detector_lr_mult: 0.01,
+                phase2_backbone_lr_mult: Some(0.001),
+                warmup_steps: 0,
+                final_lr_ratio: 0.1,
+                eval_every: 2000,
+                val_limit: None,
+                eval_batch_size: 4,
+                checkpoint_every: 1000,
                 ..base
             },
             "tiny_deformable" => Self {
@@ -274,9 +330,9 @@ impl TrainConfig {
                 ..base
             },
             other => invalid!(
-                "unknown preset {other:?} (expected cpu_small, cpu_small_deformable, tiny, \
-                 tiny_deformable, detr_r50 or deformable_r50, each also with the suffix _rgbd \
-                 for RGB-D input)"
+                "unknown preset {other:?} (expected cpu_small, cpu_small_deformable, \
+                 cpu_small_egtr, tiny, tiny_deformable, tiny_egtr, detr_r50, deformable_r50 or \
+                 egtr_r50, each also with the suffix _rgbd for RGB-D input)"
             ),
         })
     }
@@ -337,6 +393,16 @@ impl TrainConfig {
                  a sigmoid head trains with sigmoid_focal, a softmax head with softmax_cross_entropy",
                 self.loss.class_loss.name(),
                 if sigmoid { "sigmoid logits, no \"no object\" column" } else { "softmax logits with a \"no object\" column" }
+            );
+        }
+        let egtr_head = !self.model.relation_head.is_dense();
+        let egtr_loss = !self.loss.relation.is_dense();
+        if egtr_head != egtr_loss {
+            invalid!(
+                "model.relation_head is {} but loss.relation is {}: EGTR's head trains with EGTR's \
+                 loss (loss.relation.egtr), D3G's dense head with D3G's (relation = \"dense\")",
+                if egtr_head { "egtr" } else { "dense" },
+                if egtr_loss { "egtr" } else { "dense" }
             );
         }
         if self.steps == 0 {
@@ -491,6 +557,11 @@ mod tests {
             "tiny_deformable_rgbd",
             "deformable_r50",
             "deformable_r50_rgbd",
+            "egtr_r50",
+            "egtr_r50_rgbd",
+            "cpu_small_egtr",
+            "cpu_small_egtr_rgbd",
+            "tiny_egtr",
         ] {
             let cfg = TrainConfig::preset(name).unwrap();
             cfg.validate().unwrap();
@@ -512,6 +583,25 @@ mod tests {
         let err = wrong.validate().unwrap_err().to_string();
         assert!(
             err.contains("sigmoid_focal") && err.contains("sigmoid_classes"),
+            "{err}"
+        );
+        // EGTR: its head with its loss, on the paper's and the CPU Deformable detectors;
+        // a head without its loss is refused.
+        let egtr = TrainConfig::preset("egtr_r50_rgbd").unwrap();
+        assert_eq!(egtr.model.input_channels(), 4);
+        assert_eq!(egtr.model.detr.num_queries, 100);
+        assert_eq!(egtr.loss, d3g_loss::LossConfig::egtr());
+        let cpu = TrainConfig::preset("cpu_small_egtr").unwrap();
+        let json = |d: &d3g_model::config::DetrConfig| serde_json::to_string(d).unwrap();
+        assert_eq!(
+            json(&cpu.model.detr),
+            json(&D3gConfig::cpu_small_deformable().detr)
+        );
+        let mut wrong = cpu.clone();
+        wrong.loss.relation = d3g_loss::RelationLoss::Dense;
+        let err = wrong.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("loss.relation") && err.contains("egtr"),
             "{err}"
         );
         let err = TrainConfig::preset("huge").unwrap_err().to_string();

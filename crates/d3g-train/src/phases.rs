@@ -2,7 +2,8 @@
 //! relation loss off); phase 2 trains the graph head at the base LR while the detector is
 //! fine-tuned at `phase2_detector_lr_mult` × LR (the backbone additionally × its own
 //! multiplier, as DETR's `lr_backbone`, unless `phase2_backbone_lr_mult` sets it). Each phase
-//! runs its own warmup + cosine.
+//! runs its own warmup + cosine. "Graph head" is the model's relation head, whichever it is
+//! (`D3gConfig::relation_head_prefixes`): D3G's `graph_embed.*` or EGTR's parameters.
 
 use d3g_loss::{LossConfig, SetCriterion};
 
@@ -23,11 +24,10 @@ pub fn phase_of(cfg: &TrainConfig, step: u64) -> u8 {
 /// Learning rate of parameter `name` at 0-based step `step`.
 pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
     let (groups, schedule, local) = if phase_of(cfg, step) == 1 {
+        let mut groups = relation_groups(cfg, 0.0);
+        groups.push(("backbone.".into(), cfg.backbone_lr_mult));
         let groups = ParamGroups {
-            groups: vec![
-                ("graph_embed.".into(), 0.0),
-                ("backbone.".into(), cfg.backbone_lr_mult),
-            ],
+            groups,
             default_mult: 1.0,
         };
         (
@@ -41,15 +41,14 @@ pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
         )
     } else {
         let det = cfg.phase2_detector_lr_mult;
+        let mut groups = relation_groups(cfg, 1.0);
+        groups.push((
+            "backbone.".into(),
+            cfg.phase2_backbone_lr_mult
+                .unwrap_or(det * cfg.backbone_lr_mult),
+        ));
         let groups = ParamGroups {
-            groups: vec![
-                ("graph_embed.".into(), 1.0),
-                (
-                    "backbone.".into(),
-                    cfg.phase2_backbone_lr_mult
-                        .unwrap_or(det * cfg.backbone_lr_mult),
-                ),
-            ],
+            groups,
             default_mult: det,
         };
         let len = cfg.steps - cfg.phase1_steps;
@@ -64,6 +63,15 @@ pub fn lr_of(cfg: &TrainConfig, step: u64, name: &str) -> f64 {
         )
     };
     cfg.lr * schedule.factor(local) * groups.mult(name)
+}
+
+/// The relation head's parameter prefixes, each at LR multiplier `mult`.
+fn relation_groups(cfg: &TrainConfig, mult: f64) -> Vec<(String, f64)> {
+    cfg.model
+        .relation_head_prefixes()
+        .into_iter()
+        .map(|p| (p.to_string(), mult))
+        .collect()
 }
 
 /// The criterion of a phase: phase 1 has the relation loss switched off.
@@ -110,5 +118,34 @@ mod tests {
         assert!((lr_of(&cfg, 10, "class_embed.weight") - 1e-3).abs() < 1e-12);
         assert!((lr_of(&cfg, 10, "backbone.0.body.conv1.weight") - 1e-4).abs() < 1e-12);
         assert!((lr_of(&cfg, 0, "backbone.0.body.conv1.weight") - 5e-4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn egtr_parameters_are_the_relation_head_of_the_schedule() {
+        let mut cfg = TrainConfig::preset("egtr_r50").unwrap();
+        cfg.steps = 20;
+        cfg.phase1_steps = 10;
+        cfg.warmup_steps = 0;
+        // Phase 1: EGTR's head frozen; phase 2: the head at the base LR, the detector at
+        // EGTR's 1/100 of it and the backbone at 1/1000.
+        for name in [
+            "rel_predictor_gate.weight",
+            "proj_q.3.bias",
+            "connectivity_layer.layers.0.weight",
+        ] {
+            assert_eq!(lr_of(&cfg, 0, name), 0.0, "{name}");
+            assert!((lr_of(&cfg, 10, name) - 2e-4).abs() < 1e-12, "{name}");
+        }
+        assert!(
+            (lr_of(
+                &cfg,
+                10,
+                "transformer.decoder.layers.0.self_attn.in_proj_weight"
+            ) - 2e-6)
+                .abs()
+                < 1e-15
+        );
+        assert!((lr_of(&cfg, 10, "backbone.0.body.conv1.weight") - 2e-7).abs() < 1e-16);
+        assert!((lr_of(&cfg, 0, "transformer.x") - 2e-4).abs() < 1e-12);
     }
 }

@@ -8,7 +8,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use d3g_data::dataset::Sample;
 use d3g_loss::box_ops::plain;
-use d3g_loss::{EncoderTokens, LayerPrediction, SetCriterion};
+use d3g_loss::{EncoderTokens, LayerPrediction, RelationPrediction, SetCriterion};
 use d3g_model::config::DenoisingConfig;
 use d3g_model::d3g::{D3g, ForwardOptions};
 use d3g_model::denoising::{DenoisingQueries, DenoisingTarget};
@@ -193,6 +193,21 @@ pub(crate) fn share_gradients(
     // The loss is taken in f32 whatever the model computes in.
     let out = out.to_dtype(DType::F32)?;
     let detr = &out.detr;
+    // EGTR's head: its objective on the final layer only (no auxiliary layers), in the
+    // criterion's blocked-by orientation.
+    if let Some(relation) = &out.relation {
+        let (rel, conn) = (
+            blocked_by_logits(&relation.relation)?,
+            blocked_by_logits(&relation.connectivity)?,
+        );
+        let prediction = RelationPrediction {
+            relation: &rel,
+            connectivity: &conn,
+        };
+        let last = LayerPrediction::nodes(&detr.pred_logits, &detr.pred_boxes);
+        let loss = criterion.egtr_loss(last, prediction, &batch.targets)?;
+        return backward(loss, spec);
+    }
     let graphs = match &out.graph_logits {
         Some(g) => (0..g.dim(0)?)
             .map(|l| blocked_by_logits(&g.get(l)?))
@@ -217,6 +232,11 @@ pub(crate) fn share_gradients(
         loss.total = (loss.total + dn_loss.total)?;
         loss.terms.extend(dn_loss.terms);
     }
+    backward(loss, spec)
+}
+
+/// The backward pass of a share's loss, at `spec.loss_scale`.
+fn backward(loss: d3g_loss::LossOutput, spec: ShareSpec) -> Result<StepGradients> {
     let total = loss.total.to_scalar::<f32>()?;
     // With loss scaling, a non-finite loss (an f16 overflow in the forward pass) gives
     // non-finite gradients, and the step is skipped (`crate::precision::unscale`).

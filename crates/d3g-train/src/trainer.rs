@@ -419,7 +419,7 @@ impl Session {
             }
             let mut line = serde_json::json!({
                 "kind": "step", "step": self.state.step, "phase": phase,
-                "lr": lr_of(cfg, step, "transformer."), "lr_graph": lr_of(cfg, step, "graph_embed."),
+                "lr": lr_of(cfg, step, "transformer."), "lr_graph": lr_of(cfg, step, cfg.model.relation_head_prefixes().first().copied().unwrap_or("graph_embed.")),
                 "loss": total, "terms": terms, "grad_norm": stats.grad_norm,
                 "it_per_s": 1.0 / dt.max(1e-9), "elapsed_s": elapsed_before + started.elapsed().as_secs_f64(),
             });
