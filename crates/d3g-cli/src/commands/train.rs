@@ -23,9 +23,11 @@ pub struct Args {
     /// TOML file with any subset of the training configuration (see config.json of a run).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Model preset: cpu_small, cpu_small_deformable (the small D3G-Deformable), tiny and
-    /// tiny_deformable (tests), detr_r50 (the paper's model); each also as <name>_rgbd,
-    /// with the view's depth as a fourth input plane [default: cpu_small_rgbd].
+    /// Model preset: cpu_small, cpu_small_deformable (the small D3G-Deformable),
+    /// cpu_small_egtr (the small EGTR baseline), tiny, tiny_deformable and tiny_egtr (tests),
+    /// detr_r50 (the paper's model), deformable_r50 (D3G-Deformable), egtr_r50 (the EGTR
+    /// baseline); each also as <name>_rgbd, with the view's depth as a fourth input plane
+    /// [default: cpu_small_rgbd].
     #[arg(long)]
     pub preset: Option<String>,
     /// Manifest to train on (default: synthetic data generated into $D3G_CACHE).
