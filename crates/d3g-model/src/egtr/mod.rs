@@ -38,6 +38,11 @@
 //!   counts would have to come from the data, and D3GD has one relation class);
 //! - no relation logits for the earlier decoder layers (EGTR has none either): the head's
 //!   output is one layer, the last.
+//! - detection scores are [`crate::d3g::postprocess`]'s for the detector's class head: the
+//!   largest sigmoid of the sigmoid head ([`crate::config::D3gConfig::egtr_r50`]), where
+//!   EGTR's own evaluation takes a softmax over the logits; all `Q` queries are kept, and
+//!   the protocol's score filter of 0.5 then applies to these scores;
+//! - the query count and the training schedule (see the presets).
 //!
 //! Parameter names are the official ones: `proj_q.{l}`, `proj_k.{l}`, `final_sub_proj`,
 //! `final_obj_proj`, `rel_predictor_gate`, `rel_predictor.layers.{0,1,2}`,
