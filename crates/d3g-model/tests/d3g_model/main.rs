@@ -8,6 +8,7 @@ mod deformable_model;
 mod deformable_parity;
 mod detr_gradients;
 mod detr_keys;
+mod egtr_model;
 mod graph_head_parity;
 mod msda_parity;
 mod non_finite;
