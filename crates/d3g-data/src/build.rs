@@ -30,29 +30,6 @@ use crate::split::{self, Split};
 mod output_guard;
 pub use output_guard::check_output;
 
-/// The layout of a dataset root.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Format {
-    /// MetaGraspNetV2: `dataset_sim/` and `dataset_real/` ([`build_manifest`]).
-    MetaGraspNet,
-    /// VMRD: `JPEGImages/`, `Annotations/`, `ImageSets/Main/` ([`crate::vmrd`]).
-    Vmrd,
-}
-
-/// Builds the manifest of `root` read as `format` ([`build_manifest`] or
-/// [`crate::vmrd::build_manifest`]).
-pub fn build_format(
-    format: Format,
-    root: &Path,
-    cfg: &BuildConfig,
-    progress: &(dyn Fn(u64, u64) + Sync),
-) -> Result<BuildOutput> {
-    match format {
-        Format::MetaGraspNet => build_manifest(root, cfg, progress),
-        Format::Vmrd => crate::vmrd::build_manifest(root, cfg, progress),
-    }
-}
-
 /// Builder settings.
 #[derive(Clone, Debug)]
 pub struct BuildConfig {

@@ -37,6 +37,7 @@ pub mod categories;
 pub mod dataset;
 pub mod depth;
 pub mod error;
+pub mod format;
 mod fsio;
 pub mod graph;
 pub mod level;

@@ -27,11 +27,11 @@ enum Format {
     Vmrd,
 }
 
-impl From<Format> for build::Format {
+impl From<Format> for format::Format {
     fn from(f: Format) -> Self {
         match f {
-            Format::Metagraspnet => build::Format::MetaGraspNet,
-            Format::Vmrd => build::Format::Vmrd,
+            Format::Metagraspnet => format::Format::MetaGraspNet,
+            Format::Vmrd => format::Format::Vmrd,
         }
     }
 }
@@ -165,7 +165,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 fn run_build(
     root: PathBuf,
-    format: build::Format,
+    format: format::Format,
     out: PathBuf,
     seed: u64,
     fresh: bool,
@@ -191,10 +191,10 @@ fn run_build(
         previous,
     };
     let unit = match format {
-        build::Format::MetaGraspNet => "views",
-        build::Format::Vmrd => "images",
+        format::Format::MetaGraspNet => "views",
+        format::Format::Vmrd => "images",
     };
-    let output = build::build_format(format, &root, &cfg, &|done, total| {
+    let output = format::build_format(format, &root, &cfg, &|done, total| {
         if !started.swap(true, Ordering::SeqCst) {
             progress.start(unit, total, 0);
         }
