@@ -24,69 +24,16 @@ use rayon::prelude::*;
 use crate::by_label::ByLabel;
 use crate::coco::{self, CocoThresholds};
 use crate::config::{EvalConfig, Protocol};
-use crate::confusion::{ConfusionCounts, ImageConfusion};
+use crate::confusion::ImageConfusion;
 use crate::error::{FieldError, MetricsError};
 use crate::pooled::{self, Entry};
 use crate::record::ImageRecord;
 use crate::relation::{self, Candidate, MatchMode, RelationMatcher, Side, Triplet};
 use crate::relation_quality::{self, ScoreBlock};
 use crate::report::{ClassReport, GroupReport, PrPoint, Report};
-use crate::vmrn::{self, VmrnCounts, VmrnImage, VmrnTotals};
+use crate::tally::{Bucket, Pooled, Tally};
+use crate::vmrn::{self, VmrnCounts, VmrnImage};
 use crate::voc;
-
-/// What one subset (or the records without subset) sums up.
-#[derive(Debug, Default)]
-struct Bucket {
-    images: u64,
-    gt_objects: u64,
-    predictions: u64,
-    gt_relations: u64,
-    /// Every label seen by COCO (GT or detection), with its number of GT objects.
-    coco_npos: BTreeMap<u32, usize>,
-    /// The same for VOC.
-    voc_npos: BTreeMap<u32, usize>,
-    recall_hits: u64,
-    vmrn: VmrnTotals,
-    matched_objects: u64,
-    one_way: u64,
-    one_way_correct: u64,
-    confusion: ConfusionCounts,
-}
-
-impl Bucket {
-    fn merge(&mut self, o: &Bucket) {
-        self.images += o.images;
-        self.gt_objects += o.gt_objects;
-        self.predictions += o.predictions;
-        self.gt_relations += o.gt_relations;
-        for (into, from) in [
-            (&mut self.coco_npos, &o.coco_npos),
-            (&mut self.voc_npos, &o.voc_npos),
-        ] {
-            for (&label, &npos) in from {
-                *into.entry(label).or_default() += npos;
-            }
-        }
-        self.recall_hits += o.recall_hits;
-        self.vmrn.merge(&o.vmrn);
-        self.matched_objects += o.matched_objects;
-        self.one_way += o.one_way;
-        self.one_way_correct += o.one_way_correct;
-        self.confusion.merge(&o.confusion);
-    }
-}
-
-/// The pooled lists of every group, in the order the images came.
-#[derive(Debug, Default)]
-struct Pooled {
-    coco: BTreeMap<u32, Vec<Entry>>,
-    voc: BTreeMap<u32, Vec<Entry>>,
-    rel: Vec<Entry>,
-    phr: Vec<Entry>,
-    oracle_rel: Vec<Entry>,
-    /// The relation samples of each bucket, as [`pooled::edge_key`]s.
-    edge_keys: Vec<Vec<u64>>,
-}
 
 /// Every pooled list in pooled order, split by group: a list's `[g]` holds the TP flags
 /// of group g (bucket g, or all buckets for g = the number of buckets).
@@ -100,44 +47,69 @@ struct GroupLists {
     edges: Vec<Vec<ScoreBlock>>,
 }
 
-/// One list of [`Pooled`] to put in order: ranked entries, or a bucket's relation samples.
+/// One list of [`Pooled`] to put in order: ranked entries, or a piece of a bucket's
+/// relation samples.
 enum ListTask<'a> {
     Ranked(&'a [Entry]),
-    Edges(&'a [u64]),
+    Edges(usize, &'a [u64]),
 }
 
 /// A list of [`ListTask`] in order.
 enum ListDone {
     Ranked(Vec<Vec<u16>>),
-    Edges(Vec<ScoreBlock>),
+    Edges(usize, Vec<ScoreBlock>),
 }
 
+/// The relation samples of a bucket are summed up in pieces of this many, in parallel,
+/// and the pieces' blocks then merged (the counts of a score are integers: the same
+/// whatever the pieces).
+const EDGE_PIECE: usize = 1 << 15;
+
 impl GroupLists {
-    /// Sorts the lists, in parallel (each list alone, so the result is the same on any
-    /// number of threads).
+    /// Sorts the lists, in parallel (each list alone, or pieces of it whose results
+    /// combine exactly, so the result is the same on any number of threads).
     fn new(p: &Pooled, buckets: usize) -> Self {
-        let tasks: Vec<ListTask<'_>> = [&p.rel, &p.phr, &p.oracle_rel]
-            .into_iter()
-            .chain(p.coco.values())
-            .chain(p.voc.values())
-            .map(|v| ListTask::Ranked(v))
+        let edge_tasks = (0..buckets).flat_map(|b| {
+            let keys = p.edge_keys.get(b).map_or(&[][..], Vec::as_slice);
+            let pieces: Vec<&[u64]> = match keys.is_empty() {
+                true => vec![keys],
+                false => keys.chunks(EDGE_PIECE).collect(),
+            };
+            pieces
+                .into_iter()
+                .map(move |piece| ListTask::Edges(b, piece))
+        });
+        let tasks: Vec<ListTask<'_>> = edge_tasks
             .chain(
-                (0..buckets)
-                    .map(|b| ListTask::Edges(p.edge_keys.get(b).map_or(&[][..], Vec::as_slice))),
+                [&p.rel, &p.phr, &p.oracle_rel]
+                    .into_iter()
+                    .chain(p.coco.values())
+                    .chain(p.voc.values())
+                    .map(|v| ListTask::Ranked(v)),
             )
             .collect();
         let done = par_map(&tasks, |task| match task {
             ListTask::Ranked(entries) => ListDone::Ranked(pooled::flags_by_group(entries, buckets)),
-            ListTask::Edges(keys) => ListDone::Edges(pooled::edge_blocks(keys.to_vec())),
+            ListTask::Edges(b, keys) => ListDone::Edges(*b, pooled::edge_blocks(keys.to_vec())),
         });
         let mut ranked = Vec::new();
-        let mut edges = Vec::new();
+        let mut pieces: Vec<Vec<Vec<ScoreBlock>>> = (0..buckets).map(|_| Vec::new()).collect();
         for d in done {
             match d {
                 ListDone::Ranked(f) => ranked.push(f),
-                ListDone::Edges(b) => edges.push(b),
+                ListDone::Edges(b, blocks) => pieces[b].push(blocks),
             }
         }
+        // A bucket summed up in several pieces: the pieces merged.
+        let merged = par_map(&pieces, |lists| {
+            let refs: Vec<&[ScoreBlock]> = lists.iter().map(Vec::as_slice).collect();
+            (refs.len() > 1).then(|| pooled::merge_blocks(&refs))
+        });
+        let mut edges: Vec<Vec<ScoreBlock>> = pieces
+            .into_iter()
+            .zip(merged)
+            .map(|(lists, merged)| merged.unwrap_or_else(|| lists.into_iter().flatten().collect()))
+            .collect();
         let refs: Vec<&[ScoreBlock]> = edges.iter().map(Vec::as_slice).collect();
         let all = pooled::merge_blocks(&refs);
         edges.push(all);
@@ -155,6 +127,14 @@ impl GroupLists {
     }
 }
 
+/// A run of consecutive records, checked and scored: their tally, up to the first invalid
+/// one (its position in the batch, and what is wrong with it).
+#[derive(Debug, Default)]
+struct Run {
+    tally: Tally,
+    invalid: Option<(usize, FieldError)>,
+}
+
 /// Scores images one at a time. See the crate documentation for an example.
 #[derive(Debug)]
 pub struct Evaluator {
@@ -164,14 +144,11 @@ pub struct Evaluator {
     images: u32,
     subsets: Vec<String>,
     subset_index: HashMap<String, usize>,
-    /// `buckets[0]`: records without subset; `buckets[i + 1]`: `subsets[i]`.
-    buckets: Vec<Bucket>,
-    pooled: Pooled,
+    /// The images added so far; its bucket 0 holds the records without subset, bucket
+    /// i + 1 those of `subsets[i]`.
+    tally: Tally,
     /// Where each `image_id` added so far was given (`record 3`, `preds.jsonl line 7`).
     first_seen: HashMap<String, String>,
-    /// What the images of a batch contribute, kept from one batch to the next (their
-    /// buffers are reused).
-    scored: Vec<ImageScore>,
 }
 
 impl Evaluator {
@@ -192,10 +169,8 @@ impl Evaluator {
             images: 0,
             subsets: Vec::new(),
             subset_index: HashMap::new(),
-            buckets: vec![Bucket::default()],
-            pooled: Pooled::default(),
+            tally: Tally::default(),
             first_seen: HashMap::new(),
-            scored: Vec::new(),
         }
     }
 
@@ -227,20 +202,12 @@ impl Evaluator {
     /// records are checked and scored in parallel and added in order; the report does not
     /// depend on how many threads run, nor on how the records are split into batches.
     pub fn add_batch(&mut self, records: &[ImageRecord]) -> Result<(), MetricsError> {
-        // A few records per thread at a time, to keep what they add before it is pooled
-        // small.
-        let mut refs: Vec<&ImageRecord> = Vec::with_capacity(Self::batch_len());
-        for chunk in records.chunks(Self::batch_len()) {
-            refs.clear();
-            refs.extend(chunk);
-            // Record i of the chunk is added once the i before it are.
-            let base = self.images as usize;
-            self.add_in_order(&refs, &|i| format!("record {}", base + i + 1))?;
-        }
-        Ok(())
+        let refs: Vec<&ImageRecord> = records.iter().collect();
+        let base = self.images as usize;
+        self.add_in_order(&refs, &|i| format!("record {}", base + i + 1))
     }
 
-    /// How many records are checked and scored in parallel at a time.
+    /// How many records the JSONL reader parses before it hands them over to be scored.
     pub(crate) fn batch_len() -> usize {
         16 * rayon::current_num_threads().max(1)
     }
@@ -249,6 +216,12 @@ impl Evaluator {
     /// that is refused (invalid, or an `image_id` given before), whose error is returned:
     /// what adding them one after the other does. `location(i)` names record i in errors
     /// (e.g. `"preds.jsonl line 7"`).
+    ///
+    /// The image ids and subsets are looked at in order first, which finds the first
+    /// repeated id; the records before it are then checked, scored and tallied in runs of
+    /// consecutive records, in parallel, each run stopping at its first invalid record;
+    /// the tallies are appended in order up to the first refused record, and what the
+    /// first pass noted of the records from there on is taken back.
     pub(crate) fn add_in_order(
         &mut self,
         records: &[&ImageRecord],
@@ -258,149 +231,119 @@ impl Evaluator {
             return Ok(());
         }
         self.check_config()?;
-        let (cfg, thr) = (&self.cfg, &self.thresholds);
-        let mut scored = std::mem::take(&mut self.scored);
-        if scored.len() < records.len() {
-            scored.resize_with(records.len(), ImageScore::default);
+        // In order: the bucket of each record up to the first repeated id (whose first
+        // location is kept), and which record first named each new subset.
+        let subsets_before = self.subsets.len();
+        let mut first_named: Vec<usize> = Vec::new();
+        let mut buckets: Vec<usize> = Vec::with_capacity(records.len());
+        let mut repeated: Option<String> = None;
+        for (i, record) in records.iter().enumerate() {
+            if let Some(first) = self.first_seen.get(&record.image_id) {
+                repeated = Some(first.clone());
+                break;
+            }
+            self.first_seen.insert(record.image_id.clone(), location(i));
+            buckets.push(match &record.subset {
+                None => 0,
+                Some(name) => match self.subset_index.get(name) {
+                    Some(&b) => b,
+                    None => {
+                        self.subsets.push(name.clone());
+                        first_named.push(i);
+                        let b = self.subsets.len();
+                        self.subset_index.insert(name.clone(), b);
+                        b
+                    }
+                },
+            });
         }
-        let scored_now = &mut scored[..records.len()];
-        // An invalid record is not scored (its fields may not fit together).
-        let check = |record: &ImageRecord, out: &mut ImageScore| {
-            record.validate()?;
-            // Taken out while in use: scoring may wait on rayon, which can run the scoring
-            // of another record on this thread meanwhile (that one gets fresh buffers).
-            let mut scratch = SCRATCH.take();
-            score_image(cfg, thr, record, &mut scratch, out);
-            SCRATCH.set(scratch);
-            Ok(())
-        };
-        let checked: Vec<Result<(), FieldError>> =
-            if rayon::current_num_threads() > 1 && records.len() > 1 {
-                scored_now
-                    .par_iter_mut()
-                    .zip(records)
-                    .map(|(out, record)| check(record, out))
-                    .collect()
-            } else {
-                scored_now
-                    .iter_mut()
-                    .zip(records)
-                    .map(|(out, record)| check(record, out))
-                    .collect()
-            };
-        let mut outcome = Ok(());
-        for (i, ((record, valid), s)) in records
-            .iter()
-            .zip(checked)
-            .zip(scored_now.iter())
-            .enumerate()
-        {
-            match self.admit(record, valid, &|| location(i)) {
-                Ok(bucket) => self.absorb(record, bucket, s),
-                Err(e) => {
-                    outcome = Err(e);
-                    break;
-                }
+        let unique = buckets.len();
+        let runs = self.tally_runs(&records[..unique], &buckets);
+        // The first refused record and its error.
+        let mut refused: Option<(usize, MetricsError)> = None;
+        for run in runs {
+            if let Some((i, e)) = run.invalid {
+                refused = Some((i, self.invalid(records[i], e, location(i))));
+            }
+            self.tally.append(run.tally);
+            if refused.is_some() {
+                break;
             }
         }
-        self.scored = scored;
-        outcome
+        if refused.is_none() && unique < records.len() {
+            let record = records[unique];
+            let e = match (record.validate(), repeated) {
+                (Err(e), _) => self.invalid(record, e, location(unique)),
+                (Ok(()), first) => MetricsError::DuplicateImage {
+                    location: location(unique),
+                    image_id: record.image_id.clone(),
+                    first: first.unwrap_or_default(),
+                },
+            };
+            refused = Some((unique, e));
+        }
+        let added = refused.as_ref().map_or(records.len(), |(i, _)| *i);
+        self.images += added as u32;
+        // Taken back: what the records from the refused one on left in the first pass.
+        for record in &records[added..unique] {
+            self.first_seen.remove(&record.image_id);
+        }
+        let kept_subsets = first_named.iter().take_while(|&&i| i < added).count();
+        for name in self.subsets.drain(subsets_before + kept_subsets..) {
+            self.subset_index.remove(&name);
+        }
+        match refused {
+            Some((_, e)) => Err(e),
+            None => Ok(()),
+        }
     }
 
-    /// Takes a record that [`ImageRecord::validate`] judged (`valid`) and gives it its
-    /// bucket, or refuses it; what it scored must then be absorbed before the next record
-    /// is admitted.
-    fn admit(
-        &mut self,
-        record: &ImageRecord,
-        valid: Result<(), FieldError>,
-        location: &dyn Fn() -> String,
-    ) -> Result<usize, MetricsError> {
-        valid.map_err(|e| MetricsError::InvalidRecord {
-            location: location(),
+    /// The error of an invalid record.
+    fn invalid(&self, record: &ImageRecord, e: FieldError, location: String) -> MetricsError {
+        MetricsError::InvalidRecord {
+            location,
             image_id: record.image_id.clone(),
             field: e.field,
             problem: e.problem,
-        })?;
-        // Scoring one image twice would count its objects and relations twice.
-        if let Some(first) = self.first_seen.get(&record.image_id) {
-            return Err(MetricsError::DuplicateImage {
-                location: location(),
-                image_id: record.image_id.clone(),
-                first: first.clone(),
-            });
         }
-        self.first_seen.insert(record.image_id.clone(), location());
-        let bucket = match &record.subset {
-            None => 0,
-            Some(name) => match self.subset_index.get(name) {
-                Some(&i) => i,
-                None => {
-                    self.subsets.push(name.clone());
-                    self.buckets.push(Bucket::default());
-                    let i = self.buckets.len() - 1;
-                    self.subset_index.insert(name.clone(), i);
-                    i
-                }
-            },
-        };
-        self.images += 1;
-        Ok(bucket)
     }
 
-    /// Appends what [`score_image`] found in the record `r` to its bucket and to the
-    /// pooled lists.
-    fn absorb(&mut self, r: &ImageRecord, bucket: usize, s: &ImageScore) {
-        let b = &mut self.buckets[bucket];
-        let p = &mut self.pooled;
-        let entry = |score: f64, tp: u16| Entry {
-            score,
-            bucket: bucket as u32,
-            tp,
+    /// Checks and scores `records` (record i in bucket `buckets[i]`) in runs of
+    /// consecutive records, in parallel: the tally of each run, in order, up to its first
+    /// invalid record (which ends the run).
+    fn tally_runs(&self, records: &[&ImageRecord], buckets: &[usize]) -> Vec<Run> {
+        let (cfg, thr) = (&self.cfg, &self.thresholds);
+        let run_of = |start: usize, records: &[&ImageRecord]| {
+            let mut run = Run::default();
+            let mut score = ImageScore::default();
+            for (i, record) in (start..).zip(records) {
+                // An invalid record is not scored (its fields may not fit together).
+                if let Err(e) = record.validate() {
+                    run.invalid = Some((i, e));
+                    break;
+                }
+                // Taken out while in use: scoring may wait on rayon, which can run the
+                // scoring of another record on this thread meanwhile (that one gets fresh
+                // buffers).
+                let mut scratch = SCRATCH.take();
+                score_image(cfg, thr, record, &mut scratch, &mut score);
+                SCRATCH.set(scratch);
+                run.tally.absorb(record, buckets[i], &score);
+            }
+            run
         };
-        b.images += 1;
-        b.gt_objects += r.gt.boxes.len() as u64;
-        b.predictions += r.pred.boxes.len() as u64;
-        b.gt_relations += s.gt_relations;
-        for cat in &s.coco.categories {
-            *b.coco_npos.entry(cat.label).or_default() += cat.npig;
-            p.coco.entry(cat.label).or_default().extend(
-                s.coco.dets[cat.dets.clone()]
-                    .iter()
-                    .map(|d| entry(d.score, d.tp)),
-            );
+        let threads = rayon::current_num_threads();
+        if threads <= 1 || records.len() <= 1 {
+            return vec![run_of(0, records)];
         }
-        for class in &s.voc.classes {
-            *b.voc_npos.entry(class.label).or_default() += class.npos;
-            p.voc.entry(class.label).or_default().extend(
-                s.voc.dets[class.dets.clone()]
-                    .iter()
-                    .map(|&(score, tp)| entry(score, u16::from(tp))),
-            );
-        }
-        for (list, scored) in [
-            (&mut p.rel, &s.rel),
-            (&mut p.phr, &s.phr),
-            (&mut p.oracle_rel, &s.oracle_rel),
-        ] {
-            list.extend(
-                scored
-                    .iter()
-                    .map(|&(score, tp)| entry(score, u16::from(tp))),
-            );
-        }
-        b.recall_hits += s.recall_hits;
-        b.matched_objects += s.matched_objects;
-        b.one_way += s.one_way;
-        b.one_way_correct += s.one_way_correct;
-        if p.edge_keys.len() <= bucket {
-            p.edge_keys.resize_with(bucket + 1, Vec::new);
-        }
-        p.edge_keys[bucket].extend_from_slice(&s.edge_keys);
-        b.confusion.add(&s.confusion);
-        if let Some(c) = s.vmrn {
-            b.vmrn.add(&c);
-        }
+        // A few runs per thread, so that a thread slowed down (by costlier images, or by
+        // other work on its core) leaves its last runs to the others.
+        let len = records.len().div_ceil(4 * threads).max(1);
+        records
+            .par_chunks(len)
+            .enumerate()
+            .map(|(k, chunk)| run_of(k * len, chunk))
+            .collect()
     }
 
     fn check_config(&self) -> Result<(), MetricsError> {
@@ -421,15 +364,17 @@ impl Evaluator {
         if self.images == 0 {
             return Err(MetricsError::NoImages);
         }
-        let buckets = self.buckets.len();
-        let lists = GroupLists::new(&self.pooled, buckets);
+        let mut tally = self.tally;
+        let buckets = self.subsets.len() + 1;
+        tally.buckets.resize_with(buckets, Bucket::default);
+        let lists = GroupLists::new(&tally.pooled, buckets);
         let ctx = GroupContext {
             cfg: &self.cfg,
             thr: &self.thresholds,
             lists: &lists,
         };
         let mut all = Bucket::default();
-        for b in &self.buckets {
+        for b in &tally.buckets {
             all.merge(b);
         }
         // Every group alone, in parallel; the overall group last.
@@ -437,7 +382,7 @@ impl Evaluator {
             .subsets
             .iter()
             .enumerate()
-            .map(|(i, name)| (name.as_str(), &self.buckets[i + 1], i + 1))
+            .map(|(i, name)| (name.as_str(), &tally.buckets[i + 1], i + 1))
             .chain([("overall", &all, buckets)])
             .collect();
         let mut subsets: Vec<GroupReport> =
@@ -474,22 +419,22 @@ fn table_rank(name: &str) -> usize {
 
 /// What one image contributes, before it joins its bucket and the pooled lists.
 #[derive(Debug, Default)]
-struct ImageScore {
-    gt_relations: u64,
-    coco: coco::ImageCoco,
-    voc: voc::ImageVoc,
+pub(crate) struct ImageScore {
+    pub(crate) gt_relations: u64,
+    pub(crate) coco: coco::ImageCoco,
+    pub(crate) voc: voc::ImageVoc,
     /// (score, TP) of the ranked AP_rel, phrase and oracle candidates.
-    rel: Vec<(f64, bool)>,
-    phr: Vec<(f64, bool)>,
-    oracle_rel: Vec<(f64, bool)>,
-    recall_hits: u64,
-    matched_objects: u64,
+    pub(crate) rel: Vec<(f64, bool)>,
+    pub(crate) phr: Vec<(f64, bool)>,
+    pub(crate) oracle_rel: Vec<(f64, bool)>,
+    pub(crate) recall_hits: u64,
+    pub(crate) matched_objects: u64,
     /// The relation samples, as [`pooled::edge_key`]s.
-    edge_keys: Vec<u64>,
-    one_way: u64,
-    one_way_correct: u64,
-    confusion: ImageConfusion,
-    vmrn: Option<VmrnCounts>,
+    pub(crate) edge_keys: Vec<u64>,
+    pub(crate) one_way: u64,
+    pub(crate) one_way_correct: u64,
+    pub(crate) confusion: ImageConfusion,
+    pub(crate) vmrn: Option<VmrnCounts>,
 }
 
 /// Buffers of [`score_image`], kept from one image to the next on each thread.

@@ -122,17 +122,12 @@ impl JsonlRecords {
 
     /// Checks and scores the records: the report [`evaluate_jsonl`] gives for the file,
     /// and its errors, naming the file and the line, for a record that fails a check or
-    /// repeats an `image_id`. The records are checked and scored in parallel, in batches.
+    /// repeats an `image_id`. The records are checked and scored in parallel.
     pub fn evaluate(&self, cfg: &EvalConfig) -> Result<Report, MetricsError> {
         let mut evaluator = Evaluator::new(cfg.clone());
         let location = |i: usize| format!("{} line {}", self.path.display(), self.lines[i]);
-        let batch = Evaluator::batch_len();
-        let mut refs: Vec<&ImageRecord> = Vec::with_capacity(batch);
-        for (start, chunk) in (0..).step_by(batch).zip(self.records.chunks(batch)) {
-            refs.clear();
-            refs.extend(chunk);
-            evaluator.add_in_order(&refs, &|i| location(start + i))?;
-        }
+        let refs: Vec<&ImageRecord> = self.records.iter().collect();
+        evaluator.add_in_order(&refs, &location)?;
         evaluator.finish()
     }
 }

@@ -59,6 +59,7 @@ mod record;
 pub mod relation;
 pub mod relation_quality;
 mod report;
+mod tally;
 #[cfg(test)]
 mod testutil;
 pub mod vmrn;

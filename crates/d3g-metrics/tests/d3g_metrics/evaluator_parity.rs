@@ -287,6 +287,48 @@ fn a_bad_record_ends_a_batch_as_it_ends_a_loop_of_adds() {
 }
 
 #[test]
+fn a_refused_record_leaves_no_subset_or_id_behind_on_any_number_of_threads() {
+    // Record 6 is invalid; record 7 (refused with it) names a subset no record before it
+    // does, and record 9 repeats the id of record 7. Adding the rest afterwards must give
+    // what adds one at a time give: "real" first named by record 7, record 9 a duplicate.
+    let mut records = common::dataset(5, 14, 10, 20, 3);
+    records[6].gt.labels.pop();
+    records[7].subset = Some("real".into());
+    records[9].image_id = records[7].image_id.clone();
+    records[11].subset = Some("other".into());
+    let cfg = EvalConfig::new(Protocol::D3g);
+    let mut one_by_one = Evaluator::new(cfg.clone());
+    let outcomes: Vec<bool> = records.iter().map(|r| one_by_one.add(r).is_ok()).collect();
+    assert_eq!(outcomes.iter().filter(|ok| !**ok).count(), 2);
+    let want = json(&one_by_one.finish().unwrap());
+    for threads in [1, 2, 5] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let got = pool.install(|| {
+            let mut batch = Evaluator::new(cfg.clone());
+            let err = batch.add_batch(&records).unwrap_err();
+            assert!(
+                matches!(&err, MetricsError::InvalidRecord { location, .. } if location == "record 7"),
+                "{err}"
+            );
+            assert_eq!(batch.len(), 6);
+            let err = batch.add_batch(&records[7..]).unwrap_err();
+            assert!(
+                matches!(&err, MetricsError::DuplicateImage { location, first, .. }
+                    if location == "record 9" && first == "record 7"),
+                "{err}"
+            );
+            assert_eq!(batch.len(), 8);
+            batch.add_batch(&records[10..]).unwrap();
+            json(&batch.finish().unwrap())
+        });
+        assert!(got == want, "{threads} threads");
+    }
+}
+
+#[test]
 fn sixty_objects_of_one_class_keep_their_numbers() {
     // Computed by the evaluator that matched every candidate against every GT relation of
     // its labels, and matched each image once per metric.
