@@ -7,16 +7,52 @@
 pub(crate) struct ByLabel {
     gt: Vec<u32>,
     det: Vec<u32>,
+    /// Scratch of the counting sort.
+    counts: Vec<u32>,
+}
+
+/// Labels below this many times the number of indices (and below [`COUNTING_MAX`]) are
+/// sorted by counting.
+const COUNTING_SPREAD: usize = 4;
+const COUNTING_MAX: u32 = 1 << 16;
+
+/// `idx` := the indices of `labels` by label, ascending within a label: by counting where
+/// the labels are small (the usual class ids), else by a sort of (label, index) pairs.
+fn sort_by_label(idx: &mut Vec<u32>, labels: &[u32], counts: &mut Vec<u32>) {
+    idx.clear();
+    let max = labels.iter().copied().max().unwrap_or(0);
+    if max < COUNTING_MAX && (max as usize) < COUNTING_SPREAD * labels.len().max(16) {
+        counts.clear();
+        counts.resize(max as usize + 2, 0);
+        for &l in labels {
+            counts[l as usize + 1] += 1;
+        }
+        for k in 1..counts.len() {
+            counts[k] += counts[k - 1];
+        }
+        idx.resize(labels.len(), 0);
+        for (i, &l) in labels.iter().enumerate() {
+            let slot = &mut counts[l as usize];
+            idx[*slot as usize] = i as u32;
+            *slot += 1;
+        }
+    } else {
+        let mut keyed: Vec<u64> = labels
+            .iter()
+            .zip(0u64..)
+            .map(|(&l, i)| u64::from(l) << 32 | i)
+            .collect();
+        // (label, index) are distinct: the unstable sort is the stable one.
+        keyed.sort_unstable();
+        idx.extend(keyed.into_iter().map(|k| k as u32));
+    }
 }
 
 impl ByLabel {
     /// Sorts the indices of `gt_labels` and `det_labels` by label, reusing the buffers.
     pub(crate) fn fill(&mut self, gt_labels: &[u32], det_labels: &[u32]) {
         for (idx, labels) in [(&mut self.gt, gt_labels), (&mut self.det, det_labels)] {
-            idx.clear();
-            idx.extend(0..labels.len() as u32);
-            // (label, index) are distinct: the unstable sort is the stable one.
-            idx.sort_unstable_by_key(|&i| (labels[i as usize], i));
+            sort_by_label(idx, labels, &mut self.counts);
         }
     }
 
@@ -83,5 +119,21 @@ mod tests {
             ]
         );
         for_each_label(&[], &[], |_, _, _| panic!("no labels"));
+    }
+
+    #[test]
+    fn counting_and_comparison_sorts_agree() {
+        let mut next = crate::testutil::lcg(0x0b1a_be15_0000_0001);
+        let mut counts = Vec::new();
+        for n in [0, 1, 7, 100, 1000] {
+            for spread in [1, 20, 5000, 1 << 20, u32::MAX as u64] {
+                let labels: Vec<u32> = (0..n).map(|_| next(spread) as u32).collect();
+                let mut want: Vec<u32> = (0..n as u32).collect();
+                want.sort_by_key(|&i| labels[i as usize]);
+                let mut got = Vec::new();
+                sort_by_label(&mut got, &labels, &mut counts);
+                assert_eq!(got, want, "n {n}, spread {spread}");
+            }
+        }
     }
 }

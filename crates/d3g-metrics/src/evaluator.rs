@@ -258,18 +258,10 @@ impl Evaluator {
             });
         }
         let unique = buckets.len();
-        let runs = self.tally_runs(&records[..unique], &buckets);
+        let invalid = self.tally_runs(&records[..unique], &buckets);
         // The first refused record and its error.
-        let mut refused: Option<(usize, MetricsError)> = None;
-        for run in runs {
-            if let Some((i, e)) = run.invalid {
-                refused = Some((i, self.invalid(records[i], e, location(i))));
-            }
-            self.tally.append(run.tally);
-            if refused.is_some() {
-                break;
-            }
-        }
+        let mut refused: Option<(usize, MetricsError)> =
+            invalid.map(|(i, e)| (i, self.invalid(records[i], e, location(i))));
         if refused.is_none() && unique < records.len() {
             let record = records[unique];
             let e = match (record.validate(), repeated) {
@@ -308,42 +300,55 @@ impl Evaluator {
         }
     }
 
-    /// Checks and scores `records` (record i in bucket `buckets[i]`) in runs of
-    /// consecutive records, in parallel: the tally of each run, in order, up to its first
-    /// invalid record (which ends the run).
-    fn tally_runs(&self, records: &[&ImageRecord], buckets: &[usize]) -> Vec<Run> {
-        let (cfg, thr) = (&self.cfg, &self.thresholds);
-        let run_of = |start: usize, records: &[&ImageRecord]| {
-            let mut run = Run::default();
-            let mut score = ImageScore::default();
-            for (i, record) in (start..).zip(records) {
-                // An invalid record is not scored (its fields may not fit together).
-                if let Err(e) = record.validate() {
-                    run.invalid = Some((i, e));
-                    break;
-                }
-                // Taken out while in use: scoring may wait on rayon, which can run the
-                // scoring of another record on this thread meanwhile (that one gets fresh
-                // buffers).
-                let mut scratch = SCRATCH.take();
-                score_image(cfg, thr, record, &mut scratch, &mut score);
-                SCRATCH.set(scratch);
-                run.tally.absorb(record, buckets[i], &score);
-            }
-            run
-        };
+    /// Checks, scores and tallies `records` (record i in bucket `buckets[i]`) up to the
+    /// first invalid one, which is returned with its position. In parallel, in runs of
+    /// consecutive records: the first run is tallied into the evaluator's tally, each
+    /// other into one of its own, appended in order (up to the run of the first invalid
+    /// record).
+    fn tally_runs(
+        &mut self,
+        records: &[&ImageRecord],
+        buckets: &[usize],
+    ) -> Option<(usize, FieldError)> {
+        let Self {
+            cfg,
+            thresholds: thr,
+            tally,
+            ..
+        } = self;
+        let (cfg, thr) = (&*cfg, &*thr);
         let threads = rayon::current_num_threads();
         if threads <= 1 || records.len() <= 1 {
-            return vec![run_of(0, records)];
+            return tally_records(cfg, thr, records, buckets, 0, tally);
         }
         // A few runs per thread, so that a thread slowed down (by costlier images, or by
         // other work on its core) leaves its last runs to the others.
         let len = records.len().div_ceil(4 * threads).max(1);
-        records
-            .par_chunks(len)
-            .enumerate()
-            .map(|(k, chunk)| run_of(k * len, chunk))
-            .collect()
+        let (first, rest) = records.split_at(len.min(records.len()));
+        let (invalid, runs) = rayon::join(
+            || tally_records(cfg, thr, first, buckets, 0, tally),
+            || {
+                rest.par_chunks(len)
+                    .enumerate()
+                    .map(|(k, chunk)| {
+                        let mut run = Run::default();
+                        run.invalid =
+                            tally_records(cfg, thr, chunk, buckets, len * (k + 1), &mut run.tally);
+                        run
+                    })
+                    .collect::<Vec<Run>>()
+            },
+        );
+        if invalid.is_some() {
+            return invalid;
+        }
+        for run in runs {
+            tally.append(run.tally);
+            if run.invalid.is_some() {
+                return run.invalid;
+            }
+        }
+        None
     }
 
     fn check_config(&self) -> Result<(), MetricsError> {
@@ -437,6 +442,42 @@ pub(crate) struct ImageScore {
     pub(crate) vmrn: Option<VmrnCounts>,
 }
 
+/// Checks, scores and tallies `records`, record i of the batch being `records[i - start]`
+/// and going to bucket `buckets[i]`, into `tally`, in order, up to the first invalid
+/// record, which is returned with its position in the batch (and not scored: its fields
+/// may not fit together).
+fn tally_records(
+    cfg: &EvalConfig,
+    thr: &CocoThresholds,
+    records: &[&ImageRecord],
+    buckets: &[usize],
+    start: usize,
+    tally: &mut Tally,
+) -> Option<(usize, FieldError)> {
+    // Taken out while in use: scoring may wait on rayon, which can run the scoring of
+    // other records on this thread meanwhile (those get fresh buffers).
+    let mut worker = WORKER.take();
+    let mut invalid = None;
+    for (i, record) in (start..).zip(records) {
+        if let Err(e) = record.validate() {
+            invalid = Some((i, e));
+            break;
+        }
+        score_image(cfg, thr, record, &mut worker.scratch, &mut worker.score);
+        tally.absorb(record, buckets[i], &worker.score);
+    }
+    WORKER.set(worker);
+    invalid
+}
+
+/// What scoring a record needs, kept from one record to the next on each thread: the
+/// buffers of [`score_image`] and the [`ImageScore`] it fills.
+#[derive(Debug, Default)]
+struct Worker {
+    scratch: Scratch,
+    score: ImageScore,
+}
+
 /// Buffers of [`score_image`], kept from one image to the next on each thread.
 #[derive(Debug, Default)]
 struct Scratch {
@@ -448,7 +489,7 @@ struct Scratch {
 }
 
 thread_local! {
-    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+    static WORKER: std::cell::RefCell<Worker> = std::cell::RefCell::default();
 }
 
 /// Every per-image computation of one record.

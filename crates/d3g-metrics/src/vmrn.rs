@@ -126,8 +126,9 @@ pub(crate) fn image_counts_matched(
     match protocol {
         Protocol::D3g => {
             let gt_f32: Vec<[f32; 4]> = img.gt_boxes.iter().map(to_f32).collect();
+            let pred_f32: Vec<[f32; 4]> = img.pred_boxes.iter().map(to_f32).collect();
             greedy(img, &kept, &mut matched, |p, g| {
-                iou_torchvision(&to_f32(&img.pred_boxes[p]), &gt_f32[g]) as f64
+                iou_torchvision(&pred_f32[p], &gt_f32[g]) as f64
             });
         }
         Protocol::Clean => {
@@ -183,14 +184,17 @@ fn pair_counts(
     let n_gt = img.gt_boxes.len();
     let ngt_rel = (n_gt * (n_gt - 1) / 2) as u64;
     let k = kept.len() as u64;
+    // Only a pair of matched predictions can be a TP: those, in slot order.
+    let pairs: Vec<(usize, usize)> = kept
+        .iter()
+        .filter_map(|&b| matched[b].map(|g| (b, g)))
+        .collect();
     let mut tp = 0u64;
-    for (a, &b1) in kept.iter().enumerate() {
-        for &b2 in &kept[a + 1..] {
-            if let (Some(g1), Some(g2)) = (matched[b1], matched[b2]) {
-                let code = pred_code(img.pred_graph, b1, b2, edge_thresh, protocol);
-                if code == gt_code(img.gt_graph, g1, g2) {
-                    tp += 1;
-                }
+    for (a, &(b1, g1)) in pairs.iter().enumerate() {
+        for &(b2, g2) in &pairs[a + 1..] {
+            let code = pred_code(img.pred_graph, b1, b2, edge_thresh, protocol);
+            if code == gt_code(img.gt_graph, g1, g2) {
+                tp += 1;
             }
         }
     }
