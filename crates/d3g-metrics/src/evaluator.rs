@@ -547,9 +547,13 @@ fn score_image(
     let order = relation_quality::score_order(&pred.scores);
     let gts = relation::gt_triplets(&gt.graph);
     let cands = match cfg.protocol {
-        Protocol::D3g => {
-            relation::rank_candidates_d3g(&pred.graph, cfg.edge_thresh, &pred.scores, cfg.rel_top_k)
-        }
+        Protocol::D3g => relation::rank_candidates_d3g(
+            &pred.graph,
+            cfg.edge_thresh,
+            &pred.scores,
+            &order,
+            cfg.rel_top_k,
+        ),
         Protocol::Clean => ranked_candidates(
             cfg,
             relation::pred_triplets(&pred.graph, cfg.edge_thresh, cfg.protocol),

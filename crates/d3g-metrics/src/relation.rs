@@ -182,10 +182,15 @@ pub fn rank_candidates(
 /// heap; the search stops at the first pair that scores below the worst of the triplets
 /// kept so far (or at most 1e−5), which every pair left scores below too. It visits about
 /// the pairs that score above the last one kept.
+///
+/// `score_order` is the order of the predictions by descending score (`f64`), ties by
+/// slot ([`crate::relation_quality`]'s score order), from which the order of their f32
+/// scores is derived.
 pub(crate) fn rank_candidates_d3g(
     graph: &[Vec<f64>],
     edge_thresh: f64,
     scores: &[f64],
+    score_order: &[usize],
     top_k: Option<usize>,
 ) -> Vec<Candidate> {
     let keep = top_k.unwrap_or(usize::MAX) / 2;
@@ -196,13 +201,23 @@ pub(crate) fn rank_candidates_d3g(
     assert!(u32::try_from(n).is_ok(), "2³² predictions or more");
     let s32: Vec<f32> = scores.iter().map(|&s| s as f32).collect();
     let score = |a: usize, b: usize| (s32[a] * s32[b]) as f64;
-    // The predictions by descending score, ties by slot: (descending key, slot) are
-    // distinct, so the unstable sort is the stable one.
-    let mut order: Vec<u64> = (0..n)
-        .map(|i| u64::from(descending_f32(s32[i])) << 32 | i as u64)
-        .collect();
-    order.sort_unstable();
-    let order: Vec<usize> = order.into_iter().map(|k| k as u32 as usize).collect();
+    // The predictions by descending f32 score, ties by slot. Rounding to f32 keeps the
+    // order (`total_cmp`'s, -0.0 below +0.0), so in the f64 order the predictions of one
+    // f32 score come one after the other: each such run put in slot order.
+    let mut order: Vec<usize> = score_order.to_vec();
+    let mut start = 0;
+    while start < n {
+        let bits = s32[order[start]].to_bits();
+        let end = start
+            + order[start..]
+                .iter()
+                .position(|&p| s32[p].to_bits() != bits)
+                .unwrap_or(n - start);
+        if end - start > 1 {
+            order[start..end].sort_unstable();
+        }
+        start = end;
+    }
     // Row i holds the pairs (order[i], order[j]), j > i, by descending score. Each row
     // waits with its next pair in `rows`, the row of the highest-scored pair on top, so
     // that the pairs come out by descending score: (f32 score ascending key, row), and
@@ -529,8 +544,10 @@ impl<'a> RelationMatcher<'a> {
             MatchMode::Relationship => {
                 let r = self.relationship();
                 let mut cache = self.d3g_rows.borrow_mut();
-                s_row = cache.row(s, pred.boxes, gt.boxes);
-                o_row = cache.row(o, pred.boxes, gt.boxes);
+                // Without tiny boxes only the GT objects of the prediction's label are read.
+                let only = (!r.exhaustive).then_some((pred.labels, gt.labels));
+                s_row = cache.row(s, pred.boxes, gt.boxes, only);
+                o_row = cache.row(o, pred.boxes, gt.boxes, only);
                 rows = Some(cache);
                 (&[][..], r.exhaustive)
             }
@@ -768,14 +785,37 @@ struct OverlapRows {
 }
 
 impl OverlapRows {
-    /// Where the row of prediction p starts in `ov`, made first if need be.
-    fn row(&mut self, p: usize, pred: &[Box4], gt: &[Box4]) -> usize {
+    /// Where the row of prediction p starts in `ov`, made first if need be. With
+    /// `only = Some((pred_labels, gt_labels))`, the row holds the IoU′ of the GT objects
+    /// of p's label only (0 elsewhere, for the caller not to read).
+    fn row(
+        &mut self,
+        p: usize,
+        pred: &[Box4],
+        gt: &[Box4],
+        only: Option<(&[u32], &[u32])>,
+    ) -> usize {
         if self.start.is_empty() {
             self.start = vec![u32::MAX; pred.len()];
         }
         if self.start[p] == u32::MAX {
             self.start[p] = u32::try_from(self.ov.len()).expect("IoU′ rows under 2³² entries");
-            self.ov.extend(gt.iter().map(|g| iou_d3g(&pred[p], g)));
+            let b = to_f32(&pred[p]);
+            match only {
+                None => self
+                    .ov
+                    .extend(gt.iter().map(|g| iou_rel_d3g(&b, &to_f32(g)) as f64)),
+                Some((pred_labels, gt_labels)) => {
+                    let label = pred_labels[p];
+                    self.ov.extend(gt.iter().zip(gt_labels).map(|(g, &l)| {
+                        if l == label {
+                            iou_rel_d3g(&b, &to_f32(g)) as f64
+                        } else {
+                            0.0
+                        }
+                    }))
+                }
+            }
         }
         self.start[p] as usize
     }
@@ -849,16 +889,21 @@ struct LabelGroups {
 
 impl LabelGroups {
     fn new(labels: impl Iterator<Item = (u32, u32)>) -> Self {
-        let mut all: Vec<((u32, u32), u32)> =
-            labels.enumerate().map(|(j, l)| (l, j as u32)).collect();
+        // (subject label, object label, index) packed: distinct, so the unstable sort is
+        // the stable one.
+        let mut all: Vec<u128> = labels
+            .zip(0u128..)
+            .map(|((s, o), j)| u128::from(s) << 64 | u128::from(o) << 32 | j)
+            .collect();
         all.sort_unstable();
+        let key_of = |k: u128| ((k >> 64) as u32, (k >> 32) as u32);
         let mut out = Self::default();
-        for (i, &(key, j)) in all.iter().enumerate() {
-            if i == 0 || all[i - 1].0 != key {
-                out.keys.push(key);
+        for (i, &k) in all.iter().enumerate() {
+            if i == 0 || key_of(all[i - 1]) != key_of(k) {
+                out.keys.push(key_of(k));
                 out.starts.push(i);
             }
-            out.members.push(j);
+            out.members.push(k as u32);
         }
         out.starts.push(all.len());
         out
@@ -1222,7 +1267,8 @@ mod tests {
                 top_k,
                 false,
             );
-            let got = rank_candidates_d3g(&graph, 0.5, &scores, top_k);
+            let order = crate::relation_quality::score_order(&scores);
+            let got = rank_candidates_d3g(&graph, 0.5, &scores, &order, top_k);
             assert_eq!(got, want, "case {case}: scores {scores:?}, top_k {top_k:?}");
         }
     }

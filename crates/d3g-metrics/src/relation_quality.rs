@@ -78,14 +78,14 @@ pub(crate) fn sort_by_score(order: &mut [usize], pred_scores: &[f64]) {
 
 /// Every prediction index sorted by [`sort_by_score`]: by descending score, ties by index.
 pub(crate) fn score_order(pred_scores: &[f64]) -> Vec<usize> {
-    let mut keys: Vec<(u64, usize)> = pred_scores
+    // (descending score, index) packed: distinct, so the unstable sort is the stable one.
+    let mut keys: Vec<u128> = pred_scores
         .iter()
-        .enumerate()
-        .map(|(i, &s)| (crate::relation::descending(s), i))
+        .zip(0u128..)
+        .map(|(&s, i)| u128::from(crate::relation::descending(s)) << 64 | i)
         .collect();
-    // The keys are distinct: the unstable sort is the stable one.
     keys.sort_unstable();
-    keys.into_iter().map(|(_, i)| i).collect()
+    keys.into_iter().map(|k| k as u64 as usize).collect()
 }
 
 /// `ious[p * n_gt + g] = iou(pred p, GT g)`, the standard [`iou`] of every pair.
