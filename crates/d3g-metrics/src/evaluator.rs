@@ -544,14 +544,15 @@ fn score_image(
         relation_quality::iou_matrix_where(&pred.boxes, &gt.boxes, pred_labels, gt_labels, |p| {
             pred.scores[p] > cfg.score_thresh
         });
-    let order = relation_quality::score_order(&pred.scores);
+    let orders = relation_quality::score_orders(&pred.scores);
+    let order = &orders.by_f64;
     let gts = relation::gt_triplets(&gt.graph);
     let cands = match cfg.protocol {
         Protocol::D3g => relation::rank_candidates_d3g(
             &pred.graph,
             cfg.edge_thresh,
             &pred.scores,
-            &order,
+            &orders.by_f32,
             cfg.rel_top_k,
         ),
         Protocol::Clean => ranked_candidates(
@@ -579,7 +580,7 @@ fn score_image(
         &ious,
         n_gt,
         n_pred,
-        &order,
+        order,
         |p| hits[p] & 1 == 1,
         |g, p| gt_labels[g] == pred_labels[p],
     );

@@ -183,14 +183,13 @@ pub fn rank_candidates(
 /// kept so far (or at most 1e−5), which every pair left scores below too. It visits about
 /// the pairs that score above the last one kept.
 ///
-/// `score_order` is the order of the predictions by descending score (`f64`), ties by
-/// slot ([`crate::relation_quality`]'s score order), from which the order of their f32
-/// scores is derived.
+/// `order` is the order of the predictions by descending f32 score, ties by slot
+/// ([`crate::relation_quality::ScoreOrders::by_f32`]).
 pub(crate) fn rank_candidates_d3g(
     graph: &[Vec<f64>],
     edge_thresh: f64,
     scores: &[f64],
-    score_order: &[usize],
+    order: &[usize],
     top_k: Option<usize>,
 ) -> Vec<Candidate> {
     let keep = top_k.unwrap_or(usize::MAX) / 2;
@@ -201,23 +200,6 @@ pub(crate) fn rank_candidates_d3g(
     assert!(u32::try_from(n).is_ok(), "2³² predictions or more");
     let s32: Vec<f32> = scores.iter().map(|&s| s as f32).collect();
     let score = |a: usize, b: usize| (s32[a] * s32[b]) as f64;
-    // The predictions by descending f32 score, ties by slot. Rounding to f32 keeps the
-    // order (`total_cmp`'s, -0.0 below +0.0), so in the f64 order the predictions of one
-    // f32 score come one after the other: each such run put in slot order.
-    let mut order: Vec<usize> = score_order.to_vec();
-    let mut start = 0;
-    while start < n {
-        let bits = s32[order[start]].to_bits();
-        let end = start
-            + order[start..]
-                .iter()
-                .position(|&p| s32[p].to_bits() != bits)
-                .unwrap_or(n - start);
-        if end - start > 1 {
-            order[start..end].sort_unstable();
-        }
-        start = end;
-    }
     // Row i holds the pairs (order[i], order[j]), j > i, by descending score. Each row
     // waits with its next pair in `rows`, the row of the highest-scored pair on top, so
     // that the pairs come out by descending score: (f32 score ascending key, row), and
@@ -1267,8 +1249,8 @@ mod tests {
                 top_k,
                 false,
             );
-            let order = crate::relation_quality::score_order(&scores);
-            let got = rank_candidates_d3g(&graph, 0.5, &scores, &order, top_k);
+            let orders = crate::relation_quality::score_orders(&scores);
+            let got = rank_candidates_d3g(&graph, 0.5, &scores, &orders.by_f32, top_k);
             assert_eq!(got, want, "case {case}: scores {scores:?}, top_k {top_k:?}");
         }
     }

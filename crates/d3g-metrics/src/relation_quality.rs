@@ -76,16 +76,46 @@ pub(crate) fn sort_by_score(order: &mut [usize], pred_scores: &[f64]) {
     order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
 }
 
-/// Every prediction index sorted by [`sort_by_score`]: by descending score, ties by index.
-pub(crate) fn score_order(pred_scores: &[f64]) -> Vec<usize> {
-    // (descending score, index) packed: distinct, so the unstable sort is the stable one.
-    let mut keys: Vec<u128> = pred_scores
+/// The prediction indices in two orders: by descending score (`by_f64`, the order of
+/// [`sort_by_score`]), and by descending score rounded to f32 (`by_f32`, the order of the
+/// `d3g` relation ranking); ties by index in both.
+#[derive(Debug)]
+pub(crate) struct ScoreOrders {
+    pub(crate) by_f64: Vec<usize>,
+    pub(crate) by_f32: Vec<usize>,
+}
+
+/// Both [`ScoreOrders`] of `pred_scores` (no NaN), from one sort: the f32 order sorts
+/// (f32 key, index) packed in a u64; rounding to f32 keeps the order (`total_cmp`'s, -0.0
+/// below +0.0), so in the f64 order the scores of one f32 value come one after the other,
+/// and each such run is put in f64 order.
+pub(crate) fn score_orders(pred_scores: &[f64]) -> ScoreOrders {
+    let n = pred_scores.len();
+    assert!(u32::try_from(n).is_ok(), "2³² predictions or more");
+    // (descending f32 key, index): distinct, so the unstable sort is the stable one.
+    let mut keys: Vec<u64> = pred_scores
         .iter()
-        .zip(0u128..)
-        .map(|(&s, i)| u128::from(crate::relation::descending(s)) << 64 | i)
+        .zip(0u64..)
+        .map(|(&s, i)| u64::from(crate::relation::descending_f32(s as f32)) << 32 | i)
         .collect();
     keys.sort_unstable();
-    keys.into_iter().map(|k| k as u64 as usize).collect()
+    let by_f32: Vec<usize> = keys.iter().map(|&k| k as u32 as usize).collect();
+    let mut by_f64 = by_f32.clone();
+    let mut start = 0;
+    while start < n {
+        let f32_key = keys[start] >> 32;
+        let end = start
+            + keys[start..]
+                .iter()
+                .position(|&k| k >> 32 != f32_key)
+                .unwrap_or(n - start);
+        if end - start > 1 {
+            by_f64[start..end]
+                .sort_unstable_by_key(|&i| (crate::relation::descending(pred_scores[i]), i));
+        }
+        start = end;
+    }
+    ScoreOrders { by_f64, by_f32 }
 }
 
 /// `ious[p * n_gt + g] = iou(pred p, GT g)`, the standard [`iou`] of every pair.
@@ -511,18 +541,27 @@ mod tests {
     }
 
     #[test]
-    fn score_order_is_the_stable_sort() {
+    fn score_orders_are_the_stable_sorts() {
         let mut next = crate::testutil::lcg(0x5c0e_0bde_0000_0009);
         for n in [0, 1, 7, 100, 1000] {
-            let scores: Vec<f64> = (0..n)
-                .map(|_| match next(6) {
-                    0 => -0.0,
-                    v => v as f64 / 5.0,
-                })
-                .collect();
-            let mut want: Vec<usize> = (0..n).collect();
-            sort_by_score(&mut want, &scores);
-            assert_eq!(score_order(&scores), want, "n {n}");
+            for levels in [5, 1 << 30] {
+                // Few levels: ties; many: f64 scores that tie in f32 only (1e-9 apart).
+                let scores: Vec<f64> = (0..n)
+                    .map(|_| match next(levels + 1) {
+                        0 => -0.0,
+                        1 => f64::MIN_POSITIVE,
+                        v if levels == 5 => v as f64 / 5.0,
+                        v => 0.5 + (v % 1000) as f64 * 1e-9,
+                    })
+                    .collect();
+                let orders = score_orders(&scores);
+                let mut want: Vec<usize> = (0..n).collect();
+                sort_by_score(&mut want, &scores);
+                assert_eq!(orders.by_f64, want, "n {n}, levels {levels}");
+                let mut want: Vec<usize> = (0..n).collect();
+                want.sort_by(|&a, &b| (scores[b] as f32).total_cmp(&(scores[a] as f32)));
+                assert_eq!(orders.by_f32, want, "n {n}, levels {levels}");
+            }
         }
     }
 
