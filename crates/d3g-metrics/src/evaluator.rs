@@ -120,8 +120,8 @@ impl GroupLists {
             rel,
             phr,
             oracle_rel,
-            coco: p.coco.keys().map(|&l| (l, next())).collect(),
-            voc: p.voc.keys().map(|&l| (l, next())).collect(),
+            coco: p.coco.iter().map(|(l, _)| (l, next())).collect(),
+            voc: p.voc.iter().map(|(l, _)| (l, next())).collect(),
             edges,
         }
     }
@@ -713,7 +713,7 @@ impl GroupContext<'_> {
         let mut coco_rows = Vec::new();
         // Per class with GT, its interpolated precision at IoU 0.5 (the row map_50 averages).
         let mut precision_50: Vec<Vec<f64>> = Vec::new();
-        for (&label, &npos) in &b.coco_npos {
+        for (label, &npos) in b.coco_npos.iter() {
             let flags = &lists.coco[&label][g];
             let precision = coco::precision_by_threshold(flags, thr.iou.len(), npos, &thr.rec);
             let c = per_class
@@ -735,7 +735,7 @@ impl GroupContext<'_> {
             .into_iter()
             .map(|(recall, precision)| PrPoint { recall, precision })
             .collect();
-        for (&label, &npos) in &b.voc_npos {
+        for (label, &npos) in b.voc_npos.iter() {
             if npos == 0 {
                 continue;
             }

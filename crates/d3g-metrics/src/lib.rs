@@ -54,6 +54,7 @@ pub mod confusion;
 mod error;
 mod evaluator;
 mod jsonl;
+mod label_map;
 mod pooled;
 mod record;
 pub mod relation;

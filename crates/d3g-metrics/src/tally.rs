@@ -7,10 +7,9 @@
 //! ([`Tally::append`]). Every sum is of integers and every list keeps the image order, so
 //! the result is that of adding the images one after the other, whatever the runs.
 
-use std::collections::BTreeMap;
-
 use crate::confusion::ConfusionCounts;
 use crate::evaluator::ImageScore;
+use crate::label_map::LabelMap;
 use crate::pooled::Entry;
 use crate::record::ImageRecord;
 use crate::vmrn::VmrnTotals;
@@ -23,9 +22,9 @@ pub(crate) struct Bucket {
     pub(crate) predictions: u64,
     pub(crate) gt_relations: u64,
     /// Every label seen by COCO (GT or detection), with its number of GT objects.
-    pub(crate) coco_npos: BTreeMap<u32, usize>,
+    pub(crate) coco_npos: LabelMap<usize>,
     /// The same for VOC.
-    pub(crate) voc_npos: BTreeMap<u32, usize>,
+    pub(crate) voc_npos: LabelMap<usize>,
     pub(crate) recall_hits: u64,
     pub(crate) vmrn: VmrnTotals,
     pub(crate) matched_objects: u64,
@@ -45,8 +44,8 @@ impl Bucket {
             (&mut self.coco_npos, &o.coco_npos),
             (&mut self.voc_npos, &o.voc_npos),
         ] {
-            for (&label, &npos) in from {
-                *into.entry(label).or_default() += npos;
+            for (label, &npos) in from.iter() {
+                *into.entry(label) += npos;
             }
         }
         self.recall_hits += o.recall_hits;
@@ -61,8 +60,8 @@ impl Bucket {
 /// The pooled lists of every group, in the order the images came.
 #[derive(Debug, Default)]
 pub(crate) struct Pooled {
-    pub(crate) coco: BTreeMap<u32, Vec<Entry>>,
-    pub(crate) voc: BTreeMap<u32, Vec<Entry>>,
+    pub(crate) coco: LabelMap<Vec<Entry>>,
+    pub(crate) voc: LabelMap<Vec<Entry>>,
     pub(crate) rel: Vec<Entry>,
     pub(crate) phr: Vec<Entry>,
     pub(crate) oracle_rel: Vec<Entry>,
@@ -83,8 +82,8 @@ impl Pooled {
     /// Appends the lists of `o`, whose images come after these.
     fn append(&mut self, o: Pooled) {
         for (into, from) in [(&mut self.coco, o.coco), (&mut self.voc, o.voc)] {
-            for (label, list) in from {
-                append_list(into.entry(label).or_default(), list);
+            for (label, list) in from.into_iter_sorted() {
+                append_list(into.entry(label), list);
             }
         }
         append_list(&mut self.rel, o.rel);
@@ -153,16 +152,16 @@ impl Tally {
         b.predictions += r.pred.boxes.len() as u64;
         b.gt_relations += s.gt_relations;
         for cat in &s.coco.categories {
-            *b.coco_npos.entry(cat.label).or_default() += cat.npig;
-            coco.entry(cat.label).or_default().extend(
+            *b.coco_npos.entry(cat.label) += cat.npig;
+            coco.entry(cat.label).extend(
                 s.coco.dets[cat.dets.clone()]
                     .iter()
                     .map(|d| entry(d.score, d.tp)),
             );
         }
         for class in &s.voc.classes {
-            *b.voc_npos.entry(class.label).or_default() += class.npos;
-            voc.entry(class.label).or_default().extend(
+            *b.voc_npos.entry(class.label) += class.npos;
+            voc.entry(class.label).extend(
                 s.voc.dets[class.dets.clone()]
                     .iter()
                     .map(|&(score, tp)| entry(score, u16::from(tp))),
