@@ -204,11 +204,14 @@ pub(crate) fn rank_candidates_d3g(
     // waits with its next pair in `rows`, the row of the highest-scored pair on top, so
     // that the pairs come out by descending score: (f32 score ascending key, row), and
     // the row's next j in `next`.
+    // Row i + 1 scores at most s_{i+1}·s_{i+2} ≤ s_i·s_{i+1}, the first pair of row i: it
+    // joins the heap when that pair comes out, not before.
     let ascending = |v: f64| !descending_f32(v as f32);
+    let row_key =
+        |i: usize, j: usize| u64::from(ascending(score(order[i], order[j]))) << 32 | i as u64;
     let mut next: Vec<u32> = (1..=n as u32).collect();
-    let mut rows: BinaryHeap<u64> = (0..n - 1)
-        .map(|i| u64::from(ascending(score(order[i], order[i + 1]))) << 32 | i as u64)
-        .collect();
+    let mut rows: BinaryHeap<u64> = BinaryHeap::with_capacity(n - 1);
+    rows.push(row_key(0, 1));
     // The triplets kept so far, worst on top: (descending score, x, y) packed, with x < y
     // the pair; and the score of the worst once `keep` are kept.
     let pack = |v: f64, x: usize, y: usize| {
@@ -217,7 +220,10 @@ pub(crate) fn rank_candidates_d3g(
     let unpack = |key: u128| ((key >> 32) as u32 as usize, key as u32 as usize);
     let mut kept: BinaryHeap<u128> = BinaryHeap::with_capacity(keep.min(n.saturating_mul(n) / 2));
     let mut worst = f64::NEG_INFINITY;
-    while let Some(mut top) = rows.peek_mut() {
+    loop {
+        let Some(mut top) = rows.peek_mut() else {
+            break;
+        };
         let i = (*top & u64::from(u32::MAX)) as usize;
         let j = next[i] as usize;
         let (a, b) = (order[i], order[j]);
@@ -229,9 +235,13 @@ pub(crate) fn rank_candidates_d3g(
         }
         if j + 1 < n {
             next[i] += 1;
-            *top = u64::from(ascending(score(a, order[j + 1]))) << 32 | i as u64;
+            *top = row_key(i, j + 1);
+            drop(top);
         } else {
             std::collections::binary_heap::PeekMut::pop(top);
+        }
+        if j == i + 1 && i + 2 < n {
+            rows.push(row_key(i + 1, i + 2));
         }
         let (x, y) = (a.min(b), a.max(b));
         if !(graph[y][x] > edge_thresh || graph[x][y] > edge_thresh) {
