@@ -17,7 +17,7 @@
 //! each list is sorted once into the pooled order (score descending, then image, then
 //! rank in the image); a subset's pooled order is that order restricted to its images.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use rayon::prelude::*;
 
@@ -47,10 +47,10 @@ struct GroupLists {
     edges: Vec<Vec<ScoreBlock>>,
 }
 
-/// One list of [`Pooled`] to put in order: ranked entries, or a piece of a bucket's
-/// relation samples.
+/// One list of [`Pooled`] to put in order: ranked entries (the pieces of it that the
+/// parts of the tally hold, in order), or a piece of a bucket's relation samples.
 enum ListTask<'a> {
-    Ranked(&'a [Entry]),
+    Ranked(Vec<&'a [Entry]>),
     Edges(usize, &'a [u64]),
 }
 
@@ -66,30 +66,50 @@ enum ListDone {
 const EDGE_PIECE: usize = 1 << 15;
 
 impl GroupLists {
-    /// Sorts the lists, in parallel (each list alone, or pieces of it whose results
-    /// combine exactly, so the result is the same on any number of threads).
-    fn new(p: &Pooled, buckets: usize) -> Self {
+    /// Sorts the lists of `parts` (the pooled lists of consecutive runs of images, in
+    /// order), in parallel: each list alone (its pieces read in order), or pieces of it
+    /// whose results combine exactly, so the result is the same on any number of threads.
+    fn new(parts: &[&Pooled], buckets: usize) -> Self {
         let edge_tasks = (0..buckets).flat_map(|b| {
-            let keys = p.edge_keys.get(b).map_or(&[][..], Vec::as_slice);
-            let pieces: Vec<&[u64]> = match keys.is_empty() {
-                true => vec![keys],
-                false => keys.chunks(EDGE_PIECE).collect(),
-            };
+            let mut pieces: Vec<&[u64]> = parts
+                .iter()
+                .filter_map(|p| p.edge_keys.get(b))
+                .flat_map(|keys| keys.chunks(EDGE_PIECE))
+                .collect();
+            if pieces.is_empty() {
+                pieces.push(&[]);
+            }
             pieces
                 .into_iter()
                 .map(move |piece| ListTask::Edges(b, piece))
         });
-        let tasks: Vec<ListTask<'_>> = edge_tasks
-            .chain(
-                [&p.rel, &p.phr, &p.oracle_rel]
-                    .into_iter()
-                    .chain(p.coco.values())
-                    .chain(p.voc.values())
-                    .map(|v| ListTask::Ranked(v)),
-            )
+        let coco_labels: BTreeSet<u32> = parts
+            .iter()
+            .flat_map(|p| p.coco.iter().map(|(l, _)| l))
             .collect();
+        let voc_labels: BTreeSet<u32> = parts
+            .iter()
+            .flat_map(|p| p.voc.iter().map(|(l, _)| l))
+            .collect();
+        let gather = |list: &dyn Fn(&'_ Pooled) -> Option<&'_ Vec<Entry>>| {
+            let pieces: Vec<&[Entry]> = parts
+                .iter()
+                .filter_map(|p| list(p))
+                .map(Vec::as_slice)
+                .collect();
+            ListTask::Ranked(pieces)
+        };
+        let ranked_tasks = [
+            gather(&|p| Some(&p.rel)),
+            gather(&|p| Some(&p.phr)),
+            gather(&|p| Some(&p.oracle_rel)),
+        ]
+        .into_iter()
+        .chain(coco_labels.iter().map(|&l| gather(&|p| p.coco.get(l))))
+        .chain(voc_labels.iter().map(|&l| gather(&|p| p.voc.get(l))));
+        let tasks: Vec<ListTask<'_>> = edge_tasks.chain(ranked_tasks).collect();
         let done = par_map(&tasks, |task| match task {
-            ListTask::Ranked(entries) => ListDone::Ranked(pooled::flags_by_group(entries, buckets)),
+            ListTask::Ranked(pieces) => ListDone::Ranked(pooled::flags_by_group(pieces, buckets)),
             ListTask::Edges(b, keys) => ListDone::Edges(*b, pooled::edge_blocks(keys.to_vec())),
         });
         let mut ranked = Vec::new();
@@ -120,12 +140,17 @@ impl GroupLists {
             rel,
             phr,
             oracle_rel,
-            coco: p.coco.iter().map(|(l, _)| (l, next())).collect(),
-            voc: p.voc.iter().map(|(l, _)| (l, next())).collect(),
+            coco: coco_labels.iter().map(|&l| (l, next())).collect(),
+            voc: voc_labels.iter().map(|&l| (l, next())).collect(),
             edges,
         }
     }
 }
+
+/// A run of a batch with at least this many images stays a part of the evaluator's tally
+/// (its lists are read in `finish` where they lie) rather than being appended to the
+/// last part (a copy).
+const MIN_PART_IMAGES: u64 = 64;
 
 /// A run of consecutive records, checked and scored: their tally, up to the first invalid
 /// one (its position in the batch, and what is wrong with it).
@@ -144,9 +169,11 @@ pub struct Evaluator {
     images: u32,
     subsets: Vec<String>,
     subset_index: HashMap<String, usize>,
-    /// The images added so far; its bucket 0 holds the records without subset, bucket
-    /// i + 1 those of `subsets[i]`.
-    tally: Tally,
+    /// The images added so far, as the tallies of runs of consecutive images, in order
+    /// (never empty); bucket 0 holds the records without subset, bucket i + 1 those of
+    /// `subsets[i]`. A run of a batch is a part of its own if it has
+    /// [`MIN_PART_IMAGES`] images, else it is appended to the last part.
+    parts: Vec<Tally>,
     /// Where each `image_id` added so far was given (`record 3`, `preds.jsonl line 7`).
     first_seen: HashMap<String, String>,
 }
@@ -169,7 +196,7 @@ impl Evaluator {
             images: 0,
             subsets: Vec::new(),
             subset_index: HashMap::new(),
-            tally: Tally::default(),
+            parts: vec![Tally::default()],
             first_seen: HashMap::new(),
         }
     }
@@ -313,9 +340,10 @@ impl Evaluator {
         let Self {
             cfg,
             thresholds: thr,
-            tally,
+            parts,
             ..
         } = self;
+        let tally = parts.last_mut().expect("the evaluator has a part");
         let (cfg, thr) = (&*cfg, &*thr);
         let threads = rayon::current_num_threads();
         if threads <= 1 || records.len() <= 1 {
@@ -343,7 +371,14 @@ impl Evaluator {
             return invalid;
         }
         for run in runs {
-            tally.append(run.tally);
+            if run.tally.images() >= MIN_PART_IMAGES {
+                parts.push(run.tally);
+            } else {
+                parts
+                    .last_mut()
+                    .expect("the evaluator has a part")
+                    .append(run.tally);
+            }
             if run.invalid.is_some() {
                 return run.invalid;
             }
@@ -369,17 +404,22 @@ impl Evaluator {
         if self.images == 0 {
             return Err(MetricsError::NoImages);
         }
-        let mut tally = self.tally;
         let buckets = self.subsets.len() + 1;
-        tally.buckets.resize_with(buckets, Bucket::default);
-        let lists = GroupLists::new(&tally.pooled, buckets);
+        let mut sums: Vec<Bucket> = (0..buckets).map(|_| Bucket::default()).collect();
+        for part in &self.parts {
+            for (sum, b) in sums.iter_mut().zip(&part.buckets) {
+                sum.merge(b);
+            }
+        }
+        let pooled: Vec<&Pooled> = self.parts.iter().map(|p| &p.pooled).collect();
+        let lists = GroupLists::new(&pooled, buckets);
         let ctx = GroupContext {
             cfg: &self.cfg,
             thr: &self.thresholds,
             lists: &lists,
         };
         let mut all = Bucket::default();
-        for b in &tally.buckets {
+        for b in &sums {
             all.merge(b);
         }
         // Every group alone, in parallel; the overall group last.
@@ -387,7 +427,7 @@ impl Evaluator {
             .subsets
             .iter()
             .enumerate()
-            .map(|(i, name)| (name.as_str(), &tally.buckets[i + 1], i + 1))
+            .map(|(i, name)| (name.as_str(), &sums[i + 1], i + 1))
             .chain([("overall", &all, buckets)])
             .collect();
         let mut subsets: Vec<GroupReport> =

@@ -40,6 +40,14 @@ impl<T: Default> LabelMap<T> {
 }
 
 impl<T> LabelMap<T> {
+    /// The value of `label`, if it has one.
+    pub(crate) fn get(&self, label: u32) -> Option<&T> {
+        match label < DENSE_LABELS {
+            true => self.dense.get(label as usize)?.as_ref(),
+            false => self.sparse.get(&label),
+        }
+    }
+
     /// Every (label, value), by ascending label.
     pub(crate) fn iter(&self) -> impl Iterator<Item = (u32, &T)> {
         let dense = self
@@ -48,11 +56,6 @@ impl<T> LabelMap<T> {
             .zip(0u32..)
             .filter_map(|(v, l)| v.as_ref().map(|v| (l, v)));
         dense.chain(self.sparse.iter().map(|(&l, v)| (l, v)))
-    }
-
-    /// Every value, by ascending label.
-    pub(crate) fn values(&self) -> impl Iterator<Item = &T> {
-        self.iter().map(|(_, v)| v)
     }
 
     /// Every (label, value) taken out, by ascending label.
@@ -85,10 +88,7 @@ mod tests {
         }
         let want = vec![(0, 3), (7, 11), (4095, 5), (DENSE_LABELS, 4), (u32::MAX, 2)];
         assert_eq!(m.iter().map(|(l, &v)| (l, v)).collect::<Vec<_>>(), want);
-        assert_eq!(
-            m.values().copied().collect::<Vec<_>>(),
-            vec![3, 11, 5, 4, 2]
-        );
+        assert_eq!((m.get(7), m.get(8), m.get(5000)), (Some(&11), None, None));
         assert_eq!(m.into_iter_sorted().collect::<Vec<_>>(), want);
     }
 }

@@ -24,56 +24,62 @@ pub(crate) struct Entry {
     pub(crate) tp: u16,
 }
 
-/// The TP flags of `entries` in pooled order, by group: `flags[b]` holds those of bucket
-/// b's entries, `flags[buckets]` those of all.
-pub(crate) fn flags_by_group(entries: &[Entry], buckets: usize) -> Vec<Vec<u16>> {
-    let order = pooled_order(entries);
+/// The TP flags of the entries of `pieces` (one list, cut in consecutive pieces) in
+/// pooled order, by group: `flags[b]` holds those of bucket b's entries, `flags[buckets]`
+/// those of all.
+pub(crate) fn flags_by_group(pieces: &[&[Entry]], buckets: usize) -> Vec<Vec<u16>> {
+    let entries = || pieces.iter().flat_map(|p| p.iter());
+    let n = pieces.iter().map(|p| p.len()).sum();
+    let order = pooled_order(entries().map(|e| e.score), n);
+    // (bucket, flags) of each entry, read in pooled order.
     let mut counts = vec![0usize; buckets];
-    for e in entries {
-        counts[e.bucket as usize] += 1;
-    }
+    let tags: Vec<(u32, u16)> = entries()
+        .map(|e| {
+            counts[e.bucket as usize] += 1;
+            (e.bucket, e.tp)
+        })
+        .collect();
     let mut flags: Vec<Vec<u16>> = counts
         .iter()
         .map(|&n| Vec::with_capacity(n))
-        .chain([Vec::with_capacity(entries.len())])
+        .chain([Vec::with_capacity(n)])
         .collect();
     let (by_bucket, all) = flags.split_at_mut(buckets);
     for &i in &order {
-        let e = &entries[i as usize];
-        by_bucket[e.bucket as usize].push(e.tp);
-        all[0].push(e.tp);
+        let (bucket, tp) = tags[i as usize];
+        by_bucket[bucket as usize].push(tp);
+        all[0].push(tp);
     }
     flags
 }
 
-/// The positions of `entries` in pooled order: by score descending (`f64::total_cmp`),
-/// ties in position order.
+/// The positions of the `n` `scores` in pooled order: by score descending
+/// (`f64::total_cmp`), ties in position order.
 ///
 /// Long lists are sorted by radix on 32-bit keys packed with the position into one u64.
 /// Where every score is an f32 (the `d3g` protocol rounds scores through f32, as the
 /// reference's tensors), whose order as f64 is its order as f32, the key is the f32's;
 /// elsewhere it is the high half of the f64's, and the runs that tie there are sorted by
 /// the whole key.
-pub(crate) fn pooled_order(entries: &[Entry]) -> Vec<u32> {
-    let n = entries.len();
+pub(crate) fn pooled_order(scores: impl Iterator<Item = f64> + Clone, n: usize) -> Vec<u32> {
     assert!(
         u32::try_from(n).is_ok(),
         "a pooled list of 2³² entries or more"
     );
     if n < 1024 {
+        let scores: Vec<f64> = scores.collect();
         let mut order: Vec<u32> = (0..n as u32).collect();
-        order.sort_by_key(|&i| descending(entries[i as usize].score));
+        order.sort_by_key(|&i| descending(scores[i as usize]));
         return order;
     }
     let as_f32 = |s: f64| {
         let f = s as f32;
         (f64::from(f).to_bits() == s.to_bits()).then_some(f)
     };
-    if entries.iter().all(|e| as_f32(e.score).is_some()) {
-        let mut items: Vec<u64> = entries
-            .iter()
+    if scores.clone().all(|s| as_f32(s).is_some()) {
+        let mut items: Vec<u64> = scores
             .zip(0u64..)
-            .map(|(e, i)| u64::from(descending_f32(e.score as f32)) << 32 | i)
+            .map(|(s, i)| u64::from(descending_f32(s as f32)) << 32 | i)
             .collect();
         radix_sort(&mut items, 32);
         return items.into_iter().map(|item| item as u32).collect();
@@ -81,7 +87,7 @@ pub(crate) fn pooled_order(entries: &[Entry]) -> Vec<u32> {
     // By the high 32 bits of the key first (the sign, the exponent and 20 bits of the
     // mantissa: most distinct scores differ there), then each run of equal high bits by
     // the whole key, ties by position.
-    let keys: Vec<u64> = entries.iter().map(|e| descending(e.score)).collect();
+    let keys: Vec<u64> = scores.map(descending).collect();
     let mut items: Vec<u64> = keys
         .iter()
         .zip(0u64..)
@@ -248,7 +254,7 @@ mod tests {
                     let mut want: Vec<u32> = (0..n as u32).collect();
                     want.sort_by(|&a, &b| scores[b as usize].total_cmp(&scores[a as usize]));
                     assert_eq!(
-                        pooled_order(&entries),
+                        pooled_order(entries.iter().map(|e| e.score), entries.len()),
                         want,
                         "n {n}, spread {spread}, f32 {as_f32}"
                     );
@@ -268,8 +274,12 @@ mod tests {
                     tp: next(1024) as u16,
                 })
                 .collect();
-            let flags = flags_by_group(&entries, 3);
-            let order = pooled_order(&entries);
+            let flags = flags_by_group(&[&entries], 3);
+            let order = pooled_order(entries.iter().map(|e| e.score), entries.len());
+            // Cut in pieces, the same list.
+            let (a, rest) = entries.split_at(n / 3);
+            let (b, c) = rest.split_at(rest.len() / 2);
+            assert_eq!(flags_by_group(&[a, &[], b, c], 3), flags, "n {n}, pieces");
             let all: Vec<u16> = order.iter().map(|&i| entries[i as usize].tp).collect();
             assert_eq!(flags[3], all);
             for b in 0..3u32 {

@@ -177,6 +177,11 @@ impl Tally {
         }
     }
 
+    /// The number of images tallied.
+    pub(crate) fn images(&self) -> u64 {
+        self.buckets.iter().map(|b| b.images).sum()
+    }
+
     /// Appends `o`, the tally of the images that come right after these.
     pub(crate) fn append(&mut self, o: Tally) {
         if self.buckets.is_empty() {

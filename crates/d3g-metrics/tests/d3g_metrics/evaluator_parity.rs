@@ -287,6 +287,31 @@ fn a_bad_record_ends_a_batch_as_it_ends_a_loop_of_adds() {
 }
 
 #[test]
+fn long_batches_kept_in_parts_give_the_report_of_single_adds() {
+    // Runs of 64 images or more stay parts of their own until `finish`.
+    let records = common::dataset(11, 700, 8, 12, 5);
+    for protocol in [Protocol::D3g, Protocol::Clean] {
+        let cfg = EvalConfig::new(protocol);
+        let want = json(&evaluate(&records, &cfg));
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let got = pool.install(|| {
+                let mut ev = Evaluator::new(cfg.clone());
+                ev.add_batch(&records[..650]).unwrap();
+                for r in &records[650..] {
+                    ev.add(r).unwrap();
+                }
+                json(&ev.finish().unwrap())
+            });
+            assert!(got == want, "{protocol}, {threads} threads");
+        }
+    }
+}
+
+#[test]
 fn a_refused_record_leaves_no_subset_or_id_behind_on_any_number_of_threads() {
     // Record 6 is invalid; record 7 (refused with it) names a subset no record before it
     // does, and record 9 repeats the id of record 7. Adding the rest afterwards must give
