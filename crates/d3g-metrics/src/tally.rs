@@ -3,7 +3,8 @@
 //! the images came.
 //!
 //! The evaluator scores the images of a batch in parallel, each thread adding its run of
-//! consecutive images to a tally of its own; the tallies are then appended in image order
+//! consecutive images to a tally of its own; the tallies are then kept in image order,
+//! as parts that `finish` reads one after the other, or appended to the part before
 //! ([`Tally::append`]). Every sum is of integers and every list keeps the image order, so
 //! the result is that of adding the images one after the other, whatever the runs.
 
