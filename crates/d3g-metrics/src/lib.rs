@@ -54,11 +54,13 @@ pub mod confusion;
 mod error;
 mod evaluator;
 mod jsonl;
+mod label_map;
 mod pooled;
 mod record;
 pub mod relation;
 pub mod relation_quality;
 mod report;
+mod tally;
 #[cfg(test)]
 mod testutil;
 pub mod vmrn;
