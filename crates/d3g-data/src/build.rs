@@ -30,6 +30,20 @@ use crate::split::{self, Split};
 mod output_guard;
 pub use output_guard::check_output;
 
+/// A VMRD relation listed on one side only ([`crate::vmrd`]): `upper` lies on `lower`
+/// (VMRD `index` values).
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq)]
+pub struct OneSided {
+    /// Record id (`vmrd/00035`).
+    pub id: String,
+    /// The child (the object on top).
+    pub upper: u32,
+    /// The father (the object below).
+    pub lower: u32,
+    /// Which list has it: `"children"` (of the lower object) or `"father"` (of the upper).
+    pub listed_in: String,
+}
+
 /// Builder settings.
 #[derive(Clone, Debug)]
 pub struct BuildConfig {
@@ -76,7 +90,7 @@ pub struct BuildOutput {
     /// VMRD relations listed on one side only (in `children` of the lower object but not
     /// in `father` of the upper one, or the other way round); the union is used. Empty for
     /// MetaGraspNetV2.
-    pub one_sided: Vec<crate::vmrd::OneSided>,
+    pub one_sided: Vec<OneSided>,
 }
 
 impl BuildOutput {

@@ -28,4 +28,3 @@ pub fn build_format(
         Format::Vmrd => crate::vmrd::build_manifest(root, cfg, progress),
     }
 }
-

@@ -28,8 +28,9 @@
 
 use candle_core::{DType, Tensor};
 
+use crate::config::RelationLoss;
 use crate::config::{ClassLoss, LossConfig};
-use crate::egtr::{relation_losses, RelationLoss, RelationPrediction};
+use crate::egtr::{relation_losses, RelationPrediction};
 use crate::error::{LossError, Result};
 use crate::losses::{
     loss_boxes, loss_graph_weighted, loss_labels, loss_labels_assigned, loss_labels_focal,

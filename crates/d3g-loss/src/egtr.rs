@@ -29,99 +29,11 @@
 //! order unspecified).
 
 use candle_core::{DType, Tensor};
-use serde::{Deserialize, Serialize};
 
-use crate::config::{ClassLoss, MatcherConfig};
-use crate::error::{LossError, Result};
+use crate::config::{ClassLoss, EgtrLossConfig, MatcherConfig};
+use crate::error::Result;
 use crate::ops::binary_cross_entropy_with_logits;
 use crate::target::Target;
-
-/// EGTR's relation-loss settings beyond the relation weight (`LossConfig::weight_relation`,
-/// the official `rel_loss_coefficient`, 15).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EgtrLossConfig {
-    /// Weight of `loss_connectivity` (`connectivity_loss_coefficient`, 30).
-    pub weight_connectivity: f32,
-    /// The matching probability a perfect match maps to (`smoothing`, 1e-14), in `(0, 1)`.
-    pub smoothing: f64,
-    /// Negatives sampled per positive among matched pairs (`rel_sample_negatives`, 80).
-    pub negatives_per_positive: usize,
-    /// Entries with an unmatched query sampled per positive (`rel_sample_nonmatching`, 80).
-    pub nonmatching_per_positive: usize,
-}
-
-impl EgtrLossConfig {
-    /// The official defaults of `train_egtr.py`: connectivity 30, smoothing 1e-14, 80 and
-    /// 80 samples per positive.
-    pub const OFFICIAL: Self = Self {
-        weight_connectivity: 30.0,
-        smoothing: 1e-14,
-        negatives_per_positive: 80,
-        nonmatching_per_positive: 80,
-    };
-
-    /// Checks the weight (finite, non-negative), the smoothing (strictly between 0 and 1)
-    /// and the sample counts (at most 10⁶ per positive).
-    pub fn validate(&self) -> Result<()> {
-        let w = self.weight_connectivity;
-        if !w.is_finite() || w < 0.0 {
-            return Err(LossError::Config {
-                field: "relation.egtr.weight_connectivity",
-                value: w,
-                reason: "must be finite and non-negative",
-            });
-        }
-        if !(self.smoothing > 0.0 && self.smoothing < 1.0) {
-            return Err(LossError::Config {
-                field: "relation.egtr.smoothing",
-                value: self.smoothing as f32,
-                reason: "must lie strictly between 0 and 1",
-            });
-        }
-        for (field, n) in [
-            (
-                "relation.egtr.negatives_per_positive",
-                self.negatives_per_positive,
-            ),
-            (
-                "relation.egtr.nonmatching_per_positive",
-                self.nonmatching_per_positive,
-            ),
-        ] {
-            if n > 1_000_000 {
-                return Err(LossError::Config {
-                    field,
-                    value: n as f32,
-                    reason: "must be at most 1000000",
-                });
-            }
-        }
-        Ok(())
-    }
-}
-
-/// The relation loss a model trains with.
-///
-/// TOML: `relation = "dense"` (the default when absent) or
-/// `[loss.relation.egtr]` with [`EgtrLossConfig`]'s fields.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RelationLoss {
-    /// D3G's: BCE of the matched objects' `P × P` graph on every decoder layer
-    /// (`loss_graph`).
-    #[default]
-    Dense,
-    /// EGTR's, on the final layer ([`crate::SetCriterion::egtr_loss`]).
-    Egtr(EgtrLossConfig),
-}
-
-impl RelationLoss {
-    /// Whether this is D3G's loss (the default, left out of a written configuration).
-    pub fn is_dense(&self) -> bool {
-        matches!(self, Self::Dense)
-    }
-}
 
 /// EGTR's two relation logits of the final layer, `(B, Q, Q)` each, blocked-by orientation
 /// (`d3g_model::graph_head::blocked_by_logits` of the model's subject-object logits).

@@ -66,9 +66,11 @@ pub mod matcher;
 pub mod ops;
 pub mod target;
 
-pub use config::{ClassLoss, EncoderLoss, EncoderTokens, LossConfig, MatcherConfig};
+pub use config::{
+    ClassLoss, EgtrLossConfig, EncoderLoss, EncoderTokens, LossConfig, MatcherConfig, RelationLoss,
+};
 pub use criterion::{LayerPrediction, LossOutput, SetCriterion};
-pub use egtr::{EgtrLossConfig, RelationLoss, RelationPrediction};
+pub use egtr::RelationPrediction;
 pub use error::{LossError, Result};
 pub use matcher::{linear_sum_assignment, HungarianMatcher};
 pub use target::{HostTarget, Target};

@@ -31,8 +31,8 @@ use crate::record::ImageRecord;
 use crate::relation::{self, Candidate, MatchMode, RelationMatcher, Side, Triplet};
 use crate::relation_quality::{self, ScoreBlock};
 use crate::report::{ClassReport, GroupReport, PrPoint, Report};
-use crate::tally::{Bucket, Pooled, Tally};
-use crate::vmrn::{self, VmrnCounts, VmrnImage};
+use crate::tally::{Bucket, ImageScore, Pooled, Tally};
+use crate::vmrn::{self, VmrnImage};
 use crate::voc;
 
 /// Every pooled list in pooled order, split by group: a list's `[g]` holds the TP flags
@@ -462,26 +462,6 @@ fn table_rank(name: &str) -> usize {
         .unwrap_or(4)
 }
 
-/// What one image contributes, before it joins its bucket and the pooled lists.
-#[derive(Debug, Default)]
-pub(crate) struct ImageScore {
-    pub(crate) gt_relations: u64,
-    pub(crate) coco: coco::ImageCoco,
-    pub(crate) voc: voc::ImageVoc,
-    /// (score, TP) of the ranked AP_rel, phrase and oracle candidates.
-    pub(crate) rel: Vec<(f64, bool)>,
-    pub(crate) phr: Vec<(f64, bool)>,
-    pub(crate) oracle_rel: Vec<(f64, bool)>,
-    pub(crate) recall_hits: u64,
-    pub(crate) matched_objects: u64,
-    /// The relation samples, as [`pooled::edge_key`]s.
-    pub(crate) edge_keys: Vec<u64>,
-    pub(crate) one_way: u64,
-    pub(crate) one_way_correct: u64,
-    pub(crate) confusion: ImageConfusion,
-    pub(crate) vmrn: Option<VmrnCounts>,
-}
-
 /// Checks, scores and tallies `records`, record i of the batch being `records[i - start]`
 /// and going to bucket `buckets[i]`, into `tally`, in order, up to the first invalid
 /// record, which is returned with its position in the batch (and not scored: its fields
@@ -584,7 +564,7 @@ fn score_image(
         relation_quality::iou_matrix_where(&pred.boxes, &gt.boxes, pred_labels, gt_labels, |p| {
             pred.scores[p] > cfg.score_thresh
         });
-    let orders = relation_quality::score_orders(&pred.scores);
+    let orders = relation::score_orders(&pred.scores);
     let order = &orders.by_f64;
     let gts = relation::gt_triplets(&gt.graph);
     let cands = match cfg.protocol {

@@ -1177,6 +1177,47 @@ pub(crate) fn relation_ap_of_positions(
     Some(crate::voc::ap_all_point(&rec, &prec))
 }
 
+/// The prediction indices in two orders: by descending score (`by_f64`, the order of
+/// [`crate::relation_quality::sort_by_score`]), and by descending score rounded to f32 (`by_f32`, the order of the
+/// `d3g` relation ranking); ties by index in both.
+#[derive(Debug)]
+pub(crate) struct ScoreOrders {
+    pub(crate) by_f64: Vec<usize>,
+    pub(crate) by_f32: Vec<usize>,
+}
+
+/// Both [`ScoreOrders`] of `pred_scores` (no NaN), from one sort: the f32 order sorts
+/// (f32 key, index) packed in a u64; rounding to f32 keeps the order (`total_cmp`'s, -0.0
+/// below +0.0), so in the f64 order the scores of one f32 value come one after the other,
+/// and each such run is put in f64 order.
+pub(crate) fn score_orders(pred_scores: &[f64]) -> ScoreOrders {
+    let n = pred_scores.len();
+    assert!(u32::try_from(n).is_ok(), "2³² predictions or more");
+    // (descending f32 key, index): distinct, so the unstable sort is the stable one.
+    let mut keys: Vec<u64> = pred_scores
+        .iter()
+        .zip(0u64..)
+        .map(|(&s, i)| u64::from(descending_f32(s as f32)) << 32 | i)
+        .collect();
+    keys.sort_unstable();
+    let by_f32: Vec<usize> = keys.iter().map(|&k| k as u32 as usize).collect();
+    let mut by_f64 = by_f32.clone();
+    let mut start = 0;
+    while start < n {
+        let f32_key = keys[start] >> 32;
+        let end = start
+            + keys[start..]
+                .iter()
+                .position(|&k| k >> 32 != f32_key)
+                .unwrap_or(n - start);
+        if end - start > 1 {
+            by_f64[start..end].sort_unstable_by_key(|&i| (descending(pred_scores[i]), i));
+        }
+        start = end;
+    }
+    ScoreOrders { by_f64, by_f32 }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1259,7 +1300,7 @@ mod tests {
                 top_k,
                 false,
             );
-            let orders = crate::relation_quality::score_orders(&scores);
+            let orders = score_orders(&scores);
             let got = rank_candidates_d3g(&graph, 0.5, &scores, &orders.by_f32, top_k);
             assert_eq!(got, want, "case {case}: scores {scores:?}, top_k {top_k:?}");
         }

@@ -76,48 +76,6 @@ pub(crate) fn sort_by_score(order: &mut [usize], pred_scores: &[f64]) {
     order.sort_by(|&a, &b| pred_scores[b].total_cmp(&pred_scores[a]));
 }
 
-/// The prediction indices in two orders: by descending score (`by_f64`, the order of
-/// [`sort_by_score`]), and by descending score rounded to f32 (`by_f32`, the order of the
-/// `d3g` relation ranking); ties by index in both.
-#[derive(Debug)]
-pub(crate) struct ScoreOrders {
-    pub(crate) by_f64: Vec<usize>,
-    pub(crate) by_f32: Vec<usize>,
-}
-
-/// Both [`ScoreOrders`] of `pred_scores` (no NaN), from one sort: the f32 order sorts
-/// (f32 key, index) packed in a u64; rounding to f32 keeps the order (`total_cmp`'s, -0.0
-/// below +0.0), so in the f64 order the scores of one f32 value come one after the other,
-/// and each such run is put in f64 order.
-pub(crate) fn score_orders(pred_scores: &[f64]) -> ScoreOrders {
-    let n = pred_scores.len();
-    assert!(u32::try_from(n).is_ok(), "2³² predictions or more");
-    // (descending f32 key, index): distinct, so the unstable sort is the stable one.
-    let mut keys: Vec<u64> = pred_scores
-        .iter()
-        .zip(0u64..)
-        .map(|(&s, i)| u64::from(crate::relation::descending_f32(s as f32)) << 32 | i)
-        .collect();
-    keys.sort_unstable();
-    let by_f32: Vec<usize> = keys.iter().map(|&k| k as u32 as usize).collect();
-    let mut by_f64 = by_f32.clone();
-    let mut start = 0;
-    while start < n {
-        let f32_key = keys[start] >> 32;
-        let end = start
-            + keys[start..]
-                .iter()
-                .position(|&k| k >> 32 != f32_key)
-                .unwrap_or(n - start);
-        if end - start > 1 {
-            by_f64[start..end]
-                .sort_unstable_by_key(|&i| (crate::relation::descending(pred_scores[i]), i));
-        }
-        start = end;
-    }
-    ScoreOrders { by_f64, by_f32 }
-}
-
 /// `ious[p * n_gt + g] = iou(pred p, GT g)`, the standard [`iou`] of every pair.
 pub(crate) fn iou_matrix(pred_boxes: &[Box4], gt_boxes: &[Box4]) -> Vec<f64> {
     let mut out = Vec::with_capacity(pred_boxes.len() * gt_boxes.len());
@@ -473,6 +431,7 @@ pub(crate) fn edge_summary_of_blocks(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::relation::score_orders;
 
     fn pairs(v: &[(f64, bool)]) -> Vec<EdgePair> {
         v.iter()

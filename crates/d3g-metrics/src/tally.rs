@@ -9,11 +9,30 @@
 //! the result is that of adding the images one after the other, whatever the runs.
 
 use crate::confusion::ConfusionCounts;
-use crate::evaluator::ImageScore;
 use crate::label_map::LabelMap;
 use crate::pooled::Entry;
 use crate::record::ImageRecord;
 use crate::vmrn::VmrnTotals;
+
+/// What one image contributes, before it joins its bucket and the pooled lists.
+#[derive(Debug, Default)]
+pub(crate) struct ImageScore {
+    pub(crate) gt_relations: u64,
+    pub(crate) coco: crate::coco::ImageCoco,
+    pub(crate) voc: crate::voc::ImageVoc,
+    /// (score, TP) of the ranked AP_rel, phrase and oracle candidates.
+    pub(crate) rel: Vec<(f64, bool)>,
+    pub(crate) phr: Vec<(f64, bool)>,
+    pub(crate) oracle_rel: Vec<(f64, bool)>,
+    pub(crate) recall_hits: u64,
+    pub(crate) matched_objects: u64,
+    /// The relation samples, as [`crate::pooled::edge_key`]s.
+    pub(crate) edge_keys: Vec<u64>,
+    pub(crate) one_way: u64,
+    pub(crate) one_way_correct: u64,
+    pub(crate) confusion: crate::confusion::ImageConfusion,
+    pub(crate) vmrn: Option<crate::vmrn::VmrnCounts>,
+}
 
 /// What one subset (or the records without subset) sums up.
 #[derive(Debug, Default)]

@@ -6,7 +6,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use d3g_data::{
-    build, error, graph, order, synth, GraphStats, Level, Manifest, Progress, Summary, SynthConfig,
+    build, error, format, graph, order, synth, GraphStats, Level, Manifest, Progress, Summary,
+    SynthConfig,
 };
 
 use crate::progress::Terminal;

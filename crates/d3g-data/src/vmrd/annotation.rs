@@ -13,9 +13,9 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use roxmltree::{Document, Node};
-use serde::{Deserialize, Serialize};
 
 use super::classes;
+use crate::build::OneSided;
 use crate::error::{DataError, Result};
 use crate::graph::Graph;
 use crate::limits::MAX_OBJECTS;
@@ -52,19 +52,6 @@ pub struct Annotation {
     pub size: Option<(u32, u32)>,
     /// The objects in file order.
     pub objects: Vec<Object>,
-}
-
-/// A relation listed on one side only: `upper` lies on `lower` (VMRD `index` values).
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq)]
-pub struct OneSided {
-    /// Record id (`vmrd/00035`).
-    pub id: String,
-    /// The child (the object on top).
-    pub upper: u32,
-    /// The father (the object below).
-    pub lower: u32,
-    /// Which list has it: `"children"` (of the lower object) or `"father"` (of the upper).
-    pub listed_in: String,
 }
 
 /// `object 2 (index 7)`: how messages name an object.

@@ -24,7 +24,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use rayon::prelude::*;
 
-pub use annotation::{Annotation, Object, OneSided};
+pub use crate::build::OneSided;
+pub use annotation::{Annotation, Object};
 
 use crate::build::{fingerprint, relative, same_folder, BuildConfig, BuildOutput, Skipped};
 use crate::error::{chain, DataError, Result};
