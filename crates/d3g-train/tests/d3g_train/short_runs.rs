@@ -1,7 +1,7 @@
-//! A short run of the small CPU D3G-Deformable preset, as the preset has it, on synthetic
-//! data lowers its training loss. (The paper's class head and loss, sigmoid classes with
-//! the focal loss, are trained to an overfit in `overfit.rs`; the paper-size preset's
-//! ResNet-50 is too slow for a CPU test run.)
+//! A short run of each small CPU preset on the Deformable detector (D3G-Deformable and
+//! EGTR), as the preset has it, on synthetic data lowers its training loss. (The paper's
+//! class head and loss, sigmoid classes with the focal loss, are trained to an overfit in
+//! `overfit.rs`; the paper-size presets' ResNet-50 is too slow for a CPU test run.)
 //!
 //! The bound (the last ten steps' mean loss below 80 % of the first ten's) holds for any
 //! correct implementation with a wide margin: a detector whose gradients do not reach its
@@ -86,4 +86,9 @@ fn short_run_lowers_the_loss(preset: &str, size: u32) {
 #[test]
 fn a_short_run_of_the_small_deformable_preset_lowers_its_loss() {
     short_run_lowers_the_loss("cpu_small_deformable_rgbd", 128);
+}
+
+#[test]
+fn a_short_run_of_the_small_egtr_preset_lowers_its_loss() {
+    short_run_lowers_the_loss("cpu_small_egtr_rgbd", 128);
 }
