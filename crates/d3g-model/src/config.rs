@@ -686,22 +686,20 @@ impl D3gConfig {
     /// The small CPU D3G-Deformable: [`DetrConfig::cpu_small_deformable`] plus
     /// [`D3gConfig::cpu_small`]'s graph head (box pair features).
     pub fn cpu_small_deformable() -> Self {
-        let detr = DetrConfig::cpu_small_deformable();
-        let mut graph = Self::graph_for(&detr, 128, 2, 2);
-        graph.pair_features = PairFeatures::Boxes;
         Self {
-            detr,
-            graph,
-            relation_head: RelationHead::Dense,
+            detr: DetrConfig::cpu_small_deformable(),
+            ..Self::cpu_small()
         }
     }
 
-    /// [`D3gConfig::cpu_small_deformable`] with RGB-D input and depth in the pair features,
-    /// as [`D3gConfig::cpu_small_rgbd`].
+    /// [`D3gConfig::cpu_small_deformable`] with RGB-D input and depth in the pair features:
+    /// [`D3gConfig::cpu_small_rgbd`] on the Deformable detector.
     pub fn cpu_small_deformable_rgbd() -> Self {
-        let mut cfg = Self::cpu_small_deformable().with_input_channels(4);
-        cfg.graph.pair_features = PairFeatures::BoxesDepth;
-        cfg
+        Self {
+            detr: DetrConfig::cpu_small_deformable(),
+            ..Self::cpu_small_rgbd()
+        }
+        .with_input_channels(4)
     }
 
     /// The default CPU training model: [`DetrConfig::cpu_small`] plus a graph head with

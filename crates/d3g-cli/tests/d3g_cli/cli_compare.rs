@@ -3,20 +3,8 @@
 //! scored otherwise are refused naming both files, and an output onto an input is refused.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../fixtures/metrics")
-        .join(name)
-}
-
-fn d3g(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3g"))
-        .args(args)
-        .output()
-        .expect("run d3g")
-}
+use crate::common::{metrics_fixture as fixture, run as d3g};
 
 fn eval_report(dir: &Path, name: &str, extra: &[&str]) -> PathBuf {
     let json = dir.join(name);

@@ -3,14 +3,9 @@
 //! annotation is skipped with its file named.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn d3g(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3g"))
-        .args(args)
-        .output()
-        .expect("run d3g")
-}
+use crate::common::run as d3g;
 
 fn path(p: &Path) -> &str {
     p.to_str().expect("utf-8 temp path")

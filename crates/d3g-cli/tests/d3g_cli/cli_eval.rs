@@ -1,23 +1,9 @@
 //! End to end: `d3g eval --input` on the committed fixture prints the table and writes a
 //! parseable JSON report; bad input exits non-zero naming the file.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
-
 use d3g_metrics::{evaluate_jsonl, EvalConfig, Protocol, Report};
 
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../fixtures/metrics")
-        .join(name)
-}
-
-fn d3g(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3g"))
-        .args(args)
-        .output()
-        .expect("run d3g")
-}
+use crate::common::{metrics_fixture as fixture, run as d3g};
 
 #[test]
 fn prints_table_and_writes_json() {

@@ -4,3 +4,4 @@
 mod overfit;
 mod proptest_config;
 mod short_runs;
+mod synthetic;

@@ -8,7 +8,7 @@
 //! seen still found 21 of the 22 objects with edge precision and recall 0.94. A model whose
 //! detector or graph head does not learn stays far below both bounds.
 
-use d3g_data::{build_manifest, synth, BuildConfig, Manifest, Split, SynthConfig};
+use d3g_data::{Manifest, Split};
 use d3g_metrics::ImageRecord;
 use d3g_train::{self as train, Run, TrainConfig, TrainOptions};
 
@@ -22,39 +22,17 @@ fn iou(a: [f64; 4], b: [f64; 4]) -> f64 {
 
 /// The two fixture images: one synthetic scene, two views; both train, val and test.
 fn two_image_manifest(dir: &std::path::Path) -> std::path::PathBuf {
-    synth::generate(
-        dir,
-        &SynthConfig {
-            scenes: 1,
-            views: 2,
-            size: 64,
-            seed: 11,
-        },
-    )
-    .unwrap();
-    let built = build_manifest(
-        dir,
-        &BuildConfig {
-            seed: 0,
-            verify_images: false,
-            previous: None,
-        },
-        &|_, _| {},
-    )
-    .unwrap();
+    let built = crate::synthetic::generate(dir, 1, 2, 64, 11);
     let mut records = Vec::new();
     for split in [Split::Train, Split::Val, Split::Test] {
-        for r in built.manifest.records.iter().take(2) {
+        for r in built.records.iter().take(2) {
             let mut r = r.clone();
             r.split = split;
             records.push(r);
         }
     }
     assert_eq!(records.len(), 6, "the generator gave two labelled views");
-    let manifest = Manifest {
-        records,
-        ..built.manifest
-    };
+    let manifest = Manifest { records, ..built };
     let path = dir.join("two.json");
     manifest.save(&path).unwrap();
     path

@@ -9,32 +9,13 @@
 
 use std::path::{Path, PathBuf};
 
-use d3g_data::{build_manifest, synth, BuildConfig, SynthConfig};
 use d3g_train::{self as train, Run, TrainConfig, TrainOptions};
 
 fn manifest(dir: &Path, size: u32) -> PathBuf {
-    synth::generate(
-        dir,
-        &SynthConfig {
-            scenes: 8,
-            views: 1,
-            size,
-            seed: 5,
-        },
-    )
-    .unwrap();
-    let built = build_manifest(
-        dir,
-        &BuildConfig {
-            seed: 0,
-            verify_images: false,
-            previous: None,
-        },
-        &|_, _| {},
-    )
-    .unwrap();
     let path = dir.join("manifest.json");
-    built.manifest.save(&path).unwrap();
+    crate::synthetic::generate(dir, 8, 1, size, 5)
+        .save(&path)
+        .unwrap();
     path
 }
 

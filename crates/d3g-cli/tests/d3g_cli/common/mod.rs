@@ -4,6 +4,22 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// Runs `d3g args` as it is, in the test's environment (for commands that touch no
+/// synthetic-data cache).
+pub fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d3g"))
+        .args(args)
+        .output()
+        .expect("run d3g")
+}
+
+/// A file of `fixtures/metrics/`.
+pub fn metrics_fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/metrics")
+        .join(name)
+}
+
 /// Runs `d3g args` with `$D3G_CACHE = cache` on one kernel thread.
 pub fn d3g(cache: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_d3g"))
