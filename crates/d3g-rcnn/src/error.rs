@@ -1,0 +1,44 @@
+//! The error type of d3g-rcnn.
+
+/// What can go wrong in this crate's operations.
+#[derive(Debug, thiserror::Error)]
+pub enum RcnnError {
+    /// Two inputs that must have one entry per box have different lengths.
+    #[error("length mismatch: {what} has {got} entries, expected {expected}")]
+    LengthMismatch {
+        /// Which input.
+        what: &'static str,
+        /// Its length.
+        got: usize,
+        /// The length it should have.
+        expected: usize,
+    },
+    /// A box coordinate or a score is NaN.
+    #[error("{what} {index} is NaN")]
+    NaN {
+        /// `"box"` or `"score"`.
+        what: &'static str,
+        /// The index of the box.
+        index: usize,
+    },
+    /// An input tensor has the wrong rank or shape.
+    #[error("bad shape: {0}")]
+    Shape(String),
+    /// A ROI's batch index is not an integer in `0..N`, or one of its coordinates is not finite.
+    #[error("ROI {index}: {reason}")]
+    BadRoi {
+        /// The row of the ROI.
+        index: usize,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// An invalid parameter (output size, scale).
+    #[error("bad parameter: {0}")]
+    Param(String),
+    /// A candle operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// The result type of this crate.
+pub type Result<T> = std::result::Result<T, RcnnError>;

@@ -1,0 +1,46 @@
+//! Loading fixtures/rcnn/*.safetensors.
+
+use std::path::PathBuf;
+
+use safetensors::{Dtype, SafeTensors};
+
+/// The bytes of fixtures/rcnn/`name`.
+pub fn bytes(name: &str) -> Vec<u8> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/rcnn")
+        .join(name);
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// A tensor's shape and values as f64 (from F64, F32, I64 or U8).
+pub fn get(st: &SafeTensors, name: &str) -> (Vec<usize>, Vec<f64>) {
+    let t = st.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let d = t.data();
+    let v: Vec<f64> = match t.dtype() {
+        Dtype::F64 => d
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect(),
+        Dtype::F32 => d
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+            .collect(),
+        Dtype::I64 => d
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
+            .collect(),
+        Dtype::U8 => d.iter().map(|&b| b as f64).collect(),
+        other => panic!("{name}: dtype {other:?}"),
+    };
+    (t.shape().to_vec(), v)
+}
+
+/// Whether the file holds `name`.
+pub fn has(st: &SafeTensors, name: &str) -> bool {
+    st.names().contains(&name)
+}
+
+/// The dtype of `name`.
+pub fn dtype(st: &SafeTensors, name: &str) -> Dtype {
+    st.tensor(name).unwrap().dtype()
+}
