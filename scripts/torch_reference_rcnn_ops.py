@@ -12,6 +12,12 @@
   aligned]`, `ra.{i}.out` torchvision.ops.roi_align's output, `ra.{i}.grad_out` a random
   upstream gradient and `ra.{i}.grad_input` the gradient of sum(out * grad_out) w.r.t. the
   input. Cases 0-5 are f64, 6-7 f32.
+- multi_scale.safetensors: torchvision.ops.MultiScaleRoIAlign (f64, sampling_ratio 2): for case
+  i, `ms.{i}.feat.{l}` (N, C, H_l, W_l) the levels in order, `ms.{i}.rois` (K, 5)
+  `[batch, x1, y1, x2, y2]` (the image's boxes concatenated, as torchvision's rois),
+  `ms.{i}.image_shapes` (N, 2) `(h, w)`, `ms.{i}.params` (4,) f64 `[ph, pw, sampling_ratio,
+  canonical_scale]`, `ms.{i}.out`, `ms.{i}.grad_out` and `ms.{i}.grad_feat.{l}` as for ROIAlign,
+  and `ms.{i}.levels` (K,) i64 the LevelMapper's level index of each ROI.
 
     PYTHONPATH=/tmp/tvlib /work/torchenv/bin/python scripts/torch_reference_rcnn_ops.py [out_dir]
 """
@@ -19,7 +25,7 @@ import os, sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import torch  # noqa: E402
-from torchvision.ops import batched_nms, box_iou, nms, roi_align  # noqa: E402
+from torchvision.ops import MultiScaleRoIAlign, batched_nms, box_iou, nms, roi_align  # noqa: E402
 
 from torch_reference_msda import save  # noqa: E402  (the repo's safetensors writer)
 
@@ -132,8 +138,53 @@ def roi_cases(g):
     return out
 
 
+def multi_scale_cases(g):
+    f64 = torch.float64
+    cases = []
+    # 0: one 64x64 image, 4 levels (strides 4-32), canonical scale 28 so that boxes of the
+    # image span every level: level 2 for sqrt(area) < 14, 3 up to 28, 4 up to 56, 5 above.
+    b = torch.tensor(
+        [
+            [10.0, 12.0, 15.0, 16.0],  # small: level 2
+            [3.0, 4.0, 3.0, 9.0],  # zero area: log2(0) = -inf, clamped to level 2
+            [20.0, 20.0, 34.0, 34.0],  # sqrt(area) = 14 exactly: level 3
+            [5.5, 7.25, 27.0, 30.5],  # level 3
+            [0.0, 0.0, 40.0, 38.0],  # level 4
+            [30.0, 2.0, 63.0, 60.0],  # level 4
+            [-8.0, -6.0, 70.0, 66.0],  # level 5, past the image
+            [0.0, 0.0, 64.0, 64.0],  # level 5
+        ],
+        dtype=f64,
+    )
+    cases.append(([(1, 2, 16, 16), (1, 2, 8, 8), (1, 2, 4, 4), (1, 2, 2, 2)], [b], [(64, 64)], (7, 7), 28))
+    # 1: two images of different sizes (the scales come from the largest height, 32), heights not
+    # a power of two times the image's (7/32 rounds to 1/4), default canonical scale 224 (level 3
+    # from sqrt(area) = 112, boxes far past the image), two levels, 3x2 bins.
+    b0 = torch.tensor([[1.0, 2.0, 20.0, 25.0], [-40.0, -30.0, 80.0, 80.0], [-50.0, -50.0, 62.0, 62.0]], dtype=f64)
+    b1 = torch.tensor([[2.0, 3.0, 12.0, 9.0], [-60.0, -40.0, 60.0, 90.0]], dtype=f64)
+    cases.append(([(2, 1, 7, 6), (2, 1, 4, 3)], [b0, b1], [(30, 25), (32, 20)], (3, 2), 224))
+    out = {}
+    for i, (shapes, boxes, image_shapes, size, cs) in enumerate(cases):
+        names = [f"p{l}" for l in range(len(shapes))]
+        feats = [torch.randn(*s, generator=g, dtype=f64).requires_grad_(True) for s in shapes]
+        m = MultiScaleRoIAlign(names, size, 2, canonical_scale=cs)
+        y = m(dict(zip(names, feats)), boxes, image_shapes)
+        go = torch.randn(y.shape, generator=g, dtype=f64)
+        gfeats = torch.autograd.grad((y * go).sum(), feats)
+        for l, (f, gf) in enumerate(zip(feats, gfeats)):
+            out[f"ms.{i}.feat.{l}"], out[f"ms.{i}.grad_feat.{l}"] = f, gf
+        ids = torch.cat([torch.full((len(bb), 1), j, dtype=f64) for j, bb in enumerate(boxes)])
+        out[f"ms.{i}.rois"] = torch.cat([ids, torch.cat(boxes)], 1)
+        out[f"ms.{i}.image_shapes"] = torch.tensor(image_shapes, dtype=torch.int64)
+        out[f"ms.{i}.params"] = torch.tensor([size[0], size[1], 2, cs], dtype=f64)
+        out[f"ms.{i}.out"], out[f"ms.{i}.grad_out"] = y, go
+        out[f"ms.{i}.levels"] = m.map_levels(boxes)
+    return out
+
+
 if __name__ == "__main__":
     os.makedirs(OUT, exist_ok=True)
     g = torch.Generator().manual_seed(20240611)
     save(os.path.join(OUT, "nms.safetensors"), nms_cases(g))
     save(os.path.join(OUT, "roi_align.safetensors"), roi_cases(g))
+    save(os.path.join(OUT, "multi_scale.safetensors"), multi_scale_cases(g))

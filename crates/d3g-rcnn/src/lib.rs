@@ -1,7 +1,7 @@
 //! The R-CNN detector family of the VMRN, GVMRN and GGNN relation baselines, in candle.
 //!
 //! Those baselines put their relation heads on a Mask R-CNN R50-FPN (detectron2). This crate
-//! is growing towards that detector; so far it holds two of its building blocks, both checked
+//! is growing towards that detector; so far it holds a few of its building blocks, each checked
 //! against `torchvision.ops`:
 //!
 //! - [`nms`](mod@nms): greedy non-maximum suppression ([`nms()`]) and its per-class form
@@ -10,6 +10,9 @@
 //! - [`roi_align`](mod@roi_align): [`roi_align()`], `torchvision.ops.roi_align`'s forward as
 //!   candle ops (a CPU-side sample table, `index_select`, `index_add`), differentiable
 //!   w.r.t. the features.
+//! - [`multi_scale`]: [`MultiScaleRoiAlign`], `torchvision.ops.MultiScaleRoIAlign`: each
+//!   ROI pooled by [`roi_align()`] on the FPN level of its size ([`LevelMapper`]), in the
+//!   input order.
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
@@ -17,9 +20,11 @@
 #![deny(missing_docs)]
 
 pub mod error;
+pub mod multi_scale;
 pub mod nms;
 pub mod roi_align;
 
 pub use error::RcnnError;
+pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
 pub use nms::{batched_nms, nms};
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};

@@ -1,7 +1,8 @@
-//! The integration tests of d3g-rcnn, in one test binary: NMS and ROIAlign against
-//! torchvision fixtures (fixtures/rcnn/, made by scripts/torch_reference_rcnn_ops.py),
-//! hand-computed cases and finite differences.
+//! The integration tests of d3g-rcnn, in one test binary: NMS, ROIAlign and multi-scale
+//! ROIAlign against torchvision fixtures (fixtures/rcnn/, made by
+//! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences.
 
 mod fixtures;
+mod multi_scale;
 mod nms;
 mod roi_align;
