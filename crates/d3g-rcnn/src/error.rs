@@ -13,12 +13,12 @@ pub enum RcnnError {
         /// The length it should have.
         expected: usize,
     },
-    /// A box coordinate or a score is NaN.
+    /// A box coordinate, a score or a logit is NaN.
     #[error("{what} {index} is NaN")]
     NaN {
-        /// `"box"` or `"score"`.
+        /// `"box"`, `"score"` or `"logit row"`.
         what: &'static str,
-        /// The index of the box.
+        /// The index of the box (or of the logit row).
         index: usize,
     },
     /// An input tensor has the wrong rank or shape.
@@ -35,6 +35,17 @@ pub enum RcnnError {
     /// An invalid parameter (output size, scale).
     #[error("bad parameter: {0}")]
     Param(String),
+    /// A relation graph is not square or has an entry other than 0 or 1.
+    #[error("bad graph: {0}")]
+    BadGraph(String),
+    /// More objects than a pair utility accepts.
+    #[error("{n} objects, more than the limit of {max}")]
+    TooManyObjects {
+        /// The object count asked for.
+        n: usize,
+        /// The limit ([`crate::pairs::MAX_OBJECTS`]).
+        max: usize,
+    },
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

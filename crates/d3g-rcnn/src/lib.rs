@@ -1,8 +1,8 @@
 //! The R-CNN detector family of the VMRN, GVMRN and GGNN relation baselines, in candle.
 //!
 //! Those baselines put their relation heads on a Mask R-CNN R50-FPN (detectron2). This crate
-//! is growing towards that detector; so far it holds a few of its building blocks, each checked
-//! against `torchvision.ops`:
+//! is growing towards that detector; so far it holds a few of its building blocks (the
+//! `torchvision.ops` ones checked against torchvision):
 //!
 //! - [`nms`](mod@nms): greedy non-maximum suppression ([`nms()`]) and its per-class form
 //!   ([`batched_nms`]), plain Rust on `f32` slices, as `torchvision.ops.nms` /
@@ -13,6 +13,9 @@
 //! - [`multi_scale`]: [`MultiScaleRoiAlign`], `torchvision.ops.MultiScaleRoIAlign`: each
 //!   ROI pooled by [`roi_align()`] on the FPN level of its size ([`LevelMapper`]), in the
 //!   input order.
+//! - [`pairs`]: the pair utilities the relation heads share, plain Rust: pair orders
+//!   ([`triu_pairs`], [`ordered_pairs`]), [`union_box`], the ROIs and 3-way labels of VMRN,
+//!   GVMRN ([`GvmrnGraph`]) and GGNN, and the dense rules back to a blocked-by graph.
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
@@ -22,9 +25,15 @@
 pub mod error;
 pub mod multi_scale;
 pub mod nms;
+pub mod pairs;
 pub mod roi_align;
 
 pub use error::RcnnError;
 pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
 pub use nms::{batched_nms, nms};
+pub use pairs::{
+    ggnn_labels, ggnn_rois, ggnn_to_blocked_by, gvmrn_labels, gvmrn_to_blocked_by,
+    ordered_pair_labels, ordered_pairs, ordered_pairs_to_blocked_by, triu_pairs, union_box,
+    vmrn_labels, vmrn_rois, vmrn_to_blocked_by, GvmrnGraph, GvmrnNode, MAX_OBJECTS,
+};
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};

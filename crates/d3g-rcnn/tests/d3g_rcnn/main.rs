@@ -1,8 +1,10 @@
 //! The integration tests of d3g-rcnn, in one test binary: NMS, ROIAlign and multi-scale
 //! ROIAlign against torchvision fixtures (fixtures/rcnn/, made by
-//! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences.
+//! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences; the
+//! relation heads' pair utilities by hand-computed cases and round trips.
 
 mod fixtures;
 mod multi_scale;
 mod nms;
+mod pairs;
 mod roi_align;
