@@ -16,6 +16,8 @@
 //! - [`pairs`]: the pair utilities the relation heads share, plain Rust: pair orders
 //!   ([`triu_pairs`], [`ordered_pairs`]), [`union_box`], the ROIs and 3-way labels of VMRN,
 //!   GVMRN ([`GvmrnGraph`]) and GGNN, and the dense rules back to a blocked-by graph.
+//! - [`vmrn_head`]: VMRN's relation head ([`VmrnHead`]): grouped convolutions per box role
+//!   over the stacked `[subject, object, union]` maps, average pool, 3-way classifier.
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
@@ -27,6 +29,7 @@ pub mod multi_scale;
 pub mod nms;
 pub mod pairs;
 pub mod roi_align;
+pub mod vmrn_head;
 
 pub use error::RcnnError;
 pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
@@ -37,3 +40,4 @@ pub use pairs::{
     vmrn_labels, vmrn_rois, vmrn_to_blocked_by, GvmrnGraph, GvmrnNode, MAX_OBJECTS,
 };
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
+pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};

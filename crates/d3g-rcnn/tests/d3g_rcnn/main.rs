@@ -1,10 +1,12 @@
 //! The integration tests of d3g-rcnn, in one test binary: NMS, ROIAlign and multi-scale
 //! ROIAlign against torchvision fixtures (fixtures/rcnn/, made by
 //! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences; the
-//! relation heads' pair utilities by hand-computed cases and round trips.
+//! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
+//! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check.
 
 mod fixtures;
 mod multi_scale;
 mod nms;
 mod pairs;
 mod roi_align;
+mod vmrn_head;
