@@ -52,18 +52,12 @@ fn title(name: &str) -> String {
     }
 }
 
-/// The columns of the per-level table, with how each reads a level.
+/// A metric: its column label, its CSV key, and how it reads a group.
 type Metric = (&'static str, &'static str, fn(&GroupReport) -> Option<f64>);
 
-const LEVEL_METRICS: [Metric; 4] = [
-    ("mAP@50", "map_50", |g| g.map_50),
-    ("AP_rel", "ap_rel", |g| g.ap_rel),
-    ("OR", "or", |g| g.or),
-    ("OP", "op", |g| g.op),
-];
-
-/// Everything the CSV holds of a level, beyond its size bins.
-const CSV_METRICS: [Metric; 13] = [
+/// Every metric of a group the comparison shows (the CSV holds them all, beside the
+/// recall by size).
+const METRICS: [Metric; 13] = [
     ("mAP@50", "map_50", |g| g.map_50),
     ("mAP", "map", |g| g.map),
     ("AP_rel", "ap_rel", |g| g.ap_rel),
@@ -79,15 +73,25 @@ const CSV_METRICS: [Metric; 13] = [
     ("oracle AP_rel", "oracle_ap_rel", |g| g.oracle_ap_rel),
 ];
 
-/// The matched-pair relation columns.
-const PAIR_METRICS: [Metric; 6] = [
-    ("edge AP", "edge_ap", |g| g.edge_ap),
-    ("edge AUC", "edge_auc", |g| g.edge_auc),
-    ("edge P@0.5", "edge_precision", |g| g.edge_precision),
-    ("edge R@0.5", "edge_recall", |g| g.edge_recall),
-    ("direction", "direction_accuracy", |g| g.direction_accuracy),
-    ("oracle AP_rel", "oracle_ap_rel", |g| g.oracle_ap_rel),
+/// The columns of the per-level table (Table III).
+const LEVEL_KEYS: [&str; 4] = ["map_50", "ap_rel", "or", "op"];
+
+/// The columns of the matched-pair relation table.
+const PAIR_KEYS: [&str; 6] = [
+    "edge_ap",
+    "edge_auc",
+    "edge_precision",
+    "edge_recall",
+    "direction_accuracy",
+    "oracle_ap_rel",
 ];
+
+/// The metrics of `keys`, in their order.
+fn metrics(keys: &[&str]) -> Vec<Metric> {
+    keys.iter()
+        .filter_map(|k| METRICS.iter().find(|m| m.1 == *k).copied())
+        .collect()
+}
 
 /// The groups of a report, levels first, then the whole set.
 fn groups(report: &Report) -> impl Iterator<Item = &GroupReport> {
@@ -209,7 +213,7 @@ impl Comparison {
         let mut header = vec!["model".to_string(), "detector".into(), "input".into()];
         header.extend(["steps".into(), "train min".into()]);
         for g in &groups_named {
-            for (label, _, _) in LEVEL_METRICS {
+            for (label, _, _) in metrics(&LEVEL_KEYS) {
                 header.push(format!("{} {label}", title(g)));
             }
         }
@@ -224,19 +228,19 @@ impl Comparison {
                     .map_or_else(|| "–".into(), |v| format!("{:.1}", v / 60.0)),
             ];
             for g in groups(&m.report) {
-                row.extend(LEVEL_METRICS.iter().map(|(_, _, f)| pct(f(g))));
+                row.extend(metrics(&LEVEL_KEYS).iter().map(|(_, _, f)| pct(f(g))));
             }
             table_row(&mut s, &row);
         }
         // Relations between matched detections, all views.
         s.push_str("\nRelations between matched detections, all views:\n\n");
         let mut header = vec!["model".to_string()];
-        header.extend(PAIR_METRICS.iter().map(|(l, _, _)| l.to_string()));
+        header.extend(metrics(&PAIR_KEYS).iter().map(|(l, _, _)| l.to_string()));
         table_head(&mut s, &header);
         for m in &self.models {
             let mut row = vec![m.name.clone()];
             row.extend(
-                PAIR_METRICS
+                metrics(&PAIR_KEYS)
                     .iter()
                     .map(|(_, _, f)| pct(f(&m.report.overall))),
             );
@@ -282,7 +286,7 @@ impl Comparison {
         let reference = self.reference();
         for g in groups(reference) {
             header.push(format!("{}_images", g.name));
-            for (_, key, _) in CSV_METRICS {
+            for (_, key, _) in METRICS {
                 header.push(format!("{}_{key}", g.name));
             }
             for b in &g.confusion.recall_by_size {
@@ -310,7 +314,7 @@ impl Comparison {
             ];
             for (g, gr) in groups(&m.report).zip(groups(reference)) {
                 row.push(g.images.to_string());
-                row.extend(CSV_METRICS.iter().map(|(_, _, f)| raw(f(g))));
+                row.extend(METRICS.iter().map(|(_, _, f)| raw(f(g))));
                 // A report without size bins leaves those cells empty.
                 for i in 0..gr.confusion.recall_by_size.len() {
                     let bin = g.confusion.recall_by_size.get(i);

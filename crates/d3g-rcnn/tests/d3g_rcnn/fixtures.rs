@@ -1,7 +1,8 @@
-//! Loading fixtures/rcnn/*.safetensors.
+//! Loading fixtures/rcnn/*.safetensors, and comparing values with them.
 
 use std::path::PathBuf;
 
+use candle_core::{DType, Tensor};
 use safetensors::{Dtype, SafeTensors};
 
 /// The bytes of fixtures/rcnn/`name`.
@@ -43,4 +44,23 @@ pub fn has(st: &SafeTensors, name: &str) -> bool {
 /// The dtype of `name`.
 pub fn dtype(st: &SafeTensors, name: &str) -> Dtype {
     st.tensor(name).unwrap().dtype()
+}
+
+/// The largest absolute difference of two equally long value lists.
+pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// A tensor's values as f64, flattened.
+pub fn flat(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
 }

@@ -8,24 +8,7 @@ use d3g_rcnn::{
 };
 use safetensors::SafeTensors;
 
-use crate::fixtures::{bytes, get, has};
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
-
-fn flat(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
+use crate::fixtures::{bytes, flat, get, has, max_abs_diff};
 
 #[test]
 fn matches_torchvision_forward_gradients_and_levels() {

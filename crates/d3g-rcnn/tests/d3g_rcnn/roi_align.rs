@@ -5,24 +5,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use d3g_rcnn::{roi_align, roi_align_rows, RcnnError, RoiAlignConfig};
 use safetensors::{Dtype, SafeTensors};
 
-use crate::fixtures::{bytes, dtype, get, has};
-
-fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
-
-fn flat(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
+use crate::fixtures::{bytes, dtype, flat, get, has, max_abs_diff};
 
 #[test]
 fn matches_torchvision_forward_and_gradient() {
