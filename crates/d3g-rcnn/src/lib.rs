@@ -18,20 +18,31 @@
 //!   GVMRN ([`GvmrnGraph`]) and GGNN, and the dense rules back to a blocked-by graph.
 //! - [`vmrn_head`]: VMRN's relation head ([`VmrnHead`]): grouped convolutions per box role
 //!   over the stacked `[subject, object, union]` maps, average pool, 3-way classifier.
+//! - [`boxes`] (area, pairwise IoU, clipping), [`box_coder`] ([`BoxCoder`], detectron2's
+//!   `Box2BoxTransform`), [`matcher`] ([`Matcher`]: IoU thresholds to foreground, background
+//!   or ignored) and [`sampling`] ([`subsample_labels`]): the plain-Rust bookkeeping the RPN
+//!   and the box head share.
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
 //! feature map with its `spatial_scale`).
 #![deny(missing_docs)]
 
+pub mod box_coder;
+pub mod boxes;
 pub mod error;
+pub mod matcher;
 pub mod multi_scale;
 pub mod nms;
 pub mod pairs;
 pub mod roi_align;
+pub mod sampling;
 pub mod vmrn_head;
 
+pub use box_coder::BoxCoder;
+pub use boxes::{pairwise_iou, Box4};
 pub use error::RcnnError;
+pub use matcher::{Matcher, Matches};
 pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
 pub use nms::{batched_nms, nms};
 pub use pairs::{
@@ -40,4 +51,5 @@ pub use pairs::{
     vmrn_labels, vmrn_rois, vmrn_to_blocked_by, GvmrnGraph, GvmrnNode, MAX_OBJECTS,
 };
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
+pub use sampling::{subsample_labels, Sampled};
 pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};

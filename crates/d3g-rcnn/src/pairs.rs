@@ -36,13 +36,11 @@
 //! Diagonal entries of an input graph are ignored (no pair has `i == j`); the dense graphs
 //! returned have a zero diagonal.
 
+pub use crate::boxes::Box4;
 use crate::error::{RcnnError, Result};
 
 /// The largest object count the pair utilities accept.
 pub const MAX_OBJECTS: usize = 1000;
-
-/// A box `[x1, y1, x2, y2]` in absolute pixels.
-pub type Box4 = [f32; 4];
 
 fn check_n(n: usize) -> Result<()> {
     if n > MAX_OBJECTS {
