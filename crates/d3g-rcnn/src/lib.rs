@@ -22,6 +22,8 @@
 //!   `Box2BoxTransform`), [`matcher`] ([`Matcher`]: IoU thresholds to foreground, background
 //!   or ignored) and [`sampling`] ([`subsample_labels`]): the plain-Rust bookkeeping the RPN
 //!   and the box head share.
+//! - [`targets`]: each image's ground truth ([`ImageTargets`], [`InstanceMasks`]) and the
+//!   RPN's [`Proposals`].
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
@@ -37,6 +39,7 @@ pub mod nms;
 pub mod pairs;
 pub mod roi_align;
 pub mod sampling;
+pub mod targets;
 pub mod vmrn_head;
 
 pub use box_coder::BoxCoder;
@@ -52,4 +55,5 @@ pub use pairs::{
 };
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
 pub use sampling::{subsample_labels, Sampled};
+pub use targets::{ImageTargets, InstanceMasks, Proposals};
 pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};
