@@ -39,6 +39,7 @@ fn bench_loader(c: &mut Criterion) {
             augment: true,
             cache: true,
             depth: false,
+            masks: false,
         },
     )
     .expect("dataset");
@@ -59,6 +60,7 @@ fn bench_loader(c: &mut Criterion) {
                 augment: true,
                 cache: false,
                 depth: false,
+                masks: false,
             },
         )
         .expect("dataset");

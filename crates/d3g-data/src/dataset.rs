@@ -17,6 +17,7 @@ use crate::error::{DataError, Result};
 use crate::graph::{self, Graph};
 use crate::level::Level;
 use crate::manifest::{Manifest, ManifestRecord};
+use crate::masks::{self, MaskPlane};
 use crate::preprocess::{self, IMAGENET_MEAN, IMAGENET_STD};
 use crate::split::Split;
 
@@ -34,6 +35,9 @@ pub struct LoaderConfig {
     pub cache: bool,
     /// Also load each view's depth plane from its `.npz` ([`Sample::depth`]).
     pub depth: bool,
+    /// Also load each view's instance masks from its `.npz` ([`Sample::masks`]; the R-CNN
+    /// baselines' mask head).
+    pub masks: bool,
 }
 
 /// One model-ready sample.
@@ -56,6 +60,9 @@ pub struct Sample {
     /// The depth plane in the same `S × S` frame (and flip) as `image`, when the loader
     /// reads depth.
     pub depth: Option<DepthPlane>,
+    /// The instance masks in the same `S × S` frame (and flip) as `image`, pixel value
+    /// `k + 1` for object `k` of `boxes`, when the loader reads masks.
+    pub masks: Option<MaskPlane>,
 }
 
 impl Sample {
@@ -86,6 +93,7 @@ impl Sample {
 struct Target {
     boxes: Vec<[f32; 4]>,
     labels: Vec<u32>,
+    object_ids: Vec<u32>,
     graph: Graph,
 }
 
@@ -96,6 +104,7 @@ pub struct Dataset {
     targets: Vec<Target>,
     cache: Vec<OnceLock<Arc<RgbImage>>>,
     depth_cache: Vec<OnceLock<Arc<DepthPlane>>>,
+    mask_cache: Vec<OnceLock<Arc<MaskPlane>>>,
     config: LoaderConfig,
 }
 
@@ -131,6 +140,13 @@ fn target_of(record: &ManifestRecord, size: u32) -> Target {
             .filter(|(_, &k)| k)
             .map(|(l, _)| *l)
             .collect(),
+        object_ids: record
+            .object_ids
+            .iter()
+            .zip(&keep)
+            .filter(|(_, &k)| k)
+            .map(|(id, _)| *id)
+            .collect(),
         graph: graph::retain(&record.graph, &keep),
     }
 }
@@ -144,6 +160,18 @@ impl Dataset {
             });
         }
         let records: Vec<ManifestRecord> = manifest.split(split).cloned().collect();
+        if config.masks {
+            if let Some(r) = records.iter().find(|r| !r.domain.has_depth()) {
+                return Err(DataError::Config {
+                    problem: format!(
+                        "instance masks asked for, but record {} is a {} image (boxes only, \
+                         no masks); use a preset without a mask head",
+                        r.id,
+                        r.domain.as_str().to_uppercase()
+                    ),
+                });
+            }
+        }
         if config.depth {
             if let Some(r) = records.iter().find(|r| !r.domain.has_depth()) {
                 return Err(DataError::Config {
@@ -162,12 +190,14 @@ impl Dataset {
             .collect();
         let cache = records.iter().map(|_| OnceLock::new()).collect();
         let depth_cache = records.iter().map(|_| OnceLock::new()).collect();
+        let mask_cache = records.iter().map(|_| OnceLock::new()).collect();
         Ok(Dataset {
             root: manifest.root.clone(),
             records,
             targets,
             cache,
             depth_cache,
+            mask_cache,
             config,
         })
     }
@@ -230,6 +260,24 @@ impl Dataset {
         Ok(plane)
     }
 
+    fn masks(&self, index: usize) -> Result<Arc<MaskPlane>> {
+        if let Some(plane) = self.mask_cache[index].get() {
+            return Ok(plane.clone());
+        }
+        let record = &self.records[index];
+        let plane = Arc::new(masks::load_plane(
+            &self.root.join(&record.npz_path),
+            (record.width, record.height),
+            record.crop,
+            self.config.image_size,
+            &self.targets[index].object_ids,
+        )?);
+        if self.config.cache {
+            let _ = self.mask_cache[index].set(plane.clone());
+        }
+        Ok(plane)
+    }
+
     /// Sample `index`; with augmentation on, the flip and jitter depend only on
     /// `(index, aug_seed)`, so a resumed run sees the same images.
     pub fn get(&self, index: usize, aug_seed: u64) -> Result<Sample> {
@@ -248,6 +296,10 @@ impl Dataset {
             true => Some(DepthPlane::clone(&*self.depth(index)?)),
             false => None,
         };
+        let mut masks = match self.config.masks {
+            true => Some(MaskPlane::clone(&*self.masks(index)?)),
+            false => None,
+        };
         let image = if self.config.augment {
             let mut rng = ChaCha8Rng::seed_from_u64(
                 aug_seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
@@ -261,6 +313,9 @@ impl Dataset {
                 if let Some(d) = &mut depth {
                     depth::flip_horizontal(&mut d.values, s as usize);
                     depth::flip_horizontal(&mut d.valid, s as usize);
+                }
+                if let Some(m) = &mut masks {
+                    depth::flip_horizontal(&mut m.labels, s as usize);
                 }
             }
             augment(&img, flip, factors)
@@ -276,6 +331,7 @@ impl Dataset {
             labels: target.labels.clone(),
             graph: target.graph.clone(),
             depth,
+            masks,
         })
     }
 }

@@ -43,6 +43,7 @@ pub mod graph;
 pub mod level;
 pub mod limits;
 pub mod manifest;
+pub mod masks;
 pub mod npz;
 pub mod order;
 pub mod preprocess;

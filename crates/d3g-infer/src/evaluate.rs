@@ -69,6 +69,7 @@ pub fn evaluate_model(
             augment: false,
             cache: false,
             depth: model.config().input_channels() == 4,
+            masks: false,
         },
     )?;
     let total = opts.limit.map_or(dataset.len(), |l| l.min(dataset.len()));

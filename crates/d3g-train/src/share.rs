@@ -286,6 +286,7 @@ pub(crate) mod tests {
             labels: vec![1 + seed as u32 % 3, 60],
             graph: vec![vec![0, 1], vec![0, 0]],
             depth: None,
+            masks: None,
         }
     }
 

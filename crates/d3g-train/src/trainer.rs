@@ -352,6 +352,7 @@ impl Session {
                 augment: self.cfg.augment,
                 cache: true,
                 depth: self.cfg.model.input_channels() == 4,
+                masks: false,
             },
         )?);
         let mut log = MetricsLog::open(&self.run.metrics_path())?;

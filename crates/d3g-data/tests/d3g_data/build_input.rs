@@ -231,6 +231,7 @@ fn first_sample_loads(m: &Manifest) {
         augment: false,
         cache: false,
         depth: true,
+        masks: false,
     };
     let ds = Dataset::new(m, Split::Train, loader).unwrap();
     assert!(!ds.is_empty());

@@ -17,6 +17,7 @@ fn loader(size: u32, augment: bool, depth: bool) -> LoaderConfig {
         augment,
         cache: false,
         depth,
+        masks: false,
     }
 }
 

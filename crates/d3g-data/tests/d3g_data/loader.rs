@@ -17,6 +17,7 @@ fn loader(size: u32, augment: bool) -> LoaderConfig {
         augment,
         cache: true,
         depth: false,
+        masks: false,
     }
 }
 

@@ -8,6 +8,7 @@ mod common;
 mod depth;
 mod forged_npz;
 mod loader;
+mod masks;
 mod proptest_parsers;
 mod synth;
 mod vmrd;

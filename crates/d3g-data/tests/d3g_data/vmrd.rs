@@ -365,6 +365,7 @@ fn the_loader_reads_the_jpegs_and_refuses_depth() {
         augment: false,
         cache: false,
         depth: false,
+        masks: false,
     };
     let test = Dataset::new(&m, Split::Test, config.clone()).unwrap();
     let sample = test.get(0, 0).unwrap();
@@ -385,6 +386,7 @@ fn the_loader_reads_the_jpegs_and_refuses_depth() {
         Split::Test,
         LoaderConfig {
             depth: true,
+            masks: false,
             ..config
         },
     )
