@@ -24,12 +24,17 @@
 //!   and the box head share.
 //! - [`targets`]: each image's ground truth ([`ImageTargets`], [`InstanceMasks`]) and the
 //!   RPN's [`Proposals`].
+//! - [`anchors`]: detectron2's `DefaultAnchorGenerator` ([`AnchorGenerator`], [`AnchorConfig`]):
+//!   the cell anchors of each FPN level shifted over its feature map, in the RPN head's order.
+//! - [`rpn`]: detectron2's region proposal network ([`Rpn`], [`RpnConfig`]): the shared head,
+//!   anchor labels and sampling, `loss_rpn_cls` / `loss_rpn_loc` and the top-k + NMS proposals.
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
 //! feature map with its `spatial_scale`).
 #![deny(missing_docs)]
 
+pub mod anchors;
 pub mod box_coder;
 pub mod boxes;
 pub mod error;
@@ -38,10 +43,12 @@ pub mod multi_scale;
 pub mod nms;
 pub mod pairs;
 pub mod roi_align;
+pub mod rpn;
 pub mod sampling;
 pub mod targets;
 pub mod vmrn_head;
 
+pub use anchors::{AnchorConfig, AnchorGenerator, Anchors};
 pub use box_coder::BoxCoder;
 pub use boxes::{pairwise_iou, Box4};
 pub use error::RcnnError;
@@ -54,6 +61,7 @@ pub use pairs::{
     vmrn_labels, vmrn_rois, vmrn_to_blocked_by, GvmrnGraph, GvmrnNode, MAX_OBJECTS,
 };
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
+pub use rpn::{Rpn, RpnConfig, RpnHead, RpnLosses, RpnOutput};
 pub use sampling::{subsample_labels, Sampled};
 pub use targets::{ImageTargets, InstanceMasks, Proposals};
 pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};

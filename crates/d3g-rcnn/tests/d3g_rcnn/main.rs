@@ -4,9 +4,11 @@
 //! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
 //! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check.
 
+mod anchors;
 mod fixtures;
 mod multi_scale;
 mod nms;
 mod pairs;
 mod roi_align;
+mod rpn;
 mod vmrn_head;
