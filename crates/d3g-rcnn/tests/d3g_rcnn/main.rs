@@ -2,7 +2,9 @@
 //! ROIAlign against torchvision fixtures (fixtures/rcnn/, made by
 //! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences; the
 //! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
-//! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check.
+//! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check; the
+//! anchor generator and the RPN by hand-computed cases, finite differences and a PyTorch
+//! re-write of detectron2's RPN steps (scripts/torch_reference_rpn.py).
 
 mod anchors;
 mod fixtures;

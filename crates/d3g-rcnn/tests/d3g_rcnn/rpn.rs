@@ -615,3 +615,145 @@ fn config_round_trips() {
     );
     assert_eq!(p.anchors.num_cell_anchors(), 3);
 }
+
+/// The RPN against an independent PyTorch re-write of detectron2's steps
+/// (scripts/torch_reference_rpn.py): anchors, head outputs, matcher labels, losses and their
+/// gradients with a fixed sample, and test-time proposals.
+#[test]
+fn matches_the_pytorch_reference() {
+    use crate::fixtures::{bytes, flat, get, max_abs_diff};
+    use d3g_rcnn::rpn::match_anchors;
+    use safetensors::SafeTensors;
+
+    let raw = bytes("rpn.safetensors");
+    let st = SafeTensors::deserialize(&raw).unwrap();
+    let dev = Device::Cpu;
+    let tensor = |name: &str, dtype: DType| {
+        let (shape, v) = get(&st, name);
+        Tensor::from_vec(v, shape, &dev)
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    };
+    let boxes = |name: &str| -> Vec<[f32; 4]> {
+        let (_, v) = get(&st, name);
+        v.chunks_exact(4)
+            .map(|c| [c[0] as f32, c[1] as f32, c[2] as f32, c[3] as f32])
+            .collect()
+    };
+    let (_, params) = get(&st, "params");
+    let p = "proposal_generator.rpn_head";
+    let mut m = HashMap::new();
+    for name in ["conv", "objectness_logits", "anchor_deltas"] {
+        for k in ["weight", "bias"] {
+            let key = format!("{p}.{name}.{k}");
+            m.insert(key.clone(), tensor(&key, DType::F64));
+        }
+    }
+    let cfg = RpnConfig {
+        in_channels: 4,
+        anchors: AnchorConfig::fpn_with_sizes(&[8.0, 16.0]),
+        batch_size_per_image: params[0] as usize,
+        pre_nms_topk_test: params[1] as usize,
+        post_nms_topk_test: params[2] as usize,
+        nms_thresh: params[3] as f32,
+        min_box_size: params[4] as f32,
+        ..RpnConfig::paper()
+    };
+    let rpn = Rpn::new(cfg.clone(), VarBuilder::from_tensors(m, DType::F64, &dev)).unwrap();
+    let feats: Vec<Var> = (0..2)
+        .map(|l| Var::from_tensor(&tensor(&format!("feat.{l}"), DType::F64)).unwrap())
+        .collect();
+    let inputs: Vec<Tensor> = feats.iter().map(|v| v.as_tensor().clone()).collect();
+    let out = rpn.forward(&inputs, (24, 20), None, false, 0).unwrap();
+
+    let want_anchors = boxes("anchors");
+    assert_eq!(out.anchors.boxes.len(), want_anchors.len());
+    for (g, w) in out.anchors.boxes.iter().zip(&want_anchors) {
+        assert!(
+            g.iter().zip(w).all(|(a, b)| (a - b).abs() < 1e-5),
+            "{g:?} vs {w:?}"
+        );
+    }
+    let (_, obj_want) = get(&st, "objectness");
+    let (_, del_want) = get(&st, "deltas");
+    assert!(max_abs_diff(&flat(&out.objectness), &obj_want) < 1e-10);
+    assert!(max_abs_diff(&flat(&out.deltas), &del_want) < 1e-10);
+
+    // Matcher labels before sampling.
+    let (_, match_want) = get(&st, "match_labels");
+    let r = want_anchors.len();
+    for n in 0..3 {
+        let gt = boxes(&format!("gt.{n}"));
+        let got = match_anchors(&out.anchors.boxes, &gt, &Matcher::rpn()).unwrap();
+        let got: Vec<f64> = got.labels.iter().map(|&l| f64::from(l)).collect();
+        assert_eq!(got, match_want[n * r..(n + 1) * r], "image {n}");
+    }
+
+    // Losses with the fixture's sample, and their gradients down to the features.
+    let (_, labels) = get(&st, "labels");
+    let matched = boxes("matched");
+    let targets: Vec<AnchorTargets> = (0..3)
+        .map(|n| AnchorTargets {
+            labels: labels[n * r..(n + 1) * r]
+                .iter()
+                .map(|&l| l as i8)
+                .collect(),
+            matched_boxes: matched[n * r..(n + 1) * r].to_vec(),
+        })
+        .collect();
+    let l = rpn_losses(
+        &out.objectness,
+        &out.deltas,
+        &out.anchors.boxes,
+        &targets,
+        cfg.batch_size_per_image,
+    )
+    .unwrap();
+    let (_, cls) = get(&st, "loss_cls");
+    let (_, loc) = get(&st, "loss_loc");
+    assert!((l.loss_rpn_cls.to_scalar::<f64>().unwrap() - cls[0]).abs() < 1e-9);
+    assert!((l.loss_rpn_loc.to_scalar::<f64>().unwrap() - loc[0]).abs() < 1e-6);
+    let grads = (&l.loss_rpn_cls + &l.loss_rpn_loc)
+        .unwrap()
+        .backward()
+        .unwrap();
+    for (lvl, v) in feats.iter().enumerate() {
+        let (_, want) = get(&st, &format!("grad_feat.{lvl}"));
+        let d = max_abs_diff(&flat(grads.get(v.as_tensor()).unwrap()), &want);
+        assert!(d < 1e-9, "level {lvl}: {d}");
+    }
+    let ov = Var::from_tensor(&out.objectness.detach()).unwrap();
+    let dv = Var::from_tensor(&out.deltas.detach()).unwrap();
+    let l = rpn_losses(
+        ov.as_tensor(),
+        dv.as_tensor(),
+        &out.anchors.boxes,
+        &targets,
+        cfg.batch_size_per_image,
+    )
+    .unwrap();
+    let grads = (l.loss_rpn_cls + l.loss_rpn_loc)
+        .unwrap()
+        .backward()
+        .unwrap();
+    let (_, go) = get(&st, "grad_objectness");
+    let (_, gd) = get(&st, "grad_deltas");
+    assert!(max_abs_diff(&flat(grads.get(&ov).unwrap()), &go) < 1e-12);
+    assert!(max_abs_diff(&flat(grads.get(&dv).unwrap()), &gd) < 1e-12);
+
+    // Test-time proposals.
+    for (n, props) in out.proposals.iter().enumerate() {
+        let want_boxes = boxes(&format!("prop_boxes.{n}"));
+        let (_, want_scores) = get(&st, &format!("prop_scores.{n}"));
+        assert_eq!(props.boxes.len(), want_boxes.len(), "image {n}");
+        for (g, w) in props.boxes.iter().zip(&want_boxes) {
+            assert!(
+                g.iter().zip(w).all(|(a, b)| (a - b).abs() < 1e-4),
+                "image {n}: {g:?} vs {w:?}"
+            );
+        }
+        let got: Vec<f64> = props.objectness.iter().map(|&s| f64::from(s)).collect();
+        assert!(max_abs_diff(&got, &want_scores) < 1e-6, "image {n}");
+    }
+}
