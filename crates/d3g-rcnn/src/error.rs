@@ -46,6 +46,14 @@ pub enum RcnnError {
         /// The limit ([`crate::pairs::MAX_OBJECTS`]).
         max: usize,
     },
+    /// A relation label is not 0, 1 or 2.
+    #[error("relation label {index} is {value}, expected 0, 1 or 2")]
+    BadLabel {
+        /// The index of the label.
+        index: usize,
+        /// Its value.
+        value: u8,
+    },
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -18,6 +18,15 @@
 //!   GVMRN ([`GvmrnGraph`]) and GGNN, and the dense rules back to a blocked-by graph.
 //! - [`vmrn_head`]: VMRN's relation head ([`VmrnHead`]): grouped convolutions per box role
 //!   over the stacked `[subject, object, union]` maps, average pool, 3-way classifier.
+//! - [`graph_input`]: the input layout of the graph heads (per-image object maps and the
+//!   maps of the triu pairs' union boxes, [`triu_union_boxes`]).
+//! - [`gvmrn_head`]: GVMRN's relation head ([`GvmrnHead`]): two GCN stacks (PyG's GCNConv,
+//!   [`gcn_norm`]) over the object + relation graph, each node keeping its type's stack.
+//! - [`ggnn_head`]: GGNN's relation head ([`GgnnHead`]): per ordered pair, a projection of the
+//!   `[subject, object, union]` features with a position code, an optional gated graph
+//!   convolution (off as released), and a 3-way classifier.
+//! - [`relation_loss`](mod@relation_loss): the class-weighted relation cross-entropy with its
+//!   accuracy and edge recall ([`relation_loss()`]).
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
@@ -25,13 +34,20 @@
 #![deny(missing_docs)]
 
 pub mod error;
+pub mod ggnn_head;
+pub mod graph_input;
+pub mod gvmrn_head;
 pub mod multi_scale;
 pub mod nms;
 pub mod pairs;
+pub mod relation_loss;
 pub mod roi_align;
 pub mod vmrn_head;
 
 pub use error::RcnnError;
+pub use ggnn_head::{position_code, GgnnHead, GgnnHeadConfig, GGNN_CLASSES};
+pub use graph_input::triu_union_boxes;
+pub use gvmrn_head::{gcn_norm, GvmrnHead, GvmrnHeadConfig, GVMRN_CLASSES};
 pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
 pub use nms::{batched_nms, nms};
 pub use pairs::{
@@ -39,5 +55,6 @@ pub use pairs::{
     ordered_pair_labels, ordered_pairs, ordered_pairs_to_blocked_by, triu_pairs, union_box,
     vmrn_labels, vmrn_rois, vmrn_to_blocked_by, GvmrnGraph, GvmrnNode, MAX_OBJECTS,
 };
+pub use relation_loss::{relation_loss, RelationLoss, RELATION_CLASS_WEIGHTS};
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
 pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};

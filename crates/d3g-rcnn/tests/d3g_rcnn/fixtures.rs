@@ -64,3 +64,36 @@ pub fn flat(t: &Tensor) -> Vec<f64> {
         .to_vec1()
         .unwrap()
 }
+
+/// The tensors of `st` whose names start with `prefix`, under their names without it, as f64
+/// tensors (for `VarBuilder::from_tensors`).
+pub fn with_prefix(
+    st: &SafeTensors,
+    prefix: &str,
+    dev: &candle_core::Device,
+) -> std::collections::HashMap<String, Tensor> {
+    st.names()
+        .into_iter()
+        .filter_map(|name| {
+            let rest = name.strip_prefix(prefix)?;
+            let (shape, v) = get(st, name);
+            Some((rest.to_string(), Tensor::from_vec(v, shape, dev).unwrap()))
+        })
+        .collect()
+}
+
+/// The tensor `name` of `st` as an f64 tensor.
+pub fn tensor(st: &SafeTensors, name: &str, dev: &candle_core::Device) -> Tensor {
+    let (shape, v) = get(st, name);
+    Tensor::from_vec(v, shape, dev).unwrap()
+}
+
+/// Sets every variable of `map` to the fixture tensor `prefix` + its name (so that a model
+/// built from `map` has the fixture's weights and its variables stay trackable for gradients).
+pub fn fill_varmap(map: &candle_nn::VarMap, st: &SafeTensors, prefix: &str) {
+    let data = map.data().lock().unwrap();
+    for (name, var) in data.iter() {
+        let t = tensor(st, &format!("{prefix}{name}"), var.device());
+        var.set(&t).unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+}

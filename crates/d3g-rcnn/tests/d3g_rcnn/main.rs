@@ -2,11 +2,16 @@
 //! ROIAlign against torchvision fixtures (fixtures/rcnn/, made by
 //! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences; the
 //! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
-//! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check.
+//! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check;
+//! GVMRN's and GGNN's relation heads and the relation loss against a PyTorch fixture
+//! (scripts/torch_reference_graph_heads.py), hand-computed cases and finite differences.
 
 mod fixtures;
+mod ggnn_head;
+mod gvmrn_head;
 mod multi_scale;
 mod nms;
 mod pairs;
+mod relation_loss;
 mod roi_align;
 mod vmrn_head;
