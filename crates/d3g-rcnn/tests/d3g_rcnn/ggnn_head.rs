@@ -255,3 +255,25 @@ fn bad_inputs_and_configs_are_errors() -> Result<(), RcnnError> {
     }
     Ok(())
 }
+
+#[test]
+fn f32_eval_logits_match_pytorch() -> Result<(), RcnnError> {
+    let raw = bytes("graph_heads.safetensors");
+    let st = SafeTensors::deserialize(&raw).unwrap();
+    let dev = Device::Cpu;
+    let objects = tensor(&st, "inputs.objects", &dev).to_dtype(DType::F32)?;
+    let unions = tensor(&st, "inputs.unions", &dev).to_dtype(DType::F32)?;
+    for (prop, tag) in [(false, "noprop"), (true, "prop")] {
+        let map = with_prefix(&st, "ggnn.", &dev);
+        let head = GgnnHead::new(
+            config(prop),
+            VarBuilder::from_tensors(map, DType::F32, &dev),
+        )?;
+        let logits = head.forward(&objects, &unions, &COUNTS, false)?;
+        assert_eq!(logits.dtype(), DType::F32);
+        let want = flat(&tensor(&st, &format!("out.ggnn.{tag}.eval.logits"), &dev));
+        let err = max_abs_diff(&flat(&logits), &want);
+        assert!(err <= 1e-4, "{tag}: max |logit diff| = {err:e}");
+    }
+    Ok(())
+}

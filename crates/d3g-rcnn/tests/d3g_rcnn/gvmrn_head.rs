@@ -231,3 +231,20 @@ fn union_boxes_follow_triu_order() -> Result<(), RcnnError> {
     assert!(d3g_rcnn::triu_union_boxes(&[[0.0; 4]; 1])?.is_empty());
     Ok(())
 }
+
+#[test]
+fn f32_eval_logits_match_pytorch() -> Result<(), RcnnError> {
+    let raw = bytes("graph_heads.safetensors");
+    let st = SafeTensors::deserialize(&raw).unwrap();
+    let dev = Device::Cpu;
+    let map = with_prefix(&st, "gvmrn.", &dev);
+    let head = GvmrnHead::new(CONFIG, VarBuilder::from_tensors(map, DType::F32, &dev))?;
+    let objects = tensor(&st, "inputs.objects", &dev).to_dtype(DType::F32)?;
+    let unions = tensor(&st, "inputs.unions", &dev).to_dtype(DType::F32)?;
+    let logits = head.forward(&objects, &unions, &COUNTS, false)?;
+    assert_eq!(logits.dtype(), DType::F32);
+    let want = flat(&tensor(&st, "out.gvmrn.eval.logits", &dev));
+    let err = max_abs_diff(&flat(&logits), &want);
+    assert!(err <= 1e-4, "max |logit diff| = {err:e}");
+    Ok(())
+}

@@ -126,3 +126,17 @@ fn bad_inputs_are_errors() -> Result<(), RcnnError> {
     assert_eq!((empty.rel_acc, empty.edge_recall), (0.0, 0.0));
     Ok(())
 }
+
+#[test]
+fn f32_matches_pytorch() -> Result<(), RcnnError> {
+    let raw = bytes("graph_heads.safetensors");
+    let st = SafeTensors::deserialize(&raw).unwrap();
+    let dev = Device::Cpu;
+    let logits = tensor(&st, "loss.logits", &dev).to_dtype(DType::F32)?;
+    let labels: Vec<u8> = get(&st, "loss.labels").1.iter().map(|&v| v as u8).collect();
+    let out = relation_loss(&logits, &labels)?;
+    let value = out.loss.to_scalar::<f32>()? as f64;
+    let want = get(&st, "loss.value").1[0];
+    assert!((value - want).abs() <= 1e-5, "{value} vs {want}");
+    Ok(())
+}
