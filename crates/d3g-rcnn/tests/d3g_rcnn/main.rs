@@ -4,13 +4,18 @@
 //! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
 //! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check; the
 //! anchor generator and the RPN by hand-computed cases, finite differences and a PyTorch
-//! re-write of detectron2's RPN steps (scripts/torch_reference_rpn.py).
+//! re-write of detectron2's RPN steps (scripts/torch_reference_rpn.py);
+//! GVMRN's and GGNN's relation heads and the relation loss against a PyTorch fixture
+//! (scripts/torch_reference_graph_heads.py), hand-computed cases and finite differences.
 
 mod anchors;
 mod fixtures;
+mod ggnn_head;
+mod gvmrn_head;
 mod multi_scale;
 mod nms;
 mod pairs;
+mod relation_loss;
 mod roi_align;
 mod rpn;
 mod vmrn_head;
