@@ -24,6 +24,17 @@
 //!   and the box head share.
 //! - [`targets`]: each image's ground truth ([`ImageTargets`], [`InstanceMasks`]) and the
 //!   RPN's [`Proposals`].
+//! - [`pooler`]: detectron2's `ROIPooler` with `ROIAlignV2` ([`RoiPooler`]): per-image box
+//!   lists pooled on p2–p5, each box on the level of detectron2's [`assign_boxes_to_levels`].
+//! - [`roi_sampling`]: detectron2's `label_and_sample_proposals` ([`RoiSampling`],
+//!   [`SampledRois`]): proposals plus ground truth, matched and subsampled per image.
+//! - [`box_head`]: the box head ([`BoxHead`]: two FC layers, class scores, class-specific
+//!   deltas), its losses ([`fast_rcnn_losses`]) and its inference ([`fast_rcnn_inference`],
+//!   [`Detections`]).
+//! - [`mask_head`]: the mask head ([`MaskHead`]), its 28×28 targets ([`mask_targets`],
+//!   `BitMasks.crop_and_resize`) and its loss ([`mask_rcnn_loss`]).
+//! - [`roi_heads`]: detectron2's `StandardROIHeads` ([`RoiHeads`], [`RoiHeadsConfig`]): the
+//!   losses of a training step or the detections of each image.
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
@@ -31,20 +42,29 @@
 #![deny(missing_docs)]
 
 pub mod box_coder;
+pub mod box_head;
 pub mod boxes;
 pub mod error;
+pub mod mask_head;
 pub mod matcher;
 pub mod multi_scale;
 pub mod nms;
 pub mod pairs;
+pub mod pooler;
 pub mod roi_align;
+pub mod roi_heads;
+pub mod roi_sampling;
 pub mod sampling;
 pub mod targets;
 pub mod vmrn_head;
 
 pub use box_coder::BoxCoder;
+pub use box_head::{
+    fast_rcnn_inference, fast_rcnn_losses, log_softmax_rows, BoxHead, Detections, InferenceParams,
+};
 pub use boxes::{pairwise_iou, Box4};
 pub use error::RcnnError;
+pub use mask_head::{conv_transpose_2x2, crop_and_resize, mask_rcnn_loss, mask_targets, MaskHead};
 pub use matcher::{Matcher, Matches};
 pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
 pub use nms::{batched_nms, nms};
@@ -53,7 +73,10 @@ pub use pairs::{
     ordered_pair_labels, ordered_pairs, ordered_pairs_to_blocked_by, triu_pairs, union_box,
     vmrn_labels, vmrn_rois, vmrn_to_blocked_by, GvmrnGraph, GvmrnNode, MAX_OBJECTS,
 };
+pub use pooler::{assign_boxes_to_levels, RoiPooler};
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
+pub use roi_heads::{image_seed, RoiHeads, RoiHeadsConfig, RoiHeadsLosses, RoiHeadsOutput};
+pub use roi_sampling::{RoiSampling, SampledRois};
 pub use sampling::{subsample_labels, Sampled};
 pub use targets::{ImageTargets, InstanceMasks, Proposals};
 pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};

@@ -2,11 +2,16 @@
 //! ROIAlign against torchvision fixtures (fixtures/rcnn/, made by
 //! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences; the
 //! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
-//! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check.
+//! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check; the
+//! ROI heads (pooler, ROI sampling, box and mask heads, losses, inference) against an independent
+//! PyTorch reference (scripts/torch_reference_roi_heads.py), by hand and by finite differences.
 
 mod fixtures;
+mod mask_head;
 mod multi_scale;
 mod nms;
 mod pairs;
+mod pooler;
 mod roi_align;
+mod roi_heads;
 mod vmrn_head;
