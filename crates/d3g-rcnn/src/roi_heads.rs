@@ -98,6 +98,11 @@ impl RoiHeadsConfig {
     /// 128 ROIs per image, the mask head on with 64-channel convolutions. The canonical box
     /// is 56 = 224 · 128 / 512, so that a box takes the level its 4× larger counterpart takes
     /// on the paper's 512×512 input; the rest as [`paper`](Self::paper).
+    ///
+    /// With 97 classes, batch 8 and ~32 foreground ROIs per image, the box path's forward and
+    /// backward take ~0.1 s on 2 cores; the mask head (four 3×3 convolutions at 14×14 on every
+    /// foreground ROI) ~2 s, so `mask_on = false` is the cheap variant when only detection
+    /// matters.
     pub fn small(num_classes: usize) -> Self {
         Self {
             in_channels: 64,
