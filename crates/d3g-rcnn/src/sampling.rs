@@ -9,6 +9,16 @@ use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+/// The subsampling seed of image `index` of a batch drawn with `seed`: a SplitMix64 step of
+/// `seed + (index + 1)·φ`, so that images and neighbouring seeds draw independent subsets
+/// (the RPN's anchors and the box head's ROIs are both sampled with it).
+pub fn image_seed(seed: u64, index: usize) -> u64 {
+    let mut z = seed.wrapping_add((index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 /// The chosen foreground and background indices, each ascending.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Sampled {

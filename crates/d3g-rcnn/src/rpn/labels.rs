@@ -8,6 +8,7 @@
 use crate::boxes::{pairwise_iou, Box4};
 use crate::error::{RcnnError, Result};
 use crate::matcher::{Matcher, Matches};
+pub use crate::sampling::image_seed;
 use crate::sampling::subsample_labels;
 
 /// One image's anchor labels and matched ground truth.
@@ -78,17 +79,4 @@ pub fn label_and_sample_anchors(
         labels,
         matched_boxes,
     })
-}
-
-/// The sampling seed of image `index` of a batch drawn with `seed`: a SplitMix64 mix of the
-/// two, so that neighbouring seeds and images give unrelated samples.
-pub fn image_seed(seed: u64, index: usize) -> u64 {
-    let mut z = seed.wrapping_add(
-        (index as u64)
-            .wrapping_add(1)
-            .wrapping_mul(0x9E37_79B9_7F4A_7C15),
-    );
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }

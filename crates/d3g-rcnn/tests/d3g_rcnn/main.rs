@@ -6,16 +6,21 @@
 //! anchor generator and the RPN by hand-computed cases, finite differences and a PyTorch
 //! re-write of detectron2's RPN steps (scripts/torch_reference_rpn.py);
 //! GVMRN's and GGNN's relation heads and the relation loss against a PyTorch fixture
-//! (scripts/torch_reference_graph_heads.py), hand-computed cases and finite differences.
+//! (scripts/torch_reference_graph_heads.py), hand-computed cases and finite differences; the
+//! ROI heads (pooler, ROI sampling, box and mask heads, losses, inference) against an independent
+//! PyTorch reference (scripts/torch_reference_roi_heads.py), by hand and by finite differences.
 
 mod anchors;
 mod fixtures;
 mod ggnn_head;
 mod gvmrn_head;
+mod mask_head;
 mod multi_scale;
 mod nms;
 mod pairs;
+mod pooler;
 mod relation_loss;
 mod roi_align;
+mod roi_heads;
 mod rpn;
 mod vmrn_head;
