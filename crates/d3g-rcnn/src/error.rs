@@ -46,6 +46,17 @@ pub enum RcnnError {
         /// The limit ([`crate::pairs::MAX_OBJECTS`]).
         max: usize,
     },
+    /// An invalid configuration field.
+    #[error("invalid config: {field}: {reason}")]
+    Config {
+        /// The field, as a path (`backbone.blocks[2]`).
+        field: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// Loading weights failed (the message names the file and the keys).
+    #[error(transparent)]
+    Model(#[from] d3g_model::ModelError),
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -18,19 +18,26 @@
 //!   GVMRN ([`GvmrnGraph`]) and GGNN, and the dense rules back to a blocked-by graph.
 //! - [`vmrn_head`]: VMRN's relation head ([`VmrnHead`]): grouped convolutions per box role
 //!   over the stacked `[subject, object, union]` maps, average pool, 3-way classifier.
+//! - [`backbone`]: detectron2's ResNet + FPN ([`RcnnBackbone`], p2..p6 at strides 4–64)
+//!   under detectron2's state-dict names, its presets ([`RcnnBackboneConfig`]) and
+//!   detectron2's pixel input ([`detectron2_pixels`]).
+//! - [`weights`]: converted detectron2 checkpoints loaded by name ([`load_detectron2`]).
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
 //! feature map with its `spatial_scale`).
 #![deny(missing_docs)]
 
+pub mod backbone;
 pub mod error;
 pub mod multi_scale;
 pub mod nms;
 pub mod pairs;
 pub mod roi_align;
 pub mod vmrn_head;
+pub mod weights;
 
+pub use backbone::{detectron2_pixels, NormKind, RcnnBackbone, RcnnBackboneConfig};
 pub use error::RcnnError;
 pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
 pub use nms::{batched_nms, nms};
@@ -41,3 +48,4 @@ pub use pairs::{
 };
 pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
 pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};
+pub use weights::{load_detectron2, Detectron2LoadOptions};

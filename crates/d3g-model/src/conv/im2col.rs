@@ -78,8 +78,13 @@ impl Geometry {
         let (y0, y1) = ((-dy).clamp(0, h), (h - dy).clamp(0, h));
         let (q0, q1) = (y0 * w, y1.max(y0) * w);
         let off = dy * w + dx;
-        // The contiguous copy, clipped to the plane (what it leaves out is border).
-        let (a, b) = (q0.max(-off), q1.min(hw - off).max(q0.max(-off)));
+        // The contiguous copy, clipped to the plane (what it leaves out is border). A shift
+        // by more than the plane (a 3×3 tap on a 1-pixel side) copies nothing.
+        let (a, b) = (q0.max(-off), q1.min(hw - off));
+        if a >= b {
+            dst.fill(T::zero());
+            return;
+        }
         dst[..a as usize].fill(T::zero());
         dst[a as usize..b as usize].copy_from_slice(&plane[(a + off) as usize..(b + off) as usize]);
         dst[b as usize..].fill(T::zero());

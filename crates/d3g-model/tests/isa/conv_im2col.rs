@@ -56,6 +56,12 @@ const GRID: &[Case] = &[
     case((1, 2, 5, 5), 2, (5, 5), 1, 0, 1),
     case((2, 40, 7, 9), 3, (3, 3), 1, 1, 1),
     case((1, 37, 9, 5), 2, (1, 1), 1, 0, 1),
+    // "Same" 3×3 convolutions on planes with a side of one pixel (a ResNet's last stage on
+    // a small input): some taps shift past the whole plane.
+    case((2, 3, 1, 1), 4, (3, 3), 1, 1, 1),
+    case((1, 2, 1, 4), 3, (3, 3), 1, 1, 1),
+    case((1, 2, 3, 1), 3, (3, 3), 1, 1, 1),
+    case((1, 2, 2, 2), 3, (5, 5), 1, 2, 1),
 ];
 
 fn random(shape: &[usize], seed: u64, dtype: DType) -> Result<Tensor> {

@@ -4,6 +4,7 @@
 //! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
 //! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check.
 
+mod backbone;
 mod fixtures;
 mod multi_scale;
 mod nms;
