@@ -28,8 +28,11 @@ small; computed in f64).
 
 Each holds the weights under their detectron2 names (no `num_batches_tracked`), `input` and the outputs.
 
+- `detectron2_checkpoint.pth`: a small `torch.save` checkpoint for the converter's test (see `torch_checkpoint`).
+
     /work/torchenv/bin/python scripts/torch_reference_rcnn_backbone.py [out_dir]   # default fixtures/rcnn
 """
+import collections
 import os
 import sys
 
@@ -207,8 +210,31 @@ def fixture(path, seed, in_channels, stride_in_1x1, size, with_train):
     print(f"{path}: {os.path.getsize(path)} bytes; shapes {[tuple(t.shape) for t in p]}")
 
 
+def torch_checkpoint(path):
+    """A small detectron2 training checkpoint as torch.save writes it (zip format), for the
+    converter's test without torch: values by formula (the test knows them), a float64 and a
+    non-contiguous tensor, the non-parameters it must drop, an optimizer state beside the model."""
+    lateral = torch.nn.Parameter(torch.arange(16, dtype=torch.float32).reshape(4, 4, 1, 1) * 0.25)
+    model = collections.OrderedDict([
+        ("backbone.fpn_lateral2.weight", lateral),
+        ("backbone.fpn_lateral2.bias", torch.arange(4, dtype=torch.float64) - 1.5),
+        ("backbone.fpn_output2.weight", torch.arange(6, dtype=torch.float32).reshape(3, 2).t()),
+        ("backbone.bottom_up.res2.0.conv1.norm.num_batches_tracked", torch.tensor(7)),
+        ("pixel_mean", torch.tensor([103.53, 116.28, 123.675]).reshape(3, 1, 1)),
+        ("pixel_std", torch.ones(3, 1, 1)),
+    ])
+    opt = torch.optim.SGD([lateral], lr=0.1, momentum=0.9)
+    lateral.grad = torch.ones_like(lateral)
+    opt.step()
+    with torch.no_grad():
+        lateral.copy_(torch.arange(16, dtype=torch.float32).reshape(4, 4, 1, 1) * 0.25)
+    torch.save({"model": model, "optimizer": opt.state_dict(), "iteration": 7}, path)
+    print(f"{path}: {os.path.getsize(path)} bytes")
+
+
 def main():
     os.makedirs(OUT, exist_ok=True)
+    torch_checkpoint(os.path.join(OUT, "detectron2_checkpoint.pth"))
     fixture(os.path.join(OUT, "backbone_fpn.safetensors"), 20241224, 3, True, (64, 32), True)
     fixture(os.path.join(OUT, "backbone_fpn_rgbd_3x3.safetensors"), 20241225, 4, False, (32, 32), False)
 
