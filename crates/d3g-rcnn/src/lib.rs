@@ -48,6 +48,10 @@
 //!   `BitMasks.crop_and_resize`) and its loss ([`mask_rcnn_loss`]).
 //! - [`roi_heads`]: detectron2's `StandardROIHeads` ([`RoiHeads`], [`RoiHeadsConfig`]): the
 //!   losses of a training step or the detections of each image.
+//! - [`backbone`]: detectron2's ResNet + FPN ([`RcnnBackbone`], p2..p6 at strides 4–64)
+//!   under detectron2's state-dict names, its presets ([`RcnnBackboneConfig`]) and
+//!   detectron2's pixel input ([`detectron2_pixels`]).
+//! - [`weights`]: converted detectron2 checkpoints loaded by name ([`load_detectron2`]).
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the
@@ -55,6 +59,7 @@
 #![deny(missing_docs)]
 
 pub mod anchors;
+pub mod backbone;
 pub mod box_coder;
 pub mod box_head;
 pub mod boxes;
@@ -76,8 +81,10 @@ pub mod rpn;
 pub mod sampling;
 pub mod targets;
 pub mod vmrn_head;
+pub mod weights;
 
 pub use anchors::{AnchorConfig, AnchorGenerator, Anchors};
+pub use backbone::{detectron2_pixels, NormKind, RcnnBackbone, RcnnBackboneConfig};
 pub use box_coder::BoxCoder;
 pub use box_head::{
     fast_rcnn_inference, fast_rcnn_losses, log_softmax_rows, BoxHead, Detections, InferenceParams,
@@ -105,3 +112,4 @@ pub use rpn::{Rpn, RpnConfig, RpnHead, RpnLosses, RpnOutput};
 pub use sampling::{image_seed, subsample_labels, Sampled};
 pub use targets::{ImageTargets, InstanceMasks, Proposals};
 pub use vmrn_head::{VmrnHead, VmrnHeadConfig, VMRN_CLASSES, VMRN_POOLED};
+pub use weights::{load_detectron2, Detectron2LoadOptions};

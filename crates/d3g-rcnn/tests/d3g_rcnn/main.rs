@@ -8,9 +8,13 @@
 //! GVMRN's and GGNN's relation heads and the relation loss against a PyTorch fixture
 //! (scripts/torch_reference_graph_heads.py), hand-computed cases and finite differences; the
 //! ROI heads (pooler, ROI sampling, box and mask heads, losses, inference) against an independent
-//! PyTorch reference (scripts/torch_reference_roi_heads.py), by hand and by finite differences.
+//! PyTorch reference (scripts/torch_reference_roi_heads.py), by hand and by finite differences;
+//! the detectron2 ResNet + FPN backbone against PyTorch (scripts/torch_reference_rcnn_backbone.py),
+//! by gradients and by hand values; loading detectron2 weights and the checkpoint converter.
 
 mod anchors;
+mod backbone;
+mod detectron2_weights;
 mod fixtures;
 mod ggnn_head;
 mod gvmrn_head;
