@@ -10,46 +10,18 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
-use d3g_data::manifest::{Manifest, ManifestRecord};
+use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
 use d3g_data::Progress;
-use d3g_metrics::{EvalConfig, Evaluator, GroundTruth, ImageRecord, Prediction, Report};
+use d3g_metrics::{Evaluator, ImageRecord, Prediction, Report};
 use d3g_model::d3g::{postprocess, D3g, ForwardOptions};
-use d3g_model::model_files::{card_path, load_model_on, resolve_model, ModelFiles};
+use d3g_model::model_files::{card_path, load_model_on, resolve_model};
 
 use crate::error::{InferError, Result};
 use crate::fsio::write_bytes_atomic;
 use crate::outputs::{check_outputs as refuse_clashes, sample_inputs, NamedPath};
-
-/// What [`evaluate_model`] needs besides the model.
-#[derive(Debug, Clone)]
-pub struct EvalOptions {
-    /// Images per forward pass.
-    pub batch_size: usize,
-    /// Evaluate only the first `limit` samples of the split.
-    pub limit: Option<usize>,
-    /// Metric settings.
-    pub metrics: EvalConfig,
-}
-
-/// The result of an evaluation.
-pub struct Evaluation {
-    /// One interchange record per image.
-    pub records: Vec<ImageRecord>,
-    /// The d3g-metrics report.
-    pub report: Report,
-    /// Wall-clock inference time per image (forward + post-processing), in ms.
-    pub ms_per_image: f64,
-}
-
-/// The `subset` of a record: its level, or "real" for the cross-domain split.
-pub fn subset_of(record: &ManifestRecord, split: Split) -> String {
-    if split == Split::Real {
-        "real".to_string()
-    } else {
-        record.level.as_str().to_string()
-    }
-}
+use crate::records::shift_box;
+pub use crate::records::{ground_truth, subset_of, to_record_frame, EvalOptions, Evaluation};
 
 /// Runs `model` (eval mode, with its graph head) over `split` of `manifest`, reporting the
 /// images done to `progress`.
@@ -110,41 +82,17 @@ pub fn evaluate_model(
             })?;
             let [x0, y0, w, h] = record.crop.unwrap_or([0, 0, record.width, record.height]);
             let det = postprocess(&out, k, w as f64, h as f64)?;
-            let shift = |b: [f64; 4]| {
-                [
-                    b[0] + x0 as f64,
-                    b[1] + y0 as f64,
-                    b[2] + x0 as f64,
-                    b[3] + y0 as f64,
-                ]
-            };
+            let shift = |b: [f64; 4]| shift_box(b, (x0, y0));
             let q = det.scores.len();
             let graph = if det.blocked_by.is_empty() {
                 vec![vec![0.0; q]; q]
             } else {
                 det.blocked_by
             };
-            let (sx, sy) = (w as f64 / size as f64, h as f64 / size as f64);
-            let gt_boxes = sample
-                .boxes
-                .iter()
-                .map(|b| {
-                    shift([
-                        b[0] as f64 * sx,
-                        b[1] as f64 * sy,
-                        b[2] as f64 * sx,
-                        b[3] as f64 * sy,
-                    ])
-                })
-                .collect();
             batch_records.push(ImageRecord {
                 image_id: sample.id.clone(),
                 subset: Some(subset_of(record, split)),
-                gt: GroundTruth {
-                    boxes: gt_boxes,
-                    labels: sample.labels.clone(),
-                    graph: sample.graph.clone(),
-                },
+                gt: ground_truth(sample, record, size),
                 pred: Prediction {
                     boxes: det.boxes.into_iter().map(shift).collect(),
                     labels: det.labels,
@@ -223,7 +171,7 @@ pub struct EvalRunOutput {
 
 /// Refuses outputs (`cfg.predictions`, `cfg.report`, `cfg.other_outputs`) that would
 /// replace each other or an input: the model file, its card, the manifest, or a file of the manifest's samples.
-pub fn check_outputs(cfg: &EvalRunConfig, files: &ModelFiles, manifest: &Manifest) -> Result<()> {
+pub fn check_outputs(cfg: &EvalRunConfig, weights: &Path, manifest: &Manifest) -> Result<()> {
     let mut outputs = Vec::new();
     if let Some(p) = &cfg.predictions {
         outputs.push(NamedPath::new("predictions output", p));
@@ -233,8 +181,8 @@ pub fn check_outputs(cfg: &EvalRunConfig, files: &ModelFiles, manifest: &Manifes
     }
     outputs.extend(cfg.other_outputs.iter().cloned());
     let mut inputs = vec![
-        NamedPath::new("--checkpoint weights", &files.weights),
-        NamedPath::new("model card", card_path(&files.weights)),
+        NamedPath::new("--checkpoint weights", weights),
+        NamedPath::new("model card", card_path(weights)),
         NamedPath::new("--data manifest", &cfg.data),
     ];
     inputs.extend(sample_inputs(manifest, &outputs));
@@ -243,12 +191,27 @@ pub fn check_outputs(cfg: &EvalRunConfig, files: &ModelFiles, manifest: &Manifes
 
 /// Loads a checkpoint and a manifest and evaluates the split. Outputs that would replace an
 /// input are refused before the model runs ([`check_outputs`]).
+///
+/// An R-CNN baseline's model file (its card says `rcnn`, [`d3g_rcnn::model::find_rcnn`]) runs
+/// through [`crate::rcnn::evaluate_rcnn`]; any other is a D3G model.
 pub fn run(cfg: &EvalRunConfig, progress: &dyn Progress) -> Result<EvalRunOutput> {
-    let files = resolve_model(&cfg.checkpoint)?;
-    let manifest = Manifest::load(&cfg.data)?;
-    check_outputs(cfg, &files, &manifest)?;
-    let (model, _) = load_model_on(&files, &cfg.device)?;
-    let eval = evaluate_model(&model, &manifest, cfg.split, &cfg.options, progress)?;
+    let rcnn = d3g_rcnn::model::find_rcnn(&cfg.checkpoint)
+        .map_err(|e| InferError::input(cfg.checkpoint.display().to_string(), e.to_string()))?;
+    let eval = match rcnn {
+        Some((weights, _)) => {
+            let manifest = Manifest::load(&cfg.data)?;
+            check_outputs(cfg, &weights, &manifest)?;
+            let model = crate::rcnn::load_model(&weights, &cfg.device)?;
+            crate::rcnn::evaluate_rcnn(&model, &manifest, cfg.split, &cfg.options, progress)?
+        }
+        None => {
+            let files = resolve_model(&cfg.checkpoint)?;
+            let manifest = Manifest::load(&cfg.data)?;
+            check_outputs(cfg, &files.weights, &manifest)?;
+            let (model, _) = load_model_on(&files, &cfg.device)?;
+            evaluate_model(&model, &manifest, cfg.split, &cfg.options, progress)?
+        }
+    };
     if let Some(path) = &cfg.predictions {
         write_jsonl(path, &eval.records)?;
     }

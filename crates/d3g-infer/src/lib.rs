@@ -6,6 +6,8 @@
 //!   overlay PNG and a Graphviz DOT graph.
 //! - [`evaluate`]: a model over a manifest split → interchange JSONL records and the
 //!   d3g-metrics report.
+//! - [`rcnn`]: the same for the R-CNN relation baselines ([`rcnn::evaluate_rcnn`]);
+//!   [`records`]: what both evaluations share (options, result, a sample's record parts).
 //! - [`fsio`] (atomic writes), [`outputs`] (no output may replace an input), [`error`];
 //!   long jobs report through [`d3g_data::Progress`]. The model files it loads (weights
 //!   with their JSON card, the checkpoints of a run folder) are [`d3g_model::model_files`],
@@ -49,6 +51,8 @@ pub mod evaluate;
 pub mod fsio;
 pub mod outputs;
 pub mod predict;
+pub mod rcnn;
+pub mod records;
 pub mod render;
 
 pub use error::{InferError, Result};

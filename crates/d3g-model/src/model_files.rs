@@ -132,6 +132,29 @@ pub fn load_model_on(files: &ModelFiles, device: &Device) -> Result<(D3g, VarMap
 /// a checkpoint folder (`model.safetensors`), or a run folder (`best`, else the latest
 /// checkpoint).
 pub fn resolve_model(path: &Path) -> Result<ModelFiles> {
+    let weights = resolve_weights(path)?;
+    let card_file = card_path(&weights);
+    if !card_file.is_file() {
+        return Err(ModelError::checkpoint(
+            &weights,
+            format!(
+                "model card {} is missing (it holds the model configuration)",
+                card_file.display()
+            ),
+        ));
+    }
+    let card: ModelCard = read_json(&card_file)?;
+    card.model.validate().map_err(|source| ModelError::Card {
+        path: card_file.clone(),
+        what: "invalid model configuration",
+        source: Box::new(source),
+    })?;
+    Ok(ModelFiles { weights, card })
+}
+
+/// The weights file that `--checkpoint` names, as [`resolve_model`] finds it, whatever
+/// model its card describes (D3G's or another family's).
+pub fn resolve_weights(path: &Path) -> Result<PathBuf> {
     if !path.exists() {
         return Err(ModelError::checkpoint(path, "checkpoint not found"));
     }
@@ -155,23 +178,7 @@ pub fn resolve_model(path: &Path) -> Result<ModelFiles> {
     } else {
         path.to_path_buf()
     };
-    let card_file = card_path(&weights);
-    if !card_file.is_file() {
-        return Err(ModelError::checkpoint(
-            &weights,
-            format!(
-                "model card {} is missing (it holds the model configuration)",
-                card_file.display()
-            ),
-        ));
-    }
-    let card: ModelCard = read_json(&card_file)?;
-    card.model.validate().map_err(|source| ModelError::Card {
-        path: card_file.clone(),
-        what: "invalid model configuration",
-        source: Box::new(source),
-    })?;
-    Ok(ModelFiles { weights, card })
+    Ok(weights)
 }
 
 /// Name of the checkpoint folder of `step`.

@@ -65,6 +65,14 @@ pub enum RcnnError {
     /// Loading weights failed (the message names the file and the keys).
     #[error(transparent)]
     Model(#[from] d3g_model::ModelError),
+    /// A model file or its card cannot be read, written or used.
+    #[error("{}: {problem}", path.display())]
+    File {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

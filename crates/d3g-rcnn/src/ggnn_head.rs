@@ -54,7 +54,8 @@ use crate::graph_input::{bn_config, index_tensor, spatial_mean, PairBatch};
 pub const GGNN_CLASSES: usize = 3;
 
 /// The widths and options of the head.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GgnnHeadConfig {
     /// Channels of each pooled map, `C` (256); even, for the position code.
     pub in_channels: usize,

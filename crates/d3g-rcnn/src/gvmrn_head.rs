@@ -55,7 +55,8 @@ use crate::pairs::{GvmrnGraph, GvmrnNode};
 pub const GVMRN_CLASSES: usize = 3;
 
 /// The widths of the head.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GvmrnHeadConfig {
     /// Channels of each pooled map (256).
     pub in_channels: usize,

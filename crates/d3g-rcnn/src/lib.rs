@@ -69,6 +69,7 @@ pub mod graph_input;
 pub mod gvmrn_head;
 pub mod mask_head;
 pub mod matcher;
+pub mod model;
 pub mod multi_scale;
 pub mod nms;
 pub mod pairs;
@@ -96,6 +97,7 @@ pub use graph_input::triu_union_boxes;
 pub use gvmrn_head::{gcn_norm, GvmrnHead, GvmrnHeadConfig, GVMRN_CLASSES};
 pub use mask_head::{conv_transpose_2x2, crop_and_resize, mask_rcnn_loss, mask_targets, MaskHead};
 pub use matcher::{Matcher, Matches};
+pub use model::{RcnnConfig, RcnnModel, RcnnPrediction, RelationHeadConfig, RelationKind};
 pub use multi_scale::{infer_scale, multi_scale_roi_align, LevelMapper, MultiScaleRoiAlign};
 pub use nms::{batched_nms, nms};
 pub use pairs::{

@@ -25,7 +25,8 @@ use candle_nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, Linear, VarBui
 use crate::error::{RcnnError, Result};
 
 /// The widths of the head.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VmrnHeadConfig {
     /// Channels of each pooled map (256); the input has `3 * in_channels`.
     pub in_channels: usize,

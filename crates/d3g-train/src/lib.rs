@@ -16,6 +16,8 @@
 //! - [`data_parallel`]: one worker per device (`cuda:0,cuda:1,…`), each with its own
 //!   weights, kept equal by an all-reduce of the gradients ([`collective`]: in-process or
 //!   NCCL); [`engine`] picks one of the two for a run.
+//! - [`rcnn`]: the R-CNN relation baselines (VMRN, GVMRN, GGNN of `d3g_rcnn`): presets,
+//!   their two-stage schedule and training loop ([`rcnn::train_rcnn`]), in the same run layout.
 //! - [`data`] (the seeded data stream and collation), [`prefetch`] (the next batch loaded
 //!   while a step computes), [`init`] (seeded weights),
 //!   [`synth_cache`] (the default synthetic data), [`run_dir`] (the run folder and its
@@ -69,6 +71,7 @@ pub mod outputs;
 pub mod phases;
 pub mod precision;
 pub mod prefetch;
+pub mod rcnn;
 pub mod replicas;
 pub mod run_dir;
 pub mod schedule;

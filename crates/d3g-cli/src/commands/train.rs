@@ -13,6 +13,7 @@ use anyhow::Context;
 use d3g_infer::fsio::read_json;
 use d3g_infer::outputs::NamedPath;
 use d3g_train::precision::ComputeDtype;
+use d3g_train::rcnn::{RcnnRun, RcnnTrainConfig};
 use d3g_train::{self as train, Run, TrainConfig, TrainOptions};
 
 use crate::progress::Terminal;
@@ -27,7 +28,9 @@ pub struct Args {
     /// cpu_small_egtr (the small EGTR baseline), tiny, tiny_deformable and tiny_egtr (tests),
     /// detr_r50 (the paper's model), deformable_r50 (D3G-Deformable), egtr_r50 (the EGTR
     /// baseline); each also as <name>_rgbd, with the view's depth as a fourth input plane
-    /// [default: cpu_small_rgbd].
+    /// [default: cpu_small_rgbd]. The R-CNN relation baselines: vmrn, gvmrn, ggnn (paper
+    /// size, Mask R-CNN R50-FPN), cpu_small_vmrn, cpu_small_gvmrn, cpu_small_ggnn (small CPU
+    /// ones) and tiny_vmrn, tiny_gvmrn, tiny_ggnn (tests).
     #[arg(long)]
     pub preset: Option<String>,
     /// Manifest to train on (default: synthetic data generated into $D3G_CACHE).
@@ -184,8 +187,67 @@ fn configure_threads(threads: Option<usize>) {
     }
 }
 
+impl Args {
+    /// The R-CNN baseline run these arguments ask for, if they name one (an R-CNN preset,
+    /// or `--resume` of an R-CNN run folder).
+    fn rcnn_run(&self) -> anyhow::Result<Option<RcnnRun>> {
+        if let Some(dir) = &self.resume {
+            return Ok(train::rcnn::is_rcnn_run(dir).then(|| RcnnRun::Resume(dir.clone())));
+        }
+        let Some(preset) = self.preset.as_deref().filter(|p| train::rcnn::is_preset(p)) else {
+            return Ok(None);
+        };
+        for (given, flag) in [
+            (self.config.is_some(), "--config"),
+            (self.workers.is_some(), "--workers"),
+            (!self.devices.is_empty(), "--devices"),
+            (self.dtype.is_some(), "--dtype"),
+            (self.export_demo.is_some(), "--export-demo"),
+        ] {
+            if given {
+                anyhow::bail!("{flag} does not apply to the R-CNN preset {preset} (it trains in f32 on the CPU, one share per step)");
+            }
+        }
+        let mut cfg = RcnnTrainConfig::preset(preset)?;
+        if let Some(v) = &self.data {
+            cfg.data = Some(v.clone());
+        }
+        if let Some(v) = self.steps {
+            cfg.steps = v;
+            if self.phase1_steps.is_none() && cfg.phase1_steps > v {
+                cfg.phase1_steps = v * 3 / 4;
+            }
+        }
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = self.$field { cfg.$field = v; })* };
+        }
+        set!(
+            phase1_steps,
+            batch_size,
+            lr,
+            eval_every,
+            checkpoint_every,
+            seed
+        );
+        if self.threads.is_some() {
+            cfg.threads = self.threads;
+        }
+        if let Some(v) = &self.init_weights {
+            cfg.init_weights = Some(v.clone());
+        }
+        cfg.validate()?;
+        Ok(Some(RcnnRun::New {
+            config: cfg,
+            out: self.out.clone(),
+        }))
+    }
+}
+
 /// Runs `d3g train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(run) = args.rcnn_run()? {
+        return run_rcnn(&args, run);
+    }
     let run = match &args.resume {
         Some(dir) => Run::Resume(dir.clone()),
         None => Run::New {
@@ -201,21 +263,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Run::New { config, .. } => config.threads,
     };
     configure_threads(threads);
-    let cancel = Arc::new(AtomicBool::new(false));
-    let flag = cancel.clone();
-    ctrlc::set_handler(move || {
-        if flag.swap(true, Ordering::SeqCst) {
-            std::process::exit(130);
-        }
-        eprintln!(
-            "\nd3g: interrupt: saving a checkpoint after this step (Ctrl-C again to quit now)"
-        );
-    })
-    .context("installing the Ctrl-C handler")?;
     let opts = TrainOptions {
         stop_after: args.stop_after,
         progress: Arc::new(Terminal::stderr()),
-        cancel,
+        cancel: cancel_flag()?,
         export_demo: args.export_demo.clone(),
         inputs: args
             .config
@@ -229,6 +280,49 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .collect::<anyhow::Result<_>>()?,
     };
     let outcome = train::train(run, &opts)?;
+    summarise(&args, &outcome)
+}
+
+/// Ctrl-C saves a checkpoint after the current step; a second one quits at once.
+fn cancel_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let cancel = Arc::new(AtomicBool::new(false));
+    let flag = cancel.clone();
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!(
+            "\nd3g: interrupt: saving a checkpoint after this step (Ctrl-C again to quit now)"
+        );
+    })
+    .context("installing the Ctrl-C handler")?;
+    Ok(cancel)
+}
+
+/// Trains an R-CNN baseline (VMRN, GVMRN, GGNN).
+fn run_rcnn(args: &Args, run: RcnnRun) -> anyhow::Result<()> {
+    let threads = match &run {
+        RcnnRun::Resume(dir) => {
+            let saved: RcnnTrainConfig = read_json(&dir.join("config.json"))?;
+            args.threads.or(saved.threads)
+        }
+        RcnnRun::New { config, .. } => config.threads,
+    };
+    configure_threads(threads);
+    let opts = TrainOptions {
+        stop_after: args.stop_after,
+        progress: Arc::new(Terminal::stderr()),
+        cancel: cancel_flag()?,
+        export_demo: None,
+        inputs: Vec::new(),
+        devices: Vec::new(),
+    };
+    let outcome = train::rcnn::train_rcnn(run, &opts)?;
+    summarise(args, &outcome)
+}
+
+/// Draws the curves and prints the outcome of a run.
+fn summarise(args: &Args, outcome: &train::TrainOutcome) -> anyhow::Result<()> {
     write_curves(&outcome.run_dir);
     let dir = outcome.run_dir.display();
     if args.json {

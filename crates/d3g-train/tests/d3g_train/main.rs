@@ -3,5 +3,6 @@
 
 mod overfit;
 mod proptest_config;
+mod rcnn;
 mod short_runs;
 mod synthetic;

@@ -21,7 +21,7 @@ fn iou(a: [f64; 4], b: [f64; 4]) -> f64 {
 }
 
 /// The two fixture images: one synthetic scene, two views; both train, val and test.
-fn two_image_manifest(dir: &std::path::Path) -> std::path::PathBuf {
+pub(crate) fn two_image_manifest(dir: &std::path::Path) -> std::path::PathBuf {
     let built = crate::synthetic::generate(dir, 1, 2, 64, 11);
     let mut records = Vec::new();
     for split in [Split::Train, Split::Val, Split::Test] {
@@ -161,7 +161,7 @@ fn overfits_two_images(preset: &str, edit: fn(&mut TrainConfig)) {
 
 /// One-to-one matches `(gt, query)` of the ground truth by confident predictions (score ≥
 /// 0.5) of the same class with IoU > 0.7, the pairs of highest IoU first.
-fn match_confident(r: &ImageRecord) -> Vec<(usize, usize)> {
+pub(crate) fn match_confident(r: &ImageRecord) -> Vec<(usize, usize)> {
     let (gt, pred) = (&r.gt, &r.pred);
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (g, gb) in gt.boxes.iter().enumerate() {

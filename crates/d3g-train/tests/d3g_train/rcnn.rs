@@ -1,0 +1,149 @@
+//! The R-CNN relation baselines (VMRN, GVMRN, GGNN on the tiny Mask R-CNN) through the real
+//! training stack (`d3g_train::rcnn`: both stages, AdamW, the detectron2 losses plus the
+//! relation loss) and the real evaluation (`predictions.jsonl`, relation heads run on the
+//! detections): each overfits the two images of the D3G overfit test; and a run killed
+//! and resumed ends bit-identical to one that was not.
+//!
+//! As in the D3G overfit test, the bounds are what any correct implementation reaches with
+//! a margin; a detector or relation head that does not learn stays far below them.
+
+use d3g_metrics::ImageRecord;
+use d3g_train::rcnn::{train_rcnn, RcnnRun, RcnnTrainConfig};
+use d3g_train::TrainOptions;
+
+use crate::overfit::{match_confident, two_image_manifest};
+
+fn config(preset: &str, manifest: std::path::PathBuf) -> RcnnTrainConfig {
+    let mut cfg = RcnnTrainConfig::preset(preset).unwrap();
+    cfg.data = Some(manifest);
+    cfg.steps = 600;
+    cfg.phase1_steps = 300;
+    cfg.batch_size = 2;
+    cfg.lr = 2e-3;
+    cfg.phase2_lr = 1e-3;
+    cfg.warmup_steps = 20;
+    cfg.final_lr_ratio = 0.05;
+    cfg.augment = false;
+    cfg.eval_every = 0;
+    cfg.checkpoint_every = 10_000;
+    cfg
+}
+
+fn overfits_two_images(preset: &str) {
+    let tmp = tempfile::tempdir().unwrap();
+    let manifest = two_image_manifest(&tmp.path().join("data"));
+    let run = tmp.path().join("run");
+    let outcome = train_rcnn(
+        RcnnRun::New {
+            config: config(preset, manifest),
+            out: Some(run.clone()),
+        },
+        &TrainOptions::default(),
+    )
+    .unwrap();
+    assert!(!outcome.interrupted);
+    let text = std::fs::read_to_string(run.join("predictions.jsonl")).unwrap();
+    let records: Vec<ImageRecord> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(records.len(), 2);
+    let (mut objects, mut found) = (0, 0);
+    let (mut tp, mut fp, mut fn_) = (0, 0, 0);
+    for r in &records {
+        let matched = match_confident(r);
+        objects += r.gt.boxes.len();
+        found += matched.len();
+        for &(i, qi) in &matched {
+            for &(j, qj) in &matched {
+                if i == j {
+                    continue;
+                }
+                match (r.pred.graph[qi][qj] >= 0.5, r.gt.graph[i][j] == 1) {
+                    (true, true) => tp += 1,
+                    (true, false) => fp += 1,
+                    (false, true) => fn_ += 1,
+                    (false, false) => {}
+                }
+            }
+        }
+    }
+    assert!(
+        found * 10 >= objects * 9,
+        "{preset}: {found} of {objects} objects found"
+    );
+    assert!(
+        tp + fn_ >= 10,
+        "{preset}: only {} edges among matched objects",
+        tp + fn_
+    );
+    let precision = tp as f64 / (tp + fp).max(1) as f64;
+    let recall = tp as f64 / (tp + fn_) as f64;
+    assert!(
+        precision >= 0.85 && recall >= 0.85,
+        "{preset}: edges among matched objects: precision {precision:.3}, recall {recall:.3} \
+         ({tp} right, {fp} spurious, {fn_} missed)"
+    );
+}
+
+#[test]
+fn tiny_vmrn_overfits_two_images() {
+    overfits_two_images("tiny_vmrn");
+}
+
+#[test]
+fn tiny_gvmrn_overfits_two_images() {
+    overfits_two_images("tiny_gvmrn");
+}
+
+#[test]
+fn tiny_ggnn_overfits_two_images() {
+    overfits_two_images("tiny_ggnn");
+}
+
+/// A run stopped after 3 of 6 steps and resumed ends with the weights, optimizer moments
+/// and report of the run that was never stopped (stage 2 starts after the stop).
+#[test]
+fn a_resumed_rcnn_run_matches_an_uninterrupted_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let manifest = two_image_manifest(&tmp.path().join("data"));
+    let mut cfg = config("tiny_gvmrn", manifest);
+    cfg.steps = 6;
+    cfg.phase1_steps = 4;
+    cfg.checkpoint_every = 2;
+    let whole = tmp.path().join("whole");
+    let parts = tmp.path().join("parts");
+    let opts = TrainOptions::default();
+    train_rcnn(
+        RcnnRun::New {
+            config: cfg.clone(),
+            out: Some(whole.clone()),
+        },
+        &opts,
+    )
+    .unwrap();
+    let stopped = train_rcnn(
+        RcnnRun::New {
+            config: cfg,
+            out: Some(parts.clone()),
+        },
+        &TrainOptions {
+            stop_after: Some(3),
+            ..TrainOptions::default()
+        },
+    )
+    .unwrap();
+    assert!(stopped.interrupted);
+    assert_eq!(stopped.steps, 3);
+    let resumed = train_rcnn(RcnnRun::Resume(parts.clone()), &opts).unwrap();
+    assert!(!resumed.interrupted);
+    for file in ["model.safetensors", "report.json", "predictions.jsonl"] {
+        let a = std::fs::read(whole.join(file)).unwrap();
+        let b = std::fs::read(parts.join(file)).unwrap();
+        assert!(
+            a == b,
+            "{file} differs between the whole and the resumed run"
+        );
+    }
+    assert!(d3g_train::rcnn::is_rcnn_run(&parts));
+}
