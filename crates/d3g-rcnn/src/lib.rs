@@ -8,8 +8,8 @@
 //!   ([`batched_nms`]), plain Rust on `f32` slices, as `torchvision.ops.nms` /
 //!   `batched_nms`.
 //! - [`roi_align`](mod@roi_align): [`roi_align()`], `torchvision.ops.roi_align`'s forward as
-//!   candle ops (a CPU-side sample table, `index_select`, `index_add`), differentiable
-//!   w.r.t. the features.
+//!   a CPU-side sample table applied by a CPU kernel (f32 / f64; candle ops elsewhere),
+//!   differentiable w.r.t. the features.
 //! - [`multi_scale`]: [`MultiScaleRoiAlign`], `torchvision.ops.MultiScaleRoIAlign`: each
 //!   ROI pooled by [`roi_align()`] on the FPN level of its size ([`LevelMapper`]), in the
 //!   input order.
@@ -107,7 +107,7 @@ pub use pairs::{
 };
 pub use pooler::{assign_boxes_to_levels, RoiPooler};
 pub use relation_loss::{relation_loss, RelationLoss, RELATION_CLASS_WEIGHTS};
-pub use roi_align::{pool, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
+pub use roi_align::{pool, pool_composed, roi_align, roi_align_rows, RoiAlignConfig, SampleTable};
 pub use roi_heads::{RoiHeads, RoiHeadsConfig, RoiHeadsLosses, RoiHeadsOutput};
 pub use roi_sampling::{RoiSampling, SampledRois};
 pub use rpn::{Rpn, RpnConfig, RpnHead, RpnLosses, RpnOutput};

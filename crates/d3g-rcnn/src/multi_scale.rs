@@ -18,9 +18,9 @@
 //!   `sampling_ratio`, and written back at their input rows. With one map there is no level
 //!   mapping: every ROI is pooled on it.
 //!
-//! Here each level's [`SampleTable`] is built for its ROIs and its output rows are renumbered
-//! to the ROIs' input rows, so that the levels `index_add` into one `(K·ph·pw, C)` output:
-//! the input order without a gather, differentiable w.r.t. every level's features.
+//! Here each level's ROIs are pooled by [`pool`](crate::pool) with a [`SampleTable`] built
+//! for them, and the levels' outputs are concatenated and put back in input order (one
+//! `index_select`): differentiable w.r.t. every level's features.
 //!
 //! Departures, all as errors where torchvision silently gives zeros or garbage: levels whose
 //! scales are not successive halvings (torchvision's level index would then point at a missing
@@ -33,7 +33,7 @@
 use candle_core::{DType, Tensor};
 
 use crate::error::{RcnnError, Result};
-use crate::roi_align::{RoiAlignConfig, SampleTable};
+use crate::roi_align::{assemble, pool, RoiAlignConfig, SampleTable};
 
 /// torchvision's `LevelMapper`: the FPN level of a box by Eqn. (1) of the FPN paper.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -233,11 +233,10 @@ impl MultiScaleRoiAlign {
             dims.push((d[0], d[1], d[2], d[3]));
         }
         let (n, c) = (dims[0].0, dims[0].1);
-        let (ph, pw) = self.output_size;
         let k = rois.len();
         let (dtype, dev) = (features[0].dtype(), features[0].device());
         let levels = self.levels(rois)?;
-        let mut out = Tensor::zeros((k * ph * pw, c), dtype, dev)?;
+        let mut parts = Vec::new();
         for (l, (feat, &scale)) in features.iter().zip(&self.scales).enumerate() {
             let idx: Vec<usize> = (0..k).filter(|&i| levels[i] == l).collect();
             if idx.is_empty() {
@@ -251,36 +250,17 @@ impl MultiScaleRoiAlign {
                 aligned: false,
             };
             let (_, _, h, w) = dims[l];
-            let mut table =
-                SampleTable::build(&level_rois, n, h, w, &cfg).map_err(|e| match e {
-                    RcnnError::BadRoi { index, reason } => RcnnError::BadRoi {
-                        index: idx[index],
-                        reason,
-                    },
-                    e => e,
-                })?;
-            if table.index.is_empty() {
-                continue;
-            }
-            let per = (ph * pw) as u32;
-            for b in table.bin.iter_mut() {
-                *b = idx[(*b / per) as usize] as u32 * per + *b % per;
-            }
-            let len = table.index.len();
-            let flat = feat
-                .permute((0, 2, 3, 1))?
-                .contiguous()?
-                .reshape((n * h * w, c))?;
-            let index = Tensor::from_slice(&table.index, len, dev)?;
-            let bin = Tensor::from_slice(&table.bin, len, dev)?;
-            let weight = Tensor::from_slice(&table.weight, (len, 1), dev)?.to_dtype(dtype)?;
-            let samples = flat.index_select(&index, 0)?.broadcast_mul(&weight)?;
-            out = out.index_add(&bin, &samples, 0)?;
+            let table = SampleTable::build(&level_rois, n, h, w, &cfg).map_err(|e| match e {
+                RcnnError::BadRoi { index, reason } => RcnnError::BadRoi {
+                    index: idx[index],
+                    reason,
+                },
+                e => e,
+            })?;
+            let pooled = pool(feat, &table, idx.len(), cfg.output_size)?;
+            parts.push((idx, pooled));
         }
-        Ok(out
-            .reshape((k, ph, pw, c))?
-            .permute((0, 3, 1, 2))?
-            .contiguous()?)
+        assemble(parts, (k, c), self.output_size, dtype, dev)
     }
 
     /// [`forward_rows`](Self::forward_rows) with the ROIs as a `(K, 5)` tensor (read on the

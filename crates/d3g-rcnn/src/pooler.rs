@@ -16,15 +16,15 @@
 //!   its list; the output `(R, C, out, out)` keeps the input order (all images' boxes
 //!   concatenated). With one level every box is pooled on it.
 //!
-//! Each level's [`SampleTable`] is renumbered to the boxes' output rows, so that every level
-//! `index_add`s into one output: differentiable w.r.t. the features of every level (not the
-//! boxes, as in detectron2).
+//! Each level's boxes are pooled by [`pool`](crate::pool) with their level's [`SampleTable`],
+//! and the levels' outputs are concatenated and put back in box order (one `index_select`):
+//! differentiable w.r.t. the features of every level (not the boxes, as in detectron2).
 
 use candle_core::Tensor;
 
 use crate::boxes::Box4;
 use crate::error::{RcnnError, Result};
-use crate::roi_align::{RoiAlignConfig, SampleTable};
+use crate::roi_align::{assemble, pool, RoiAlignConfig, SampleTable};
 
 /// detectron2's `assign_boxes_to_levels` on `f32` boxes: the level index (`level −
 /// min_level`) of every box.
@@ -196,7 +196,7 @@ impl RoiPooler {
         let s = self.output_size;
         let r = rois.len();
         let (dtype, dev) = (features[0].dtype(), features[0].device());
-        let mut out = Tensor::zeros((r * s * s, c), dtype, dev)?;
+        let mut parts = Vec::new();
         for (l, feat) in features.iter().enumerate() {
             let idx: Vec<usize> = (0..r).filter(|&i| levels[i] == l).collect();
             if idx.is_empty() {
@@ -210,35 +210,16 @@ impl RoiPooler {
                 aligned: true,
             };
             let (_, _, h, w) = dims[l];
-            let mut table =
-                SampleTable::build(&level_rois, n, h, w, &cfg).map_err(|e| match e {
-                    RcnnError::BadRoi { index, reason } => RcnnError::BadRoi {
-                        index: idx[index],
-                        reason,
-                    },
-                    e => e,
-                })?;
-            if table.index.is_empty() {
-                continue;
-            }
-            let per = (s * s) as u32;
-            for b in table.bin.iter_mut() {
-                *b = idx[(*b / per) as usize] as u32 * per + *b % per;
-            }
-            let len = table.index.len();
-            let flat = feat
-                .permute((0, 2, 3, 1))?
-                .contiguous()?
-                .reshape((n * h * w, c))?;
-            let index = Tensor::from_slice(&table.index, len, dev)?;
-            let bin = Tensor::from_slice(&table.bin, len, dev)?;
-            let weight = Tensor::from_slice(&table.weight, (len, 1), dev)?.to_dtype(dtype)?;
-            let samples = flat.index_select(&index, 0)?.broadcast_mul(&weight)?;
-            out = out.index_add(&bin, &samples, 0)?;
+            let table = SampleTable::build(&level_rois, n, h, w, &cfg).map_err(|e| match e {
+                RcnnError::BadRoi { index, reason } => RcnnError::BadRoi {
+                    index: idx[index],
+                    reason,
+                },
+                e => e,
+            })?;
+            let pooled = pool(feat, &table, idx.len(), cfg.output_size)?;
+            parts.push((idx, pooled));
         }
-        Ok(out
-            .reshape((r, s, s, c))?
-            .permute((0, 3, 1, 2))?
-            .contiguous()?)
+        assemble(parts, (r, c), (s, s), dtype, dev)
     }
 }

@@ -1,6 +1,7 @@
 //! The integration tests of d3g-rcnn, in one test binary: NMS, ROIAlign and multi-scale
 //! ROIAlign against torchvision fixtures (fixtures/rcnn/, made by
-//! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences; the
+//! scripts/torch_reference_rcnn_ops.py), hand-computed cases and finite differences; ROIAlign's
+//! CPU kernel against the composed candle-op path; the
 //! relation heads' pair utilities by hand-computed cases and round trips; VMRN's relation head
 //! against a PyTorch fixture (scripts/torch_reference_vmrn_head.py) and by a gradient check; the
 //! anchor generator and the RPN by hand-computed cases, finite differences and a PyTorch
@@ -25,6 +26,7 @@ mod pairs;
 mod pooler;
 mod relation_loss;
 mod roi_align;
+mod roi_align_kernel;
 mod roi_heads;
 mod rpn;
 mod vmrn_head;

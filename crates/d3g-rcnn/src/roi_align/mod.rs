@@ -14,16 +14,21 @@
 //!
 //! Here that sampling is a table built on the CPU ([`SampleTable`]: for every sample the
 //! four flat pixel indices and bilinear weights, pre-divided by the sample count, and the bin
-//! they add to), and the pooling is candle ops: the features as `(N·H·W, C)`,
-//! `index_select` of the indices, times the weights, `index_add` into `(K·ph·pw, C)`, then
-//! `(K, C, ph, pw)`. The table is a constant, so the gradient reaches the features only, as in
-//! torchvision (which has no gradient w.r.t. the boxes). The table is computed in `f64`
+//! they add to), and the pooling applies it to the features ([`pool`]): on the CPU in f32 and
+//! f64 by a custom op (the `kernel` module: one pass per ROI forward, a deterministic
+//! scatter per image and channel block backward); on other devices and dtypes by candle ops
+//! ([`pool_composed`]: the features as `(N·H·W, C)`, `index_select` of the indices, times the
+//! weights, `index_add` into `(K·ph·pw, C)`, then `(K, C, ph, pw)`), which materialise one
+//! `C`-row per table entry. The table is a constant, so the gradient reaches the features
+//! only, as in torchvision (which has no gradient w.r.t. the boxes). The table is computed in `f64`
 //! whatever the feature dtype (torchvision computes it in the input's dtype), so `f32`
 //! results agree with torchvision's to rounding, not to the bit.
 
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use crate::error::{RcnnError, Result};
+
+mod kernel;
 
 /// The parameters of [`roi_align`] (torchvision's arguments, `output_size` as `(ph, pw)`).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -233,21 +238,48 @@ pub fn roi_align_rows(input: &Tensor, rois: &[[f64; 5]], cfg: &RoiAlignConfig) -
     pool(input, &table, rois.len(), cfg.output_size)
 }
 
-/// Pools `input` `(N, C, H, W)` with a prebuilt `table` of `k` ROIs into `(k, C, ph, pw)`.
+/// Pools `input` `(N, C, H, W)` with a prebuilt `table` of `k` ROIs into `(k, C, ph, pw)`:
+/// by the CPU kernel for f32 and f64 CPU tensors, else by [`pool_composed`].
 ///
-/// Errors: `input` not of rank 4, or a candle failure (a table built for another map).
+/// Errors: `input` not of rank 4, a table built for another map or ROI count (an entry out
+/// of range), or a candle failure.
 pub fn pool(
     input: &Tensor,
     table: &SampleTable,
     k: usize,
-    (ph, pw): (usize, usize),
+    output_size: (usize, usize),
 ) -> Result<Tensor> {
+    check_rank4(input)?;
+    if kernel::runs(input) {
+        kernel::pool(input, table, k, output_size)
+    } else {
+        pool_composed(input, table, k, output_size)
+    }
+}
+
+fn check_rank4(input: &Tensor) -> Result<()> {
     let dims = input.dims();
     if dims.len() != 4 {
         return Err(RcnnError::Shape(format!(
             "input {dims:?}, expected (N, C, H, W)"
         )));
     }
+    Ok(())
+}
+
+/// [`pool`] as candle ops on any device and dtype (`index_select`, multiply, `index_add`;
+/// differentiable through candle's own backward), the path that devices other than the CPU
+/// take.
+///
+/// Errors: `input` not of rank 4, or a candle failure (a table built for another map).
+pub fn pool_composed(
+    input: &Tensor,
+    table: &SampleTable,
+    k: usize,
+    (ph, pw): (usize, usize),
+) -> Result<Tensor> {
+    check_rank4(input)?;
+    let dims = input.dims();
     let (n, c, h, w) = (dims[0], dims[1], dims[2], dims[3]);
     let (dtype, dev) = (input.dtype(), input.device());
     if table.index.is_empty() {
@@ -267,4 +299,45 @@ pub fn pool(
         .reshape((k, ph, pw, c))?
         .permute((0, 3, 1, 2))?
         .contiguous()?)
+}
+
+/// The pooled maps of ROI subsets, each `(idx.len(), C, ph, pw)` for the ROIs `idx` of
+/// `0..k` (together every ROI once), put back in ROI order: `(k, C, ph, pw)`. With no parts,
+/// zeros of `(k, c, ph, pw)` in `dtype` on `dev`.
+pub(crate) fn assemble(
+    parts: Vec<(Vec<usize>, Tensor)>,
+    (k, c): (usize, usize),
+    (ph, pw): (usize, usize),
+    dtype: DType,
+    dev: &Device,
+) -> Result<Tensor> {
+    if parts.is_empty() {
+        return Ok(Tensor::zeros((k, c, ph, pw), dtype, dev)?);
+    }
+    let mut order = Vec::with_capacity(k);
+    let mut maps = Vec::with_capacity(parts.len());
+    for (idx, t) in parts {
+        order.extend(idx);
+        maps.push(t);
+    }
+    if order.len() != k {
+        return Err(RcnnError::Shape(format!(
+            "{} pooled ROIs, expected {k}",
+            order.len()
+        )));
+    }
+    let all = if maps.len() == 1 {
+        maps.pop().expect("one part")
+    } else {
+        Tensor::cat(&maps, 0)?
+    };
+    if order.iter().enumerate().all(|(i, &r)| i == r) {
+        return Ok(all);
+    }
+    let mut at = vec![0u32; k];
+    for (pos, &r) in order.iter().enumerate() {
+        at[r] = pos as u32;
+    }
+    let at = Tensor::from_vec(at, k, dev)?;
+    Ok(all.index_select(&at, 0)?.contiguous()?)
 }
