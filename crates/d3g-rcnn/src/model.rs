@@ -248,9 +248,10 @@ impl RcnnConfig {
     }
 }
 
-/// The paper's relation heads with every width scaled by `c / 256` (at least 4).
+/// The paper's relation heads with every width scaled by `c / 256`, at least 16 (VMRN's
+/// last convolution, 64 wide in the paper, would otherwise leave a handful of features).
 fn small_head(kind: RelationKind, c: usize) -> RelationHeadConfig {
-    let scale = |w: usize| (w * c / 256).max(4);
+    let scale = |w: usize| (w * c / 256).max(16);
     match kind {
         RelationKind::Vmrn => RelationHeadConfig::Vmrn(VmrnHeadConfig {
             in_channels: c,
@@ -473,6 +474,64 @@ impl RcnnModel {
         Ok(terms)
     }
 
+    /// The relation scores of given boxes (one list per image, in the model input's pixels):
+    /// the relation head alone on them (eval mode), as it trains on ground-truth boxes
+    /// ("predicate classification"). `blocked_by[i][j]` is the probability that box j lies
+    /// on box i.
+    ///
+    /// # Errors
+    /// Images that do not match the configuration, a box list per image missing, candle
+    /// failures.
+    pub fn relation_scores_of(
+        &self,
+        images: &Tensor,
+        boxes: &[Vec<Box4>],
+    ) -> Result<Vec<Vec<Vec<f64>>>> {
+        self.check_images(images)?;
+        if boxes.len() != images.dim(0)? {
+            return Err(RcnnError::LengthMismatch {
+                what: "box lists",
+                got: boxes.len(),
+                expected: images.dim(0)?,
+            });
+        }
+        let x = detectron2_pixels(images)?;
+        let features = self.backbone.forward(&x, false)?;
+        let counts: Vec<usize> = boxes.iter().map(Vec::len).collect();
+        self.scores_per_image(
+            &self.relation_logits(&features[..4], boxes, false)?,
+            &counts,
+        )
+    }
+
+    /// The head's logits (one row per pair node, image after image) as each image's
+    /// blocked-by scores.
+    fn scores_per_image(&self, logits: &Tensor, counts: &[usize]) -> Result<Vec<Vec<Vec<f64>>>> {
+        let probs = if logits.dim(0)? == 0 {
+            Vec::new()
+        } else {
+            candle_nn::ops::softmax(&logits.to_dtype(DType::F64)?, D::Minus1)?.to_vec2::<f64>()?
+        };
+        let mut out = Vec::with_capacity(counts.len());
+        let mut row = 0;
+        for &n in counts {
+            let nodes = match self.config.kind() {
+                RelationKind::Vmrn => n * n.saturating_sub(1) / 2,
+                _ => n * n.saturating_sub(1),
+            };
+            let p = probs
+                .get(row..row + nodes)
+                .ok_or_else(|| RcnnError::LengthMismatch {
+                    what: "relation logit rows",
+                    got: probs.len(),
+                    expected: row + nodes,
+                })?;
+            row += nodes;
+            out.push(relation_scores(self.config.kind(), n, p)?);
+        }
+        Ok(out)
+    }
+
     /// Detections and relation scores of `images` `(B, C, S, S)` (eval mode).
     ///
     /// # Errors
@@ -488,29 +547,18 @@ impl RcnnModel {
             .detect(&features[..4], &rpn.proposals, size)?;
         let boxes: Vec<Vec<Box4>> = detections.iter().map(|d| d.boxes.clone()).collect();
         let logits = self.relation_logits(&features[..4], &boxes, false)?;
-        let probs = if logits.dim(0)? == 0 {
-            Vec::new()
-        } else {
-            candle_nn::ops::softmax(&logits.to_dtype(DType::F64)?, D::Minus1)?.to_vec2::<f64>()?
-        };
-        let mut out = Vec::with_capacity(detections.len());
-        let mut row = 0;
-        for d in detections {
-            let n = d.boxes.len();
-            let nodes = match self.config.kind() {
-                RelationKind::Vmrn => n * n.saturating_sub(1) / 2,
-                _ => n * n.saturating_sub(1),
-            };
-            let p = &probs[row..row + nodes];
-            row += nodes;
-            out.push(RcnnPrediction {
-                blocked_by: relation_scores(self.config.kind(), n, p)?,
+        let counts: Vec<usize> = boxes.iter().map(Vec::len).collect();
+        let scores = self.scores_per_image(&logits, &counts)?;
+        Ok(detections
+            .into_iter()
+            .zip(scores)
+            .map(|(d, blocked_by)| RcnnPrediction {
+                blocked_by,
                 labels: d.classes.iter().map(|&c| c as u32).collect(),
                 scores: d.scores,
                 boxes: d.boxes,
-            });
-        }
-        Ok(out)
+            })
+            .collect())
     }
 }
 

@@ -15,12 +15,15 @@
 //! `relation_branch.{1,4,7,10}.{weight,bias,running_mean,running_var}` (BatchNorm2d over all
 //! `3·out` channels), `relation_head.{0,3,6}.{weight,bias}` (Linear, weight `(out, in)`) and
 //! `relation_head.{1,4}.{weight,bias,running_mean,running_var}` (BatchNorm1d). BatchNorm uses
-//! PyTorch's eps 1e-5 and momentum 0.1; candle's train path is composed ops, so it is
-//! differentiable, and it updates the running statistics held by the layer (not those of the
-//! `VarBuilder`'s backing store).
+//! PyTorch's eps 1e-5 and momentum 0.1 (d3g-model's `BatchNorm2d`; BatchNorm1d runs as it on
+//! `(P, F, 1, 1)`); in train mode it is differentiable and updates the running statistics, which
+//! are the `VarMap`'s own variables when the head is built from one, so a checkpoint saves
+//! them. The grouped convolutions run group by group through d3g-model's CPU convolution.
 
-use candle_core::{Module, ModuleT, Tensor};
-use candle_nn::{BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_core::{Module, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
+use d3g_model::batch_norm::BatchNorm2d;
+use d3g_model::conv::{Conv2d, Conv2dConfig};
 
 use crate::error::{RcnnError, Result};
 
@@ -72,17 +75,51 @@ pub const VMRN_POOLED: usize = 7;
 #[derive(Debug, Clone)]
 pub struct VmrnHead {
     config: VmrnHeadConfig,
-    convs: Vec<(Conv2d, BatchNorm)>,
-    fc: Vec<(Linear, BatchNorm)>,
+    convs: Vec<(GroupedConv, BatchNorm2d)>,
+    fc: Vec<(Linear, BatchNorm2d)>,
     out: Linear,
 }
 
-fn bn_config() -> BatchNormConfig {
-    BatchNormConfig {
-        eps: 1e-5,
-        remove_mean: true,
-        affine: true,
-        momentum: 0.1,
+/// A `groups = 3` convolution (one group per box role) under one weight `(3·out, in, k, k)`
+/// and bias, as PyTorch stores it: each group's slice of the input through its slice of the
+/// kernel with d3g-model's CPU convolution, the outputs concatenated.
+#[derive(Debug, Clone)]
+struct GroupedConv {
+    groups: Vec<Conv2d>,
+}
+
+impl GroupedConv {
+    fn new(cin: usize, cout: usize, k: usize, vb: VarBuilder) -> Result<Self> {
+        // PyTorch's default init (kaiming-uniform with a = √5, i.e. U(±1/√fan_in), and the
+        // same bound for the bias), fan_in = cin·k² per group.
+        let bound = 1.0 / ((cin * k * k) as f64).sqrt();
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        let weight = vb.get_with_hints((3 * cout, cin, k, k), "weight", init)?;
+        let bias = vb.get_with_hints(3 * cout, "bias", init)?;
+        let groups = (0..3)
+            .map(|g| {
+                Conv2d::from_tensors(
+                    weight.narrow(0, g * cout, cout)?,
+                    Some(bias.narrow(0, g * cout, cout)?),
+                    Conv2dConfig::default(),
+                )
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self { groups })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let cin = x.dim(1)? / 3;
+        let outs = self
+            .groups
+            .iter()
+            .enumerate()
+            .map(|(g, conv)| Ok(conv.forward(&x.narrow(1, g * cin, cin)?)?))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&outs, 1)?)
     }
 }
 
@@ -103,12 +140,8 @@ impl VmrnHead {
         let mut convs = Vec::with_capacity(4);
         let mut cin = config.in_channels;
         for (step, (&w, &k)) in config.widths.iter().zip(&kernels).enumerate() {
-            let cfg = Conv2dConfig {
-                groups: 3,
-                ..Default::default()
-            };
-            let conv = candle_nn::conv2d(3 * cin, 3 * w, k, cfg, branch.pp(3 * step))?;
-            let bn = candle_nn::batch_norm(3 * w, bn_config(), branch.pp(3 * step + 1))?;
+            let conv = GroupedConv::new(cin, w, k, branch.pp(3 * step))?;
+            let bn = BatchNorm2d::new(3 * w, branch.pp(3 * step + 1))?;
             convs.push((conv, bn));
             cin = w;
         }
@@ -117,7 +150,7 @@ impl VmrnHead {
         let mut fin = 3 * cin;
         for (step, &f) in config.fc.iter().enumerate() {
             let lin = candle_nn::linear(fin, f, head.pp(3 * step))?;
-            let bn = candle_nn::batch_norm(f, bn_config(), head.pp(3 * step + 1))?;
+            let bn = BatchNorm2d::new(f, head.pp(3 * step + 1))?;
             fc.push((lin, bn));
             fin = f;
         }
@@ -153,11 +186,13 @@ impl VmrnHead {
         }
         let mut h = x.clone();
         for (conv, bn) in &self.convs {
-            h = bn.forward_t(&conv.forward(&h)?, train)?.relu()?;
+            h = bn.forward_relu(&conv.forward(&h)?, train)?;
         }
         let mut h = h.mean((2, 3))?;
         for (lin, bn) in &self.fc {
-            h = bn.forward_t(&lin.forward(&h)?, train)?.relu()?;
+            // BatchNorm1d over (P, F) as BatchNorm2d over (P, F, 1, 1).
+            let y = lin.forward(&h)?.unsqueeze(2)?.unsqueeze(3)?;
+            h = bn.forward_relu(&y, train)?.squeeze(3)?.squeeze(2)?;
         }
         Ok(self.out.forward(&h)?)
     }

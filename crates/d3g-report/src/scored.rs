@@ -22,7 +22,7 @@ pub struct ScoredModel {
     pub source: PathBuf,
     /// Every file it was read from (for the output guard).
     pub files: Vec<PathBuf>,
-    /// The detector, `"DETR"` or `"Deformable DETR"` (from `config.json`).
+    /// The detector, `"DETR"`, `"Deformable DETR"` or `"Mask R-CNN"` (from `config.json`).
     pub detector: Option<String>,
     /// The input, `"RGB"` or `"RGB-D"` (from `config.json`).
     pub input: Option<String>,
@@ -116,6 +116,13 @@ impl ScoredModel {
                     _ => "DETR".into(),
                 });
                 let planes = detr["backbone"]["input_channels"].as_u64().unwrap_or(3);
+                model.input = Some(if planes == 4 { "RGB-D" } else { "RGB" }.into());
+            }
+            // An R-CNN baseline's run (`d3g_train::rcnn`).
+            let rcnn = &config["rcnn"];
+            if rcnn.is_object() {
+                model.detector = Some("Mask R-CNN".into());
+                let planes = rcnn["backbone"]["input_channels"].as_u64().unwrap_or(3);
                 model.input = Some(if planes == 4 { "RGB-D" } else { "RGB" }.into());
             }
             model.files.push(config_path);

@@ -16,6 +16,7 @@ mod cli_outputs;
 mod cli_plan;
 mod cli_plots;
 mod cli_predict;
+mod cli_rcnn;
 mod cli_run_folder;
 mod common;
 mod e2e;

@@ -221,7 +221,7 @@ fn an_rgb_stem_widens_into_an_rgbd_one() {
 /// The interpreter for the converter: `$D3G_PYTHON`, else the workspace's `.venv/bin/python`
 /// (scripts/test.sh makes it), else `python3`, the first that imports numpy. `None` (after
 /// saying why) when none does; under `$CI` that is a failure instead.
-fn python(what: &str) -> Option<PathBuf> {
+pub fn python(what: &str) -> Option<PathBuf> {
     let workspace = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
     let candidates: Vec<PathBuf> = std::env::var_os("D3G_PYTHON")
         .map(PathBuf::from)
@@ -253,7 +253,7 @@ fn converter() -> PathBuf {
 }
 
 /// Runs the converter; (success, stdout, stderr).
-fn convert(py: &Path, input: &Path, output: &Path) -> (bool, String, String) {
+pub fn convert(py: &Path, input: &Path, output: &Path) -> (bool, String, String) {
     let out = Command::new(py)
         .arg(converter())
         .arg(input)

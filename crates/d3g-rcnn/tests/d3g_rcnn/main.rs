@@ -20,6 +20,7 @@ mod fixtures;
 mod ggnn_head;
 mod gvmrn_head;
 mod mask_head;
+mod model;
 mod multi_scale;
 mod nms;
 mod pairs;

@@ -72,6 +72,22 @@ fn run_folder(dir: &Path, report: &Report, deformable: bool) -> PathBuf {
     dir.to_path_buf()
 }
 
+#[test]
+fn an_rcnn_run_folder_names_its_detector_and_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, _) = two_reports(tmp.path(), Protocol::D3g);
+    let dir = run_folder(&tmp.path().join("run_rcnn"), &a, false);
+    std::fs::write(
+        dir.join("config.json"),
+        r#"{"preset":"cpu_small_gvmrn_rgbd","rcnn":{"backbone":{"input_channels":4}}}"#,
+    )
+    .unwrap();
+    let model = ScoredModel::load(&dir).unwrap();
+    assert_eq!(model.name, "cpu_small_gvmrn_rgbd");
+    assert_eq!(model.detector.as_deref(), Some("Mask R-CNN"));
+    assert_eq!(model.input.as_deref(), Some("RGB-D"));
+}
+
 fn pct(v: Option<f64>) -> String {
     format!("{:.1}", 100.0 * v.unwrap())
 }
