@@ -119,7 +119,7 @@ impl RcnnTrainConfig {
             synth: synth.clone(),
             steps: 2000,
             phase1_steps: 1500,
-            batch_size: 4,
+            batch_size: 8,
             lr: 1e-3,
             phase2_lr: 5e-4,
             warmup_steps: 100,
