@@ -6,14 +6,12 @@
 //! full image), both ground truth and prediction, so the JSONL scores with any tool.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
-use candle_core::{Device, Tensor};
-use d3g_data::dataset::{Dataset, LoaderConfig, Sample};
+use candle_core::Device;
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
 use d3g_data::Progress;
-use d3g_metrics::{Evaluator, ImageRecord, Prediction, Report};
+use d3g_metrics::{ImageRecord, Prediction, Report};
 use d3g_model::d3g::{postprocess, D3g, ForwardOptions};
 use d3g_model::model_files::{card_path, load_model_on, resolve_model};
 
@@ -21,6 +19,7 @@ use crate::error::{InferError, Result};
 use crate::fsio::write_bytes_atomic;
 use crate::outputs::{check_outputs as refuse_clashes, sample_inputs, NamedPath};
 use crate::records::shift_box;
+use crate::records::{evaluate_split, ModelInput};
 pub use crate::records::{ground_truth, subset_of, to_record_frame, EvalOptions, Evaluation};
 
 /// Runs `model` (eval mode, with its graph head) over `split` of `manifest`, reporting the
@@ -32,92 +31,45 @@ pub fn evaluate_model(
     opts: &EvalOptions,
     progress: &dyn Progress,
 ) -> Result<Evaluation> {
-    let size = model.config().detr.image_size;
-    let dataset = Dataset::new(
+    let input = ModelInput {
+        size: model.config().detr.image_size,
+        channels: model.config().input_channels(),
+        device: model.device().clone(),
+    };
+    evaluate_split(
         manifest,
         split,
-        LoaderConfig {
-            image_size: size as u32,
-            augment: false,
-            cache: false,
-            depth: model.config().input_channels() == 4,
-            masks: false,
+        opts,
+        &input,
+        progress,
+        |images, records| {
+            let out = model.forward(images, ForwardOptions::inference())?;
+            records
+                .iter()
+                .enumerate()
+                .map(|(k, record)| {
+                    let [x0, y0, w, h] = record.crop.unwrap_or([0, 0, record.width, record.height]);
+                    let det = postprocess(&out, k, w as f64, h as f64)?;
+                    let q = det.scores.len();
+                    let graph = if det.blocked_by.is_empty() {
+                        vec![vec![0.0; q]; q]
+                    } else {
+                        det.blocked_by
+                    };
+                    Ok(Prediction {
+                        boxes: det
+                            .boxes
+                            .into_iter()
+                            .map(|b| shift_box(b, (x0, y0)))
+                            .collect(),
+                        labels: det.labels,
+                        scores: det.scores,
+                        graph,
+                    })
+                })
+                .collect()
         },
-    )?;
-    let total = opts.limit.map_or(dataset.len(), |l| l.min(dataset.len()));
-    if total == 0 {
-        return Err(InferError::EmptySplit {
-            root: manifest.root.clone(),
-            split: split.as_str(),
-        });
-    }
-    progress.start("eval", total as u64, 0);
-    let mut evaluator = Evaluator::new(opts.metrics.clone());
-    let mut records = Vec::with_capacity(total);
-    let mut infer_secs = 0.0;
-    for start in (0..total).step_by(opts.batch_size.max(1)) {
-        let end = (start + opts.batch_size.max(1)).min(total);
-        let samples: Vec<Sample> = (start..end)
-            .map(|i| dataset.get(i, 0))
-            .collect::<Result<_, _>>()?;
-        let channels = model.config().input_channels();
-        let mut pixels = Vec::with_capacity(samples.len() * channels * size * size);
-        for s in &samples {
-            s.extend_input(&mut pixels);
-        }
-        let t0 = Instant::now();
-        let images = Tensor::from_vec(
-            pixels,
-            (samples.len(), channels, size, size),
-            model.device(),
-        )?;
-        let out = model.forward(&images, ForwardOptions::inference())?;
-        let mut batch_records = Vec::with_capacity(samples.len());
-        for (k, sample) in samples.iter().enumerate() {
-            let record = dataset.record(start + k).ok_or_else(|| {
-                InferError::input(
-                    manifest.root.display().to_string(),
-                    format!("sample {} of the split has no record", start + k),
-                )
-            })?;
-            let [x0, y0, w, h] = record.crop.unwrap_or([0, 0, record.width, record.height]);
-            let det = postprocess(&out, k, w as f64, h as f64)?;
-            let shift = |b: [f64; 4]| shift_box(b, (x0, y0));
-            let q = det.scores.len();
-            let graph = if det.blocked_by.is_empty() {
-                vec![vec![0.0; q]; q]
-            } else {
-                det.blocked_by
-            };
-            batch_records.push(ImageRecord {
-                image_id: sample.id.clone(),
-                subset: Some(subset_of(record, split)),
-                gt: ground_truth(sample, record, size),
-                pred: Prediction {
-                    boxes: det.boxes.into_iter().map(shift).collect(),
-                    labels: det.labels,
-                    scores: det.scores,
-                    graph,
-                },
-            });
-        }
-        infer_secs += t0.elapsed().as_secs_f64();
-        for r in batch_records {
-            evaluator.add(&r).map_err(|source| InferError::Scoring {
-                image_id: r.image_id.clone(),
-                source,
-            })?;
-            records.push(r);
-        }
-        progress.update(end as u64);
-    }
-    progress.finish();
-    let report = evaluator.finish()?;
-    Ok(Evaluation {
-        records,
-        report,
-        ms_per_image: infer_secs * 1000.0 / total as f64,
-    })
+    )
 }
 
 /// Writes records as interchange JSONL, atomically.

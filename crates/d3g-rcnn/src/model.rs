@@ -131,7 +131,8 @@ impl RcnnConfig {
 
     /// The small CPU baseline for 128² synthetic images trained from scratch: the small
     /// backbone (FPN 64), RPN and ROI heads of their modules, a mask head of two 32-channel
-    /// convolutions (the paper's four of 256 cost ~20× more here, for an auxiliary loss),
+    /// convolutions (the paper's four of 256 cost ~20× more here, for an auxiliary loss), at
+    /// most 20 detections per image (the paper's 50 make 1,225 pairs for the relation head),
     /// and relation heads scaled to 64 channels.
     pub fn small(kind: RelationKind) -> Self {
         let backbone = RcnnBackboneConfig::small();
@@ -139,6 +140,9 @@ impl RcnnConfig {
         let mut roi_heads = RoiHeadsConfig::small(98);
         roi_heads.mask_conv_dim = 32;
         roi_heads.mask_num_conv = 2;
+        // The relation heads run on every pair of detections: 50 detections are 1,225 pairs,
+        // about 3 s per image on two cores; 20 are 190.
+        roi_heads.detections_per_image = 20;
         Self {
             relation: small_head(kind, c),
             backbone,

@@ -30,10 +30,10 @@
 //! uses the boxes' dtype), which can only matter for `f32` boxes within rounding of a level
 //! boundary.
 
-use candle_core::{DType, Tensor};
+use candle_core::Tensor;
 
 use crate::error::{RcnnError, Result};
-use crate::roi_align::{assemble, pool, RoiAlignConfig, SampleTable};
+use crate::roi_align::{level_dims, pool_by_level, roi_rows, RoiAlignConfig};
 
 /// torchvision's `LevelMapper`: the FPN level of a box by Eqn. (1) of the FPN paper.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -210,57 +210,16 @@ impl MultiScaleRoiAlign {
                 expected: self.scales.len(),
             });
         }
-        let mut dims = Vec::with_capacity(features.len());
-        for (l, f) in features.iter().enumerate() {
-            let d = f.dims();
-            if d.len() != 4 {
-                return Err(RcnnError::Shape(format!(
-                    "level {l}: {d:?}, expected (N, C, H, W)"
-                )));
-            }
-            let first = &features[0];
-            if d[..2] != first.dims()[..2]
-                || f.dtype() != first.dtype()
-                || !f.device().same_device(first.device())
-            {
-                return Err(RcnnError::Shape(format!(
-                    "level {l}: {d:?} {:?}, level 0: {:?} {:?} (N, C, dtype and device must agree)",
-                    f.dtype(),
-                    first.dims(),
-                    first.dtype()
-                )));
-            }
-            dims.push((d[0], d[1], d[2], d[3]));
-        }
-        let (n, c) = (dims[0].0, dims[0].1);
-        let k = rois.len();
-        let (dtype, dev) = (features[0].dtype(), features[0].device());
+        let dims = level_dims(features, "multi-scale")?;
         let levels = self.levels(rois)?;
-        let mut parts = Vec::new();
-        for (l, (feat, &scale)) in features.iter().zip(&self.scales).enumerate() {
-            let idx: Vec<usize> = (0..k).filter(|&i| levels[i] == l).collect();
-            if idx.is_empty() {
-                continue;
-            }
-            let level_rois: Vec<[f64; 5]> = idx.iter().map(|&i| rois[i]).collect();
-            let cfg = RoiAlignConfig {
+        pool_by_level(features, &dims, rois, &levels, self.output_size, |l| {
+            RoiAlignConfig {
                 output_size: self.output_size,
-                spatial_scale: scale,
+                spatial_scale: self.scales[l],
                 sampling_ratio: self.sampling_ratio,
                 aligned: false,
-            };
-            let (_, _, h, w) = dims[l];
-            let table = SampleTable::build(&level_rois, n, h, w, &cfg).map_err(|e| match e {
-                RcnnError::BadRoi { index, reason } => RcnnError::BadRoi {
-                    index: idx[index],
-                    reason,
-                },
-                e => e,
-            })?;
-            let pooled = pool(feat, &table, idx.len(), cfg.output_size)?;
-            parts.push((idx, pooled));
-        }
-        assemble(parts, (k, c), self.output_size, dtype, dev)
+            }
+        })
     }
 
     /// [`forward_rows`](Self::forward_rows) with the ROIs as a `(K, 5)` tensor (read on the
@@ -268,17 +227,7 @@ impl MultiScaleRoiAlign {
     ///
     /// Errors: `rois` not `(K, 5)`, and those of [`forward_rows`](Self::forward_rows).
     pub fn forward(&self, features: &[Tensor], rois: &Tensor) -> Result<Tensor> {
-        let dims = rois.dims();
-        if dims.len() != 2 || dims[1] != 5 {
-            return Err(RcnnError::Shape(format!("rois {dims:?}, expected (K, 5)")));
-        }
-        let rows: Vec<[f64; 5]> = rois
-            .to_dtype(DType::F64)?
-            .to_vec2::<f64>()?
-            .into_iter()
-            .map(|r| [r[0], r[1], r[2], r[3], r[4]])
-            .collect();
-        self.forward_rows(features, &rows)
+        self.forward_rows(features, &roi_rows(rois)?)
     }
 }
 

@@ -24,7 +24,7 @@ use candle_core::Tensor;
 
 use crate::boxes::Box4;
 use crate::error::{RcnnError, Result};
-use crate::roi_align::{assemble, pool, RoiAlignConfig, SampleTable};
+use crate::roi_align::{level_dims, pool_by_level, RoiAlignConfig};
 
 /// detectron2's `assign_boxes_to_levels` on `f32` boxes: the level index (`level −
 /// min_level`) of every box.
@@ -158,25 +158,8 @@ impl RoiPooler {
                 expected: self.strides.len(),
             });
         }
-        let mut dims = Vec::with_capacity(features.len());
-        for (l, f) in features.iter().enumerate() {
-            let d = f.dims();
-            let first = &features[0];
-            if d.len() != 4
-                || d[..2] != first.dims()[..2]
-                || f.dtype() != first.dtype()
-                || !f.device().same_device(first.device())
-            {
-                return Err(RcnnError::Shape(format!(
-                    "pooler level {l}: {d:?} {:?}, level 0: {:?} {:?} (rank 4; N, C, dtype and device must agree)",
-                    f.dtype(),
-                    first.dims(),
-                    first.dtype()
-                )));
-            }
-            dims.push((d[0], d[1], d[2], d[3]));
-        }
-        let (n, c) = (dims[0].0, dims[0].1);
+        let dims = level_dims(features, "pooler")?;
+        let n = dims[0].0;
         if boxes.len() != n {
             return Err(RcnnError::LengthMismatch {
                 what: "pooler box lists",
@@ -194,32 +177,13 @@ impl RoiPooler {
         }
         let levels = self.levels(&all)?;
         let s = self.output_size;
-        let r = rois.len();
-        let (dtype, dev) = (features[0].dtype(), features[0].device());
-        let mut parts = Vec::new();
-        for (l, feat) in features.iter().enumerate() {
-            let idx: Vec<usize> = (0..r).filter(|&i| levels[i] == l).collect();
-            if idx.is_empty() {
-                continue;
-            }
-            let level_rois: Vec<[f64; 5]> = idx.iter().map(|&i| rois[i]).collect();
-            let cfg = RoiAlignConfig {
+        pool_by_level(features, &dims, &rois, &levels, (s, s), |l| {
+            RoiAlignConfig {
                 output_size: (s, s),
                 spatial_scale: 1.0 / self.strides[l] as f64,
                 sampling_ratio: 0,
                 aligned: true,
-            };
-            let (_, _, h, w) = dims[l];
-            let table = SampleTable::build(&level_rois, n, h, w, &cfg).map_err(|e| match e {
-                RcnnError::BadRoi { index, reason } => RcnnError::BadRoi {
-                    index: idx[index],
-                    reason,
-                },
-                e => e,
-            })?;
-            let pooled = pool(feat, &table, idx.len(), cfg.output_size)?;
-            parts.push((idx, pooled));
-        }
-        assemble(parts, (r, c), (s, s), dtype, dev)
+            }
+        })
     }
 }

@@ -84,14 +84,56 @@ pub fn check_outputs(run: &Run, opts: &TrainOptions) -> Result<()> {
     }
 }
 
+/// What a run's configuration reads: its manifest and its initial weights.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct ConfigInputs<'a> {
+    /// The `data` manifest.
+    pub data: Option<&'a Path>,
+    /// The `init_weights` file (its card beside it is an input too).
+    pub init_weights: Option<&'a Path>,
+}
+
+impl<'a> ConfigInputs<'a> {
+    fn of(cfg: &'a TrainConfig) -> Self {
+        Self {
+            data: cfg.data.as_deref(),
+            init_weights: cfg.init_weights.as_deref(),
+        }
+    }
+}
+
 /// [`check_outputs`] of a new run of `cfg` in `out` (`None`: its folder is not chosen yet).
 pub(crate) fn check_new(cfg: &TrainConfig, out: Option<&Path>, opts: &TrainOptions) -> Result<()> {
+    check_new_run(ConfigInputs::of(cfg), out, opts)
+}
+
+/// [`check_new`] for a configuration of any model family, given what it reads.
+pub(crate) fn check_new_run(
+    cfg: ConfigInputs<'_>,
+    out: Option<&Path>,
+    opts: &TrainOptions,
+) -> Result<()> {
     let outputs = out.map_or_else(Vec::new, |out| run_outputs(out, true));
-    check(outputs, opts.inputs.clone(), Some(cfg), out, opts)
+    check(outputs, opts.inputs.clone(), cfg, out, opts)
 }
 
 /// [`check_outputs`] of the resumed run in `dir`.
 pub(crate) fn check_resumed(dir: &Path, opts: &TrainOptions) -> Result<()> {
+    let saved: Option<TrainConfig> = read_json(&dir.join("config.json")).ok();
+    check_resumed_run(
+        dir,
+        saved.as_ref().map(ConfigInputs::of).unwrap_or_default(),
+        opts,
+    )
+}
+
+/// [`check_resumed`] for a run of any model family, given what its saved configuration
+/// reads.
+pub(crate) fn check_resumed_run(
+    dir: &Path,
+    cfg: ConfigInputs<'_>,
+    opts: &TrainOptions,
+) -> Result<()> {
     let outputs = run_outputs(dir, false);
     let mut inputs = opts.inputs.clone();
     let run = RunDir::open(dir)?;
@@ -109,8 +151,7 @@ pub(crate) fn check_resumed(dir: &Path, opts: &TrainOptions) -> Result<()> {
             inputs.push(NamedPath::new("resumed checkpoint", latest.join(name)));
         }
     }
-    let saved: Option<TrainConfig> = read_json(&run.config_path()).ok();
-    check(outputs, inputs, saved.as_ref(), Some(dir), opts)
+    check(outputs, inputs, cfg, Some(dir), opts)
 }
 
 /// The checks both kinds of run share: the run folder's metrics log (`run`), the export
@@ -118,7 +159,7 @@ pub(crate) fn check_resumed(dir: &Path, opts: &TrainOptions) -> Result<()> {
 fn check(
     mut outputs: Vec<NamedPath>,
     mut inputs: Vec<NamedPath>,
-    cfg: Option<&TrainConfig>,
+    cfg: ConfigInputs<'_>,
     run: Option<&Path>,
     opts: &TrainOptions,
 ) -> Result<()> {
@@ -133,14 +174,12 @@ fn check(
         outputs.push(NamedPath::new("--export-demo weights", weights));
         outputs.push(NamedPath::new("--export-demo card", card));
     }
-    if let Some(cfg) = cfg {
-        if let Some(data) = &cfg.data {
-            inputs.push(NamedPath::new("--data manifest", data));
-        }
-        if let Some(init) = &cfg.init_weights {
-            inputs.push(NamedPath::new("--init-weights weights", init));
-            inputs.push(NamedPath::new("card of --init-weights", card_path(init)));
-        }
+    if let Some(data) = cfg.data {
+        inputs.push(NamedPath::new("--data manifest", data));
+    }
+    if let Some(init) = cfg.init_weights {
+        inputs.push(NamedPath::new("--init-weights weights", init));
+        inputs.push(NamedPath::new("card of --init-weights", card_path(init)));
     }
     Ok(d3g_fsio::check_outputs(&outputs, &inputs)?)
 }

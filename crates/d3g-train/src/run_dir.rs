@@ -200,6 +200,34 @@ impl MetricsLog {
     }
 }
 
+/// The metrics-log line of an evaluation of a run's model at `step`: a periodic validation
+/// (`kind` "eval", with its split) or the final test (`kind` "test", with the training
+/// time `train_s`). The headline numbers, the matched-pair relation quality and the
+/// inference time; `headline` gives the two numbers the line holds.
+pub fn eval_line(
+    step: u64,
+    split: Option<d3g_data::split::Split>,
+    eval: &d3g_infer::evaluate::Evaluation,
+    train_s: Option<f64>,
+) -> serde_json::Value {
+    let (map50, ap_rel) = headline(&eval.report);
+    let o = &eval.report.overall;
+    let mut line = serde_json::json!({
+        "kind": if split.is_some() { "eval" } else { "test" },
+        "step": step, "images": eval.records.len(),
+        "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
+        "edge_ap": o.edge_ap, "edge_auc": o.edge_auc,
+        "direction_accuracy": o.direction_accuracy, "oracle_ap_rel": o.oracle_ap_rel,
+    });
+    if let Some(split) = split {
+        line["split"] = serde_json::json!(split.as_str());
+    }
+    if let Some(t) = train_s {
+        line["train_s"] = serde_json::json!(t);
+    }
+    line
+}
+
 /// The two headline numbers of a report: overall COCO mAP@50 and AP_rel (0 when undefined).
 pub fn headline(report: &Report) -> (f64, f64) {
     (

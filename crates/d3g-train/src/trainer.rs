@@ -35,7 +35,7 @@ use crate::options::{Run, TrainOptions};
 use crate::phases::{criterion, lr_of, phase_of};
 use crate::precision::LossScaler;
 use crate::prefetch::Prefetcher;
-use crate::run_dir::{headline, MetricsLog, RunDir};
+use crate::run_dir::{eval_line, headline, MetricsLog, RunDir};
 use crate::{init, synth_cache};
 
 /// The best validation result so far.
@@ -308,13 +308,7 @@ impl Session {
         };
         let eval = evaluate_model(&self.model, &self.manifest, split, &eval_opts, progress)?;
         let (map50, ap_rel) = headline(&eval.report);
-        let o = &eval.report.overall;
-        log.write(&serde_json::json!({
-            "kind": "eval", "split": split.as_str(), "step": self.state.step, "images": eval.records.len(),
-            "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
-            "edge_ap": o.edge_ap, "edge_auc": o.edge_auc,
-            "direction_accuracy": o.direction_accuracy, "oracle_ap_rel": o.oracle_ap_rel,
-        }))?;
+        log.write(&eval_line(self.state.step, Some(split), &eval, None))?;
         tracing::info!(
             step = self.state.step,
             split = split.as_str(),
@@ -517,15 +511,12 @@ impl Session {
         )?;
         write_jsonl(&self.run.predictions_path(), &eval.records)?;
         write_json_atomic(&self.run.report_path(), &eval.report)?;
-        let (map50, ap_rel) = headline(&eval.report);
-        let o = &eval.report.overall;
-        log.write(&serde_json::json!({
-            "kind": "test", "step": self.state.step, "images": eval.records.len(),
-            "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
-            "edge_ap": o.edge_ap, "edge_auc": o.edge_auc,
-            "direction_accuracy": o.direction_accuracy, "oracle_ap_rel": o.oracle_ap_rel,
-            "train_s": self.state.elapsed_s,
-        }))?;
+        log.write(&eval_line(
+            self.state.step,
+            None,
+            &eval,
+            Some(self.state.elapsed_s),
+        ))?;
         Ok(eval.report)
     }
 }

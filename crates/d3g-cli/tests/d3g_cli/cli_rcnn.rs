@@ -105,6 +105,25 @@ fn rcnn_preset_trains_evaluates_and_compares() {
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["steps"], 6);
 
+    // A new run whose outputs would replace its inputs is refused before it starts: here
+    // its final weights onto its initial ones.
+    let weights = run.join("model.safetensors");
+    let before = std::fs::read(&weights).unwrap();
+    let out = d3g(
+        &cache,
+        &[
+            "train",
+            "--preset",
+            "tiny_vmrn",
+            "--init-weights",
+            weights.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+        ],
+    );
+    refused(&out, &["--init-weights", "model.safetensors"]);
+    assert_eq!(std::fs::read(&weights).unwrap(), before);
+
     // Flags of D3G's engine are refused for the R-CNN presets, naming the flag.
     for (flag, value) in [("--dtype", "f16"), ("--workers", "2")] {
         let out = d3g(&cache, &["train", "--preset", "tiny_vmrn", flag, value]);

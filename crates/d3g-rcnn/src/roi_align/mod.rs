@@ -212,17 +212,22 @@ impl SampleTable {
 ///
 /// Errors: the shapes, and those of [`SampleTable::build`].
 pub fn roi_align(input: &Tensor, rois: &Tensor, cfg: &RoiAlignConfig) -> Result<Tensor> {
+    roi_align_rows(input, &roi_rows(rois)?, cfg)
+}
+
+/// The rows `[batch, x1, y1, x2, y2]` of a `(K, 5)` ROI tensor (any float dtype, read on the
+/// CPU).
+pub(crate) fn roi_rows(rois: &Tensor) -> Result<Vec<[f64; 5]>> {
     let dims = rois.dims();
     if dims.len() != 2 || dims[1] != 5 {
         return Err(RcnnError::Shape(format!("rois {dims:?}, expected (K, 5)")));
     }
-    let rows: Vec<[f64; 5]> = rois
+    Ok(rois
         .to_dtype(DType::F64)?
         .to_vec2::<f64>()?
         .into_iter()
         .map(|r| [r[0], r[1], r[2], r[3], r[4]])
-        .collect();
-    roi_align_rows(input, &rows, cfg)
+        .collect())
 }
 
 /// [`roi_align`] with the ROIs as rows `[batch, x1, y1, x2, y2]`.
@@ -299,6 +304,68 @@ pub fn pool_composed(
         .reshape((k, ph, pw, c))?
         .permute((0, 3, 1, 2))?
         .contiguous()?)
+}
+
+/// The `(N, C, H, W)` of each of `features`, checked to be rank 4 and to agree in `N`, `C`,
+/// dtype and device (`what` names them in the error).
+pub(crate) fn level_dims(
+    features: &[Tensor],
+    what: &str,
+) -> Result<Vec<(usize, usize, usize, usize)>> {
+    let mut dims = Vec::with_capacity(features.len());
+    for (l, f) in features.iter().enumerate() {
+        let d = f.dims();
+        let first = &features[0];
+        if d.len() != 4
+            || d[..2] != first.dims()[..2]
+            || f.dtype() != first.dtype()
+            || !f.device().same_device(first.device())
+        {
+            return Err(RcnnError::Shape(format!(
+                "{what} level {l}: {d:?} {:?}, level 0: {:?} {:?} (rank 4; N, C, dtype and device must agree)",
+                f.dtype(),
+                first.dims(),
+                first.dtype()
+            )));
+        }
+        dims.push((d[0], d[1], d[2], d[3]));
+    }
+    Ok(dims)
+}
+
+/// Pools `rois` (rows `[batch, x1, y1, x2, y2]`) each on its level `levels[i]` of `features`
+/// (maps of `dims`, [`level_dims`]) with `cfg_of(level)`, into `(K, C, ph, pw)` in input
+/// order (`output_size` `(ph, pw)`, every level's). A bad ROI's error names its input row.
+pub(crate) fn pool_by_level(
+    features: &[Tensor],
+    dims: &[(usize, usize, usize, usize)],
+    rois: &[[f64; 5]],
+    levels: &[usize],
+    output_size: (usize, usize),
+    cfg_of: impl Fn(usize) -> RoiAlignConfig,
+) -> Result<Tensor> {
+    let (n, c) = (dims[0].0, dims[0].1);
+    let k = rois.len();
+    let (dtype, dev) = (features[0].dtype(), features[0].device());
+    let mut parts = Vec::new();
+    for (l, feat) in features.iter().enumerate() {
+        let idx: Vec<usize> = (0..k).filter(|&i| levels[i] == l).collect();
+        if idx.is_empty() {
+            continue;
+        }
+        let level_rois: Vec<[f64; 5]> = idx.iter().map(|&i| rois[i]).collect();
+        let cfg = cfg_of(l);
+        let (_, _, h, w) = dims[l];
+        let table = SampleTable::build(&level_rois, n, h, w, &cfg).map_err(|e| match e {
+            RcnnError::BadRoi { index, reason } => RcnnError::BadRoi {
+                index: idx[index],
+                reason,
+            },
+            e => e,
+        })?;
+        parts.push((idx, pool(feat, &table, level_rois.len(), output_size)?));
+    }
+    assemble(parts, (k, c), output_size, dtype, dev)
 }
 
 /// The pooled maps of ROI subsets, each `(idx.len(), C, ph, pw)` for the ROIs `idx` of

@@ -127,7 +127,9 @@ impl RcnnTrainConfig {
             weight_decay: 1e-4,
             clip_max_norm: 0.0,
             augment: true,
-            eval_every: 500,
+            // Validation runs the relation head on every pair of detections (~0.3 s per
+            // image here): at the end of stage 1 and of the run only.
+            eval_every: 0,
             val_limit: Some(64),
             checkpoint_every: 250,
             keep_checkpoints: 2,

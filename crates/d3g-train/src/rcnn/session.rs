@@ -36,7 +36,7 @@ use crate::json::{read_json, write_json_atomic};
 use crate::optim::{AdamW, AdamWConfig};
 use crate::options::TrainOptions;
 use crate::prefetch::Prefetcher;
-use crate::run_dir::{headline, MetricsLog, RunDir};
+use crate::run_dir::{eval_line, headline, MetricsLog, RunDir};
 use crate::trainer::{BestScore, TrainOutcome, TrainState, DEFAULT_RUNS};
 
 /// The R-CNN ground truth of a loaded sample: its boxes, its category ids as class
@@ -91,12 +91,17 @@ struct Session {
     state: TrainState,
 }
 
-/// Trains a new R-CNN run or continues one.
+/// Trains a new R-CNN run or continues one. As D3G's runs, a run whose outputs would
+/// replace an input (its manifest, its initial weights) or each other is refused before
+/// anything is read or written.
 pub fn train_rcnn(run: RcnnRun, opts: &TrainOptions) -> Result<TrainOutcome> {
     let progress = opts.progress.as_ref();
     let device = opts.primary_device().clone();
     match run {
         RcnnRun::Resume(dir) => {
+            let saved: Option<RcnnTrainConfig> = read_json(&dir.join("config.json")).ok();
+            let inputs = saved.as_ref().map(config_inputs).unwrap_or_default();
+            crate::outputs::check_resumed_run(&dir, inputs, opts)?;
             let mut session = Session::resume(&dir, &device, progress)?;
             checkpoint::tidy(&session.run.checkpoints(), session.cfg.keep_checkpoints)?;
             session.run.tidy()?;
@@ -104,16 +109,30 @@ pub fn train_rcnn(run: RcnnRun, opts: &TrainOptions) -> Result<TrainOutcome> {
         }
         RcnnRun::New { config, out } => {
             config.validate()?;
+            let inputs = config_inputs(&config);
             let run = match out {
-                Some(out) => RunDir::create(out)?,
+                Some(out) => {
+                    crate::outputs::check_new_run(inputs, Some(&out), opts)?;
+                    RunDir::create(out)?
+                }
                 None => {
-                    RunDir::create_default(Path::new(DEFAULT_RUNS), SystemTime::now(), |_| Ok(()))?
+                    RunDir::create_default(Path::new(DEFAULT_RUNS), SystemTime::now(), |path| {
+                        crate::outputs::check_new_run(inputs, Some(path), opts)
+                    })?
                 }
             };
             let manifest = load_manifest(&config, progress)?;
             write_json_atomic(&run.config_path(), &config)?;
             Session::fresh(config, run, manifest, &device)?.run_loop(opts)
         }
+    }
+}
+
+/// What the configuration reads, for the output guard (`crate::outputs`).
+fn config_inputs(cfg: &RcnnTrainConfig) -> crate::outputs::ConfigInputs<'_> {
+    crate::outputs::ConfigInputs {
+        data: cfg.data.as_deref(),
+        init_weights: cfg.init_weights.as_deref(),
     }
 }
 
@@ -279,13 +298,7 @@ impl Session {
         let opts = self.eval_options(self.cfg.val_limit);
         let eval = evaluate_rcnn(&self.model, &self.manifest, split, &opts, progress)?;
         let (map50, ap_rel) = headline(&eval.report);
-        let o = &eval.report.overall;
-        log.write(&serde_json::json!({
-            "kind": "eval", "split": split.as_str(), "step": self.state.step, "images": eval.records.len(),
-            "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
-            "edge_ap": o.edge_ap, "edge_auc": o.edge_auc,
-            "direction_accuracy": o.direction_accuracy, "oracle_ap_rel": o.oracle_ap_rel,
-        }))?;
+        log.write(&eval_line(self.state.step, Some(split), &eval, None))?;
         tracing::info!(
             step = self.state.step,
             split = split.as_str(),
@@ -451,15 +464,12 @@ impl Session {
         let eval = evaluate_rcnn(&self.model, &self.manifest, Split::Test, &opts, progress)?;
         write_jsonl(&self.run.predictions_path(), &eval.records)?;
         write_json_atomic(&self.run.report_path(), &eval.report)?;
-        let (map50, ap_rel) = headline(&eval.report);
-        let o = &eval.report.overall;
-        log.write(&serde_json::json!({
-            "kind": "test", "step": self.state.step, "images": eval.records.len(),
-            "map50": map50, "ap_rel": ap_rel, "ms_per_image": eval.ms_per_image,
-            "edge_ap": o.edge_ap, "edge_auc": o.edge_auc,
-            "direction_accuracy": o.direction_accuracy, "oracle_ap_rel": o.oracle_ap_rel,
-            "train_s": self.state.elapsed_s,
-        }))?;
+        log.write(&eval_line(
+            self.state.step,
+            None,
+            &eval,
+            Some(self.state.elapsed_s),
+        ))?;
         Ok(eval.report)
     }
 }

@@ -110,35 +110,21 @@ fn overfits_two_images(preset: &str, edit: fn(&mut TrainConfig)) {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(records.len(), 2);
-    let (mut objects, mut found) = (0, 0);
-    let (mut tp, mut fp, mut fn_) = (0, 0, 0);
-    let mut misses = Vec::new();
     for r in &records {
         assert!(
             r.gt.boxes.len() >= 2,
             "{}: a scene with a graph to learn",
             r.image_id
         );
-        let matched = match_confident(r);
-        objects += r.gt.boxes.len();
-        found += matched.len();
-        for g in (0..r.gt.boxes.len()).filter(|g| !matched.iter().any(|m| m.0 == *g)) {
-            misses.push(format!("{} object {g}", r.image_id));
-        }
-        for &(i, qi) in &matched {
-            for &(j, qj) in &matched {
-                if i == j {
-                    continue;
-                }
-                match (r.pred.graph[qi][qj] >= 0.5, r.gt.graph[i][j] == 1) {
-                    (true, true) => tp += 1,
-                    (true, false) => fp += 1,
-                    (false, true) => fn_ += 1,
-                    (false, false) => {}
-                }
-            }
-        }
     }
+    let MatchedEdges {
+        objects,
+        found,
+        tp,
+        fp,
+        fn_,
+        misses,
+    } = matched_edges(&records);
     // At most one object in ten without a confident, well-placed prediction of its class.
     assert!(
         found * 10 >= objects * 9,
@@ -159,9 +145,54 @@ fn overfits_two_images(preset: &str, edit: fn(&mut TrainConfig)) {
     );
 }
 
+/// What the predictions of some images get right: ground-truth objects and those found by
+/// [`match_confident`] (with the ones missed), and the edges among the found ones (an edge
+/// predicted at p ≥ 0.5).
+pub(crate) struct MatchedEdges {
+    pub objects: usize,
+    pub found: usize,
+    pub tp: usize,
+    pub fp: usize,
+    pub fn_: usize,
+    pub misses: Vec<String>,
+}
+
+pub(crate) fn matched_edges(records: &[ImageRecord]) -> MatchedEdges {
+    let mut m = MatchedEdges {
+        objects: 0,
+        found: 0,
+        tp: 0,
+        fp: 0,
+        fn_: 0,
+        misses: Vec::new(),
+    };
+    for r in records {
+        let matched = match_confident(r);
+        m.objects += r.gt.boxes.len();
+        m.found += matched.len();
+        for g in (0..r.gt.boxes.len()).filter(|g| !matched.iter().any(|x| x.0 == *g)) {
+            m.misses.push(format!("{} object {g}", r.image_id));
+        }
+        for &(i, qi) in &matched {
+            for &(j, qj) in &matched {
+                if i == j {
+                    continue;
+                }
+                match (r.pred.graph[qi][qj] >= 0.5, r.gt.graph[i][j] == 1) {
+                    (true, true) => m.tp += 1,
+                    (true, false) => m.fp += 1,
+                    (false, true) => m.fn_ += 1,
+                    (false, false) => {}
+                }
+            }
+        }
+    }
+    m
+}
+
 /// One-to-one matches `(gt, query)` of the ground truth by confident predictions (score ≥
 /// 0.5) of the same class with IoU > 0.7, the pairs of highest IoU first.
-pub(crate) fn match_confident(r: &ImageRecord) -> Vec<(usize, usize)> {
+fn match_confident(r: &ImageRecord) -> Vec<(usize, usize)> {
     let (gt, pred) = (&r.gt, &r.pred);
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (g, gb) in gt.boxes.iter().enumerate() {

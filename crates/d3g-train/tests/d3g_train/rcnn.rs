@@ -15,7 +15,7 @@ use candle_core::{Device, Tensor};
 use d3g_data::{Dataset, LoaderConfig, Manifest, Split};
 use d3g_rcnn::model::load_rcnn;
 
-use crate::overfit::{match_confident, two_image_manifest};
+use crate::overfit::{matched_edges, two_image_manifest, MatchedEdges};
 
 fn config(preset: &str, manifest: std::path::PathBuf) -> RcnnTrainConfig {
     let mut cfg = RcnnTrainConfig::preset(preset).unwrap();
@@ -102,26 +102,14 @@ fn overfits_two_images(preset: &str, relations_on_detections: bool) {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(records.len(), 2);
-    let (mut objects, mut found) = (0, 0);
-    let (mut tp, mut fp, mut fn_) = (0, 0, 0);
-    for r in &records {
-        let matched = match_confident(r);
-        objects += r.gt.boxes.len();
-        found += matched.len();
-        for &(i, qi) in &matched {
-            for &(j, qj) in &matched {
-                if i == j {
-                    continue;
-                }
-                match (r.pred.graph[qi][qj] >= 0.5, r.gt.graph[i][j] == 1) {
-                    (true, true) => tp += 1,
-                    (true, false) => fp += 1,
-                    (false, true) => fn_ += 1,
-                    (false, false) => {}
-                }
-            }
-        }
-    }
+    let MatchedEdges {
+        objects,
+        found,
+        tp,
+        fp,
+        fn_,
+        ..
+    } = matched_edges(&records);
     assert!(
         found * 10 >= objects * 9,
         "{preset}: {found} of {objects} objects found"
