@@ -15,7 +15,7 @@ use d3g_data::dataset::{Dataset, LoaderConfig};
 use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
 use d3g_data::Progress;
-use d3g_infer::evaluate::{evaluate_model, write_jsonl, EvalOptions};
+use d3g_infer::evaluate::{evaluate_model, write_jsonl, EvalOptions, Evaluation};
 use d3g_metrics::{EvalConfig, Protocol, Report};
 use d3g_model::d3g::D3g;
 use d3g_model::model_files::{
@@ -162,6 +162,48 @@ pub fn train(run: Run, opts: &TrainOptions) -> Result<TrainOutcome> {
     trained
 }
 
+/// The split a run validates on: val, or test where the manifest has no val split.
+pub(crate) fn validation_split(manifest: &Manifest) -> Split {
+    if manifest.split(Split::Val).next().is_some() {
+        Split::Val
+    } else {
+        Split::Test
+    }
+}
+
+/// Logs the validation `eval` of `split` at `state.step` (the metrics log and the trace),
+/// and when it beats the best so far (mAP@50 + AP_rel) makes it the best and calls
+/// `save_best` with the best weights' note.
+pub(crate) fn record_validation(
+    state: &mut TrainState,
+    log: &mut MetricsLog,
+    split: Split,
+    eval: &Evaluation,
+    save_best: impl FnOnce(&str) -> Result<()>,
+) -> Result<()> {
+    let (map50, ap_rel) = headline(&eval.report);
+    log.write(&eval_line(state.step, Some(split), eval, None))?;
+    tracing::info!(
+        step = state.step,
+        split = split.as_str(),
+        map50,
+        ap_rel,
+        "validation"
+    );
+    let candidate = BestScore {
+        step: state.step,
+        map50,
+        ap_rel,
+    };
+    if state.best.is_none_or(|b| candidate.score() > b.score()) {
+        state.best = Some(candidate);
+        save_best(&format!(
+            "best validation (mAP@50 {map50:.3}, AP_rel {ap_rel:.3})"
+        ))?;
+    }
+    Ok(())
+}
+
 /// The folder that holds the run folders of runs given no `--out`.
 pub const DEFAULT_RUNS: &str = "runs";
 
@@ -296,43 +338,23 @@ impl Session {
     }
 
     fn validate(&mut self, log: &mut MetricsLog, progress: &dyn Progress) -> Result<()> {
-        let split = if self.manifest.split(Split::Val).next().is_some() {
-            Split::Val
-        } else {
-            Split::Test
-        };
+        let split = validation_split(&self.manifest);
         let eval_opts = EvalOptions {
             batch_size: self.cfg.eval_batch_size,
             limit: self.cfg.val_limit,
             metrics: EvalConfig::new(Protocol::D3g),
         };
         let eval = evaluate_model(&self.model, &self.manifest, split, &eval_opts, progress)?;
-        let (map50, ap_rel) = headline(&eval.report);
-        log.write(&eval_line(self.state.step, Some(split), &eval, None))?;
-        tracing::info!(
-            step = self.state.step,
-            split = split.as_str(),
-            map50,
-            ap_rel,
-            "validation"
-        );
-        let candidate = BestScore {
-            step: self.state.step,
-            map50,
-            ap_rel,
-        };
-        if self
-            .state
-            .best
-            .is_none_or(|b| candidate.score() > b.score())
-        {
-            self.state.best = Some(candidate);
-            let card = self.card(&format!(
-                "best validation (mAP@50 {map50:.3}, AP_rel {ap_rel:.3})"
-            ));
-            save_model(&self.varmap, &self.run.best_path(), &card, Precision::F32)?;
-        }
-        Ok(())
+        let (varmap, run, card) = (&self.varmap, &self.run, &self.cfg.model);
+        let step = self.state.step;
+        record_validation(&mut self.state, log, split, &eval, |note| {
+            let card = ModelCard {
+                model: card.clone(),
+                step,
+                note: note.to_string(),
+            };
+            Ok(save_model(varmap, &run.best_path(), &card, Precision::F32)?)
+        })
     }
 
     fn run_loop(&mut self, opts: &TrainOptions) -> Result<TrainOutcome> {

@@ -36,8 +36,8 @@ use crate::json::{read_json, write_json_atomic};
 use crate::optim::{AdamW, AdamWConfig};
 use crate::options::TrainOptions;
 use crate::prefetch::Prefetcher;
-use crate::run_dir::{eval_line, headline, MetricsLog, RunDir};
-use crate::trainer::{BestScore, TrainOutcome, TrainState, DEFAULT_RUNS};
+use crate::run_dir::{eval_line, MetricsLog, RunDir};
+use crate::trainer::{record_validation, validation_split, TrainOutcome, TrainState, DEFAULT_RUNS};
 
 /// The R-CNN ground truth of a loaded sample: its boxes, its category ids as class
 /// indices (checked against `num_classes`), and its mask plane when it has one.
@@ -290,39 +290,19 @@ impl Session {
     }
 
     fn validate(&mut self, log: &mut MetricsLog, progress: &dyn Progress) -> Result<()> {
-        let split = if self.manifest.split(Split::Val).next().is_some() {
-            Split::Val
-        } else {
-            Split::Test
-        };
+        let split = validation_split(&self.manifest);
         let opts = self.eval_options(self.cfg.val_limit);
         let eval = evaluate_rcnn(&self.model, &self.manifest, split, &opts, progress)?;
-        let (map50, ap_rel) = headline(&eval.report);
-        log.write(&eval_line(self.state.step, Some(split), &eval, None))?;
-        tracing::info!(
-            step = self.state.step,
-            split = split.as_str(),
-            map50,
-            ap_rel,
-            "validation"
-        );
-        let candidate = BestScore {
-            step: self.state.step,
-            map50,
-            ap_rel,
-        };
-        if self
-            .state
-            .best
-            .is_none_or(|b| candidate.score() > b.score())
-        {
-            self.state.best = Some(candidate);
-            let card = self.card(&format!(
-                "best validation (mAP@50 {map50:.3}, AP_rel {ap_rel:.3})"
-            ));
-            save_rcnn(&self.varmap, &self.run.best_path(), &card).map_err(rcnn_error)?;
-        }
-        Ok(())
+        let (varmap, run, rcnn) = (&self.varmap, &self.run, &self.cfg.rcnn);
+        let step = self.state.step;
+        record_validation(&mut self.state, log, split, &eval, |note| {
+            let card = RcnnCard {
+                rcnn: rcnn.clone(),
+                step,
+                note: note.to_string(),
+            };
+            save_rcnn(varmap, &run.best_path(), &card).map_err(rcnn_error)
+        })
     }
 
     /// The model input and ground truth of `samples`.
