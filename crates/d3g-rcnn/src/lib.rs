@@ -1,8 +1,9 @@
 //! The R-CNN detector family of the VMRN, GVMRN and GGNN relation baselines, in candle.
 //!
-//! Those baselines put their relation heads on a Mask R-CNN R50-FPN (detectron2). This crate
-//! is growing towards that detector; so far it holds a few of its building blocks (the
-//! `torchvision.ops` ones checked against torchvision):
+//! Those baselines put their relation heads on a Mask R-CNN R50-FPN (detectron2); this crate
+//! holds that detector, the three heads and their assembly ([`model`]: [`RcnnModel`], its
+//! losses and predictions, its model files), under detectron2's and the D3G code's
+//! state-dict names so that converted checkpoints load by name ([`weights`]). Its parts:
 //!
 //! - [`nms`](mod@nms): greedy non-maximum suppression ([`nms()`]) and its per-class form
 //!   ([`batched_nms`]), plain Rust on `f32` slices, as `torchvision.ops.nms` /
@@ -52,6 +53,9 @@
 //!   under detectron2's state-dict names, its presets ([`RcnnBackboneConfig`]) and
 //!   detectron2's pixel input ([`detectron2_pixels`]).
 //! - [`weights`]: converted detectron2 checkpoints loaded by name ([`load_detectron2`]).
+//! - [`model`]: the assembled baselines ([`RcnnConfig`]: `paper`, `small`, `tiny` per
+//!   [`RelationKind`]; [`RcnnModel`]: `losses`, `predict`, `relation_scores_of`), the
+//!   relation scores in the blocked-by convention, and the model files ([`model::RcnnCard`]).
 //! - [`error`]: the error type, [`RcnnError`].
 //!
 //! Boxes are absolute `[x1, y1, x2, y2]` in pixels of the image (ROIAlign scales them to the

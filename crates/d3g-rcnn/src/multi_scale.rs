@@ -18,7 +18,7 @@
 //!   `sampling_ratio`, and written back at their input rows. With one map there is no level
 //!   mapping: every ROI is pooled on it.
 //!
-//! Here each level's ROIs are pooled by [`pool`](crate::pool) with a [`SampleTable`] built
+//! Here each level's ROIs are pooled by [`pool`](crate::pool) with a [`SampleTable`](crate::SampleTable) built
 //! for them, and the levels' outputs are concatenated and put back in input order (one
 //! `index_select`): differentiable w.r.t. every level's features.
 //!

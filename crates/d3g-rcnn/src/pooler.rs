@@ -16,7 +16,7 @@
 //!   its list; the output `(R, C, out, out)` keeps the input order (all images' boxes
 //!   concatenated). With one level every box is pooled on it.
 //!
-//! Each level's boxes are pooled by [`pool`](crate::pool) with their level's [`SampleTable`],
+//! Each level's boxes are pooled by [`pool`](crate::pool) with their level's [`SampleTable`](crate::SampleTable),
 //! and the levels' outputs are concatenated and put back in box order (one `index_select`):
 //! differentiable w.r.t. the features of every level (not the boxes, as in detectron2).
 
