@@ -20,11 +20,11 @@ use crate::overfit::{matched_edges, two_image_manifest, MatchedEdges};
 fn config(preset: &str, manifest: std::path::PathBuf) -> RcnnTrainConfig {
     let mut cfg = RcnnTrainConfig::preset(preset).unwrap();
     cfg.data = Some(manifest);
-    cfg.steps = 700;
-    cfg.phase1_steps = 300;
+    cfg.steps = 520;
+    cfg.phase1_steps = 250;
     cfg.batch_size = 2;
     cfg.lr = 2e-3;
-    cfg.phase2_lr = 2e-3;
+    cfg.phase2_lr = 3e-3;
     cfg.warmup_steps = 20;
     cfg.final_lr_ratio = 0.05;
     cfg.augment = false;
