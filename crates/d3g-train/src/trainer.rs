@@ -89,6 +89,33 @@ pub struct TrainOutcome {
     pub report: Option<Report>,
 }
 
+impl TrainOutcome {
+    /// A run stopped early (Ctrl-C or `stop_after`) after `steps`, in `run_dir`.
+    pub(crate) fn interrupted(run_dir: &Path, steps: u64) -> Self {
+        Self {
+            run_dir: run_dir.to_path_buf(),
+            steps,
+            interrupted: true,
+            report: None,
+        }
+    }
+
+    /// A run that completed its `steps`, with its final test `report`.
+    pub(crate) fn finished(run_dir: &Path, steps: u64, report: Report) -> Self {
+        Self {
+            run_dir: run_dir.to_path_buf(),
+            steps,
+            interrupted: false,
+            report: Some(report),
+        }
+    }
+}
+
+/// Whether the run should stop after `step` steps: Ctrl-C, or `opts.stop_after` reached.
+pub(crate) fn stop_requested(opts: &TrainOptions, step: u64) -> bool {
+    opts.cancel.load(Ordering::SeqCst) || opts.stop_after.is_some_and(|s| step >= s)
+}
+
 struct Session {
     cfg: TrainConfig,
     run: RunDir,
@@ -468,8 +495,7 @@ impl Session {
                     progress.start("train", self.cfg.steps, self.state.step);
                 }
             }
-            let stop = opts.cancel.load(Ordering::SeqCst)
-                || opts.stop_after.is_some_and(|s| self.state.step >= s);
+            let stop = stop_requested(opts, self.state.step);
             if done
                 || stop
                 || self
@@ -483,22 +509,16 @@ impl Session {
             }
             if stop && !done {
                 progress.finish();
-                return Ok(TrainOutcome {
-                    run_dir: self.run.path().to_path_buf(),
-                    steps: self.state.step,
-                    interrupted: true,
-                    report: None,
-                });
+                return Ok(TrainOutcome::interrupted(self.run.path(), self.state.step));
             }
         }
         progress.finish();
         let report = self.finish(&mut log, opts)?;
-        Ok(TrainOutcome {
-            run_dir: self.run.path().to_path_buf(),
-            steps: self.state.step,
-            interrupted: false,
-            report: Some(report),
-        })
+        Ok(TrainOutcome::finished(
+            self.run.path(),
+            self.state.step,
+            report,
+        ))
     }
 
     /// Final model, test evaluation, `report.json` and `predictions.jsonl`.

@@ -112,6 +112,49 @@ pub enum DtypeArg {
     F16,
 }
 
+/// The flags both model families take, applied to a configuration `$cfg` (D3G's
+/// `TrainConfig` or the R-CNN baselines' `RcnnTrainConfig`, which share these field names):
+/// `--data`, `--steps` (phase 1 cut to ¾ of it when it would not fit and is not given),
+/// `--phase1-steps`, `--batch-size`, `--lr`, `--eval-every`, `--checkpoint-every`, `--seed`,
+/// `--threads`, `--init-weights`.
+macro_rules! apply_common_flags {
+    ($args:expr, $cfg:ident) => {
+        if let Some(v) = &$args.data {
+            $cfg.data = Some(v.clone());
+        }
+        if let Some(v) = $args.steps {
+            $cfg.steps = v;
+            if $args.phase1_steps.is_none() && $cfg.phase1_steps > v {
+                $cfg.phase1_steps = v * 3 / 4;
+            }
+        }
+        if let Some(v) = $args.phase1_steps {
+            $cfg.phase1_steps = v;
+        }
+        if let Some(v) = $args.batch_size {
+            $cfg.batch_size = v;
+        }
+        if let Some(v) = $args.lr {
+            $cfg.lr = v;
+        }
+        if let Some(v) = $args.eval_every {
+            $cfg.eval_every = v;
+        }
+        if let Some(v) = $args.checkpoint_every {
+            $cfg.checkpoint_every = v;
+        }
+        if let Some(v) = $args.seed {
+            $cfg.seed = v;
+        }
+        if $args.threads.is_some() {
+            $cfg.threads = $args.threads;
+        }
+        if let Some(v) = &$args.init_weights {
+            $cfg.init_weights = Some(v.clone());
+        }
+    };
+}
+
 impl Args {
     fn config(&self) -> anyhow::Result<TrainConfig> {
         let mut cfg = match &self.config {
@@ -126,35 +169,10 @@ impl Args {
                     .unwrap_or(train::config::DEFAULT_PRESET),
             )?,
         };
-        if let Some(v) = &self.data {
-            cfg.data = Some(v.clone());
-        }
-        if let Some(v) = self.steps {
-            cfg.steps = v;
-            if self.phase1_steps.is_none() && cfg.phase1_steps > v {
-                cfg.phase1_steps = v * 3 / 4;
-            }
-        }
-        macro_rules! set {
-            ($($field:ident),*) => { $(if let Some(v) = self.$field { cfg.$field = v; })* };
-        }
-        set!(
-            phase1_steps,
-            batch_size,
-            lr,
-            eval_every,
-            checkpoint_every,
-            seed
-        );
-        if self.threads.is_some() {
-            cfg.threads = self.threads;
-        }
+        apply_common_flags!(self, cfg);
         match self.workers {
             Some(v) => cfg.workers = v,
             None => cfg.workers = cfg.workers.max(self.devices.len()),
-        }
-        if let Some(v) = &self.init_weights {
-            cfg.init_weights = Some(v.clone());
         }
         if let Some(v) = self.dtype {
             cfg.dtype = match v {
@@ -209,32 +227,7 @@ impl Args {
             }
         }
         let mut cfg = RcnnTrainConfig::preset(preset)?;
-        if let Some(v) = &self.data {
-            cfg.data = Some(v.clone());
-        }
-        if let Some(v) = self.steps {
-            cfg.steps = v;
-            if self.phase1_steps.is_none() && cfg.phase1_steps > v {
-                cfg.phase1_steps = v * 3 / 4;
-            }
-        }
-        macro_rules! set {
-            ($($field:ident),*) => { $(if let Some(v) = self.$field { cfg.$field = v; })* };
-        }
-        set!(
-            phase1_steps,
-            batch_size,
-            lr,
-            eval_every,
-            checkpoint_every,
-            seed
-        );
-        if self.threads.is_some() {
-            cfg.threads = self.threads;
-        }
-        if let Some(v) = &self.init_weights {
-            cfg.init_weights = Some(v.clone());
-        }
+        apply_common_flags!(self, cfg);
         cfg.validate()?;
         Ok(Some(RcnnRun::New {
             config: cfg,

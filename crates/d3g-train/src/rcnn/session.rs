@@ -9,7 +9,6 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Instant, SystemTime};
 
@@ -37,7 +36,9 @@ use crate::optim::{AdamW, AdamWConfig};
 use crate::options::TrainOptions;
 use crate::prefetch::Prefetcher;
 use crate::run_dir::{eval_line, MetricsLog, RunDir};
-use crate::trainer::{record_validation, validation_split, TrainOutcome, TrainState, DEFAULT_RUNS};
+use crate::trainer::{
+    record_validation, stop_requested, validation_split, TrainOutcome, TrainState, DEFAULT_RUNS,
+};
 
 /// The R-CNN ground truth of a loaded sample: its boxes, its category ids as class
 /// indices (checked against `num_classes`), and its mask plane when it has one.
@@ -409,8 +410,7 @@ impl Session {
                 self.validate(&mut log, progress)?;
                 progress.start("train", self.cfg.steps, self.state.step);
             }
-            let stop = opts.cancel.load(Ordering::SeqCst)
-                || opts.stop_after.is_some_and(|s| self.state.step >= s);
+            let stop = stop_requested(opts, self.state.step);
             if done || stop || self.state.step.is_multiple_of(self.cfg.checkpoint_every) {
                 self.state.phase = self.cfg.phase_of(self.state.step);
                 let dir = self.save_checkpoint()?;
@@ -418,22 +418,16 @@ impl Session {
             }
             if stop && !done {
                 progress.finish();
-                return Ok(TrainOutcome {
-                    run_dir: self.run.path().to_path_buf(),
-                    steps: self.state.step,
-                    interrupted: true,
-                    report: None,
-                });
+                return Ok(TrainOutcome::interrupted(self.run.path(), self.state.step));
             }
         }
         progress.finish();
         let report = self.finish(&mut log, progress)?;
-        Ok(TrainOutcome {
-            run_dir: self.run.path().to_path_buf(),
-            steps: self.state.step,
-            interrupted: false,
-            report: Some(report),
-        })
+        Ok(TrainOutcome::finished(
+            self.run.path(),
+            self.state.step,
+            report,
+        ))
     }
 
     /// Final model, test evaluation, `report.json` and `predictions.jsonl`.
