@@ -150,10 +150,10 @@ pub fn run(cfg: &EvalRunConfig, progress: &dyn Progress) -> Result<EvalRunOutput
     let rcnn = d3g_rcnn::model::find_rcnn(&cfg.checkpoint)
         .map_err(|e| InferError::input(cfg.checkpoint.display().to_string(), e.to_string()))?;
     let eval = match rcnn {
-        Some((weights, _)) => {
+        Some((weights, card)) => {
             let manifest = Manifest::load(&cfg.data)?;
             check_outputs(cfg, &weights, &manifest)?;
-            let model = crate::rcnn::load_model(&weights, &cfg.device)?;
+            let model = crate::rcnn::load_model(&weights, &card, &cfg.device)?;
             crate::rcnn::evaluate_rcnn(&model, &manifest, cfg.split, &cfg.options, progress)?
         }
         None => {

@@ -14,7 +14,7 @@ use d3g_data::manifest::Manifest;
 use d3g_data::split::Split;
 use d3g_data::Progress;
 use d3g_metrics::Prediction;
-use d3g_rcnn::model::{load_rcnn, RcnnModel};
+use d3g_rcnn::model::{load_rcnn_files, RcnnCard, RcnnModel};
 
 use crate::error::{InferError, Result};
 use crate::records::{evaluate_split, to_record_frame, EvalOptions, Evaluation, ModelInput};
@@ -61,12 +61,17 @@ pub fn evaluate_rcnn(
     )
 }
 
-/// An R-CNN model file (with its card) on `device`, for `d3g eval`.
+/// The R-CNN model of `card` with the weights `weights` (as [`d3g_rcnn::model::find_rcnn`]
+/// found them) on `device`, for `d3g eval`.
 ///
 /// # Errors
-/// The card or the weights cannot be read, or do not match.
-pub fn load_model(path: &Path, device: &candle_core::Device) -> Result<RcnnModel> {
-    load_rcnn(path, device)
+/// The weights cannot be read, or do not match the card.
+pub fn load_model(
+    weights: &Path,
+    card: &RcnnCard,
+    device: &candle_core::Device,
+) -> Result<RcnnModel> {
+    load_rcnn_files(weights, card, device)
         .map(|(model, _)| model)
-        .map_err(|e| InferError::input(path.display().to_string(), e.to_string()))
+        .map_err(|e| InferError::input(weights.display().to_string(), e.to_string()))
 }

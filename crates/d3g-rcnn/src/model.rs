@@ -350,8 +350,9 @@ impl RcnnModel {
         }
     }
 
-    /// The pooled 7×7 maps of the relation head's inputs for `boxes` (one list per image):
-    /// the logits, one row per pair node in the head's order, image after image.
+    /// The relation head's logits for `boxes` (one list per image), from the box pooler's 7×7
+    /// maps of the boxes and of their triu pairs' union boxes: one row per pair node in the
+    /// head's order, image after image.
     fn relation_logits(
         &self,
         features: &[Tensor],
@@ -380,7 +381,10 @@ impl RcnnModel {
                 if subject.is_empty() {
                     return Ok(Tensor::zeros((0, 3), objects.dtype(), objects.device())?);
                 }
-                let index = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), objects.device());
+                let index = |v: Vec<u32>| {
+                    let len = v.len();
+                    Tensor::from_vec(v, len, objects.device())
+                };
                 let x = Tensor::cat(
                     &[
                         objects.index_select(&index(subject)?, 0)?,
@@ -685,17 +689,26 @@ pub fn load_rcnn(path: &Path, device: &Device) -> Result<(RcnnModel, VarMap)> {
             problem: "no R-CNN model card found there (a D3G model, or no model)".into(),
         });
     };
+    load_rcnn_files(&weights, &card, device)
+}
+
+/// The R-CNN model of `card` on `device` with the weights of `weights` (strict), for a
+/// caller that has found both already ([`find_rcnn`]).
+///
+/// # Errors
+/// Weights that do not match the card.
+pub fn load_rcnn_files(
+    weights: &Path,
+    card: &RcnnCard,
+    device: &Device,
+) -> Result<(RcnnModel, VarMap)> {
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
     let model = RcnnModel::new(&card.rcnn, vb)?;
-    d3g_model::weights::load_into(
-        &varmap,
-        &weights,
-        &d3g_model::weights::LoadOptions::strict(),
-    )
-    .map_err(|e| RcnnError::File {
-        path: weights.clone(),
-        problem: e.to_string(),
-    })?;
+    d3g_model::weights::load_into(&varmap, weights, &d3g_model::weights::LoadOptions::strict())
+        .map_err(|e| RcnnError::File {
+            path: weights.to_path_buf(),
+            problem: e.to_string(),
+        })?;
     Ok((model, varmap))
 }
